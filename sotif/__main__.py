@@ -1,0 +1,3 @@
+from sotif.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""Benchmarks behind ``sotif bench``: each module's ``run(...)`` returns a JSON-ready dict."""

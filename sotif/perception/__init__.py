@@ -1,0 +1,1 @@
+"""Perception: detector backends, per-member NMS, BSAS-excl merging, SOTIF entropy, rendering."""

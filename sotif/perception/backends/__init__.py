@@ -1,0 +1,1 @@
+"""Detector backends: each turns an image into raw candidates with full class vectors."""

@@ -1,0 +1,227 @@
+"""The perception value types: what one member sees, and what the ensemble concludes.
+
+``MemberDetections`` flows out of a detector backend (after NMS); ``EnsembleObjects`` flows out of
+BSAS-excl + SOTIF entropy and into tracking, evaluation and rendering. Both are columnar (one row
+per box / object) so that the hot path stays vectorised; ``EnsembleObjects.records()`` gives the
+per-object view written to ``detections.jsonl``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from sotif.errors import InputError
+
+LEVEL_NAMES = ("low", "medium", "high")
+LEVEL_MEANINGS = ("normal", "caution", "warning")
+
+PESOTIF_CLASSES = (
+    "car", "bus", "truck", "train", "bike", "motor", "person", "rider",
+    "traffic_sign", "traffic_light", "traffic_cone",
+)
+
+
+def _validate_member(boxes: np.ndarray, probs: np.ndarray, source: str) -> None:
+    if boxes.ndim != 2 or boxes.shape[1] != 4:
+        raise InputError(f"boxes must have shape (N, 4), got {boxes.shape}", source=source)
+    if probs.ndim != 2 or probs.shape[0] != boxes.shape[0]:
+        raise InputError(
+            f"class probabilities must have shape (N, C) with N = {boxes.shape[0]}, got {probs.shape}",
+            source=source,
+        )
+    if not np.isfinite(boxes).all():
+        raise InputError("boxes contain NaN or inf", source=source)
+    if not np.isfinite(probs).all():
+        raise InputError("class probabilities contain NaN or inf", source=source)
+    if probs.size and (probs.min() < 0.0 or probs.max() > 1.0):
+        raise InputError(
+            f"class probabilities outside [0, 1] (min {probs.min():.4g}, max {probs.max():.4g})",
+            source=source,
+        )
+
+
+@dataclass(frozen=True)
+class MemberDetections:
+    """One ensemble member's detections on one image.
+
+    ``boxes`` is ``(N, 4)`` xyxy in pixels of the original image; ``probs`` is ``(N, C)`` with each
+    class probability independent in [0, 1] (YOLOv5's logistic classifiers), kept whole through NMS.
+    """
+
+    boxes: np.ndarray
+    probs: np.ndarray
+    member: int = 0
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        boxes = np.asarray(self.boxes, dtype=np.float64).reshape(-1, 4) if np.size(self.boxes) == 0 \
+            else np.asarray(self.boxes, dtype=np.float64)
+        probs = np.asarray(self.probs, dtype=np.float64)
+        if probs.ndim == 1 and boxes.shape[0] == 0:
+            probs = probs.reshape(0, -1)
+        _validate_member(boxes, probs, self.name or f"member {self.member}")
+        object.__setattr__(self, "boxes", boxes)
+        object.__setattr__(self, "probs", probs)
+
+    @classmethod
+    def empty(cls, num_classes: int, member: int = 0, name: str = "") -> "MemberDetections":
+        return cls(np.zeros((0, 4)), np.zeros((0, num_classes)), member, name)
+
+    def __len__(self) -> int:
+        return self.boxes.shape[0]
+
+    @property
+    def num_classes(self) -> int:
+        return self.probs.shape[1]
+
+    @property
+    def labels(self) -> np.ndarray:
+        """Winning label of each box (argmax of its class vector)."""
+        return self.probs.argmax(axis=1) if len(self) else np.zeros(0, dtype=np.int64)
+
+    @property
+    def scores(self) -> np.ndarray:
+        """Confidence of each box: its winning class probability."""
+        return self.probs.max(axis=1) if len(self) else np.zeros(0)
+
+    def select(self, index: np.ndarray) -> "MemberDetections":
+        return MemberDetections(self.boxes[index], self.probs[index], self.member, self.name)
+
+
+@dataclass(frozen=True)
+class EnsembleObjects:
+    """The ensemble's objects on one image, one row per BSAS-excl cluster.
+
+    ``member_index[i, t]`` is the row of object ``i`` in member ``t``'s detections, or -1 where
+    member ``t`` did not detect it; ``detected`` is the count of members that did (``d``) and
+    ``members`` the ensemble size ``T``.
+    """
+
+    boxes: np.ndarray              # (M, 4) mean box, xyxy px
+    box_std: np.ndarray            # (M, 4) per-coordinate standard deviation
+    probs: np.ndarray              # (M, C) mean class-probability vector (eq 2)
+    detected: np.ndarray           # (M,) d
+    members: int                   # T
+    entropy: np.ndarray            # (M,) E_pe (eq 3)
+    penalized_entropy: np.ndarray  # (M,) E* (eq 4)
+    level: np.ndarray              # (M,) 0/1/2 (eq 5)
+    member_index: np.ndarray       # (M, T) int, -1 = not detected by that member
+    class_names: tuple[str, ...] = field(default=())
+
+    def __len__(self) -> int:
+        return self.boxes.shape[0]
+
+    @property
+    def num_classes(self) -> int:
+        return self.probs.shape[1]
+
+    @property
+    def labels(self) -> np.ndarray:
+        return self.probs.argmax(axis=1) if len(self) else np.zeros(0, dtype=np.int64)
+
+    @property
+    def confidence(self) -> np.ndarray:
+        return self.probs.max(axis=1) if len(self) else np.zeros(0)
+
+    @property
+    def outer_boxes(self) -> np.ndarray:
+        """The 3σ box outside the mean box: each corner moved out by three standard deviations."""
+        return three_sigma_boxes(self.boxes, self.box_std)[1]
+
+    @property
+    def inner_boxes(self) -> np.ndarray:
+        """The 3σ box inside the mean box (collapsed to the centre where 3σ exceeds half the size)."""
+        return three_sigma_boxes(self.boxes, self.box_std)[0]
+
+    def label_names(self) -> list[str]:
+        return [self.class_name(int(c)) for c in self.labels]
+
+    def class_name(self, index: int) -> str:
+        return self.class_names[index] if index < len(self.class_names) else str(index)
+
+    def select(self, index: np.ndarray | Sequence[int]) -> "EnsembleObjects":
+        index = np.asarray(index)
+        return EnsembleObjects(
+            self.boxes[index], self.box_std[index], self.probs[index], self.detected[index],
+            self.members, self.entropy[index], self.penalized_entropy[index], self.level[index],
+            self.member_index[index], self.class_names,
+        )
+
+    @classmethod
+    def empty(cls, num_classes: int, members: int, class_names: Sequence[str] = ()) -> "EnsembleObjects":
+        z4 = np.zeros((0, 4))
+        z = np.zeros(0)
+        return cls(z4, z4.copy(), np.zeros((0, num_classes)), np.zeros(0, dtype=np.int64), members,
+                   z, z.copy(), np.zeros(0, dtype=np.int64), np.zeros((0, members), dtype=np.int64),
+                   tuple(class_names))
+
+    def records(self) -> list[dict[str, Any]]:
+        """Every field of every object as plain JSON-ready values."""
+        inner, outer = three_sigma_boxes(self.boxes, self.box_std)
+        labels, conf = self.labels, self.confidence
+        out = []
+        for i in range(len(self)):
+            level = int(self.level[i])
+            out.append({
+                "box": _floats(self.boxes[i]),
+                "box_std": _floats(self.box_std[i]),
+                "inner_box": _floats(inner[i]),
+                "outer_box": _floats(outer[i]),
+                "probs": _floats(self.probs[i], 6),
+                "label": int(labels[i]),
+                "class": self.class_name(int(labels[i])),
+                "confidence": round(float(conf[i]), 6),
+                "detected": int(self.detected[i]),
+                "members": int(self.members),
+                "entropy": round(float(self.entropy[i]), 6),
+                "penalized_entropy": round(float(self.penalized_entropy[i]), 6),
+                "level": level,
+                "level_name": LEVEL_NAMES[level],
+                "member_index": [int(v) for v in self.member_index[i]],
+            })
+        return out
+
+    @classmethod
+    def from_records(cls, records: Sequence[dict[str, Any]], members: int,
+                     class_names: Sequence[str] = (), num_classes: int | None = None,
+                     source: str = "detections") -> "EnsembleObjects":
+        """Inverse of :meth:`records` (used to score saved detections without re-running models)."""
+        if not records:
+            return cls.empty(num_classes if num_classes is not None else len(class_names), members, class_names)
+        try:
+            boxes = np.array([r["box"] for r in records], dtype=np.float64).reshape(-1, 4)
+            std = np.array([r["box_std"] for r in records], dtype=np.float64).reshape(-1, 4)
+            probs = np.array([r["probs"] for r in records], dtype=np.float64)
+            detected = np.array([r["detected"] for r in records], dtype=np.int64)
+            entropy = np.array([r["entropy"] for r in records], dtype=np.float64)
+            pen = np.array([r["penalized_entropy"] for r in records], dtype=np.float64)
+            level = np.array([r["level"] for r in records], dtype=np.int64)
+            member_index = np.array([r["member_index"] for r in records], dtype=np.int64).reshape(len(records), -1)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"malformed object record ({exc})", source=source) from None
+        if probs.ndim != 2:
+            raise InputError("objects have class vectors of different lengths", source=source)
+        return cls(boxes, std, probs, detected, members, entropy, pen, level, member_index, tuple(class_names))
+
+
+def three_sigma_boxes(boxes: np.ndarray, std: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The dashed boxes of Fig. 3/10: corners moved in (inner) and out (outer) by 3σ."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    std = np.asarray(std, dtype=np.float64).reshape(-1, 4)
+    grow = 3.0 * std * np.array([-1.0, -1.0, 1.0, 1.0])
+    outer = boxes + grow
+    inner = boxes - grow
+    centre = np.concatenate([(boxes[:, :2] + boxes[:, 2:]) / 2] * 2, axis=1)
+    # An inner box whose corners crossed is meaningless; collapse that axis onto the centre.
+    crossed_x = inner[:, 0] > inner[:, 2]
+    crossed_y = inner[:, 1] > inner[:, 3]
+    inner[crossed_x, 0] = inner[crossed_x, 2] = centre[crossed_x, 0]
+    inner[crossed_y, 1] = inner[crossed_y, 3] = centre[crossed_y, 1]
+    return inner, outer
+
+
+def _floats(values: np.ndarray, digits: int = 3) -> list[float]:
+    return [round(float(v), digits) for v in values]

@@ -1,0 +1,1 @@
+"""Planning: 3-DOF vehicle model, uncertainty-aware potential fields, MPC (PUADM) and the baseline."""

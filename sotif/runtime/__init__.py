@@ -1,0 +1,1 @@
+"""The online self-surveillance loop: tracking, risk aggregation, degradation, logging."""

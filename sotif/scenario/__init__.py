@@ -1,0 +1,1 @@
+"""Scenarios (the sanitation worker, ...) and their closed-loop simulation."""

@@ -1,0 +1,1 @@
+"""The synthetic SOTIF world (renderer, labels) and the built-in ensemble recipe."""
