@@ -27,25 +27,29 @@ def _print_json(data) -> None:
 
 
 # --------------------------------------------------------------------------------------- bench
-BENCHMARKS: dict[str, Callable[[argparse.Namespace], dict]] = {}
+# Each benchmark adds its own parser under `sotif bench`; its func returns a JSON-ready dict.
+def _bench_postprocess(bench) -> None:
+    p = bench.add_parser("postprocess", help="NMS + BSAS-excl + entropy vs weighted boxes fusion")
+    p.add_argument("--members", type=int, default=5)
+    p.add_argument("--boxes", type=int, default=100, help="candidate boxes per member")
+    p.add_argument("--classes", type=int, default=11)
+    p.add_argument("--repeats", type=int, default=200)
+
+    def run(a):
+        from sotif.benchmarks.postprocess import run
+        return run(members=a.members, boxes=a.boxes, classes=a.classes, repeats=a.repeats)
+    p.set_defaults(bench=run)
 
 
-def _bench_postprocess(args: argparse.Namespace) -> dict:
-    from sotif.benchmarks.postprocess import run
-    return run(members=args.members, boxes=args.boxes, classes=args.classes, repeats=args.repeats)
-
-
-BENCHMARKS["postprocess"] = _bench_postprocess
+BENCHMARKS: list[Callable] = [_bench_postprocess]
 
 
 def _add_bench(sub) -> None:
-    p = sub.add_parser("bench", help="benchmarks that print JSON")
-    p.add_argument("name", choices=sorted(BENCHMARKS), help="which benchmark")
-    p.add_argument("--members", type=int, default=5)
-    p.add_argument("--boxes", type=int, default=100)
-    p.add_argument("--classes", type=int, default=11)
-    p.add_argument("--repeats", type=int, default=200)
-    p.set_defaults(func=lambda a: _print_json(BENCHMARKS[a.name](a)))
+    p = sub.add_parser("bench", help="benchmarks that print JSON (medians, ratios)")
+    bench = p.add_subparsers(dest="benchmark", required=True, parser_class=_Parser)
+    for add in BENCHMARKS:
+        add(bench)
+    p.set_defaults(func=lambda a: _print_json(a.bench(a)))
 
 
 SUBCOMMANDS: list[Callable] = [_add_bench]

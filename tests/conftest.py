@@ -1,0 +1,22 @@
+import os
+from pathlib import Path
+
+import pytest
+
+# Two shared cores: keep every library to one thread per test process.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+
+requires_shared = pytest.mark.skipif(
+    not SHARED.is_dir(), reason=f"needs the shared test data at {SHARED} (present in CI, absent in a user's clone)"
+)
+
+
+@pytest.fixture(scope="session")
+def shared_dir() -> Path:
+    if not SHARED.is_dir():
+        pytest.skip(f"needs the shared test data at {SHARED}")
+    return SHARED
