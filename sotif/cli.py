@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 from typing import Callable, Sequence
 
 from sotif.errors import InputError
@@ -24,6 +25,90 @@ class _Parser(argparse.ArgumentParser):
 
 def _print_json(data) -> None:
     print(json.dumps(data, indent=2, sort_keys=False))
+
+
+# ---------------------------------------------------------------------------- ensemble options
+def add_ensemble_arguments(p: argparse.ArgumentParser) -> None:
+    """The options that pick the models and the post-processing; shared by every model-running command."""
+    g = p.add_argument_group("ensemble")
+    pick = g.add_mutually_exclusive_group()
+    pick.add_argument("--models", nargs="+", metavar="MODEL.onnx",
+                      help="member ONNX models (one model listed T times is a valid ensemble)")
+    pick.add_argument("--ensemble", metavar="ensemble.json", help="an ensemble manifest")
+    g.add_argument("--classes", help="report in this taxonomy: 'pesotif' or a comma-separated list")
+    g.add_argument("--class-map", metavar="MAP.json", help='{"target": ["source", ...]} per output class')
+    g.add_argument("--names", metavar="FILE", help="class names of the models, one per line")
+    g.add_argument("--layout", choices=["ultralytics", "yolov5", "fastestdet"], help="model output layout")
+    g.add_argument("--device", default="cpu", help="cpu (default), cuda, tensorrt or auto")
+    g.add_argument("--threads", type=int, default=1, help="ONNX Runtime intra-op threads per member")
+    g.add_argument("--conf", type=float, default=0.25, help="confidence threshold before NMS")
+    g.add_argument("--iou", type=float, default=0.45, help="NMS IoU threshold")
+    g.add_argument("--agnostic", action="store_true", help="class-agnostic NMS")
+    g.add_argument("--affinity", type=float, default=0.95, help="BSAS-excl IoU threshold θ_aff")
+    g.add_argument("--representative", choices=["mean", "seed"], default="mean")
+    g.add_argument("--assignment", choices=["first", "best"], default="first")
+    g.add_argument("--penalty", type=float, default=0.1, help="partial-detection penalty f_p (eq 4)")
+    g.add_argument("--thresholds", type=float, nargs=2, metavar=("LM", "MH"),
+                   help="entropy thresholds θ_lm θ_mh (eq 5), default 1.2 1.6")
+    g.add_argument("--thresholds-file", metavar="FILE.json",
+                   help='thresholds written by `sotif evaluate calibrate` ({"thresholds": [LM, MH]})')
+
+
+def thresholds_from_args(args: argparse.Namespace) -> tuple[float, float]:
+    from sotif.perception.entropy import DEFAULT_THRESHOLDS
+
+    if args.thresholds_file:
+        path = Path(args.thresholds_file)
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+            lm, mh = (float(v) for v in data["thresholds"])
+        except FileNotFoundError:
+            raise InputError("thresholds file not found", source=str(path)) from None
+        except (OSError, ValueError, KeyError, TypeError):
+            raise InputError('expected {"thresholds": [LM, MH]}', source=str(path)) from None
+        return lm, mh
+    return tuple(args.thresholds) if args.thresholds else DEFAULT_THRESHOLDS
+
+
+def ensemble_from_args(args: argparse.Namespace):
+    from sotif.perception.classmap import resolve_target_classes
+    from sotif.perception.ensemble import Ensemble, PostprocessConfig
+
+    if args.threads < 1:
+        raise InputError("--threads must be >= 1")
+    config = PostprocessConfig(
+        conf_threshold=args.conf, iou_threshold=args.iou, agnostic=args.agnostic,
+        affinity_threshold=args.affinity, penalty=args.penalty, thresholds=thresholds_from_args(args),
+        representative=args.representative, assignment=args.assignment)
+    common = dict(device=args.device, threads=args.threads, config=config,
+                  class_names=resolve_target_classes(args.classes) if args.classes else None,
+                  class_map_file=args.class_map)
+    if args.models:
+        return Ensemble.from_paths(args.models, layout=args.layout, names_file=args.names, **common)
+    if args.ensemble:
+        return Ensemble.from_manifest(args.ensemble, **common)
+    return Ensemble.builtin(**common)
+
+
+# ------------------------------------------------------------------------------------- detect
+def _add_detect(sub) -> None:
+    p = sub.add_parser("detect", help="run the Deep Ensemble on an image, folder or video")
+    add_ensemble_arguments(p)
+    p.add_argument("--source", required=True, help="an image, a folder of images, or a video")
+    p.add_argument("--out", required=True, help="output folder (detections.jsonl, annotated frames)")
+    p.add_argument("--no-render", action="store_true", help="skip the annotated images/video")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    def run(a):
+        from sotif.perception.detect import run_detect
+
+        ensemble = ensemble_from_args(a)
+        summary = run_detect(ensemble, a.source, a.out, render=not a.no_render, progress=not a.quiet)
+        print(f"{summary['frames']} frames, {summary['objects']} objects, {len(summary['errors'])} "
+              f"skipped -> {Path(a.out) / 'detections.jsonl'}")
+        for err in summary["errors"]:
+            print(f"skipped {err['source']}: {err['error']}", file=sys.stderr)
+    p.set_defaults(func=run)
 
 
 # --------------------------------------------------------------------------------------- bench
@@ -52,7 +137,7 @@ def _add_bench(sub) -> None:
     p.set_defaults(func=lambda a: _print_json(a.bench(a)))
 
 
-SUBCOMMANDS: list[Callable] = [_add_bench]
+SUBCOMMANDS: list[Callable] = [_add_detect, _add_bench]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,175 @@
+"""The Deep Ensemble runner: one frame in, T members' detections and the ensemble objects out.
+
+Pre-processing is done once per distinct input spec, the members run concurrently (ONNX Runtime
+releases the GIL during inference), and each member's candidates go through class mapping and
+NMS before BSAS-excl merges them.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from sotif.errors import InputError
+from sotif.perception.backends.onnx import InputSpec, OnnxDetector, Transform, preprocess
+from sotif.perception.classmap import ClassMap
+from sotif.perception.entropy import DEFAULT_PENALTY, DEFAULT_THRESHOLDS, validate_thresholds
+from sotif.perception.manifest import EnsembleManifest, load_manifest
+from sotif.perception.merge import DEFAULT_AFFINITY, Assignment, Representative, merge_members
+from sotif.perception.nms import nms
+from sotif.perception.types import EnsembleObjects, MemberDetections
+
+
+@dataclass(frozen=True)
+class PostprocessConfig:
+    """Everything between raw candidates and ensemble objects (Table II defaults)."""
+
+    conf_threshold: float = 0.25
+    iou_threshold: float = 0.45
+    agnostic: bool = False
+    max_det: int = 300
+    affinity_threshold: float = DEFAULT_AFFINITY
+    penalty: float = DEFAULT_PENALTY
+    thresholds: tuple[float, float] = DEFAULT_THRESHOLDS
+    representative: Representative = "mean"
+    assignment: Assignment = "first"
+
+    def __post_init__(self) -> None:
+        for name in ("conf_threshold", "iou_threshold", "affinity_threshold"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise InputError(f"{name.replace('_', ' ')} must lie in [0, 1], got {value}")
+        if self.penalty < 0:
+            raise InputError(f"penalty factor must be >= 0, got {self.penalty}")
+        try:
+            validate_thresholds(self.thresholds)
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
+
+
+def builtin_manifest_path() -> Path:
+    return Path(str(resources.files("sotif") / "assets" / "builtin" / "ensemble.json"))
+
+
+class Ensemble:
+    """T detectors reporting in one taxonomy.
+
+    ``class_names`` sets the output taxonomy (e.g. PeSOTIF's 11 classes); each member's classes are
+    mapped onto it by name (:class:`ClassMap`), or by ``class_map_file``. Without it, all members
+    must share their class list.
+    """
+
+    def __init__(self, members: Sequence[OnnxDetector], *, class_names: Sequence[str] | None = None,
+                 class_map_file: str | Path | None = None, config: PostprocessConfig = PostprocessConfig(),
+                 workers: int | None = None):
+        if not members:
+            raise InputError("an ensemble needs at least one member model")
+        self.members = list(members)
+        self.member_names = [m.name for m in self.members]
+        self.config = config
+        self.class_maps: list[ClassMap | None] = []
+        if class_map_file is not None:
+            maps = [ClassMap.from_file(class_map_file, m.class_names) for m in self.members]
+            self.class_names = maps[0].target_names
+            self.class_maps = maps
+        elif class_names is not None:
+            self.class_names = tuple(class_names)
+            for m in self.members:
+                cmap = ClassMap.by_name(m.class_names, self.class_names)
+                if not any(cols.size for cols in cmap.sources):
+                    raise InputError(f"none of the classes {', '.join(self.class_names)} exists in the model",
+                                     source=m.name)
+                identity = m.class_names == self.class_names
+                self.class_maps.append(None if identity else cmap)
+        else:
+            self.class_names = self.members[0].class_names
+            for m in self.members:
+                if len(m.class_names) != len(self.class_names):
+                    raise InputError(f"has {len(m.class_names)} classes but {self.members[0].name} has "
+                                     f"{len(self.class_names)}; use --classes to map them onto one taxonomy",
+                                     source=m.name)
+            self.class_maps = [None] * len(self.members)
+        self._pool = ThreadPoolExecutor(max_workers=workers or len(self.members))
+
+    @classmethod
+    def from_paths(cls, paths: Sequence[str | Path], *, layout=None, names_file: str | Path | None = None,
+                   device: str = "cpu", threads: int = 1, **kwargs) -> "Ensemble":
+        from sotif.perception.backends.onnx import resolve_providers
+
+        providers = resolve_providers(device)
+        names = None
+        if names_file is not None:
+            p = Path(names_file)
+            if not p.is_file():
+                raise InputError("class names file not found", source=str(p))
+            names = [ln.strip() for ln in p.read_text(encoding="utf-8").splitlines() if ln.strip()]
+        loaded: dict[Path, OnnxDetector] = {}
+        members = []
+        for t, path in enumerate(paths):
+            key = Path(path).resolve()
+            # The same file listed T times is still T members, but one session serves them all.
+            det = loaded.get(key) or OnnxDetector(path, layout=layout, class_names=names,
+                                                  providers=providers, threads=threads, name=str(path))
+            loaded[key] = det
+            members.append(det)
+        ensemble = cls(members, **kwargs)
+        ensemble.member_names = [f"member {t} ({path})" for t, path in enumerate(paths)]
+        return ensemble
+
+    @classmethod
+    def from_manifest(cls, manifest: str | Path | EnsembleManifest, **kwargs) -> "Ensemble":
+        m = manifest if isinstance(manifest, EnsembleManifest) else load_manifest(manifest)
+        kwargs.setdefault("class_names", None)
+        if kwargs["class_names"] is None:
+            kwargs["class_names"] = m.classes
+        return cls.from_paths(m.member_paths(), layout=m.layout, **kwargs)
+
+    @classmethod
+    def builtin(cls, **kwargs) -> "Ensemble":
+        path = builtin_manifest_path()
+        if not path.is_file():
+            raise InputError("the built-in ensemble is not installed; pass --models or --ensemble", source=str(path))
+        return cls.from_manifest(path, **kwargs)
+
+    def __len__(self) -> int:
+        return len(self.members)
+
+    def member_candidates(self, image: np.ndarray) -> list[MemberDetections]:
+        """Every member's raw candidates, class-mapped, before NMS."""
+        if image is None or image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise InputError("expected a BGR uint8 image of shape (H, W, 3)")
+        tensors: dict[InputSpec, tuple[np.ndarray, Transform]] = {}
+        for m in self.members:
+            if m.spec not in tensors:
+                tensors[m.spec] = preprocess(image, m.spec)
+        futures = [self._pool.submit(m.candidates, *tensors[m.spec], t, self.member_names[t])
+                   for t, m in enumerate(self.members)]
+        results = [f.result() for f in futures]
+        out = []
+        for t, (dets, cmap) in enumerate(zip(results, self.class_maps)):
+            if cmap is not None:
+                dets = MemberDetections(dets.boxes, cmap.apply(dets.probs), t, dets.name)
+            out.append(dets)
+        return out
+
+    def member_detections(self, image: np.ndarray) -> list[MemberDetections]:
+        c = self.config
+        return [nms(d, c.iou_threshold, c.conf_threshold, c.agnostic, c.max_det)
+                for d in self.member_candidates(image)]
+
+    def merge(self, members: Sequence[MemberDetections]) -> EnsembleObjects:
+        c = self.config
+        return merge_members(members, affinity_threshold=c.affinity_threshold, penalty=c.penalty,
+                             thresholds=c.thresholds, representative=c.representative,
+                             assignment=c.assignment, class_names=self.class_names)
+
+    def __call__(self, image: np.ndarray) -> EnsembleObjects:
+        return self.merge(self.member_detections(image))
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False)

@@ -1,0 +1,91 @@
+"""Frame sources for batch jobs: one image, a folder of images (recursive), or a video file."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+
+from sotif.errors import InputError
+
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff"}
+VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"}
+
+
+@dataclass
+class Frame:
+    source: str           # image path, or the video path
+    index: int            # frame index within the source sequence
+    image: np.ndarray | None
+    error: str | None = None
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("image not found", source=str(path))
+    data = np.fromfile(str(path), dtype=np.uint8)
+    image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    if image is None:
+        raise InputError("not a readable image (empty or corrupt)", source=str(path))
+    return image
+
+
+class FrameSource:
+    """Iterates frames; in a folder a corrupt image is yielded with ``error`` set, not raised."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        if not self.path.exists():
+            raise InputError("source not found", source=str(self.path))
+        self.kind: str
+        if self.path.is_dir():
+            self.kind = "folder"
+            self.images = sorted(p for p in self.path.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
+            if not self.images:
+                raise InputError("folder holds no images", source=str(self.path))
+            self.length: int | None = len(self.images)
+        elif self.path.suffix.lower() in VIDEO_SUFFIXES:
+            self.kind = "video"
+            cap = cv2.VideoCapture(str(self.path))
+            ok = cap.isOpened() and cap.read()[0]
+            count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if ok else 0
+            self.fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0) or 30.0
+            cap.release()
+            if not ok:
+                raise InputError("not a readable video (no decodable frame)", source=str(self.path))
+            self.length = count if count > 0 else None
+        elif self.path.suffix.lower() in IMAGE_SUFFIXES:
+            self.kind = "image"
+            read_image(self.path)  # a lone bad image is the whole job's input: fail now
+            self.length = 1
+        else:
+            raise InputError(f"unsupported source type {self.path.suffix!r} (image, folder or video)",
+                             source=str(self.path))
+
+    def __len__(self) -> int:
+        return self.length or 0
+
+    def __iter__(self) -> Iterator[Frame]:
+        if self.kind == "video":
+            cap = cv2.VideoCapture(str(self.path))
+            index = 0
+            try:
+                while True:
+                    ok, image = cap.read()
+                    if not ok:
+                        break
+                    yield Frame(str(self.path), index, image)
+                    index += 1
+            finally:
+                cap.release()
+            return
+        paths = self.images if self.kind == "folder" else [self.path]
+        for index, p in enumerate(paths):
+            try:
+                yield Frame(str(p), index, read_image(p))
+            except InputError as exc:
+                yield Frame(str(p), index, None, str(exc))
