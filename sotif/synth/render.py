@@ -1,0 +1,734 @@
+"""The procedural forward-camera renderer: one frame from a camera, an ego pose and actors.
+
+Vehicles, buildings and traffic lights are 3D boxes whose visible faces are projected through the
+pinhole camera; persons, cones and sign plates are drawn as silhouettes that exactly fill the
+projection of their 3D extent, so every label box is the tight box of the drawn pixels and its
+bottom edge is the object's ground contact. Painter's order (far to near) handles occlusion; an
+id buffer drawn alongside gives each label its visible fraction and each pixel its depth (for fog).
+
+Realism is secondary to *controllable* appearance: the sanitation worker's orange uniform with
+light stripes and the traffic cone's orange body with white bands are deliberately alike, and the
+lower the worker's posture, the more cone-like the silhouette.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from sotif.synth.camera import Camera
+from sotif.synth.labels import ObjectLabel
+from sotif.synth.triggers import KEY_DEGRADATION, LightSource, Trigger, apply_triggers, degradation
+from sotif.synth.world import (
+    CONE_SIZE, LIGHT_BOTTOM, LIGHT_HOUSING, POSTURE_FOOTPRINT, POSTURE_HEIGHT, SIGN_BOTTOM, SIGN_PLATE,
+    VEHICLE_SIZE, Actor, EgoPose, Road,
+)
+
+_NEAR = 0.5            # near clipping plane (m of optical depth)
+_SHIFT = 4             # sub-pixel bits for OpenCV drawing
+_SKY_DEPTH = 1000.0
+MIN_VISIBLE = 0.15     # objects less visible than this (occluded/outside) get no label
+KEY_VISIBLE = 0.6      # objects less visible than this are hard (key)
+
+Colour = tuple[int, int, int]
+
+VEHICLE_PAINT: tuple[Colour, ...] = (
+    (235, 235, 235), (30, 30, 30), (128, 128, 128), (190, 190, 185), (40, 40, 170), (150, 70, 30),
+    (40, 90, 40), (150, 180, 200), (90, 40, 80), (60, 60, 110),
+)
+BUS_PAINT: tuple[Colour, ...] = ((230, 230, 225), (170, 90, 30), (50, 50, 180), (60, 140, 60), (30, 200, 230))
+SHIRTS: tuple[Colour, ...] = (
+    (200, 60, 40), (40, 40, 40), (230, 230, 230), (60, 120, 40), (140, 60, 130), (60, 60, 200),
+    (120, 170, 200), (90, 90, 90), (180, 130, 60), (50, 80, 120),
+)
+PANTS: tuple[Colour, ...] = ((60, 40, 30), (30, 30, 30), (110, 80, 50), (90, 90, 90), (150, 140, 130))
+SKIN: tuple[Colour, ...] = ((150, 180, 225), (120, 150, 200), (80, 110, 160), (60, 80, 120))
+HAIR: tuple[Colour, ...] = ((20, 20, 20), (30, 50, 80), (60, 90, 130), (140, 140, 140))
+ORANGE: Colour = (25, 105, 245)            # sanitation uniform and cone body share this hue
+REFLECTIVE: Colour = (215, 225, 225)
+CONE_WHITE: Colour = (235, 235, 235)
+
+
+@dataclass
+class Backdrop:
+    """The static surroundings of a scene: sky, asphalt tone and roadside props in world metres.
+
+    A closed-loop scenario builds one and passes it with every frame so the world stays put while
+    the ego moves; a dataset frame draws a fresh one per frame.
+    """
+
+    sky_top: Colour = (200, 150, 110)
+    sky_horizon: Colour = (230, 215, 200)
+    asphalt: Colour = (85, 85, 88)
+    verge: Colour = (70, 110, 80)
+    sidewalk: Colour = (150, 150, 150)
+    buildings: list[tuple[float, float, float, float, float, Colour]] = field(default_factory=list)
+    trees: list[tuple[float, float, float]] = field(default_factory=list)
+    lamps: list[tuple[float, float]] = field(default_factory=list)
+    dash_phase: float = 0.0
+
+    @classmethod
+    def random(cls, rng: np.random.Generator, road: Road, x_from: float, x_to: float) -> "Backdrop":
+        """Buildings, trees and street lamps along both sides of ``road`` from ``x_from`` to ``x_to``."""
+        sky = int(rng.integers(0, 3))
+        tops = ((205, 150, 105), (170, 170, 170), (215, 180, 140))
+        horizons = ((235, 220, 205), (200, 200, 200), (230, 225, 215))
+        edge = road.half_width + road.sidewalk
+        buildings, trees, lamps = [], [], []
+        for side in (-1.0, 1.0):
+            x = x_from + rng.uniform(0, 15)
+            while x < x_to:
+                length = rng.uniform(8, 28)
+                if rng.random() < 0.75:
+                    depth = rng.uniform(6, 16)
+                    near = edge + rng.uniform(1.0, 8.0)
+                    grey = int(rng.integers(90, 210))
+                    tint = rng.integers(-25, 25, 3)
+                    colour = tuple(int(np.clip(grey + t, 40, 230)) for t in tint)
+                    buildings.append((x + length / 2, side * (near + depth / 2), length, depth,
+                                      rng.uniform(5, 22), colour))
+                x += length + rng.uniform(1, 12)
+            x = x_from + rng.uniform(0, 20)
+            while x < x_to:
+                if rng.random() < 0.5:
+                    trees.append((x, side * (edge + rng.uniform(0.5, 2.5)), rng.uniform(3.0, 7.0)))
+                x += rng.uniform(8, 25)
+            x = x_from + rng.uniform(0, 30)
+            while x < x_to:
+                lamps.append((x, side * (edge - 0.4)))
+                x += rng.uniform(25, 40)
+        asphalt = int(rng.integers(70, 110))
+        return cls(tops[sky], horizons[sky], (asphalt, asphalt, asphalt + 3),
+                   tuple(int(c) for c in (rng.integers(50, 90), rng.integers(90, 130), rng.integers(60, 100))),
+                   (int(rng.integers(130, 170)),) * 3, buildings, trees, lamps, float(rng.uniform(0, 9)))
+
+
+class _Canvas:
+    """Draws into the image and, with the same shapes, into an id buffer."""
+
+    def __init__(self, camera: Camera):
+        self.camera = camera
+        w, h = camera.size
+        self.image = np.zeros((h, w, 3), np.uint8)
+        self.ids = np.zeros((h, w), np.uint8)
+        self.cam_pos = np.array([0.0, 0.0, camera.mount_height])
+        self.offset = self.cam_pos
+        self.rotation_t = camera.rotation.T
+        self.centre = np.array([camera.cx, camera.cy])
+
+    def _pts(self, uv: np.ndarray) -> np.ndarray:
+        # Camera pixels have centres at +0.5; OpenCV's at integers.
+        return np.round((uv - 0.5) * (1 << _SHIFT)).astype(np.int32)
+
+    def fill_px(self, uv: np.ndarray, colour: Colour, ident: int) -> None:
+        pts = self._pts(np.asarray(uv, np.float64))
+        cv2.fillPoly(self.image, [pts], colour, cv2.LINE_AA, _SHIFT)
+        cv2.fillPoly(self.ids, [pts], ident, cv2.LINE_8, _SHIFT)
+
+    def ellipse_px(self, centre, axes, colour: Colour, ident: int) -> None:
+        c = tuple(int(v) for v in np.round((np.asarray(centre) - 0.5) * (1 << _SHIFT)))
+        a = tuple(max(1, int(v)) for v in np.round(np.asarray(axes) * (1 << _SHIFT)))
+        cv2.ellipse(self.image, c, a, 0, 0, 360, colour, -1, cv2.LINE_AA, _SHIFT)
+        cv2.ellipse(self.ids, c, a, 0, 0, 360, ident, -1, cv2.LINE_8, _SHIFT)
+
+    def fill_3d(self, poly: np.ndarray, colour: Colour, ident: int) -> np.ndarray | None:
+        """A planar polygon in the vehicle frame, clipped at the near plane; returns its pixels."""
+        cam = (poly - self.offset) @ self.rotation_t
+        if cam[:, 2].min() < _NEAR:
+            cam = _clip_near(cam)
+            if cam is None:
+                return None
+        uv = cam[:, :2] * (self.camera.focal / cam[:, 2:3]) + self.centre
+        self.fill_px(uv, colour, ident)
+        return uv
+
+
+def _clip_near(cam: np.ndarray) -> np.ndarray | None:
+    """Sutherland–Hodgman against the plane depth = _NEAR (camera frame)."""
+    out = []
+    n = len(cam)
+    for i in range(n):
+        a, b = cam[i], cam[(i + 1) % n]
+        ina, inb = a[2] >= _NEAR, b[2] >= _NEAR
+        if ina:
+            out.append(a)
+        if ina != inb:
+            t = (_NEAR - a[2]) / (b[2] - a[2])
+            out.append(a + t * (b - a))
+    return np.asarray(out) if len(out) >= 3 else None
+
+
+# ------------------------------------------------------------------------------- 3D boxes
+_UNIT_FOOTPRINT = np.array([[-0.5, -0.5], [-0.5, 0.5], [0.5, 0.5], [0.5, -0.5]])
+
+
+def _box_corners(cx: float, cy: float, heading: float, length: float, width: float,
+                 z0: float, z1: float) -> np.ndarray:
+    """8 corners (vehicle frame): bottom rear-right, rear-left, front-left, front-right, then top."""
+    c, s = math.cos(heading), math.sin(heading)
+    lx, ly = _UNIT_FOOTPRINT[:, 0] * length, _UNIT_FOOTPRINT[:, 1] * width
+    out = np.empty((8, 3))
+    out[:4, 0] = out[4:, 0] = cx + c * lx - s * ly
+    out[:4, 1] = out[4:, 1] = cy + s * lx + c * ly
+    out[:4, 2] = z0
+    out[4:, 2] = z1
+    return out
+
+
+# Faces as corner indices: bottom-left, bottom-right, top-right, top-left seen from outside.
+_FACES = {
+    "rear": (1, 0, 4, 5), "front": (3, 2, 6, 7), "left": (2, 1, 5, 6), "right": (0, 3, 7, 4),
+    "top": (4, 7, 6, 5),
+}
+_SHADE = {"rear": 1.0, "front": 1.0, "left": 0.82, "right": 0.82, "top": 1.12}
+
+
+def _shade(colour: Colour, factor: float) -> Colour:
+    return tuple(int(min(255, max(0, c * factor))) for c in colour)
+
+
+def _sub_quad(face: np.ndarray, s0: float, s1: float, t0: float, t1: float) -> np.ndarray:
+    """The part of a planar face between fractions s (along the bottom edge) and t (upwards)."""
+    p0, p1, p2, p3 = face
+    bottom0, bottom1 = p0 + s0 * (p1 - p0), p0 + s1 * (p1 - p0)
+    top0, top1 = p3 + s0 * (p2 - p3), p3 + s1 * (p2 - p3)
+    return np.array([bottom0 + t0 * (top0 - bottom0), bottom1 + t0 * (top1 - bottom1),
+                     bottom1 + t1 * (top1 - bottom1), bottom0 + t1 * (top0 - bottom0)])
+
+
+_FACE_INDEX = np.array(list(_FACES.values()))
+_FACE_NAMES = tuple(_FACES)
+
+
+def _visible_faces(corners: np.ndarray, cam_pos: np.ndarray):
+    faces = corners[_FACE_INDEX]                    # (5, 4, 3)
+    mids = faces.mean(axis=1)
+    normals = mids - corners.mean(axis=0)
+    normals[:, 2] = 0.0
+    normals[-1] = (0.0, 0.0, 1.0)                   # the top face
+    facing = np.einsum("ij,ij->i", normals, cam_pos - mids) > 0
+    for k in np.flatnonzero(facing):
+        yield _FACE_NAMES[k], faces[k]
+
+
+def _draw_box(canvas: _Canvas, corners: np.ndarray, colour: Colour, ident: int, decorate=None) -> None:
+    for name, face in _visible_faces(corners, canvas.cam_pos):
+        canvas.fill_3d(face, _shade(colour, _SHADE[name]), ident)
+        if decorate is not None:
+            decorate(name, face)
+
+
+# ------------------------------------------------------------------------------- actors
+@dataclass
+class _Placed:
+    """An actor in the vehicle frame with what the renderer needs to draw and label it."""
+
+    actor: Actor
+    index: int
+    cx: float
+    cy: float
+    heading: float
+    distance: float = 0.0
+    corners: np.ndarray | None = None   # the 3D extent that bounds the label box
+
+
+def _vehicle_parts(cls: str, length: float, width: float, height: float):
+    """(name, lx0, lx1, width fraction, z0, z1) of each box part, in local metres."""
+    if cls == "car":
+        return [("wheels", None, None, None, 0.0, 0.62), ("body", -length / 2, length / 2, 1.0, 0.25, 0.55 * height),
+                ("cabin", -0.32 * length, 0.18 * length, 0.9, 0.55 * height, height)]
+    if cls == "bus":
+        return [("wheels", None, None, None, 0.0, 1.0), ("body", -length / 2, length / 2, 1.0, 0.35, height)]
+    return [("wheels", None, None, None, 0.0, 1.0),
+            ("chassis", -length / 2, length / 2, 0.92, 0.5, 1.05),
+            ("cargo", -length / 2, length / 2 - 2.4, 1.0, 1.0, height),
+            ("cab", length / 2 - 2.2, length / 2, 1.0, 0.75, 0.88 * height)]
+
+
+def _draw_vehicle(canvas: _Canvas, p: _Placed, ident: int, rng: np.random.Generator,
+                  lights: list[LightSource]) -> np.ndarray:
+    a = p.actor
+    length, width, height = VEHICLE_SIZE[a.cls]
+    palette = BUS_PAINT if a.cls == "bus" else VEHICLE_PAINT
+    paint = a.colour or palette[int(rng.integers(0, len(palette)))]
+    cab_paint = VEHICLE_PAINT[int(rng.integers(0, 10))]
+    glass = (70, 55, 45)
+    c, s = math.cos(p.heading), math.sin(p.heading)
+    all_corners = []
+
+    def lamp(face, s0, s1, t0, t1, colour, strength):
+        uv = canvas.fill_3d(_sub_quad(face, s0, s1, t0, t1), colour, ident)
+        if uv is not None:
+            centre = uv.mean(axis=0)
+            lights.append(LightSource(float(centre[0]), float(centre[1]),
+                                      float(max(1.0, np.ptp(uv[:, 0]) / 2)), colour, strength))
+
+    def decorate(part):
+        def on_face(name, face):
+            if part in ("body", "chassis"):
+                if name == "rear":
+                    lamp(face, 0.03, 0.18, 0.55, 0.85, (30, 30, 210), 0.6)
+                    lamp(face, 0.82, 0.97, 0.55, 0.85, (30, 30, 210), 0.6)
+                    canvas.fill_3d(_sub_quad(face, 0.4, 0.6, 0.3, 0.55), (210, 210, 210), ident)
+                elif name == "front":
+                    canvas.fill_3d(_sub_quad(face, 0.3, 0.7, 0.35, 0.7), (40, 40, 40), ident)
+                    lamp(face, 0.04, 0.22, 0.55, 0.8, (200, 240, 255), 1.0)
+                    lamp(face, 0.78, 0.96, 0.55, 0.8, (200, 240, 255), 1.0)
+            if part == "body" and a.cls == "bus" and name != "top":
+                band = (0.05, 0.95, 0.5, 0.88) if name in ("left", "right", "front") else (0.15, 0.85, 0.62, 0.9)
+                canvas.fill_3d(_sub_quad(face, *band), glass, ident)
+                if name == "rear":
+                    lamp(face, 0.04, 0.18, 0.08, 0.2, (30, 30, 210), 0.6)
+                    lamp(face, 0.82, 0.96, 0.08, 0.2, (30, 30, 210), 0.6)
+                elif name == "front":
+                    lamp(face, 0.05, 0.2, 0.05, 0.14, (200, 240, 255), 1.0)
+                    lamp(face, 0.8, 0.95, 0.05, 0.14, (200, 240, 255), 1.0)
+            if part == "cabin" and name != "top":
+                canvas.fill_3d(_sub_quad(face, 0.08, 0.92, 0.12, 0.9), glass, ident)
+            elif part == "cab" and name in ("front", "left", "right"):
+                canvas.fill_3d(_sub_quad(face, 0.08, 0.92, 0.5, 0.9), glass, ident)
+        return on_face
+
+    for part, lx0, lx1, wf, z0, z1 in _vehicle_parts(a.cls, length, width, height):
+        if part == "wheels":
+            wl, ww = (0.62, 0.22) if a.cls == "car" else (1.0, 0.3)
+            for fx in (-0.32, 0.32):
+                for fy in (-1.0, 1.0):
+                    lx, ly = fx * length, fy * (width / 2 - ww / 2)
+                    corners = _box_corners(p.cx + c * lx - s * ly, p.cy + s * lx + c * ly, p.heading,
+                                           wl, ww, z0, z1)
+                    _draw_box(canvas, corners, (25, 25, 25), ident)
+                    all_corners.append(corners)
+            continue
+        mid = (lx0 + lx1) / 2
+        corners = _box_corners(p.cx + c * mid, p.cy + s * mid, p.heading, lx1 - lx0, width * wf, z0, z1)
+        colour = cab_paint if part == "cab" else ((50, 50, 50) if part == "chassis" else paint)
+        _draw_box(canvas, corners, colour, ident, decorate(part))
+        all_corners.append(corners)
+    return np.vstack(all_corners)
+
+
+def _person_box_corners(p: _Placed) -> np.ndarray:
+    """The person's 3D extent, its footprint aligned with the viewing ray (a billboard's box)."""
+    a = p.actor
+    depth, width = POSTURE_FOOTPRINT[a.posture]
+    scale = a.height / 1.75
+    bearing = math.atan2(p.cy, p.cx)
+    return _box_corners(p.cx, p.cy, bearing, depth * scale, width * scale, 0.0, a.height * POSTURE_HEIGHT[a.posture])
+
+
+def _person_look(a: Actor, rng: np.random.Generator) -> dict[str, Colour]:
+    skin = SKIN[int(rng.integers(0, len(SKIN)))]
+    if a.look == "sanitation":
+        jitter = rng.integers(-12, 12, 3)
+        orange = tuple(int(np.clip(c + j, 0, 255)) for c, j in zip(ORANGE, jitter))
+        cap = orange if rng.random() < 0.6 else (40, 200, 230)
+        return {"top": orange, "pants": orange, "skin": skin, "hair": cap, "shoe": (30, 30, 30),
+                "stripe": REFLECTIVE}
+    shirt = a.colour or SHIRTS[int(rng.integers(0, len(SHIRTS)))]
+    return {"top": shirt, "pants": PANTS[int(rng.integers(0, len(PANTS)))], "skin": skin,
+            "hair": HAIR[int(rng.integers(0, len(HAIR)))], "shoe": (30, 30, 30), "stripe": None}
+
+
+def _band(quad, v0: float, v1: float):
+    """The slice v ∈ [v0, v1] of a quad given as top-left, top-right, bottom-right, bottom-left."""
+    (tlu, tlv), (tru, trv), (bru, brv), (blu, blv) = quad
+    def left(v):
+        t = (v - tlv) / (blv - tlv)
+        return tlu + t * (blu - tlu)
+    def right(v):
+        t = (v - trv) / (brv - trv)
+        return tru + t * (bru - tru)
+    return [(left(v0), v0), (right(v0), v0), (right(v1), v1), (left(v1), v1)]
+
+
+def _mirror(quad):
+    return [(1.0 - u, v) for u, v in quad]
+
+
+# Silhouettes in box-normalised coordinates (u across, v down, both in [0, 1]); each posture's
+# parts together touch all four edges so the label box is tight. ("kind", geometry, colour key,
+# stripe bands in v for striped uniforms).
+_TORSO_UP = [(0.18, 0.17), (0.82, 0.17), (0.76, 0.55), (0.24, 0.55)]
+_LEG_UP = [(0.27, 0.52), (0.48, 0.52), (0.47, 0.96), (0.31, 0.96)]
+_ARM_UP = [(0.07, 0.18), (0.2, 0.17), (0.15, 0.5), (0.0, 0.49)]
+_UPRIGHT_BODY = [
+    ("poly", _LEG_UP, "pants", (0.76, 0.81)), ("poly", _mirror(_LEG_UP), "pants", (0.76, 0.81)),
+    ("poly", [(0.25, 0.95), (0.48, 0.95), (0.48, 1.0), (0.24, 1.0)], "shoe", None),
+    ("poly", [(0.52, 0.95), (0.75, 0.95), (0.76, 1.0), (0.52, 1.0)], "shoe", None),
+    ("poly", _ARM_UP, "top", (0.33, 0.37)), ("poly", _mirror(_ARM_UP), "top", (0.33, 0.37)),
+    ("ellipse", (0.08, 0.51, 0.07, 0.03), "skin", None), ("ellipse", (0.92, 0.51, 0.07, 0.03), "skin", None),
+    ("poly", _TORSO_UP, "top", (0.31, 0.35, 0.41, 0.45)),
+    ("poly", [(0.43, 0.11), (0.57, 0.11), (0.57, 0.18), (0.43, 0.18)], "skin", None),
+]
+_PERSON_SHAPES = {
+    "facing": _UPRIGHT_BODY + [("ellipse", (0.5, 0.066, 0.19, 0.066), "skin", None),
+                               ("ellipse", (0.5, 0.035, 0.19, 0.035), "hair", None)],
+    "back": _UPRIGHT_BODY + [("ellipse", (0.5, 0.066, 0.19, 0.066), "hair", None)],
+    "sideways": [
+        ("poly", [(0.36, 0.52), (0.6, 0.52), (0.25, 0.95), (0.05, 0.95)], "pants", (0.78, 0.83)),
+        ("poly", [(0.0, 0.94), (0.25, 0.94), (0.25, 1.0), (0.0, 1.0)], "shoe", None),
+        ("poly", [(0.42, 0.52), (0.66, 0.52), (0.95, 0.95), (0.74, 0.95)], "pants", (0.78, 0.83)),
+        ("poly", [(0.74, 0.94), (1.0, 0.94), (1.0, 1.0), (0.76, 1.0)], "shoe", None),
+        ("poly", [(0.27, 0.17), (0.73, 0.17), (0.7, 0.55), (0.32, 0.55)], "top", (0.31, 0.35, 0.41, 0.45)),
+        ("poly", [(0.42, 0.19), (0.6, 0.19), (0.72, 0.48), (0.56, 0.5)], "top", (0.33, 0.37)),
+        ("ellipse", (0.65, 0.5, 0.09, 0.03), "skin", None),
+        ("poly", [(0.43, 0.11), (0.57, 0.11), (0.57, 0.18), (0.43, 0.18)], "skin", None),
+        ("ellipse", (0.52, 0.066, 0.25, 0.066), "skin", None),
+        ("ellipse", (0.44, 0.05, 0.2, 0.05), "hair", None),
+    ],
+    # From behind, bent forward: the back is a foreshortened mound above the hips; the head is
+    # hidden beyond it and the arms hang down in front of the legs.
+    "bending": [
+        ("poly", [(0.16, 0.45), (0.46, 0.45), (0.44, 0.94), (0.22, 0.94)], "pants", (0.72, 0.78)),
+        ("poly", [(0.54, 0.45), (0.84, 0.45), (0.78, 0.94), (0.56, 0.94)], "pants", (0.72, 0.78)),
+        ("poly", [(0.18, 0.93), (0.45, 0.93), (0.45, 1.0), (0.16, 1.0)], "shoe", None),
+        ("poly", [(0.55, 0.93), (0.82, 0.93), (0.84, 1.0), (0.55, 1.0)], "shoe", None),
+        ("poly", [(0.1, 0.28), (0.9, 0.28), (0.86, 0.52), (0.14, 0.52)], "pants", None),
+        ("ellipse", (0.5, 0.2, 0.5, 0.2), "top", (0.12, 0.17, 0.24, 0.29)),
+    ],
+    # From behind, squatting: a small head on a torso that widens to the knees; cone-like.
+    "squatting": [
+        ("poly", [(0.02, 0.64), (0.98, 0.64), (1.0, 0.9), (0.0, 0.9)], "pants", (0.76, 0.82)),
+        ("poly", [(0.07, 0.89), (0.42, 0.89), (0.42, 1.0), (0.04, 1.0)], "shoe", None),
+        ("poly", [(0.58, 0.89), (0.93, 0.89), (0.96, 1.0), (0.58, 1.0)], "shoe", None),
+        ("poly", [(0.26, 0.17), (0.74, 0.17), (0.93, 0.7), (0.07, 0.7)], "top", (0.36, 0.43, 0.52, 0.59)),
+        ("ellipse", (0.5, 0.105, 0.17, 0.105), "hair", None),
+    ],
+    # From behind, sitting on the ground with the legs forward (hidden): head, back, hips.
+    "sitting": [
+        ("poly", [(0.0, 0.8), (1.0, 0.8), (1.0, 1.0), (0.0, 1.0)], "pants", (0.88, 0.93)),
+        ("poly", [(0.22, 0.2), (0.78, 0.2), (0.9, 0.84), (0.1, 0.84)], "top", (0.44, 0.51, 0.61, 0.68)),
+        ("ellipse", (0.5, 0.115, 0.18, 0.115), "hair", None),
+    ],
+}
+
+_CONE_BODY = [(0.38, 0.0), (0.62, 0.0), (0.9, 0.9), (0.1, 0.9)]
+
+
+def _to_px(box, u, v):
+    x0, y0, x1, y1 = box
+    return np.column_stack([x0 + np.asarray(u) * (x1 - x0), y0 + np.asarray(v) * (y1 - y0)])
+
+
+def _draw_shapes(canvas: _Canvas, box, shapes, colours: dict[str, Colour | None], ident: int) -> None:
+    x0, y0, x1, y1 = box
+    bw, bh = x1 - x0, y1 - y0
+    for kind, geom, colour_key, stripes in shapes:
+        colour = colours[colour_key]
+        if kind == "poly":
+            canvas.fill_px(_to_px(box, *zip(*geom)), colour, ident)
+        else:
+            u, v, ru, rv = geom
+            canvas.ellipse_px((x0 + u * bw, y0 + v * bh), (ru * bw, rv * bh), colour, ident)
+        stripe = colours.get("stripe")
+        if stripe is None or stripes is None:
+            continue
+        for k in range(0, len(stripes), 2):
+            v0, v1 = stripes[k], stripes[k + 1]
+            if kind == "poly":
+                quad = _band(geom, v0, v1)
+            else:  # a band across an ellipse: its chord at the band's middle
+                u, v, ru, rv = geom
+                half = ru * math.sqrt(max(0.0, 1.0 - ((v0 + v1) / 2 - v) ** 2 / (rv * rv))) * 0.92
+                quad = [(u - half, v0), (u + half, v0), (u + half, v1), (u - half, v1)]
+            canvas.fill_px(_to_px(box, *zip(*quad)), stripe, ident)
+
+
+def _projected_box(camera: Camera, corners: np.ndarray) -> np.ndarray | None:
+    uv, depth = camera.project(corners)
+    if (depth < _NEAR).any():
+        return None
+    return np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
+
+
+def _ground_shadow(canvas: _Canvas, corners: np.ndarray, grow: float, darkness: float, base: Colour) -> None:
+    bottom = corners[:4].copy()
+    centre = bottom.mean(axis=0)
+    bottom[:, :2] = centre[:2] + (bottom[:, :2] - centre[:2]) * grow
+    bottom[:, 2] = 0.0
+    canvas.fill_3d(bottom, _shade(base, darkness), 0)
+
+
+# ------------------------------------------------------------------------------- scene
+def _draw_backdrop(canvas: _Canvas, ego: EgoPose, road: Road, backdrop: Backdrop,
+                   rng: np.random.Generator, lights: list[LightSource], depth_of: dict[int, float]) -> int:
+    """Sky, ground, road, markings and roadside props; returns the next free id."""
+    cam = canvas.camera
+    w, h = cam.size
+    horizon = int(np.clip(math.floor(cam.horizon_row), 0, h))
+    if horizon > 0:
+        ramp = np.linspace(0.0, 1.0, horizon, dtype=np.float32)[:, None]
+        top, bottom = np.array(backdrop.sky_top, np.float32), np.array(backdrop.sky_horizon, np.float32)
+        canvas.image[:horizon] = ((1 - ramp) * top + ramp * bottom)[:, None, :].astype(np.uint8)
+    canvas.image[horizon:] = backdrop.verge
+    x0, x1 = ego.x - 5.0, ego.x + 400.0
+
+    def world_quad(xa, xb, ya, yb, z=0.0):
+        return ego.to_vehicle(np.array([[xa, ya, z], [xb, ya, z], [xb, yb, z], [xa, yb, z]]))
+
+    edge = road.half_width
+    canvas.fill_3d(world_quad(x0, x1, edge, edge + road.sidewalk), backdrop.sidewalk, 0)
+    canvas.fill_3d(world_quad(x0, x1, -edge - road.sidewalk, -edge), backdrop.sidewalk, 0)
+    canvas.fill_3d(world_quad(x0, x1, -edge, edge), backdrop.asphalt, 0)
+    paint = (215, 215, 215)
+    for y in (-edge + 0.15, edge - 0.15):
+        canvas.fill_3d(world_quad(x0, x1, y - 0.07, y + 0.07), paint, 0)
+    start = math.floor((ego.x - backdrop.dash_phase) / 9.0) * 9.0 + backdrop.dash_phase
+    for lane in range(1, road.lanes):
+        y = -edge + lane * road.lane_width
+        for xa in np.arange(start, ego.x + 120.0, 9.0):
+            canvas.fill_3d(world_quad(xa, xa + 3.0, y - 0.07, y + 0.07), paint, 0)
+
+    ident = 1
+    props = []
+    for bx, by, bl, bd, bh, colour in backdrop.buildings:
+        props.append((bx, ("building", bx, by, bl, bd, bh, colour)))
+    for tx, ty, th in backdrop.trees:
+        props.append((tx, ("tree", tx, ty, th)))
+    for lx, ly in backdrop.lamps:
+        props.append((lx, ("lamp", lx, ly)))
+    # Far to near along the road (props beside the road do not overlap much sideways).
+    if props:
+        anchors = ego.to_vehicle(np.array([[x, prop[2], 0.0] for x, prop in props]))
+        ranked = [(float(v[0]), prop) for v, (_, prop) in zip(anchors, props) if -30.0 < v[0] < 220.0]
+    else:
+        ranked = []
+    ranked.sort(key=lambda r: -r[0])
+    for dist, prop in ranked:
+        if ident >= 250:
+            break
+        kind = prop[0]
+        if kind == "building":
+            _, bx, by, bl, bd, bh, colour = prop
+            centre = ego.to_vehicle(np.array([[bx, by, 0.0]]))[0]
+            corners = _box_corners(centre[0], centre[1], -ego.heading, bl, bd, 0.0, bh)
+            if not _in_view(cam, corners):
+                continue
+
+            def windows(name, face, bh=bh):
+                if name == "top" or dist > 90:
+                    return
+                rows = min(4, max(1, int(bh / 4.0)))
+                for r in range(rows):
+                    t0 = (r + 0.35) / rows
+                    canvas.fill_3d(_sub_quad(face, 0.1, 0.9, t0, t0 + 0.3 / rows), (90, 80, 70), ident)
+            _draw_box(canvas, corners, colour, ident, windows)
+        elif kind == "tree":
+            _, tx, ty, th = prop
+            base = ego.to_vehicle(np.array([[tx, ty, 0.0]]))[0]
+            if base[0] < 1.0:
+                continue
+            trunk = _box_corners(base[0], base[1], 0.0, 0.3, 0.3, 0.0, th * 0.55)
+            if not _in_view(cam, trunk + (0.0, math.copysign(th * 0.3, -base[1]), 0.0)):
+                continue
+            _draw_box(canvas, trunk, (40, 60, 80), ident)
+            uv, d = cam.project(np.array([[base[0], base[1], th * 0.68]]))
+            r = cam.focal * th * 0.28 / max(d[0], _NEAR)
+            canvas.ellipse_px(uv[0], (r, r * 1.1), (40, 110 + int(rng.integers(0, 40)), 50), ident)
+        else:
+            _, lx, ly = prop
+            base = ego.to_vehicle(np.array([[lx, ly, 0.0]]))[0]
+            if base[0] < 1.0:
+                continue
+            pole = _box_corners(base[0], base[1], 0.0, 0.15, 0.15, 0.0, 6.5)
+            if not _in_view(cam, pole + (0.0, math.copysign(1.0, -base[1]), 0.0)):
+                continue
+            _draw_box(canvas, pole, (110, 110, 115), ident)
+            uv, d = cam.project(np.array([[base[0], base[1] - math.copysign(0.8, base[1]), 6.4]]))
+            r = cam.focal * 0.25 / max(d[0], _NEAR)
+            canvas.ellipse_px(uv[0], (r * 1.5, r * 0.6), (200, 220, 230), ident)
+            lights.append(LightSource(float(uv[0, 0]), float(uv[0, 1]), max(1.0, r * 0.8), (120, 200, 255), 0.5))
+        depth_of[ident] = max(dist, 1.0)
+        ident += 1
+    return ident
+
+
+def _in_view(camera: Camera, corners: np.ndarray) -> bool:
+    """False when the box certainly projects outside the image (a cheap frustum test)."""
+    uv, depth = camera.project(corners)
+    ahead = depth > _NEAR
+    if not ahead.any():
+        return False
+    u = uv[ahead, 0]
+    same_side = (corners[:, 1] > 0).all() or (corners[:, 1] < 0).all()
+    return not (same_side and (u.max() < 0 or u.min() > camera.image_width))
+
+
+def _place(actors: Sequence[Actor], ego: EgoPose) -> list[_Placed]:
+    placed = []
+    for i, a in enumerate(actors):
+        v = ego.to_vehicle(np.array([[a.x, a.y, 0.0]]))[0]
+        placed.append(_Placed(a, i, float(v[0]), float(v[1]), a.heading - ego.heading))
+    return placed
+
+
+def _extent(p: _Placed) -> np.ndarray:
+    """All corners that bound the actor's label box, in the vehicle frame."""
+    a = p.actor
+    if a.cls in VEHICLE_SIZE:
+        length, width, height = VEHICLE_SIZE[a.cls]
+        return _box_corners(p.cx, p.cy, p.heading, length, width, 0.0, height)
+    if a.cls == "person":
+        return _person_box_corners(p)
+    if a.cls == "traffic_cone":
+        l, w, hgt = CONE_SIZE
+        return _box_corners(p.cx, p.cy, math.atan2(p.cy, p.cx), l, w, 0.0, hgt)
+    if a.cls == "traffic_sign":
+        return _box_corners(p.cx, p.cy, math.atan2(p.cy, p.cx), 0.05, SIGN_PLATE, SIGN_BOTTOM, SIGN_BOTTOM + SIGN_PLATE)
+    d, w, hgt = LIGHT_HOUSING
+    return _box_corners(p.cx, p.cy, math.atan2(p.cy, p.cx), d, w, LIGHT_BOTTOM, LIGHT_BOTTOM + hgt)
+
+
+def _draw_pole(canvas: _Canvas, p: _Placed, top: float, ident: int) -> None:
+    corners = _box_corners(p.cx + 0.05, p.cy, 0.0, 0.08, 0.08, 0.0, top)
+    _draw_box(canvas, corners, (120, 120, 125), ident)
+
+
+def _draw_actor(canvas: _Canvas, p: _Placed, ident: int, rng: np.random.Generator,
+                lights: list[LightSource], backdrop: Backdrop) -> None:
+    a = p.actor
+    cam = canvas.camera
+    corners = p.corners
+    if a.cls in VEHICLE_SIZE:
+        _ground_shadow(canvas, corners, 1.08, 0.55, backdrop.asphalt)
+        _draw_vehicle(canvas, p, ident, rng, lights)
+        return
+    box = _projected_box(cam, corners)
+    if a.cls == "person":
+        _ground_shadow(canvas, corners, 1.3, 0.6, backdrop.asphalt)
+        _draw_shapes(canvas, box, _PERSON_SHAPES[a.posture], _person_look(a, rng), ident)
+    elif a.cls == "traffic_cone":
+        _ground_shadow(canvas, corners, 1.2, 0.6, backdrop.asphalt)
+        jitter = rng.integers(-10, 10, 3)
+        body = tuple(int(np.clip(c + j, 0, 255)) for c, j in zip(ORANGE, jitter))
+        shapes = [("poly", [(0.0, 0.9), (1.0, 0.9), (1.0, 1.0), (0.0, 1.0)], "base", None),
+                  ("poly", _CONE_BODY, "body", (0.26, 0.38, 0.54, 0.66))]
+        _draw_shapes(canvas, box, shapes, {"base": (35, 35, 40), "body": body, "stripe": CONE_WHITE}, ident)
+    elif a.cls == "traffic_sign":
+        _draw_pole(canvas, p, SIGN_BOTTOM, ident)
+        _draw_sign(canvas, box, int(rng.integers(0, 4)), ident)
+    else:
+        _draw_pole(canvas, p, LIGHT_BOTTOM, ident)
+        _draw_shapes(canvas, box, [("poly", [(0, 0), (1, 0), (1, 1), (0, 1)], "housing", None)],
+                     {"housing": (30, 32, 30)}, ident)
+        lit = int(rng.integers(0, 3))
+        colours = ((40, 40, 230), (30, 190, 240), (90, 220, 40))
+        for k in range(3):
+            v = (k + 0.5) / 3
+            x0, y0, x1, y1 = box
+            centre = (x0 + 0.5 * (x1 - x0), y0 + v * (y1 - y0))
+            r = 0.32 * (x1 - x0)
+            colour = colours[k] if k == lit else _shade(colours[k], 0.3)
+            canvas.ellipse_px(centre, (r, r), colour, ident)
+            if k == lit:
+                lights.append(LightSource(centre[0], centre[1], max(1.0, r), colours[k], 0.8))
+
+
+def _draw_sign(canvas: _Canvas, box, kind: int, ident: int) -> None:
+    x0, y0, x1, y1 = box
+    cx, cy, rx, ry = (x0 + x1) / 2, (y0 + y1) / 2, (x1 - x0) / 2, (y1 - y0) / 2
+    if kind == 0:      # prohibitory: red ring, white disc
+        canvas.ellipse_px((cx, cy), (rx, ry), (40, 40, 200), ident)
+        canvas.ellipse_px((cx, cy), (rx * 0.72, ry * 0.72), (240, 240, 240), ident)
+    elif kind == 1:    # mandatory: blue disc, white arrow
+        canvas.ellipse_px((cx, cy), (rx, ry), (170, 90, 20), ident)
+        canvas.fill_px(_to_px(box, (0.42, 0.58, 0.58, 0.42), (0.3, 0.3, 0.75, 0.75)), (240, 240, 240), ident)
+    elif kind == 2:    # warning: red triangle, white inside
+        canvas.fill_px(_to_px(box, (0.5, 1.0, 0.0), (0.0, 1.0, 1.0)), (40, 40, 200), ident)
+        canvas.fill_px(_to_px(box, (0.5, 0.82, 0.18), (0.25, 0.88, 0.88)), (240, 240, 240), ident)
+    else:              # information: blue square with a white symbol
+        canvas.fill_px(_to_px(box, (0, 1, 1, 0), (0, 0, 1, 1)), (160, 80, 20), ident)
+        canvas.fill_px(_to_px(box, (0.3, 0.7, 0.7, 0.3), (0.2, 0.2, 0.6, 0.6)), (240, 240, 240), ident)
+
+
+def render_frame(camera: Camera, ego: EgoPose, actors: Sequence[Actor], triggers: Sequence[Trigger] = (),
+                 seed: int = 0, *, backdrop: Backdrop | None = None,
+                 road: Road | None = None) -> tuple[np.ndarray, list[ObjectLabel]]:
+    """Render one frame: (BGR uint8 image of ``camera.size``, labels of the visible actors).
+
+    ``seed`` drives everything random in the frame (appearance jitter, trigger noise and, without
+    ``backdrop``, the surroundings), so the same arguments give the same image. Each label's
+    ``ident`` is the actor's ``ident`` (or its index in ``actors``).
+    """
+    road = road or Road()
+    rng = np.random.default_rng(seed)
+    if backdrop is None:
+        backdrop = Backdrop.random(rng, road, ego.x - 20.0, ego.x + 250.0)
+    canvas = _Canvas(camera)
+    lights: list[LightSource] = []
+    depth_of: dict[int, float] = {}
+    next_id = _draw_backdrop(canvas, ego, road, backdrop, rng, lights, depth_of)
+
+    placed = [p for p in _place(actors, ego) if p.cx > 0.0]
+    for p in placed:
+        p.corners = _extent(p)
+        p.distance = float(p.corners[:4, 0].min())
+    placed.sort(key=lambda p: -p.distance)
+    w, h = camera.size
+    drawn: list[tuple[_Placed, int, np.ndarray, int]] = []
+    for p in placed:
+        if next_id > 255:
+            break
+        box = _projected_box(camera, p.corners)
+        if box is None or box[2] <= 0 or box[0] >= w or box[3] <= 0 or box[1] >= h:
+            continue
+        ident = next_id
+        next_id += 1
+        depth_of[ident] = p.distance
+        _draw_actor(canvas, p, ident, rng, lights, backdrop)
+        clipped = _clip_box(box, w, h)
+        full = _count(canvas.ids, clipped, ident)
+        drawn.append((p, ident, box, full))
+
+    labels = []
+    for p, ident, box, full in drawn:
+        clipped = _clip_box(box, w, h)
+        area = max((box[2] - box[0]) * (box[3] - box[1]), 1e-9)
+        inside = (clipped[2] - clipped[0]) * (clipped[3] - clipped[1]) / area
+        visible = (_count(canvas.ids, clipped, ident) / full if full else 0.0) * inside
+        if visible < MIN_VISIBLE or clipped[2] - clipped[0] < 1.0 or clipped[3] - clipped[1] < 1.0:
+            continue
+        a = p.actor
+        degraded = degradation(triggers, p.distance)
+        key = a.is_low_posture or degraded >= KEY_DEGRADATION or visible < KEY_VISIBLE
+        labels.append(ObjectLabel(
+            cls=a.class_index, box=tuple(float(round(v, 3)) for v in clipped), key=bool(key),
+            ident=a.ident if a.ident >= 0 else p.index, distance=round(p.distance, 3), lateral=round(p.cy, 3),
+            posture=a.posture if a.cls == "person" else None, look=a.look if a.cls == "person" else None,
+            visible=round(float(visible), 3), degradation=round(float(degraded), 3),
+        ))
+
+    image = canvas.image
+    if any(t.severity > 0 for t in triggers):
+        depth = _depth_map(camera, canvas.ids, depth_of)
+        out = apply_triggers(image.astype(np.float32), depth, triggers, lights, camera.horizon_row, rng)
+        image = np.clip(out, 0, 255).astype(np.uint8)
+    return image, labels
+
+
+def _clip_box(box: np.ndarray, w: int, h: int) -> np.ndarray:
+    return np.array([max(box[0], 0.0), max(box[1], 0.0), min(box[2], float(w)), min(box[3], float(h))])
+
+
+def _count(ids: np.ndarray, box: np.ndarray, ident: int) -> int:
+    x0, y0 = int(math.floor(box[0])), int(math.floor(box[1]))
+    x1, y1 = int(math.ceil(box[2])), int(math.ceil(box[3]))
+    return int(np.count_nonzero(ids[max(y0 - 1, 0):y1 + 1, max(x0 - 1, 0):x1 + 1] == ident))
+
+
+def _depth_map(camera: Camera, ids: np.ndarray, depth_of: dict[int, float]) -> np.ndarray:
+    h, w = ids.shape
+    rows = camera.ground_range(np.arange(h) + 0.5)
+    row_depth = np.where(np.isfinite(rows), np.minimum(rows, _SKY_DEPTH), _SKY_DEPTH).astype(np.float32)
+    lut = np.zeros(256, np.float32)
+    for ident, d in depth_of.items():
+        lut[ident] = d
+    depth = lut[ids]
+    background = ids == 0
+    depth[background] = np.broadcast_to(row_depth[:, None], (h, w))[background]
+    return depth

@@ -1,0 +1,294 @@
+"""The built-in Deep Ensemble's recipe: one synthetic training set, T members trained from seeds.
+
+As in the paper (and Lakshminarayanan et al.), every member sees the same data with the same
+procedure; only the seed differs, which sets the initial weights and the order of the batches.
+The training set is rendered once (cached in the work folder) and its dense targets assigned once,
+so training is pure tensor work. Each member is exported to ONNX in the ultralytics layout with
+its metadata (``names``, ``imgsz``, ``preprocess``, ``layout``) so the core backend reads it as is.
+
+Needs torch and onnx (the ``torch`` and ``test`` extras).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+import warnings
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import cv2
+import numpy as np
+
+from sotif.errors import InputError
+from sotif.perception.types import PESOTIF_CLASSES
+from sotif.synth.camera import Camera
+from sotif.synth.dataset import frame_rng, sample_frame
+from sotif.synth.scenes import profile as get_profile
+
+STRIDE = 8
+Log = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """Everything that determines the trained members (hashed to name caches and to check them)."""
+
+    frames: int = 4000              # training images
+    epochs: int = 6
+    batch: int = 32
+    lr: float = 2e-3
+    weight_decay: float = 5e-4
+    width: int = 320                # model input (W, H): the 5:3 shape of the rendered frames, so
+    height: int = 192               # letterbox and plain resize agree on synthetic images
+    widths: tuple[int, ...] = (16, 32, 48, 96, 128)
+    neck: int = 48
+    data_seed: int = 1000
+    profile: str = "train"
+    box_weight: float = 2.0
+    centre_radius: float = 1.5      # positive cells lie within this many strides of the box centre
+
+    def data_key(self) -> str:
+        data = {k: v for k, v in asdict(self).items() if k in ("frames", "width", "height", "data_seed", "profile")}
+        return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:12]
+
+    def key(self) -> str:
+        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:12]
+
+    def validate(self) -> None:
+        if self.frames < 1 or self.epochs < 1 or self.batch < 1:
+            raise InputError("frames, epochs and batch must each be at least 1")
+        if self.width % 32 or self.height % 32:
+            raise InputError(f"model input {self.width}x{self.height} must be a multiple of 32 on both sides")
+        if not self.lr > 0:
+            raise InputError(f"learning rate must be positive, got {self.lr}")
+
+
+# ----------------------------------------------------------------------------- training set
+@dataclass
+class TrainingSet:
+    images: np.ndarray        # (N, H, W, 3) uint8 RGB
+    classes: np.ndarray       # (N, cells) int8: the class of each positive cell, -1 = background
+    boxes: np.ndarray         # (N, cells, 4) float32 xyxy px of each positive cell's object
+    objects: int
+    key_objects: int
+
+
+def cell_grid(height: int, width: int) -> np.ndarray:
+    gy, gx = np.mgrid[0:height // STRIDE, 0:width // STRIDE]
+    return np.stack([(gx.ravel() + 0.5) * STRIDE, (gy.ravel() + 0.5) * STRIDE], axis=1)
+
+
+def assign_cells(boxes: np.ndarray, classes: np.ndarray, centres: np.ndarray,
+                 radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centre sampling: each object claims the cells inside its box within ``radius`` strides of
+    its centre (at least the cell holding its centre); contested cells go to the smallest object."""
+    cells = centres.shape[0]
+    cls_t = np.full(cells, -1, np.int8)
+    box_t = np.zeros((cells, 4), np.float32)
+    if len(boxes) == 0:
+        return cls_t, box_t
+    b = np.asarray(boxes, np.float64)
+    c = (b[:, :2] + b[:, 2:]) / 2
+    inside = ((centres[:, None, 0] >= b[None, :, 0]) & (centres[:, None, 0] <= b[None, :, 2])
+              & (centres[:, None, 1] >= b[None, :, 1]) & (centres[:, None, 1] <= b[None, :, 3]))
+    near = (np.abs(centres[:, None, :] - c[None, :, :]) <= radius * STRIDE).all(axis=2)
+    pos = inside & near
+    gw = int(round(centres[:, 0].max() + STRIDE / 2)) // STRIDE
+    for j in np.flatnonzero(~pos.any(axis=0)):
+        col = min(int(c[j, 0] // STRIDE), gw - 1)
+        row = min(int(c[j, 1] // STRIDE), cells // gw - 1)
+        pos[row * gw + col, j] = True
+    area = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    cost = np.where(pos, area[None, :], np.inf)
+    owner = cost.argmin(axis=1)
+    hit = np.isfinite(cost.min(axis=1))
+    cls_t[hit] = classes[owner[hit]]
+    box_t[hit] = b[owner[hit]]
+    return cls_t, box_t
+
+
+def build_training_set(recipe: Recipe, log: Log = print) -> TrainingSet:
+    """Render the training frames at the model's input size.
+
+    Half are rendered at that size, half at twice it and resized with the backend's own
+    interpolation (what a 640x384 frame goes through at inference); half of each pass a JPEG
+    round trip, like the files of a generated split.
+    """
+    prof = get_profile(recipe.profile)
+    w, h = recipe.width, recipe.height
+    small = Camera().scaled(w, h)
+    large = Camera().scaled(2 * w, 2 * h)
+    centres = cell_grid(h, w)
+    images = np.zeros((recipe.frames, h, w, 3), np.uint8)
+    classes = np.zeros((recipe.frames, centres.shape[0]), np.int8)
+    boxes = np.zeros((recipe.frames, centres.shape[0], 4), np.float32)
+    objects = key_objects = 0
+    started = time.process_time()
+    for i in range(recipe.frames):
+        rng = frame_rng(recipe.data_seed, i)
+        big = i % 2 == 1
+        frame = sample_frame(large if big else small, prof, rng)
+        image, scale = frame.image, 0.5 if big else 1.0
+        if big:
+            image = cv2.resize(image, (w, h), interpolation=cv2.INTER_LINEAR)
+        if (i // 2) % 2 == 1:
+            ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 92])
+            image = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        images[i] = image[..., ::-1]
+        b = np.array([lab.box for lab in frame.labels], np.float64).reshape(-1, 4) * scale
+        c = np.array([lab.cls for lab in frame.labels], np.int64)
+        classes[i], boxes[i] = assign_cells(b, c, centres, recipe.centre_radius)
+        objects += len(frame.labels)
+        key_objects += sum(lab.key for lab in frame.labels)
+        if (i + 1) % 500 == 0:
+            log(f"rendered {i + 1}/{recipe.frames} training frames ({time.process_time() - started:.0f} s CPU)")
+    return TrainingSet(images, classes, boxes, objects, key_objects)
+
+
+def load_or_build_training_set(recipe: Recipe, work: Path, log: Log = print) -> tuple[TrainingSet, float]:
+    """The cached training set for ``recipe`` (built and cached if absent); returns it and the CPU
+    seconds spent building it (0 when it came from the cache)."""
+    path = work / f"trainset-{recipe.data_key()}.npz"
+    if path.is_file():
+        with np.load(path, allow_pickle=False) as z:
+            log(f"training set from cache {path}")
+            return TrainingSet(z["images"], z["classes"], z["boxes"], int(z["objects"]), int(z["key_objects"])), 0.0
+    started = time.process_time()
+    ts = build_training_set(recipe, log)
+    seconds = time.process_time() - started
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, images=ts.images, classes=ts.classes, boxes=ts.boxes, objects=ts.objects,
+             key_objects=ts.key_objects)
+    tmp.replace(path)
+    return ts, seconds
+
+
+# ----------------------------------------------------------------------------- training
+def train_member(ts: TrainingSet, recipe: Recipe, seed: int, threads: int = 1, log: Log = print):
+    """One member from ``seed`` (initial weights and batch order); returns the model in eval mode."""
+    import torch
+
+    from sotif.synth.detector import TinyDetector, cell_centres, decode_boxes, giou_loss
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(seed)
+    order_rng = np.random.default_rng(seed)
+    model = TinyDetector(len(PESOTIF_CLASSES), recipe.widths, recipe.neck)
+    opt = torch.optim.AdamW(model.parameters(), lr=recipe.lr, weight_decay=recipe.weight_decay)
+    n = ts.images.shape[0]
+    steps_per_epoch = max(1, math.ceil(n / recipe.batch))
+    total = steps_per_epoch * recipe.epochs
+    warmup = min(100, total // 10 + 1)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / warmup) * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(s, total) / total))))
+    centres = cell_centres(recipe.height, recipe.width)
+    num_classes = len(PESOTIF_CLASSES)
+    model.train()
+    step = 0
+    for epoch in range(recipe.epochs):
+        perm = order_rng.permutation(n)
+        sums = np.zeros(2)
+        for start in range(0, n, recipe.batch):
+            idx = np.sort(perm[start:start + recipe.batch])
+            x = torch.from_numpy(ts.images[idx]).permute(0, 3, 1, 2).float().div_(255.0)
+            cls_t = torch.from_numpy(ts.classes[idx].astype(np.int64))
+            box_t = torch.from_numpy(ts.boxes[idx])
+            distances, logits = model(x)
+            logits = logits.flatten(2).transpose(1, 2)                  # (B, N, C)
+            positive = cls_t >= 0
+            target = torch.zeros_like(logits)
+            target[positive] = torch.nn.functional.one_hot(cls_t[positive], num_classes).float()
+            num_pos = max(1.0, float(positive.sum()))
+            loss_cls = torch.nn.functional.binary_cross_entropy_with_logits(logits, target, reduction="sum") / num_pos
+            if positive.any():
+                pred = decode_boxes(distances, centres)[positive]
+                loss_box = giou_loss(pred, box_t[positive]).mean()
+            else:
+                loss_box = logits.sum() * 0.0
+            loss = loss_cls + recipe.box_weight * loss_box
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            step += 1
+            sums += (loss_cls.item(), loss_box.item())
+        log(f"seed {seed} epoch {epoch + 1}/{recipe.epochs}: class loss {sums[0] / steps_per_epoch:.3f}, "
+            f"box loss {sums[1] / steps_per_epoch:.3f}")
+    model.eval()
+    return model
+
+
+def export_onnx(model, path: Path, recipe: Recipe, seed: int) -> Path:
+    """The member as ONNX in the ultralytics layout, with the metadata the core backend reads."""
+    import onnx
+    import torch
+
+    from sotif.synth.detector import UltralyticsHead
+
+    head = UltralyticsHead(model, recipe.height, recipe.width).eval()
+    dummy = torch.zeros(1, 3, recipe.height, recipe.width)
+    tmp = path.with_name(path.name + ".tmp")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript exporter announces its deprecation
+        torch.onnx.export(head, dummy, str(tmp), input_names=["images"], output_names=["output0"],
+                          opset_version=17, dynamo=False)
+    proto = onnx.load(str(tmp))
+    meta = {
+        "names": repr({i: n for i, n in enumerate(PESOTIF_CLASSES)}),
+        "imgsz": repr([recipe.height, recipe.width]),
+        "stride": str(STRIDE),
+        "task": "detect",
+        "batch": "1",
+        "layout": "ultralytics",
+        "preprocess": "resize",
+        "description": f"sotif built-in ensemble member, seed {seed} (recipe {recipe.key()})",
+        "seed": str(seed),
+        "recipe": recipe.key(),
+    }
+    del proto.metadata_props[:]
+    for k, v in meta.items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = k, v
+    onnx.save(proto, str(tmp))
+    tmp.replace(path)
+    return path
+
+
+def member_recipe_key(path: Path) -> str | None:
+    """The recipe key stored in a member's metadata (to decide whether it can be reused)."""
+    import onnx
+
+    try:
+        proto = onnx.load(str(path), load_external_data=False)
+    except Exception:  # a half-written or foreign file is simply not reusable
+        return None
+    return {p.key: p.value for p in proto.metadata_props}.get("recipe")
+
+
+def train_members(recipe: Recipe, seeds: Sequence[int], work: Path, threads: int = 1,
+                  log: Log = print) -> dict:
+    """Train (or reuse from ``work``) one ONNX member per seed; returns paths and CPU seconds."""
+    recipe.validate()
+    work.mkdir(parents=True, exist_ok=True)
+    ts, data_seconds = load_or_build_training_set(recipe, work, log)
+    log(f"training set: {ts.images.shape[0]} frames, {ts.objects} objects ({ts.key_objects} key)")
+    members = []
+    for seed in seeds:
+        path = work / f"member{seed}.onnx"
+        seconds_file = path.with_suffix(".seconds")
+        if path.is_file() and member_recipe_key(path) == recipe.key():
+            log(f"seed {seed}: reusing {path}")
+            seconds = float(seconds_file.read_text()) if seconds_file.is_file() else None
+        else:
+            started = time.process_time()
+            model = train_member(ts, recipe, seed, threads, log)
+            seconds = round(time.process_time() - started, 1)
+            export_onnx(model, path, recipe, seed)
+            seconds_file.write_text(f"{seconds}\n")
+        members.append({"seed": int(seed), "onnx": path, "train_cpu_s": seconds})
+    return {"members": members, "data_cpu_s": round(data_seconds, 1), "training_set": {
+        "frames": int(ts.images.shape[0]), "objects": ts.objects, "key_objects": ts.key_objects}}
