@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -34,6 +36,23 @@ def read_image(path: str | Path) -> np.ndarray:
     return image
 
 
+@contextlib.contextmanager
+def _quiet_native_stderr():
+    """FFmpeg inside OpenCV logs demuxer errors straight to fd 2; the caller reports them itself."""
+    try:
+        saved = os.dup(2)
+    except OSError:
+        yield
+        return
+    try:
+        with open(os.devnull, "wb") as devnull:
+            os.dup2(devnull.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 class FrameSource:
     """Iterates frames; in a folder a corrupt image is yielded with ``error`` set, not raised."""
 
@@ -50,8 +69,9 @@ class FrameSource:
             self.length: int | None = len(self.images)
         elif self.path.suffix.lower() in VIDEO_SUFFIXES:
             self.kind = "video"
-            cap = cv2.VideoCapture(str(self.path))
-            ok = cap.isOpened() and cap.read()[0]
+            with _quiet_native_stderr():
+                cap = cv2.VideoCapture(str(self.path))
+                ok = cap.isOpened() and cap.read()[0]
             count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if ok else 0
             self.fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0) or 30.0
             cap.release()

@@ -252,10 +252,13 @@ class OnnxDetector:
                     return "ultralytics"
                 if b == 5 + known:
                     return "yolov5"
-            elif a < b and a > 4:
-                return "ultralytics"
-            elif b < a and b > 5:
-                return "yolov5"
+            else:
+                # Without class names: the class axis is the shorter one, when both could be.
+                fits_ultralytics, fits_yolov5 = a >= 5, b >= 6
+                if fits_ultralytics and (not fits_yolov5 or a < b):
+                    return "ultralytics"
+                if fits_yolov5:
+                    return "yolov5"
         raise InputError(
             f"output shape {tuple(shape)} matches none of the known layouts (ultralytics (B, 4+C, N), "
             "yolov5 (B, N, 5+C), fastestdet (B, 5+C, H, W)); state one with --layout", source=self.name)

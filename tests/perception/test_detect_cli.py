@@ -1,0 +1,114 @@
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from sotif.cli import main
+
+from onnx_models import constant_head_model, ultralytics_head
+
+
+@pytest.fixture
+def model(tmp_path):
+    head = ultralytics_head(np.array([[32.0, 32.0, 20.0, 10.0], [10, 10, 8, 8]]),
+                            np.array([[0.1, 0.9, 0.3], [0.6, 0.1, 0.55]]))
+    return constant_head_model(tmp_path / "m.onnx", head, metadata={"names": "{0: 'car', 1: 'person', 2: 'traffic_cone'}"})
+
+
+@pytest.fixture
+def images(tmp_path):
+    folder = tmp_path / "imgs"
+    (folder / "sub").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for name in ("a.png", "sub/b.jpg"):
+        cv2.imwrite(str(folder / name), rng.integers(0, 255, (64, 96, 3), dtype=np.uint8))
+    (folder / "sub" / "broken.jpg").write_bytes(b"\xff\xd8 not really a jpeg")
+    return folder
+
+
+def test_detect_folder_skips_and_records_a_corrupt_frame(tmp_path, model, images, capsys):
+    out = tmp_path / "out"
+    rc = main(["detect", "--models", str(model), str(model), str(model), "--source", str(images),
+               "--out", str(out), "--quiet"])
+    assert rc == 0
+    lines = [json.loads(l) for l in (out / "detections.jsonl").read_text().splitlines()]
+    assert len(lines) == 3
+    broken = [l for l in lines if "error" in l]
+    assert len(broken) == 1 and broken[0]["source"].endswith("broken.jpg")
+    good = [l for l in lines if "error" not in l]
+    obj = good[0]["objects"][0]
+    for key in ("box", "box_std", "inner_box", "outer_box", "probs", "label", "class", "confidence",
+                "detected", "members", "entropy", "penalized_entropy", "level", "level_name", "member_index"):
+        assert key in obj
+    assert obj["detected"] == 3 and obj["members"] == 3 and obj["class"] in ("person", "car")
+    assert (out / "annotated" / "a.jpg").is_file() and (out / "annotated" / "sub" / "b.jpg").is_file()
+    assert "broken.jpg" in capsys.readouterr().err
+
+
+def test_detect_video_writes_annotated_video(tmp_path, model):
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (96, 64))
+    for i in range(5):
+        writer.write(np.full((64, 96, 3), 40 * i, np.uint8))
+    writer.release()
+    out = tmp_path / "vout"
+    assert main(["detect", "--models", str(model), "--source", str(video), "--out", str(out), "--quiet"]) == 0
+    lines = (out / "detections.jsonl").read_text().splitlines()
+    assert [json.loads(l)["frame"] for l in lines] == [0, 1, 2, 3, 4]
+    cap = cv2.VideoCapture(str(out / "annotated.mp4"))
+    assert cap.isOpened() and int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 5
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "sotif", *args], capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize("case", ["missing_image", "corrupt_image", "corrupt_video", "empty_model",
+                                  "text_model", "odd_layout", "class_counts", "nan_model", "prob_above_one",
+                                  "out_is_file"])
+def test_bad_input_exits_2_with_one_line_naming_the_culprit(tmp_path, model, case):
+    good_image = tmp_path / "ok.png"
+    cv2.imwrite(str(good_image), np.zeros((64, 64, 3), np.uint8))
+    models, source, out, culprit = [str(model)], str(good_image), str(tmp_path / "o"), None
+    if case == "missing_image":
+        source = culprit = str(tmp_path / "nope.png")
+    elif case == "corrupt_image":
+        (tmp_path / "bad.png").write_bytes(b"garbage")
+        source = culprit = str(tmp_path / "bad.png")
+    elif case == "corrupt_video":
+        (tmp_path / "bad.mp4").write_bytes(b"\x00" * 100)
+        source = culprit = str(tmp_path / "bad.mp4")
+    elif case == "empty_model":
+        (tmp_path / "e.onnx").write_bytes(b"")
+        models = culprit = str(tmp_path / "e.onnx")
+        models = [models]
+    elif case == "text_model":
+        (tmp_path / "t.onnx").write_text("hello")
+        models = [str(tmp_path / "t.onnx")]
+        culprit = models[0]
+    elif case == "odd_layout":
+        models = [str(constant_head_model(tmp_path / "odd.onnx", np.zeros((1, 3, 4), np.float32)))]
+        culprit = models[0]
+    elif case == "class_counts":
+        other = constant_head_model(tmp_path / "c5.onnx", ultralytics_head(np.ones((1, 4)), np.full((1, 5), 0.5)))
+        models = [str(model), str(other)]
+        culprit = str(other)
+    elif case == "nan_model":
+        bad = constant_head_model(tmp_path / "nan.onnx", ultralytics_head(np.ones((1, 4)), np.array([[np.nan, 0.5, 0.5]])))
+        models = [str(model), str(bad)]
+        culprit = "member 1"
+    elif case == "prob_above_one":
+        bad = constant_head_model(tmp_path / "big.onnx", ultralytics_head(np.ones((1, 4)), np.array([[1.5, 0.5, 0.5]])))
+        models = [str(bad)]
+        culprit = "member 0"
+    elif case == "out_is_file":
+        (tmp_path / "file").write_text("x")
+        out = culprit = str(tmp_path / "file")
+    result = run_cli("detect", "--models", *models, "--source", source, "--out", out, "--quiet")
+    assert result.returncode == 2, result.stderr
+    err = result.stderr.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert culprit in err

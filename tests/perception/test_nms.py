@@ -1,0 +1,43 @@
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sotif import MemberDetections, nms
+from sotif.perception.nms import box_iou, nms_indices
+
+
+def test_class_aware_keeps_overlapping_boxes_of_other_classes_and_whole_vectors():
+    boxes = np.array([[0, 0, 10, 10], [1, 0, 11, 10], [0, 0, 10, 10], [50, 50, 60, 60]], float)
+    probs = np.array([[0.9, 0.1, 0.3], [0.8, 0.2, 0.1], [0.1, 0.7, 0.2], [0.2, 0.1, 0.05]])
+    dets = MemberDetections(boxes, probs, 0)
+    kept = nms(dets, iou_threshold=0.5, conf_threshold=0.25)
+    np.testing.assert_allclose(kept.boxes, boxes[[0, 2]])
+    np.testing.assert_allclose(kept.probs, probs[[0, 2]])     # the full class vector survives
+    agnostic = nms(dets, iou_threshold=0.5, conf_threshold=0.25, agnostic=True)
+    np.testing.assert_allclose(agnostic.boxes, boxes[[0]])
+    assert len(nms(dets, conf_threshold=0.15)) == 3            # the last box passes a lower threshold
+
+
+def test_box_iou_by_hand():
+    iou = box_iou(np.array([[0, 0, 10, 10]]), np.array([[5, 0, 15, 10], [20, 20, 30, 30], [0, 0, 10, 10]]))
+    np.testing.assert_allclose(iou, [[50 / 150, 0.0, 1.0]])
+
+
+def reference_nms(boxes, scores, thr):
+    order = list(np.argsort(-scores, kind="stable"))
+    keep = []
+    while order:
+        i = order.pop(0)
+        keep.append(i)
+        order = [j for j in order if box_iou(boxes[[i]], boxes[[j]])[0, 0] <= thr]
+    return keep
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 60), st.sampled_from([0.3, 0.5, 0.7]))
+def test_matches_textbook_greedy_nms(seed, n, thr):
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(0, 50, (n, 2))
+    boxes = np.concatenate([xy, xy + rng.uniform(5, 30, (n, 2))], axis=1)
+    scores = rng.random(n)
+    assert nms_indices(boxes, scores, thr).tolist() == reference_nms(boxes, scores, thr)
