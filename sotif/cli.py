@@ -155,6 +155,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InputError as exc:
         print(f"sotif: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except BrokenPipeError:  # output piped into `head` and the like
+        return 0
     except KeyboardInterrupt:
         print("sotif: interrupted", file=sys.stderr)
         return 130

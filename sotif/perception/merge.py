@@ -39,49 +39,49 @@ def bsas_excl(members: Sequence[MemberDetections], affinity_threshold: float = D
     if not 0.0 <= affinity_threshold <= 1.0:
         raise ValueError(f"affinity threshold must lie in [0, 1], got {affinity_threshold}")
     num_members = len(members)
-    rows: list[list[int]] = []          # per cluster: member-row index per member
-    box_sum = np.zeros((0, 4))          # per cluster: sum of member boxes (for the running mean)
-    count = np.zeros(0)
-    rep = np.zeros((0, 4))
-    rep_label = np.zeros(0, dtype=np.int64)
+    capacity = sum(len(m) for m in members)
+    index = np.full((capacity, num_members), -1, dtype=np.int64)
+    box_sum = np.zeros((capacity, 4))   # running sums give the mean representative cheaply
+    count = np.zeros(capacity)
+    rep = np.zeros((capacity, 4))
+    rep_label = np.zeros(capacity, dtype=np.int64)
+    n = 0                               # clusters so far
     for t, member in enumerate(members):
         if len(member) == 0:
             continue
-        order = np.argsort(-member.scores, kind="stable")
+        probs = member.probs
+        order = np.argsort(-probs.max(axis=1), kind="stable")
         boxes = member.boxes[order]
-        labels = member.labels[order]
-        n_clusters = len(rows)
+        labels = probs[order].argmax(axis=1)
         joined = np.full(len(order), -1, dtype=np.int64)
-        if n_clusters:
-            iou = box_iou(boxes, rep)
-            eligible = (iou >= affinity_threshold) & (labels[:, None] == rep_label[None, :])
-            taken = np.zeros(n_clusters, dtype=bool)
-            for j in np.flatnonzero(eligible.any(axis=1)):
-                candidates = np.flatnonzero(eligible[j] & ~taken)
-                if candidates.size == 0:
-                    continue
-                k = candidates[0] if assignment == "first" else candidates[np.argmax(iou[j, candidates])]
-                taken[k] = True
-                joined[j] = k
-        for j, k in enumerate(joined):
-            if k >= 0:
-                rows[k][t] = int(order[j])
-        new = np.flatnonzero(joined < 0)
-        for j in new:
-            r = [-1] * num_members
-            r[t] = int(order[j])
-            rows.append(r)
+        if n:
+            iou = box_iou(boxes, rep[:n])
+            eligible = (iou >= affinity_threshold) & (labels[:, None] == rep_label[None, :n])
+            rows, cols = np.nonzero(eligible)          # row-major: by box, then creation order
+            if assignment == "best" and rows.size:
+                by_affinity = np.lexsort((-iou[rows, cols], rows))
+                rows, cols = rows[by_affinity], cols[by_affinity]
+            taken: set[int] = set()
+            for j, k in zip(rows.tolist(), cols.tolist()):
+                if joined[j] < 0 and k not in taken:
+                    joined[j] = k
+                    taken.add(k)
         hit = joined >= 0
         if hit.any():
-            np.add.at(box_sum, joined[hit], boxes[hit])
-            np.add.at(count, joined[hit], 1.0)
-        box_sum = np.concatenate([box_sum, boxes[new]])
-        count = np.concatenate([count, np.ones(new.size)])
-        rep_label = np.concatenate([rep_label, labels[new]])
-        rep = box_sum / count[:, None] if representative == "mean" else np.concatenate([rep, boxes[new]])
-    if not rows:
-        return np.zeros((0, num_members), dtype=np.int64)
-    return np.asarray(rows, dtype=np.int64)
+            k = joined[hit]             # distinct clusters: exclusivity makes plain += safe
+            index[k, t] = order[hit]
+            box_sum[k] += boxes[hit]
+            count[k] += 1.0
+            if representative == "mean":
+                rep[k] = box_sum[k] / count[k, None]
+        new = np.flatnonzero(~hit)
+        span = slice(n, n + new.size)
+        index[span, t] = order[new]
+        box_sum[span] = rep[span] = boxes[new]
+        count[span] = 1.0
+        rep_label[span] = labels[new]
+        n += new.size
+    return index[:n]
 
 
 def check_members(members: Sequence[MemberDetections]) -> int:
@@ -116,23 +116,20 @@ def merge_members(members: Sequence[MemberDetections], *,
     num_classes = check_members(members)
     num_members = len(members)
     index = bsas_excl(members, affinity_threshold, representative, assignment)
-    k = index.shape[0]
-    if k == 0:
+    if index.shape[0] == 0:
         return EnsembleObjects.empty(num_classes, num_members, class_names)
-    box_stack = np.zeros((k, num_members, 4))
-    prob_stack = np.zeros((k, num_members, num_classes))
     present = index >= 0
-    for t, member in enumerate(members):
-        rows = index[:, t]
-        hit = rows >= 0
-        if hit.any():
-            box_stack[hit, t] = member.boxes[rows[hit]]
-            prob_stack[hit, t] = member.probs[rows[hit]]
     detected = present.sum(axis=1)
-    weight = present[..., None] / detected[:, None, None]
-    mean_box = (box_stack * weight).sum(axis=1)
-    box_std = np.sqrt((((box_stack - mean_box[:, None, :]) ** 2) * weight).sum(axis=1))
-    mean_probs = (prob_stack * weight).sum(axis=1)
+    offsets = np.cumsum([0] + [len(m) for m in members[:-1]])
+    # Row-major order groups each object's member boxes together, so reduceat sums per object.
+    rows = (index + offsets[None, :])[present]
+    owner = np.nonzero(present)[0]
+    starts = np.cumsum(detected) - detected
+    boxes = np.concatenate([m.boxes for m in members])[rows]
+    probs = np.concatenate([m.probs for m in members])[rows]
+    mean_box = np.add.reduceat(boxes, starts, axis=0) / detected[:, None]
+    box_std = np.sqrt(np.add.reduceat((boxes - mean_box[owner]) ** 2, starts, axis=0) / detected[:, None])
+    mean_probs = np.add.reduceat(probs, starts, axis=0) / detected[:, None]
     entropy = sotif_entropy(mean_probs)
     penalised = penalized_entropy(entropy, detected, num_members, penalty)
     level = uncertainty_level(penalised, thresholds)

@@ -6,22 +6,49 @@ import numpy as np
 
 from sotif.perception.types import MemberDetections
 
-# Rows of the IoU matrix computed at once; bounds memory at raw-head candidate counts (~25k).
-_IOU_BLOCK_ROWS = 512
-
-
 def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Pairwise IoU of xyxy boxes, ``(len(a), len(b))``."""
     a = np.asarray(a, dtype=np.float64).reshape(-1, 4)
     b = np.asarray(b, dtype=np.float64).reshape(-1, 4)
-    lt = np.maximum(a[:, None, :2], b[None, :, :2])
-    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    wh = np.clip(rb - lt, 0.0, None)
-    inter = wh[..., 0] * wh[..., 1]
-    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
-    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
-    union = area_a[:, None] + area_b[None, :] - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+    ax1, ay1, ax2, ay2 = (a[:, i:i + 1] for i in range(4))
+    bx1, by1, bx2, by2 = b.T
+    iw = np.minimum(ax2, bx2) - np.maximum(ax1, bx1)
+    ih = np.minimum(ay2, by2) - np.maximum(ay1, by1)
+    np.maximum(iw, 0.0, out=iw)
+    np.maximum(ih, 0.0, out=ih)
+    inter = iw * ih
+    union = (ax2 - ax1) * (ay2 - ay1) + ((bx2 - bx1) * (by2 - by1)) - inter
+    with np.errstate(divide="ignore", invalid="ignore"):
+        iou = inter / union
+    iou[~(union > 0)] = 0.0
+    return iou
+
+
+def _x_overlapping_pairs(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All index pairs (i, j), i != j unordered, whose boxes overlap on the x axis.
+
+    A sweep over boxes sorted by x1 finds them without an N × N matrix; detections of distinct
+    objects rarely share x-ranges, so this is far smaller than N²/2.
+    """
+    n = boxes.shape[0]
+    order = np.argsort(boxes[:, 0], kind="stable")
+    x1 = boxes[order, 0]
+    ends = np.searchsorted(x1, boxes[order, 2], side="left")
+    starts = np.arange(1, n + 1)
+    counts = np.maximum(ends - starts, 0)
+    total = int(counts.sum())
+    first = np.repeat(np.arange(n), counts)
+    offsets = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+    second = np.repeat(starts, counts) + offsets
+    return order[first], order[second]
+
+
+def _pair_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    iw = np.minimum(a[:, 2], b[:, 2]) - np.maximum(a[:, 0], b[:, 0])
+    ih = np.minimum(a[:, 3], b[:, 3]) - np.maximum(a[:, 1], b[:, 1])
+    inter = np.maximum(iw, 0.0) * np.maximum(ih, 0.0)
+    union = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1]) + (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) - inter
+    return inter / np.maximum(union, 1e-12)
 
 
 def nms_indices(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float = 0.45,
@@ -29,36 +56,33 @@ def nms_indices(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float = 0.
     """Greedy NMS; returns the kept indices by descending score.
 
     With ``labels`` the suppression is class-aware: boxes of different labels never suppress
-    each other (done by shifting each label's boxes to a disjoint region, as batched NMS does).
+    each other.
     """
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     n = boxes.shape[0]
     if n == 0:
         return np.zeros(0, dtype=np.int64)
     order = np.argsort(-np.asarray(scores), kind="stable")
-    sorted_boxes = boxes[order]
+    rank = np.empty(n, dtype=np.int64)
+    rank[order] = np.arange(n)
+    sweep = boxes
     if labels is not None:
-        span = float(np.abs(sorted_boxes).max()) * 2.0 + 1.0
-        sorted_boxes = sorted_boxes + (np.asarray(labels)[order] * span)[:, None]
-    # Neighbour lists of "later box overlaps earlier box too much", then one cheap greedy pass:
-    # the vectorised part is O(N²/block) and the Python part touches only overlapping pairs.
-    later_overlaps: list[np.ndarray] = []
-    for start in range(0, n, _IOU_BLOCK_ROWS):
-        rows = sorted_boxes[start:start + _IOU_BLOCK_ROWS]
-        over = box_iou(rows, sorted_boxes) > iou_threshold
-        for r in range(over.shape[0]):
-            i = start + r
-            later_overlaps.append(np.flatnonzero(over[r, i + 1:]) + i + 1)
-    suppressed = np.zeros(n, dtype=bool)
-    kept: list[int] = []
-    for i in range(n):
-        if suppressed[i]:
-            continue
-        kept.append(i)
-        if len(kept) >= max_det:
-            break
-        suppressed[later_overlaps[i]] = True
-    return order[np.asarray(kept, dtype=np.int64)]
+        # Shift each label's boxes to its own x-range: the sweep then pairs only same-label boxes.
+        span = float(boxes[:, 2].max() - boxes[:, 0].min()) + 1.0
+        sweep = boxes + (np.asarray(labels) * span)[:, None] * np.array([1.0, 0.0, 1.0, 0.0])
+    i, j = _x_overlapping_pairs(sweep)
+    over = _pair_iou(boxes[i], boxes[j]) > iou_threshold
+    ri, rj = rank[i[over]], rank[j[over]]
+    stronger, weaker = np.minimum(ri, rj), np.maximum(ri, rj)
+    by_stronger = np.argsort(stronger, kind="stable")
+    # Pairs in order of their stronger box: when a box's pairs come up, every box that could
+    # suppress it has already been decided, which is exactly greedy NMS.
+    suppressed = bytearray(n)
+    for s, w in zip(stronger[by_stronger].tolist(), weaker[by_stronger].tolist()):
+        if not suppressed[s]:
+            suppressed[w] = 1
+    kept_ranks = np.flatnonzero(np.frombuffer(bytes(suppressed), dtype=np.uint8) == 0)[:max_det]
+    return order[kept_ranks]
 
 
 def nms(detections: MemberDetections, iou_threshold: float = 0.45, conf_threshold: float = 0.25,
@@ -70,10 +94,11 @@ def nms(detections: MemberDetections, iou_threshold: float = 0.45, conf_threshol
     """
     if len(detections) == 0:
         return detections
-    scores = detections.scores
+    probs = detections.probs
+    scores = probs.max(axis=1)
     candidates = np.flatnonzero(scores >= conf_threshold)
     if candidates.size == 0:
         return detections.select(candidates)
-    labels = None if agnostic else detections.labels[candidates]
+    labels = None if agnostic else probs[candidates].argmax(axis=1)
     keep = nms_indices(detections.boxes[candidates], scores[candidates], iou_threshold, labels, max_det)
     return detections.select(candidates[keep])

@@ -88,7 +88,12 @@ class MemberDetections:
         return self.probs.max(axis=1) if len(self) else np.zeros(0)
 
     def select(self, index: np.ndarray) -> "MemberDetections":
-        return MemberDetections(self.boxes[index], self.probs[index], self.member, self.name)
+        # A subset of validated rows is valid: skip re-validation on this hot path.
+        subset = object.__new__(MemberDetections)
+        for name, value in (("boxes", self.boxes[index]), ("probs", self.probs[index]),
+                            ("member", self.member), ("name", self.name)):
+            object.__setattr__(subset, name, value)
+        return subset
 
 
 @dataclass(frozen=True)
