@@ -111,6 +111,98 @@ def _add_detect(sub) -> None:
     p.set_defaults(func=run)
 
 
+# ----------------------------------------------------------------------------------- evaluate
+def _evaluation_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dataset", required=True,
+                   help="a PeSOTIF-style folder (images/ + labels/ with the key column) or a COCO .json")
+    p.add_argument("--detections", metavar="detections.jsonl",
+                   help="score saved detections instead of running the models")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--match-iou", type=float, default=0.5, help="IoU for a result to match ground truth")
+    p.add_argument("--warn", choices=["medium", "high"], default="medium",
+                   help="lowest uncertainty level that counts as warned (default: medium, i.e. medium+high)")
+    p.add_argument("--misses", choices=["inaccurate", "ignore"], default="inaccurate",
+                   help="count a missed ground-truth object as an inaccurate, certain result (default)")
+    p.add_argument("--lenient", action="store_true",
+                   help="skip bad frames (label lines, images, annotations) and list them in the report")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_ensemble_arguments(p)
+
+
+def _score(a):
+    """The dataset scored as the arguments say (saved detections, or the ensemble run on it)."""
+    from sotif.evaluation.pesotif import score_dataset
+    from sotif.evaluation.protocol import MatchRule
+    from sotif.perception.detect import prepare_out_dir
+    from sotif.perception.entropy import validate_thresholds
+
+    if a.detections and (a.models or a.ensemble):
+        raise InputError("--detections scores saved results; it cannot be combined with --models/--ensemble")
+    try:
+        rule = MatchRule(a.match_iou, a.warn, a.misses)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    out = prepare_out_dir(a.out)
+
+    def ensemble(ground_truth):
+        # Report in the dataset's taxonomy unless told otherwise, so entropy is over its classes.
+        if not a.classes and not a.class_map:
+            a.classes = ",".join(ground_truth.class_names)
+        return ensemble_from_args(a)
+
+    try:
+        thresholds = validate_thresholds(thresholds_from_args(a))
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    source = a.thresholds_file or ("--thresholds" if a.thresholds else "paper default (Table II)")
+    ev = score_dataset(a.dataset, detections=a.detections, ensemble=ensemble,
+                       detections_out=out / "detections.jsonl", rule=rule, thresholds=thresholds,
+                       thresholds_source=source, lenient=a.lenient, progress=not a.quiet)
+    models = a.models or a.ensemble or (None if a.detections else "built-in ensemble")
+    inputs = {k: v for k, v in (("dataset", a.dataset), ("detections", a.detections), ("models", models))
+              if v is not None}
+    return ev, out, inputs
+
+
+def _add_evaluate(sub) -> None:
+    p = sub.add_parser("evaluate", help="score an ensemble on a labelled dataset (PeSOTIF protocol)")
+    ev = p.add_subparsers(dest="evaluation", required=True, parser_class=_Parser)
+
+    q = ev.add_parser("pesotif", help="ACR, FAR, CQS, UQS, mAP and AUROC with a report")
+    _evaluation_arguments(q)
+    q.add_argument("--worst", type=int, default=12, help="worst frames drawn in the report")
+
+    def pesotif(a):
+        from sotif.evaluation.report import write_report
+
+        evaluation, out, inputs = _score(a)
+        paths = write_report(evaluation, out, worst=a.worst, inputs=inputs)
+        m = evaluation.metrics
+        print(" ".join(f"{k}={'null' if m[k] is None else format(m[k], '.4f')}"
+                       for k in ("ACR", "FAR", "CQS", "UQS", "mAP50", "mAP50_95", "AUROC")))
+        print(f"{m['counts']['frames_scored']} frames scored, {len(m['problems'])} problems -> "
+              f"{paths['metrics']}, {paths['html']}")
+    q.set_defaults(func=pesotif)
+
+    c = ev.add_parser("calibrate", help="θ_lm/θ_mh that maximise CQS under a FAR ceiling")
+    _evaluation_arguments(c)
+    c.add_argument("--far-ceiling", type=float, default=0.15, help="highest acceptable FAR (default 0.15)")
+
+    def calibrate(a):
+        from sotif.evaluation.calibration import calibrate as run_calibration
+        from sotif.evaluation.report import plot_acr_far
+
+        evaluation, out, _ = _score(a)
+        result = run_calibration(evaluation.results, evaluation.rule, a.far_ceiling)
+        path = out / "thresholds.json"
+        path.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+        lm, mh = result["thresholds"]
+        plot_acr_far(result["curve"], {f"θ_lm = {lm:.4g}": result["at_theta_lm"],
+                                       f"θ_mh = {mh:.4g}": result["at_theta_mh"]}, out / "acr_far_curve.png")
+        print(f"theta_lm={lm:.6g} theta_mh={mh:.6g} -> {path} (sotif detect --thresholds-file {path})")
+    c.set_defaults(func=calibrate)
+
+
 # --------------------------------------------------------------------------------------- bench
 # Each benchmark adds its own parser under `sotif bench`; its func returns a JSON-ready dict.
 def _bench_postprocess(bench) -> None:
@@ -137,7 +229,7 @@ def _add_bench(sub) -> None:
     p.set_defaults(func=lambda a: _print_json(a.bench(a)))
 
 
-SUBCOMMANDS: list[Callable] = [_add_detect, _add_bench]
+SUBCOMMANDS: list[Callable] = [_add_detect, _add_evaluate, _add_bench]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -10,15 +10,12 @@ nothing has no false alert and so meets any ceiling (its FAR itself is undefined
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from sotif.errors import InputError
 from sotif.evaluation.protocol import MatchRule, Results, indicator_arrays, sweep_cells
-from sotif.perception.entropy import DEFAULT_THRESHOLDS, validate_thresholds
 
 THRESHOLDS_FORMAT = "sotif-thresholds/1"
 MAX_GRID = 512
@@ -78,27 +75,3 @@ def calibrate(results: Results, rule: MatchRule, far_ceiling: float) -> dict[str
 
 def _point(curve: dict[str, np.ndarray], k: int) -> dict[str, float | None]:
     return {name: (None if np.isnan(v[k]) else round(float(v[k]), 6)) for name, v in curve.items()}
-
-
-def load_thresholds(spec: str | None) -> tuple[tuple[float, float], str]:
-    """``(θ_lm, θ_mh)`` and where they came from: ``None`` (the paper's), ``"a,b"`` or a json file
-    written by ``sotif evaluate calibrate`` (``{"thresholds": [a, b], ...}``)."""
-    if spec is None:
-        return DEFAULT_THRESHOLDS, "paper default (Table II)"
-    path = Path(spec)
-    if path.suffix.lower() == ".json" or path.is_file():
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-            values = data["thresholds"]
-        except FileNotFoundError:
-            raise InputError("thresholds file not found", source=spec) from None
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise InputError(f"not a thresholds file ({exc.__class__.__name__}: {exc})", source=spec) from None
-        where = str(path)
-    else:
-        values, where = spec.split(","), "--thresholds"
-    try:
-        pair = validate_thresholds(values)
-    except ValueError as exc:
-        raise InputError(str(exc), source=spec) from None
-    return pair, where

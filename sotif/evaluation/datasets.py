@@ -27,9 +27,9 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from sotif.errors import InputError
+from sotif.perception.sources import IMAGE_SUFFIXES
 from sotif.perception.types import PESOTIF_CLASSES
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp")
 LABEL_COLUMNS = 6  # class cx cy w h key
 
 

@@ -8,10 +8,9 @@ per ground-truth frame.
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -19,35 +18,31 @@ from tqdm import tqdm
 from sotif.errors import InputError
 from sotif.evaluation.calibration import sweep
 from sotif.evaluation.coco import map_from_arrays
-from sotif.evaluation.datasets import DatasetProblem, GroundTruth, GroundTruthFrame
+from sotif.evaluation.datasets import DatasetProblem, GroundTruth, GroundTruthFrame, read_dataset
 from sotif.evaluation.protocol import (
     INDICATORS, MatchRule, Results, auroc, count_cells, frame_results, indicators, outcome_counts,
     set_sizes,
 )
-from sotif.perception.records import FrameDetections
+from sotif.perception.classmap import ClassMap
+from sotif.perception.records import FrameDetections, JsonlWriter, error_record, frame_record, read_detections
+from sotif.perception.sources import read_image
 from sotif.perception.types import EnsembleObjects
 
 METRICS_FORMAT = "sotif-pesotif-metrics/1"
-
-# Detector class names that mean a dataset class under another spelling (COCO -> PeSOTIF).
-CLASS_ALIASES = {"bicycle": "bike", "motorcycle": "motor", "stop_sign": "traffic_sign"}
-
-
-def _normalise(name: str) -> str:
-    key = re.sub(r"[\s\-]+", "_", name.strip().lower())
-    return CLASS_ALIASES.get(key, key)
-
 
 def class_mapping(detector_classes: Sequence[str], dataset_classes: Sequence[str],
                   num_classes: int) -> np.ndarray:
     """Dataset class index of each detector class, -1 for a class the dataset does not annotate.
 
-    A detector that names no classes is taken to share the dataset's indices.
+    Names match as :meth:`ClassMap.by_name` matches them (so COCO's ``motorcycle`` scores as
+    PeSOTIF's ``motor``); a detector that names no classes shares the dataset's indices.
     """
     if not detector_classes:
         return np.where(np.arange(num_classes) < len(dataset_classes), np.arange(num_classes), -1)
-    index = {_normalise(n): k for k, n in enumerate(dataset_classes)}
-    return np.array([index.get(_normalise(n), -1) for n in detector_classes], dtype=np.int64)
+    mapping = np.full(len(detector_classes), -1, dtype=np.int64)
+    for target, sources in enumerate(ClassMap.by_name(detector_classes, dataset_classes).sources):
+        mapping[sources] = target
+    return mapping
 
 
 def pair_detections(ground_truth: GroundTruth, frames: Iterable[FrameDetections], *, detections: str,
@@ -98,6 +93,28 @@ def _find_frame(source: str, by_path: dict[str, int], by_name: dict[str, int]) -
         if k is not None:
             return k
     return None
+
+
+def detect_frames(ensemble: Callable[[np.ndarray], EnsembleObjects], ground_truth: GroundTruth,
+                  writer: JsonlWriter | None = None, *, progress: bool = False,
+                  ) -> tuple[list[EnsembleObjects | None], list[DatasetProblem]]:
+    """Run ``ensemble`` on every frame's image; ``writer`` gets each frame's detections line as it
+    completes. A frame that fails is recorded (and its line says why) and the run goes on."""
+    found: list[EnsembleObjects | None] = []
+    problems: list[DatasetProblem] = []
+    for k, frame in enumerate(tqdm(ground_truth.frames, desc="detect", unit="frame", disable=not progress)):
+        try:
+            objects = ensemble(read_image(frame.source))
+        except InputError as exc:
+            problems.append(DatasetProblem(frame.source, f"detection failed ({exc}); frame skipped"))
+            if writer is not None:
+                writer.write(error_record(frame.source, k, str(exc)))
+            found.append(None)
+            continue
+        if writer is not None:
+            writer.write(frame_record(frame.source, k, frame.width, frame.height, objects))
+        found.append(objects)
+    return found, problems
 
 
 @dataclass
@@ -236,3 +253,31 @@ def _metrics(ev: Evaluation, thresholds_source: str, problems: list[DatasetProbl
 
 def _num(value: float) -> float | None:
     return None if np.isnan(value) else round(float(value), 6)
+
+
+def score_dataset(dataset: str | Path, *, detections: str | Path | None = None,
+                  ensemble: Callable[[GroundTruth], Callable[[np.ndarray], EnsembleObjects]] | None = None,
+                  detections_out: str | Path | None = None, rule: MatchRule = MatchRule(),
+                  thresholds: tuple[float, float], thresholds_source: str = "", lenient: bool = False,
+                  progress: bool = False) -> Evaluation:
+    """Read the dataset, get one prediction set per frame and :func:`evaluate` them.
+
+    Predictions come from the saved ``detections`` file, or else from ``ensemble(ground_truth)``
+    (a factory, so the models are loaded only after the dataset proved readable) run on every
+    image, its lines written to ``detections_out`` as frames complete.
+    """
+    ground_truth = read_dataset(dataset, lenient=lenient)
+    if detections is not None:
+        predictions, problems = pair_detections(ground_truth, read_detections(detections),
+                                                detections=str(detections), lenient=lenient)
+    elif ensemble is not None:
+        runner = ensemble(ground_truth)
+        if detections_out is None:
+            predictions, problems = detect_frames(runner, ground_truth, progress=progress)
+        else:
+            with JsonlWriter(detections_out) as writer:
+                predictions, problems = detect_frames(runner, ground_truth, writer, progress=progress)
+    else:
+        raise ValueError("score_dataset needs saved detections or an ensemble")
+    return evaluate(ground_truth, predictions, rule=rule, thresholds=thresholds,
+                    thresholds_source=thresholds_source, problems=problems, progress=progress)

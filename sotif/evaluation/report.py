@@ -11,16 +11,18 @@ from __future__ import annotations
 
 import html
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
+from sotif.errors import InputError
 from sotif.evaluation.pesotif import Evaluation
-from sotif.evaluation.protocol import CELLS, GHOST, INDICATORS, MISS, OUTCOME_NAMES
-from sotif.perception.types import three_sigma_boxes
+from sotif.evaluation.protocol import CELLS, CORRECT, GHOST, INDICATORS, MISS, OUTCOME_NAMES
+from sotif.perception.render import dashed_rectangle, draw_objects
+from sotif.perception.sources import read_image
 
-LEVEL_COLOURS = ("white", "yellow", "red")
 WORST_FRAMES = 12
 _MAX_SIDE = 640  # px: worst-frame thumbnails are drawn at most this wide
 
@@ -33,9 +35,7 @@ def write_report(ev: Evaluation, out: str | Path, *, title: str = "PeSOTIF evalu
     metrics = {**ev.metrics, "inputs": inputs or {}}
     paths = {"metrics": out / "metrics.json"}
     paths["metrics"].write_text(json.dumps(metrics, indent=2, ensure_ascii=False) + "\n", encoding="utf-8")
-    import matplotlib
-    matplotlib.use("Agg")
-    paths["acr_far"] = _plot_curve(ev, out / "acr_far_curve.png")
+    paths["acr_far"] = plot_acr_far(metrics["acr_far_curve"], operating_points(metrics), out / "acr_far_curve.png")
     paths["entropy"] = _plot_entropy(ev, out / "entropy_histogram.png")
     paths["worst"] = _plot_worst(ev, out / "worst_frames.png", worst)
     blocks = _blocks(metrics, title, paths)
@@ -44,6 +44,15 @@ def write_report(ev: Evaluation, out: str | Path, *, title: str = "PeSOTIF evalu
     paths["html"] = out / "report.html"
     paths["html"].write_text(_html(blocks, title), encoding="utf-8")
     return paths
+
+
+def operating_points(metrics: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """The evaluation's two operating points (warned = medium+high at θ_lm, high only at θ_mh)."""
+    th = metrics["thresholds"]
+    blocks = [metrics, metrics["other_warned_level"]]
+    if metrics["rule"]["warned_levels"] == ["high"]:
+        blocks.reverse()
+    return {f"θ_lm = {th['theta_lm']:g} (medium+high)": blocks[0], f"θ_mh = {th['theta_mh']:g} (high)": blocks[1]}
 
 
 # --------------------------------------------------------------------------------- documents
@@ -137,19 +146,19 @@ def _html(blocks: Sequence[tuple], title: str) -> str:
 
 
 # ----------------------------------------------------------------------------------- figures
-def _plot_curve(ev: Evaluation, path: Path) -> Path:
+def plot_acr_far(curve: Sequence[dict[str, Any]], marks: dict[str, dict[str, Any]], path: Path) -> Path:
+    """ACR against FAR over the warning threshold (points ``{"threshold", "ACR", "FAR"}``), with
+    ``marks`` (label -> a point with ``ACR`` and ``FAR``) drawn as operating points."""
+    import matplotlib
+    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    curve = ev.metrics["acr_far_curve"]
     far = np.array([np.nan if p["FAR"] is None else p["FAR"] for p in curve])
     acr = np.array([np.nan if p["ACR"] is None else p["ACR"] for p in curve])
-    t = np.array([p["threshold"] for p in curve])
     fig, ax = plt.subplots(figsize=(5, 4), dpi=100)
-    ax.plot(far, acr, "-", color="0.3", lw=1.2, label="warn iff E* ≥ θ")
-    for theta, name, colour in ((ev.thresholds[0], "θ_lm", "goldenrod"), (ev.thresholds[1], "θ_mh", "red")):
-        k = int(np.searchsorted(t, theta, side="left")) if t.size else 0
-        k = min(k, t.size - 1)
-        if t.size and np.isfinite(far[k]) and np.isfinite(acr[k]):
-            ax.plot(far[k], acr[k], "o", color=colour, label=f"{name} = {theta:g}")
+    ax.plot(far, acr, ".-", color="0.3", lw=1.2, ms=3, label="warn iff E* ≥ θ")
+    for (label, point), colour in zip(marks.items(), ("goldenrod", "red", "tab:blue")):
+        if point.get("FAR") is not None and point.get("ACR") is not None:
+            ax.plot(point["FAR"], point["ACR"], "o", color=colour, label=label)
     ax.set_xlabel("FAR  |A∩U∩E| / |U|")
     ax.set_ylabel("ACR  |I∩U| / |I|")
     ax.set_xlim(0, 1)
@@ -202,59 +211,56 @@ def _plot_worst(ev: Evaluation, path: Path, count: int) -> Path:
     frames = worst_frames(ev, count)
     cols = min(3, max(1, len(frames)))
     rows = max(1, -(-len(frames) // cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.4 * rows), dpi=100, squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.2 * rows), dpi=120, squeeze=False)
     for ax in axes.flat:
         ax.axis("off")
     if not frames:
         axes[0, 0].text(0.5, 0.5, "no frame has an unwarned inaccurate result or a false alert",
                         ha="center", va="center", fontsize=9)
     for ax, k in zip(axes.flat, frames):
-        _draw_frame(ax, ev, k)
+        ax.imshow(render_result_frame(ev, k)[:, :, ::-1])
+        ax.set_title(ev.frames[k].name, fontsize=8)
+    fig.suptitle("Worst frames. Ground truth: green easy, magenta key, dashed = missed; "
+                 "objects Fig-10 style (white low, yellow medium, red high)", fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
     return path
 
 
-def _draw_frame(ax, ev: Evaluation, k: int) -> None:
+def render_result_frame(ev: Evaluation, k: int, max_side: int = _MAX_SIDE) -> np.ndarray:
+    """Frame ``k`` drawn Fig-10 style (levels under the evaluation's thresholds) with its ground
+    truth and each inaccurate object's outcome; BGR, at most ``max_side`` px wide or high."""
     import cv2
-    from matplotlib.patches import Rectangle
+
     frame, objects = ev.frames[k], ev.predictions[k]
-    scale = min(1.0, _MAX_SIDE / max(frame.width, frame.height))
-    image = cv2.imread(frame.source, cv2.IMREAD_COLOR)
-    if image is None:
-        image = np.full((frame.height, frame.width, 3), 40, dtype=np.uint8)
-    image = cv2.resize(image, (max(1, round(frame.width * scale)), max(1, round(frame.height * scale))),
-                       interpolation=cv2.INTER_AREA)
-    ax.imshow(image[:, :, ::-1])
-    ax.set_title(frame.name, fontsize=8)
-
-    def rect(box, colour, ls="-", lw=1.2):
-        x0, y0, x1, y1 = np.asarray(box) * scale
-        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ec=colour, ls=ls, lw=lw))
-
+    scale = min(1.0, max_side / max(frame.width, frame.height))
+    size = (max(1, round(frame.width * scale)), max(1, round(frame.height * scale)))
+    try:
+        image = cv2.resize(read_image(frame.source), size, interpolation=cv2.INTER_AREA)
+    except InputError:
+        image = np.full((size[1], size[0], 3), 60, dtype=np.uint8)
     r = ev.results.select(ev.results.frame == k)
+    is_object = r.obj >= 0
+    shown = objects.select(ev.keep[k])
+    shown = replace(shown, boxes=shown.boxes * scale, box_std=shown.box_std * scale,
+                    level=r.levels(ev.thresholds)[is_object])
     for gt_row, outcome in zip(r.gt, r.outcome):
-        if gt_row >= 0:
-            rect(frame.boxes[gt_row], "magenta" if frame.key[gt_row] else "lime", ":" if outcome == MISS else "-", 0.8)
-    levels = r.levels(ev.thresholds)
-    rows = ev.keep[k]
-    inner, outer = three_sigma_boxes(objects.boxes[rows], objects.box_std[rows])
-    for obj, outcome, level, score in zip(r.obj, r.outcome, levels, r.score):
-        if obj < 0:
+        if gt_row < 0:
             continue
-        colour = LEVEL_COLOURS[level]
-        row = rows[obj]
-        rect(objects.boxes[row], colour)
-        rect(outer[obj], colour, "--", 0.7)
-        rect(inner[obj], colour, "--", 0.7)
-        x0, y0 = objects.boxes[row][:2] * scale
-        tag = "" if outcome == 0 else f" [{OUTCOME_NAMES[outcome]}]"
-        ax.text(x0, y0 - 2, f"{ev.ground_truth.class_names[ev.labels[k][obj]]} {objects.confidence[row]:.2f}{tag}\n"
-                f"E*={score:.2f}", color=colour, fontsize=5.5, va="bottom",
-                bbox={"facecolor": "black", "alpha": 0.55, "pad": 0.6, "lw": 0})
-    missed = int((r.outcome == MISS).sum())
-    ghosts = int((r.outcome == GHOST).sum())
-    ax.text(2, image.shape[0] - 2, f"misses {missed} · ghosts {ghosts} · gt: green easy, magenta key, "
-            "dotted missed", color="white", fontsize=5.5, va="bottom",
-            bbox={"facecolor": "black", "alpha": 0.55, "pad": 0.6, "lw": 0})
+        colour = (255, 0, 255) if frame.key[gt_row] else (0, 200, 0)
+        box = frame.boxes[gt_row] * scale
+        if outcome == MISS:
+            dashed_rectangle(image, box, colour, 2, dash=4)
+        else:
+            x1, y1, x2, y2 = (int(round(v)) for v in box)
+            cv2.rectangle(image, (x1, y1), (x2, y2), colour, 1, cv2.LINE_AA)
+    image = draw_objects(image, shown, scale=0.33)
+    for obj, outcome, gt_label in zip(r.obj[is_object], r.outcome[is_object], r.gt_label[is_object]):
+        if outcome == CORRECT:
+            continue
+        tag = "ghost" if outcome == GHOST else f"gt: {ev.ground_truth.class_names[gt_label]}"
+        x1, _, _, y2 = (int(round(v)) for v in shown.boxes[obj])
+        cv2.putText(image, tag, (x1, min(y2 + 11, image.shape[0] - 2)), cv2.FONT_HERSHEY_SIMPLEX, 0.33,
+                    (0, 0, 255), 1, cv2.LINE_AA)
+    return image

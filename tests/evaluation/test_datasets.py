@@ -5,8 +5,7 @@ import pytest
 
 from sotif.errors import InputError
 from sotif.evaluation.datasets import read_coco_dataset, read_dataset, read_yolo_dataset
-from tests.conftest import requires_shared
-from tests.evaluation.conftest import write_coco, write_image, write_yolo_frame
+from eval_builders import write_coco, write_image, write_yolo_frame
 
 
 def test_yolo_boxes_keys_and_taxonomy(tiny_yolo):
@@ -111,7 +110,6 @@ def test_coco_bad_annotation(tmp_path):
     assert [f.name for f in lenient.frames] == ["2.png"] and len(lenient.problems) == 1
 
 
-@requires_shared
 def test_pesotif_samples(shared_dir):
     gt = read_dataset(shared_dir / "data" / "pesotif-samples")
     assert len(gt.frames) == 73 and gt.problems == []
