@@ -1,11 +1,12 @@
 """Calibration of the uncertainty thresholds θ_lm / θ_mh (eq 5) on a labelled set.
 
 The sweep treats one threshold as "the E* from which a result is warned" and evaluates the
-protocol's indicators at every candidate at once (:func:`sweep_cells`). The pair (θ_lm ≤ θ_mh) is
-then chosen lexicographically: highest CQS at the warned level (θ_lm for medium+high, θ_mh for
-high only), then highest CQS at the other threshold, then lowest FAR, then the lower thresholds,
-among the pairs whose FAR at *both* thresholds stays within the ceiling. A threshold that warns
-nothing has no false alert and so meets any ceiling (its FAR itself is undefined).
+protocol's indicators at every candidate at once (:func:`sweep_cells`). The threshold of the
+warned level (θ_lm when medium+high is warned, θ_mh when only high is) maximises CQS among the
+candidates whose FAR stays within the ceiling; the other threshold then maximises CQS when it is
+the one warning, with the same ceiling and θ_lm ≤ θ_mh. Ties go to the lower FAR, then to the
+higher threshold (fewer warnings for the same quality). A threshold that warns nothing has no
+false alert and so meets any ceiling (its FAR itself is undefined), so a pair always exists.
 """
 
 from __future__ import annotations
@@ -52,21 +53,24 @@ def calibrate(results: Results, rule: MatchRule, far_ceiling: float) -> dict[str
     curve = sweep(results)
     t, cqs, far = curve["threshold"], curve["CQS"], curve["FAR"]
     feasible = np.isnan(far) | (far <= far_ceiling)
-    i, j = np.meshgrid(np.arange(t.size), np.arange(t.size), indexing="ij")  # i: θ_lm, j: θ_mh
-    primary, secondary = (i, j) if rule.warn == "medium" else (j, i)
-    ok = (i <= j) & feasible[i] & feasible[j]
-    p, s = primary[ok], secondary[ok]
-    far_p = np.nan_to_num(far[p], nan=0.0)
-    far_s = np.nan_to_num(far[s], nan=0.0)
-    # np.lexsort sorts by the last key first; negate what should be maximised.
-    best = np.lexsort((t[s], t[p], far_s, far_p, -cqs[s], -cqs[p]))[0]
-    lm, mh = (p[best], s[best]) if rule.warn == "medium" else (s[best], p[best])
+
+    def best(allowed: np.ndarray) -> int:
+        k = np.flatnonzero(allowed)
+        # np.lexsort sorts by its last key first: CQS high, then FAR low, then fewer warnings.
+        return int(k[np.lexsort((-t[k], np.nan_to_num(far[k], nan=0.0), -cqs[k]))[0]])
+
+    warned = best(feasible)
+    if rule.warn == "medium":
+        lm, mh = warned, best(feasible & (t >= t[warned]))
+    else:
+        lm, mh = best(feasible & (t <= t[warned])), warned
     return {
         "format": THRESHOLDS_FORMAT,
         "thresholds": [float(t[lm]), float(t[mh])],
         "warned_levels": rule.to_json()["warned_levels"],
         "far_ceiling": far_ceiling,
-        "objective": "max CQS at the warned level subject to FAR <= ceiling at both thresholds",
+        "objective": "max CQS at the warned level's threshold, then at the other, each with FAR <= ceiling; "
+                     "ties: lower FAR, then the higher threshold",
         "at_theta_lm": _point(curve, lm),
         "at_theta_mh": _point(curve, mh),
         "curve": [_point(curve, k) for k in range(t.size)],

@@ -91,6 +91,7 @@ class GroundTruth:
     class_names: tuple[str, ...]
     root: Path
     problems: list[DatasetProblem] = field(default_factory=list)
+    skipped: int = 0  # frames lenient reading left out
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -182,13 +183,14 @@ def read_yolo_dataset(root: str | Path, *, class_names: Iterable[str] | None = N
         frame = _read_yolo_frame(image, label, rel, len(names), problems)
         if frame is not None:
             frames.append(frame)
+    skipped = len(images) - len(frames)
     labels_dir = label_root if label_root is not None else image_root
     stems = {image.relative_to(image_root).with_suffix("") for image in images}
     for label in sorted(labels_dir.rglob("*.txt")):
         rel = label.relative_to(labels_dir).with_suffix("")
         if label.name != "classes.txt" and rel not in stems:
             problems.note(label, "label file has no image; not scored")
-    return GroundTruth(frames, names, root, problems.items)
+    return GroundTruth(frames, names, root, problems.items, skipped)
 
 
 def _read_yolo_frame(image: Path, label: Path, rel: Path, num_classes: int,
@@ -291,8 +293,7 @@ def read_coco_dataset(path: str | Path, *, image_root: str | Path | None = None,
         row = _parse_coco_annotation(ann, category_index)
         image_id = ann.get("image_id") if isinstance(ann, dict) else None
         if isinstance(row, str) or image_id not in images:
-            problems.report(path, row if isinstance(row, str) else f"image_id {image_id!r} is not in images",
-                            line=None)
+            problems.report(path, row if isinstance(row, str) else f"image_id {image_id!r} is not in images")
             bad_images.add(image_id)
             continue
         images[image_id]["rows"].append(row)
@@ -316,7 +317,7 @@ def read_coco_dataset(path: str | Path, *, image_root: str | Path | None = None,
                                        rows[:, 4].astype(np.int64), rows[:, 5].astype(bool),
                                        rel.as_posix(), rel.parent.as_posix() if rel.parent.parts else ""))
     frames.sort(key=lambda f: f.name)
-    return GroundTruth(frames, tuple(names), path, problems.items)
+    return GroundTruth(frames, tuple(names), path, problems.items, len(data["images"]) - len(frames))
 
 
 def _parse_coco_annotation(ann: Any, category_index: dict[Any, int]) -> tuple[float, ...] | str:

@@ -229,7 +229,8 @@ def _metrics(ev: Evaluation, thresholds_source: str, problems: list[DatasetProbl
         "mAP50": coco["mAP50"], "mAP50_95": coco["mAP50_95"], "AUROC": value,
         "null_reasons": null_reasons,
         "counts": {
-            "frames": len(ev.frames), "frames_scored": len(scored), "frames_skipped": len(ev.frames) - len(scored),
+            "frames": len(ev.frames) + ev.ground_truth.skipped, "frames_scored": len(scored),
+            "frames_skipped": len(ev.frames) + ev.ground_truth.skipped - len(scored),
             "ground_truth_objects": int(sum(len(ev.frames[k]) for k in scored)),
             "key_objects": int(sum(int(ev.frames[k].key.sum()) for k in scored)),
             "objects": int(sum(len(ev.predictions[k]) for k in scored)),

@@ -8,6 +8,9 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from sotif.perception.records import JsonlWriter, frame_record
+from sotif.perception.types import PESOTIF_CLASSES, EnsembleObjects
+
 
 def write_image(path: Path, width: int = 100, height: int = 50) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -32,4 +35,23 @@ def write_coco(path: Path, images: list[dict], annotations: list[dict] | None,
     if annotations is not None:
         data["annotations"] = annotations
     path.write_text(json.dumps(data))
+    return path
+
+
+def ensemble_objects(rows, class_names=PESOTIF_CLASSES, members: int = 5) -> EnsembleObjects:
+    """Objects from ``(box xyxy, label, confidence, E*)`` rows; every member saw each object."""
+    n, c = len(rows), len(class_names)
+    probs = np.full((n, c), 0.01)
+    for i, (_, label, conf, _) in enumerate(rows):
+        probs[i, label] = conf
+    pen = np.array([r[3] for r in rows], float).reshape(-1)
+    return EnsembleObjects(np.array([r[0] for r in rows], float).reshape(-1, 4), np.zeros((n, 4)), probs,
+                           np.full(n, members), members, pen, pen, np.zeros(n, int),
+                           np.tile(np.arange(members), (n, 1)), tuple(class_names))
+
+
+def write_detections(path: Path, frames: list[tuple[str, int, int, EnsembleObjects]]) -> Path:
+    with JsonlWriter(path) as writer:
+        for k, (source, width, height, objects) in enumerate(frames):
+            writer.write(frame_record(source, k, width, height, objects))
     return path
