@@ -1,0 +1,150 @@
+"""Tracking ensemble objects across frames, with the entropy and class filtered over time.
+
+Association is class-agnostic on purpose: the scenario's failure is a worker whose class flips
+between person and traffic_cone, and that must stay *one* track. Boxes are matched to the tracks'
+constant-velocity predictions by IoU with the Hungarian algorithm.
+
+Filtering (the paper's "simple filtering method", documented in docs/fidelity.md): the class vector
+is an exponential moving average; the penalised entropy E* is an asymmetric one that follows a rise
+fast and a fall slowly, so one confident frame does not wipe out a warning. A track that misses a
+frame (or a frame that is lost) coasts on its prediction while its entropy grows towards the
+maximum, and is dropped after ``max_misses`` frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from sotif.perception.entropy import DEFAULT_THRESHOLDS, max_entropy, uncertainty_level
+from sotif.perception.nms import box_iou
+from sotif.perception.types import EnsembleObjects
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    iou_threshold: float = 0.2
+    class_alpha: float = 0.3          # EMA weight of a new class vector
+    entropy_rise_alpha: float = 0.6   # EMA weight when the new E* is higher
+    entropy_fall_alpha: float = 0.1   # ... and when it is lower
+    velocity_alpha: float = 0.5
+    miss_entropy_growth: float = 0.25  # added to E* per missed frame, capped at C·ln 2
+    max_misses: int = 15
+    thresholds: tuple[float, float] = DEFAULT_THRESHOLDS
+
+    def __post_init__(self) -> None:
+        for name in ("iou_threshold", "class_alpha", "entropy_rise_alpha", "entropy_fall_alpha", "velocity_alpha"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must lie in [0, 1]")
+        if self.max_misses < 0 or self.miss_entropy_growth < 0:
+            raise ValueError("max_misses and miss_entropy_growth must be >= 0")
+
+
+@dataclass
+class Track:
+    id: int
+    box: np.ndarray
+    velocity: np.ndarray          # px/s of the four box coordinates
+    probs: np.ndarray             # filtered class vector
+    entropy: float                # filtered E*
+    raw_entropy: float            # E* of the last matched object
+    detected: int
+    members: int
+    born: float
+    updated: float
+    hits: int = 1
+    misses: int = 0
+    class_names: tuple[str, ...] = field(default=())
+    thresholds: tuple[float, float] = DEFAULT_THRESHOLDS
+
+    @property
+    def label(self) -> int:
+        return int(np.argmax(self.probs))
+
+    @property
+    def class_name(self) -> str:
+        return self.class_names[self.label] if self.label < len(self.class_names) else str(self.label)
+
+    @property
+    def confidence(self) -> float:
+        return float(np.max(self.probs))
+
+    @property
+    def level(self) -> int:
+        return uncertainty_level(self.entropy, self.thresholds)
+
+    def predicted_box(self, t: float) -> np.ndarray:
+        return self.box + self.velocity * (t - self.updated)
+
+    def record(self) -> dict:
+        return {"id": self.id, "box": [round(float(v), 2) for v in self.box], "class": self.class_name,
+                "confidence": round(self.confidence, 4), "entropy": round(self.entropy, 4),
+                "raw_entropy": round(self.raw_entropy, 4), "level": self.level, "detected": self.detected,
+                "members": self.members, "hits": self.hits, "misses": self.misses}
+
+
+class Tracker:
+    def __init__(self, config: TrackerConfig = TrackerConfig()):
+        self.config = config
+        self.tracks: list[Track] = []
+        self._next_id = 1
+
+    def reset(self) -> None:
+        self.tracks = []
+        self._next_id = 1
+
+    def update(self, objects: EnsembleObjects | None, t: float) -> list[Track]:
+        """One frame's objects (``None``: the frame was lost) → the live tracks."""
+        c = self.config
+        if objects is None or len(objects) == 0 or not self.tracks:
+            matches, unmatched_tracks = [], list(range(len(self.tracks)))
+            unmatched_objects = list(range(len(objects))) if objects is not None else []
+        else:
+            predicted = np.array([tr.predicted_box(t) for tr in self.tracks])
+            iou = box_iou(predicted, objects.boxes)
+            rows, cols = linear_sum_assignment(-iou)
+            good = iou[rows, cols] >= c.iou_threshold
+            matches = list(zip(rows[good].tolist(), cols[good].tolist()))
+            unmatched_tracks = sorted(set(range(len(self.tracks))) - set(rows[good].tolist()))
+            unmatched_objects = sorted(set(range(len(objects))) - set(cols[good].tolist()))
+        for ti, oi in matches:
+            self._correct(self.tracks[ti], objects, oi, t)
+        for ti in unmatched_tracks:
+            self._coast(self.tracks[ti])
+        self.tracks = [tr for tr in self.tracks if tr.misses <= c.max_misses]
+        for oi in unmatched_objects:
+            self.tracks.append(self._birth(objects, oi, t))
+        return list(self.tracks)
+
+    def _birth(self, objects: EnsembleObjects, i: int, t: float) -> Track:
+        track = Track(self._next_id, objects.boxes[i].copy(), np.zeros(4), objects.probs[i].copy(),
+                      float(objects.penalized_entropy[i]), float(objects.penalized_entropy[i]),
+                      int(objects.detected[i]), int(objects.members), t, t,
+                      class_names=objects.class_names, thresholds=self.config.thresholds)
+        self._next_id += 1
+        return track
+
+    def _correct(self, track: Track, objects: EnsembleObjects, i: int, t: float) -> None:
+        c = self.config
+        dt = t - track.updated
+        box = objects.boxes[i]
+        if dt > 0:
+            track.velocity = (1 - c.velocity_alpha) * track.velocity + c.velocity_alpha * (box - track.box) / dt
+        track.box = box.copy()
+        track.probs = (1 - c.class_alpha) * track.probs + c.class_alpha * objects.probs[i]
+        new = float(objects.penalized_entropy[i])
+        alpha = c.entropy_rise_alpha if new > track.entropy else c.entropy_fall_alpha
+        track.entropy = (1 - alpha) * track.entropy + alpha * new
+        track.raw_entropy = new
+        track.detected = int(objects.detected[i])
+        track.updated = t
+        track.hits += 1
+        track.misses = 0
+
+    def _coast(self, track: Track) -> None:
+        track.misses += 1
+        # Grow towards C·ln 2 but never lower an E* that the eq 4 penalty already put above it.
+        grown = min(track.entropy + self.config.miss_entropy_growth, max_entropy(len(track.probs)))
+        track.entropy = max(track.entropy, grown)

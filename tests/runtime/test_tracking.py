@@ -1,0 +1,53 @@
+import numpy as np
+import pytest
+
+from sotif.perception.types import EnsembleObjects
+from sotif.runtime.tracking import Tracker, TrackerConfig
+
+CLASSES = ("person", "traffic_cone")
+
+
+def objects(boxes, probs, entropy, detected=5):
+    n = len(boxes)
+    e = np.asarray(entropy, float).reshape(n)
+    return EnsembleObjects(np.asarray(boxes, float).reshape(n, 4), np.zeros((n, 4)), np.asarray(probs, float).reshape(n, 2),
+                           np.full(n, detected), 5, e, e, np.zeros(n, int), np.zeros((n, 5), int), CLASSES)
+
+
+def test_class_flip_keeps_one_track_and_filters_class_and_entropy():
+    tracker = Tracker(TrackerConfig(class_alpha=0.5, entropy_rise_alpha=0.5, entropy_fall_alpha=0.1))
+    tracker.update(objects([[100, 100, 120, 160]], [[0.9, 0.1]], [0.4]), 0.0)
+    tracks = tracker.update(objects([[101, 100, 121, 160]], [[0.2, 0.8]], [2.0]), 0.033)
+    assert len(tracks) == 1 and tracks[0].id == 1
+    np.testing.assert_allclose(tracks[0].probs, [0.55, 0.45])           # EMA with α = 0.5
+    assert tracks[0].entropy == pytest.approx(0.5 * 0.4 + 0.5 * 2.0)     # rises with α_rise
+    tracks = tracker.update(objects([[102, 100, 122, 160]], [[0.9, 0.1]], [0.2]), 0.066)
+    assert tracks[0].entropy == pytest.approx(0.9 * 1.2 + 0.1 * 0.2)     # falls with α_fall
+    assert tracks[0].class_name == "person"
+
+
+def test_lost_frames_coast_with_growing_entropy_then_drop():
+    tracker = Tracker(TrackerConfig(miss_entropy_growth=0.5, max_misses=3))
+    tracker.update(objects([[0, 0, 10, 10]], [[0.9, 0.1]], [0.3]), 0.0)
+    tracker.update(objects([[2, 0, 12, 10]], [[0.9, 0.1]], [0.3]), 1.0)
+    history = [tracker.update(None, 1.0 + k)[0].entropy for k in range(1, 4)]
+    assert history == pytest.approx([0.8, 1.3, 2 * np.log(2)])   # capped at C·ln 2
+    assert tracker.tracks[0].predicted_box(4.0)[0] > 2.0                 # coasting on its velocity
+    assert tracker.update(None, 5.0) == []
+
+
+def test_entropy_growth_is_capped_at_the_maximum():
+    tracker = Tracker(TrackerConfig(miss_entropy_growth=10.0, max_misses=5))
+    tracker.update(objects([[0, 0, 10, 10]], [[0.9, 0.1]], [0.3]), 0.0)
+    assert tracker.update(None, 0.1)[0].entropy == pytest.approx(2 * np.log(2))
+
+
+def test_distinct_objects_get_distinct_tracks_and_new_ones_are_born():
+    tracker = Tracker()
+    tracker.update(objects([[0, 0, 10, 10], [50, 50, 60, 60]], [[0.9, 0.1]] * 2, [0.1, 0.2]), 0.0)
+    tracks = tracker.update(objects([[50, 50, 60, 60], [0, 0, 10, 10], [200, 0, 210, 10]],
+                                    [[0.9, 0.1]] * 3, [0.2, 0.1, 0.5]), 0.1)
+    assert sorted(t.id for t in tracks) == [1, 2, 3]
+    by_id = {t.id: t for t in tracks}
+    np.testing.assert_allclose(by_id[1].box, [0, 0, 10, 10])
+    np.testing.assert_allclose(by_id[3].box, [200, 0, 210, 10])
