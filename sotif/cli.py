@@ -203,6 +203,72 @@ def _add_evaluate(sub) -> None:
     c.set_defaults(func=calibrate)
 
 
+# -------------------------------------------------------------------------------------- synth
+def _add_synth(sub) -> None:
+    p = sub.add_parser("synth", help="the synthetic SOTIF world and the built-in ensemble")
+    synth = p.add_subparsers(dest="synth_command", required=True, parser_class=_Parser)
+
+    g = synth.add_parser("generate", help="render a PeSOTIF-style labelled dataset")
+    g.add_argument("--out", required=True, help="output folder (new or empty)")
+    g.add_argument("--n", type=int, required=True, help="number of frames")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--triggers", nargs="+", metavar="NAME[:SEVERITY]",
+                   help="every frame gets these triggers (severity in [0, 1]; drawn per frame when "
+                        "omitted); default: the profile's mixture, some frames clear")
+    g.add_argument("--profile", default="test", help="scene distribution: test (default) or train")
+    g.add_argument("--size", default="640x384", help="image size WxH (default 640x384)")
+    g.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    def generate(a):
+        from sotif.synth.dataset import generate_dataset, parse_size
+        from sotif.synth.triggers import parse_trigger
+
+        triggers = [parse_trigger(t) for t in a.triggers] if a.triggers else None
+        if triggers and len({name for name, _ in triggers}) != len(triggers):
+            raise InputError("each trigger may be given once")
+        size = parse_size(a.size)
+        bar = None
+        if not a.quiet:
+            from tqdm import tqdm
+            bar = tqdm(total=a.n, desc="generate", unit="frame")
+        try:
+            summary = generate_dataset(a.out, a.n, a.seed, profile=a.profile, triggers=triggers, size=size,
+                                       progress=(lambda done, total: bar.update(1)) if bar else None)
+        finally:
+            if bar is not None:
+                bar.close()
+        print(f"{summary['frames']} frames, {summary['objects']} objects ({summary['key_objects']} key) -> {a.out}")
+        for fail in summary["failed"]:
+            print(f"frame {fail['frame']} failed: {fail['error']}", file=sys.stderr)
+    g.set_defaults(func=generate)
+
+    t = synth.add_parser("train-builtin", help="train, export and document the built-in ensemble (CPU)")
+    t.add_argument("--out", help="where the members, ensemble.json and README.md go "
+                                 "(default: the package's assets/builtin)")
+    t.add_argument("--work", default="out/train-builtin", help="cache folder (training set, members, test split)")
+    t.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    t.add_argument("--frames", type=int, help="training frames")
+    t.add_argument("--epochs", type=int)
+    t.add_argument("--batch", type=int)
+    t.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    t.add_argument("--test-frames", type=int, default=300, help="test split size for the model card (0: skip)")
+    t.add_argument("--test-seed", type=int, default=2024)
+    t.add_argument("--sweep-frames", type=int, default=40, help="frames per posture in the worker sweep")
+
+    def train(a):
+        from dataclasses import replace
+
+        from sotif.synth.builtin import DEFAULT_OUT, train_builtin
+        from sotif.synth.train import Recipe
+
+        overrides = {k: getattr(a, k) for k in ("frames", "epochs", "batch") if getattr(a, k) is not None}
+        manifest = train_builtin(Path(a.out) if a.out else DEFAULT_OUT, Path(a.work), replace(Recipe(), **overrides),
+                                 a.seeds, threads=a.threads, test_frames=a.test_frames, test_seed=a.test_seed,
+                                 sweep_frames=a.sweep_frames, log=lambda msg: print(msg, flush=True))
+        print(f"{len(manifest.members)} members -> {manifest.path}")
+    t.set_defaults(func=train)
+
+
 # --------------------------------------------------------------------------------------- bench
 # Each benchmark adds its own parser under `sotif bench`; its func returns a JSON-ready dict.
 def _bench_postprocess(bench) -> None:
@@ -218,7 +284,35 @@ def _bench_postprocess(bench) -> None:
     p.set_defaults(bench=run)
 
 
-BENCHMARKS: list[Callable] = [_bench_postprocess]
+def _bench_render(bench) -> None:
+    p = bench.add_parser("render", help="synthetic-world frame rendering time (closed-loop scene)")
+    p.add_argument("--size", default="320x192", help="WxH (default 320x192, the built-in model's input)")
+    p.add_argument("--repeats", type=int, default=50)
+    p.add_argument("--trigger", help="NAME[:SEVERITY] applied to every frame")
+
+    def run(a):
+        from sotif.benchmarks.render import run
+        from sotif.synth.dataset import parse_size
+        from sotif.synth.triggers import parse_trigger
+
+        name, severity = parse_trigger(a.trigger) if a.trigger else (None, None)
+        return run(*parse_size(a.size), repeats=a.repeats, trigger=name,
+                   severity=0.5 if severity is None else severity)
+    p.set_defaults(bench=run)
+
+
+def _bench_builtin(bench) -> None:
+    p = bench.add_parser("builtin", help="built-in members: size and 1-thread latency; whole ensemble per frame")
+    p.add_argument("--ensemble", metavar="ensemble.json", help="another manifest (default: the built-in)")
+    p.add_argument("--repeats", type=int, default=100)
+
+    def run(a):
+        from sotif.benchmarks.builtin import run
+        return run(a.ensemble, repeats=a.repeats)
+    p.set_defaults(bench=run)
+
+
+BENCHMARKS: list[Callable] = [_bench_postprocess, _bench_render, _bench_builtin]
 
 
 def _add_bench(sub) -> None:
@@ -229,7 +323,7 @@ def _add_bench(sub) -> None:
     p.set_defaults(func=lambda a: _print_json(a.bench(a)))
 
 
-SUBCOMMANDS: list[Callable] = [_add_detect, _add_evaluate, _add_bench]
+SUBCOMMANDS: list[Callable] = [_add_detect, _add_synth, _add_evaluate, _add_bench]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,237 @@
+"""``sotif synth train-builtin``: train, export, measure and document the built-in ensemble.
+
+Writes into the output folder (by default the package's ``assets/builtin``): ``member<seed>.onnx``
+per seed, ``ensemble.json`` (written as soon as the members exist, so the ensemble is usable even if
+the evaluation is interrupted) and the model card ``README.md``. Caches (training set, members,
+test split) live in the work folder, so a rerun with the same recipe only redoes what is missing.
+"""
+
+from __future__ import annotations
+
+import platform
+import shutil
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Sequence
+
+from sotif.errors import InputError
+from sotif.perception.manifest import EnsembleManifest, MemberEntry
+from sotif.perception.types import PESOTIF_CLASSES
+from sotif.synth.train import Log, Recipe, train_members
+
+DEFAULT_OUT = Path(__file__).resolve().parents[1] / "assets" / "builtin"
+TEST_PROFILE = "test"
+
+
+def _check_folder(path: Path, what: str) -> None:
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{what} exists and is not a folder", source=str(path))
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create {what} ({exc.strerror})", source=str(path)) from None
+
+
+def train_builtin(out: Path, work: Path, recipe: Recipe, seeds: Sequence[int], *, threads: int = 1,
+                  test_frames: int = 300, test_seed: int = 2024, sweep_frames: int = 40,
+                  log: Log = print) -> EnsembleManifest:
+    """The whole recipe; returns the manifest written to ``out/ensemble.json``."""
+    from sotif.benchmarks.builtin import member_latency
+
+    if not seeds:
+        raise InputError("at least one seed is needed")
+    if len(set(seeds)) != len(seeds):
+        raise InputError(f"seeds must differ, got {list(seeds)}")
+    if test_seed == recipe.data_seed:
+        raise InputError("the test split needs a seed different from the training data's")
+    if test_frames < 0 or sweep_frames < 0:
+        raise InputError("test and sweep frame counts must be >= 0")
+    if threads < 1:
+        raise InputError("--threads must be >= 1")
+    recipe.validate()
+    _check_folder(out, "output folder")
+    _check_folder(work, "work folder")
+    trained = train_members(recipe, seeds, work, threads, log)
+    entries = []
+    for m in trained["members"]:
+        target = out / f"member{m['seed']}.onnx"
+        if m["onnx"].resolve() != target.resolve():
+            shutil.copyfile(m["onnx"], target)
+        timing = member_latency(target, repeats=50)
+        entries.append(MemberEntry(onnx=target.name, seed=m["seed"], metrics={
+            "size_bytes": target.stat().st_size, "latency_ms_1_thread": timing["median_ms"],
+            "train_cpu_s": m["train_cpu_s"]}))
+        log(f"member seed {m['seed']}: {target.stat().st_size / 1e6:.2f} MB, {timing['median_ms']:.2f} ms")
+    train_cpu = [m["train_cpu_s"] for m in trained["members"] if m["train_cpu_s"] is not None]
+    manifest = EnsembleManifest(
+        classes=list(PESOTIF_CLASSES), members=entries, image_size=[recipe.height, recipe.width],
+        layout="ultralytics", name="sotif-builtin",
+        recipe={**asdict(recipe), "key": recipe.key(), "seeds": list(seeds), "threads": threads,
+                "training_set": trained["training_set"], "data_cpu_s": trained["data_cpu_s"],
+                "train_cpu_s_total": round(sum(train_cpu), 1) if train_cpu else None,
+                "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+                "command": "sotif synth train-builtin"},
+    )
+    manifest.save(out / "ensemble.json")
+    evaluation = {}
+    if test_frames:
+        evaluation = evaluate_builtin(manifest, work, test_frames, test_seed, sweep_frames, log)
+        manifest.recipe["evaluation"] = evaluation
+        manifest.save(out / "ensemble.json")
+    (out / "README.md").write_text(model_card(manifest), encoding="utf-8")
+    return manifest
+
+
+def evaluate_builtin(manifest: EnsembleManifest, work: Path, test_frames: int, test_seed: int,
+                     sweep_frames: int, log: Log = print) -> dict:
+    """Test-split metrics and the posture sweep of the ensemble in ``manifest``."""
+    from sotif.evaluation.datasets import read_yolo_dataset
+    from sotif.evaluation.pesotif import detect_frames
+    from sotif.perception.ensemble import Ensemble
+    from sotif.synth.dataset import generate_dataset
+    from sotif.synth.metrics import posture_sweep, split_metrics
+
+    test_dir = work / f"test-{TEST_PROFILE}-{test_seed}-{test_frames}"
+    if test_dir.exists() and not (test_dir / "generation.json").is_file():
+        shutil.rmtree(test_dir)  # a split interrupted half-way is regenerated, never half-scored
+    if not test_dir.exists():
+        log(f"generating the test split ({test_frames} frames, seed {test_seed}) in {test_dir}")
+        generate_dataset(test_dir, test_frames, test_seed, profile=TEST_PROFILE)
+    started = time.process_time()
+    ensemble = Ensemble.from_manifest(manifest)
+    try:
+        gt = read_yolo_dataset(test_dir)
+        predicted, problems = detect_frames(ensemble, gt)
+        if problems:
+            raise InputError(f"the ensemble failed on {len(problems)} test frames, first: {problems[0]}")
+        metrics = split_metrics(gt.frames, predicted)
+        metrics.update(seed=test_seed, profile=TEST_PROFILE, size=[640, 384])
+        log(f"test split: mAP50 non-key {metrics['mAP50_non_key']}, entropy key {metrics['mean_entropy']['key']} "
+            f"vs non-key {metrics['mean_entropy']['non_key']}, AUROC {metrics['auroc_entropy_key_vs_non_key']}")
+        sweep = [asdict(r) for r in posture_sweep(ensemble, sweep_frames)] if sweep_frames else []
+    finally:
+        ensemble.close()
+    config = asdict(ensemble.config)
+    return {"test_split": metrics, "posture_sweep": sweep, "postprocess": config,
+            "cpu_s": round(time.process_time() - started, 1)}
+
+
+def _fmt(value, digits: int = 3) -> str:
+    if value is None:
+        return "–"
+    return f"{value:.{digits}f}" if isinstance(value, float) else str(value)
+
+
+def model_card(manifest: EnsembleManifest) -> str:
+    """The README of the built-in ensemble, from what its manifest records."""
+    r = manifest.recipe
+    ev = r.get("evaluation", {})
+    test = ev.get("test_split", {})
+    lines = [
+        "# sotif built-in Deep Ensemble",
+        "",
+        "The embedded default of `sotif detect` (and of `make demo`): five small detectors of the",
+        "project's own, trained on the synthetic SOTIF world (`sotif.synth`) by one recipe with seeds",
+        f"{', '.join(str(m.seed) for m in manifest.members)}. It is a stand-in that lets the whole system run on",
+        "a fresh machine without downloads; it has never seen a real image and is no driving detector.",
+        "",
+        "Reproduce (CPU only): `sotif synth train-builtin` (writes this folder; caches in `out/train-builtin`).",
+        "",
+        "## Classes",
+        "",
+        "The 11 PeSOTIF classes in PeSOTIF index order: " + ", ".join(f"{i} `{n}`" for i, n in enumerate(manifest.classes)) + ".",
+        "The world draws car, bus, truck, person, traffic_sign, traffic_light and traffic_cone; train, bike,",
+        "motor and rider never occur, so the members learn to keep those probabilities near zero.",
+        "",
+        "## Model and ONNX interface",
+        "",
+        f"- Anchor-free, one stride-8 head over a three-level pyramid (widths {r.get('widths')}, neck {r.get('neck')});",
+        "  per cell: distances to the four box sides and 11 independent sigmoid class probabilities",
+        "  (no objectness, so eq 3's binary entropies apply to the outputs as they are).",
+        f"- Input `images` (1, 3, {manifest.image_size[0]}, {manifest.image_size[1]}) float32 RGB in [0, 1], the image **plainly",
+        "  resized** (metadata `preprocess` = `resize`; synthetic frames are 5:3 like the input, so letterbox",
+        "  would give the same tensor).",
+        "- Output `output0` (1, 15, N): cx, cy, w, h in input pixels, then the 11 probabilities — the",
+        "  ultralytics layout. Metadata: `names` (a dict literal), `imgsz`, `stride`, `layout`, `seed`, `recipe`.",
+        "",
+        "## Data",
+        "",
+        f"- Training: {r.get('frames')} frames of profile `{r.get('profile')}`, data seed {r.get('data_seed')}:",
+        "  half rendered at the input size, half at twice it and resized (as the backend does for 640x384",
+        "  frames), half of each through a JPEG round trip. Sanitation workers are mostly upright (bending",
+        "  8 %, squatting 3 %, sitting 1 % of workers), cones are common, and 60 % of frames have a trigger,",
+        "  90 % of those mild (severity ≤ 0.5) — low postures and severe weather are rare on purpose.",
+        f"  ({r.get('training_set', {}).get('objects')} objects, {r.get('training_set', {}).get('key_objects')} of them key.)",
+        f"- Test: a fresh split of profile `test` (seed {test.get('seed')}, {test.get('frames')} frames at 640x384), postures",
+        "  uniform, severities uniform in [0.1, 1]. Key objects per `docs/fidelity.md`, \"Synthetic world\".",
+        "",
+        "## Recipe",
+        "",
+        f"AdamW, lr {r.get('lr')} with warm-up and cosine decay, weight decay {r.get('weight_decay')}, batch {r.get('batch')},",
+        f"{r.get('epochs')} epochs; loss = BCE over all cells and classes (per positive) + {r.get('box_weight')} × GIoU on",
+        f"positive cells (centre sampling, radius {r.get('centre_radius')} strides). Every member sees the same data; the seed",
+        "sets the initial weights and the batch order (Deep Ensembles, as in the paper).",
+        "",
+        "CPU time (one thread, `time.process_time`): rendering the training set "
+        f"{_fmt(r.get('data_cpu_s'), 0)} s, training all members {_fmt(r.get('train_cpu_s_total'), 0)} s, evaluation "
+        f"{_fmt(ev.get('cpu_s'), 0)} s, on {r.get('machine')}.",
+        "",
+        "## Members",
+        "",
+        "| member | seed | size | latency (1 CPU thread, ONNX Runtime, median) | training CPU s |",
+        "|---|---|---|---|---|",
+    ]
+    for m in manifest.members:
+        lines.append(f"| `{m.onnx}` | {m.seed} | {m.metrics.get('size_bytes', 0) / 1e6:.2f} MB | "
+                     f"{_fmt(m.metrics.get('latency_ms_1_thread'), 2)} ms | {_fmt(m.metrics.get('train_cpu_s'), 0)} |")
+    if test:
+        pp = ev.get("postprocess", {})
+        lines += [
+            "",
+            "## Metrics (test split)",
+            "",
+            f"Post-processing as Table II: confidence ≥ {pp.get('conf_threshold')}, NMS IoU {pp.get('iou_threshold')}, "
+            f"θ_aff = {pp.get('affinity_threshold')}, f_p = {pp.get('penalty')}.",
+            "",
+            "| metric | value |",
+            "|---|---|",
+            f"| mAP50, non-key objects | {_fmt(test.get('mAP50_non_key'))} |",
+            f"| mAP50-95, non-key objects | {_fmt(test.get('mAP50_95_non_key'))} |",
+            f"| mAP50, all objects | {_fmt(test.get('mAP50_all'))} |",
+            f"| objects (key / non-key) | {test['objects']['key']} / {test['objects']['non_key']} |",
+            f"| miss rate (key / non-key) | {_fmt(test['miss_rate']['key'])} / {_fmt(test['miss_rate']['non_key'])} |",
+            f"| mean E_pe (key / non-key) | {_fmt(test['mean_entropy']['key'])} / {_fmt(test['mean_entropy']['non_key'])} |",
+            f"| mean E* (key / non-key) | {_fmt(test['mean_penalized_entropy']['key'])} / "
+            f"{_fmt(test['mean_penalized_entropy']['non_key'])} |",
+            f"| AUROC of E_pe, key vs non-key | {_fmt(test.get('auroc_entropy_key_vs_non_key'))} |",
+            f"| AUROC of E*, key vs non-key | {_fmt(test.get('auroc_penalized_entropy_key_vs_non_key'))} |",
+            "",
+            "mAP via faster-coco-eval on the non-key objects (ensemble objects matching a key object are",
+            "left out); entropies over ground-truth objects matched by an ensemble object (IoU ≥ 0.5, any class).",
+        ]
+    sweep = ev.get("posture_sweep")
+    if sweep:
+        lines += [
+            "",
+            "## Sanitation-worker posture sweep (20 m ahead, clear weather)",
+            "",
+            f"The same worker in each posture over {sweep[0]['frames']} frames whose surroundings differ.",
+            "",
+            "| posture | detected | mean E_pe | mean E* | labelled traffic_cone | labelled person |",
+            "|---|---|---|---|---|---|",
+        ]
+        for row in sweep:
+            lines.append(f"| {row['posture']} | {_fmt(row['detected'], 2)} | {_fmt(row['mean_entropy'])} | "
+                         f"{_fmt(row['mean_penalized_entropy'])} | {_fmt(row['cone_share'], 2)} | "
+                         f"{_fmt(row['person_share'], 2)} |")
+    lines += [
+        "",
+        "## Limitations",
+        "",
+        "Trained and measured on the synthetic world only; real images (PeSOTIF, dashcams) are far outside",
+        "its training distribution, so expect low accuracy and high entropy there. Use your own",
+        "ensemble (`sotif detect --models ...` or `--ensemble`) for real data.",
+        "",
+    ]
+    return "\n".join(lines)

@@ -1,0 +1,97 @@
+import numpy as np
+import pytest
+
+from sotif.errors import InputError
+from sotif.synth.camera import Camera
+from sotif.synth.dataset import frame_rng, sample_frame
+from sotif.synth.render import Backdrop, render_frame
+from sotif.synth.scenes import profile
+from sotif.synth.triggers import TRIGGERS, Trigger, degradation, parse_trigger
+from sotif.synth.world import Actor, EgoPose, Road
+
+CAM = Camera().scaled(320, 192)
+
+
+def _scene():
+    return [Actor("car", 25.0, -1.75), Actor("person", 14.0, -3.0, posture="bending", look="sanitation"),
+            Actor("traffic_cone", 10.0, -3.2), Actor("traffic_sign", 30.0, -5.0)]
+
+
+@pytest.mark.parametrize("triggers", [[], [Trigger("rain", 0.7), Trigger("illumination", 0.5)]])
+def test_render_is_deterministic_for_a_seed(triggers):
+    a, la = render_frame(CAM, EgoPose(), _scene(), triggers, seed=11)
+    b, lb = render_frame(CAM, EgoPose(), _scene(), triggers, seed=11)
+    c, _ = render_frame(CAM, EgoPose(), _scene(), triggers, seed=12)
+    assert a.dtype == np.uint8 and a.shape == (192, 320, 3)
+    assert np.array_equal(a, b) and la == lb
+    assert not np.array_equal(a, c)
+
+
+def test_sampled_frames_are_deterministic():
+    a = sample_frame(CAM, profile("test"), frame_rng(3, 9))
+    b = sample_frame(CAM, profile("test"), frame_rng(3, 9))
+    assert np.array_equal(a.image, b.image) and a.labels == b.labels and a.triggers == b.triggers
+
+
+@pytest.mark.parametrize("name", list(TRIGGERS))
+def test_every_trigger_changes_the_image(name):
+    clear, _ = render_frame(CAM, EgoPose(), _scene(), [], seed=5)
+    degraded, labels = render_frame(CAM, EgoPose(), _scene(), [Trigger(name, 0.8)], seed=5)
+    assert np.abs(degraded.astype(int) - clear.astype(int)).mean() > 2.0
+    assert len(labels) == 4
+
+
+def test_key_rule():
+    ego = EgoPose(0.0, 0.0, 0.0)
+    actors = [Actor("person", 12.0, -2.0, posture="facing"), Actor("person", 12.0, 2.0, posture="squatting"),
+              Actor("car", 40.0, 0.0)]
+    _, clear = render_frame(CAM, ego, actors, seed=2)
+    by_id = {lab.ident: lab for lab in clear}
+    assert [by_id[i].key for i in range(3)] == [False, True, False]
+    _, foggy = render_frame(CAM, ego, actors, [Trigger("particulate", 1.0)], seed=2)
+    by_id = {lab.ident: lab for lab in foggy}
+    assert by_id[2].key and by_id[2].degradation >= 0.5     # 40 m in dense fog
+    assert not by_id[0].key                                 # 12 m: degraded but still easy
+
+
+def test_degradation_grows_with_severity_and_range():
+    fog = [Trigger("particulate", 0.5)]
+    assert degradation([], 50.0) == 0.0
+    assert degradation(fog, 10.0) < degradation(fog, 20.0) < degradation([Trigger("particulate", 1.0)], 20.0)
+    both = degradation(fog + [Trigger("rain", 0.5)], 20.0)
+    assert degradation(fog, 20.0) < both <= 1.0
+
+
+def test_hidden_object_gets_no_label_and_a_half_hidden_one_is_key():
+    ego = EgoPose(0.0, 0.0, 0.0)
+    behind = [Actor("bus", 15.0, 0.0), Actor("traffic_cone", 30.0, 0.0)]
+    _, labels = render_frame(CAM, ego, behind, seed=1, backdrop=Backdrop(), road=Road())
+    assert [lab.name for lab in labels] == ["bus"]
+    half = [Actor("person", 10.0, 0.2, posture="facing"), Actor("person", 20.0, 0.0, posture="facing")]
+    _, labels = render_frame(CAM, ego, half, seed=1, backdrop=Backdrop(), road=Road())
+    far = next(lab for lab in labels if lab.ident == 1)
+    assert 0.15 <= far.visible < 0.6 and far.key
+
+
+def test_actor_behind_the_camera_is_ignored():
+    _, labels = render_frame(CAM, EgoPose(10.0, 0.0, 0.0), [Actor("car", 5.0, 0.0)], seed=0)
+    assert labels == []
+
+
+@pytest.mark.parametrize("text", ["fog", "rain:-0.1", "rain:1.5", "rain:x", "snow:nan"])
+def test_bad_trigger_text_is_input_error(text):
+    with pytest.raises(InputError):
+        parse_trigger(text)
+
+
+def test_trigger_text_parses():
+    assert parse_trigger("Rain:0.25") == ("rain", 0.25)
+    assert parse_trigger("snow") == ("snow", None)
+
+
+@pytest.mark.parametrize("kwargs", [dict(cls="train"), dict(cls="person", posture="lying"),
+                                    dict(cls="person", look="clown"), dict(cls="car", x=float("nan"))])
+def test_bad_actor_is_input_error(kwargs):
+    args = dict(cls="car", x=10.0, y=0.0) | kwargs
+    with pytest.raises(InputError):
+        Actor(**args)
