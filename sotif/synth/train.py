@@ -70,11 +70,18 @@ class Recipe:
 # ----------------------------------------------------------------------------- training set
 @dataclass
 class TrainingSet:
+    """The rendered training frames and their objects (ragged: frame i owns rows
+    ``offsets[i]:offsets[i + 1]`` of ``boxes``/``classes``/``key``)."""
+
     images: np.ndarray        # (N, H, W, 3) uint8 RGB
-    classes: np.ndarray       # (N, cells) int8: the class of each positive cell, -1 = background
-    boxes: np.ndarray         # (N, cells, 4) float32 xyxy px of each positive cell's object
-    objects: int
-    key_objects: int
+    boxes: np.ndarray         # (M, 4) float32 xyxy px at the model's input size
+    classes: np.ndarray       # (M,) int8
+    key: np.ndarray           # (M,) bool
+    offsets: np.ndarray       # (N + 1,) int64
+
+    def objects(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = self.offsets[i], self.offsets[i + 1]
+        return self.boxes[lo:hi], self.classes[lo:hi]
 
 
 def cell_grid(height: int, width: int) -> np.ndarray:
@@ -104,8 +111,14 @@ def assign_cells(boxes: np.ndarray, classes: np.ndarray, centres: np.ndarray,
         pos[row * gw + col, j] = True
     area = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
     cost = np.where(pos, area[None, :], np.inf)
-    owner = cost.argmin(axis=1)
-    hit = np.isfinite(cost.min(axis=1))
+    owner = np.where(np.isfinite(cost.min(axis=1)), cost.argmin(axis=1), -1)
+    # An object whose cells all went to a smaller one in front of it (a person before a bus)
+    # takes the free cell inside its box nearest its centre, so no object goes untrained.
+    for j in np.setdiff1d(np.arange(len(b)), owner):
+        free = np.flatnonzero(inside[:, j] & (owner < 0))
+        if free.size:
+            owner[free[np.argmin(np.abs(centres[free] - c[j]).sum(axis=1))]] = j
+    hit = owner >= 0
     cls_t[hit] = classes[owner[hit]]
     box_t[hit] = b[owner[hit]]
     return cls_t, box_t
@@ -122,11 +135,8 @@ def build_training_set(recipe: Recipe, log: Log = print) -> TrainingSet:
     w, h = recipe.width, recipe.height
     small = Camera().scaled(w, h)
     large = Camera().scaled(2 * w, 2 * h)
-    centres = cell_grid(h, w)
     images = np.zeros((recipe.frames, h, w, 3), np.uint8)
-    classes = np.zeros((recipe.frames, centres.shape[0]), np.int8)
-    boxes = np.zeros((recipe.frames, centres.shape[0], 4), np.float32)
-    objects = key_objects = 0
+    boxes, classes, key, offsets = [], [], [], [0]
     started = time.process_time()
     for i in range(recipe.frames):
         rng = frame_rng(recipe.data_seed, i)
@@ -139,30 +149,41 @@ def build_training_set(recipe: Recipe, log: Log = print) -> TrainingSet:
             ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 92])
             image = cv2.imdecode(buf, cv2.IMREAD_COLOR)
         images[i] = image[..., ::-1]
-        b = np.array([lab.box for lab in frame.labels], np.float64).reshape(-1, 4) * scale
-        c = np.array([lab.cls for lab in frame.labels], np.int64)
-        classes[i], boxes[i] = assign_cells(b, c, centres, recipe.centre_radius)
-        objects += len(frame.labels)
-        key_objects += sum(lab.key for lab in frame.labels)
+        boxes += [np.asarray(lab.box) * scale for lab in frame.labels]
+        classes += [lab.cls for lab in frame.labels]
+        key += [lab.key for lab in frame.labels]
+        offsets.append(len(classes))
         if (i + 1) % 500 == 0:
             log(f"rendered {i + 1}/{recipe.frames} training frames ({time.process_time() - started:.0f} s CPU)")
-    return TrainingSet(images, classes, boxes, objects, key_objects)
+    return TrainingSet(images, np.asarray(boxes, np.float32).reshape(-1, 4), np.asarray(classes, np.int8),
+                       np.asarray(key, bool), np.asarray(offsets, np.int64))
+
+
+def dense_targets(ts: TrainingSet, recipe: Recipe) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame and cell: the class of the object it is assigned to (-1 = background) and its box."""
+    centres = cell_grid(recipe.height, recipe.width)
+    n = ts.images.shape[0]
+    cls_t = np.zeros((n, centres.shape[0]), np.int8)
+    box_t = np.zeros((n, centres.shape[0], 4), np.float32)
+    for i in range(n):
+        cls_t[i], box_t[i] = assign_cells(*ts.objects(i), centres, recipe.centre_radius)
+    return cls_t, box_t
 
 
 def load_or_build_training_set(recipe: Recipe, work: Path, log: Log = print) -> tuple[TrainingSet, float]:
     """The cached training set for ``recipe`` (built and cached if absent); returns it and the CPU
     seconds spent building it (0 when it came from the cache)."""
     path = work / f"trainset-{recipe.data_key()}.npz"
+    fields = ("images", "boxes", "classes", "key", "offsets")
     if path.is_file():
         with np.load(path, allow_pickle=False) as z:
             log(f"training set from cache {path}")
-            return TrainingSet(z["images"], z["classes"], z["boxes"], int(z["objects"]), int(z["key_objects"])), 0.0
+            return TrainingSet(*(z[f] for f in fields)), 0.0
     started = time.process_time()
     ts = build_training_set(recipe, log)
     seconds = time.process_time() - started
     tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, images=ts.images, classes=ts.classes, boxes=ts.boxes, objects=ts.objects,
-             key_objects=ts.key_objects)
+    np.savez(tmp, **{f: getattr(ts, f) for f in fields})
     tmp.replace(path)
     return ts, seconds
 
@@ -187,6 +208,7 @@ def train_member(ts: TrainingSet, recipe: Recipe, seed: int, threads: int = 1, l
         opt, lambda s: min(1.0, (s + 1) / warmup) * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(s, total) / total))))
     centres = cell_centres(recipe.height, recipe.width)
     num_classes = len(PESOTIF_CLASSES)
+    all_cls, all_boxes = dense_targets(ts, recipe)
     model.train()
     step = 0
     for epoch in range(recipe.epochs):
@@ -195,8 +217,8 @@ def train_member(ts: TrainingSet, recipe: Recipe, seed: int, threads: int = 1, l
         for start in range(0, n, recipe.batch):
             idx = np.sort(perm[start:start + recipe.batch])
             x = torch.from_numpy(ts.images[idx]).permute(0, 3, 1, 2).float().div_(255.0)
-            cls_t = torch.from_numpy(ts.classes[idx].astype(np.int64))
-            box_t = torch.from_numpy(ts.boxes[idx])
+            cls_t = torch.from_numpy(all_cls[idx].astype(np.int64))
+            box_t = torch.from_numpy(all_boxes[idx])
             distances, logits = model(x)
             logits = logits.flatten(2).transpose(1, 2)                  # (B, N, C)
             positive = cls_t >= 0
@@ -275,7 +297,7 @@ def train_members(recipe: Recipe, seeds: Sequence[int], work: Path, threads: int
     recipe.validate()
     work.mkdir(parents=True, exist_ok=True)
     ts, data_seconds = load_or_build_training_set(recipe, work, log)
-    log(f"training set: {ts.images.shape[0]} frames, {ts.objects} objects ({ts.key_objects} key)")
+    log(f"training set: {ts.images.shape[0]} frames, {len(ts.classes)} objects ({int(ts.key.sum())} key)")
     members = []
     for seed in seeds:
         path = work / f"member{seed}.onnx"
@@ -291,4 +313,4 @@ def train_members(recipe: Recipe, seeds: Sequence[int], work: Path, threads: int
             seconds_file.write_text(f"{seconds}\n")
         members.append({"seed": int(seed), "onnx": path, "train_cpu_s": seconds})
     return {"members": members, "data_cpu_s": round(data_seconds, 1), "training_set": {
-        "frames": int(ts.images.shape[0]), "objects": ts.objects, "key_objects": ts.key_objects}}
+        "frames": int(ts.images.shape[0]), "objects": len(ts.classes), "key_objects": int(ts.key.sum())}}
