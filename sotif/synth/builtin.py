@@ -117,6 +117,19 @@ def evaluate_builtin(manifest: EnsembleManifest, work: Path, test_frames: int, t
             "cpu_s": round(time.process_time() - started, 1)}
 
 
+def _profile_text(name: str | None) -> str:
+    from sotif.synth.scenes import PROFILES
+
+    prof = PROFILES.get(name or "")
+    if prof is None:
+        return ""
+    total = sum(prof.worker_postures.values())
+    shares = ", ".join(f"{p} {100 * w / total:.0f} %" for p, w in prof.worker_postures.items())
+    return (f"Sanitation workers by posture: {shares}; cones in {100 * prof.cone_row_share:.0f} % of frames (rows); "
+            f"{100 * (1 - prof.clear_share):.0f} % of frames triggered, {100 * (1 - prof.severe_share):.0f} % of those "
+            f"with severity in [{prof.mild[0]}, {prof.mild[1]}], the rest in [{prof.severe[0]}, {prof.severe[1]}].")
+
+
 def _fmt(value, digits: int = 3) -> str:
     if value is None:
         return "–"
@@ -159,12 +172,11 @@ def model_card(manifest: EnsembleManifest) -> str:
         "",
         f"- Training: {r.get('frames')} frames of profile `{r.get('profile')}`, data seed {r.get('data_seed')}:",
         "  half rendered at the input size, half at twice it and resized (as the backend does for 640x384",
-        "  frames), half of each through a JPEG round trip. Sanitation workers are mostly upright (bending",
-        "  8 %, squatting 3 %, sitting 1 % of workers), cones are common, and 60 % of frames have a trigger,",
-        "  90 % of those mild (severity ≤ 0.5) — low postures and severe weather are rare on purpose.",
+        f"  frames), half of each through a JPEG round trip. {_profile_text(r.get('profile'))}",
+        "  Low postures and severe weather are rare on purpose: that is where the members must extrapolate.",
         f"  ({r.get('training_set', {}).get('objects')} objects, {r.get('training_set', {}).get('key_objects')} of them key.)",
-        f"- Test: a fresh split of profile `test` (seed {test.get('seed')}, {test.get('frames')} frames at 640x384), postures",
-        "  uniform, severities uniform in [0.1, 1]. Key objects per `docs/fidelity.md`, \"Synthetic world\".",
+        f"- Test: a fresh split of profile `{TEST_PROFILE}` (seed {test.get('seed')}, {test.get('frames')} frames at 640x384).",
+        f"  {_profile_text(TEST_PROFILE)} Key objects per `docs/fidelity.md`, \"Synthetic world\".",
         "",
         "## Recipe",
         "",

@@ -126,7 +126,7 @@ def sample_scene(rng: np.random.Generator, prof: SceneProfile) -> Scene:
         for _ in range(1 + int(rng.random() < 0.25)):
             side = -1.0 if rng.random() < 0.8 else 1.0
             y = side * (edge - float(rng.uniform(-0.8, 1.6)))
-            add(Actor("person", float(rng.uniform(6.0, 45.0)), y, float(rng.uniform(-math.pi, math.pi)),
+            add(Actor("person", float(rng.uniform(6.0, 40.0)), y, float(rng.uniform(-math.pi, math.pi)),
                       posture=_choice(rng, prof.worker_postures), look="sanitation",
                       height=float(rng.uniform(1.6, 1.85))), 0.8, 0.8)
     for _ in range(int(rng.poisson(1.0))):
@@ -135,7 +135,7 @@ def sample_scene(rng: np.random.Generator, prof: SceneProfile) -> Scene:
             y = float(rng.uniform(-edge, edge))          # crossing
         else:
             y = side * (edge + float(rng.uniform(0.5, max(0.6, road.sidewalk - 0.3))))
-        add(Actor("person", float(rng.uniform(6.0, 45.0)), y, float(rng.uniform(-math.pi, math.pi)),
+        add(Actor("person", float(rng.uniform(6.0, 40.0)), y, float(rng.uniform(-math.pi, math.pi)),
                   posture=_choice(rng, prof.person_postures), look="casual",
                   height=float(rng.uniform(1.5, 1.95))), 0.8, 0.8)
 
@@ -145,15 +145,15 @@ def sample_scene(rng: np.random.Generator, prof: SceneProfile) -> Scene:
         for _ in range(int(rng.integers(2, 8))):
             add(Actor("traffic_cone", x, y + float(rng.normal(0, 0.08))), 0.36, 0.36)
             x += float(rng.uniform(2.5, 6.0))
-            if x > 42.0:
+            if x > 36.0:
                 break
     for _ in range(int(rng.poisson(0.4))):
-        add(Actor("traffic_cone", float(rng.uniform(6, 40)), float(rng.uniform(-edge, edge))), 0.36, 0.36)
+        add(Actor("traffic_cone", float(rng.uniform(6, 35)), float(rng.uniform(-edge, edge))), 0.36, 0.36)
     for _ in range(int(rng.poisson(0.8))):
         side = -1.0 if rng.random() < 0.7 else 1.0
-        add(Actor("traffic_sign", float(rng.uniform(8, 50)), side * (edge + float(rng.uniform(0.3, 1.5)))), 0.3, 0.8)
+        add(Actor("traffic_sign", float(rng.uniform(8, 40)), side * (edge + float(rng.uniform(0.3, 1.5)))), 0.3, 0.8)
     if rng.random() < 0.3:
         side = -1.0 if rng.random() < 0.6 else 1.0
-        add(Actor("traffic_light", float(rng.uniform(15, 60)), side * (edge + float(rng.uniform(0.3, 1.2)))), 0.4, 0.4)
+        add(Actor("traffic_light", float(rng.uniform(12, 45)), side * (edge + float(rng.uniform(0.3, 1.2)))), 0.4, 0.4)
     actors = [replace(a, ident=i) for i, a in enumerate(actors)]
     return Scene(actors, ego, road, seed=int(rng.integers(0, 2**31 - 1)))

@@ -75,3 +75,16 @@ def test_generate_error_is_one_line_from_the_real_command(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == ["sotif: error: unknown trigger 'hail'; choose from rain, snow, "
                                                 "particulate, illumination, motion_blur, sensor_noise"]
+
+
+def test_render_benchmark_prints_json(capsys):
+    rc, cap = _run(["bench", "render", "--repeats", "2", "--trigger", "rain:0.3"], capsys)
+    assert rc == 0
+    import json
+    data = json.loads(cap.out)
+    assert data["size"] == [320, 192] and data["median_ms"] > 0 and data["trigger"]["name"] == "rain"
+
+
+def test_render_benchmark_bad_trigger_exits_2(capsys):
+    rc, cap = _run(["bench", "render", "--trigger", "hail"], capsys)
+    assert rc == 2 and "unknown trigger" in cap.err
