@@ -326,8 +326,11 @@ def _person_look(a: Actor, rng: np.random.Generator) -> dict[str, Colour]:
     if a.look == "sanitation":
         jitter = rng.integers(-12, 12, 3)
         orange = tuple(int(np.clip(c + j, 0, 255)) for c, j in zip(ORANGE, jitter))
-        cap = orange if rng.random() < 0.6 else (40, 200, 230)
-        return {"top": orange, "pants": orange, "skin": skin, "hair": cap, "shoe": (30, 30, 30),
+        # A cap (orange or yellow) on some workers, bare hair on the others: a dark head on an orange
+        # body is the one cue that tells a low worker from a cone.
+        pick = rng.random()
+        head = orange if pick < 0.3 else (40, 200, 230) if pick < 0.45 else HAIR[int(rng.integers(0, len(HAIR)))]
+        return {"top": orange, "pants": orange, "skin": skin, "hair": head, "shoe": (30, 30, 30),
                 "stripe": REFLECTIVE}
     shirt = a.colour or SHIRTS[int(rng.integers(0, len(SHIRTS)))]
     return {"top": shirt, "pants": PANTS[int(rng.integers(0, len(PANTS)))], "skin": skin,

@@ -38,7 +38,7 @@ class Recipe:
     """Everything that determines the trained members (hashed to name caches and to check them)."""
 
     frames: int = 4000              # training images
-    epochs: int = 6
+    epochs: int = 5
     batch: int = 32
     lr: float = 2e-3
     weight_decay: float = 5e-4
@@ -48,7 +48,7 @@ class Recipe:
     neck: int = 48
     data_seed: int = 1000
     profile: str = "train"
-    box_weight: float = 2.0
+    box_weight: float = 4.0
     centre_radius: float = 1.5      # positive cells lie within this many strides of the box centre
 
     def data_key(self) -> str:
