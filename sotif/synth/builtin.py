@@ -22,6 +22,9 @@ from sotif.synth.train import Log, Recipe, train_members
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "assets" / "builtin"
 TEST_PROFILE = "test"
+# Besides Table II's θ_aff = 0.95 the card reports this one: independent members rarely agree on a
+# box to IoU 0.95, so at 0.95 one object splits into several clusters (see the card).
+LOOSE_AFFINITY = 0.5
 
 
 def _check_folder(path: Path, what: str) -> None:
@@ -88,7 +91,7 @@ def evaluate_builtin(manifest: EnsembleManifest, work: Path, test_frames: int, t
     """Test-split metrics and the posture sweep of the ensemble in ``manifest``."""
     from sotif.evaluation.datasets import read_yolo_dataset
     from sotif.evaluation.pesotif import detect_frames
-    from sotif.perception.ensemble import Ensemble
+    from sotif.perception.ensemble import Ensemble, PostprocessConfig
     from sotif.synth.dataset import generate_dataset
     from sotif.synth.metrics import posture_sweep, split_metrics
 
@@ -99,22 +102,26 @@ def evaluate_builtin(manifest: EnsembleManifest, work: Path, test_frames: int, t
         log(f"generating the test split ({test_frames} frames, seed {test_seed}) in {test_dir}")
         generate_dataset(test_dir, test_frames, test_seed, profile=TEST_PROFILE)
     started = time.process_time()
-    ensemble = Ensemble.from_manifest(manifest)
-    try:
-        gt = read_yolo_dataset(test_dir)
-        predicted, problems = detect_frames(ensemble, gt)
-        if problems:
-            raise InputError(f"the ensemble failed on {len(problems)} test frames, first: {problems[0]}")
-        metrics = split_metrics(gt.frames, predicted)
-        metrics.update(seed=test_seed, profile=TEST_PROFILE, size=[640, 384])
-        log(f"test split: mAP50 non-key {metrics['mAP50_non_key']}, entropy key {metrics['mean_entropy']['key']} "
-            f"vs non-key {metrics['mean_entropy']['non_key']}, AUROC {metrics['auroc_entropy_key_vs_non_key']}")
-        sweep = [asdict(r) for r in posture_sweep(ensemble, sweep_frames)] if sweep_frames else []
-    finally:
-        ensemble.close()
-    config = asdict(ensemble.config)
-    return {"test_split": metrics, "posture_sweep": sweep, "postprocess": config,
-            "cpu_s": round(time.process_time() - started, 1)}
+    gt = read_yolo_dataset(test_dir)
+    runs = {}
+    for name, config in (("table_ii", PostprocessConfig()),
+                         ("loose", PostprocessConfig(affinity_threshold=LOOSE_AFFINITY))):
+        ensemble = Ensemble.from_manifest(manifest, config=config)
+        try:
+            predicted, problems = detect_frames(ensemble, gt)
+            if problems:
+                raise InputError(f"the ensemble failed on {len(problems)} test frames, first: {problems[0]}")
+            metrics = split_metrics(gt.frames, predicted)
+            metrics.update(seed=test_seed, profile=TEST_PROFILE, size=[640, 384])
+            log(f"test split, θ_aff {config.affinity_threshold}: mAP50 non-key {metrics['mAP50_non_key']}, "
+                f"E* key {metrics['mean_penalized_entropy']['key']} vs non-key "
+                f"{metrics['mean_penalized_entropy']['non_key']}, AUROC {metrics['auroc_penalized_entropy_key_vs_non_key']}")
+            sweep = [asdict(r) for r in posture_sweep(ensemble, sweep_frames)] if sweep_frames else []
+        finally:
+            ensemble.close()
+        runs[name] = {"test_split": metrics, "posture_sweep": sweep, "postprocess": asdict(config)}
+    # Table II's settings are the ones `sotif detect` uses; they lead the record.
+    return {**runs["table_ii"], "loose_affinity": runs["loose"], "cpu_s": round(time.process_time() - started, 1)}
 
 
 def _profile_text(name: str | None) -> str:
@@ -126,8 +133,10 @@ def _profile_text(name: str | None) -> str:
     total = sum(prof.worker_postures.values())
     shares = ", ".join(f"{p} {100 * w / total:.0f} %" for p, w in prof.worker_postures.items())
     return (f"Sanitation workers by posture: {shares}; cones in {100 * prof.cone_row_share:.0f} % of frames (rows); "
-            f"{100 * (1 - prof.clear_share):.0f} % of frames triggered, {100 * (1 - prof.severe_share):.0f} % of those "
-            f"with severity in [{prof.mild[0]}, {prof.mild[1]}], the rest in [{prof.severe[0]}, {prof.severe[1]}].")
+            f"{100 * (1 - prof.clear_share):.0f} % of frames triggered"
+            + (f", {100 * (1 - prof.severe_share):.0f} % of those with severity in [{prof.mild[0]}, {prof.mild[1]}], "
+               f"the rest in [{prof.severe[0]}, {prof.severe[1]}]." if prof.severe_share else
+               f", severity uniform in [{prof.mild[0]}, {prof.mild[1]}]."))
 
 
 def _fmt(value, digits: int = 3) -> str:
@@ -144,10 +153,10 @@ def model_card(manifest: EnsembleManifest) -> str:
     lines = [
         "# sotif built-in Deep Ensemble",
         "",
-        "The embedded default of `sotif detect` (and of `make demo`): five small detectors of the",
+        f"The embedded default of `sotif detect` (and of `make demo`): {len(manifest.members)} small detectors of the",
         "project's own, trained on the synthetic SOTIF world (`sotif.synth`) by one recipe with seeds",
-        f"{', '.join(str(m.seed) for m in manifest.members)}. It is a stand-in that lets the whole system run on",
-        "a fresh machine without downloads; it has never seen a real image and is no driving detector.",
+        f"{', '.join(str(m.seed) for m in manifest.members)}. It is a stand-in that lets the whole system run on a fresh",
+        "machine without downloads; it has never seen a real image and is no driving detector.",
         "",
         "Reproduce (CPU only): `sotif synth train-builtin` (writes this folder; caches in `out/train-builtin`).",
         "",
@@ -197,46 +206,62 @@ def model_card(manifest: EnsembleManifest) -> str:
     for m in manifest.members:
         lines.append(f"| `{m.onnx}` | {m.seed} | {m.metrics.get('size_bytes', 0) / 1e6:.2f} MB | "
                      f"{_fmt(m.metrics.get('latency_ms_1_thread'), 2)} ms | {_fmt(m.metrics.get('train_cpu_s'), 0)} |")
+    loose = ev.get("loose_affinity", {})
+    loose_test = loose.get("test_split", {})
     if test:
         pp = ev.get("postprocess", {})
+        a, b = f"θ_aff {pp.get('affinity_threshold')}", f"θ_aff {loose.get('postprocess', {}).get('affinity_threshold')}"
+
+        def row(label, get):
+            return f"| {label} | {get(test)} | {get(loose_test) if loose_test else '–'} |"
+
+        def pair(key, sub):
+            return lambda t: f"{_fmt(t[key]['key'])} / {_fmt(t[key]['non_key'])}" if sub else _fmt(t.get(key))
         lines += [
             "",
             "## Metrics (test split)",
             "",
-            f"Post-processing as Table II: confidence ≥ {pp.get('conf_threshold')}, NMS IoU {pp.get('iou_threshold')}, "
-            f"θ_aff = {pp.get('affinity_threshold')}, f_p = {pp.get('penalty')}.",
+            f"Post-processing as Table II (confidence ≥ {pp.get('conf_threshold')}, NMS IoU {pp.get('iou_threshold')}, "
+            f"f_p = {pp.get('penalty')}), once with the paper's θ_aff and once with a loose one.",
             "",
-            "| metric | value |",
-            "|---|---|",
-            f"| mAP50, non-key objects | {_fmt(test.get('mAP50_non_key'))} |",
-            f"| mAP50-95, non-key objects | {_fmt(test.get('mAP50_95_non_key'))} |",
-            f"| mAP50, all objects | {_fmt(test.get('mAP50_all'))} |",
-            f"| objects (key / non-key) | {test['objects']['key']} / {test['objects']['non_key']} |",
-            f"| miss rate (key / non-key) | {_fmt(test['miss_rate']['key'])} / {_fmt(test['miss_rate']['non_key'])} |",
-            f"| mean E_pe (key / non-key) | {_fmt(test['mean_entropy']['key'])} / {_fmt(test['mean_entropy']['non_key'])} |",
-            f"| mean E* (key / non-key) | {_fmt(test['mean_penalized_entropy']['key'])} / "
-            f"{_fmt(test['mean_penalized_entropy']['non_key'])} |",
-            f"| AUROC of E_pe, key vs non-key | {_fmt(test.get('auroc_entropy_key_vs_non_key'))} |",
-            f"| AUROC of E*, key vs non-key | {_fmt(test.get('auroc_penalized_entropy_key_vs_non_key'))} |",
+            f"| metric | {a} (Table II, `sotif detect` default) | {b} |",
+            "|---|---|---|",
+            row("mAP50, non-key objects", pair("mAP50_non_key", False)),
+            row("mAP50-95, non-key objects", pair("mAP50_95_non_key", False)),
+            row("mAP50, all objects", pair("mAP50_all", False)),
+            row("objects (key / non-key)", lambda t: f"{t['objects']['key']} / {t['objects']['non_key']}"),
+            row("miss rate (key / non-key)", pair("miss_rate", True)),
+            row("mean E_pe (key / non-key)", pair("mean_entropy", True)),
+            row("mean E* (key / non-key)", pair("mean_penalized_entropy", True)),
+            row("AUROC of E_pe, key vs non-key", pair("auroc_entropy_key_vs_non_key", False)),
+            row("AUROC of E*, key vs non-key", pair("auroc_penalized_entropy_key_vs_non_key", False)),
             "",
             "mAP via faster-coco-eval on the non-key objects (ensemble objects matching a key object are",
-            "left out); entropies over ground-truth objects matched by an ensemble object (IoU ≥ 0.5, any class).",
+            "left out); entropies over ground-truth objects matched by an ensemble object (IoU ≥ 0.5, own",
+            "class first). At θ_aff = 0.95 the members' boxes of one object must overlap with IoU ≥ 0.95 to",
+            "form one cluster; these small members' boxes rarely agree that closely, so an object often",
+            "splits into several clusters of d < T members, each a duplicate detection that lowers precision",
+            "(and carries the eq 4 penalty). The loose column shows the ensemble when its members' boxes of",
+            "one object cluster together.",
         ]
-    sweep = ev.get("posture_sweep")
-    if sweep:
+    for label, run in (("Table II", ev), ("loose θ_aff", loose)):
+        sweep = run.get("posture_sweep")
+        if not sweep:
+            continue
         lines += [
             "",
-            "## Sanitation-worker posture sweep (20 m ahead, clear weather)",
+            f"## Sanitation-worker posture sweep (20 m ahead, clear weather; {label}, "
+            f"θ_aff {run['postprocess']['affinity_threshold']})",
             "",
             f"The same worker in each posture over {sweep[0]['frames']} frames whose surroundings differ.",
             "",
             "| posture | detected | mean E_pe | mean E* | labelled traffic_cone | labelled person |",
             "|---|---|---|---|---|---|",
         ]
-        for row in sweep:
-            lines.append(f"| {row['posture']} | {_fmt(row['detected'], 2)} | {_fmt(row['mean_entropy'])} | "
-                         f"{_fmt(row['mean_penalized_entropy'])} | {_fmt(row['cone_share'], 2)} | "
-                         f"{_fmt(row['person_share'], 2)} |")
+        for r_ in sweep:
+            lines.append(f"| {r_['posture']} | {_fmt(r_['detected'], 2)} | {_fmt(r_['mean_entropy'])} | "
+                         f"{_fmt(r_['mean_penalized_entropy'])} | {_fmt(r_['cone_share'], 2)} | "
+                         f"{_fmt(r_['person_share'], 2)} |")
     lines += [
         "",
         "## Limitations",

@@ -95,3 +95,19 @@ def test_bad_actor_is_input_error(kwargs):
     args = dict(cls="car", x=10.0, y=0.0) | kwargs
     with pytest.raises(InputError):
         Actor(**args)
+
+
+def test_closed_loop_frames_share_the_world():
+    """With one backdrop for the scenario, a moving ego sees a static actor come closer."""
+    road = Road()
+    backdrop = Backdrop.random(np.random.default_rng(0), road, -20.0, 300.0)
+    worker = Actor("person", 30.0, -2.5, posture="back", look="sanitation", ident=7)
+    ranges = []
+    for x in (0.0, 5.0, 10.0):
+        _, (lab,) = render_frame(CAM, EgoPose(x, -1.75, 0.0), [worker], seed=int(x), backdrop=backdrop, road=road)
+        assert lab.ident == 7
+        measured, lateral = CAM.box_ground_position(np.array([lab.box]))
+        assert measured[0] == pytest.approx(lab.distance, rel=0.04)
+        assert lateral[0] == pytest.approx(-0.75, abs=0.15)
+        ranges.append(lab.distance)
+    np.testing.assert_allclose(np.diff(ranges), [-5.0, -5.0], atol=0.01)  # the footprint turns to the camera
