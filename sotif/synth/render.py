@@ -20,6 +20,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from sotif.errors import InputError
 from sotif.synth.camera import Camera
 from sotif.synth.labels import ObjectLabel
 from sotif.synth.triggers import KEY_DEGRADATION, LightSource, Trigger, apply_triggers, degradation
@@ -31,6 +32,7 @@ from sotif.synth.world import (
 _NEAR = 0.5            # near clipping plane (m of optical depth)
 _SHIFT = 4             # sub-pixel bits for OpenCV drawing
 _SKY_DEPTH = 1000.0
+_MAX_ACTORS = 200      # ids 1..255 of the uint8 id buffer are shared by props and actors
 MIN_VISIBLE = 0.15     # objects less visible than this (occluded/outside) get no label
 KEY_VISIBLE = 0.6      # objects less visible than this are hard (key)
 
@@ -459,8 +461,9 @@ def _ground_shadow(canvas: _Canvas, corners: np.ndarray, grow: float, darkness: 
 
 # ------------------------------------------------------------------------------- scene
 def _draw_backdrop(canvas: _Canvas, ego: EgoPose, road: Road, backdrop: Backdrop,
-                   rng: np.random.Generator, lights: list[LightSource], depth_of: dict[int, float]) -> int:
-    """Sky, ground, road, markings and roadside props; returns the next free id."""
+                   rng: np.random.Generator, lights: list[LightSource], depth_of: dict[int, float],
+                   max_id: int) -> int:
+    """Sky, ground, road, markings and roadside props (ids below ``max_id``); returns the next free id."""
     cam = canvas.camera
     w, h = cam.size
     horizon = int(np.clip(math.floor(cam.horizon_row), 0, h))
@@ -503,8 +506,8 @@ def _draw_backdrop(canvas: _Canvas, ego: EgoPose, road: Road, backdrop: Backdrop
         ranked = []
     ranked.sort(key=lambda r: -r[0])
     for dist, prop in ranked:
-        if ident >= 250:
-            break
+        if ident >= max_id:
+            break  # the farthest props go first; the ids left belong to the actors
         kind = prop[0]
         if kind == "building":
             _, bx, by, bl, bd, bh, colour = prop
@@ -665,7 +668,9 @@ def render_frame(camera: Camera, ego: EgoPose, actors: Sequence[Actor], triggers
     canvas = _Canvas(camera)
     lights: list[LightSource] = []
     depth_of: dict[int, float] = {}
-    next_id = _draw_backdrop(canvas, ego, road, backdrop, rng, lights, depth_of)
+    if len(actors) > _MAX_ACTORS:
+        raise InputError(f"at most {_MAX_ACTORS} actors per frame, got {len(actors)}")
+    next_id = _draw_backdrop(canvas, ego, road, backdrop, rng, lights, depth_of, 255 - len(actors))
 
     placed = [p for p in _place(actors, ego) if p.cx > 0.0]
     for p in placed:
@@ -675,8 +680,6 @@ def render_frame(camera: Camera, ego: EgoPose, actors: Sequence[Actor], triggers
     w, h = camera.size
     drawn: list[tuple[_Placed, int, np.ndarray, int]] = []
     for p in placed:
-        if next_id > 255:
-            break
         box = _projected_box(camera, p.corners)
         if box is None or box[2] <= 0 or box[0] >= w or box[3] <= 0 or box[1] >= h:
             continue

@@ -111,3 +111,8 @@ def test_closed_loop_frames_share_the_world():
         assert lateral[0] == pytest.approx(-0.75, abs=0.15)
         ranges.append(lab.distance)
     np.testing.assert_allclose(np.diff(ranges), [-5.0, -5.0], atol=0.01)  # the footprint turns to the camera
+
+
+def test_too_many_actors_is_input_error():
+    with pytest.raises(InputError, match="at most 200 actors"):
+        render_frame(CAM, EgoPose(), [Actor("traffic_cone", 10.0 + i, 0.0) for i in range(201)])
