@@ -1,0 +1,59 @@
+"""What the planner consumes: one perceived object in road coordinates, with its uncertainty level.
+
+Any perception source (the scripted cases, the ensemble in the loop) hands the planner a sequence
+of :class:`PlanningObject`; everything about it is validated here, so that the planner itself never
+sees a NaN position, a class it has no potential field for, or a level outside eq 5's three.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass
+
+from sotif.errors import InputError
+from sotif.perception.types import LEVEL_NAMES, PESOTIF_CLASSES
+
+
+def parse_level(level) -> int:
+    """0/1/2 or ``"low"``/``"medium"``/``"high"`` (eq 5's levels) as 0/1/2."""
+    if isinstance(level, str):
+        if level in LEVEL_NAMES:
+            return LEVEL_NAMES.index(level)
+        raise InputError(f"unknown uncertainty level {level!r} (expected one of {', '.join(LEVEL_NAMES)})")
+    if isinstance(level, bool) or not isinstance(level, numbers.Real) or level not in (0, 1, 2):
+        raise InputError(f"unknown uncertainty level {level!r} (expected 0, 1, 2 or {', '.join(LEVEL_NAMES)})")
+    return int(level)
+
+
+@dataclass(frozen=True)
+class PlanningObject:
+    """One object for the planner: class, position (m), heading (rad), speed (m/s), level.
+
+    Position and heading are in the road frame (X along the road, Y to the left); the object is
+    predicted to move at ``speed`` along ``heading`` over the horizon. ``level`` is eq 5's
+    uncertainty level (0 low, 1 medium, 2 high; names accepted).
+    """
+
+    class_name: str
+    x: float
+    y: float
+    heading: float = 0.0
+    speed: float = 0.0
+    level: int = 0
+    track_id: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.class_name not in PESOTIF_CLASSES:
+            raise InputError(
+                f"unknown object class {self.class_name!r} (expected one of {', '.join(PESOTIF_CLASSES)})"
+            )
+        for name in ("x", "y", "heading", "speed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+                raise InputError(f"object {self.class_name}: {name} must be a finite number, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        if self.speed < 0:
+            raise InputError(f"object {self.class_name}: speed must be >= 0 (heading gives the direction), "
+                             f"got {self.speed}")
+        object.__setattr__(self, "level", parse_level(self.level))

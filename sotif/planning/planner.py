@@ -1,0 +1,228 @@
+"""The planners: MPC-YOLO (the baseline, field from the class) and PUADM (class and uncertainty level).
+
+Both are one :class:`Planner` on the same eq-20 problem; they differ only in how an object's field
+is sized (eqs 8-11 with or without the level). ``Planner.step`` is the loop's API: it never raises.
+Whatever goes wrong (bad input at run time, solver failure, the time budget exceeded) yields the
+documented fallback, *brake in lane*, with the reason in the result:
+
+- F_xT ramps to ``-m·decel`` and δ_f steers the heading back along the road (``δ = -k_φ·φ``), each
+  moved from the previous command no faster than the MPC's Δu bounds, so the vehicle slows down
+  holding its lateral position (it does not steer across lanes towards a lane centre).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from sotif.errors import InputError
+from sotif.planning.field import FieldConfig, Road
+from sotif.planning.mpc import MPCConfig, MPCProblem, make_solver
+from sotif.planning.objects import PlanningObject
+from sotif.planning.vehicle import IPHI, IX, IY, NU, NX, EgoState, VehicleModel
+
+PLANNERS = ("baseline", "puadm")
+STATUS_OK = "ok"
+STATUS_FALLBACK = "fallback"
+
+
+@dataclass(frozen=True)
+class FallbackConfig:
+    """Brake in lane: deceleration (m/s²) and the heading gain k_φ of the steering law."""
+
+    decel: float = 4.0
+    heading_gain: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.decel) and self.decel > 0 and math.isfinite(self.heading_gain)
+                and self.heading_gain >= 0):
+            raise InputError("fallback deceleration must be > 0 and heading gain >= 0")
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """One planning step: the command to apply now, the plan behind it, and how it was obtained.
+
+    ``cost_terms`` splits eq 20's value at the returned plan (tracking, field, road, heading,
+    input, rate); with ``constraint_activity`` (the fraction of u/Δu bounds the plan touches) and
+    ``status`` it is the planner's contribution to a planning-risk signal E_pl.
+    """
+
+    F_xT: float
+    delta_f: float
+    status: str                        # "ok" or "fallback"
+    fallback_reason: str | None
+    predicted_states: np.ndarray       # (N_p + 1, 6), starting at the current state
+    predicted_inputs: np.ndarray       # (N_p, 2), inputs held after N_c
+    solve_ms: float                    # the solver call
+    step_ms: float                     # the whole step, what the time budget is checked against
+    solver: str
+    iterations: int
+    cost: float
+    cost_terms: dict[str, float] = field(default_factory=dict)
+    active_constraints: int = 0
+    constraint_activity: float = 0.0
+    dropped_objects: int = 0
+
+    @property
+    def command(self) -> np.ndarray:
+        return np.array([self.F_xT, self.delta_f])
+
+    @property
+    def ok(self) -> bool:
+        return self.status == STATUS_OK
+
+
+class Planner:
+    """An MPC planner with a step API for a closed loop.
+
+    ``uncertainty_aware`` selects PUADM (True) or MPC-YOLO (False); ``solver`` is ``"realtime"``
+    or ``"reference"``. Planners may share one :class:`MPCProblem` (its CasADi functions are built
+    once); each keeps its own warm start. ``time_budget_s=None`` disables the budget check (for
+    offline comparisons that must not depend on machine load).
+    """
+
+    def __init__(self, uncertainty_aware: bool, solver: str = "realtime", road: Road | None = None,
+                 problem: MPCProblem | None = None, target_speed: float = 15.0, lane: int = 0,
+                 time_budget_s: float | None = 0.033, fallback: FallbackConfig | None = None):
+        self.uncertainty_aware = bool(uncertainty_aware)
+        self.name = "puadm" if self.uncertainty_aware else "baseline"
+        self.road = road or Road()
+        self.problem = problem or MPCProblem(VehicleModel())
+        self.solver = make_solver(solver, self.problem)
+        if not (math.isfinite(target_speed) and target_speed >= 0):
+            raise InputError(f"target speed must be >= 0 m/s, got {target_speed!r}")
+        self.target_speed = float(target_speed)
+        if not (isinstance(lane, int) and 0 <= lane < self.road.lanes):
+            raise InputError(f"lane must be an index in [0, {self.road.lanes}), got {lane!r}")
+        self.lane = lane
+        if time_budget_s is not None and not (math.isfinite(time_budget_s) and time_budget_s > 0):
+            raise InputError(f"time budget must be > 0 s, got {time_budget_s!r}")
+        self.time_budget_s = time_budget_s
+        self.fallback = fallback or FallbackConfig()
+        self.reset()
+
+    def reset(self, u_prev=(0.0, 0.0)) -> None:
+        """Start over: no warm start, ``u_prev`` as the input applied before the first step."""
+        self._u_prev = np.asarray(u_prev, dtype=float).copy()
+        self._z: np.ndarray | None = None
+        self.solver.reset()
+
+    def prepare(self, object_counts: Sequence[int] = (0, 1)) -> None:
+        """Build the solver functions for these object counts now rather than in the first steps."""
+        for n in object_counts:
+            self.solver.prepare(min(int(n), self.problem.config.max_objects))
+
+    def step(self, ego_state, objects: Sequence[PlanningObject], target_speed: float | None = None) -> PlanResult:
+        """Plan from ``ego_state`` (an :class:`EgoState` or ``[u, v, r, φ, X, Y]``) around ``objects``.
+
+        ``target_speed`` (m/s) overrides the planner's reference speed for this step, so that a
+        supervisor can degrade the speed. Never raises: see the module docstring for the fallback.
+        """
+        start = time.perf_counter()
+        try:
+            x0, objects, speed = self._checked(ego_state, objects, target_speed)
+        except (InputError, TypeError, ValueError) as exc:
+            return self._fallback(None, f"invalid input: {exc}", start, 0.0)
+        problem = self.problem
+        try:
+            rows, dropped = problem.object_rows(objects, self.uncertainty_aware, x0[IX], x0[IY])
+            self.solver.prepare(len(rows))  # compile outside the timed region (once per count)
+            start = time.perf_counter()
+            p = problem.parameters(x0, self._u_prev, self.road.lane_centre(self.lane), speed, self.road, rows)
+            guess = self._guess()
+            solve_start = time.perf_counter()
+            out = self.solver.solve(len(rows), p, guess, self._u_prev)
+            solve_ms = (time.perf_counter() - solve_start) * 1e3
+            if not out.ok:
+                return self._fallback(x0, out.message, start, solve_ms, out.iterations)
+            states, residuals = problem.functions(len(rows)).rollout(out.z, p)
+        except Exception as exc:  # noqa: BLE001 - the loop must never see a solver's exception
+            return self._fallback(x0, f"solver error: {type(exc).__name__}: {exc}", start, 0.0)
+        states = states.T
+        residuals = residuals.ravel()
+        if not (np.isfinite(states).all() and np.isfinite(residuals).all()):
+            return self._fallback(x0, "non-finite plan", start, solve_ms, out.iterations)
+        step_ms = (time.perf_counter() - start) * 1e3
+        if self.time_budget_s is not None and step_ms > self.time_budget_s * 1e3:
+            return self._fallback(x0, f"time budget exceeded ({step_ms:.2f} ms > {self.time_budget_s * 1e3:.2f} ms)",
+                                  start, solve_ms, out.iterations)
+        inputs = problem.inputs(out.z)
+        active = self._active_constraints(out.z)
+        self._z = out.z
+        self._u_prev = inputs[0].copy()
+        terms = {name: float(residuals[sl] @ residuals[sl])
+                 for name, sl in problem.residual_slices(len(rows)).items()}
+        return PlanResult(
+            F_xT=float(inputs[0, 0]), delta_f=float(inputs[0, 1]), status=STATUS_OK, fallback_reason=None,
+            predicted_states=states, predicted_inputs=self._held(inputs), solve_ms=solve_ms,
+            step_ms=(time.perf_counter() - start) * 1e3, solver=self.solver.name, iterations=out.iterations,
+            cost=float(residuals @ residuals), cost_terms=terms, active_constraints=active,
+            constraint_activity=active / problem.constraint_matrix.shape[0], dropped_objects=dropped,
+        )
+
+    # ------------------------------------------------------------------------------- helpers
+    def _checked(self, ego_state, objects, target_speed):
+        x0 = ego_state.as_array() if isinstance(ego_state, EgoState) else EgoState.from_array(ego_state).as_array()
+        if not np.isfinite(x0).all():
+            raise InputError(f"ego state is not finite: {x0.tolist()}")
+        objects = list(objects)
+        for obj in objects:
+            if not isinstance(obj, PlanningObject):
+                raise InputError(f"objects must be PlanningObject, got {type(obj).__name__}")
+        speed = self.target_speed if target_speed is None else float(target_speed)
+        if not (math.isfinite(speed) and speed >= 0):
+            raise InputError(f"target speed must be >= 0 m/s, got {target_speed!r}")
+        return x0, objects, speed
+
+    def _guess(self) -> np.ndarray:
+        """The last plan shifted by one step (its final input repeated), or the last input held."""
+        if self._z is None:
+            return np.tile(self._u_prev, self.problem.config.control_horizon) / self.problem.scale
+        return np.concatenate([self._z[NU:], self._z[-NU:]])
+
+    def _held(self, inputs: np.ndarray) -> np.ndarray:
+        n_p, n_c = self.problem.config.horizon, self.problem.config.control_horizon
+        return inputs[np.minimum(np.arange(n_p), n_c - 1)]
+
+    def _active_constraints(self, z: np.ndarray, tol: float = 1e-5) -> int:
+        """How many u and Δu bounds (relative to the input applied before this plan) ``z`` touches."""
+        lz, uz, lr, ur = self.problem.bounds(self._u_prev)
+        value = self.problem.constraint_matrix @ z
+        lower = np.concatenate([lz, lr])
+        upper = np.concatenate([uz, ur])
+        return int(np.count_nonzero((value <= lower + tol) | (value >= upper - tol)))
+
+    def _fallback(self, x0, reason: str, start: float, solve_ms: float, iterations: int = 0) -> PlanResult:
+        cfg, mpc = self.fallback, self.problem.config
+        model = self.problem.model
+        phi = 0.0 if x0 is None else x0[IPHI]
+        target = np.array([-model.params.mass * cfg.decel,
+                           float(np.clip(-cfg.heading_gain * phi, -mpc.steer_max, mpc.steer_max))])
+        rate = np.array([mpc.force_rate, mpc.steer_rate])
+        command = self._u_prev + np.clip(target - self._u_prev, -rate, rate)
+        self._u_prev = command
+        self._z = None
+        self.solver.reset()
+        states = np.full((mpc.horizon + 1, NX), np.nan)
+        if x0 is not None:
+            states[0] = x0
+            for k in range(mpc.horizon):
+                states[k + 1] = np.asarray(model.discrete(states[k], command)).ravel()
+        return PlanResult(
+            F_xT=float(command[0]), delta_f=float(command[1]), status=STATUS_FALLBACK, fallback_reason=reason,
+            predicted_states=states, predicted_inputs=np.tile(command, (mpc.horizon, 1)), solve_ms=solve_ms,
+            step_ms=(time.perf_counter() - start) * 1e3, solver=self.solver.name, iterations=iterations,
+            cost=math.nan,
+        )
+
+
+def make_planner(kind: str, solver: str = "realtime", **kwargs) -> Planner:
+    """``"baseline"`` (MPC-YOLO) or ``"puadm"``; keyword arguments go to :class:`Planner`."""
+    if kind not in PLANNERS:
+        raise InputError(f"unknown planner {kind!r} (expected one of {', '.join(PLANNERS)})")
+    return Planner(uncertainty_aware=(kind == "puadm"), solver=solver, **kwargs)

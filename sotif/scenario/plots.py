@@ -1,0 +1,54 @@
+"""Fig. 9: trajectory, longitudinal velocity, longitudinal force and steering angle, per case."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Mapping
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402 - the backend must be chosen first
+
+from sotif.planning.vehicle import IU, IX, IY  # noqa: E402
+from sotif.scenario.closed_loop import Trace  # noqa: E402
+from sotif.scenario.sanitation import Case, SanitationScenario  # noqa: E402
+
+_STYLE = {"baseline": dict(color="tab:blue", label="MPC-YOLO (baseline)"),
+          "puadm": dict(color="tab:red", label="PUADM")}
+
+
+def plot_case(traces: Mapping[str, Trace], scenario: SanitationScenario, case: Case, path: str | Path) -> Path:
+    """One figure for one case with every planner in ``traces``; returns the written path."""
+    fig, axes = plt.subplots(4, 1, figsize=(8, 10), constrained_layout=True)
+    traj, speed, force, steer = axes
+    road = scenario.road
+    x_end = max(float(tr.final_state[IX]) for tr in traces.values())
+    for y in (road.right_edge, road.left_edge):
+        traj.axhline(y, color="black", lw=1.2)
+    for lane in range(1, road.lanes):
+        traj.axhline(road.right_edge + lane * road.lane_width, color="gray", lw=1, ls="--")
+    wx, wy = scenario.worker_position(next(iter(traces.values())).t)
+    traj.plot(wx, wy, color="tab:green", lw=3, alpha=0.6, label="sanitation worker")
+    switch = case.switch_time(scenario)
+    for name, tr in traces.items():
+        style = _STYLE.get(name, dict(label=name))
+        traj.plot(tr.states[:, IX], tr.states[:, IY], **style)
+        speed.plot(tr.t, tr.states[:, IU], **style)
+        force.plot(tr.t, tr.commands[:, 0], **style)
+        steer.plot(tr.t, tr.commands[:, 1], **style)
+    traj.set(xlim=(0, x_end), xlabel="X (m)", ylabel="Y (m)", title=f"Case {case.number}: {case.description}")
+    speed.set(ylabel="u (m/s)")
+    force.set(ylabel="F_xT (N)")
+    steer.set(ylabel="δ_f (rad)", xlabel="t (s)")
+    for ax in (speed, force, steer):
+        if switch is not None:
+            ax.axvline(switch, color="gray", ls=":", label=f"class switch ({case.first_class} → {case.second_class})")
+        ax.grid(alpha=0.3)
+    traj.grid(alpha=0.3)
+    traj.legend(loc="upper right", fontsize=8)
+    speed.legend(loc="lower left", fontsize=8)
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
