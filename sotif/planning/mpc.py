@@ -311,7 +311,7 @@ class RealtimeSolver:
         else:
             self._qp.update(Px=px, q=gradient, l=lower, u=upper)
         res = self._qp.solve(raise_error=False)
-        if res.info.status_val != osqp.constant("OSQP_SOLVED"):
+        if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED:
             self._qp = None  # a failed solve leaves a warm start worth nothing
             return SolverOutput(z_guess, False, f"QP {res.info.status}", int(res.info.iter))
         return SolverOutput(z_guess + np.asarray(res.x), True, "ok", int(res.info.iter))

@@ -58,7 +58,7 @@ class PlanResult:
     fallback_reason: str | None
     predicted_states: np.ndarray       # (N_p + 1, 6), starting at the current state
     predicted_inputs: np.ndarray       # (N_p, 2), inputs held after N_c
-    solve_ms: float                    # the solver call
+    solve_ms: float                    # the solver call, wall time
     step_ms: float                     # the whole step, what the time budget is checked against
     solver: str
     iterations: int
@@ -67,6 +67,7 @@ class PlanResult:
     active_constraints: int = 0
     constraint_activity: float = 0.0
     dropped_objects: int = 0
+    solve_cpu_ms: float = 0.0          # the solver call, CPU time of this thread (no preemption)
 
     @property
     def command(self) -> np.ndarray:
@@ -135,9 +136,10 @@ class Planner:
             start = time.perf_counter()
             p = problem.parameters(x0, self._u_prev, self.road.lane_centre(self.lane), speed, self.road, rows)
             guess = self._guess()
-            solve_start = time.perf_counter()
+            solve_start, solve_cpu = time.perf_counter(), time.thread_time()
             out = self.solver.solve(len(rows), p, guess, self._u_prev)
             solve_ms = (time.perf_counter() - solve_start) * 1e3
+            solve_cpu_ms = (time.thread_time() - solve_cpu) * 1e3
             if not out.ok:
                 return self._fallback(x0, out.message, start, solve_ms, out.iterations)
             states, residuals = problem.functions(len(rows)).rollout(out.z, p)
@@ -163,6 +165,7 @@ class Planner:
             step_ms=(time.perf_counter() - start) * 1e3, solver=self.solver.name, iterations=out.iterations,
             cost=float(residuals @ residuals), cost_terms=terms, active_constraints=active,
             constraint_activity=active / problem.constraint_matrix.shape[0], dropped_objects=dropped,
+            solve_cpu_ms=solve_cpu_ms,
         )
 
     # ------------------------------------------------------------------------------- helpers

@@ -31,6 +31,7 @@ class Trace:
     commands: np.ndarray
     final_state: np.ndarray
     solve_ms: np.ndarray
+    solve_cpu_ms: np.ndarray
     step_ms: np.ndarray
     status: list[str]
     fallback_reasons: list[str | None]
@@ -51,6 +52,7 @@ def simulate(planner: Planner, plant: VehiclePlant, source: PerceptionSource, x0
     states = np.zeros((steps, NX))
     commands = np.zeros((steps, 2))
     solve_ms = np.zeros(steps)
+    solve_cpu_ms = np.zeros(steps)
     step_ms = np.zeros(steps)
     status, reasons, seen = [], [], []
     for k in range(steps):
@@ -60,10 +62,11 @@ def simulate(planner: Planner, plant: VehiclePlant, source: PerceptionSource, x0
         states[k] = x
         commands[k] = result.command
         solve_ms[k] = result.solve_ms
+        solve_cpu_ms[k] = result.solve_cpu_ms
         step_ms[k] = result.step_ms
         status.append(result.status)
         reasons.append(result.fallback_reason)
         seen.append(objects)
         x = plant.step(x, result.command)
-    return Trace(np.arange(steps) * dt, states, commands, x, solve_ms, step_ms, status, reasons, seen,
+    return Trace(np.arange(steps) * dt, states, commands, x, solve_ms, solve_cpu_ms, step_ms, status, reasons, seen,
                  planner.name, planner.solver.name)

@@ -1,0 +1,62 @@
+"""``sotif bench mpc``: per-step solve time of the real-time and the reference MPC solver.
+
+Both solvers run the sanitation-worker scenario closed loop, for every case and both planners,
+at the same horizon; every planning step's solver call is timed. No time budget applies, so a slow
+step is measured rather than replaced by the fallback.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Sequence
+
+import numpy as np
+
+from sotif.planning.mpc import MPCConfig
+from sotif.planning.planner import PLANNERS
+from sotif.scenario.sanitation import CASES, SanitationScenario, get_case, make_problem, max_lateral_deviation, run_case
+
+
+def run(horizon: int = 30, control_horizon: int = 10, cases: Sequence[int] = tuple(CASES),
+        duration: float | None = None) -> dict:
+    scenario = SanitationScenario() if duration is None else SanitationScenario(duration=duration)
+    config = MPCConfig(horizon=horizon, control_horizon=min(control_horizon, horizon))
+    problem = make_problem(scenario, config)
+    times: dict[str, list[np.ndarray]] = {"realtime": [], "reference": []}
+    cpu: dict[str, list[np.ndarray]] = {"realtime": [], "reference": []}
+    deviation = 0.0
+    for number in cases:
+        case = get_case(number)
+        runs = {solver: run_case(scenario, case, PLANNERS, solver, None, problem) for solver in times}
+        for solver, traces in runs.items():
+            times[solver] += [tr.solve_ms for tr in traces.values()]
+            cpu[solver] += [tr.solve_cpu_ms for tr in traces.values()]
+        for name in PLANNERS:
+            deviation = max(deviation, max_lateral_deviation(runs["realtime"][name], runs["reference"][name]))
+    rt, ref = (np.concatenate(times[s]) for s in ("realtime", "reference"))
+    rt_cpu, ref_cpu = (np.concatenate(cpu[s]) for s in ("realtime", "reference"))
+    return {
+        "realtime_median_ms": _ms(rt, 50),
+        "realtime_p99_ms": _ms(rt, 99),
+        "reference_median_ms": _ms(ref, 50),
+        "reference_p99_ms": _ms(ref, 99),
+        "median_speedup": round(float(np.median(ref) / np.median(rt)), 2),
+        # Wall-time tails on a shared machine include preemption by other processes (one scheduler
+        # tick, ~4 ms); thread CPU time shows what the solver itself costs.
+        "realtime_cpu_median_ms": _ms(rt_cpu, 50),
+        "realtime_cpu_p99_ms": _ms(rt_cpu, 99),
+        "reference_cpu_median_ms": _ms(ref_cpu, 50),
+        "reference_cpu_p99_ms": _ms(ref_cpu, 99),
+        "load_average_1min": round(os.getloadavg()[0], 2),
+        "steps_per_solver": int(rt.size),
+        "horizon": horizon,
+        "control_horizon": config.control_horizon,
+        "cases": list(cases),
+        "planners": list(PLANNERS),
+        "realtime_vs_reference_max_lateral_m": round(deviation, 5),
+        "budget_ms": round(scenario.dt * 1e3, 1),
+    }
+
+
+def _ms(values: np.ndarray, q: float) -> float:
+    return round(float(np.percentile(values, q)), 4)
