@@ -144,10 +144,6 @@ class Road:
     def lane_centre(self, lane: int = 0) -> float:
         return lane * self.lane_width
 
-    def lane_of(self, y: float) -> int:
-        """Index of the lane containing lateral position ``y`` (clamped to the road)."""
-        return int(min(max(math.floor((y - self.right_edge) / self.lane_width), 0), self.lanes - 1))
-
 
 def potential_field(X, Y, objects: Sequence[PlanningObject], road: Road, uncertainty_aware: bool = True,
                     config: FieldConfig | None = None, t: float = 0.0) -> np.ndarray:

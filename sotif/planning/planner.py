@@ -20,8 +20,8 @@ from typing import Sequence
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.planning.field import FieldConfig, Road
-from sotif.planning.mpc import MPCConfig, MPCProblem, make_solver
+from sotif.planning.field import Road
+from sotif.planning.mpc import MPCProblem, make_solver
 from sotif.planning.objects import PlanningObject
 from sotif.planning.vehicle import IPHI, IX, IY, NU, NX, EgoState, VehicleModel
 

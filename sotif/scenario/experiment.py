@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 from pathlib import Path
 from typing import Sequence
 
@@ -11,7 +12,7 @@ from sotif.errors import InputError
 from sotif.planning.mpc import MPCConfig
 from sotif.scenario.plots import plot_case
 from sotif.scenario.sanitation import (Case, SanitationScenario, case_summary, make_problem, max_lateral_deviation,
-                                       run_case, scenario_summary, summarize)
+                                       run_case, summarize)
 
 SOLVER_CHOICES = ("realtime", "reference", "both")
 
@@ -43,7 +44,7 @@ def run_experiment(scenario: SanitationScenario, case: Case, planners: Sequence[
     primary = "realtime" if solver == "both" else solver
     traces = run_case(scenario, case, planners, primary, time_budget_s, problem)
     summary = {
-        "scenario": scenario_summary(scenario),
+        "scenario": asdict(scenario),
         "case": case_summary(scenario, case),
         "solver": solver,
         "horizon": {"N_p": problem.config.horizon, "N_c": problem.config.control_horizon},

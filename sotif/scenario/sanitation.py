@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -248,7 +248,3 @@ def case_summary(scenario: SanitationScenario, case: Case) -> dict:
         "level": case.level,
         "class_switch_s": None if switch is None else round(switch, 4),
     }
-
-
-def scenario_summary(scenario: SanitationScenario) -> dict:
-    return asdict(scenario)

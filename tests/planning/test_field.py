@@ -94,7 +94,6 @@ def test_object_prediction_moves_the_field_with_the_object():
 def test_road_geometry():
     road = Road(3.5, 2)
     assert (road.right_edge, road.left_edge, road.lane_centre(1)) == (-1.75, 5.25, 3.5)
-    assert [road.lane_of(y) for y in (-5.0, 0.0, 1.8, 9.0)] == [0, 0, 1, 1]
     with pytest.raises(InputError):
         Road(lane_width=0.0)
     with pytest.raises(InputError):
