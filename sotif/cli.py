@@ -119,8 +119,6 @@ def _evaluation_arguments(p: argparse.ArgumentParser) -> None:
                    help="score saved detections instead of running the models")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--match-iou", type=float, default=0.5, help="IoU for a result to match ground truth")
-    p.add_argument("--warn", choices=["medium", "high"], default="medium",
-                   help="lowest uncertainty level that counts as warned (default: medium, i.e. medium+high)")
     p.add_argument("--misses", choices=["inaccurate", "ignore"], default="inaccurate",
                    help="count a missed ground-truth object as an inaccurate, certain result (default)")
     p.add_argument("--lenient", action="store_true",
@@ -129,7 +127,7 @@ def _evaluation_arguments(p: argparse.ArgumentParser) -> None:
     add_ensemble_arguments(p)
 
 
-def _score(a):
+def _score(a, warn: str = "medium"):
     """The dataset scored as the arguments say (saved detections, or the ensemble run on it)."""
     from sotif.evaluation.pesotif import score_dataset
     from sotif.evaluation.protocol import MatchRule
@@ -139,7 +137,7 @@ def _score(a):
     if a.detections and (a.models or a.ensemble):
         raise InputError("--detections scores saved results; it cannot be combined with --models/--ensemble")
     try:
-        rule = MatchRule(a.match_iou, a.warn, a.misses)
+        rule = MatchRule(a.match_iou, warn, a.misses)
     except ValueError as exc:
         raise InputError(str(exc)) from None
     out = prepare_out_dir(a.out)
@@ -170,12 +168,14 @@ def _add_evaluate(sub) -> None:
 
     q = ev.add_parser("pesotif", help="ACR, FAR, CQS, UQS, mAP and AUROC with a report")
     _evaluation_arguments(q)
+    q.add_argument("--warn", choices=["medium", "high"], default="medium",
+                   help="lowest uncertainty level that counts as warned (default: medium, i.e. medium+high)")
     q.add_argument("--worst", type=int, default=12, help="worst frames drawn in the report")
 
     def pesotif(a):
         from sotif.evaluation.report import write_report
 
-        evaluation, out, inputs = _score(a)
+        evaluation, out, inputs = _score(a, a.warn)
         paths = write_report(evaluation, out, worst=a.worst, inputs=inputs)
         m = evaluation.metrics
         print(" ".join(f"{k}={'null' if m[k] is None else format(m[k], '.4f')}"
@@ -184,16 +184,17 @@ def _add_evaluate(sub) -> None:
               f"{paths['metrics']}, {paths['html']}")
     q.set_defaults(func=pesotif)
 
-    c = ev.add_parser("calibrate", help="θ_lm/θ_mh that maximise CQS under a FAR ceiling")
+    c = ev.add_parser("calibrate", help="θ_lm/θ_mh that maximise CQS, with a FAR ceiling on high warnings")
     _evaluation_arguments(c)
-    c.add_argument("--far-ceiling", type=float, default=0.15, help="highest acceptable FAR (default 0.15)")
+    c.add_argument("--far-ceiling", type=float, default=0.15,
+                   help="highest acceptable FAR of high-level warnings (default 0.15)")
 
     def calibrate(a):
         from sotif.evaluation.calibration import calibrate as run_calibration
         from sotif.evaluation.report import plot_acr_far
 
         evaluation, out, _ = _score(a)
-        result = run_calibration(evaluation.results, evaluation.rule, a.far_ceiling)
+        result = run_calibration(evaluation.results, a.far_ceiling)
         path = out / "thresholds.json"
         path.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
         lm, mh = result["thresholds"]

@@ -1,12 +1,17 @@
 """Calibration of the uncertainty thresholds θ_lm / θ_mh (eq 5) on a labelled set.
 
 The sweep treats one threshold as "the E* from which a result is warned" and evaluates the
-protocol's indicators at every candidate at once (:func:`sweep_cells`). The threshold of the
-warned level (θ_lm when medium+high is warned, θ_mh when only high is) maximises CQS among the
-candidates whose FAR stays within the ceiling; the other threshold then maximises CQS when it is
-the one warning, with the same ceiling and θ_lm ≤ θ_mh. Ties go to the lower FAR, then to the
-higher threshold (fewer warnings for the same quality). A threshold that warns nothing has no
-false alert and so meets any ceiling (its FAR itself is undefined), so a pair always exists.
+protocol's indicators at every candidate at once (:func:`sweep_cells`). The two thresholds have
+different jobs, so they are chosen by different rules (one rule for both would make them equal):
+
+* θ_mh starts the *warning* level, the one the planner reacts to most and whose false alarms
+  the paper reports: it maximises CQS among the candidates whose FAR (high warned) stays within
+  the ceiling. A threshold that warns nothing has no false alert and so meets any ceiling (its
+  FAR is undefined), so one always exists.
+* θ_lm starts the *caution* level: it maximises CQS when medium and high are warned, with no
+  FAR ceiling, among the candidates ≤ θ_mh.
+
+Ties go to the lower FAR, then to the higher threshold (fewer warnings for the same quality).
 """
 
 from __future__ import annotations
@@ -16,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.evaluation.protocol import MatchRule, Results, indicator_arrays, sweep_cells
+from sotif.evaluation.protocol import Results, indicator_arrays, sweep_cells
 
 THRESHOLDS_FORMAT = "sotif-thresholds/1"
 MAX_GRID = 512
@@ -44,33 +49,29 @@ def sweep(results: Results, grid: np.ndarray | None = None) -> dict[str, np.ndar
     return {"threshold": grid, **indicator_arrays(sweep_cells(results, grid))}
 
 
-def calibrate(results: Results, rule: MatchRule, far_ceiling: float) -> dict[str, Any]:
-    """The θ_lm/θ_mh pair that maximises CQS subject to FAR ≤ ``far_ceiling`` (see module doc)."""
+def calibrate(results: Results, far_ceiling: float) -> dict[str, Any]:
+    """θ_mh maximising CQS with FAR ≤ ``far_ceiling`` when high warns; θ_lm ≤ θ_mh maximising
+    CQS when medium and high warn (see module doc)."""
     if not 0.0 <= far_ceiling <= 1.0:
         raise InputError(f"FAR ceiling must lie in [0, 1], got {far_ceiling}")
     if len(results) == 0:
         raise InputError("nothing to calibrate on: the labelled set has no results")
     curve = sweep(results)
     t, cqs, far = curve["threshold"], curve["CQS"], curve["FAR"]
-    feasible = np.isnan(far) | (far <= far_ceiling)
 
     def best(allowed: np.ndarray) -> int:
         k = np.flatnonzero(allowed)
         # np.lexsort sorts by its last key first: CQS high, then FAR low, then fewer warnings.
         return int(k[np.lexsort((-t[k], np.nan_to_num(far[k], nan=0.0), -cqs[k]))[0]])
 
-    warned = best(feasible)
-    if rule.warn == "medium":
-        lm, mh = warned, best(feasible & (t >= t[warned]))
-    else:
-        lm, mh = best(feasible & (t <= t[warned])), warned
+    mh = best(np.isnan(far) | (far <= far_ceiling))
+    lm = best(t <= t[mh])
     return {
         "format": THRESHOLDS_FORMAT,
         "thresholds": [float(t[lm]), float(t[mh])],
-        "warned_levels": rule.to_json()["warned_levels"],
         "far_ceiling": far_ceiling,
-        "objective": "max CQS at the warned level's threshold, then at the other, each with FAR <= ceiling; "
-                     "ties: lower FAR, then the higher threshold",
+        "objective": "theta_mh: max CQS with high warned, FAR <= ceiling; theta_lm <= theta_mh: max CQS with "
+                     "medium+high warned; ties: lower FAR, then the higher threshold",
         "at_theta_lm": _point(curve, lm),
         "at_theta_mh": _point(curve, mh),
         "curve": [_point(curve, k) for k in range(t.size)],
