@@ -219,7 +219,19 @@ def _bench_postprocess(bench) -> None:
     p.set_defaults(bench=run)
 
 
-BENCHMARKS: list[Callable] = [_bench_postprocess]
+def _bench_evaluate(bench) -> None:
+    p = bench.add_parser("evaluate", help="PeSOTIF scoring of synthetic frames from saved detections")
+    p.add_argument("--frames", type=int, default=1000)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--no-report", action="store_true", help="time the scoring only")
+
+    def run(a):
+        from sotif.benchmarks.evaluate import run
+        return run(frames=a.frames, repeats=a.repeats, report=not a.no_report)
+    p.set_defaults(bench=run)
+
+
+BENCHMARKS: list[Callable] = [_bench_postprocess, _bench_evaluate]
 
 
 def _add_bench(sub) -> None:
