@@ -158,8 +158,9 @@ def evaluate(ground_truth: GroundTruth, predictions: Sequence[EnsembleObjects | 
         if key not in mappings:
             mappings[key] = class_mapping(objects.class_names, ground_truth.class_names, objects.num_classes)
             if len(objects) and (mappings[key] < 0).all() and num_dataset:
-                raise InputError(f"none of the detector's classes {list(objects.class_names)[:5]}... is a "
-                                 f"dataset class {list(ground_truth.class_names)}")
+                raise InputError(f"none of the detector's classes ({', '.join(objects.class_names[:8])}"
+                                 f"{', ...' if len(objects.class_names) > 8 else ''}) is a class of the "
+                                 f"dataset ({', '.join(ground_truth.class_names)})")
         mapped = mappings[key][objects.labels]
         rows = np.flatnonzero(mapped >= 0)
         for name in (objects.class_name(int(c)) for c in objects.labels[mapped < 0]):

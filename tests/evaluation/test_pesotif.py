@@ -188,3 +188,12 @@ def test_map_matches_coco_map_of_the_kept_objects(hand_dataset):
                       ev.ground_truth.class_names)
     assert (ev.metrics["mAP50"], ev.metrics["mAP50_95"]) == (direct["mAP50"], direct["mAP50_95"])
     assert np.isfinite(direct["mAP50"])
+
+
+def test_detector_without_any_dataset_class_is_bad_input(hand_dataset, tmp_path):
+    dataset, _ = hand_dataset
+    frames = [(f"{dataset}/images/{n}.png", 200, 100,
+               ensemble_objects([([10, 10, 30, 30], 0, 0.9, 0.2)], class_names=("cat", "dog")))
+              for n in ("Env/Rain/Natural/1", "Env/Snow/Handcraft/1")]
+    with pytest.raises(InputError, match=r"none of the detector's classes \(cat, dog\)"):
+        _score(dataset, write_detections(tmp_path / "pets.jsonl", frames))
