@@ -7,7 +7,9 @@ NMS before BSAS-excl merges them.
 
 from __future__ import annotations
 
+import time
 from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -52,6 +54,17 @@ class PostprocessConfig:
             raise InputError(str(exc)) from None
 
 
+@dataclass(frozen=True)
+class MemberFault:
+    member: int
+    name: str
+    kind: str       # "raised", "invalid_output" (NaN, out-of-range) or "deadline"
+    message: str
+
+    def record(self) -> dict:
+        return {"member": self.member, "name": self.name, "kind": self.kind, "message": self.message}
+
+
 def builtin_manifest_path() -> Path:
     return Path(str(resources.files("sotif") / "assets" / "builtin" / "ensemble.json"))
 
@@ -94,7 +107,8 @@ class Ensemble:
                                      f"{len(self.class_names)}; use --classes to map them onto one taxonomy",
                                      source=m.name)
             self.class_maps = [None] * len(self.members)
-        self._pool = ThreadPoolExecutor(max_workers=workers or len(self.members))
+        # Twice the members: a member stuck past its deadline must not starve the next frame.
+        self._pool = ThreadPoolExecutor(max_workers=workers or 2 * len(self.members))
 
     @classmethod
     def from_paths(cls, paths: Sequence[str | Path], *, layout=None, names_file: str | Path | None = None,
@@ -140,22 +154,44 @@ class Ensemble:
         return len(self.members)
 
     def member_candidates(self, image: np.ndarray) -> list[MemberDetections]:
-        """Every member's raw candidates, class-mapped, before NMS."""
+        """Every member's raw candidates, class-mapped, before NMS; a failing member raises."""
+        return self._run_members(image, deadline_s=None, tolerate_faults=False)[0]
+
+    def tolerant_member_candidates(self, image: np.ndarray, deadline_s: float | None = None
+                                   ) -> tuple[list[MemberDetections], list[MemberFault]]:
+        """As :meth:`member_candidates`, but a member that raises, returns invalid values or misses
+        the deadline contributes no detections (so every object's d drops and eq 4 penalises it)
+        and is reported as a fault instead."""
+        return self._run_members(image, deadline_s, tolerate_faults=True)
+
+    def _run_members(self, image, deadline_s, tolerate_faults):
         if image is None or image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise InputError("expected a BGR uint8 image of shape (H, W, 3)")
         tensors: dict[InputSpec, tuple[np.ndarray, Transform]] = {}
         for m in self.members:
             if m.spec not in tensors:
                 tensors[m.spec] = preprocess(image, m.spec)
+        start = time.perf_counter()
         futures = [self._pool.submit(m.candidates, *tensors[m.spec], t, self.member_names[t])
                    for t, m in enumerate(self.members)]
-        results = [f.result() for f in futures]
-        out = []
-        for t, (dets, cmap) in enumerate(zip(results, self.class_maps)):
+        out: list[MemberDetections] = []
+        faults: list[MemberFault] = []
+        for t, (future, cmap) in enumerate(zip(futures, self.class_maps)):
+            try:
+                left = None if deadline_s is None else max(0.0, deadline_s - (time.perf_counter() - start))
+                dets = future.result(timeout=left)
+            except Exception as exc:  # noqa: BLE001 - any member failure is a fault of that member alone
+                if not tolerate_faults:
+                    raise
+                kind = "deadline" if isinstance(exc, FutureTimeout) else (
+                    "invalid_output" if isinstance(exc, InputError) else "raised")
+                faults.append(MemberFault(t, self.member_names[t], kind, str(exc) or type(exc).__name__))
+                out.append(MemberDetections.empty(len(self.class_names), t, self.member_names[t]))
+                continue
             if cmap is not None:
                 dets = MemberDetections(dets.boxes, cmap.apply(dets.probs), t, dets.name)
             out.append(dets)
-        return out
+        return out, faults
 
     def member_detections(self, image: np.ndarray) -> list[MemberDetections]:
         c = self.config

@@ -135,3 +135,27 @@ def test_member_returning_nan_is_named(tmp_path):
     ensemble = Ensemble.from_paths([path, path])
     with pytest.raises(InputError, match=r"member 0 \(.*nan.onnx\).*NaN"):
         ensemble(np.zeros((64, 64, 3), np.uint8))
+
+
+def test_tolerant_run_turns_member_failures_into_faults(tmp_path):
+    import time as _time
+
+    good = constant_head_model(tmp_path / "g.onnx", ultralytics_head(np.array([[32.0, 32.0, 20.0, 10.0]]),
+                                                                     np.array([[0.1, 0.9]])))
+    bad = constant_head_model(tmp_path / "nan.onnx", ultralytics_head(np.ones((1, 4)), np.array([[np.nan, 0.5]])))
+    ensemble = Ensemble.from_paths([good, bad, good])
+    slow = ensemble.members[2]
+
+    class Slow:
+        spec, class_names, name = slow.spec, slow.class_names, slow.name
+
+        def candidates(self, *args):
+            _time.sleep(0.5)
+            return slow.candidates(*args)
+
+    ensemble.members[2] = Slow()
+    dets, faults = ensemble.tolerant_member_candidates(np.zeros((64, 64, 3), np.uint8), deadline_s=0.2)
+    assert [f.kind for f in faults] == ["invalid_output", "deadline"]
+    assert [len(d) for d in dets] == [1, 0, 0]
+    objects = ensemble.merge(dets)
+    assert objects.detected.tolist() == [1] and objects.penalized_entropy[0] == pytest.approx(objects.entropy[0] * 1.2)
