@@ -71,7 +71,7 @@ def _blocks(m: dict[str, Any], title: str, paths: dict[str, Path]) -> list[tuple
                         f"{c['ground_truth_objects']} ground-truth objects ({c['key_objects']} key), "
                         f"{c['objects_scored']} of {c['objects']} ensemble objects in the dataset's classes."))
     for name, value in (m.get("inputs") or {}).items():
-        blocks.append(("p", f"{name}: `{value}`"))
+        blocks.append(("p", f"{name}: " + ", ".join(f"`{v}`" for v in (value if isinstance(value, list) else [value]))))
     blocks.append(("p", f"Warned: E* ≥ {th['warn_threshold']:g} (levels {', '.join(rule['warned_levels'])}; "
                         f"θ_lm = {th['theta_lm']:g}, θ_mh = {th['theta_mh']:g}, {th['source']}). "
                         f"Matching: IoU ≥ {rule['iou_threshold']:g}, {rule['matching']}. "
