@@ -9,23 +9,13 @@ from pathlib import Path
 from typing import Sequence
 
 from sotif.errors import InputError
+from sotif.perception.detect import prepare_out_dir
 from sotif.planning.mpc import MPCConfig
 from sotif.scenario.plots import plot_case
 from sotif.scenario.sanitation import (Case, SanitationScenario, case_summary, make_problem, max_lateral_deviation,
                                        run_case, summarize)
 
 SOLVER_CHOICES = ("realtime", "reference", "both")
-
-
-def prepare_out_dir(out: str | Path) -> Path:
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError("output path exists and is not a directory", source=str(out))
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"cannot create output directory: {exc.strerror}", source=str(out)) from None
-    return out
 
 
 def run_experiment(scenario: SanitationScenario, case: Case, planners: Sequence[str], out: str | Path,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 from typing import Mapping
 
@@ -37,7 +38,8 @@ def plot_case(traces: Mapping[str, Trace], scenario: SanitationScenario, case: C
         speed.plot(tr.t, tr.states[:, IU], **style)
         force.plot(tr.t, tr.commands[:, 0], **style)
         steer.plot(tr.t, tr.commands[:, 1], **style)
-    traj.set(xlim=(0, x_end), xlabel="X (m)", ylabel="Y (m)", title=f"Case {case.number}: {case.description}")
+    traj.set(xlim=(0, x_end), xlabel="X (m)", ylabel="Y (m)")
+    traj.set_title(textwrap.fill(f"Case {case.number}: {case.description}", 90), fontsize=10)
     speed.set(ylabel="u (m/s)")
     force.set(ylabel="F_xT (N)")
     steer.set(ylabel="δ_f (rad)", xlabel="t (s)")
