@@ -131,7 +131,7 @@ def _score(a, warn: str = "medium"):
     """The dataset scored as the arguments say (saved detections, or the ensemble run on it)."""
     from sotif.evaluation.pesotif import score_dataset
     from sotif.evaluation.protocol import MatchRule
-    from sotif.perception.detect import prepare_out_dir
+    from sotif.outputs import prepare_out_dir
     from sotif.perception.entropy import validate_thresholds
 
     if a.detections and (a.models or a.ensemble):

@@ -10,21 +10,11 @@ import cv2
 from tqdm import tqdm
 
 from sotif.errors import InputError
+from sotif.outputs import prepare_out_dir
 from sotif.perception.ensemble import Ensemble
 from sotif.perception.records import JsonlWriter, error_record, frame_record
 from sotif.perception.render import VideoWriter, draw_objects
 from sotif.perception.sources import FrameSource
-
-
-def prepare_out_dir(out: str | Path) -> Path:
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError("output path exists and is not a folder", source=str(out))
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"cannot create output folder ({exc.strerror})", source=str(out)) from None
-    return out
 
 
 def _annotated_path(out: Path, source_root: Path, image_path: str) -> Path:

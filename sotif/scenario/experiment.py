@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Sequence
 
 from sotif.errors import InputError
-from sotif.perception.detect import prepare_out_dir
+from sotif.outputs import prepare_out_dir
 from sotif.planning.mpc import MPCConfig
 from sotif.scenario.plots import plot_case
 from sotif.scenario.sanitation import (Case, SanitationScenario, case_summary, make_problem, max_lateral_deviation,
