@@ -65,40 +65,60 @@ class Ranger:
     config: RangingConfig = RangingConfig()
     _states: dict[int, _State] = field(default_factory=dict)
 
-    def update(self, tracks: Sequence[Track], t: float, ego_x: float, ego_y: float, ego_heading: float) -> list[RangedTrack]:
+    def update(self, tracks: Sequence[Track], t: float, ego_x: float, ego_y: float, ego_heading: float,
+               coasting: Sequence[Track] = ()) -> list[RangedTrack]:
+        """Range the freshly matched ``tracks``; ``coasting`` tracks (missed this frame) move on
+        their filtered velocity instead, since their predicted box says nothing new about range."""
         c = self.config
-        if not tracks:
-            self._states.clear()
-            return []
-        boxes = np.array([tr.predicted_box(t) for tr in tracks])
-        rng, lat = self.camera.box_ground_position(boxes)
-        cos_h, sin_h = math.cos(ego_heading), math.sin(ego_heading)
-        out = []
-        alive = set()
-        for tr, r, l in zip(tracks, np.asarray(rng, float), np.asarray(lat, float)):
-            if not (np.isfinite(r) and np.isfinite(l)) or r <= 0 or r > c.max_range_m:
-                continue
-            ahead = r + c.camera_ahead_of_cg_m
-            x = ego_x + ahead * cos_h - l * sin_h
-            y = ego_y + ahead * sin_h + l * cos_h
+        out: list[RangedTrack] = []
+        alive: set[int] = set()
+        if tracks:
+            boxes = np.array([tr.box for tr in tracks])
+            rng, lat = self.camera.box_ground_position(boxes)
+            cos_h, sin_h = math.cos(ego_heading), math.sin(ego_heading)
+            for tr, r, l in zip(tracks, np.asarray(rng, float), np.asarray(lat, float)):
+                if not (np.isfinite(r) and np.isfinite(l)) or r <= 0 or r > c.max_range_m:
+                    continue
+                ahead = r + c.camera_ahead_of_cg_m
+                x = ego_x + ahead * cos_h - l * sin_h
+                y = ego_y + ahead * sin_h + l * cos_h
+                state = self._measure(tr.id, x, y, t)
+                alive.add(tr.id)
+                out.append(self._ranged(tr, state, float(r), float(l)))
+        for tr in coasting:
             state = self._states.get(tr.id)
             if state is None:
-                state = self._states[tr.id] = _State(x, y, t=t)
-            else:
-                dt = t - state.t
-                fx = (1 - c.position_alpha) * (state.x + state.vx * dt) + c.position_alpha * x
-                fy = (1 - c.position_alpha) * (state.y + state.vy * dt) + c.position_alpha * y
-                if dt > 0:
-                    state.vx = (1 - c.velocity_alpha) * state.vx + c.velocity_alpha * (fx - state.x) / dt
-                    state.vy = (1 - c.velocity_alpha) * state.vy + c.velocity_alpha * (fy - state.y) / dt
-                    speed = math.hypot(state.vx, state.vy)
-                    if speed > c.max_speed_mps:
-                        state.vx, state.vy = state.vx * c.max_speed_mps / speed, state.vy * c.max_speed_mps / speed
-                state.x, state.y, state.t = fx, fy, t
+                continue
+            dt = t - state.t
+            state.x, state.y, state.t = state.x + state.vx * dt, state.y + state.vy * dt, t
             alive.add(tr.id)
-            still = math.hypot(state.vx, state.vy) < c.still_below_mps
-            out.append(RangedTrack(tr, state.x, state.y, 0.0 if still else state.vx, 0.0 if still else state.vy,
-                                   float(r), float(l)))
+            dx, dy = state.x - ego_x, state.y - ego_y
+            cos_h, sin_h = math.cos(ego_heading), math.sin(ego_heading)
+            out.append(self._ranged(tr, state, dx * cos_h + dy * sin_h - c.camera_ahead_of_cg_m,
+                                    -dx * sin_h + dy * cos_h))
         for dead in set(self._states) - alive:
             del self._states[dead]
         return out
+
+    def _measure(self, track_id: int, x: float, y: float, t: float) -> _State:
+        c = self.config
+        state = self._states.get(track_id)
+        if state is None:
+            state = self._states[track_id] = _State(x, y, t=t)
+            return state
+        dt = t - state.t
+        fx = (1 - c.position_alpha) * (state.x + state.vx * dt) + c.position_alpha * x
+        fy = (1 - c.position_alpha) * (state.y + state.vy * dt) + c.position_alpha * y
+        if dt > 0:
+            state.vx = (1 - c.velocity_alpha) * state.vx + c.velocity_alpha * (fx - state.x) / dt
+            state.vy = (1 - c.velocity_alpha) * state.vy + c.velocity_alpha * (fy - state.y) / dt
+            speed = math.hypot(state.vx, state.vy)
+            if speed > c.max_speed_mps:
+                state.vx, state.vy = state.vx * c.max_speed_mps / speed, state.vy * c.max_speed_mps / speed
+        state.x, state.y, state.t = fx, fy, t
+        return state
+
+    def _ranged(self, track: Track, state: _State, range_m: float, lateral_m: float) -> RangedTrack:
+        still = math.hypot(state.vx, state.vy) < self.config.still_below_mps
+        return RangedTrack(track, state.x, state.y, 0.0 if still else state.vx, 0.0 if still else state.vy,
+                           range_m, lateral_m)

@@ -31,7 +31,8 @@ class RiskConfig:
     too_high: float = 0.85
     calm_steps: int = 30
     degraded_speed_factor: float = 0.6
-    ttc_reference_s: float = 1.0          # R_e from TTC reaches 1 at this time to collision
+    ttc_warn_s: float = 2.0               # R_e from TTC starts above 0 below this time to collision
+    ttc_critical_s: float = 0.7           # ... and reaches 1 at this one
     corridor_half_width_m: float = 1.4    # objects laterally closer than this are "in the path"
     field_reference: float = 1.0          # potential-field value that counts as R_e = 1
     fault_window_steps: int = 30
@@ -40,6 +41,8 @@ class RiskConfig:
     def __post_init__(self) -> None:
         if not 0.0 < self.elevated < self.too_high <= 1.0:
             raise ValueError("risk thresholds need 0 < elevated < too_high <= 1")
+        if not 0.0 <= self.ttc_critical_s < self.ttc_warn_s:
+            raise ValueError("TTC thresholds need 0 <= critical < warn")
         if self.calm_steps < 1 or self.fault_window_steps < 1 or self.faults_for_minimal_risk < 1:
             raise ValueError("step counts must be >= 1")
 
@@ -91,7 +94,10 @@ def ttc_risk(ego_speed: float, objects_xy_speed: Sequence[tuple[float, float, fl
         closing = ego_speed - speed
         if gap > 0 and abs(lateral) < config.corridor_half_width_m and closing > 1e-6:
             best = min(best, gap / closing)
-    return (min(config.ttc_reference_s / best, 1.0) if np.isfinite(best) else 0.0), best
+    if not np.isfinite(best):
+        return 0.0, best
+    span = config.ttc_warn_s - config.ttc_critical_s
+    return float(np.clip((config.ttc_warn_s - best) / span, 0.0, 1.0)), best
 
 
 @dataclass

@@ -11,9 +11,11 @@ def test_noisy_or_aggregation_by_hand():
 
 
 def test_ttc_only_counts_objects_in_the_corridor_ahead():
-    config = RiskConfig(ttc_reference_s=1.0, corridor_half_width_m=1.5)
-    risk, ttc = ttc_risk(15.0, [(28.0, 0.5, 1.0), (10.0, 3.0, 0.0), (-5.0, 0.0, 0.0)], config)
-    assert ttc == pytest.approx(2.0) and risk == pytest.approx(0.5)
+    config = RiskConfig(ttc_warn_s=2.0, ttc_critical_s=1.0, corridor_half_width_m=1.5)
+    risk, ttc = ttc_risk(15.0, [(21.0, 0.5, 1.0), (10.0, 3.0, 0.0), (-5.0, 0.0, 0.0)], config)
+    assert ttc == pytest.approx(1.5) and risk == pytest.approx(0.5)
+    assert ttc_risk(15.0, [(40.0, 0.0, 0.0)], config)[0] == 0.0
+    assert ttc_risk(15.0, [(5.0, 0.0, 0.0)], config)[0] == 1.0
     assert ttc_risk(15.0, [(10.0, 3.0, 0.0)], config) == (0.0, float("inf"))
 
 

@@ -1,0 +1,133 @@
+"""Fault injection for the online loop: the faults the loop is designed to survive, on demand.
+
+A fault is ``KIND@START-STOP[:ARG]`` (steps, inclusive), e.g. ``member_raise@10-20:2`` (member 2
+raises on steps 10..20), ``member_nan@30-31:0``, ``member_slow@5-6:1`` (misses its deadline),
+``corrupt_frame@40-44``, ``mpc_failure@60-62``, ``stage_overrun@70-70:tracking``.
+Each is produced through the real failure path: an exception from the member's inference, a NaN
+head output that validation rejects, a late future, an undecodable frame, a planner whose time
+budget is exceeded, a stage that sleeps past its budget.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import re
+import time
+from dataclasses import dataclass
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from sotif.errors import InputError
+from sotif.perception.types import MemberDetections
+
+MEMBER_FAULTS = ("member_raise", "member_nan", "member_slow")
+KINDS = MEMBER_FAULTS + ("corrupt_frame", "mpc_failure", "stage_overrun")
+STAGES = ("render", "perception", "tracking", "planning")
+_PATTERN = re.compile(r"^(?P<kind>[a-z_]+)@(?P<start>\d+)(?:-(?P<stop>\d+))?(?::(?P<arg>[a-z0-9_]+))?$")
+
+
+@dataclass(frozen=True)
+class Fault:
+    kind: str
+    start: int
+    stop: int
+    member: int = 0
+    stage: str = "tracking"
+
+    def active(self, step: int) -> bool:
+        return self.start <= step <= self.stop
+
+    @classmethod
+    def parse(cls, text: str) -> "Fault":
+        m = _PATTERN.match(text.strip())
+        if not m or m["kind"] not in KINDS:
+            raise InputError(f"bad fault {text!r}: expected KIND@START[-STOP][:ARG] with KIND one of "
+                             f"{', '.join(KINDS)}")
+        start = int(m["start"])
+        stop = int(m["stop"]) if m["stop"] is not None else start
+        if stop < start:
+            raise InputError(f"bad fault {text!r}: STOP < START")
+        arg = m["arg"]
+        if m["kind"] in MEMBER_FAULTS:
+            if arg is not None and not arg.isdigit():
+                raise InputError(f"bad fault {text!r}: the argument of a member fault is the member index")
+            return cls(m["kind"], start, stop, member=int(arg or 0))
+        if m["kind"] == "stage_overrun":
+            if arg is not None and arg not in STAGES:
+                raise InputError(f"bad fault {text!r}: stage must be one of {', '.join(STAGES)}")
+            return cls(m["kind"], start, stop, stage=arg or "tracking")
+        if arg is not None:
+            raise InputError(f"bad fault {text!r}: {m['kind']} takes no argument")
+        return cls(m["kind"], start, stop)
+
+
+class _FaultyMember:
+    """Wraps one ensemble member; misbehaves on the steps its faults name."""
+
+    def __init__(self, member, injector: "FaultInjector", index: int):
+        self._member = member
+        self._injector = injector
+        self._index = index
+        self.spec, self.class_names, self.name = member.spec, member.class_names, member.name
+
+    def candidates(self, tensor, transform, member: int = 0, name: str | None = None) -> MemberDetections:
+        kinds = self._injector.member_faults(self._index)
+        if "member_raise" in kinds:
+            raise RuntimeError("injected fault: inference raised")
+        if "member_slow" in kinds:
+            time.sleep(self._injector.slow_s)
+        dets = self._member.candidates(tensor, transform, member, name)
+        if "member_nan" in kinds:
+            probs = dets.probs.copy()
+            probs[:, 0] = np.nan
+            return MemberDetections(dets.boxes, probs, member, name or dets.name)  # rejected like a real NaN head
+        return dets
+
+
+class FaultInjector:
+    def __init__(self, faults: Sequence[Fault] = (), slow_s: float = 0.25, overrun_s: float = 0.12):
+        self.faults = list(faults)
+        self.slow_s = slow_s
+        self.overrun_s = overrun_s
+        self._step = -1
+
+    def install(self, ensemble) -> None:
+        members = {f.member for f in self.faults if f.kind in MEMBER_FAULTS}
+        for t in sorted(members):
+            if t >= len(ensemble.members):
+                raise InputError(f"fault names member {t} but the ensemble has {len(ensemble.members)}")
+            ensemble.members[t] = _FaultyMember(ensemble.members[t], self, t)
+
+    def set_step(self, step: int) -> None:
+        self._step = step
+
+    def member_faults(self, member: int) -> set[str]:
+        return {f.kind for f in self.faults if f.kind in MEMBER_FAULTS and f.member == member and f.active(self._step)}
+
+    def _active(self, kind: str, step: int, stage: str | None = None) -> bool:
+        return any(f.kind == kind and f.active(step) and (stage is None or f.stage == stage) for f in self.faults)
+
+    def corrupt_frame(self, step: int, image: np.ndarray | None) -> np.ndarray | None:
+        if image is not None and self._active("corrupt_frame", step):
+            ok, jpeg = cv2.imencode(".jpg", image)
+            broken = np.frombuffer(jpeg.tobytes()[:64], dtype=np.uint8)   # a truncated transfer
+            return cv2.imdecode(broken, cv2.IMREAD_COLOR)
+        return image
+
+    def stall(self, stage: str, step: int) -> None:
+        if self._active("stage_overrun", step, stage):
+            time.sleep(self.overrun_s)
+
+    @contextlib.contextmanager
+    def planner_failure(self, planner, step: int):
+        if not self._active("mpc_failure", step):
+            yield
+            return
+        saved = planner.time_budget_s
+        planner.time_budget_s = 1e-9    # any solve now exceeds its budget: the planner's failure path
+        try:
+            yield
+        finally:
+            planner.time_budget_s = saved

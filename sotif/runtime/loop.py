@@ -1,0 +1,291 @@
+"""The online self-surveillance loop (the paper's Fig. 2, closed): one step per camera frame.
+
+    frame → ensemble (fault-tolerant) → ensemble objects with SOTIF entropy → tracks (filtered
+    entropy/class) → monocular ranging → risk aggregation → supervisor state → PUADM / baseline
+    → vehicle plant
+
+With the synthetic world as the frame source, the frame is rendered from the ego vehicle's actual
+pose every step, so perception, quantification and mitigation form one loop. Every step goes to
+the run log; no fault ends the loop:
+
+    member raises / NaN / misses its deadline → that member counts as not detecting (eq 4 raises E*)
+    corrupt or lost frame        → tracks coast on their prediction with growing entropy
+    MPC failure                  → the planner's fallback (brake in lane), E_pl = 1
+    stage over its time budget   → recorded as a fault
+    repeated faults              → the supervisor's minimal-risk manoeuvre
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Protocol, Sequence
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from sotif.errors import InputError
+from sotif.perception.ensemble import Ensemble
+from sotif.perception.types import EnsembleObjects, PESOTIF_CLASSES
+from sotif.planning.field import object_field_exponent
+from sotif.planning.objects import PlanningObject
+from sotif.planning.planner import Planner, PlanResult
+from sotif.planning.vehicle import IPHI, IX, IY, IU, VehiclePlant
+from sotif.runtime.faults import FaultInjector
+from sotif.runtime.log import RunLog, image_message
+from sotif.runtime.ranging import Ranger, RangedTrack
+from sotif.runtime.risk import RiskConfig, RiskTerms, Supervisor, perception_risk, ttc_risk
+from sotif.runtime.tracking import Tracker
+
+
+class FrameProvider(Protocol):
+    """Gives the camera frame of a step (BGR uint8), or ``None`` when no usable frame came."""
+
+    def __call__(self, step: int, t: float, ego_state: np.ndarray) -> np.ndarray | None: ...
+
+
+@dataclass(frozen=True)
+class Budgets:
+    """Per-stage time budgets (ms). A simulation step is not real time, so these are generous by
+    default; on a vehicle they follow from the frame period (33 ms at 30 Hz)."""
+
+    render_ms: float = 60.0
+    perception_ms: float = 80.0
+    tracking_ms: float = 10.0
+    planning_ms: float = 33.0
+    member_deadline_ms: float = 60.0
+
+
+@dataclass
+class StepRecord:
+    step: int
+    t: float
+    state: np.ndarray
+    objects: EnsembleObjects | None
+    ranged: list[RangedTrack]
+    risk: RiskTerms
+    state_name: str
+    target_speed: float
+    plan: PlanResult
+    timings_ms: dict[str, float]
+    faults: list[str]
+    transition: dict | None
+    truth: dict | None = None
+    image: np.ndarray | None = None   # kept only until the step is logged
+
+
+@dataclass
+class RunSummary:
+    steps: list[StepRecord] = field(default_factory=list)
+
+    @property
+    def t(self) -> np.ndarray:
+        return np.array([s.t for s in self.steps])
+
+    @property
+    def states(self) -> np.ndarray:
+        return np.array([s.state for s in self.steps])
+
+
+def _external_field(ego_x: float, ego_y: float, objects: Sequence[PlanningObject]) -> float:
+    """Peak-relative value of the nearest object field at the ego position, with the class-only
+    field size: how deep the vehicle is inside an object's zone, irrespective of uncertainty."""
+    from sotif.planning.field import FieldConfig, field_size
+
+    config = FieldConfig()
+    best = 0.0
+    for obj in objects:
+        length, width = field_size(obj.class_name, 0, False, config)
+        beta = object_field_exponent(ego_x - obj.x, ego_y - obj.y, obj.heading, length, width, config.shape)
+        best = max(best, float(math.exp(float(beta))))
+    return best
+
+
+class OnlineLoop:
+    """Wires the stages; :meth:`run` drives ``steps`` steps and logs every one."""
+
+    def __init__(self, *, ensemble: Ensemble, planner: Planner, plant: VehiclePlant, frames: FrameProvider,
+                 camera, lane_offset: float, nominal_speed: float, dt: float,
+                 tracker: Tracker | None = None, risk_config: RiskConfig = RiskConfig(),
+                 budgets: Budgets = Budgets(), faults: FaultInjector | None = None,
+                 log: RunLog | None = None, topic_prefix: str = "", camera_ahead_m: float = 1.0,
+                 truth: Callable[[float], dict] | None = None, jpeg_quality: int = 80,
+                 relevant_ahead_m: float = 60.0, relevant_margin_m: float = 2.0):
+        self.ensemble = ensemble
+        self.planner = planner
+        self.plant = plant
+        self.frames = frames
+        self.lane_offset = lane_offset
+        self.dt = dt
+        self.tracker = tracker or Tracker()
+        from sotif.runtime.ranging import RangingConfig
+
+        self.ranger = Ranger(camera, RangingConfig(camera_ahead_of_cg_m=camera_ahead_m))
+        self.supervisor = Supervisor(nominal_speed, risk_config)
+        self.budgets = budgets
+        self.faults = faults or FaultInjector()
+        self.log = log
+        self.prefix = topic_prefix.rstrip("/")
+        self.truth = truth
+        self.jpeg_quality = jpeg_quality
+        self.relevant_ahead_m = relevant_ahead_m
+        self.relevant_margin_m = relevant_margin_m
+        self.num_classes = len(ensemble.class_names)
+        self._rear = plant.params.length / 2
+        self.faults.install(ensemble)
+
+    # -------------------------------------------------------------------------------- stages
+    def _perceive(self, step: int, image: np.ndarray | None, faults: list[str]) -> EnsembleObjects | None:
+        if image is None:
+            faults.append("frame lost or corrupt: tracks coast with growing uncertainty")
+            return None
+        self.faults.set_step(step)
+        try:
+            dets, member_faults = self.ensemble.tolerant_member_candidates(
+                image, deadline_s=self.budgets.member_deadline_ms / 1e3)
+            faults += [f"member {f.member} {f.kind}: {f.message}" for f in member_faults]
+            c = self.ensemble.config
+            from sotif.perception.nms import nms
+
+            kept = [nms(d, c.iou_threshold, c.conf_threshold, c.agnostic, c.max_det) for d in dets]
+            return self.ensemble.merge(kept)
+        except Exception as exc:  # noqa: BLE001 - perception must never end the loop
+            faults.append(f"perception failed ({type(exc).__name__}: {exc}); frame treated as lost")
+            return None
+
+    def _planning_objects(self, ranged: Sequence[RangedTrack], state: np.ndarray) -> list[PlanningObject]:
+        """Tracks on or next to the road ahead become the planner's objects."""
+        out = []
+        road = self.planner.road
+        for r in ranged:
+            rel = (r.x - state[IX]) * math.cos(state[IPHI]) + (r.y - self.lane_offset - state[IY]) * math.sin(state[IPHI])
+            y = r.y - self.lane_offset
+            if rel < -self._rear - 1.0 or rel > self.relevant_ahead_m:
+                continue  # behind the vehicle, or too far to matter within the horizon
+            if not road.right_edge - self.relevant_margin_m <= y <= road.left_edge + self.relevant_margin_m:
+                continue  # off the road and its shoulders
+            name = r.track.class_name if r.track.class_name in PESOTIF_CLASSES else "person"
+            out.append(PlanningObject(name, r.x, r.y - self.lane_offset, r.heading, r.speed, r.track.level,
+                                      track_id=r.track.id))
+        return out
+
+    def _risk(self, state: np.ndarray, ranged: Sequence[RangedTrack], objects: Sequence[PlanningObject],
+              plan: PlanResult | None) -> RiskTerms:
+        ego_speed = float(state[IU])
+        rel = []
+        for obj in objects:
+            dx, dy = obj.x - state[IX], obj.y - state[IY]
+            c, s = math.cos(state[IPHI]), math.sin(state[IPHI])
+            rel.append((dx * c + dy * s - self._rear, -dx * s + dy * c, obj.speed * math.cos(obj.heading)))
+        ttc, _ = ttc_risk(ego_speed, rel, self.supervisor.config)
+        # A fallback is a planning failure; bounds the plan leans on are a milder sign of strain.
+        planning = 0.0 if plan is None else (1.0 if not plan.ok else 0.5 * min(1.0, plan.constraint_activity))
+        field_term = 0.5 * _external_field(state[IX], state[IY], objects)
+        relevant = {o.track_id for o in objects}
+        entropies = [r.track.entropy for r in ranged if r.track.id in relevant]
+        return RiskTerms(perception=perception_risk(entropies, self.num_classes),
+                         planning=planning, ttc=ttc, field=field_term)
+
+    # ---------------------------------------------------------------------------------- step
+    def step(self, step: int, state: np.ndarray, previous_plan: PlanResult | None) -> StepRecord:
+        t = step * self.dt
+        faults: list[str] = []
+        timings: dict[str, float] = {}
+
+        t0 = time.perf_counter()
+        self.faults.stall("render", step)
+        image = self.faults.corrupt_frame(step, self.frames(step, t, state))
+        timings["render"] = (time.perf_counter() - t0) * 1e3
+
+        t0 = time.perf_counter()
+        self.faults.stall("perception", step)
+        objects = self._perceive(step, image, faults)
+        timings["perception"] = (time.perf_counter() - t0) * 1e3
+
+        t0 = time.perf_counter()
+        self.faults.stall("tracking", step)
+        tracks = self.tracker.update(objects, t)
+        ranged = self.ranger.update([tr for tr in tracks if tr.misses == 0], t, float(state[IX]),
+                                    float(state[IY]) + self.lane_offset, float(state[IPHI]),
+                                    coasting=[tr for tr in tracks if tr.misses > 0])
+        planning_objects = self._planning_objects(ranged, state)
+        timings["tracking"] = (time.perf_counter() - t0) * 1e3
+
+        terms = self._risk(state, ranged, planning_objects, previous_plan)
+        transition = self.supervisor.step(t, terms, faults)
+        target_speed = self.supervisor.target_speed()
+
+        t0 = time.perf_counter()
+        self.faults.stall("planning", step)
+        with self.faults.planner_failure(self.planner, step):
+            plan = self.planner.step(state, planning_objects, target_speed)
+        timings["planning"] = (time.perf_counter() - t0) * 1e3
+        if not plan.ok:
+            faults.append(f"planner fallback: {plan.fallback_reason}")
+
+        for stage, limit in (("render", self.budgets.render_ms), ("perception", self.budgets.perception_ms),
+                             ("tracking", self.budgets.tracking_ms), ("planning", self.budgets.planning_ms)):
+            if timings[stage] > limit:
+                faults.append(f"stage {stage} over budget ({timings[stage]:.1f} ms > {limit:.0f} ms)")
+        record = StepRecord(step, t, state.copy(), objects, ranged, terms, self.supervisor.state, target_speed,
+                            plan, timings, faults, transition.record() if transition else None,
+                            self.truth(t) if self.truth else None, image)
+        return record
+
+    def run(self, steps: int, x0, progress: bool = True, desc: str = "loop") -> RunSummary:
+        if steps < 1:
+            raise InputError(f"steps must be >= 1, got {steps}")
+        state = np.asarray(x0, dtype=float).copy()
+        summary = RunSummary()
+        plan = None
+        for k in tqdm(range(steps), desc=desc, unit="step", disable=not progress):
+            record = self.step(k, state, plan)
+            plan = record.plan
+            summary.steps.append(record)
+            t0 = time.perf_counter()
+            state = self.plant.step(state, plan.command)
+            record.timings_ms["plant"] = (time.perf_counter() - t0) * 1e3
+            if self.log is not None:
+                self._log(record)
+                self.log.end_step()
+            record.image = None
+        return summary
+
+    # ----------------------------------------------------------------------------------- log
+    def _topic(self, name: str) -> str:
+        return f"{self.prefix}{name}"
+
+    def _log(self, r: StepRecord) -> None:
+        log, t = self.log, r.t
+        if r.image is not None:
+            ok, jpeg = cv2.imencode(".jpg", r.image, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+            if ok:
+                log.write(self._topic("/camera/image"), t, image_message(jpeg.tobytes(), t))
+        log.write(self._topic("/perception/objects"), t, {
+            "objects": r.objects.records() if r.objects is not None else [],
+            "class_names": list(self.ensemble.class_names), "members": len(self.ensemble),
+            "lost": r.objects is None})
+        log.write(self._topic("/tracks"), t, {"tracks": [dict(x.track.record(), **x.record()) for x in r.ranged]})
+        log.write(self._topic("/risk"), t, r.risk.record())
+        log.write(self._topic("/state"), t, {"state": r.state_name, "target_speed": r.target_speed,
+                                             "transition": r.transition})
+        p = r.plan
+        log.write(self._topic("/plan"), t, {
+            "status": p.status, "fallback_reason": p.fallback_reason, "force": p.F_xT, "steer": p.delta_f,
+            "solve_ms": p.solve_ms, "step_ms": p.step_ms, "cost": p.cost, "cost_terms": p.cost_terms,
+            "constraint_activity": p.constraint_activity,
+            "trajectory": [[round(float(x), 3), round(float(y), 3)] for x, y in p.predicted_states[:, [IX, IY]]]})
+        s = r.state
+        log.write(self._topic("/vehicle"), t, {"t": t, "u": s[0], "v": s[1], "r": s[2], "phi": s[3], "X": s[4],
+                                               "Y": s[5]})
+        log.write(self._topic("/timings"), t, {"stages_ms": {k: round(v, 3) for k, v in r.timings_ms.items()},
+                                               "over_budget": [f for f in r.faults if "over budget" in f]})
+        if r.truth is not None:
+            log.write(self._topic("/truth"), t, r.truth)
+        for fault in r.faults:
+            log.write(self._topic("/events"), t, {"kind": "fault", "message": fault})
+        if r.transition is not None:
+            log.write(self._topic("/events"), t, {"kind": "transition", "message": r.transition["reason"],
+                                                  **r.transition})
