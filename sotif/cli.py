@@ -270,6 +270,101 @@ def _add_synth(sub) -> None:
     t.set_defaults(func=train)
 
 
+# ------------------------------------------------------------------------- run / demo / replay
+def _add_loop_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("online loop")
+    g.add_argument("--solver", choices=["realtime", "reference"], default="realtime")
+    g.add_argument("--inject", nargs="+", default=[], metavar="FAULT",
+                   help="faults to inject, KIND@START[-STOP][:ARG] (steps), e.g. member_raise@10-20:2, "
+                        "member_nan@30:0, member_slow@5-6:1, corrupt_frame@40-44, mpc_failure@60-62, "
+                        "stage_overrun@70:tracking")
+    g.add_argument("--trigger", nargs="+", default=[], metavar="NAME:SEVERITY",
+                   help="trigger conditions over the whole run, e.g. rain:0.5")
+    g.add_argument("--seed", type=int, default=0, help="the world's random seed (backdrop, noise)")
+    g.add_argument("--duration", type=float, help="simulated time, s (default 5)")
+    g.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _loop_options(a: argparse.Namespace, planner: str = "puadm"):
+    from dataclasses import replace
+
+    from sotif.runtime.faults import Fault
+    from sotif.runtime.session import RunOptions
+    from sotif.scenario.sanitation import SanitationScenario
+    from sotif.scenario.world import SanitationWorld
+    from sotif.synth.triggers import Trigger, parse_trigger
+
+    triggers = []
+    for text in a.trigger:
+        name, severity = parse_trigger(text)
+        triggers.append(Trigger(name, 0.5 if severity is None else severity))
+    scenario = SanitationScenario() if a.duration is None else SanitationScenario(duration=a.duration)
+    world = SanitationWorld(scenario=scenario, triggers=tuple(triggers), seed=a.seed)
+    options = RunOptions(planner=planner, solver=a.solver, world=world,
+                         faults=tuple(Fault.parse(f) for f in a.inject), progress=not a.quiet)
+    return replace(options, source=getattr(a, "source", None))
+
+
+def _add_run(sub) -> None:
+    p = sub.add_parser("run", help="the online loop: perception in the loop, risk, degradation, planning")
+    p.add_argument("--scenario", default="sanitation-worker", help="scenario (sanitation-worker)")
+    p.add_argument("--planner", choices=["puadm", "baseline"], default="puadm")
+    p.add_argument("--source", help="a video or image folder instead of the synthetic world (open loop)")
+    p.add_argument("--out", required=True, help="output folder (run.mcap, report.html, annotated.mp4, summary.json)")
+    add_ensemble_arguments(p)
+    _add_loop_arguments(p)
+
+    def run(a):
+        from sotif.outputs import prepare_out_dir
+        from sotif.runtime.log import RunLog
+        from sotif.runtime.report import load_runs, write_outputs
+        from sotif.runtime.session import check_scenario, run_loop
+
+        check_scenario(a.scenario)
+        options = _loop_options(a, a.planner)
+        ensemble = ensemble_from_args(a)
+        out = prepare_out_dir(a.out)
+        with RunLog(out / "run.mcap") as log:
+            run_loop(ensemble, options, log, topic_prefix=f"/{a.planner}")
+        summary = write_outputs(load_runs(out / "run.mcap"), out, title=f"sotif run: {a.scenario} ({a.planner})")
+        _print_json(summary["runs"])
+    p.set_defaults(func=run)
+
+
+def _add_demo(sub) -> None:
+    p = sub.add_parser("demo", help="what `make demo` runs: the closed-loop scenario for both planners, "
+                                    "the four scripted cases, and the report")
+    p.add_argument("--out", required=True, help="output folder")
+    add_ensemble_arguments(p)
+    _add_loop_arguments(p)
+
+    def run(a):
+        from sotif.runtime.demo import run_demo
+
+        summary = run_demo(a.out, lambda: ensemble_from_args(a), options=_loop_options(a), progress=not a.quiet)
+        out = Path(a.out)
+        for name, s in summary["runs"].items():
+            print(f"{name:9s} max offset {s['max_lateral_offset_m']:.2f} m, min lateral clearance "
+                  f"{s['min_lateral_clearance_m']} m, collision {s['collision']}, final state {s['final_state']}")
+        print(f"report: {out / 'report.html'}  video: {out / 'annotated.mp4'}  log: {out / 'run.mcap'}")
+    p.set_defaults(func=run)
+
+
+def _add_replay(sub) -> None:
+    p = sub.add_parser("replay", help="regenerate the plots, annotated video and report from a run log")
+    p.add_argument("log", help="a run.mcap written by `sotif run` or `sotif demo`")
+    p.add_argument("--out", required=True, help="output folder")
+
+    def run(a):
+        from sotif.outputs import prepare_out_dir
+        from sotif.runtime.report import load_runs, write_outputs
+
+        runs = load_runs(a.log)
+        summary = write_outputs(runs, prepare_out_dir(a.out), title=f"sotif replay: {Path(a.log).name}")
+        _print_json(summary["runs"])
+    p.set_defaults(func=run)
+
+
 # --------------------------------------------------------------------------------------- bench
 # Each benchmark adds its own parser under `sotif bench`; its func returns a JSON-ready dict.
 def _bench_postprocess(bench) -> None:
@@ -393,7 +488,8 @@ def _add_simulate(sub) -> None:
     s.set_defaults(func=run)
 
 
-SUBCOMMANDS: list[Callable] = [_add_detect, _add_synth, _add_evaluate, _add_simulate, _add_bench]
+SUBCOMMANDS: list[Callable] = [_add_detect, _add_synth, _add_evaluate, _add_simulate, _add_run, _add_demo,
+                               _add_replay, _add_bench]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -274,7 +274,7 @@ class OnlineLoop:
         p = r.plan
         log.write(self._topic("/plan"), t, {
             "status": p.status, "fallback_reason": p.fallback_reason, "force": p.F_xT, "steer": p.delta_f,
-            "solve_ms": p.solve_ms, "step_ms": p.step_ms, "cost": p.cost, "cost_terms": p.cost_terms,
+            "solve_ms": p.solve_ms, "solve_cpu_ms": p.solve_cpu_ms, "step_ms": p.step_ms, "cost": p.cost, "cost_terms": p.cost_terms,
             "constraint_activity": p.constraint_activity,
             "trajectory": [[round(float(x), 3), round(float(y), 3)] for x, y in p.predicted_states[:, [IX, IY]]]})
         s = r.state

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Sequence
 
 from sotif.errors import InputError
@@ -76,6 +76,14 @@ def run_loop(ensemble: Ensemble, options: RunOptions, log: RunLog | None, topic_
                       nominal_speed=scenario.ego_speed, dt=scenario.dt, risk_config=options.risk,
                       budgets=options.budgets, faults=FaultInjector(options.faults), log=log,
                       topic_prefix=topic_prefix, camera_ahead_m=CAMERA_AHEAD_M, truth=truth)
+    if log is not None:
+        log.write(f"{topic_prefix}/run", 0.0, {
+            "planner": options.planner, "solver": options.solver, "dt": scenario.dt,
+            "scenario": asdict(scenario) if options.source is None else None,
+            "postures": [list(p) for p in options.world.postures] if options.source is None else [],
+            "source": options.source, "thresholds": list(ensemble.config.thresholds),
+            "members": ensemble.member_names, "class_names": list(ensemble.class_names),
+            "faults": [asdict(f) for f in options.faults]})
     return loop.run(steps, scenario.initial_state(), progress=options.progress,
                     desc=f"{options.planner} loop")
 

@@ -1,0 +1,353 @@
+"""Everything a person looks at after a run, rebuilt from the run log alone (``sotif replay``).
+
+From an MCAP log: the Fig. 9 plots of every run in it, the worker's entropy over time (Fig. 5),
+the risk and supervisor-state timeline, the annotated video and a strip of annotated frames, the
+per-planner summary, and one self-contained ``report.html`` holding all of it.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import cv2
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402 - the backend must be chosen first
+import numpy as np  # noqa: E402
+
+from sotif.errors import InputError  # noqa: E402
+from sotif.perception.nms import box_iou  # noqa: E402
+from sotif.perception.render import VideoWriter, draw_objects  # noqa: E402
+from sotif.perception.types import EnsembleObjects  # noqa: E402
+from sotif.runtime.log import read_log  # noqa: E402
+from sotif.scenario.closed_loop import Trace  # noqa: E402
+from sotif.scenario.plots import plot_fig9  # noqa: E402
+from sotif.scenario.sanitation import SanitationScenario, summarize  # noqa: E402
+
+STATE_COLOURS = {"nominal": "#2ca02c", "degraded": "#ff7f0e", "minimal_risk": "#d62728"}
+_VEHICLE_KEYS = ("u", "v", "r", "phi", "X", "Y")
+
+
+@dataclass
+class RunData:
+    """One run's messages, by topic, in step order."""
+
+    name: str
+    info: dict[str, Any] = field(default_factory=dict)
+    t: list[float] = field(default_factory=list)
+    vehicle: list[dict] = field(default_factory=list)
+    plan: list[dict] = field(default_factory=list)
+    state: list[dict] = field(default_factory=list)
+    risk: list[dict] = field(default_factory=list)
+    objects: list[dict] = field(default_factory=list)
+    tracks: list[dict] = field(default_factory=list)
+    truth: list[dict] = field(default_factory=list)
+    images: dict[float, bytes] = field(default_factory=dict)
+    events: list[tuple[float, dict]] = field(default_factory=list)
+    timings: list[dict] = field(default_factory=list)
+
+    @property
+    def steps(self) -> int:
+        return len(self.plan)
+
+    def trace(self) -> Trace:
+        n = self.steps
+        states = np.array([[v[k] for k in _VEHICLE_KEYS] for v in self.vehicle[:n]])
+        commands = np.array([[p["force"], p["steer"]] for p in self.plan[:n]])
+        return Trace(t=np.array(self.t[:n]), states=states, commands=commands, final_state=states[-1],
+                     solve_ms=np.array([p["solve_ms"] for p in self.plan]),
+                     solve_cpu_ms=np.array([p.get("solve_cpu_ms", np.nan) for p in self.plan]),
+                     step_ms=np.array([p["step_ms"] for p in self.plan]), status=[p["status"] for p in self.plan],
+                     fallback_reasons=[p.get("fallback_reason") for p in self.plan], objects=[[] for _ in range(n)],
+                     planner=self.name, solver=self.info.get("solver", ""))
+
+    def scenario(self) -> SanitationScenario:
+        return SanitationScenario.from_mapping(self.info.get("scenario", {}), source=f"run {self.name} info")
+
+
+def load_runs(path: str | Path) -> dict[str, RunData]:
+    """Group a log's messages by run (the topic prefix, e.g. ``/puadm/...``); only complete steps."""
+    runs: dict[str, RunData] = {}
+    for topic, t, msg in read_log(path):
+        parts = topic.strip("/").split("/")
+        known = {"camera", "perception", "tracks", "risk", "state", "plan", "vehicle", "timings", "events", "truth", "run"}
+        name, rest = ("run", parts) if parts[0] in known else (parts[0], parts[1:])
+        run = runs.setdefault(name, RunData(name))
+        key = "/".join(rest)
+        if key == "run":
+            run.info = msg
+        elif key == "camera/image":
+            run.images[round(t, 6)] = base64.b64decode(msg["data"])
+        elif key == "perception/objects":
+            run.objects.append(msg)
+        elif key == "tracks":
+            run.tracks.append(msg)
+        elif key == "vehicle":
+            run.t.append(t)
+            run.vehicle.append(msg)
+        elif key == "events":
+            run.events.append((t, msg))
+        elif key in ("plan", "state", "risk", "truth", "timings"):
+            getattr(run, key).append(msg)
+    # A killed run can end mid-step: keep the steps whose plan (logged after the plant step) exists.
+    for run in runs.values():
+        n = min(len(run.plan), len(run.vehicle))
+        for key in ("t", "vehicle", "plan", "state", "risk", "objects", "tracks"):
+            setattr(run, key, getattr(run, key)[:n])
+    if not runs or not any(r.steps for r in runs.values()):
+        raise InputError("the log holds no complete loop step", source=str(path))
+    return runs
+
+
+def worker_track(run: RunData) -> list[dict | None]:
+    """Per step, the track on the worker (best IoU with the rendered worker box), if any."""
+    out: list[dict | None] = []
+    for k in range(run.steps):
+        truth = run.truth[k] if k < len(run.truth) else None
+        tracks = run.tracks[k]["tracks"] if k < len(run.tracks) else []
+        if not truth or truth.get("worker_box") is None or not tracks:
+            out.append(None)
+            continue
+        iou = box_iou(np.array([truth["worker_box"]]), np.array([tr["box"] for tr in tracks]))[0]
+        best = int(np.argmax(iou))
+        out.append(tracks[best] if iou[best] >= 0.2 else None)
+    return out
+
+
+def entropy_by_posture(run: RunData) -> dict[str, dict]:
+    """Mean filtered entropy and traffic-cone share of the worker's track per posture."""
+    rows: dict[str, list[dict]] = {}
+    for k, tr in enumerate(worker_track(run)):
+        if tr is None or k >= len(run.truth) or not run.truth[k]:
+            continue
+        rows.setdefault(run.truth[k]["posture"], []).append(tr)
+    return {p: {"frames": len(v), "mean_filtered_entropy": round(float(np.mean([x["entropy"] for x in v])), 4),
+                "mean_raw_entropy": round(float(np.mean([x["raw_entropy"] for x in v])), 4),
+                "traffic_cone_share": round(float(np.mean([x["class"] == "traffic_cone" for x in v])), 4)}
+            for p, v in rows.items()}
+
+
+def run_summary(run: RunData) -> dict:
+    trace = run.trace()
+    summary: dict[str, Any] = {}
+    if run.info.get("scenario") is not None and run.truth:
+        summary.update(summarize(trace, run.scenario()))
+    else:
+        summary.update({"steps": run.steps, "fallback_steps": trace.fallback_steps})
+    faults = [e for _, e in run.events if e.get("kind") == "fault"]
+    summary["transitions"] = [e for _, e in run.events if e.get("kind") == "transition"]
+    summary["fault_events"] = len(faults)
+    summary["final_state"] = run.state[-1]["state"] if run.state else None
+    summary["worker_entropy_by_posture"] = entropy_by_posture(run)
+    stages = {}
+    for stage in ("render", "perception", "tracking", "planning", "plant"):
+        values = [t["stages_ms"][stage] for t in run.timings if stage in t.get("stages_ms", {})]
+        if values:
+            stages[stage] = round(float(np.median(values)), 3)
+    summary["stage_ms_median"] = stages
+    return summary
+
+
+# ----------------------------------------------------------------------------------- figures
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def entropy_figure(runs: Mapping[str, RunData], thresholds: Sequence[float]) -> bytes:
+    """Fig. 5: the worker's E* over time, raw and filtered, with the posture script shaded."""
+    fig, ax = plt.subplots(figsize=(9, 3.6), constrained_layout=True)
+    first = next(iter(runs.values()))
+    if first.truth:
+        postures = [tr["posture"] for tr in first.truth]
+        start = 0
+        for k in range(1, len(postures) + 1):
+            if k == len(postures) or postures[k] != postures[start]:
+                ax.axvspan(first.t[start], first.t[min(k, len(first.t) - 1)], alpha=0.08 + 0.08 * (start % 2),
+                           color="gray")
+                ax.text(first.t[start], 0.02, postures[start], transform=ax.get_xaxis_transform(), fontsize=8)
+                start = k
+    for name, run in runs.items():
+        wt = worker_track(run)
+        t = np.array(run.t)
+        filtered = np.array([np.nan if w is None else w["entropy"] for w in wt])
+        raw = np.array([np.nan if w is None else w["raw_entropy"] for w in wt])
+        line, = ax.plot(t, filtered, lw=2, label=f"{name}: filtered E*")
+        ax.plot(t, raw, lw=0.8, alpha=0.6, color=line.get_color(), label=f"{name}: per-frame E*")
+    for th, label in zip(thresholds, ("θ_lm", "θ_mh")):
+        ax.axhline(th, color="k", ls="--", lw=0.8)
+        ax.text(t[-1] if len(t) else 0, th, f" {label}", va="bottom", fontsize=8)
+    ax.set(xlabel="t (s)", ylabel="SOTIF entropy E*", title="The worker's SOTIF entropy (cf. Fig. 5)")
+    ax.legend(fontsize=7, loc="upper left")
+    ax.grid(alpha=0.3)
+    return _png(fig)
+
+
+def risk_figure(runs: Mapping[str, RunData]) -> bytes:
+    fig, axes = plt.subplots(len(runs), 1, figsize=(9, 2.4 * len(runs)), constrained_layout=True, squeeze=False)
+    for ax, (name, run) in zip(axes[:, 0], runs.items()):
+        t = np.array(run.t)
+        for key, style in (("overall", dict(color="k", lw=2)), ("inherent", dict(color="tab:purple")),
+                           ("external", dict(color="tab:orange"))):
+            ax.plot(t, [r[key] for r in run.risk], label=key, **style)
+        for k, s in enumerate(run.state):
+            if k + 1 < len(t):
+                ax.axvspan(t[k], t[k + 1], color=STATE_COLOURS.get(s["state"], "gray"), alpha=0.15, lw=0)
+        ax.set(ylim=(0, 1.05), ylabel="risk", title=f"{name}: risk and supervisor state "
+                                                      "(green nominal, orange degraded, red minimal risk)")
+        ax.legend(fontsize=7, loc="upper left")
+    axes[-1, 0].set_xlabel("t (s)")
+    return _png(fig)
+
+
+def annotated_frames(run: RunData) -> list[tuple[float, np.ndarray]]:
+    """Every logged camera frame drawn Fig-10 style, with the loop's state in the corner."""
+    out = []
+    for k in range(run.steps):
+        t = run.t[k]
+        jpeg = run.images.get(round(t, 6))
+        if jpeg is None:
+            continue
+        image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+        msg = run.objects[k]
+        objects = EnsembleObjects.from_records(msg["objects"], msg["members"], msg["class_names"],
+                                               num_classes=len(msg["class_names"]))
+        picture = draw_objects(image, objects, scale=0.32)
+        state, risk = run.state[k], run.risk[k]
+        text = f"{run.name} t={t:.2f}s {state['state']} R={risk['overall']:.2f} v={run.vehicle[k]['u']:.1f}"
+        cv2.rectangle(picture, (0, 0), (picture.shape[1], 14), (0, 0, 0), -1)
+        cv2.putText(picture, text, (3, 10), cv2.FONT_HERSHEY_SIMPLEX, 0.33,
+                    (255, 255, 255), 1, cv2.LINE_AA)
+        out.append((t, picture))
+    return out
+
+
+def frame_strip(frames: Sequence[tuple[float, np.ndarray]], count: int = 6) -> np.ndarray | None:
+    if not frames:
+        return None
+    picks = np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(int)
+    tiles = [frames[i][1] for i in picks]
+    h, w = tiles[0].shape[:2]
+    cols = 3
+    rows = -(-len(tiles) // cols)
+    canvas = np.zeros((rows * h, cols * w, 3), np.uint8)
+    for i, tile in enumerate(tiles):
+        r, c = divmod(i, cols)
+        canvas[r * h:(r + 1) * h, c * w:(c + 1) * w] = cv2.resize(tile, (w, h))
+    return canvas
+
+
+# ------------------------------------------------------------------------------------ report
+def _img_tag(png: bytes, alt: str) -> str:
+    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{base64.b64encode(png).decode()}">'
+
+
+def _table(rows: Sequence[Sequence[Any]], header: Sequence[str]) -> str:
+    head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(_fmt(v))}</td>" for v in row) + "</tr>" for row in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _fmt(value: Any) -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, float):
+        return f"{value:.3f}"
+    return str(value)
+
+
+SUMMARY_KEYS = ("max_lateral_offset_m", "min_distance_m", "min_lateral_clearance_m", "evasion_onset_s", "collision",
+                "solve_ms_median", "solve_ms_p99", "fallback_steps", "fault_events", "final_state")
+
+
+def write_outputs(runs: Mapping[str, RunData], out: Path, *, title: str, cases: Mapping[str, dict] | None = None,
+                  case_figures: Mapping[str, Path] | None = None, video: bool = True) -> dict:
+    """Plots, annotated video(s), summary.json and report.html under ``out``; returns the summary."""
+    out.mkdir(parents=True, exist_ok=True)
+    summary: dict[str, Any] = {"runs": {name: run_summary(run) for name, run in runs.items()}}
+    if cases:
+        summary["cases"] = cases
+    first = next(iter(runs.values()))
+    thresholds = first.info.get("thresholds", (1.2, 1.6))
+    figures: list[tuple[str, bytes]] = []
+    with_scenario = {n: r for n, r in runs.items() if r.info.get("scenario") is not None and r.truth}
+    if with_scenario:
+        fig9 = plot_fig9({n: r.trace() for n, r in with_scenario.items()}, first.scenario(),
+                         out / "fig9_closed_loop.png", f"{title}: closed loop with the ensemble in the loop",
+                         [(t, p) for t, p in first.info.get("postures", []) if t > 0])
+        figures.append(("Fig. 9 (closed loop): trajectory, speed, force, steering", fig9.read_bytes()))
+        entropy_png = entropy_figure(with_scenario, thresholds)
+        (out / "entropy.png").write_bytes(entropy_png)
+        figures.append(("The worker's SOTIF entropy over time (cf. Fig. 5)", entropy_png))
+    risk_png = risk_figure(runs)
+    (out / "risk.png").write_bytes(risk_png)
+    figures.append(("Risk and supervisor state", risk_png))
+    strips = []
+    for i, (name, run) in enumerate(runs.items()):
+        frames = annotated_frames(run)
+        if video and frames:
+            writer = VideoWriter(out / ("annotated.mp4" if i == 0 else f"annotated-{name}.mp4"),
+                                 fps=1.0 / max(run.info.get("dt", 0.033), 1e-3))
+            for _, picture in frames:
+                writer.write(picture)
+            writer.close()
+        strip = frame_strip(frames)
+        if strip is not None:
+            ok, png = cv2.imencode(".png", strip)
+            strips.append((f"{name}: annotated frames", png.tobytes()))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_jsonable) + "\n")
+    (out / "report.html").write_text(_html(title, summary, figures, strips, runs, case_figures or {}), encoding="utf-8")
+    return summary
+
+
+def _jsonable(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(type(value).__name__)
+
+
+def _html(title: str, summary: dict, figures, strips, runs: Mapping[str, RunData], case_figures) -> str:
+    run_rows = [[name] + [s.get(k) for k in SUMMARY_KEYS] for name, s in summary["runs"].items()]
+    parts = [f"<h1>{html.escape(title)}</h1>",
+             "<h2>Summary</h2>", _table(run_rows, ["run"] + list(SUMMARY_KEYS))]
+    posture_rows = [[name, p, v["frames"], v["mean_filtered_entropy"], v["mean_raw_entropy"], v["traffic_cone_share"]]
+                    for name, s in summary["runs"].items() for p, v in s["worker_entropy_by_posture"].items()]
+    if posture_rows:
+        parts += ["<h2>The worker by posture</h2>",
+                  _table(posture_rows, ["run", "posture", "frames", "mean filtered E*", "mean per-frame E*",
+                                        "share labelled traffic_cone"])]
+    for caption, png in figures:
+        parts += [f"<h2>{html.escape(caption)}</h2>", _img_tag(png, caption)]
+    for caption, png in strips:
+        parts += [f"<h2>{html.escape(caption)}</h2>", _img_tag(png, caption)]
+    if summary.get("cases"):
+        rows = []
+        for case, s in summary["cases"].items():
+            for planner in ("baseline", "puadm"):
+                if planner in s:
+                    rows.append([case, planner] + [s[planner].get(k) for k in SUMMARY_KEYS[:7]])
+        parts += ["<h2>The paper's four scripted cases (Fig. 9)</h2>",
+                  _table(rows, ["case", "planner"] + list(SUMMARY_KEYS[:7]))]
+        for case, path in case_figures.items():
+            parts.append(_img_tag(Path(path).read_bytes(), f"case {case}"))
+    events = [(name, t, e) for name, run in runs.items() for t, e in run.events if e.get("kind") == "transition"]
+    faults = {name: sum(1 for _, e in run.events if e.get("kind") == "fault") for name, run in runs.items()}
+    parts += ["<h2>State transitions</h2>",
+              _table([[n, round(t, 3), e.get("from"), e.get("to"), e.get("reason")] for n, t, e in events],
+                     ["run", "t (s)", "from", "to", "reason"]),
+              f"<p>Fault events logged: {html.escape(json.dumps(faults))}</p>"]
+    style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}"
+             "table{border-collapse:collapse;margin:1em 0;font-size:13px}"
+             "td,th{border:1px solid #bbb;padding:3px 7px;text-align:right}th{background:#eee}"
+             "img{max-width:100%;border:1px solid #ddd;margin:.5em 0}")
+    return (f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+            f"<style>{style}</style></head><body>{''.join(parts)}</body></html>\n")
