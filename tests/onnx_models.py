@@ -13,11 +13,13 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 
 
-def constant_head_model(path: Path, head: np.ndarray, *, imgsz: int = 64, metadata: dict | None = None,
-                        dynamic: bool = False) -> Path:
+def constant_head_model(path: Path, head: np.ndarray, *, imgsz: int | tuple[int, int] = 64,
+                        metadata: dict | None = None, dynamic: bool = False) -> Path:
     head = np.asarray(head, dtype=np.float32)
-    h = w = "H" if dynamic else imgsz
-    inp = helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, h, "W" if dynamic else w])
+    h, w = (imgsz, imgsz) if isinstance(imgsz, int) else imgsz
+    if dynamic:
+        h, w = "H", "W"
+    inp = helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, h, w])
     out_shape = ["B"] + ["N"] * (head.ndim - 1) if dynamic else list(head.shape)
     out = helper.make_tensor_value_info("output0", TensorProto.FLOAT, out_shape)
     nodes = [

@@ -17,6 +17,7 @@ the run log; no fault ends the loop:
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass, field
@@ -206,7 +207,8 @@ class OnlineLoop:
 
         t0 = time.perf_counter()
         self.faults.stall("tracking", step)
-        tracks = self.tracker.update(objects, t)
+        # Snapshots: the tracker mutates its tracks, the step record must keep this step's values.
+        tracks = [copy.copy(tr) for tr in self.tracker.update(objects, t)]
         ranged = self.ranger.update([tr for tr in tracks if tr.misses == 0], t, float(state[IX]),
                                     float(state[IY]) + self.lane_offset, float(state[IPHI]),
                                     coasting=[tr for tr in tracks if tr.misses > 0])
