@@ -433,7 +433,20 @@ def _bench_builtin(bench) -> None:
     p.set_defaults(bench=run)
 
 
-BENCHMARKS: list[Callable] = [_bench_postprocess, _bench_evaluate, _bench_mpc, _bench_render, _bench_builtin]
+def _bench_loop(bench) -> None:
+    p = bench.add_parser("loop", help="the whole online loop: steps per second and per-stage medians")
+    add_ensemble_arguments(p)
+    p.add_argument("--duration", type=float, default=3.0, help="simulated seconds (default 3)")
+    p.add_argument("--log", metavar="RUN.mcap", help="also write the run log (measures logging too)")
+
+    def run(a):
+        from sotif.benchmarks.loop import run
+        return run(ensemble_from_args(a), duration_s=a.duration, log_path=a.log)
+    p.set_defaults(bench=run)
+
+
+BENCHMARKS: list[Callable] = [_bench_postprocess, _bench_evaluate, _bench_mpc, _bench_render, _bench_builtin,
+                              _bench_loop]
 
 
 def _add_bench(sub) -> None:
