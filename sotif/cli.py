@@ -119,8 +119,6 @@ def _evaluation_arguments(p: argparse.ArgumentParser) -> None:
                    help="score saved detections instead of running the models")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--match-iou", type=float, default=0.5, help="IoU for a result to match ground truth")
-    p.add_argument("--warn", choices=["medium", "high"], default="medium",
-                   help="lowest uncertainty level that counts as warned (default: medium, i.e. medium+high)")
     p.add_argument("--misses", choices=["inaccurate", "ignore"], default="inaccurate",
                    help="count a missed ground-truth object as an inaccurate, certain result (default)")
     p.add_argument("--lenient", action="store_true",
@@ -129,17 +127,17 @@ def _evaluation_arguments(p: argparse.ArgumentParser) -> None:
     add_ensemble_arguments(p)
 
 
-def _score(a):
+def _score(a, warn: str = "medium"):
     """The dataset scored as the arguments say (saved detections, or the ensemble run on it)."""
     from sotif.evaluation.pesotif import score_dataset
     from sotif.evaluation.protocol import MatchRule
-    from sotif.perception.detect import prepare_out_dir
+    from sotif.outputs import prepare_out_dir
     from sotif.perception.entropy import validate_thresholds
 
     if a.detections and (a.models or a.ensemble):
         raise InputError("--detections scores saved results; it cannot be combined with --models/--ensemble")
     try:
-        rule = MatchRule(a.match_iou, a.warn, a.misses)
+        rule = MatchRule(a.match_iou, warn, a.misses)
     except ValueError as exc:
         raise InputError(str(exc)) from None
     out = prepare_out_dir(a.out)
@@ -170,12 +168,14 @@ def _add_evaluate(sub) -> None:
 
     q = ev.add_parser("pesotif", help="ACR, FAR, CQS, UQS, mAP and AUROC with a report")
     _evaluation_arguments(q)
+    q.add_argument("--warn", choices=["medium", "high"], default="medium",
+                   help="lowest uncertainty level that counts as warned (default: medium, i.e. medium+high)")
     q.add_argument("--worst", type=int, default=12, help="worst frames drawn in the report")
 
     def pesotif(a):
         from sotif.evaluation.report import write_report
 
-        evaluation, out, inputs = _score(a)
+        evaluation, out, inputs = _score(a, a.warn)
         paths = write_report(evaluation, out, worst=a.worst, inputs=inputs)
         m = evaluation.metrics
         print(" ".join(f"{k}={'null' if m[k] is None else format(m[k], '.4f')}"
@@ -184,16 +184,17 @@ def _add_evaluate(sub) -> None:
               f"{paths['metrics']}, {paths['html']}")
     q.set_defaults(func=pesotif)
 
-    c = ev.add_parser("calibrate", help="θ_lm/θ_mh that maximise CQS under a FAR ceiling")
+    c = ev.add_parser("calibrate", help="θ_lm/θ_mh that maximise CQS, with a FAR ceiling on high warnings")
     _evaluation_arguments(c)
-    c.add_argument("--far-ceiling", type=float, default=0.15, help="highest acceptable FAR (default 0.15)")
+    c.add_argument("--far-ceiling", type=float, default=0.15,
+                   help="highest acceptable FAR of high-level warnings (default 0.15)")
 
     def calibrate(a):
         from sotif.evaluation.calibration import calibrate as run_calibration
         from sotif.evaluation.report import plot_acr_far
 
         evaluation, out, _ = _score(a)
-        result = run_calibration(evaluation.results, evaluation.rule, a.far_ceiling)
+        result = run_calibration(evaluation.results, a.far_ceiling)
         path = out / "thresholds.json"
         path.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
         lm, mh = result["thresholds"]
@@ -269,6 +270,101 @@ def _add_synth(sub) -> None:
     t.set_defaults(func=train)
 
 
+# ------------------------------------------------------------------------- run / demo / replay
+def _add_loop_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("online loop")
+    g.add_argument("--solver", choices=["realtime", "reference"], default="realtime")
+    g.add_argument("--inject", nargs="+", default=[], metavar="FAULT",
+                   help="faults to inject, KIND@START[-STOP][:ARG] (steps), e.g. member_raise@10-20:2, "
+                        "member_nan@30:0, member_slow@5-6:1, corrupt_frame@40-44, mpc_failure@60-62, "
+                        "stage_overrun@70:tracking")
+    g.add_argument("--trigger", nargs="+", default=[], metavar="NAME:SEVERITY",
+                   help="trigger conditions over the whole run, e.g. rain:0.5")
+    g.add_argument("--seed", type=int, default=0, help="the world's random seed (backdrop, noise)")
+    g.add_argument("--duration", type=float, help="simulated time, s (default 5)")
+    g.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _loop_options(a: argparse.Namespace, planner: str = "puadm"):
+    from dataclasses import replace
+
+    from sotif.runtime.faults import Fault
+    from sotif.runtime.session import RunOptions
+    from sotif.scenario.sanitation import SanitationScenario
+    from sotif.scenario.world import SanitationWorld
+    from sotif.synth.triggers import Trigger, parse_trigger
+
+    triggers = []
+    for text in a.trigger:
+        name, severity = parse_trigger(text)
+        triggers.append(Trigger(name, 0.5 if severity is None else severity))
+    scenario = SanitationScenario() if a.duration is None else SanitationScenario(duration=a.duration)
+    world = SanitationWorld(scenario=scenario, triggers=tuple(triggers), seed=a.seed)
+    options = RunOptions(planner=planner, solver=a.solver, world=world,
+                         faults=tuple(Fault.parse(f) for f in a.inject), progress=not a.quiet)
+    return replace(options, source=getattr(a, "source", None))
+
+
+def _add_run(sub) -> None:
+    p = sub.add_parser("run", help="the online loop: perception in the loop, risk, degradation, planning")
+    p.add_argument("--scenario", default="sanitation-worker", help="scenario (sanitation-worker)")
+    p.add_argument("--planner", choices=["puadm", "baseline"], default="puadm")
+    p.add_argument("--source", help="a video or image folder instead of the synthetic world (open loop)")
+    p.add_argument("--out", required=True, help="output folder (run.mcap, report.html, annotated.mp4, summary.json)")
+    add_ensemble_arguments(p)
+    _add_loop_arguments(p)
+
+    def run(a):
+        from sotif.outputs import prepare_out_dir
+        from sotif.runtime.log import RunLog
+        from sotif.runtime.report import load_runs, write_outputs
+        from sotif.runtime.session import check_scenario, run_loop
+
+        check_scenario(a.scenario)
+        options = _loop_options(a, a.planner)
+        ensemble = ensemble_from_args(a)
+        out = prepare_out_dir(a.out)
+        with RunLog(out / "run.mcap") as log:
+            run_loop(ensemble, options, log, topic_prefix=f"/{a.planner}")
+        summary = write_outputs(load_runs(out / "run.mcap"), out, title=f"sotif run: {a.scenario} ({a.planner})")
+        _print_json(summary["runs"])
+    p.set_defaults(func=run)
+
+
+def _add_demo(sub) -> None:
+    p = sub.add_parser("demo", help="what `make demo` runs: the closed-loop scenario for both planners, "
+                                    "the four scripted cases, and the report")
+    p.add_argument("--out", required=True, help="output folder")
+    add_ensemble_arguments(p)
+    _add_loop_arguments(p)
+
+    def run(a):
+        from sotif.runtime.demo import run_demo
+
+        summary = run_demo(a.out, lambda: ensemble_from_args(a), options=_loop_options(a), progress=not a.quiet)
+        out = Path(a.out)
+        for name, s in summary["runs"].items():
+            print(f"{name:9s} max offset {s['max_lateral_offset_m']:.2f} m, min lateral clearance "
+                  f"{s['min_lateral_clearance_m']} m, collision {s['collision']}, final state {s['final_state']}")
+        print(f"report: {out / 'report.html'}  video: {out / 'annotated.mp4'}  log: {out / 'run.mcap'}")
+    p.set_defaults(func=run)
+
+
+def _add_replay(sub) -> None:
+    p = sub.add_parser("replay", help="regenerate the plots, annotated video and report from a run log")
+    p.add_argument("log", help="a run.mcap written by `sotif run` or `sotif demo`")
+    p.add_argument("--out", required=True, help="output folder")
+
+    def run(a):
+        from sotif.outputs import prepare_out_dir
+        from sotif.runtime.report import load_runs, write_outputs
+
+        runs = load_runs(a.log)
+        summary = write_outputs(runs, prepare_out_dir(a.out), title=f"sotif replay: {Path(a.log).name}")
+        _print_json(summary["runs"])
+    p.set_defaults(func=run)
+
+
 # --------------------------------------------------------------------------------------- bench
 # Each benchmark adds its own parser under `sotif bench`; its func returns a JSON-ready dict.
 def _bench_postprocess(bench) -> None:
@@ -281,6 +377,31 @@ def _bench_postprocess(bench) -> None:
     def run(a):
         from sotif.benchmarks.postprocess import run
         return run(members=a.members, boxes=a.boxes, classes=a.classes, repeats=a.repeats)
+    p.set_defaults(bench=run)
+
+
+def _bench_evaluate(bench) -> None:
+    p = bench.add_parser("evaluate", help="PeSOTIF scoring of synthetic frames from saved detections")
+    p.add_argument("--frames", type=int, default=1000)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--no-report", action="store_true", help="time the scoring only")
+
+    def run(a):
+        from sotif.benchmarks.evaluate import run
+        return run(frames=a.frames, repeats=a.repeats, report=not a.no_report)
+    p.set_defaults(bench=run)
+
+
+def _bench_mpc(bench) -> None:
+    p = bench.add_parser("mpc", help="MPC solve time per step: real-time (OSQP) vs reference (IPOPT) solver")
+    p.add_argument("--horizon", type=int, default=30, help="prediction horizon N_p (steps)")
+    p.add_argument("--control-horizon", type=int, default=10, help="control horizon N_c (steps)")
+    p.add_argument("--cases", type=int, nargs="+", choices=[1, 2, 3, 4], default=[1, 2, 3, 4],
+                   help="sanitation-worker cases to run")
+
+    def run(a):
+        from sotif.benchmarks.mpc import run
+        return run(horizon=a.horizon, control_horizon=a.control_horizon, cases=a.cases)
     p.set_defaults(bench=run)
 
 
@@ -312,7 +433,20 @@ def _bench_builtin(bench) -> None:
     p.set_defaults(bench=run)
 
 
-BENCHMARKS: list[Callable] = [_bench_postprocess, _bench_render, _bench_builtin]
+def _bench_loop(bench) -> None:
+    p = bench.add_parser("loop", help="the whole online loop: steps per second and per-stage medians")
+    add_ensemble_arguments(p)
+    p.add_argument("--duration", type=float, default=3.0, help="simulated seconds (default 3)")
+    p.add_argument("--log", metavar="RUN.mcap", help="also write the run log (measures logging too)")
+
+    def run(a):
+        from sotif.benchmarks.loop import run
+        return run(ensemble_from_args(a), duration_s=a.duration, log_path=a.log)
+    p.set_defaults(bench=run)
+
+
+BENCHMARKS: list[Callable] = [_bench_postprocess, _bench_evaluate, _bench_mpc, _bench_render, _bench_builtin,
+                              _bench_loop]
 
 
 def _add_bench(sub) -> None:
@@ -323,7 +457,52 @@ def _add_bench(sub) -> None:
     p.set_defaults(func=lambda a: _print_json(a.bench(a)))
 
 
-SUBCOMMANDS: list[Callable] = [_add_detect, _add_synth, _add_evaluate, _add_bench]
+# ------------------------------------------------------------------------------------ simulate
+_SCENARIO_OPTIONS = (  # (flag, SanitationScenario field, help)
+    ("--ego-speed", "ego_speed", "ego speed and MPC reference speed, m/s (15)"),
+    ("--x0", "x0", "worker ahead of the ego vehicle at t = 0, m (30)"),
+    ("--y0", "y0", "worker to the right of the lane centre, m (1)"),
+    ("--worker-speed", "worker_speed", "worker walking speed along the road, m/s (1)"),
+    ("--lane-width", "lane_width", "lane width, m (3.5)"),
+    ("--duration", "duration", "simulated time, s (5)"),
+)
+
+
+def _add_simulate(sub) -> None:
+    p = sub.add_parser("simulate", help="closed-loop planning scenarios: PUADM vs the MPC-YOLO baseline")
+    scenarios = p.add_subparsers(dest="scenario", required=True, parser_class=_Parser)
+    s = scenarios.add_parser("sanitation-worker", help="Section V.B / Fig. 9: the sanitation worker, four cases")
+    s.add_argument("--case", required=True, choices=["1", "2", "3", "4"],
+                   help="1 person→cone, 2 cone→person (both high entropy), 3 person high, 4 person low")
+    s.add_argument("--planner", choices=["baseline", "puadm", "both"], default="both")
+    s.add_argument("--solver", choices=["realtime", "reference", "both"], default="realtime",
+                   help="MPC solver; 'both' also reports the real-time vs reference deviation")
+    s.add_argument("--out", required=True, help="output directory (summary.json, fig9_case<N>.png)")
+    s.add_argument("--config", help="JSON file of scenario parameters (command-line options override it)")
+    for flag, _, text in _SCENARIO_OPTIONS:
+        s.add_argument(flag, type=float, help=text)
+    s.add_argument("--time-budget-ms", type=float, default=None,
+                   help="per-step planning budget; a slower step brakes in lane (default: no budget, so "
+                        "results do not depend on machine load)")
+
+    def run(a):
+        from sotif.planning.planner import PLANNERS
+        from sotif.scenario.experiment import run_experiment
+        from sotif.scenario.sanitation import SanitationScenario, get_case
+        overrides = {name: getattr(a, name) for _, name, _ in _SCENARIO_OPTIONS if getattr(a, name) is not None}
+        scenario = (SanitationScenario.from_file(a.config, overrides) if a.config
+                    else SanitationScenario.from_mapping(overrides))
+        if a.time_budget_ms is not None and not a.time_budget_ms > 0:
+            raise InputError(f"--time-budget-ms must be > 0, got {a.time_budget_ms}")
+        budget = None if a.time_budget_ms is None else a.time_budget_ms / 1e3
+        planners = PLANNERS if a.planner == "both" else (a.planner,)
+        summary = run_experiment(scenario, get_case(a.case), planners, a.out, a.solver, budget)
+        _print_json({name: summary[name] for name in planners})
+    s.set_defaults(func=run)
+
+
+SUBCOMMANDS: list[Callable] = [_add_detect, _add_synth, _add_evaluate, _add_simulate, _add_run, _add_demo,
+                               _add_replay, _add_bench]
 
 
 def build_parser() -> argparse.ArgumentParser:
