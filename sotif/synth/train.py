@@ -31,6 +31,9 @@ from sotif.synth.scenes import profile as get_profile
 
 STRIDE = 8
 Log = Callable[[str], None]
+# Bump whenever the renderer or the scene sampler changes what a seed renders, so that cached
+# training sets and members of the old world are not reused.
+WORLD_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -52,11 +55,15 @@ class Recipe:
     centre_radius: float = 1.5      # positive cells lie within this many strides of the box centre
 
     def data_key(self) -> str:
-        data = {k: v for k, v in asdict(self).items() if k in ("frames", "width", "height", "data_seed", "profile")}
+        """Names the cached training set: what is rendered, by which world and scene distribution."""
+        data = {k: v for k, v in asdict(self).items() if k in ("frames", "width", "height", "data_seed")}
+        data.update(world=WORLD_VERSION, profile=asdict(get_profile(self.profile)))
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:12]
 
     def key(self) -> str:
-        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:12]
+        """Names the trained members: the data and every training setting."""
+        data = {**asdict(self), "data": self.data_key()}
+        return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:12]
 
     def validate(self) -> None:
         if self.frames < 1 or self.epochs < 1 or self.batch < 1:
@@ -170,21 +177,24 @@ def dense_targets(ts: TrainingSet, recipe: Recipe) -> tuple[np.ndarray, np.ndarr
     return cls_t, box_t
 
 
-def load_or_build_training_set(recipe: Recipe, work: Path, log: Log = print) -> tuple[TrainingSet, float]:
+def load_or_build_training_set(recipe: Recipe, work: Path, log: Log = print) -> tuple[TrainingSet, float | None]:
     """The cached training set for ``recipe`` (built and cached if absent); returns it and the CPU
-    seconds spent building it (0 when it came from the cache)."""
+    seconds its rendering took (None if a cache came without that record)."""
     path = work / f"trainset-{recipe.data_key()}.npz"
+    seconds_file = path.with_suffix(".seconds")
     fields = ("images", "boxes", "classes", "key", "offsets")
     if path.is_file():
         with np.load(path, allow_pickle=False) as z:
             log(f"training set from cache {path}")
-            return TrainingSet(*(z[f] for f in fields)), 0.0
+            ts = TrainingSet(*(z[f] for f in fields))
+        return ts, float(seconds_file.read_text()) if seconds_file.is_file() else None
     started = time.process_time()
     ts = build_training_set(recipe, log)
-    seconds = time.process_time() - started
+    seconds = round(time.process_time() - started, 1)
     tmp = path.with_name(path.name + ".tmp.npz")
     np.savez(tmp, **{f: getattr(ts, f) for f in fields})
     tmp.replace(path)
+    seconds_file.write_text(f"{seconds}\n")
     return ts, seconds
 
 
@@ -312,5 +322,5 @@ def train_members(recipe: Recipe, seeds: Sequence[int], work: Path, threads: int
             export_onnx(model, path, recipe, seed)
             seconds_file.write_text(f"{seconds}\n")
         members.append({"seed": int(seed), "onnx": path, "train_cpu_s": seconds})
-    return {"members": members, "data_cpu_s": round(data_seconds, 1), "training_set": {
+    return {"members": members, "data_cpu_s": data_seconds, "training_set": {
         "frames": int(ts.images.shape[0]), "objects": len(ts.classes), "key_objects": int(ts.key.sum())}}
