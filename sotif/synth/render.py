@@ -404,9 +404,11 @@ _PERSON_SHAPES = {
         ("poly", [(0.26, 0.17), (0.74, 0.17), (0.93, 0.7), (0.07, 0.7)], "top", (0.36, 0.43, 0.52, 0.59)),
         ("ellipse", (0.5, 0.105, 0.17, 0.105), "hair", None),
     ],
-    # From behind, sitting on the ground with the legs forward (hidden): head, back, hips.
+    # From behind, sitting cross-legged on the ground: head, back, hips, the feet showing at the sides.
     "sitting": [
-        ("poly", [(0.0, 0.8), (1.0, 0.8), (1.0, 1.0), (0.0, 1.0)], "pants", (0.88, 0.93)),
+        ("poly", [(0.04, 0.8), (0.96, 0.8), (0.96, 1.0), (0.04, 1.0)], "pants", (0.88, 0.93)),
+        ("poly", [(0.0, 0.9), (0.16, 0.88), (0.16, 1.0), (0.0, 1.0)], "shoe", None),
+        ("poly", [(0.84, 0.88), (1.0, 0.9), (1.0, 1.0), (0.84, 1.0)], "shoe", None),
         ("poly", [(0.22, 0.2), (0.78, 0.2), (0.9, 0.84), (0.1, 0.84)], "top", (0.44, 0.51, 0.61, 0.68)),
         ("ellipse", (0.5, 0.115, 0.18, 0.115), "hair", None),
     ],

@@ -36,8 +36,8 @@ class SceneProfile:
 PROFILES = {
     "train": SceneProfile(
         "train", clear_share=0.4, second_trigger=0.15, mild=(0.05, 0.5), severe=(0.5, 0.8), severe_share=0.1,
-        worker_postures={"facing": 0.3, "sideways": 0.25, "back": 0.33, "bending": 0.08, "squatting": 0.03,
-                         "sitting": 0.01},
+        worker_postures={"facing": 0.3, "sideways": 0.25, "back": 0.31, "bending": 0.08, "squatting": 0.03,
+                         "sitting": 0.03},
         person_postures={"facing": 0.36, "sideways": 0.3, "back": 0.3, "bending": 0.025, "squatting": 0.01,
                          "sitting": 0.005},
     ),
