@@ -255,20 +255,22 @@ def model_card(manifest: EnsembleManifest) -> str:
             "",
             f"The same worker in each posture over {sweep[0]['frames']} frames whose surroundings differ.",
             "",
-            "| posture | detected | mean E_pe | mean E* | labelled traffic_cone | labelled person |",
-            "|---|---|---|---|---|---|",
+            "| posture | detected | mean E_pe | mean E* | labelled traffic_cone | labelled person | warned (E* ≥ θ_lm) |",
+            "|---|---|---|---|---|---|---|",
         ]
         for r_ in sweep:
             lines.append(f"| {r_['posture']} | {_fmt(r_['detected'], 2)} | {_fmt(r_['mean_entropy'])} | "
                          f"{_fmt(r_['mean_penalized_entropy'])} | {_fmt(r_['cone_share'], 2)} | "
-                         f"{_fmt(r_['person_share'], 2)} |")
+                         f"{_fmt(r_['person_share'], 2)} | {_fmt(r_['warned'], 2)} |")
     lines += [
         "",
         "## Limitations",
         "",
         "Trained and measured on the synthetic world only; real images (PeSOTIF, dashcams) are far outside",
         "its training distribution, so expect low accuracy and high entropy there. Use your own",
-        "ensemble (`sotif detect --models ...` or `--ensemble`) for real data.",
+        "ensemble (`sotif detect --models ...` or `--ensemble`) for real data. The levels above use Table II's",
+        "θ_lm = 1.2 and θ_mh = 1.6, set for the paper's YOLOv5s ensemble; another ensemble's entropies live",
+        "on their own scale, so calibrate the thresholds for it (`sotif evaluate calibrate`) before relying on them.",
         "",
     ]
     return "\n".join(lines)

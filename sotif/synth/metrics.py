@@ -9,8 +9,9 @@
   entropy for telling key from non-key objects, over matched objects (misses have no entropy and
   are reported as miss rates).
 - The sanitation-worker posture sweep: the same worker 20 m ahead in each posture, over frames
-  that differ only in the surroundings; mean entropy and the share of frames in which the
-  ensemble's winning label for the worker is traffic_cone.
+  that differ only in the surroundings; mean entropy, the share of frames in which the
+  ensemble's winning label for the worker is traffic_cone, and the share warned (eq 5 level
+  medium or high).
 """
 
 from __future__ import annotations
@@ -113,6 +114,7 @@ class SweepRow:
     mean_penalized_entropy: float | None
     cone_share: float          # share of frames whose winning label for the worker is traffic_cone
     person_share: float
+    warned: float              # share of frames in which the worker's level (eq 5) is medium or high
 
 
 def posture_sweep(ensemble, frames: int = 40, seed: int = 7, distance: float = 20.0,
@@ -129,7 +131,7 @@ def posture_sweep(ensemble, frames: int = 40, seed: int = 7, distance: float = 2
     ego = EgoPose(0.0, road.lane_centre(0), 0.0)
     rows = []
     for posture in postures:
-        found, cone, person = 0, 0, 0
+        found, cone, person, warned = 0, 0, 0, 0
         ent, pen = [], []
         for k in range(frames):
             rng = np.random.default_rng([seed, k])
@@ -150,8 +152,9 @@ def posture_sweep(ensemble, frames: int = 40, seed: int = 7, distance: float = 2
             label = int(objects.labels[o])
             cone += label == CONE
             person += label == PERSON
+            warned += int(objects.level[o]) >= 1
         rows.append(SweepRow(posture, frames, round(found / frames, 4),
                              round(float(np.mean(ent)), 4) if ent else None,
                              round(float(np.mean(pen)), 4) if pen else None,
-                             round(cone / frames, 4), round(person / frames, 4)))
+                             round(cone / frames, 4), round(person / frames, 4), round(warned / frames, 4)))
     return rows
