@@ -52,7 +52,60 @@ def _add_bench(sub) -> None:
     p.set_defaults(func=lambda a: _print_json(a.bench(a)))
 
 
-SUBCOMMANDS: list[Callable] = [_add_bench]
+# ------------------------------------------------------------------------------------ ensemble
+def _add_trust(p) -> None:
+    p.add_argument("--trust-checkpoint", action="store_true",
+                   help="allow unpickling the checkpoint; a pickle runs code, so only for files you trust")
+
+
+def _add_ensemble(sub) -> None:
+    p = sub.add_parser("ensemble", help="YOLO Deep Ensembles: export checkpoints to ONNX, train members")
+    ens = p.add_subparsers(dest="ensemble_command", required=True, parser_class=_Parser)
+
+    e = ens.add_parser("export", help="YOLOv5 or ultralytics .pt -> ONNX (dense output, no NMS), verified")
+    e.add_argument("checkpoint", help="original YOLOv5 or ultralytics detection checkpoint (.pt)")
+    e.add_argument("-o", "--output", help="ONNX file to write (default: the checkpoint's name with .onnx)")
+    e.add_argument("--imgsz", type=int, nargs="+", default=[640], metavar="PX",
+                   help="input size: one value (square) or H W; multiples of the model's stride")
+    _add_trust(e)
+
+    def export(a):
+        from pathlib import Path
+
+        from sotif.perception.export import export_onnx
+        if len(a.imgsz) > 2:
+            raise InputError("--imgsz takes one value or two (H W)")
+        size = a.imgsz[0] if len(a.imgsz) == 1 else a.imgsz
+        _print_json(export_onnx(a.checkpoint, a.output or Path(a.checkpoint).with_suffix(".onnx"),
+                                imgsz=size, trusted=a.trust_checkpoint))
+    e.set_defaults(func=export)
+
+    t = ens.add_parser("train", help="train T members (seeds s, s+1, ...), export each, write ensemble.json")
+    t.add_argument("--model", required=True,
+                   help="checkpoint to fine-tune (.pt) or model config to train from scratch (.yaml)")
+    t.add_argument("--data", required=True, help="dataset .yaml in YOLO format (path, train, val, names)")
+    t.add_argument("--out", required=True, help="folder for members, ONNX exports and ensemble.json")
+    t.add_argument("--members", type=int, default=5, help="ensemble size T (default 5, as in the paper)")
+    t.add_argument("--seed", type=int, default=0, help="seed of the first member; member i gets seed + i")
+    t.add_argument("--epochs", type=int, default=10)
+    t.add_argument("--imgsz", type=int, default=640, help="training image size")
+    t.add_argument("--batch", type=int, default=16)
+    t.add_argument("--export-imgsz", type=int, help="ONNX input size (default: the training size)")
+    t.add_argument("--framework", choices=("yolov5", "ultralytics"),
+                   help="trainer for a .yaml model (default ultralytics); a .pt names its own")
+    _add_trust(t)
+
+    def train(a):
+        from sotif.perception.ensemble_train import train_ensemble
+        manifest = train_ensemble(model=a.model, data=a.data, out=a.out, members=a.members, seed=a.seed,
+                                  epochs=a.epochs, imgsz=a.imgsz, batch=a.batch, export_imgsz=a.export_imgsz,
+                                  framework=a.framework, trusted=a.trust_checkpoint)
+        _print_json({"manifest": str(manifest.path), "members": [
+            {"onnx": m.onnx, "seed": m.seed, "metrics": m.metrics} for m in manifest.members]})
+    t.set_defaults(func=train)
+
+
+SUBCOMMANDS: list[Callable] = [_add_bench, _add_ensemble]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.perception.backends.checkpoint import inspect_checkpoint
+from sotif.perception.backends.checkpoint import inspect_checkpoint, require_trust
 
 PARITY_TOLERANCE = 1e-4
 OPSET = 17
@@ -39,6 +39,7 @@ def backend(framework: str):
 def load_checkpoint(path: str | Path, *, trusted: bool):
     """A checkpoint of either framework as a :class:`~sotif.perception.backends.torch_common.LoadedModel`."""
     info = inspect_checkpoint(path)
+    require_trust(info, trusted)  # before the framework is even imported
     return backend(info.framework).load(info, trusted)
 
 

@@ -31,8 +31,9 @@ class CheckpointInfo:
     @property
     def classes(self) -> list[str]:
         """The non-torch classes the pickle would instantiate, for messages."""
-        return sorted(g.replace(" ", ".") for g in self.globals
-                      if not g.startswith(("torch", "collections", "__builtin__", "builtins", "numpy", "_codecs")))
+        names = (g.replace(" ", ".") for g in self.globals
+                 if not g.startswith(("torch", "collections", "__builtin__", "builtins", "numpy", "_codecs")))
+        return sorted(names, key=lambda n: (not n.endswith("Model"), n))  # the network class first
 
 
 def _pickle_globals(data: bytes, source: str) -> frozenset[str]:

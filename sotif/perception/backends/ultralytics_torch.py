@@ -18,6 +18,7 @@ from sotif.perception.backends.torch_common import (
 )
 
 LAYOUT = "ultralytics"
+RECIPE = "ultralytics trainer defaults; amp and plots off"
 
 
 def import_ultralytics():
@@ -54,7 +55,7 @@ def load(info: CheckpointInfo, trusted: bool) -> LoadedModel:
 
 def train(*, start: Path, trusted: bool, data_yaml: Path, out: Path,
           seed: int, epochs: int, imgsz: int, batch: int, progress: Callable[[str], None]) -> dict:
-    """Train one member with the ultralytics trainer (its default recipe); writes ``out``, returns metrics.
+    """Train one member with the ultralytics trainer (its default recipe); writes ``out``, returns stats.
 
     ``start`` is a model ``.yaml`` (from scratch) or a checkpoint (fine-tune; trust-checked here, since
     the trainer unpickles it). AMP and plots are off: both would fetch files on first use.
@@ -80,7 +81,6 @@ def train(*, start: Path, trusted: bool, data_yaml: Path, out: Path,
                 exist_ok=True, verbose=False)
     trainer = model.trainer
     shutil.copyfile(trainer.last, out)
-    metrics = trainer.metrics or {}
-    keys = {"precision": "metrics/precision(B)", "recall": "metrics/recall(B)",
-            "mAP50": "metrics/mAP50(B)", "mAP50-95": "metrics/mAP50-95(B)"}
-    return {k: round(float(metrics[v]), 5) for k, v in keys.items() if v in metrics}
+    losses = trainer.label_loss_items(trainer.tloss, prefix="train")
+    return {"train_images": len(trainer.train_loader.dataset),
+            "final_loss": {k.split("/")[-1]: round(float(v), 5) for k, v in losses.items()}}

@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 import pickle
 import time
+import warnings
 from datetime import datetime
 from pathlib import Path
 from typing import Callable
@@ -27,6 +28,7 @@ from sotif.perception.backends.torch_common import (
 )
 
 LAYOUT = "yolov5"
+RECIPE = "YOLOv5 train.py loop: hyp.scratch-low.yaml, SGD, warm-up, linear LR, EMA; no auto-anchor"
 NOMINAL_BATCH = 64  # YOLOv5 accumulates gradients up to this many images per optimiser step
 
 
@@ -35,7 +37,9 @@ def import_tree():
     prepare_offline_ultralytics()
     import_torch()
     try:
-        import yolov5.models.yolo as yolo
+        with warnings.catch_warnings():  # the tree imports pkg_resources, deprecated by setuptools
+            warnings.filterwarnings("ignore", message="pkg_resources is deprecated", category=UserWarning)
+            import yolov5.models.yolo as yolo
     except ImportError as exc:
         raise InputError(
             f"original YOLOv5 checkpoints need the 'yolov5' package's source tree ({exc}); "
@@ -153,14 +157,13 @@ def train(*, start: Path, trusted: bool, data_yaml: Path, out: Path, seed: int, 
     scratch); ``data_yaml`` a staged dataset (:func:`sotif.perception.train_data.stage`). The loop is
     YOLOv5 ``train.py``'s, kept to what a CPU fine-tune needs: its data loader with mosaic and
     HSV/flip augmentation, SGD with its three parameter groups, warm-up, linear LR decay, gradient
-    accumulation to 64 images, EMA, and its validator for the metrics. Auto-anchor, multi-scale,
-    AMP, DDP and the loggers are left out; the seed drives every random choice (weights of a new
-    head, data order, augmentation).
+    accumulation to 64 images and EMA. Auto-anchor, multi-scale, AMP, DDP, the loggers and the
+    validator are left out (members are scored on their ONNX export, like every detector here).
+    The seed drives every random choice: weights of a new head, data order, augmentation.
     """
     torch = import_torch()
     import_tree()
     import yaml
-    import yolov5.val as validate
     from torch.optim import lr_scheduler
     from yolov5.utils.dataloaders import create_dataloader
     from yolov5.utils.general import check_img_size, init_seeds
@@ -170,7 +173,7 @@ def train(*, start: Path, trusted: bool, data_yaml: Path, out: Path, seed: int, 
     spec = yaml.safe_load(data_yaml.read_text())
     names = [spec["names"][i] for i in range(len(spec["names"]))]
     num_classes = len(names)
-    train_dir, val_dir = (data_yaml.parent / spec[split] for split in ("train", "val"))
+    train_dir = data_yaml.parent / spec["train"]
     init_seeds(seed, deterministic=True)
     network = load_network(inspect_checkpoint(start), trusted) if start.suffix.lower() == ".pt" \
         else build(start, num_classes)
@@ -187,8 +190,6 @@ def train(*, start: Path, trusted: bool, data_yaml: Path, out: Path, seed: int, 
     train_loader, dataset = create_dataloader(
         str(train_dir), imgsz, batch, stride, hyp=hyp, augment=True, workers=0, shuffle=True, seed=seed,
         prefix="train: ")
-    val_loader = create_dataloader(str(val_dir), imgsz, batch * 2, stride, hyp=hyp, rect=True, pad=0.5,
-                                   workers=0, prefix="val: ")[0]
     optimizer = smart_optimizer(model, "SGD", hyp["lr0"], hyp["momentum"], hyp["weight_decay"])
 
     def lf(x: float) -> float:  # train.py's linear schedule
@@ -232,13 +233,7 @@ def train(*, start: Path, trusted: bool, data_yaml: Path, out: Path, seed: int, 
         progress(f"epoch {epoch + 1}/{epochs}  box {box:.4f}  obj {obj:.4f}  cls {cls:.4f}  "
                  f"{time.perf_counter() - started:.0f} s")
 
-    results, _, _ = validate.run(
-        data={"val": str(val_dir), "nc": num_classes, "names": model.names}, batch_size=batch * 2,
-        imgsz=imgsz, half=False, model=ema.ema, single_cls=False, dataloader=val_loader,
-        save_dir=out.parent, plots=False, compute_loss=None)
-    precision, recall, map50, map50_95 = (round(float(v), 5) for v in results[:4])
     torch.save({"epoch": epochs - 1, "best_fitness": None, "model": None,
                 "ema": copy.deepcopy(ema.ema).half(), "updates": ema.updates, "optimizer": None,
                 "date": datetime.now().isoformat(), "seed": seed}, out)
-    return {"precision": precision, "recall": recall, "mAP50": map50, "mAP50-95": map50_95,
-            "train_images": len(dataset), "seconds": round(time.perf_counter() - started, 1)}
+    return {"train_images": len(dataset), "final_loss": {"box": box, "obj": obj, "cls": cls}}
