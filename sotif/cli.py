@@ -281,6 +281,38 @@ def _add_ensemble(sub) -> None:
             {"onnx": m.onnx, "seed": m.seed, "metrics": m.metrics} for m in manifest.members]})
     t.set_defaults(func=train)
 
+    v = ens.add_parser("evaluate", help="mAP of each member and of the ensemble; how much the members disagree")
+    v.add_argument("--dataset", required=True,
+                   help="a dataset .yaml (scores its val split), a PeSOTIF-style folder or a COCO .json")
+    v.add_argument("--split", choices=("train", "val"), default="val", help="split of a dataset .yaml")
+    v.add_argument("--detections", metavar="detections.jsonl", help="score saved detections instead")
+    v.add_argument("--save-detections", metavar="FILE.jsonl", help="write the ensemble's objects here")
+    v.add_argument("--match-iou", type=float, default=0.5, help="IoU for an object to match a label")
+    v.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_ensemble_arguments(v)
+
+    def evaluate(a):
+        from sotif.evaluation.members import evaluate_ensemble, evaluate_saved, load_ground_truth
+        from sotif.evaluation.protocol import MatchRule
+
+        try:
+            rule = MatchRule(a.match_iou)
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
+        ground_truth = load_ground_truth(a.dataset, a.split)
+        if a.detections:
+            if a.models or a.ensemble:
+                raise InputError("--detections scores saved results; it cannot be combined with --models/--ensemble")
+            _print_json(evaluate_saved(a.detections, ground_truth, thresholds=thresholds_from_args(a), rule=rule))
+            return
+        if not a.classes and not a.class_map:
+            a.classes = ",".join(ground_truth.class_names)  # score in the dataset's taxonomy
+        ensemble = ensemble_from_args(a)
+        report = evaluate_ensemble(ensemble, ground_truth, rule=rule, detections_out=a.save_detections,
+                                   progress=not a.quiet)
+        _print_json({"conf": a.conf, "iou": a.iou, **report})
+    v.set_defaults(func=evaluate)
+
 
 SUBCOMMANDS: list[Callable] = [_add_detect, _add_evaluate, _add_bench, _add_ensemble]
 

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Callable
 
 from sotif.errors import InputError
+from sotif.evaluation.members import score_member
 from sotif.perception.backends.checkpoint import FRAMEWORKS, inspect_checkpoint, require_trust
 from sotif.perception.export import backend, export_onnx
 from sotif.perception.manifest import EnsembleManifest, MemberEntry, load_manifest
@@ -96,8 +97,9 @@ def train_ensemble(*, model: str | Path, data: str | Path, out: str | Path, memb
                                 progress=lambda line, tag=tag: progress(f"{tag}: {line}"))
         report = export_onnx(weights, onnx, imgsz=size, trusted=True)  # written just now by us
         metrics.update(train_seconds=round(time.perf_counter() - started, 1), export_parity=report["max_abs_diff"])
+        metrics.update({f"val_{k}": v for k, v in score_member(onnx, dataset).items()})
         manifest.members.append(MemberEntry(onnx=onnx.name, seed=member_seed, weights=weights.name, metrics=metrics))
         manifest.members.sort(key=lambda m: m.seed)
         manifest.save(path)
-        progress(f"{tag}: done in {metrics['train_seconds']} s, mAP50 {metrics.get('mAP50')}")
+        progress(f"{tag}: done in {metrics['train_seconds']} s, val mAP50 {metrics.get('val_mAP50')}")
     return manifest

@@ -27,17 +27,19 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
-from PIL import Image, UnidentifiedImageError
 
 from sotif.errors import InputError
+from sotif.evaluation.datasets import image_size
+from sotif.perception.sources import IMAGE_SUFFIXES
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff")
 SPLITS = ("train", "val")
 
 
 @dataclass(frozen=True)
 class Sample:
     image: Path
+    width: int
+    height: int
     labels: tuple[tuple[int, float, float, float, float], ...]  # (class, cx, cy, w, h) normalised
 
 
@@ -123,16 +125,6 @@ def read_labels(path: Path, num_classes: int) -> tuple[tuple[int, float, float, 
     return tuple(rows)
 
 
-def _check_image(path: Path, source: str, line: int | None) -> None:
-    try:
-        with Image.open(path) as im:
-            ok = im.size[0] > 0 and im.size[1] > 0
-    except (OSError, UnidentifiedImageError, ValueError):
-        ok = False
-    if not ok:
-        raise InputError(f"unreadable image {path}", source=source, line=line)
-
-
 def _images(entry: str, root: Path, source: str, line: int | None) -> list[tuple[Path, str, int | None]]:
     """``(image, file that named it, line)`` for one train/val entry."""
     path = Path(entry) if Path(entry).is_absolute() else root / entry
@@ -188,8 +180,11 @@ def read_training_data(path: str | Path) -> TrainingData:
             for image, named_in, line in _images(str(entry), root, source, where.get(key)):
                 if not image.is_file():
                     raise InputError(f"image {image} does not exist", source=named_in, line=line)
-                _check_image(image, named_in, line)
-                samples.append(Sample(image.resolve(), read_labels(label_path(image), len(names))))
+                try:
+                    width, height = image_size(image)
+                except InputError as exc:
+                    raise InputError(str(exc), source=named_in, line=line) from None
+                samples.append(Sample(image.resolve(), width, height, read_labels(label_path(image), len(names))))
         if not samples:
             raise InputError(f"{key} names no images", source=source, line=where.get(key))
         splits[split] = samples

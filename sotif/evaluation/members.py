@@ -1,0 +1,180 @@
+"""How a Deep Ensemble's members do alone and together, and how much they disagree.
+
+For a labelled set (a YOLO training ``.yaml``'s val split, a PeSOTIF folder or a COCO json) this
+reports COCO mAP of every member and of the merged ensemble objects, the number of members that
+saw each object (``d``, Algorithm 1), the spread of SOTIF entropy over the objects (eqs 3-4), and
+the mean entropy of objects that match no ground-truth object (ghosts) against those that do:
+the paper's premise is that the former are the uncertain ones.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from sotif.errors import InputError
+from sotif.evaluation.coco import map_from_arrays
+from sotif.evaluation.datasets import DatasetProblem, GroundTruth, GroundTruthFrame, read_dataset
+from sotif.evaluation.pesotif import Evaluation, class_mapping, evaluate, pair_detections
+from sotif.evaluation.protocol import CORRECT, GHOST, MISCLASSIFIED, MISS, MatchRule
+from sotif.perception.records import JsonlWriter, error_record, frame_record, read_detections
+from sotif.perception.sources import read_image
+from sotif.perception.types import EnsembleObjects, MemberDetections
+
+
+def training_ground_truth(data, split: str = "val") -> GroundTruth:
+    """A :class:`~sotif.perception.train_data.TrainingData` split as ground truth (no key objects)."""
+    frames = []
+    for sample in data.splits[split]:
+        rows = np.array(sample.labels, dtype=np.float64).reshape(-1, 5)
+        cx, cy = rows[:, 1] * sample.width, rows[:, 2] * sample.height
+        w, h = rows[:, 3] * sample.width, rows[:, 4] * sample.height
+        boxes = np.clip(np.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], axis=1), 0.0,
+                        [sample.width, sample.height] * 2)
+        frames.append(GroundTruthFrame(str(sample.image), sample.width, sample.height, boxes,
+                                       rows[:, 0].astype(np.int64), np.zeros(len(rows), dtype=bool),
+                                       sample.image.name))
+    return GroundTruth(frames, tuple(data.names), Path(data.source))
+
+
+def load_ground_truth(path: str | Path, split: str = "val") -> GroundTruth:
+    """A dataset ``.yaml`` (its ``split``), else whatever :func:`read_dataset` reads."""
+    if Path(path).suffix.lower() in (".yaml", ".yml"):
+        from sotif.perception.train_data import read_training_data
+
+        return training_ground_truth(read_training_data(path), split)
+    return read_dataset(path)
+
+
+def run_ensemble(ensemble, ground_truth: GroundTruth, *, writer: JsonlWriter | None = None,
+                 progress: bool = False):
+    """Each frame's per-member detections (after NMS) and merged objects; a bad frame is skipped."""
+    members: list[list[MemberDetections] | None] = []
+    objects: list[EnsembleObjects | None] = []
+    problems: list[DatasetProblem] = []
+    for k, frame in enumerate(tqdm(ground_truth.frames, desc="ensemble", unit="frame", disable=not progress)):
+        try:
+            dets = ensemble.member_detections(read_image(frame.source))
+        except InputError as exc:
+            problems.append(DatasetProblem(frame.source, f"detection failed ({exc}); frame skipped"))
+            if writer is not None:
+                writer.write(error_record(frame.source, k, str(exc)))
+            members.append(None)
+            objects.append(None)
+            continue
+        merged = ensemble.merge(dets)
+        if writer is not None:
+            writer.write(frame_record(frame.source, k, frame.width, frame.height, merged))
+        members.append(dets)
+        objects.append(merged)
+    return members, objects, problems
+
+
+def _stats(values: np.ndarray) -> dict[str, float | None]:
+    if values.size == 0:
+        return {"n": 0, "mean": None, "std": None, "min": None, "q25": None, "median": None, "q75": None,
+                "max": None}
+    q = np.quantile(values, [0.0, 0.25, 0.5, 0.75, 1.0])
+    return {"n": int(values.size), "mean": round(float(values.mean()), 4), "std": round(float(values.std()), 4),
+            **{k: round(float(v), 4) for k, v in zip(("min", "q25", "median", "q75", "max"), q)}}
+
+
+def disagreement(ev: Evaluation) -> dict[str, Any]:
+    """``d`` and entropy over the objects; entropy of ghosts vs objects matched to a label."""
+    scored = [(k, p) for k, p in enumerate(ev.predictions) if p is not None]
+    members = scored[0][1].members if scored else 0
+    detected = np.concatenate([p.detected for _, p in scored]) if scored else np.zeros(0, dtype=np.int64)
+    entropy = np.concatenate([p.entropy for _, p in scored]) if scored else np.zeros(0)
+    penalized = np.concatenate([p.penalized_entropy for _, p in scored]) if scored else np.zeros(0)
+    r = ev.results
+    objects = r.outcome != MISS  # misses have no entropy
+    # E_pe of each result, looked up through the frame's kept rows (results index the scored objects).
+    e_pe = np.array([ev.predictions[f].entropy[ev.keep[f][o]] for f, o in zip(r.frame[objects], r.obj[objects])])
+    outcome, star = r.outcome[objects], r.score[objects]
+    groups = {"ghost": outcome == GHOST, "matched": np.isin(outcome, (CORRECT, MISCLASSIFIED)),
+              "correct": outcome == CORRECT}
+    return {
+        "members": int(members),
+        "objects": int(detected.size),
+        "objects_d_below_T": int((detected < members).sum()),
+        "fraction_d_below_T": round(float((detected < members).mean()), 4) if detected.size else None,
+        "d_histogram": {str(d): int((detected == d).sum()) for d in range(1, members + 1)},
+        "entropy": _stats(entropy),
+        "penalized_entropy": _stats(penalized),
+        "by_match": {name: {"objects": int(mask.sum()),
+                            "mean_entropy": round(float(e_pe[mask].mean()), 4) if mask.any() else None,
+                            "mean_penalized_entropy": round(float(star[mask].mean()), 4) if mask.any() else None}
+                     for name, mask in groups.items()},
+    }
+
+
+def member_maps(ground_truth: GroundTruth, members: Sequence[list[MemberDetections] | None],
+                class_names: Sequence[str]) -> list[dict[str, Any]]:
+    """COCO mAP of each member alone, its classes mapped onto the dataset's by name."""
+    scored = [k for k, m in enumerate(members) if m is not None]
+    if not scored:
+        return []
+    mapping = class_mapping(class_names, ground_truth.class_names, len(class_names))
+    out = []
+    for t in range(len(members[scored[0]])):
+        per_frame = []
+        for k in scored:
+            d = members[k][t]
+            labels = mapping[d.labels]
+            keep = labels >= 0
+            per_frame.append((d.boxes[keep], labels[keep], d.scores[keep]))
+        out.append(map_from_arrays([ground_truth.frames[k] for k in scored], per_frame,
+                                   len(ground_truth.class_names)))
+    return out
+
+
+def evaluate_ensemble(ensemble, ground_truth: GroundTruth, *, rule: MatchRule = MatchRule(),
+                      detections_out: str | Path | None = None, progress: bool = False) -> dict[str, Any]:
+    """Members' and ensemble's mAP plus :func:`disagreement`, as one JSON-ready dict."""
+    if detections_out is None:
+        members, objects, problems = run_ensemble(ensemble, ground_truth, progress=progress)
+    else:
+        with JsonlWriter(detections_out) as writer:
+            members, objects, problems = run_ensemble(ensemble, ground_truth, writer=writer, progress=progress)
+    ev = evaluate(ground_truth, objects, rule=rule, thresholds=ensemble.config.thresholds, problems=problems)
+    return {
+        "dataset": str(ground_truth.root), "frames": len(ground_truth.frames),
+        "frames_scored": sum(o is not None for o in objects), "classes": list(ground_truth.class_names),
+        "ensemble": {"mAP50": ev.metrics["mAP50"], "mAP50_95": ev.metrics["mAP50_95"]},
+        "members": [{"member": name, **m} for name, m in
+                    zip(ensemble.member_names, member_maps(ground_truth, members, ensemble.class_names))],
+        "disagreement": disagreement(ev),
+        "problems": [p.to_json() for p in problems],
+    }
+
+
+def evaluate_saved(detections: str | Path, ground_truth: GroundTruth, *, thresholds: tuple[float, float],
+                   rule: MatchRule = MatchRule()) -> dict[str, Any]:
+    """:func:`evaluate_ensemble` for a ``detections.jsonl`` (no per-member mAP: it holds only objects)."""
+    objects, problems = pair_detections(ground_truth, read_detections(detections), detections=str(detections))
+    ev = evaluate(ground_truth, objects, rule=rule, thresholds=thresholds, problems=problems)
+    return {
+        "dataset": str(ground_truth.root), "detections": str(detections), "frames": len(ground_truth.frames),
+        "frames_scored": sum(o is not None for o in objects), "classes": list(ground_truth.class_names),
+        "ensemble": {"mAP50": ev.metrics["mAP50"], "mAP50_95": ev.metrics["mAP50_95"]},
+        "disagreement": disagreement(ev),
+        "problems": [p.to_json() for p in problems],
+    }
+
+
+def score_member(onnx: str | Path, data, split: str = "val") -> dict[str, Any]:
+    """COCO mAP of one exported member on a training set's ``split``, at the usual mAP settings
+    (confidence 0.001, NMS IoU 0.6: every candidate that could raise the precision-recall curve)."""
+    from sotif.perception.ensemble import Ensemble, PostprocessConfig
+
+    member = Ensemble.from_paths([onnx], class_names=data.names,
+                                 config=PostprocessConfig(conf_threshold=0.001, iou_threshold=0.6))
+    try:
+        ground_truth = training_ground_truth(data, split)
+        members, _, _ = run_ensemble(member, ground_truth)
+        return member_maps(ground_truth, members, member.class_names)[0]
+    finally:
+        member.close()
