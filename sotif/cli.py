@@ -218,7 +218,23 @@ def _bench_postprocess(bench) -> None:
     p.set_defaults(bench=run)
 
 
-BENCHMARKS: list[Callable] = [_bench_postprocess]
+def _bench_ensemble(bench) -> None:
+    p = bench.add_parser("ensemble", help="per-frame latency of T members vs one, and a fused single graph")
+    p.add_argument("--onnx", required=True,
+                   help="an exported member (e.g. from `sotif ensemble export ../shared/models/yolov5n.pt`)")
+    p.add_argument("--members", type=int, default=5)
+    p.add_argument("--imgsz", type=int, default=640, help="the model's input size, checked")
+    p.add_argument("--image", help="frame to run on (default: random 1280x720 pixels)")
+    p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--threads", type=int, default=1, help="ONNX Runtime intra-op threads per member")
+
+    def run(a):
+        from sotif.benchmarks.ensemble import run
+        return run(a.onnx, members=a.members, imgsz=a.imgsz, image=a.image, repeats=a.repeats, threads=a.threads)
+    p.set_defaults(bench=run)
+
+
+BENCHMARKS: list[Callable] = [_bench_postprocess, _bench_ensemble]
 
 
 def _add_bench(sub) -> None:
