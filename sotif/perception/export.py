@@ -16,6 +16,7 @@ from __future__ import annotations
 import importlib
 import os
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -110,7 +111,11 @@ def export_onnx(checkpoint: str | Path, output: str | Path, *, imgsz=640, truste
     output.parent.mkdir(parents=True, exist_ok=True)
     tmp = output.with_name(output.name + ".tmp")
     try:
-        with torch.no_grad():
+        with torch.no_grad(), warnings.catch_warnings():
+            # The tracer warns about the heads' shape checks (constant for a fixed input size, as
+            # intended) and that this exporter is the legacy one (the one needing no extra package).
+            warnings.simplefilter("ignore", category=torch.jit.TracerWarning)
+            warnings.simplefilter("ignore", category=DeprecationWarning)
             torch.onnx.export(
                 module, torch.zeros(1, 3, *size), str(tmp), input_names=["images"], output_names=["output0"],
                 opset_version=OPSET, dynamic_axes={"images": {0: "batch"}, "output0": {0: "batch"}},
