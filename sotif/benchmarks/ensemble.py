@@ -11,29 +11,18 @@ from __future__ import annotations
 
 import os
 import shutil
-import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
+from sotif.benchmarks.timing import median_ms
 from sotif.errors import InputError
 from sotif.perception.backends.onnx import preprocess
 from sotif.perception.ensemble import Ensemble
 from sotif.perception.sources import read_image
 
 OVERHEAD_MS = 2.0
-
-
-def _median_ms(fn, repeats: int) -> float:
-    fn()  # warm-up: first-run allocations, thread pool start
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times)
 
 
 def fused_model(path: Path, members: int):
@@ -83,19 +72,19 @@ def run(onnx: str | Path, *, members: int = 5, imgsz: int = 640, image: str | Pa
             if one.members[0].spec.height != imgsz:
                 raise InputError(f"the model's input is {one.members[0].spec.height} px, not --imgsz {imgsz}",
                                  source=str(onnx))
-            member_ms = _median_ms(lambda: one(frame), repeats)
-            ensemble_ms = _median_ms(lambda: ensemble(frame), repeats)
+            member_ms = median_ms(lambda: one(frame), repeats)
+            ensemble_ms = median_ms(lambda: ensemble(frame), repeats)
             objects = len(ensemble(frame))
             tensor, _ = preprocess(frame, one.members[0].spec)
             single = one.members[0]
-            separate_ms = _median_ms(lambda: [single.session.run(None, {single.input_name: tensor})
+            separate_ms = median_ms(lambda: [single.session.run(None, {single.input_name: tensor})
                                               for _ in range(members)], repeats)
             fused_path = Path(tmp) / "fused.onnx"
             onnx_lib.save(fused_model(onnx, members), str(fused_path))
             options = ort.SessionOptions()
             options.intra_op_num_threads = threads
             fused = ort.InferenceSession(str(fused_path), options, providers=["CPUExecutionProvider"])
-            fused_ms = _median_ms(lambda: fused.run(None, {fused.get_inputs()[0].name: tensor}), repeats)
+            fused_ms = median_ms(lambda: fused.run(None, {fused.get_inputs()[0].name: tensor}), repeats)
         finally:
             one.close()
             ensemble.close()

@@ -7,11 +7,9 @@ scattered false candidates.
 
 from __future__ import annotations
 
-import statistics
-import time
-
 import numpy as np
 
+from sotif.benchmarks.timing import median_ms
 from sotif.perception.merge import merge_members
 from sotif.perception.nms import nms
 from sotif.perception.types import MemberDetections
@@ -36,16 +34,6 @@ def synthetic_members(members: int, boxes: int, classes: int, seed: int = 0) -> 
     return out
 
 
-def _median_ms(fn, repeats: int) -> float:
-    fn()  # warm-up (imports, allocator)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times)
-
-
 def run(members: int = 5, boxes: int = 100, classes: int = 11, repeats: int = 200) -> dict:
     from ensemble_boxes import weighted_boxes_fusion
 
@@ -63,14 +51,14 @@ def run(members: int = 5, boxes: int = 100, classes: int = 11, repeats: int = 20
         return weighted_boxes_fusion(boxes_list, scores_list, labels_list, iou_thr=0.55, skip_box_thr=0.25)
 
     objects = sotif_pipeline()
-    median_ms = _median_ms(sotif_pipeline, repeats)
-    wbf_ms = _median_ms(wbf, max(10, repeats // 4))
+    pipeline_ms = median_ms(sotif_pipeline, repeats)
+    wbf_ms = median_ms(wbf, max(10, repeats // 4))
     return {
         "benchmark": "postprocess",
         "members": members, "boxes_per_member": boxes, "classes": classes, "repeats": repeats,
         "objects": len(objects),
-        "median_ms": round(median_ms, 4),
+        "median_ms": round(pipeline_ms, 4),
         "wbf_median_ms": round(wbf_ms, 4),
-        "speedup": round(wbf_ms / median_ms, 2),
+        "speedup": round(wbf_ms / pipeline_ms, 2),
         "goal": {"median_ms_max": 1.0, "speedup_min": 5.0},
     }
