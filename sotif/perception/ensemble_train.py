@@ -76,7 +76,7 @@ def train_ensemble(*, model: str | Path, data: str | Path, out: str | Path, memb
     }
     out.mkdir(parents=True, exist_ok=True)
     path = out / MANIFEST
-    done = _resumable(path, recipe)
+    done = [m for m in _resumable(path, recipe) if m.seed is not None and m.seed < seed + members]
     size = export_imgsz or imgsz
     manifest = EnsembleManifest(classes=list(dataset.names), members=list(done), image_size=[size, size],
                                 layout=trainer.LAYOUT, name=out.name, recipe=recipe)
@@ -95,11 +95,14 @@ def train_ensemble(*, model: str | Path, data: str | Path, out: str | Path, memb
         metrics = trainer.train(start=model, trusted=trusted, data_yaml=data_yaml, out=weights, seed=member_seed,
                                 epochs=epochs, imgsz=imgsz, batch=batch,
                                 progress=lambda line, tag=tag: progress(f"{tag}: {line}"))
+        metrics["train_seconds"] = round(time.perf_counter() - started, 1)
         report = export_onnx(weights, onnx, imgsz=size, trusted=True)  # written just now by us
-        metrics.update(train_seconds=round(time.perf_counter() - started, 1), export_parity=report["max_abs_diff"])
+        metrics["export_parity"] = report["max_abs_diff"]
         metrics.update({f"val_{k}": v for k, v in score_member(onnx, dataset).items()})
         manifest.members.append(MemberEntry(onnx=onnx.name, seed=member_seed, weights=weights.name, metrics=metrics))
         manifest.members.sort(key=lambda m: m.seed)
         manifest.save(path)
-        progress(f"{tag}: done in {metrics['train_seconds']} s, val mAP50 {metrics.get('val_mAP50')}")
+        progress(f"{tag}: trained in {metrics['train_seconds']} s, val mAP50 {metrics.get('val_mAP50')}")
+    if manifest.members:
+        manifest.save(path)  # also when nothing was trained: a smaller --members drops the extra entries
     return manifest
