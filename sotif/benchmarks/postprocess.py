@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sotif.benchmarks.timing import median_ms
+from sotif.benchmarks import median_call_ms
 from sotif.perception.merge import merge_members
 from sotif.perception.nms import nms
 from sotif.perception.types import MemberDetections
@@ -51,14 +51,14 @@ def run(members: int = 5, boxes: int = 100, classes: int = 11, repeats: int = 20
         return weighted_boxes_fusion(boxes_list, scores_list, labels_list, iou_thr=0.55, skip_box_thr=0.25)
 
     objects = sotif_pipeline()
-    pipeline_ms = median_ms(sotif_pipeline, repeats)
-    wbf_ms = median_ms(wbf, max(10, repeats // 4))
+    median_ms = median_call_ms(sotif_pipeline, repeats)
+    wbf_ms = median_call_ms(wbf, max(10, repeats // 4))
     return {
         "benchmark": "postprocess",
         "members": members, "boxes_per_member": boxes, "classes": classes, "repeats": repeats,
         "objects": len(objects),
-        "median_ms": round(pipeline_ms, 4),
+        "median_ms": round(median_ms, 4),
         "wbf_median_ms": round(wbf_ms, 4),
-        "speedup": round(wbf_ms / pipeline_ms, 2),
+        "speedup": round(wbf_ms / median_ms, 2),
         "goal": {"median_ms_max": 1.0, "speedup_min": 5.0},
     }

@@ -93,7 +93,7 @@ def disagreement(ev: Evaluation) -> dict[str, Any]:
     objects = r.outcome != MISS  # misses have no entropy
     # E_pe of each result, looked up through the frame's kept rows (results index the scored objects).
     e_pe = np.array([ev.predictions[f].entropy[ev.keep[f][o]] for f, o in zip(r.frame[objects], r.obj[objects])])
-    outcome, star = r.outcome[objects], r.score[objects]
+    outcome, star, confidence = r.outcome[objects], r.score[objects], r.confidence[objects]
     groups = {"ghost": outcome == GHOST, "matched": np.isin(outcome, (CORRECT, MISCLASSIFIED)),
               "correct": outcome == CORRECT}
     return {
@@ -105,8 +105,9 @@ def disagreement(ev: Evaluation) -> dict[str, Any]:
         "entropy": _stats(entropy),
         "penalized_entropy": _stats(penalized),
         "by_match": {name: {"objects": int(mask.sum()),
-                            "mean_entropy": round(float(e_pe[mask].mean()), 4) if mask.any() else None,
-                            "mean_penalized_entropy": round(float(star[mask].mean()), 4) if mask.any() else None}
+                            **{key: round(float(values[mask].mean()), 4) if mask.any() else None
+                               for key, values in (("mean_entropy", e_pe), ("mean_penalized_entropy", star),
+                                                   ("mean_confidence", confidence))}}
                      for name, mask in groups.items()},
     }
 

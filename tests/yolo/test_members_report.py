@@ -41,6 +41,7 @@ def test_disagreement_counts_partial_detections_and_splits_entropy_by_match():
     assert report["by_match"]["ghost"]["mean_entropy"] == pytest.approx(ghost_e, abs=1e-4)
     assert report["by_match"]["ghost"]["mean_penalized_entropy"] == pytest.approx(
         float(penalized_entropy(ghost_e, 1, 2)), abs=1e-4)
+    assert report["by_match"]["ghost"]["mean_confidence"] == pytest.approx(0.5)
     assert report["entropy"]["max"] == pytest.approx(ghost_e, abs=1e-4)
 
 
