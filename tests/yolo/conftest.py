@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from yolo_builders import write_dataset, write_model
+from yolo_builders import requires_ultralytics, write_dataset, write_model
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -29,7 +29,8 @@ def tiny_model(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def tiny_ensemble(tmp_path_factory, tiny_data, tiny_model, _sotif_cache) -> Path:
     """Two members, one epoch each at 64 px, through the CLI; returns the ensemble folder."""
-    pytest.importorskip("ultralytics", reason="needs the ultralytics extra (sotif[ultralytics])")
+    if requires_ultralytics.args[0]:
+        pytest.skip(requires_ultralytics.kwargs["reason"])
     from sotif.cli import main
 
     out = tmp_path_factory.mktemp("tiny-ensemble")

@@ -15,6 +15,8 @@ from sotif.perception.entropy import penalized_entropy, sotif_entropy
 from sotif.perception.merge import merge_members
 from sotif.perception.types import MemberDetections
 
+from yolo_builders import requires_ultralytics
+
 NAMES = ("car", "person")
 
 
@@ -54,6 +56,7 @@ def test_member_maps_score_each_member_alone():
     assert maps[0]["mAP50"] == pytest.approx(1.0) and maps[1]["mAP50"] == pytest.approx(0.0)
 
 
+@requires_ultralytics
 def test_fused_graph_equals_the_separate_members(tiny_ensemble):
     import onnxruntime as ort
 
@@ -69,6 +72,7 @@ def test_fused_graph_equals_the_separate_members(tiny_ensemble):
         np.testing.assert_array_equal(out, single.run(None, {"images": x})[0])
 
 
+@requires_ultralytics
 def test_bench_ensemble_prints_the_comparison(tiny_ensemble, capsys):
     from sotif.cli import main
 

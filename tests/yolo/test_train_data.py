@@ -13,7 +13,7 @@ from sotif.errors import InputError
 from sotif.evaluation.members import training_ground_truth
 from sotif.perception.train_data import read_training_data, stage
 
-from yolo_builders import NAMES, SIZE, write_dataset
+from yolo_builders import NAMES, SIZE, requires_ultralytics, write_dataset
 
 
 @pytest.fixture
@@ -104,3 +104,13 @@ def test_ground_truth_boxes_in_pixels(data):
     frame = training_ground_truth(read_training_data(data), "val").frames[0]
     np.testing.assert_allclose(frame.boxes, [[16, 8, 48, 24]])
     assert frame.labels.tolist() == [1] and not frame.key.any()
+
+
+@requires_ultralytics
+def test_corrupt_image_is_bad_input_even_after_ultralytics_is_loaded(data, tmp_path, capsys):
+    from sotif.perception.backends.torch_common import import_ultralytics
+
+    import_ultralytics()  # it would otherwise turn PIL's error into an attempt to pip-install a plugin
+    (data.parent / "images" / "train" / "1.png").write_bytes(b"not a png")
+    assert train_cli(data, tmp_path) == 2
+    assert "unreadable image" in capsys.readouterr().err

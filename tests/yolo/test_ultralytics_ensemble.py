@@ -14,9 +14,9 @@ from sotif.perception.backends.onnx import OnnxDetector, preprocess
 from sotif.perception.manifest import load_manifest
 from sotif.perception.sources import read_image
 
-from yolo_builders import NAMES
+from yolo_builders import NAMES, requires_ultralytics
 
-pytest.importorskip("ultralytics", reason="needs the ultralytics extra (sotif[ultralytics])")
+pytestmark = requires_ultralytics
 
 
 def test_manifest_lists_members_seeds_recipe_and_metrics(tiny_ensemble, tiny_data):

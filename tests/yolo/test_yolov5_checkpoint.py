@@ -15,7 +15,9 @@ from sotif.cli import main
 from sotif.perception.backends.onnx import OnnxDetector, preprocess
 from sotif.perception.sources import read_image
 
-pytest.importorskip("yolov5", reason="needs the original YOLOv5 tree (sotif[yolov5])")
+from yolo_builders import requires_yolov5
+
+pytestmark = requires_yolov5
 
 # YOLOv5's own loading (attempt_load's steps, without its hub download), run apart so that the
 # tree's top-level `models`/`utils` never enter this process.

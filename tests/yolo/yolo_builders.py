@@ -2,10 +2,19 @@
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
+
+# Availability without importing: importing ultralytics (also done by the yolov5 tree) patches PIL
+# process-wide, which must not happen while the other test modules are only being collected.
+requires_ultralytics = pytest.mark.skipif(importlib.util.find_spec("ultralytics") is None,
+                                          reason="needs the ultralytics extra (sotif[ultralytics])")
+requires_yolov5 = pytest.mark.skipif(importlib.util.find_spec("yolov5") is None,
+                                     reason="needs the original YOLOv5 tree (sotif[yolov5])")
 
 # Two scales (strides 4 and 8), ~100k parameters: one epoch on a handful of 64 px images takes a second.
 TINY_MODEL = """\

@@ -43,6 +43,27 @@ def prepare_offline_ultralytics() -> None:
         shutil.copyfile(Path(matplotlib.get_data_path()) / "fonts" / "ttf" / "DejaVuSans.ttf", font)
 
 
+def import_ultralytics():
+    """``ultralytics``, offline, with PIL left as it was.
+
+    Importing ultralytics replaces ``PIL.Image.open`` process-wide by a wrapper that, on a file PIL
+    cannot identify, tries to pip-install an image plugin; sotif's readers rely on PIL's own error
+    for a corrupt image, so the original is put back.
+    """
+    prepare_offline_ultralytics()
+    import_torch()
+    from PIL import Image
+
+    pil_open = Image.open
+    try:
+        import ultralytics
+    except ImportError as exc:
+        raise InputError(f"ultralytics is not installed ({exc}); install sotif[ultralytics]") from None
+    finally:
+        Image.open = pil_open
+    return ultralytics
+
+
 def import_torch():
     """torch (it sizes its thread pool from OMP_NUM_THREADS), or an InputError saying what to install."""
     try:

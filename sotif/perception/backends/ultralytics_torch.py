@@ -14,22 +14,11 @@ from typing import Callable
 from sotif.errors import InputError
 from sotif.perception.backends.checkpoint import CheckpointInfo, inspect_checkpoint, require_trust
 from sotif.perception.backends.torch_common import (
-    LoadedModel, checkpoint_model, class_names, import_torch, load_trusted, prepare_offline_ultralytics,
+    LoadedModel, checkpoint_model, class_names, import_ultralytics, load_trusted,
 )
 
 LAYOUT = "ultralytics"
 RECIPE = "ultralytics trainer defaults; amp and plots off"
-
-
-def import_ultralytics():
-    prepare_offline_ultralytics()
-    import_torch()
-    try:
-        import ultralytics
-    except ImportError as exc:
-        raise InputError(f"ultralytics checkpoints need the ultralytics package ({exc}); "
-                         "install sotif[ultralytics]") from None
-    return ultralytics
 
 
 def _dense_detect_head(model, source: str):

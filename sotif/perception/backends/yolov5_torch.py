@@ -24,7 +24,7 @@ import numpy as np
 from sotif.errors import InputError
 from sotif.perception.backends.checkpoint import CheckpointInfo, inspect_checkpoint
 from sotif.perception.backends.torch_common import (
-    LoadedModel, checkpoint_model, class_names, import_torch, load_trusted, prepare_offline_ultralytics,
+    LoadedModel, checkpoint_model, class_names, import_torch, import_ultralytics, load_trusted,
 )
 
 LAYOUT = "yolov5"
@@ -33,9 +33,8 @@ NOMINAL_BATCH = 64  # YOLOv5 accumulates gradients up to this many images per op
 
 
 def import_tree():
-    """The ``yolov5`` package's model tree (imports ultralytics, so the offline set-up comes first)."""
-    prepare_offline_ultralytics()
-    import_torch()
+    """The ``yolov5`` package's model tree (it imports ultralytics, which is set up first)."""
+    import_ultralytics()
     try:
         with warnings.catch_warnings():  # the tree imports pkg_resources, deprecated by setuptools
             warnings.filterwarnings("ignore", message="pkg_resources is deprecated", category=UserWarning)
