@@ -172,7 +172,10 @@ class Ensemble:
             if m.spec not in tensors:
                 tensors[m.spec] = preprocess(image, m.spec)
         start = time.perf_counter()
-        futures = [self._pool.submit(m.candidates, *tensors[m.spec], t, self.member_names[t])
+        # A class map can only lower the winning score (it keeps a subset of classes), so filtering
+        # at the confidence threshold before mapping drops nothing NMS would have kept.
+        floor = self.config.conf_threshold
+        futures = [self._pool.submit(m.candidates, *tensors[m.spec], t, self.member_names[t], floor)
                    for t, m in enumerate(self.members)]
         out: list[MemberDetections] = []
         faults: list[MemberFault] = []

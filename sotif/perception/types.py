@@ -24,7 +24,7 @@ PESOTIF_CLASSES = (
 )
 
 
-def _validate_member(boxes: np.ndarray, probs: np.ndarray, source: str) -> None:
+def validate_member(boxes: np.ndarray, probs: np.ndarray, source: str) -> None:
     if boxes.ndim != 2 or boxes.shape[1] != 4:
         raise InputError(f"boxes must have shape (N, 4), got {boxes.shape}", source=source)
     if probs.ndim != 2 or probs.shape[0] != boxes.shape[0]:
@@ -62,7 +62,7 @@ class MemberDetections:
         probs = np.asarray(self.probs, dtype=np.float64)
         if probs.ndim == 1 and boxes.shape[0] == 0:
             probs = probs.reshape(0, -1)
-        _validate_member(boxes, probs, self.name or f"member {self.member}")
+        validate_member(boxes, probs, self.name or f"member {self.member}")
         object.__setattr__(self, "boxes", boxes)
         object.__setattr__(self, "probs", probs)
 
@@ -87,13 +87,17 @@ class MemberDetections:
         """Confidence of each box: its winning class probability."""
         return self.probs.max(axis=1) if len(self) else np.zeros(0)
 
+    @classmethod
+    def validated(cls, boxes: np.ndarray, probs: np.ndarray, member: int = 0, name: str = "") -> "MemberDetections":
+        """For arrays already checked with :func:`validate_member`: no second pass on the hot path."""
+        out = object.__new__(cls)
+        for key, value in (("boxes", np.asarray(boxes, dtype=np.float64)), ("probs", np.asarray(probs, dtype=np.float64)),
+                           ("member", member), ("name", name)):
+            object.__setattr__(out, key, value)
+        return out
+
     def select(self, index: np.ndarray) -> "MemberDetections":
-        # A subset of validated rows is valid: skip re-validation on this hot path.
-        subset = object.__new__(MemberDetections)
-        for name, value in (("boxes", self.boxes[index]), ("probs", self.probs[index]),
-                            ("member", self.member), ("name", self.name)):
-            object.__setattr__(subset, name, value)
-        return subset
+        return MemberDetections.validated(self.boxes[index], self.probs[index], self.member, self.name)
 
 
 @dataclass(frozen=True)

@@ -72,13 +72,14 @@ class _FaultyMember:
         self._index = index
         self.spec, self.class_names, self.name = member.spec, member.class_names, member.name
 
-    def candidates(self, tensor, transform, member: int = 0, name: str | None = None) -> MemberDetections:
+    def candidates(self, tensor, transform, member: int = 0, name: str | None = None,
+                   min_score: float = 0.0) -> MemberDetections:
         kinds = self._injector.member_faults(self._index)
         if "member_raise" in kinds:
             raise RuntimeError("injected fault: inference raised")
         if "member_slow" in kinds:
             time.sleep(self._injector.slow_s)
-        dets = self._member.candidates(tensor, transform, member, name)
+        dets = self._member.candidates(tensor, transform, member, name, min_score)
         if "member_nan" in kinds:
             probs = dets.probs.copy()
             probs[:, 0] = np.nan

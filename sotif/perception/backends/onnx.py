@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.perception.types import MemberDetections
+from sotif.perception.types import MemberDetections, validate_member
 
 LAYOUTS = ("ultralytics", "yolov5", "fastestdet")
 Layout = Literal["ultralytics", "yolov5", "fastestdet"]
@@ -274,11 +274,19 @@ class OnnxDetector:
         return self.session.run(None, {self.input_name: tensor})[0]
 
     def candidates(self, tensor: np.ndarray, transform: Transform, member: int = 0,
-                   name: str | None = None) -> MemberDetections:
-        """Raw candidates (before NMS) of one pre-processed image, boxes in original pixels."""
-        output = self._run(tensor)
-        boxes, probs = decode(np.asarray(output[0], dtype=np.float64), self.layout, self.spec)
-        return MemberDetections(transform.to_original(boxes), probs, member, name or self.name)
+                   name: str | None = None, min_score: float = 0.0) -> MemberDetections:
+        """Raw candidates (before NMS) of one pre-processed image, boxes in original pixels.
+
+        Every candidate is validated (NaN, range), then those whose winning class scores below
+        ``min_score`` are dropped before the float64 copy: a 640 px YOLO head has 25,200 rows.
+        """
+        boxes, probs = decode(self._run(tensor)[0], self.layout, self.spec)
+        validate_member(boxes, probs, name or self.name)
+        if min_score > 0.0:
+            keep = probs.max(axis=1) >= min_score
+            boxes, probs = boxes[keep], probs[keep]
+        return MemberDetections.validated(transform.to_original(boxes.astype(np.float64)), probs, member,
+                                          name or self.name)
 
     def __call__(self, image: np.ndarray, member: int = 0) -> MemberDetections:
         tensor, transform = preprocess(image, self.spec)
