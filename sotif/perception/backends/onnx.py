@@ -281,9 +281,9 @@ class OnnxDetector:
         ``min_score`` are dropped before the float64 copy: a 640 px YOLO head has 25,200 rows.
         """
         boxes, probs = decode(self._run(tensor)[0], self.layout, self.spec)
-        validate_member(boxes, probs, name or self.name)
+        best = validate_member(boxes, probs, name or self.name)
         if min_score > 0.0:
-            keep = probs.max(axis=1) >= min_score
+            keep = best >= min_score
             boxes, probs = boxes[keep], probs[keep]
         return MemberDetections.validated(transform.to_original(boxes.astype(np.float64)), probs, member,
                                           name or self.name)
