@@ -11,14 +11,6 @@ DEFAULT_THRESHOLDS = (1.2, 1.6)
 _EPS = 1e-12
 
 
-def mean_class_vector(member_probs: np.ndarray) -> np.ndarray:
-    """Eq 2: the ensemble's class probability, the mean of the members' vectors.
-
-    ``member_probs`` is ``(d, C)``: the class vectors of the members that detected the object.
-    """
-    return np.asarray(member_probs, dtype=np.float64).mean(axis=0)
-
-
 def sotif_entropy(probs: np.ndarray) -> np.ndarray | float:
     """Eq 3: E_pe = -Σ_c [p_c ln p_c + (1 - p_c) ln(1 - p_c)] over the last axis.
 
