@@ -20,6 +20,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from sotif.errors import InputError
 from sotif.synth.camera import Camera
 from sotif.synth.labels import ObjectLabel
 from sotif.synth.triggers import KEY_DEGRADATION, LightSource, Trigger, apply_triggers, degradation
@@ -31,6 +32,7 @@ from sotif.synth.world import (
 _NEAR = 0.5            # near clipping plane (m of optical depth)
 _SHIFT = 4             # sub-pixel bits for OpenCV drawing
 _SKY_DEPTH = 1000.0
+_MAX_ACTORS = 200      # ids 1..255 of the uint8 id buffer are shared by props and actors
 MIN_VISIBLE = 0.15     # objects less visible than this (occluded/outside) get no label
 KEY_VISIBLE = 0.6      # objects less visible than this are hard (key)
 
@@ -326,8 +328,11 @@ def _person_look(a: Actor, rng: np.random.Generator) -> dict[str, Colour]:
     if a.look == "sanitation":
         jitter = rng.integers(-12, 12, 3)
         orange = tuple(int(np.clip(c + j, 0, 255)) for c, j in zip(ORANGE, jitter))
-        cap = orange if rng.random() < 0.6 else (40, 200, 230)
-        return {"top": orange, "pants": orange, "skin": skin, "hair": cap, "shoe": (30, 30, 30),
+        # A cap (orange or yellow) on some workers, bare hair on the others: a dark head on an orange
+        # body is the one cue that tells a low worker from a cone.
+        pick = rng.random()
+        head = orange if pick < 0.3 else (40, 200, 230) if pick < 0.45 else HAIR[int(rng.integers(0, len(HAIR)))]
+        return {"top": orange, "pants": orange, "skin": skin, "hair": head, "shoe": (30, 30, 30),
                 "stripe": REFLECTIVE}
     shirt = a.colour or SHIRTS[int(rng.integers(0, len(SHIRTS)))]
     return {"top": shirt, "pants": PANTS[int(rng.integers(0, len(PANTS)))], "skin": skin,
@@ -399,9 +404,11 @@ _PERSON_SHAPES = {
         ("poly", [(0.26, 0.17), (0.74, 0.17), (0.93, 0.7), (0.07, 0.7)], "top", (0.36, 0.43, 0.52, 0.59)),
         ("ellipse", (0.5, 0.105, 0.17, 0.105), "hair", None),
     ],
-    # From behind, sitting on the ground with the legs forward (hidden): head, back, hips.
+    # From behind, sitting cross-legged on the ground: head, back, hips, the feet showing at the sides.
     "sitting": [
-        ("poly", [(0.0, 0.8), (1.0, 0.8), (1.0, 1.0), (0.0, 1.0)], "pants", (0.88, 0.93)),
+        ("poly", [(0.04, 0.8), (0.96, 0.8), (0.96, 1.0), (0.04, 1.0)], "pants", (0.88, 0.93)),
+        ("poly", [(0.0, 0.9), (0.16, 0.88), (0.16, 1.0), (0.0, 1.0)], "shoe", None),
+        ("poly", [(0.84, 0.88), (1.0, 0.9), (1.0, 1.0), (0.84, 1.0)], "shoe", None),
         ("poly", [(0.22, 0.2), (0.78, 0.2), (0.9, 0.84), (0.1, 0.84)], "top", (0.44, 0.51, 0.61, 0.68)),
         ("ellipse", (0.5, 0.115, 0.18, 0.115), "hair", None),
     ],
@@ -456,8 +463,9 @@ def _ground_shadow(canvas: _Canvas, corners: np.ndarray, grow: float, darkness: 
 
 # ------------------------------------------------------------------------------- scene
 def _draw_backdrop(canvas: _Canvas, ego: EgoPose, road: Road, backdrop: Backdrop,
-                   rng: np.random.Generator, lights: list[LightSource], depth_of: dict[int, float]) -> int:
-    """Sky, ground, road, markings and roadside props; returns the next free id."""
+                   rng: np.random.Generator, lights: list[LightSource], depth_of: dict[int, float],
+                   max_id: int) -> int:
+    """Sky, ground, road, markings and roadside props (ids below ``max_id``); returns the next free id."""
     cam = canvas.camera
     w, h = cam.size
     horizon = int(np.clip(math.floor(cam.horizon_row), 0, h))
@@ -500,8 +508,8 @@ def _draw_backdrop(canvas: _Canvas, ego: EgoPose, road: Road, backdrop: Backdrop
         ranked = []
     ranked.sort(key=lambda r: -r[0])
     for dist, prop in ranked:
-        if ident >= 250:
-            break
+        if ident >= max_id:
+            break  # the farthest props go first; the ids left belong to the actors
         kind = prop[0]
         if kind == "building":
             _, bx, by, bl, bd, bh, colour = prop
@@ -662,7 +670,9 @@ def render_frame(camera: Camera, ego: EgoPose, actors: Sequence[Actor], triggers
     canvas = _Canvas(camera)
     lights: list[LightSource] = []
     depth_of: dict[int, float] = {}
-    next_id = _draw_backdrop(canvas, ego, road, backdrop, rng, lights, depth_of)
+    if len(actors) > _MAX_ACTORS:
+        raise InputError(f"at most {_MAX_ACTORS} actors per frame, got {len(actors)}")
+    next_id = _draw_backdrop(canvas, ego, road, backdrop, rng, lights, depth_of, 255 - len(actors))
 
     placed = [p for p in _place(actors, ego) if p.cx > 0.0]
     for p in placed:
@@ -672,8 +682,6 @@ def render_frame(camera: Camera, ego: EgoPose, actors: Sequence[Actor], triggers
     w, h = camera.size
     drawn: list[tuple[_Placed, int, np.ndarray, int]] = []
     for p in placed:
-        if next_id > 255:
-            break
         box = _projected_box(camera, p.corners)
         if box is None or box[2] <= 0 or box[0] >= w or box[3] <= 0 or box[1] >= h:
             continue
