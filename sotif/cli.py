@@ -41,17 +41,29 @@ def add_ensemble_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--layout", choices=["ultralytics", "yolov5", "fastestdet"], help="model output layout")
     g.add_argument("--device", default="cpu", help="cpu (default), cuda, tensorrt or auto")
     g.add_argument("--threads", type=int, default=1, help="ONNX Runtime intra-op threads per member")
-    g.add_argument("--conf", type=float, default=0.25, help="confidence threshold before NMS")
-    g.add_argument("--iou", type=float, default=0.45, help="NMS IoU threshold")
+    g.add_argument("--conf", type=float, help="confidence threshold before NMS (0.25)")
+    g.add_argument("--iou", type=float, help="NMS IoU threshold (0.45)")
     g.add_argument("--agnostic", action="store_true", help="class-agnostic NMS")
-    g.add_argument("--affinity", type=float, default=0.95, help="BSAS-excl IoU threshold θ_aff")
+    g.add_argument("--affinity", type=float, help="BSAS-excl IoU threshold θ_aff (0.95, Table II)")
     g.add_argument("--representative", choices=["mean", "seed"], default="mean")
     g.add_argument("--assignment", choices=["first", "best"], default="first")
-    g.add_argument("--penalty", type=float, default=0.1, help="partial-detection penalty f_p (eq 4)")
+    g.add_argument("--penalty", type=float, help="partial-detection penalty f_p, eq 4 (0.1)")
     g.add_argument("--thresholds", type=float, nargs=2, metavar=("LM", "MH"),
-                   help="entropy thresholds θ_lm θ_mh (eq 5), default 1.2 1.6")
+                   help="entropy thresholds θ_lm θ_mh, eq 5 (1.2 1.6)")
     g.add_argument("--thresholds-file", metavar="FILE.json",
                    help='thresholds written by `sotif evaluate calibrate` ({"thresholds": [LM, MH]})')
+
+
+def _manifest_postprocess(args: argparse.Namespace) -> dict:
+    """The post-processing an ensemble manifest recommends (the built-in one's when no models are
+    named); options given on the command line override it, Table II fills the rest."""
+    from sotif.perception.ensemble import builtin_manifest_path
+    from sotif.perception.manifest import load_manifest
+
+    if getattr(args, "models", None):
+        return {}
+    path = getattr(args, "ensemble", None) or builtin_manifest_path()
+    return load_manifest(path).postprocess if Path(path).is_file() else {}
 
 
 def thresholds_from_args(args: argparse.Namespace) -> tuple[float, float]:
@@ -67,7 +79,9 @@ def thresholds_from_args(args: argparse.Namespace) -> tuple[float, float]:
         except (OSError, ValueError, KeyError, TypeError):
             raise InputError('expected {"thresholds": [LM, MH]}', source=str(path)) from None
         return lm, mh
-    return tuple(args.thresholds) if args.thresholds else DEFAULT_THRESHOLDS
+    if args.thresholds:
+        return tuple(args.thresholds)
+    return tuple(_manifest_postprocess(args).get("thresholds", DEFAULT_THRESHOLDS))
 
 
 def ensemble_from_args(args: argparse.Namespace):
@@ -76,10 +90,12 @@ def ensemble_from_args(args: argparse.Namespace):
 
     if args.threads < 1:
         raise InputError("--threads must be >= 1")
-    config = PostprocessConfig(
-        conf_threshold=args.conf, iou_threshold=args.iou, agnostic=args.agnostic,
-        affinity_threshold=args.affinity, penalty=args.penalty, thresholds=thresholds_from_args(args),
-        representative=args.representative, assignment=args.assignment)
+    given = {"conf_threshold": args.conf, "iou_threshold": args.iou, "affinity_threshold": args.affinity,
+             "penalty": args.penalty}
+    settings = {**_manifest_postprocess(args), **{k: v for k, v in given.items() if v is not None}}
+    settings["thresholds"] = thresholds_from_args(args)
+    config = PostprocessConfig(agnostic=args.agnostic, representative=args.representative,
+                               assignment=args.assignment, **settings)
     common = dict(device=args.device, threads=args.threads, config=config,
                   class_names=resolve_target_classes(args.classes) if args.classes else None,
                   class_map_file=args.class_map)

@@ -138,6 +138,8 @@ class Ensemble:
     @classmethod
     def from_manifest(cls, manifest: str | Path | EnsembleManifest, **kwargs) -> "Ensemble":
         m = manifest if isinstance(manifest, EnsembleManifest) else load_manifest(manifest)
+        if kwargs.get("config") is None:
+            kwargs["config"] = PostprocessConfig(**m.postprocess)   # what the ensemble was calibrated for
         kwargs.setdefault("class_names", None)
         if kwargs["class_names"] is None:
             kwargs["class_names"] = m.classes

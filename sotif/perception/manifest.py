@@ -4,7 +4,8 @@ Member paths are stored relative to the manifest so an ensemble folder can be mo
 
     {"format": "sotif-ensemble/1", "name": "...", "classes": ["car", ...],
      "image_size": [H, W], "layout": "ultralytics" | "yolov5" | "fastestdet" | null,
-     "recipe": {...}, "members": [{"onnx": "member0.onnx", "weights": "member0.pt" | null,
+     "recipe": {...}, "postprocess": {"affinity_threshold": 0.5, "thresholds": [LM, MH]},
+     "members": [{"onnx": "member0.onnx", "weights": "member0.pt" | null,
                                    "seed": 0, "metrics": {...}}, ...]}
 """
 
@@ -36,6 +37,9 @@ class EnsembleManifest:
     layout: str | None = None
     name: str = ""
     recipe: dict[str, Any] = field(default_factory=dict)
+    # Post-processing this ensemble was calibrated for (keys of PostprocessConfig, e.g.
+    # affinity_threshold, thresholds); command-line options override it, Table II fills the rest.
+    postprocess: dict[str, Any] = field(default_factory=dict)
     path: Path | None = None  # where it was read from / written to; not serialised
 
     def member_paths(self) -> list[Path]:
@@ -72,12 +76,19 @@ def load_manifest(path: str | Path) -> EnsembleManifest:
         manifest = EnsembleManifest(
             classes=list(data["classes"]), members=members, image_size=data.get("image_size"),
             layout=data.get("layout"), name=data.get("name", ""), recipe=data.get("recipe", {}),
-            path=path,
+            postprocess=dict(data.get("postprocess", {})), path=path,
         )
     except (KeyError, TypeError) as exc:
         raise InputError(f"malformed manifest ({exc})", source=str(path)) from None
     if not manifest.members:
         raise InputError("manifest lists no members", source=str(path))
+    known = {"conf_threshold", "iou_threshold", "affinity_threshold", "penalty", "thresholds", "max_det"}
+    unknown = sorted(set(manifest.postprocess) - known)
+    if unknown:
+        raise InputError(f"unknown postprocess setting(s) {', '.join(unknown)} (expected {', '.join(sorted(known))})",
+                         source=str(path))
+    if "thresholds" in manifest.postprocess:
+        manifest.postprocess["thresholds"] = tuple(manifest.postprocess["thresholds"])
     for member_path in manifest.member_paths():
         if not member_path.is_file():
             raise InputError(f"member model {member_path} is missing", source=str(path))

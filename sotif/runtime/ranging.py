@@ -2,8 +2,10 @@
 
 The flat-ground pinhole model is the renderer's own camera (:class:`sotif.synth.camera.Camera`):
 the bottom edge of a box touches the road, so its pixel row gives the range and its column the
-lateral offset. Positions are filtered per track over time, which also gives the object's velocity
-for the planner's prediction.
+lateral offset. A one-pixel error in the bottom edge moves the range by range²/(f·h), over a metre
+at 30 m for a 320 px camera, so each track's road position and velocity come from a
+constant-velocity Kalman filter whose measurement noise grows with range that way; the velocity
+feeds the planner's prediction and the time to collision.
 """
 
 from __future__ import annotations
@@ -21,10 +23,11 @@ from sotif.runtime.tracking import Track
 class RangingConfig:
     camera_ahead_of_cg_m: float = 0.0   # where the camera sits on the vehicle, along its x axis
     max_range_m: float = 120.0          # boxes touching the road beyond this are not ranged
-    position_alpha: float = 0.5
-    velocity_alpha: float = 0.15
+    pixel_sigma: float = 1.0            # bottom-edge / centre error of a box, px
+    min_sigma_m: float = 0.1
+    accel_sigma: float = 1.5            # process noise: unmodelled acceleration, m/s²
+    initial_speed_sigma: float = 3.0    # a new track's velocity prior around 0, m/s
     still_below_mps: float = 0.3        # slower than this counts as standing (its heading is noise)
-    max_speed_mps: float = 40.0
 
 
 @dataclass
@@ -51,74 +54,83 @@ class RangedTrack:
 
 
 @dataclass
-class _State:
-    x: float
-    y: float
-    vx: float = 0.0
-    vy: float = 0.0
-    t: float = 0.0
+class _Filter:
+    mean: np.ndarray      # x, y, vx, vy (road frame)
+    cov: np.ndarray
+    t: float
+
+    def predict(self, t: float, accel_sigma: float) -> None:
+        dt = t - self.t
+        if dt <= 0:
+            return
+        f = np.eye(4)
+        f[0, 2] = f[1, 3] = dt
+        g = np.array([[dt * dt / 2, 0], [0, dt * dt / 2], [dt, 0], [0, dt]])
+        self.mean = f @ self.mean
+        self.cov = f @ self.cov @ f.T + (accel_sigma ** 2) * g @ g.T
+        self.t = t
+
+    def correct(self, z: np.ndarray, r: np.ndarray) -> None:
+        h = np.zeros((2, 4))
+        h[0, 0] = h[1, 1] = 1.0
+        innovation = z - h @ self.mean
+        s = h @ self.cov @ h.T + r
+        gain = self.cov @ h.T @ np.linalg.inv(s)
+        self.mean = self.mean + gain @ innovation
+        self.cov = (np.eye(4) - gain @ h) @ self.cov
 
 
 @dataclass
 class Ranger:
-    camera: object                      # anything with box_ground_position(boxes) -> (range, lateral)
+    camera: object          # box_ground_position(boxes) -> (range, lateral), focal, mount_height
     config: RangingConfig = RangingConfig()
-    _states: dict[int, _State] = field(default_factory=dict)
+    _filters: dict[int, _Filter] = field(default_factory=dict)
 
     def update(self, tracks: Sequence[Track], t: float, ego_x: float, ego_y: float, ego_heading: float,
                coasting: Sequence[Track] = ()) -> list[RangedTrack]:
         """Range the freshly matched ``tracks``; ``coasting`` tracks (missed this frame) move on
         their filtered velocity instead, since their predicted box says nothing new about range."""
         c = self.config
+        cos_h, sin_h = math.cos(ego_heading), math.sin(ego_heading)
+        rotation = np.array([[cos_h, -sin_h], [sin_h, cos_h]])
         out: list[RangedTrack] = []
         alive: set[int] = set()
         if tracks:
-            boxes = np.array([tr.box for tr in tracks])
-            rng, lat = self.camera.box_ground_position(boxes)
-            cos_h, sin_h = math.cos(ego_heading), math.sin(ego_heading)
+            rng, lat = self.camera.box_ground_position(np.array([tr.box for tr in tracks]))
             for tr, r, l in zip(tracks, np.asarray(rng, float), np.asarray(lat, float)):
                 if not (np.isfinite(r) and np.isfinite(l)) or r <= 0 or r > c.max_range_m:
                     continue
                 ahead = r + c.camera_ahead_of_cg_m
-                x = ego_x + ahead * cos_h - l * sin_h
-                y = ego_y + ahead * sin_h + l * cos_h
-                state = self._measure(tr.id, x, y, t)
+                z = np.array([ego_x + ahead * cos_h - l * sin_h, ego_y + ahead * sin_h + l * cos_h])
+                sigma_r = max(c.min_sigma_m, r * r / (self.camera.focal * self.camera.mount_height) * c.pixel_sigma)
+                sigma_l = max(c.min_sigma_m, math.hypot(r / self.camera.focal * c.pixel_sigma, l / r * sigma_r))
+                noise = rotation @ np.diag([sigma_r ** 2, sigma_l ** 2]) @ rotation.T
+                kf = self._filters.get(tr.id)
+                if kf is None:
+                    cov = np.zeros((4, 4))
+                    cov[:2, :2] = noise
+                    cov[2, 2] = cov[3, 3] = c.initial_speed_sigma ** 2
+                    kf = self._filters[tr.id] = _Filter(np.array([z[0], z[1], 0.0, 0.0]), cov, t)
+                else:
+                    kf.predict(t, c.accel_sigma)
+                    kf.correct(z, noise)
                 alive.add(tr.id)
-                out.append(self._ranged(tr, state, float(r), float(l)))
+                out.append(self._ranged(tr, kf, float(r), float(l)))
         for tr in coasting:
-            state = self._states.get(tr.id)
-            if state is None:
+            kf = self._filters.get(tr.id)
+            if kf is None:
                 continue
-            dt = t - state.t
-            state.x, state.y, state.t = state.x + state.vx * dt, state.y + state.vy * dt, t
+            kf.predict(t, c.accel_sigma)
             alive.add(tr.id)
-            dx, dy = state.x - ego_x, state.y - ego_y
-            cos_h, sin_h = math.cos(ego_heading), math.sin(ego_heading)
-            out.append(self._ranged(tr, state, dx * cos_h + dy * sin_h - c.camera_ahead_of_cg_m,
+            dx, dy = kf.mean[0] - ego_x, kf.mean[1] - ego_y
+            out.append(self._ranged(tr, kf, dx * cos_h + dy * sin_h - c.camera_ahead_of_cg_m,
                                     -dx * sin_h + dy * cos_h))
-        for dead in set(self._states) - alive:
-            del self._states[dead]
+        for dead in set(self._filters) - alive:
+            del self._filters[dead]
         return out
 
-    def _measure(self, track_id: int, x: float, y: float, t: float) -> _State:
-        c = self.config
-        state = self._states.get(track_id)
-        if state is None:
-            state = self._states[track_id] = _State(x, y, t=t)
-            return state
-        dt = t - state.t
-        fx = (1 - c.position_alpha) * (state.x + state.vx * dt) + c.position_alpha * x
-        fy = (1 - c.position_alpha) * (state.y + state.vy * dt) + c.position_alpha * y
-        if dt > 0:
-            state.vx = (1 - c.velocity_alpha) * state.vx + c.velocity_alpha * (fx - state.x) / dt
-            state.vy = (1 - c.velocity_alpha) * state.vy + c.velocity_alpha * (fy - state.y) / dt
-            speed = math.hypot(state.vx, state.vy)
-            if speed > c.max_speed_mps:
-                state.vx, state.vy = state.vx * c.max_speed_mps / speed, state.vy * c.max_speed_mps / speed
-        state.x, state.y, state.t = fx, fy, t
-        return state
-
-    def _ranged(self, track: Track, state: _State, range_m: float, lateral_m: float) -> RangedTrack:
-        still = math.hypot(state.vx, state.vy) < self.config.still_below_mps
-        return RangedTrack(track, state.x, state.y, 0.0 if still else state.vx, 0.0 if still else state.vy,
-                           range_m, lateral_m)
+    def _ranged(self, track: Track, kf: _Filter, range_m: float, lateral_m: float) -> RangedTrack:
+        x, y, vx, vy = (float(v) for v in kf.mean)
+        if math.hypot(vx, vy) < self.config.still_below_mps:
+            vx = vy = 0.0
+        return RangedTrack(track, x, y, vx, vy, range_m, lateral_m)
