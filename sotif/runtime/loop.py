@@ -208,7 +208,7 @@ class OnlineLoop:
         t0 = time.perf_counter()
         self.faults.stall("tracking", step)
         # Snapshots: the tracker mutates its tracks, the step record must keep this step's values.
-        tracks = [copy.copy(tr) for tr in self.tracker.update(objects, t)]
+        tracks = [copy.copy(tr) for tr in self.tracker.update(objects, t) if tr.confirmed]
         ranged = self.ranger.update([tr for tr in tracks if tr.misses == 0], t, float(state[IX]),
                                     float(state[IY]) + self.lane_offset, float(state[IPHI]),
                                     coasting=[tr for tr in tracks if tr.misses > 0])

@@ -8,7 +8,9 @@ Filtering (the paper's "simple filtering method", documented in docs/fidelity.md
 is an exponential moving average; the penalised entropy E* is an asymmetric one that follows a rise
 fast and a fall slowly, so one confident frame does not wipe out a warning. A track that misses a
 frame (or a frame that is lost) coasts on its prediction while its entropy grows towards the
-maximum, and is dropped after ``max_misses`` frames.
+maximum, and is dropped after ``max_misses`` frames. A track is *confirmed* after ``min_hits``
+matches; a tentative one is dropped at its first miss, so one member's one-frame ghost never
+becomes an object the planner avoids.
 """
 
 from __future__ import annotations
@@ -31,15 +33,16 @@ class TrackerConfig:
     entropy_fall_alpha: float = 0.1   # ... and when it is lower
     velocity_alpha: float = 0.5
     miss_entropy_growth: float = 0.25  # added to E* per missed frame, capped at C·ln 2
-    max_misses: int = 15
+    max_misses: int = 12
+    min_hits: int = 3                  # a track is confirmed (planned around) after this many matches
     thresholds: tuple[float, float] = DEFAULT_THRESHOLDS
 
     def __post_init__(self) -> None:
         for name in ("iou_threshold", "class_alpha", "entropy_rise_alpha", "entropy_fall_alpha", "velocity_alpha"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must lie in [0, 1]")
-        if self.max_misses < 0 or self.miss_entropy_growth < 0:
-            raise ValueError("max_misses and miss_entropy_growth must be >= 0")
+        if self.max_misses < 0 or self.miss_entropy_growth < 0 or self.min_hits < 1:
+            raise ValueError("max_misses and miss_entropy_growth must be >= 0, min_hits >= 1")
 
 
 @dataclass
@@ -58,6 +61,7 @@ class Track:
     misses: int = 0
     class_names: tuple[str, ...] = field(default=())
     thresholds: tuple[float, float] = DEFAULT_THRESHOLDS
+    confirmed: bool = False
 
     @property
     def label(self) -> int:
@@ -82,7 +86,7 @@ class Track:
         return {"id": self.id, "box": [round(float(v), 2) for v in self.box], "class": self.class_name,
                 "confidence": round(self.confidence, 4), "entropy": round(self.entropy, 4),
                 "raw_entropy": round(self.raw_entropy, 4), "level": self.level, "detected": self.detected,
-                "members": self.members, "hits": self.hits, "misses": self.misses}
+                "members": self.members, "hits": self.hits, "misses": self.misses, "confirmed": self.confirmed}
 
 
 class Tracker:
@@ -113,7 +117,8 @@ class Tracker:
             self._correct(self.tracks[ti], objects, oi, t)
         for ti in unmatched_tracks:
             self._coast(self.tracks[ti])
-        self.tracks = [tr for tr in self.tracks if tr.misses <= c.max_misses]
+        # A tentative track that misses is a one-off (often a member's ghost): drop it at once.
+        self.tracks = [tr for tr in self.tracks if tr.misses <= (c.max_misses if tr.confirmed else 0)]
         for oi in unmatched_objects:
             self.tracks.append(self._birth(objects, oi, t))
         return list(self.tracks)
@@ -122,7 +127,8 @@ class Tracker:
         track = Track(self._next_id, objects.boxes[i].copy(), np.zeros(4), objects.probs[i].copy(),
                       float(objects.penalized_entropy[i]), float(objects.penalized_entropy[i]),
                       int(objects.detected[i]), int(objects.members), t, t,
-                      class_names=objects.class_names, thresholds=self.config.thresholds)
+                      class_names=objects.class_names, thresholds=self.config.thresholds,
+                      confirmed=self.config.min_hits <= 1)
         self._next_id += 1
         return track
 
@@ -142,6 +148,7 @@ class Tracker:
         track.updated = t
         track.hits += 1
         track.misses = 0
+        track.confirmed = track.confirmed or track.hits >= c.min_hits
 
     def _coast(self, track: Track) -> None:
         track.misses += 1

@@ -27,7 +27,7 @@ def test_class_flip_keeps_one_track_and_filters_class_and_entropy():
 
 
 def test_lost_frames_coast_with_growing_entropy_then_drop():
-    tracker = Tracker(TrackerConfig(miss_entropy_growth=0.5, max_misses=3))
+    tracker = Tracker(TrackerConfig(miss_entropy_growth=0.5, max_misses=3, min_hits=2))
     tracker.update(objects([[0, 0, 10, 10]], [[0.9, 0.1]], [0.3]), 0.0)
     tracker.update(objects([[2, 0, 12, 10]], [[0.9, 0.1]], [0.3]), 1.0)
     history = [tracker.update(None, 1.0 + k)[0].entropy for k in range(1, 4)]
@@ -37,7 +37,7 @@ def test_lost_frames_coast_with_growing_entropy_then_drop():
 
 
 def test_entropy_growth_is_capped_at_the_maximum():
-    tracker = Tracker(TrackerConfig(miss_entropy_growth=10.0, max_misses=5))
+    tracker = Tracker(TrackerConfig(miss_entropy_growth=10.0, max_misses=5, min_hits=1))
     tracker.update(objects([[0, 0, 10, 10]], [[0.9, 0.1]], [0.3]), 0.0)
     assert tracker.update(None, 0.1)[0].entropy == pytest.approx(2 * np.log(2))
 
@@ -51,3 +51,16 @@ def test_distinct_objects_get_distinct_tracks_and_new_ones_are_born():
     by_id = {t.id: t for t in tracks}
     np.testing.assert_allclose(by_id[1].box, [0, 0, 10, 10])
     np.testing.assert_allclose(by_id[3].box, [200, 0, 210, 10])
+
+
+def test_tentative_tracks_die_at_their_first_miss_confirmed_ones_coast():
+    tracker = Tracker(TrackerConfig(min_hits=3, max_misses=5))
+    one = objects([[0, 0, 10, 10]], [[0.9, 0.1]], [0.3])
+    tracker.update(one, 0.0)
+    tracker.update(one, 0.1)
+    assert not tracker.tracks[0].confirmed
+    assert tracker.update(None, 0.2) == []                # a two-frame ghost is gone
+    for k in range(3):
+        tracker.update(one, 0.3 + 0.1 * k)
+    assert tracker.tracks[0].confirmed
+    assert len(tracker.update(None, 0.7)) == 1            # a confirmed track coasts
