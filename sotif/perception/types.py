@@ -50,8 +50,30 @@ def validate_member(boxes: np.ndarray, probs: np.ndarray, source: str) -> np.nda
     return best
 
 
+class _ClassVectorRows:
+    """What both value types share: one box and one class-probability vector per row."""
+
+    boxes: np.ndarray
+    probs: np.ndarray
+
+    def __len__(self) -> int:
+        return self.boxes.shape[0]
+
+    @property
+    def num_classes(self) -> int:
+        return self.probs.shape[1]
+
+    @property
+    def labels(self) -> np.ndarray:
+        """Winning label of each row (argmax of its class vector)."""
+        return self.probs.argmax(axis=1) if len(self) else np.zeros(0, dtype=np.int64)
+
+    def _winning_probability(self) -> np.ndarray:
+        return self.probs.max(axis=1) if len(self) else np.zeros(0)
+
+
 @dataclass(frozen=True)
-class MemberDetections:
+class MemberDetections(_ClassVectorRows):
     """One ensemble member's detections on one image.
 
     ``boxes`` is ``(N, 4)`` xyxy in pixels of the original image; ``probs`` is ``(N, C)`` with each
@@ -77,22 +99,10 @@ class MemberDetections:
     def empty(cls, num_classes: int, member: int = 0, name: str = "") -> "MemberDetections":
         return cls(np.zeros((0, 4)), np.zeros((0, num_classes)), member, name)
 
-    def __len__(self) -> int:
-        return self.boxes.shape[0]
-
-    @property
-    def num_classes(self) -> int:
-        return self.probs.shape[1]
-
-    @property
-    def labels(self) -> np.ndarray:
-        """Winning label of each box (argmax of its class vector)."""
-        return self.probs.argmax(axis=1) if len(self) else np.zeros(0, dtype=np.int64)
-
     @property
     def scores(self) -> np.ndarray:
         """Confidence of each box: its winning class probability."""
-        return self.probs.max(axis=1) if len(self) else np.zeros(0)
+        return self._winning_probability()
 
     @classmethod
     def validated(cls, boxes: np.ndarray, probs: np.ndarray, member: int = 0, name: str = "") -> "MemberDetections":
@@ -108,7 +118,7 @@ class MemberDetections:
 
 
 @dataclass(frozen=True)
-class EnsembleObjects:
+class EnsembleObjects(_ClassVectorRows):
     """The ensemble's objects on one image, one row per BSAS-excl cluster.
 
     ``member_index[i, t]`` is the row of object ``i`` in member ``t``'s detections, or -1 where
@@ -127,20 +137,10 @@ class EnsembleObjects:
     member_index: np.ndarray       # (M, T) int, -1 = not detected by that member
     class_names: tuple[str, ...] = field(default=())
 
-    def __len__(self) -> int:
-        return self.boxes.shape[0]
-
-    @property
-    def num_classes(self) -> int:
-        return self.probs.shape[1]
-
-    @property
-    def labels(self) -> np.ndarray:
-        return self.probs.argmax(axis=1) if len(self) else np.zeros(0, dtype=np.int64)
-
     @property
     def confidence(self) -> np.ndarray:
-        return self.probs.max(axis=1) if len(self) else np.zeros(0)
+        """The winning label's probability in the mean class vector."""
+        return self._winning_probability()
 
     @property
     def outer_boxes(self) -> np.ndarray:
