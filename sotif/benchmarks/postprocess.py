@@ -11,7 +11,7 @@ import numpy as np
 
 from sotif.benchmarks import median_call_ms
 from sotif.perception.merge import merge_members
-from sotif.perception.nms import nms
+from sotif.perception.nms import nms_members
 from sotif.perception.types import MemberDetections
 
 IMAGE_W, IMAGE_H = 1280.0, 720.0
@@ -40,7 +40,7 @@ def run(members: int = 5, boxes: int = 100, classes: int = 11, repeats: int = 20
     raw = synthetic_members(members, boxes, classes)
 
     def sotif_pipeline():
-        return merge_members([nms(m, 0.45, 0.25) for m in raw])
+        return merge_members(nms_members(raw, 0.45, 0.25))
 
     scale = np.array([IMAGE_W, IMAGE_H, IMAGE_W, IMAGE_H])
     boxes_list = [np.clip(m.boxes / scale, 0, 1) for m in raw]

@@ -23,7 +23,7 @@ from sotif.perception.classmap import ClassMap
 from sotif.perception.entropy import DEFAULT_PENALTY, DEFAULT_THRESHOLDS, validate_thresholds
 from sotif.perception.manifest import EnsembleManifest, load_manifest
 from sotif.perception.merge import DEFAULT_AFFINITY, Assignment, Representative, merge_members
-from sotif.perception.nms import nms
+from sotif.perception.nms import nms_members
 from sotif.perception.types import EnsembleObjects, MemberDetections
 
 
@@ -199,9 +199,12 @@ class Ensemble:
         return out, faults
 
     def member_detections(self, image: np.ndarray) -> list[MemberDetections]:
+        return self.suppress(self.member_candidates(image))
+
+    def suppress(self, candidates: Sequence[MemberDetections]) -> list[MemberDetections]:
+        """Per-member NMS with this ensemble's settings."""
         c = self.config
-        return [nms(d, c.iou_threshold, c.conf_threshold, c.agnostic, c.max_det)
-                for d in self.member_candidates(image)]
+        return nms_members(candidates, c.iou_threshold, c.conf_threshold, c.agnostic, c.max_det)
 
     def merge(self, members: Sequence[MemberDetections]) -> EnsembleObjects:
         c = self.config

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
 
 from sotif.perception.types import MemberDetections
@@ -52,11 +54,11 @@ def _pair_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def nms_indices(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float = 0.45,
-                labels: np.ndarray | None = None, max_det: int = 300) -> np.ndarray:
-    """Greedy NMS; returns the kept indices by descending score.
+                labels: np.ndarray | None = None, max_det: int | None = 300) -> np.ndarray:
+    """Greedy NMS; returns the kept indices by descending score (at most ``max_det``).
 
-    With ``labels`` the suppression is class-aware: boxes of different labels never suppress
-    each other.
+    With ``labels`` (any integer groups) the suppression is per group: boxes of different groups
+    never suppress each other.
     """
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     n = boxes.shape[0]
@@ -92,13 +94,28 @@ def nms(detections: MemberDetections, iou_threshold: float = 0.45, conf_threshol
     Candidates below ``conf_threshold`` (on their winning class) are dropped first. Class-aware by
     default; ``agnostic=True`` lets any box suppress any other.
     """
-    if len(detections) == 0:
-        return detections
-    probs = detections.probs
+    return nms_members([detections], iou_threshold, conf_threshold, agnostic, max_det)[0]
+
+
+def nms_members(members: Sequence[MemberDetections], iou_threshold: float = 0.45, conf_threshold: float = 0.25,
+                agnostic: bool = False, max_det: int = 300) -> list[MemberDetections]:
+    """:func:`nms` for every member at once: one vectorised pass in which boxes of different
+    members (and, class-aware, of different labels) never suppress each other."""
+    sizes = [len(m) for m in members]
+    if sum(sizes) == 0:
+        return list(members)
+    owner = np.repeat(np.arange(len(members)), sizes)
+    boxes = np.concatenate([m.boxes for m in members if len(m)])
+    probs = np.concatenate([m.probs for m in members if len(m)])
     scores = probs.max(axis=1)
     candidates = np.flatnonzero(scores >= conf_threshold)
-    if candidates.size == 0:
-        return detections.select(candidates)
-    labels = None if agnostic else probs[candidates].argmax(axis=1)
-    keep = nms_indices(detections.boxes[candidates], scores[candidates], iou_threshold, labels, max_det)
-    return detections.select(candidates[keep])
+    group = owner[candidates]
+    if not agnostic:
+        group = group * probs.shape[1] + probs[candidates].argmax(axis=1)
+    kept = candidates[nms_indices(boxes[candidates], scores[candidates], iou_threshold, group, max_det=None)]
+    starts = np.cumsum([0] + sizes[:-1])
+    out = []
+    for t, m in enumerate(members):
+        mine = kept[owner[kept] == t][:max_det]     # still by descending score
+        out.append(m.select(mine - starts[t]))
+    return out

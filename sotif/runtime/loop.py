@@ -147,11 +147,7 @@ class OnlineLoop:
             dets, member_faults = self.ensemble.tolerant_member_candidates(
                 image, deadline_s=self.budgets.member_deadline_ms / 1e3)
             faults += [f"member {f.member} {f.kind}: {f.message}" for f in member_faults]
-            c = self.ensemble.config
-            from sotif.perception.nms import nms
-
-            kept = [nms(d, c.iou_threshold, c.conf_threshold, c.agnostic, c.max_det) for d in dets]
-            return self.ensemble.merge(kept)
+            return self.ensemble.merge(self.ensemble.suppress(dets))
         except Exception as exc:  # noqa: BLE001 - perception must never end the loop
             faults.append(f"perception failed ({type(exc).__name__}: {exc}); frame treated as lost")
             return None

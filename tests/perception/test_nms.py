@@ -41,3 +41,25 @@ def test_matches_textbook_greedy_nms(seed, n, thr):
     boxes = np.concatenate([xy, xy + rng.uniform(5, 30, (n, 2))], axis=1)
     scores = rng.random(n)
     assert nms_indices(boxes, scores, thr).tolist() == reference_nms(boxes, scores, thr)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 5), st.booleans())
+def test_batched_members_match_one_member_at_a_time(seed, members, agnostic):
+    from sotif.perception.nms import nms_members
+
+    rng = np.random.default_rng(seed)
+    dets = []
+    for t in range(members):
+        n = int(rng.integers(0, 40))
+        xy = rng.uniform(0, 60, (n, 2))
+        dets.append(MemberDetections(np.concatenate([xy, xy + rng.uniform(5, 30, (n, 2))], axis=1),
+                                     rng.random((n, 3)), t))
+    batched = nms_members(dets, 0.5, 0.3, agnostic, max_det=7)
+    for d, b in zip(dets, batched):
+        assert b.member == d.member
+        np.testing.assert_array_equal(b.boxes, nms(d, 0.5, 0.3, agnostic, 7).boxes)
+        if agnostic:                             # and the textbook greedy NMS agrees
+            keep = np.flatnonzero(d.scores >= 0.3)
+            greedy = reference_nms(d.boxes[keep], d.scores[keep], 0.5)[:7]
+            np.testing.assert_array_equal(b.boxes, d.boxes[keep][greedy])
