@@ -27,8 +27,8 @@ PESOTIF_CLASSES = (
 def validate_member(boxes: np.ndarray, probs: np.ndarray, source: str) -> np.ndarray:
     """Shape, NaN/inf and [0, 1] checks of one member's rows; returns each row's winning score.
 
-    Row maxima and minima carry every check (a NaN or inf anywhere in a row reaches one of them),
-    so a 25,200-row head is read twice, not four times.
+    The row maxima (needed anyway) carry NaN and +inf, a global minimum catches -inf and negative
+    values: a 25,200-row head is read twice, once of them cheaply.
     """
     if boxes.ndim != 2 or boxes.shape[1] != 4:
         raise InputError(f"boxes must have shape (N, 4), got {boxes.shape}", source=source)
@@ -41,10 +41,10 @@ def validate_member(boxes: np.ndarray, probs: np.ndarray, source: str) -> np.nda
         raise InputError("boxes contain NaN or inf", source=source)
     if probs.size == 0:
         return np.zeros(probs.shape[0], dtype=probs.dtype)
-    best, worst = probs.max(axis=1), probs.min(axis=1)
-    if not (np.isfinite(best).all() and np.isfinite(worst).all()):
+    best, low = probs.max(axis=1), probs.min()
+    if not (np.isfinite(best).all() and np.isfinite(low)):
         raise InputError("class probabilities contain NaN or inf", source=source)
-    low, high = worst.min(), best.max()
+    high = best.max()
     if low < 0.0 or high > 1.0:
         raise InputError(f"class probabilities outside [0, 1] (min {low:.4g}, max {high:.4g})", source=source)
     return best
