@@ -41,17 +41,29 @@ def add_ensemble_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--layout", choices=["ultralytics", "yolov5", "fastestdet"], help="model output layout")
     g.add_argument("--device", default="cpu", help="cpu (default), cuda, tensorrt or auto")
     g.add_argument("--threads", type=int, default=1, help="ONNX Runtime intra-op threads per member")
-    g.add_argument("--conf", type=float, default=0.25, help="confidence threshold before NMS")
-    g.add_argument("--iou", type=float, default=0.45, help="NMS IoU threshold")
+    g.add_argument("--conf", type=float, help="confidence threshold before NMS (0.25)")
+    g.add_argument("--iou", type=float, help="NMS IoU threshold (0.45)")
     g.add_argument("--agnostic", action="store_true", help="class-agnostic NMS")
-    g.add_argument("--affinity", type=float, default=0.95, help="BSAS-excl IoU threshold θ_aff")
+    g.add_argument("--affinity", type=float, help="BSAS-excl IoU threshold θ_aff (0.95, Table II)")
     g.add_argument("--representative", choices=["mean", "seed"], default="mean")
     g.add_argument("--assignment", choices=["first", "best"], default="first")
-    g.add_argument("--penalty", type=float, default=0.1, help="partial-detection penalty f_p (eq 4)")
+    g.add_argument("--penalty", type=float, help="partial-detection penalty f_p, eq 4 (0.1)")
     g.add_argument("--thresholds", type=float, nargs=2, metavar=("LM", "MH"),
-                   help="entropy thresholds θ_lm θ_mh (eq 5), default 1.2 1.6")
+                   help="entropy thresholds θ_lm θ_mh, eq 5 (1.2 1.6)")
     g.add_argument("--thresholds-file", metavar="FILE.json",
                    help='thresholds written by `sotif evaluate calibrate` ({"thresholds": [LM, MH]})')
+
+
+def _manifest_postprocess(args: argparse.Namespace) -> dict:
+    """The post-processing an ensemble manifest recommends (the built-in one's when no models are
+    named); options given on the command line override it, Table II fills the rest."""
+    from sotif.perception.ensemble import builtin_manifest_path
+    from sotif.perception.manifest import load_manifest
+
+    if getattr(args, "models", None):
+        return {}
+    path = getattr(args, "ensemble", None) or builtin_manifest_path()
+    return load_manifest(path).postprocess if Path(path).is_file() else {}
 
 
 def thresholds_from_args(args: argparse.Namespace) -> tuple[float, float]:
@@ -67,7 +79,9 @@ def thresholds_from_args(args: argparse.Namespace) -> tuple[float, float]:
         except (OSError, ValueError, KeyError, TypeError):
             raise InputError('expected {"thresholds": [LM, MH]}', source=str(path)) from None
         return lm, mh
-    return tuple(args.thresholds) if args.thresholds else DEFAULT_THRESHOLDS
+    if args.thresholds:
+        return tuple(args.thresholds)
+    return tuple(_manifest_postprocess(args).get("thresholds", DEFAULT_THRESHOLDS))
 
 
 def ensemble_from_args(args: argparse.Namespace):
@@ -76,10 +90,12 @@ def ensemble_from_args(args: argparse.Namespace):
 
     if args.threads < 1:
         raise InputError("--threads must be >= 1")
-    config = PostprocessConfig(
-        conf_threshold=args.conf, iou_threshold=args.iou, agnostic=args.agnostic,
-        affinity_threshold=args.affinity, penalty=args.penalty, thresholds=thresholds_from_args(args),
-        representative=args.representative, assignment=args.assignment)
+    given = {"conf_threshold": args.conf, "iou_threshold": args.iou, "affinity_threshold": args.affinity,
+             "penalty": args.penalty}
+    settings = {**_manifest_postprocess(args), **{k: v for k, v in given.items() if v is not None}}
+    settings["thresholds"] = thresholds_from_args(args)
+    config = PostprocessConfig(agnostic=args.agnostic, representative=args.representative,
+                               assignment=args.assignment, **settings)
     common = dict(device=args.device, threads=args.threads, config=config,
                   class_names=resolve_target_classes(args.classes) if args.classes else None,
                   class_map_file=args.class_map)
@@ -380,6 +396,22 @@ def _bench_postprocess(bench) -> None:
     p.set_defaults(bench=run)
 
 
+def _bench_ensemble(bench) -> None:
+    p = bench.add_parser("ensemble", help="per-frame latency of T members vs one, and a fused single graph")
+    p.add_argument("--onnx", required=True,
+                   help="an exported member (e.g. from `sotif ensemble export ../shared/models/yolov5n.pt`)")
+    p.add_argument("--members", type=int, default=5)
+    p.add_argument("--imgsz", type=int, default=640, help="the model's input size, checked")
+    p.add_argument("--image", help="frame to run on (default: random 1280x720 pixels)")
+    p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--threads", type=int, default=1, help="ONNX Runtime intra-op threads per member")
+
+    def run(a):
+        from sotif.benchmarks.ensemble import run
+        return run(a.onnx, members=a.members, imgsz=a.imgsz, image=a.image, repeats=a.repeats, threads=a.threads)
+    p.set_defaults(bench=run)
+
+
 def _bench_evaluate(bench) -> None:
     p = bench.add_parser("evaluate", help="PeSOTIF scoring of synthetic frames from saved detections")
     p.add_argument("--frames", type=int, default=1000)
@@ -446,7 +478,7 @@ def _bench_loop(bench) -> None:
 
 
 BENCHMARKS: list[Callable] = [_bench_postprocess, _bench_evaluate, _bench_mpc, _bench_render, _bench_builtin,
-                              _bench_loop]
+                              _bench_loop, _bench_ensemble]
 
 
 def _add_bench(sub) -> None:
@@ -455,6 +487,91 @@ def _add_bench(sub) -> None:
     for add in BENCHMARKS:
         add(bench)
     p.set_defaults(func=lambda a: _print_json(a.bench(a)))
+
+
+# ------------------------------------------------------------------------------------ ensemble
+def _add_trust(p) -> None:
+    p.add_argument("--trust-checkpoint", action="store_true",
+                   help="allow unpickling the checkpoint; a pickle runs code, so only for files you trust")
+
+
+def _add_ensemble(sub) -> None:
+    p = sub.add_parser("ensemble", help="YOLO Deep Ensembles: export checkpoints to ONNX, train members")
+    ens = p.add_subparsers(dest="ensemble_command", required=True, parser_class=_Parser)
+
+    e = ens.add_parser("export", help="YOLOv5 or ultralytics .pt -> ONNX (dense output, no NMS), verified")
+    e.add_argument("checkpoint", help="original YOLOv5 or ultralytics detection checkpoint (.pt)")
+    e.add_argument("-o", "--output", help="ONNX file to write (default: the checkpoint's name with .onnx)")
+    e.add_argument("--imgsz", type=int, nargs="+", default=[640], metavar="PX",
+                   help="input size: one value (square) or H W; multiples of the model's stride")
+    _add_trust(e)
+
+    def export(a):
+        from pathlib import Path
+
+        from sotif.perception.export import export_onnx
+        if len(a.imgsz) > 2:
+            raise InputError("--imgsz takes one value or two (H W)")
+        size = a.imgsz[0] if len(a.imgsz) == 1 else a.imgsz
+        _print_json(export_onnx(a.checkpoint, a.output or Path(a.checkpoint).with_suffix(".onnx"),
+                                imgsz=size, trusted=a.trust_checkpoint))
+    e.set_defaults(func=export)
+
+    t = ens.add_parser("train", help="train T members (seeds s, s+1, ...), export each, write ensemble.json")
+    t.add_argument("--model", required=True,
+                   help="checkpoint to fine-tune (.pt) or model config to train from scratch (.yaml)")
+    t.add_argument("--data", required=True, help="dataset .yaml in YOLO format (path, train, val, names)")
+    t.add_argument("--out", required=True, help="folder for members, ONNX exports and ensemble.json")
+    t.add_argument("--members", type=int, default=5, help="ensemble size T (default 5, as in the paper)")
+    t.add_argument("--seed", type=int, default=0, help="seed of the first member; member i gets seed + i")
+    t.add_argument("--epochs", type=int, default=10)
+    t.add_argument("--imgsz", type=int, default=640, help="training image size")
+    t.add_argument("--batch", type=int, default=16)
+    t.add_argument("--export-imgsz", type=int, help="ONNX input size (default: the training size)")
+    t.add_argument("--framework", choices=("yolov5", "ultralytics"),
+                   help="trainer for a .yaml model (default ultralytics); a .pt names its own")
+    _add_trust(t)
+
+    def train(a):
+        from sotif.perception.ensemble_train import train_ensemble
+        manifest = train_ensemble(model=a.model, data=a.data, out=a.out, members=a.members, seed=a.seed,
+                                  epochs=a.epochs, imgsz=a.imgsz, batch=a.batch, export_imgsz=a.export_imgsz,
+                                  framework=a.framework, trusted=a.trust_checkpoint)
+        _print_json({"manifest": str(manifest.path), "members": [
+            {"onnx": m.onnx, "seed": m.seed, "metrics": m.metrics} for m in manifest.members]})
+    t.set_defaults(func=train)
+
+    v = ens.add_parser("evaluate", help="mAP of each member and of the ensemble; how much the members disagree")
+    v.add_argument("--dataset", required=True,
+                   help="a dataset .yaml (scores its val split), a PeSOTIF-style folder or a COCO .json")
+    v.add_argument("--split", choices=("train", "val"), default="val", help="split of a dataset .yaml")
+    v.add_argument("--detections", metavar="detections.jsonl", help="score saved detections instead")
+    v.add_argument("--save-detections", metavar="FILE.jsonl", help="write the ensemble's objects here")
+    v.add_argument("--match-iou", type=float, default=0.5, help="IoU for an object to match a label")
+    v.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_ensemble_arguments(v)
+
+    def evaluate(a):
+        from sotif.evaluation.members import evaluate_ensemble, evaluate_saved, load_ground_truth
+        from sotif.evaluation.protocol import MatchRule
+
+        try:
+            rule = MatchRule(a.match_iou)
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
+        ground_truth = load_ground_truth(a.dataset, a.split)
+        if a.detections:
+            if a.models or a.ensemble:
+                raise InputError("--detections scores saved results; it cannot be combined with --models/--ensemble")
+            _print_json(evaluate_saved(a.detections, ground_truth, thresholds=thresholds_from_args(a), rule=rule))
+            return
+        if not a.classes and not a.class_map:
+            a.classes = ",".join(ground_truth.class_names)  # score in the dataset's taxonomy
+        ensemble = ensemble_from_args(a)
+        report = evaluate_ensemble(ensemble, ground_truth, rule=rule, detections_out=a.save_detections,
+                                   progress=not a.quiet)
+        _print_json({"conf": a.conf, "iou": a.iou, **report})
+    v.set_defaults(func=evaluate)
 
 
 # ------------------------------------------------------------------------------------ simulate
@@ -502,7 +619,7 @@ def _add_simulate(sub) -> None:
 
 
 SUBCOMMANDS: list[Callable] = [_add_detect, _add_synth, _add_evaluate, _add_simulate, _add_run, _add_demo,
-                               _add_replay, _add_bench]
+                               _add_replay, _add_bench, _add_ensemble]
 
 
 def build_parser() -> argparse.ArgumentParser:

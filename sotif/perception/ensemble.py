@@ -23,7 +23,7 @@ from sotif.perception.classmap import ClassMap
 from sotif.perception.entropy import DEFAULT_PENALTY, DEFAULT_THRESHOLDS, validate_thresholds
 from sotif.perception.manifest import EnsembleManifest, load_manifest
 from sotif.perception.merge import DEFAULT_AFFINITY, Assignment, Representative, merge_members
-from sotif.perception.nms import nms
+from sotif.perception.nms import nms_members
 from sotif.perception.types import EnsembleObjects, MemberDetections
 
 
@@ -138,6 +138,8 @@ class Ensemble:
     @classmethod
     def from_manifest(cls, manifest: str | Path | EnsembleManifest, **kwargs) -> "Ensemble":
         m = manifest if isinstance(manifest, EnsembleManifest) else load_manifest(manifest)
+        if kwargs.get("config") is None:
+            kwargs["config"] = PostprocessConfig(**m.postprocess)   # what the ensemble was calibrated for
         kwargs.setdefault("class_names", None)
         if kwargs["class_names"] is None:
             kwargs["class_names"] = m.classes
@@ -172,7 +174,10 @@ class Ensemble:
             if m.spec not in tensors:
                 tensors[m.spec] = preprocess(image, m.spec)
         start = time.perf_counter()
-        futures = [self._pool.submit(m.candidates, *tensors[m.spec], t, self.member_names[t])
+        # A class map can only lower the winning score (it keeps a subset of classes), so filtering
+        # at the confidence threshold before mapping drops nothing NMS would have kept.
+        floor = self.config.conf_threshold
+        futures = [self._pool.submit(m.candidates, *tensors[m.spec], t, self.member_names[t], floor)
                    for t, m in enumerate(self.members)]
         out: list[MemberDetections] = []
         faults: list[MemberFault] = []
@@ -194,9 +199,12 @@ class Ensemble:
         return out, faults
 
     def member_detections(self, image: np.ndarray) -> list[MemberDetections]:
+        return self.suppress(self.member_candidates(image))
+
+    def suppress(self, candidates: Sequence[MemberDetections]) -> list[MemberDetections]:
+        """Per-member NMS with this ensemble's settings."""
         c = self.config
-        return [nms(d, c.iou_threshold, c.conf_threshold, c.agnostic, c.max_det)
-                for d in self.member_candidates(image)]
+        return nms_members(candidates, c.iou_threshold, c.conf_threshold, c.agnostic, c.max_det)
 
     def merge(self, members: Sequence[MemberDetections]) -> EnsembleObjects:
         c = self.config

@@ -24,7 +24,12 @@ PESOTIF_CLASSES = (
 )
 
 
-def _validate_member(boxes: np.ndarray, probs: np.ndarray, source: str) -> None:
+def validate_member(boxes: np.ndarray, probs: np.ndarray, source: str) -> np.ndarray:
+    """Shape, NaN/inf and [0, 1] checks of one member's rows; returns each row's winning score.
+
+    The row maxima (needed anyway) carry NaN and +inf, a global minimum catches -inf and negative
+    values: a 25,200-row head is read twice, once of them cheaply.
+    """
     if boxes.ndim != 2 or boxes.shape[1] != 4:
         raise InputError(f"boxes must have shape (N, 4), got {boxes.shape}", source=source)
     if probs.ndim != 2 or probs.shape[0] != boxes.shape[0]:
@@ -34,17 +39,41 @@ def _validate_member(boxes: np.ndarray, probs: np.ndarray, source: str) -> None:
         )
     if not np.isfinite(boxes).all():
         raise InputError("boxes contain NaN or inf", source=source)
-    if not np.isfinite(probs).all():
+    if probs.size == 0:
+        return np.zeros(probs.shape[0], dtype=probs.dtype)
+    best, low = probs.max(axis=1), probs.min()
+    if not (np.isfinite(best).all() and np.isfinite(low)):
         raise InputError("class probabilities contain NaN or inf", source=source)
-    if probs.size and (probs.min() < 0.0 or probs.max() > 1.0):
-        raise InputError(
-            f"class probabilities outside [0, 1] (min {probs.min():.4g}, max {probs.max():.4g})",
-            source=source,
-        )
+    high = best.max()
+    if low < 0.0 or high > 1.0:
+        raise InputError(f"class probabilities outside [0, 1] (min {low:.4g}, max {high:.4g})", source=source)
+    return best
+
+
+class _ClassVectorRows:
+    """What both value types share: one box and one class-probability vector per row."""
+
+    boxes: np.ndarray
+    probs: np.ndarray
+
+    def __len__(self) -> int:
+        return self.boxes.shape[0]
+
+    @property
+    def num_classes(self) -> int:
+        return self.probs.shape[1]
+
+    @property
+    def labels(self) -> np.ndarray:
+        """Winning label of each row (argmax of its class vector)."""
+        return self.probs.argmax(axis=1) if len(self) else np.zeros(0, dtype=np.int64)
+
+    def _winning_probability(self) -> np.ndarray:
+        return self.probs.max(axis=1) if len(self) else np.zeros(0)
 
 
 @dataclass(frozen=True)
-class MemberDetections:
+class MemberDetections(_ClassVectorRows):
     """One ensemble member's detections on one image.
 
     ``boxes`` is ``(N, 4)`` xyxy in pixels of the original image; ``probs`` is ``(N, C)`` with each
@@ -62,7 +91,7 @@ class MemberDetections:
         probs = np.asarray(self.probs, dtype=np.float64)
         if probs.ndim == 1 and boxes.shape[0] == 0:
             probs = probs.reshape(0, -1)
-        _validate_member(boxes, probs, self.name or f"member {self.member}")
+        validate_member(boxes, probs, self.name or f"member {self.member}")
         object.__setattr__(self, "boxes", boxes)
         object.__setattr__(self, "probs", probs)
 
@@ -70,34 +99,26 @@ class MemberDetections:
     def empty(cls, num_classes: int, member: int = 0, name: str = "") -> "MemberDetections":
         return cls(np.zeros((0, 4)), np.zeros((0, num_classes)), member, name)
 
-    def __len__(self) -> int:
-        return self.boxes.shape[0]
-
-    @property
-    def num_classes(self) -> int:
-        return self.probs.shape[1]
-
-    @property
-    def labels(self) -> np.ndarray:
-        """Winning label of each box (argmax of its class vector)."""
-        return self.probs.argmax(axis=1) if len(self) else np.zeros(0, dtype=np.int64)
-
     @property
     def scores(self) -> np.ndarray:
         """Confidence of each box: its winning class probability."""
-        return self.probs.max(axis=1) if len(self) else np.zeros(0)
+        return self._winning_probability()
+
+    @classmethod
+    def validated(cls, boxes: np.ndarray, probs: np.ndarray, member: int = 0, name: str = "") -> "MemberDetections":
+        """For arrays already checked with :func:`validate_member`: no second pass on the hot path."""
+        out = object.__new__(cls)
+        for key, value in (("boxes", np.asarray(boxes, dtype=np.float64)), ("probs", np.asarray(probs, dtype=np.float64)),
+                           ("member", member), ("name", name)):
+            object.__setattr__(out, key, value)
+        return out
 
     def select(self, index: np.ndarray) -> "MemberDetections":
-        # A subset of validated rows is valid: skip re-validation on this hot path.
-        subset = object.__new__(MemberDetections)
-        for name, value in (("boxes", self.boxes[index]), ("probs", self.probs[index]),
-                            ("member", self.member), ("name", self.name)):
-            object.__setattr__(subset, name, value)
-        return subset
+        return MemberDetections.validated(self.boxes[index], self.probs[index], self.member, self.name)
 
 
 @dataclass(frozen=True)
-class EnsembleObjects:
+class EnsembleObjects(_ClassVectorRows):
     """The ensemble's objects on one image, one row per BSAS-excl cluster.
 
     ``member_index[i, t]`` is the row of object ``i`` in member ``t``'s detections, or -1 where
@@ -116,20 +137,10 @@ class EnsembleObjects:
     member_index: np.ndarray       # (M, T) int, -1 = not detected by that member
     class_names: tuple[str, ...] = field(default=())
 
-    def __len__(self) -> int:
-        return self.boxes.shape[0]
-
-    @property
-    def num_classes(self) -> int:
-        return self.probs.shape[1]
-
-    @property
-    def labels(self) -> np.ndarray:
-        return self.probs.argmax(axis=1) if len(self) else np.zeros(0, dtype=np.int64)
-
     @property
     def confidence(self) -> np.ndarray:
-        return self.probs.max(axis=1) if len(self) else np.zeros(0)
+        """The winning label's probability in the mean class vector."""
+        return self._winning_probability()
 
     @property
     def outer_boxes(self) -> np.ndarray:

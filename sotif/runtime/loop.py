@@ -147,11 +147,7 @@ class OnlineLoop:
             dets, member_faults = self.ensemble.tolerant_member_candidates(
                 image, deadline_s=self.budgets.member_deadline_ms / 1e3)
             faults += [f"member {f.member} {f.kind}: {f.message}" for f in member_faults]
-            c = self.ensemble.config
-            from sotif.perception.nms import nms
-
-            kept = [nms(d, c.iou_threshold, c.conf_threshold, c.agnostic, c.max_det) for d in dets]
-            return self.ensemble.merge(kept)
+            return self.ensemble.merge(self.ensemble.suppress(dets))
         except Exception as exc:  # noqa: BLE001 - perception must never end the loop
             faults.append(f"perception failed ({type(exc).__name__}: {exc}); frame treated as lost")
             return None
@@ -208,7 +204,7 @@ class OnlineLoop:
         t0 = time.perf_counter()
         self.faults.stall("tracking", step)
         # Snapshots: the tracker mutates its tracks, the step record must keep this step's values.
-        tracks = [copy.copy(tr) for tr in self.tracker.update(objects, t)]
+        tracks = [copy.copy(tr) for tr in self.tracker.update(objects, t) if tr.confirmed]
         ranged = self.ranger.update([tr for tr in tracks if tr.misses == 0], t, float(state[IX]),
                                     float(state[IY]) + self.lane_offset, float(state[IPHI]),
                                     coasting=[tr for tr in tracks if tr.misses > 0])
