@@ -22,8 +22,8 @@ from sotif.synth.train import Log, Recipe, train_members
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "assets" / "builtin"
 TEST_PROFILE = "test"
-# Besides Table II's θ_aff = 0.95 the card reports this one: independent members rarely agree on a
-# box to IoU 0.95, so at 0.95 one object splits into several clusters (see the card).
+# The θ_aff the manifest recommends (and the card reports beside Table II's 0.95): independent
+# small members rarely agree on a box to IoU 0.95, so at 0.95 one object splits into clusters.
 LOOSE_AFFINITY = 0.5
 
 
@@ -75,6 +75,7 @@ def train_builtin(out: Path, work: Path, recipe: Recipe, seeds: Sequence[int], *
                 "train_cpu_s_total": round(sum(train_cpu), 1) if train_cpu else None,
                 "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
                 "command": "sotif synth train-builtin"},
+        postprocess={"affinity_threshold": LOOSE_AFFINITY},
     )
     manifest.save(out / "ensemble.json")
     evaluation = {}
@@ -224,7 +225,7 @@ def model_card(manifest: EnsembleManifest) -> str:
             f"Post-processing as Table II (confidence ≥ {pp.get('conf_threshold')}, NMS IoU {pp.get('iou_threshold')}, "
             f"f_p = {pp.get('penalty')}), once with the paper's θ_aff and once with a loose one.",
             "",
-            f"| metric | {a} (Table II, `sotif detect` default) | {b} |",
+            f"| metric | {a} (Table II) | {b} (recommended in `ensemble.json`, what `sotif detect` uses) |",
             "|---|---|---|",
             row("mAP50, non-key objects", pair("mAP50_non_key", False)),
             row("mAP50-95, non-key objects", pair("mAP50_95_non_key", False)),
@@ -241,10 +242,10 @@ def model_card(manifest: EnsembleManifest) -> str:
             "class first). At θ_aff = 0.95 the members' boxes of one object must overlap with IoU ≥ 0.95 to",
             "form one cluster; these small members' boxes rarely agree that closely, so an object often",
             "splits into several clusters of d < T members, each a duplicate detection that lowers precision",
-            "(and carries the eq 4 penalty). The loose column shows the ensemble when its members' boxes of",
-            "one object cluster together.",
+            "(and carries the eq 4 penalty). The manifest's `postprocess` therefore recommends the loose",
+            "θ_aff, at which the members' boxes of one object cluster together; command-line options override it.",
         ]
-    for label, run in (("Table II", ev), ("loose θ_aff", loose)):
+    for label, run in (("Table II", ev), ("recommended", loose)):
         sweep = run.get("posture_sweep")
         if not sweep:
             continue

@@ -30,6 +30,7 @@ def test_train_builtin_tiny_budget_end_to_end(tmp_path, capsys):
     card = (out / "README.md").read_text()
     assert "## Sanitation-worker posture sweep" in card and "| squatting |" in card
     assert manifest.recipe["evaluation"]["loose_affinity"]["postprocess"]["affinity_threshold"] == 0.5
+    assert manifest.postprocess == {"affinity_threshold": 0.5}
     ensemble = Ensemble.from_manifest(out / "ensemble.json")
     objects = ensemble(np.zeros((384, 640, 3), np.uint8))
     ensemble.close()
