@@ -159,3 +159,10 @@ def test_tolerant_run_turns_member_failures_into_faults(tmp_path):
     assert [len(d) for d in dets] == [1, 0, 0]
     objects = ensemble.merge(dets)
     assert objects.detected.tolist() == [1] and objects.penalized_entropy[0] == pytest.approx(objects.entropy[0] * 1.2)
+
+
+def test_boxes_are_clipped_to_the_image(tmp_path):
+    head = ultralytics_head(np.array([[2.0, 60.0, 20.0, 30.0]]), np.array([[0.9, 0.1]]))
+    det = OnnxDetector(constant_head_model(tmp_path / "edge.onnx", head))
+    box = det(np.zeros((64, 64, 3), np.uint8)).boxes[0]
+    np.testing.assert_allclose(box, [0.0, 45.0, 12.0, 64.0])
