@@ -28,6 +28,12 @@ class RangingConfig:
     accel_sigma: float = 1.5            # process noise: unmodelled acceleration, m/s²
     initial_speed_sigma: float = 3.0    # a new track's velocity prior around 0, m/s
     still_below_mps: float = 0.3        # slower than this counts as standing (its heading is noise)
+    # The fastest each class plausibly moves: monocular range noise and identity switches can
+    # make a filtered velocity absurd (a pedestrian "closing" at 9 m/s), which would fake a TTC.
+    max_speed_mps: tuple[tuple[str, float], ...] = (
+        ("person", 3.0), ("rider", 10.0), ("bike", 10.0), ("motor", 30.0), ("traffic_cone", 0.5),
+        ("traffic_sign", 0.5), ("traffic_light", 0.5))
+    default_max_speed_mps: float = 40.0
 
 
 @dataclass
@@ -130,7 +136,12 @@ class Ranger:
         return out
 
     def _ranged(self, track: Track, kf: _Filter, range_m: float, lateral_m: float) -> RangedTrack:
+        c = self.config
         x, y, vx, vy = (float(v) for v in kf.mean)
-        if math.hypot(vx, vy) < self.config.still_below_mps:
+        speed = math.hypot(vx, vy)
+        limit = dict(c.max_speed_mps).get(track.class_name, c.default_max_speed_mps)
+        if speed > limit:
+            vx, vy = vx * limit / speed, vy * limit / speed
+        if speed < c.still_below_mps:
             vx = vy = 0.0
         return RangedTrack(track, x, y, vx, vy, range_m, lateral_m)

@@ -64,3 +64,14 @@ def test_tentative_tracks_die_at_their_first_miss_confirmed_ones_coast():
         tracker.update(one, 0.3 + 0.1 * k)
     assert tracker.tracks[0].confirmed
     assert len(tracker.update(None, 0.7)) == 1            # a confirmed track coasts
+
+
+def test_ranging_caps_implausible_speeds_by_class():
+    from sotif.runtime.ranging import Ranger, _Filter
+    from sotif.runtime.tracking import Track
+
+    track = Track(1, np.array([0, 0, 10, 10.0]), np.zeros(4), np.array([0.9, 0.1]), 0.1, 0.1, 5, 5, 0.0, 0.0,
+                  class_names=CLASSES)
+    kf = _Filter(np.array([20.0, 0.0, -9.0, 0.0]), np.eye(4), 0.0)
+    ranged = Ranger(camera=None)._ranged(track, kf, 20.0, 0.0)
+    assert ranged.speed == pytest.approx(3.0) and ranged.vx < 0     # a pedestrian: at most 3 m/s
