@@ -13,9 +13,12 @@ from sotif.scenario.sanitation import SanitationScenario
 from sotif.scenario.world import SanitationWorld
 
 SHORT = SanitationWorld(scenario=SanitationScenario(duration=0.5))   # 16 steps
+# Budgets no shared CI machine can overrun, so only the injected faults are faults; a test that
+# checks one budget tightens just that one.
+RELAXED = dict(render_ms=1e4, perception_ms=1e4, tracking_ms=1e4, planning_ms=1e4, member_deadline_ms=1e4)
 
 
-def run(model, tmp_path, faults=(), risk=RiskConfig(), budgets=Budgets(), members=3):
+def run(model, tmp_path, faults=(), risk=RiskConfig(), budgets=Budgets(**RELAXED), members=3):
     ensemble = Ensemble.from_paths([model] * members)
     path = tmp_path / "run.mcap"
     with RunLog(path) as log:
@@ -52,7 +55,7 @@ def test_a_failing_member_counts_as_not_detecting(person_model, tmp_path, fault,
 
 
 def test_a_member_missing_its_deadline(person_model, tmp_path):
-    summary, events = run(person_model, tmp_path, ["member_slow@4:2"], budgets=Budgets(member_deadline_ms=100))
+    summary, events = run(person_model, tmp_path, ["member_slow@4:2"], budgets=Budgets(**{**RELAXED, "member_deadline_ms": 100}))
     assert any("member 2 deadline" in f for f in faults_at(summary, 4))
     assert summary.steps[4].objects.detected.tolist() == [2]
     assert any("deadline" in e["message"] for e in events)
@@ -80,7 +83,8 @@ def test_an_mpc_failure_brakes_in_lane_and_raises_planning_risk(person_model, tm
 
 
 def test_a_stage_over_its_budget_is_recorded(person_model, tmp_path):
-    summary, events = run(person_model, tmp_path, ["stage_overrun@4:tracking"])
+    summary, events = run(person_model, tmp_path, ["stage_overrun@4:tracking"],
+                          budgets=Budgets(**{**RELAXED, "tracking_ms": 10}))
     assert any("stage tracking over budget" in f for f in faults_at(summary, 4))
     timings = [m for topic, _, m in read_log(tmp_path / "run.mcap") if topic == "/puadm/timings"]
     assert timings[4]["over_budget"] and not timings[3]["over_budget"]
