@@ -196,6 +196,7 @@ class EnsembleObjects(_ClassVectorRows):
                 "penalized_entropy": round(float(self.penalized_entropy[i]), 6),
                 "level": level,
                 "level_name": LEVEL_NAMES[level],
+                "level_meaning": LEVEL_MEANINGS[level],
                 "member_index": [int(v) for v in self.member_index[i]],
             })
         return out

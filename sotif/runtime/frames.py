@@ -50,7 +50,6 @@ class RecordedFrames:
     def __init__(self, path):
         self.source = FrameSource(path)
         self._frames = iter(self.source)
-        self.exhausted = False
 
     def __len__(self) -> int:
         return len(self.source)
@@ -59,6 +58,5 @@ class RecordedFrames:
         try:
             frame = next(self._frames)
         except StopIteration:
-            self.exhausted = True
             return None
         return frame.image   # None for an unreadable image: the loop treats it as a lost frame

@@ -30,13 +30,13 @@ from tqdm import tqdm
 from sotif.errors import InputError
 from sotif.perception.ensemble import Ensemble
 from sotif.perception.types import EnsembleObjects, PESOTIF_CLASSES
-from sotif.planning.field import object_field_exponent
+from sotif.planning.field import FieldConfig, field_size, object_field_exponent
 from sotif.planning.objects import PlanningObject
 from sotif.planning.planner import Planner, PlanResult
 from sotif.planning.vehicle import IPHI, IX, IY, IU, VehiclePlant
 from sotif.runtime.faults import FaultInjector
 from sotif.runtime.log import RunLog, image_message
-from sotif.runtime.ranging import Ranger, RangedTrack
+from sotif.runtime.ranging import Ranger, RangedTrack, RangingConfig
 from sotif.runtime.risk import RiskConfig, RiskTerms, Supervisor, perception_risk, ttc_risk
 from sotif.runtime.tracking import Tracker
 
@@ -81,20 +81,10 @@ class StepRecord:
 class RunSummary:
     steps: list[StepRecord] = field(default_factory=list)
 
-    @property
-    def t(self) -> np.ndarray:
-        return np.array([s.t for s in self.steps])
-
-    @property
-    def states(self) -> np.ndarray:
-        return np.array([s.state for s in self.steps])
-
 
 def _external_field(ego_x: float, ego_y: float, objects: Sequence[PlanningObject]) -> float:
     """Peak-relative value of the nearest object field at the ego position, with the class-only
     field size: how deep the vehicle is inside an object's zone, irrespective of uncertainty."""
-    from sotif.planning.field import FieldConfig, field_size
-
     config = FieldConfig()
     best = 0.0
     for obj in objects:
@@ -121,8 +111,6 @@ class OnlineLoop:
         self.lane_offset = lane_offset
         self.dt = dt
         self.tracker = tracker or Tracker()
-        from sotif.runtime.ranging import RangingConfig
-
         self.ranger = Ranger(camera, RangingConfig(camera_ahead_of_cg_m=camera_ahead_m))
         self.supervisor = Supervisor(nominal_speed, risk_config)
         self.budgets = budgets
@@ -179,7 +167,7 @@ class OnlineLoop:
         ttc, _ = ttc_risk(ego_speed, rel, self.supervisor.config)
         # A fallback is a planning failure; bounds the plan leans on are a milder sign of strain.
         planning = 0.0 if plan is None else (1.0 if not plan.ok else 0.5 * min(1.0, plan.constraint_activity))
-        field_term = 0.5 * _external_field(state[IX], state[IY], objects)
+        field_term = self.supervisor.config.field_weight * _external_field(state[IX], state[IY], objects)
         relevant = {o.track_id for o in objects}
         entropies = [r.track.entropy for r in ranged if r.track.id in relevant]
         return RiskTerms(perception=perception_risk(entropies, self.num_classes),

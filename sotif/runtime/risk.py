@@ -34,7 +34,7 @@ class RiskConfig:
     ttc_warn_s: float = 2.0               # R_e from TTC starts above 0 below this time to collision
     ttc_critical_s: float = 0.7           # ... and reaches 1 at this one
     corridor_half_width_m: float = 1.4    # objects laterally closer than this are "in the path"
-    field_reference: float = 1.0          # potential-field value that counts as R_e = 1
+    field_weight: float = 0.5             # inside an object's zone is a warning sign, not a collision
     fault_window_steps: int = 30
     faults_for_minimal_risk: int = 10
 

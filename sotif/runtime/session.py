@@ -15,7 +15,7 @@ from sotif.runtime.frames import RecordedFrames, SyntheticFrames
 from sotif.runtime.log import RunLog
 from sotif.runtime.loop import Budgets, OnlineLoop, RunSummary
 from sotif.runtime.risk import RiskConfig
-from sotif.scenario.sanitation import SanitationScenario, make_problem
+from sotif.scenario.sanitation import make_problem
 from sotif.scenario.world import SanitationWorld
 from sotif.synth.camera import Camera, camera_for_fov
 

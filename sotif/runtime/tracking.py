@@ -86,7 +86,8 @@ class Track:
         return {"id": self.id, "box": [round(float(v), 2) for v in self.box], "class": self.class_name,
                 "confidence": round(self.confidence, 4), "entropy": round(self.entropy, 4),
                 "raw_entropy": round(self.raw_entropy, 4), "level": self.level, "detected": self.detected,
-                "members": self.members, "hits": self.hits, "misses": self.misses, "confirmed": self.confirmed}
+                "members": self.members, "hits": self.hits, "misses": self.misses, "confirmed": self.confirmed,
+                "born": round(self.born, 4)}
 
 
 class Tracker:

@@ -3,7 +3,6 @@
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from sotif.perception.classmap import resolve_target_classes
 from sotif.perception.ensemble import Ensemble, PostprocessConfig

@@ -1,6 +1,5 @@
 """The online loop under every designed fault: it completes, responds as documented, and logs it."""
 
-import numpy as np
 import pytest
 
 from sotif.perception.ensemble import Ensemble

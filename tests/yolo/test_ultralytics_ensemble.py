@@ -7,7 +7,6 @@ import json
 import shutil
 
 import numpy as np
-import pytest
 
 from sotif.cli import main
 from sotif.perception.backends.onnx import OnnxDetector, preprocess
