@@ -151,6 +151,8 @@ class OnlineLoop:
                 continue  # behind the vehicle, or too far to matter within the horizon
             if not road.right_edge - self.relevant_margin_m <= y <= road.left_edge + self.relevant_margin_m:
                 continue  # off the road and its shoulders
+            # A class the planner has no field for (a user's own taxonomy) is planned as a person,
+            # the largest field: the conservative reading of "unknown".
             name = r.track.class_name if r.track.class_name in PESOTIF_CLASSES else "person"
             out.append(PlanningObject(name, r.x, r.y - self.lane_offset, r.heading, r.speed, r.track.level,
                                       track_id=r.track.id))
