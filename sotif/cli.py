@@ -66,7 +66,9 @@ def _manifest_postprocess(args: argparse.Namespace) -> dict:
     return load_manifest(path).postprocess if Path(path).is_file() else {}
 
 
-def thresholds_from_args(args: argparse.Namespace) -> tuple[float, float]:
+def thresholds_from_args(args: argparse.Namespace, recommended: dict | None = None) -> tuple[float, float]:
+    """--thresholds-file, else --thresholds, else the manifest's ``recommended`` post-processing
+    (read here when not given), else Table II."""
     from sotif.perception.entropy import DEFAULT_THRESHOLDS
 
     if args.thresholds_file:
@@ -81,7 +83,9 @@ def thresholds_from_args(args: argparse.Namespace) -> tuple[float, float]:
         return lm, mh
     if args.thresholds:
         return tuple(args.thresholds)
-    return tuple(_manifest_postprocess(args).get("thresholds", DEFAULT_THRESHOLDS))
+    if recommended is None:
+        recommended = _manifest_postprocess(args)
+    return tuple(recommended.get("thresholds", DEFAULT_THRESHOLDS))
 
 
 def ensemble_from_args(args: argparse.Namespace):
@@ -92,8 +96,9 @@ def ensemble_from_args(args: argparse.Namespace):
         raise InputError("--threads must be >= 1")
     given = {"conf_threshold": args.conf, "iou_threshold": args.iou, "affinity_threshold": args.affinity,
              "penalty": args.penalty}
-    settings = {**_manifest_postprocess(args), **{k: v for k, v in given.items() if v is not None}}
-    settings["thresholds"] = thresholds_from_args(args)
+    recommended = _manifest_postprocess(args)
+    settings = {**recommended, **{k: v for k, v in given.items() if v is not None}}
+    settings["thresholds"] = thresholds_from_args(args, recommended)
     config = PostprocessConfig(agnostic=args.agnostic, representative=args.representative,
                                assignment=args.assignment, **settings)
     common = dict(device=args.device, threads=args.threads, config=config,

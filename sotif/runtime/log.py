@@ -47,8 +47,14 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                  "properties": {"stages_ms": _OBJ, "over_budget": {"type": "array"}}},
     "/events": {"title": "sotif.Event", "type": "object",
                 "properties": {"kind": {"type": "string"}, "message": {"type": "string"}}},
+    "/truth": {"title": "sotif.GroundTruth", "type": "object",
+               "properties": {"worker_x": {"type": "number"}, "worker_y": {"type": "number"},
+                              "posture": {"type": "string"}, "worker_box": {"type": ["array", "null"]},
+                              "worker_key": {"type": ["boolean", "null"]}}},
     "/run": {"title": "sotif.RunInfo", "type": "object"},
 }
+# First path segment of every topic the loop writes; anything before it is a run's prefix.
+TOPIC_ROOTS = frozenset(topic.strip("/").split("/")[0] for topic in SCHEMAS)
 
 
 def image_message(jpeg: bytes, t: float, frame_id: str = "camera") -> dict[str, Any]:

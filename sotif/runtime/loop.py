@@ -82,6 +82,13 @@ class RunSummary:
     steps: list[StepRecord] = field(default_factory=list)
 
 
+def _to_ego(state: np.ndarray, x: float, y: float) -> tuple[float, float]:
+    """A road-frame point in the ego body frame: (ahead of the CG, left of it), metres."""
+    dx, dy = x - state[IX], y - state[IY]
+    c, s = math.cos(state[IPHI]), math.sin(state[IPHI])
+    return dx * c + dy * s, -dx * s + dy * c
+
+
 def _external_field(ego_x: float, ego_y: float, objects: Sequence[PlanningObject]) -> float:
     """Peak-relative value of the nearest object field at the ego position, with the class-only
     field size: how deep the vehicle is inside an object's zone, irrespective of uncertainty."""
@@ -145,8 +152,8 @@ class OnlineLoop:
         out = []
         road = self.planner.road
         for r in ranged:
-            rel = (r.x - state[IX]) * math.cos(state[IPHI]) + (r.y - self.lane_offset - state[IY]) * math.sin(state[IPHI])
             y = r.y - self.lane_offset
+            rel = _to_ego(state, r.x, y)[0]
             if rel < -self._rear - 1.0 or rel > self.relevant_ahead_m:
                 continue  # behind the vehicle, or too far to matter within the horizon
             if not road.right_edge - self.relevant_margin_m <= y <= road.left_edge + self.relevant_margin_m:
@@ -163,9 +170,8 @@ class OnlineLoop:
         ego_speed = float(state[IU])
         rel = []
         for obj in objects:
-            dx, dy = obj.x - state[IX], obj.y - state[IY]
-            c, s = math.cos(state[IPHI]), math.sin(state[IPHI])
-            rel.append((dx * c + dy * s - self._rear, -dx * s + dy * c, obj.speed * math.cos(obj.heading)))
+            ahead, left = _to_ego(state, obj.x, obj.y)
+            rel.append((ahead - self._rear, left, obj.speed * math.cos(obj.heading)))
         ttc, _ = ttc_risk(ego_speed, rel, self.supervisor.config)
         # A fallback is a planning failure; bounds the plan leans on are a milder sign of strain.
         planning = 0.0 if plan is None else (1.0 if not plan.ok else 0.5 * min(1.0, plan.constraint_activity))

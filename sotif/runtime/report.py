@@ -26,7 +26,7 @@ from sotif.errors import InputError  # noqa: E402
 from sotif.perception.nms import box_iou  # noqa: E402
 from sotif.perception.render import VideoWriter, draw_objects  # noqa: E402
 from sotif.perception.types import EnsembleObjects  # noqa: E402
-from sotif.runtime.log import read_log  # noqa: E402
+from sotif.runtime.log import TOPIC_ROOTS, read_log  # noqa: E402
 from sotif.scenario.closed_loop import Trace  # noqa: E402
 from sotif.scenario.plots import plot_fig9  # noqa: E402
 from sotif.scenario.sanitation import SanitationScenario, summarize  # noqa: E402
@@ -77,8 +77,7 @@ def load_runs(path: str | Path) -> dict[str, RunData]:
     runs: dict[str, RunData] = {}
     for topic, t, msg in read_log(path):
         parts = topic.strip("/").split("/")
-        known = {"camera", "perception", "tracks", "risk", "state", "plan", "vehicle", "timings", "events", "truth", "run"}
-        name, rest = ("run", parts) if parts[0] in known else (parts[0], parts[1:])
+        name, rest = ("run", parts) if parts[0] in TOPIC_ROOTS else (parts[0], parts[1:])
         run = runs.setdefault(name, RunData(name))
         key = "/".join(rest)
         if key == "run":
