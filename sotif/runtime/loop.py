@@ -38,7 +38,7 @@ from sotif.runtime.faults import FaultInjector
 from sotif.runtime.log import RunLog, image_message
 from sotif.runtime.ranging import Ranger, RangedTrack, RangingConfig
 from sotif.runtime.risk import RiskConfig, RiskTerms, Supervisor, perception_risk, ttc_risk
-from sotif.runtime.tracking import Tracker
+from sotif.runtime.tracking import Tracker, TrackerConfig
 
 
 class FrameProvider(Protocol):
@@ -73,6 +73,7 @@ class StepRecord:
     timings_ms: dict[str, float]
     faults: list[str]
     transition: dict | None
+    planning_objects: list[PlanningObject] = field(default_factory=list)
     truth: dict | None = None
     image: np.ndarray | None = None   # kept only until the step is logged
 
@@ -117,7 +118,9 @@ class OnlineLoop:
         self.frames = frames
         self.lane_offset = lane_offset
         self.dt = dt
-        self.tracker = tracker or Tracker()
+        # The track's level is what PUADM sizes its fields from, so it must use the ensemble's
+        # (possibly calibrated) thresholds, never Table II's by default.
+        self.tracker = tracker or Tracker(TrackerConfig(thresholds=ensemble.config.thresholds))
         self.ranger = Ranger(camera, RangingConfig(camera_ahead_of_cg_m=camera_ahead_m))
         self.supervisor = Supervisor(nominal_speed, risk_config)
         self.budgets = budgets
@@ -225,7 +228,7 @@ class OnlineLoop:
                 faults.append(f"stage {stage} over budget ({timings[stage]:.1f} ms > {limit:.0f} ms)")
         record = StepRecord(step, t, state.copy(), objects, ranged, terms, self.supervisor.state, target_speed,
                             plan, timings, faults, transition.record() if transition else None,
-                            self.truth(t) if self.truth else None, image)
+                            planning_objects, self.truth(t) if self.truth else None, image)
         return record
 
     def run(self, steps: int, x0, progress: bool = True, desc: str = "loop") -> RunSummary:

@@ -105,3 +105,23 @@ def test_bad_fault_specs():
     for text in ("nonsense@1", "member_raise@5-2", "member_raise@1:x", "stage_overrun@1:kitchen", "mpc_failure@1:3"):
         with pytest.raises(InputError):
             Fault.parse(text)
+
+
+@pytest.mark.parametrize("thresholds,level", [((1.2, 1.6), 2), ((2.5, 3.0), 0), ((1.2, 2.5), 1)])
+def test_one_thresholds_value_drives_every_level(person_model, tmp_path, thresholds, level):
+    """The person model's E* is ~1.9: Table II calls it high; calibrated thresholds must change what
+    the planner sizes its fields from (the track's level), not only the logged object level."""
+    from sotif.perception.ensemble import PostprocessConfig
+
+    ensemble = Ensemble.from_paths([person_model] * 3, config=PostprocessConfig(thresholds=thresholds))
+    path = tmp_path / "run.mcap"
+    with RunLog(path) as log:
+        summary = run_loop(ensemble, RunOptions(world=SHORT, budgets=Budgets(**RELAXED), progress=False),
+                           log, "/puadm")
+    planned = [o for s in summary.steps for o in s.planning_objects]
+    assert planned, "the person must become a planning object"
+    assert {o.level for o in planned} == {level}
+    assert {int(lv) for s in summary.steps for lv in s.objects.level} == {level}
+    assert {x.track.level for s in summary.steps for x in s.ranged} == {level}
+    logged = [tr["level"] for topic, _, m in read_log(path) if topic == "/puadm/tracks" for tr in m["tracks"]]
+    assert logged and set(logged) == {level}
