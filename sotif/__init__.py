@@ -6,10 +6,10 @@ detections into ensemble objects (Algorithm 1, eq 2). Heavier stages live in the
 """
 
 from sotif.errors import InputError
-from sotif.perception.entropy import penalized_entropy, sotif_entropy, uncertainty_level
-from sotif.perception.merge import bsas_excl, merge_members
-from sotif.perception.nms import nms
-from sotif.perception.types import EnsembleObjects, MemberDetections
+from sotif.quantify.entropy import penalized_entropy, sotif_entropy, uncertainty_level
+from sotif.quantify.merge import bsas_excl, merge_members
+from sotif.quantify.nms import nms
+from sotif.quantify.types import EnsembleObjects, MemberDetections
 
 __version__ = "0.1.0"
 

@@ -58,7 +58,7 @@ def _manifest_postprocess(args: argparse.Namespace) -> dict:
     """The post-processing an ensemble manifest recommends (the built-in one's when no models are
     named); options given on the command line override it, Table II fills the rest."""
     from sotif.perception.ensemble import builtin_manifest_path
-    from sotif.perception.manifest import load_manifest
+    from sotif.data.manifest import load_manifest
 
     if getattr(args, "models", None):
         return {}
@@ -69,7 +69,7 @@ def _manifest_postprocess(args: argparse.Namespace) -> dict:
 def thresholds_from_args(args: argparse.Namespace, recommended: dict | None = None) -> tuple[float, float]:
     """--thresholds-file, else --thresholds, else the manifest's ``recommended`` post-processing
     (read here when not given), else Table II."""
-    from sotif.perception.entropy import DEFAULT_THRESHOLDS
+    from sotif.quantify.entropy import DEFAULT_THRESHOLDS
 
     if args.thresholds_file:
         path = Path(args.thresholds_file)
@@ -153,7 +153,7 @@ def _score(a, warn: str = "medium"):
     from sotif.evaluation.pesotif import score_dataset
     from sotif.evaluation.protocol import MatchRule
     from sotif.outputs import prepare_out_dir
-    from sotif.perception.entropy import validate_thresholds
+    from sotif.quantify.entropy import validate_thresholds
 
     if a.detections and (a.models or a.ensemble):
         raise InputError("--detections scores saved results; it cannot be combined with --models/--ensemble")
@@ -280,8 +280,8 @@ def _add_synth(sub) -> None:
     def train(a):
         from dataclasses import replace
 
-        from sotif.synth.builtin import DEFAULT_OUT, train_builtin
-        from sotif.synth.train import Recipe
+        from sotif.training.builtin import DEFAULT_OUT, train_builtin
+        from sotif.training.builtin_recipe import Recipe
 
         overrides = {k: getattr(a, k) for k in ("frames", "epochs", "batch") if getattr(a, k) is not None}
         manifest = train_builtin(Path(a.out) if a.out else DEFAULT_OUT, Path(a.work), replace(Recipe(), **overrides),
@@ -514,7 +514,7 @@ def _add_ensemble(sub) -> None:
     def export(a):
         from pathlib import Path
 
-        from sotif.perception.export import export_onnx
+        from sotif.training.export import export_onnx
         if len(a.imgsz) > 2:
             raise InputError("--imgsz takes one value or two (H W)")
         size = a.imgsz[0] if len(a.imgsz) == 1 else a.imgsz
@@ -538,7 +538,7 @@ def _add_ensemble(sub) -> None:
     _add_trust(t)
 
     def train(a):
-        from sotif.perception.ensemble_train import train_ensemble
+        from sotif.training.ensemble_train import train_ensemble
         manifest = train_ensemble(model=a.model, data=a.data, out=a.out, members=a.members, seed=a.seed,
                                   epochs=a.epochs, imgsz=a.imgsz, batch=a.batch, export_imgsz=a.export_imgsz,
                                   framework=a.framework, trusted=a.trust_checkpoint)

@@ -10,26 +10,16 @@ from pathlib import Path
 
 import numpy as np
 
-from sotif.benchmarks import median_call_ms
+from sotif.perception.backends.onnx import member_latency
+from sotif.timing import median_call_ms
 
 MEMBER_MS_MAX = 5.0
 MEMBER_BYTES_MAX = 3_000_000
 
 
-def member_latency(path: str | Path, repeats: int = 100, threads: int = 1) -> dict:
-    """Median ONNX Runtime time of one member's forward pass at its own input size."""
-    from sotif.perception.backends.onnx import OnnxDetector
-
-    det = OnnxDetector(path, threads=threads)
-    tensor = np.random.default_rng(0).random((1, 3, det.spec.height, det.spec.width), dtype=np.float32)
-    ms = median_call_ms(lambda: det.session.run(None, {det.input_name: tensor}), repeats)
-    return {"onnx": Path(path).name, "input": [det.spec.height, det.spec.width],
-            "size_bytes": Path(path).stat().st_size, "median_ms": round(ms, 3)}
-
-
 def run(manifest: str | Path | None = None, repeats: int = 100) -> dict:
     from sotif.perception.ensemble import Ensemble, builtin_manifest_path
-    from sotif.perception.manifest import load_manifest
+    from sotif.data.manifest import load_manifest
     from sotif.synth.camera import Camera
     from sotif.synth.dataset import frame_rng, sample_frame
     from sotif.synth.scenes import profile

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from sotif.perception.entropy import DEFAULT_THRESHOLDS, penalized_entropy, sotif_entropy, uncertainty_level
-from sotif.perception.records import JsonlWriter, frame_record
-from sotif.perception.types import PESOTIF_CLASSES, EnsembleObjects
+from sotif.quantify.entropy import DEFAULT_THRESHOLDS, penalized_entropy, sotif_entropy, uncertainty_level
+from sotif.data.records import JsonlWriter, frame_record
+from sotif.quantify.types import PESOTIF_CLASSES, EnsembleObjects
 
 WIDTH, HEIGHT = 320, 192
 TRIGGERS = ("Rain", "Snow", "Particulate", "Illumination")

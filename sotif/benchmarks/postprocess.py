@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from sotif.benchmarks import median_call_ms
-from sotif.perception.merge import merge_members
-from sotif.perception.nms import nms_members
-from sotif.perception.types import MemberDetections
+from sotif.timing import median_call_ms
+from sotif.quantify.merge import merge_members
+from sotif.quantify.nms import nms_members
+from sotif.quantify.types import MemberDetections
 
 IMAGE_W, IMAGE_H = 1280.0, 720.0
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sotif.benchmarks import median_call_ms
+from sotif.timing import median_call_ms
 
 LOOP_HZ = 30.0
 

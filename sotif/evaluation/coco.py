@@ -14,8 +14,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from sotif.evaluation.datasets import GroundTruthFrame
-from sotif.perception.types import EnsembleObjects
+from sotif.data.datasets import GroundTruthFrame
+from sotif.quantify.types import EnsembleObjects
 
 
 def coco_map(ground_truth_frames: Sequence[GroundTruthFrame], predicted: Sequence[EnsembleObjects],

@@ -17,16 +17,16 @@ from tqdm import tqdm
 
 from sotif.errors import InputError
 from sotif.evaluation.coco import map_from_arrays
-from sotif.evaluation.datasets import DatasetProblem, GroundTruth, GroundTruthFrame, read_dataset
+from sotif.data.datasets import DatasetProblem, GroundTruth, GroundTruthFrame, read_dataset
 from sotif.evaluation.pesotif import Evaluation, class_mapping, evaluate, pair_detections
 from sotif.evaluation.protocol import CORRECT, GHOST, MISCLASSIFIED, MISS, MatchRule
-from sotif.perception.records import JsonlWriter, error_record, frame_record, read_detections
-from sotif.perception.sources import read_image
-from sotif.perception.types import EnsembleObjects, MemberDetections
+from sotif.data.records import JsonlWriter, error_record, frame_record, read_detections
+from sotif.data.sources import read_image
+from sotif.quantify.types import EnsembleObjects, MemberDetections
 
 
 def training_ground_truth(data, split: str = "val") -> GroundTruth:
-    """A :class:`~sotif.perception.train_data.TrainingData` split as ground truth (no key objects)."""
+    """A :class:`~sotif.data.train_data.TrainingData` split as ground truth (no key objects)."""
     frames = []
     for sample in data.splits[split]:
         rows = np.array(sample.labels, dtype=np.float64).reshape(-1, 5)
@@ -43,7 +43,7 @@ def training_ground_truth(data, split: str = "val") -> GroundTruth:
 def load_ground_truth(path: str | Path, split: str = "val") -> GroundTruth:
     """A dataset ``.yaml`` (its ``split``), else whatever :func:`read_dataset` reads."""
     if Path(path).suffix.lower() in (".yaml", ".yml"):
-        from sotif.perception.train_data import read_training_data
+        from sotif.data.train_data import read_training_data
 
         return training_ground_truth(read_training_data(path), split)
     return read_dataset(path)

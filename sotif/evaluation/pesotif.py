@@ -18,15 +18,15 @@ from tqdm import tqdm
 from sotif.errors import InputError
 from sotif.evaluation.calibration import sweep
 from sotif.evaluation.coco import map_from_arrays
-from sotif.evaluation.datasets import DatasetProblem, GroundTruth, GroundTruthFrame, read_dataset
+from sotif.data.datasets import DatasetProblem, GroundTruth, GroundTruthFrame, read_dataset
 from sotif.evaluation.protocol import (
     INDICATORS, MatchRule, Results, auroc, count_cells, frame_results, indicators, outcome_counts,
     set_sizes,
 )
 from sotif.perception.classmap import ClassMap
-from sotif.perception.records import FrameDetections, JsonlWriter, error_record, frame_record, read_detections
-from sotif.perception.sources import read_image
-from sotif.perception.types import EnsembleObjects
+from sotif.data.records import FrameDetections, JsonlWriter, error_record, frame_record, read_detections
+from sotif.data.sources import read_image
+from sotif.quantify.types import EnsembleObjects
 
 METRICS_FORMAT = "sotif-pesotif-metrics/1"
 

@@ -20,8 +20,8 @@ from typing import Literal, Mapping, Sequence
 import numpy as np
 from scipy.stats import rankdata
 
-from sotif.perception.entropy import uncertainty_level, validate_thresholds
-from sotif.perception.nms import box_iou
+from sotif.quantify.entropy import uncertainty_level, validate_thresholds
+from sotif.quantify.nms import box_iou
 
 WarnLevel = Literal["medium", "high"]
 MissPolicy = Literal["inaccurate", "ignore"]

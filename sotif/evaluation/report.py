@@ -21,7 +21,7 @@ from sotif.errors import InputError
 from sotif.evaluation.pesotif import Evaluation
 from sotif.evaluation.protocol import CELLS, CORRECT, GHOST, INDICATORS, MISS, OUTCOME_NAMES
 from sotif.perception.render import dashed_rectangle, draw_objects
-from sotif.perception.sources import read_image
+from sotif.data.sources import read_image
 
 WORST_FRAMES = 12
 _MAX_SIDE = 640  # px: worst-frame thumbnails are drawn at most this wide

@@ -14,7 +14,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.perception.types import PESOTIF_CLASSES
+from sotif.quantify.types import PESOTIF_CLASSES
 
 # Source-class names (normalised) that feed each PeSOTIF class besides its own name.
 ALIASES: dict[str, tuple[str, ...]] = {

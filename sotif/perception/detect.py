@@ -12,9 +12,9 @@ from tqdm import tqdm
 from sotif.errors import InputError
 from sotif.outputs import prepare_out_dir
 from sotif.perception.ensemble import Ensemble
-from sotif.perception.records import JsonlWriter, error_record, frame_record
+from sotif.data.records import JsonlWriter, error_record, frame_record
 from sotif.perception.render import VideoWriter, draw_objects
-from sotif.perception.sources import FrameSource
+from sotif.data.sources import FrameSource
 
 
 def _annotated_path(out: Path, source_root: Path, image_path: str) -> Path:

@@ -20,11 +20,11 @@ import numpy as np
 from sotif.errors import InputError
 from sotif.perception.backends.onnx import InputSpec, OnnxDetector, Transform, preprocess
 from sotif.perception.classmap import ClassMap
-from sotif.perception.entropy import DEFAULT_PENALTY, DEFAULT_THRESHOLDS, validate_thresholds
-from sotif.perception.manifest import EnsembleManifest, load_manifest
-from sotif.perception.merge import DEFAULT_AFFINITY, Assignment, Representative, merge_members
-from sotif.perception.nms import nms_members
-from sotif.perception.types import EnsembleObjects, MemberDetections
+from sotif.quantify.entropy import DEFAULT_PENALTY, DEFAULT_THRESHOLDS, validate_thresholds
+from sotif.data.manifest import EnsembleManifest, load_manifest
+from sotif.quantify.merge import DEFAULT_AFFINITY, Assignment, Representative, merge_members
+from sotif.quantify.nms import nms_members
+from sotif.quantify.types import EnsembleObjects, MemberDetections
 
 
 @dataclass(frozen=True)

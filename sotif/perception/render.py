@@ -10,7 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from sotif.perception.types import LEVEL_NAMES, EnsembleObjects, three_sigma_boxes
+from sotif.quantify.types import LEVEL_NAMES, EnsembleObjects, three_sigma_boxes
 
 LEVEL_COLOURS_BGR = ((255, 255, 255), (0, 230, 255), (0, 0, 255))
 _FONT = cv2.FONT_HERSHEY_SIMPLEX

@@ -19,7 +19,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.perception.types import PESOTIF_CLASSES
+from sotif.quantify.types import PESOTIF_CLASSES
 from sotif.planning.objects import PlanningObject, parse_level
 
 # Characteristic (length L_x, width L_y) of each class's field, in metres. Person and traffic cone

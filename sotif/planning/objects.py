@@ -12,7 +12,7 @@ import numbers
 from dataclasses import dataclass
 
 from sotif.errors import InputError
-from sotif.perception.types import LEVEL_NAMES, PESOTIF_CLASSES
+from sotif.quantify.types import LEVEL_NAMES, PESOTIF_CLASSES
 
 
 def parse_level(level) -> int:

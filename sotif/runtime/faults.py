@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.perception.types import MemberDetections
+from sotif.quantify.types import MemberDetections
 
 MEMBER_FAULTS = ("member_raise", "member_nan", "member_slow")
 KINDS = MEMBER_FAULTS + ("corrupt_frame", "mpc_failure", "stage_overrun")

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from sotif.perception.sources import FrameSource
+from sotif.data.sources import FrameSource
 from sotif.planning.vehicle import IPHI, IX, IY
 from sotif.scenario.world import SanitationWorld
 from sotif.synth.camera import Camera

@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from sotif.errors import InputError
 from sotif.perception.ensemble import Ensemble
-from sotif.perception.types import EnsembleObjects, PESOTIF_CLASSES
+from sotif.quantify.types import EnsembleObjects, PESOTIF_CLASSES
 from sotif.planning.field import FieldConfig, field_size, object_field_exponent
 from sotif.planning.objects import PlanningObject
 from sotif.planning.planner import Planner, PlanResult

@@ -23,9 +23,9 @@ import matplotlib.pyplot as plt  # noqa: E402 - the backend must be chosen first
 import numpy as np  # noqa: E402
 
 from sotif.errors import InputError  # noqa: E402
-from sotif.perception.nms import box_iou  # noqa: E402
+from sotif.quantify.nms import box_iou  # noqa: E402
 from sotif.perception.render import VideoWriter, draw_objects  # noqa: E402
-from sotif.perception.types import EnsembleObjects  # noqa: E402
+from sotif.quantify.types import EnsembleObjects  # noqa: E402
 from sotif.runtime.log import TOPIC_ROOTS, read_log  # noqa: E402
 from sotif.scenario.closed_loop import Trace  # noqa: E402
 from sotif.scenario.plots import plot_fig9  # noqa: E402

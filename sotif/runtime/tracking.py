@@ -20,9 +20,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from sotif.perception.entropy import DEFAULT_THRESHOLDS, max_entropy, uncertainty_level
-from sotif.perception.nms import box_iou
-from sotif.perception.types import EnsembleObjects
+from sotif.quantify.entropy import DEFAULT_THRESHOLDS, max_entropy, uncertainty_level
+from sotif.quantify.nms import box_iou
+from sotif.quantify.types import EnsembleObjects
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ For a closed loop::
                                  seed=frame_index, backdrop=backdrop, road=road)
     ranges, laterals = camera.box_ground_position(boxes)                      # monocular ranging
 
-Nothing here imports torch; only :mod:`sotif.synth.train` and :mod:`sotif.synth.detector` do.
+Nothing here imports torch; only :mod:`sotif.training.builtin_recipe` and :mod:`sotif.training.tiny_detector` do.
 """
 
 from sotif.synth.camera import Camera, camera_for_fov

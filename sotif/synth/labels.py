@@ -3,7 +3,7 @@
 A YOLO line is ``class cx cy w h key`` normalised to [0, 1] (PeSOTIF's sixth column: key = 1 marks
 a hard, safety-critical object). The COCO json carries the same objects in pixels with the key
 flag, plus what the renderer knows and a human annotator would not (range, posture, visibility),
-so analyses can slice by them. Both are read back by :mod:`sotif.evaluation.datasets`.
+so analyses can slice by them. Both are read back by :mod:`sotif.data.datasets`.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
-from sotif.perception.types import PESOTIF_CLASSES
+from sotif.quantify.types import PESOTIF_CLASSES
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.perception.types import PESOTIF_CLASSES
+from sotif.quantify.types import PESOTIF_CLASSES
 
 CLASS_INDEX = {name: i for i, name in enumerate(PESOTIF_CLASSES)}
 

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from sotif.perception.records import JsonlWriter, frame_record
-from sotif.perception.types import PESOTIF_CLASSES, EnsembleObjects
+from sotif.data.records import JsonlWriter, frame_record
+from sotif.quantify.types import PESOTIF_CLASSES, EnsembleObjects
 
 
 def write_image(path: Path, width: int = 100, height: int = 50) -> Path:

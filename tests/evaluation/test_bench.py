@@ -2,8 +2,8 @@ import json
 
 from sotif.benchmarks.evaluate import write_synthetic_set
 from sotif.cli import main
-from sotif.evaluation.datasets import read_dataset
-from sotif.perception.records import read_detections
+from sotif.data.datasets import read_dataset
+from sotif.data.records import read_detections
 
 
 def test_synthetic_set_is_a_valid_pesotif_folder(tmp_path):

@@ -1,8 +1,8 @@
 import numpy as np
 
 from sotif.evaluation.coco import coco_map, map_from_arrays
-from sotif.evaluation.datasets import GroundTruthFrame
-from sotif.perception.types import EnsembleObjects
+from sotif.data.datasets import GroundTruthFrame
+from sotif.quantify.types import EnsembleObjects
 
 
 def _frame(boxes, labels):

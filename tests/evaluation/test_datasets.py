@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from sotif.errors import InputError
-from sotif.evaluation.datasets import read_coco_dataset, read_dataset, read_yolo_dataset
+from sotif.data.datasets import read_coco_dataset, read_dataset, read_yolo_dataset
 from eval_builders import write_coco, write_image, write_yolo_frame
 
 

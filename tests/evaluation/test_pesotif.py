@@ -7,10 +7,10 @@ import pytest
 
 from sotif.cli import main
 from sotif.errors import InputError
-from sotif.evaluation.datasets import read_dataset
+from sotif.data.datasets import read_dataset
 from sotif.evaluation.pesotif import class_mapping, pair_detections, score_dataset
 from sotif.evaluation.protocol import MatchRule
-from sotif.perception.records import read_detections
+from sotif.data.records import read_detections
 
 from eval_builders import ensemble_objects, write_detections
 

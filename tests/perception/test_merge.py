@@ -5,7 +5,7 @@ from hypothesis import strategies as st
 
 import sotif
 from sotif import MemberDetections
-from sotif.perception.types import three_sigma_boxes
+from sotif.quantify.types import three_sigma_boxes
 
 
 def member(t, boxes, labels, confs, num_classes=3):

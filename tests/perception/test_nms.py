@@ -3,7 +3,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sotif import MemberDetections, nms
-from sotif.perception.nms import box_iou, nms_indices
+from sotif.quantify.nms import box_iou, nms_indices
 
 
 def test_class_aware_keeps_overlapping_boxes_of_other_classes_and_whole_vectors():
@@ -46,7 +46,7 @@ def test_matches_textbook_greedy_nms(seed, n, thr):
 @settings(max_examples=60, deadline=None)
 @given(st.integers(0, 2**32 - 1), st.integers(1, 5), st.booleans())
 def test_batched_members_match_one_member_at_a_time(seed, members, agnostic):
-    from sotif.perception.nms import nms_members
+    from sotif.quantify.nms import nms_members
 
     rng = np.random.default_rng(seed)
     dets = []

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from sotif.errors import InputError
-from sotif.perception.types import PESOTIF_CLASSES
+from sotif.quantify.types import PESOTIF_CLASSES
 from sotif.planning.field import (CLASS_SIZES, FieldConfig, Road, field_amplitude, field_size, object_field_root,
                                   potential_field)
 from sotif.planning.mpc import MPCConfig

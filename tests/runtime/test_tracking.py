@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from sotif.perception.types import EnsembleObjects
+from sotif.quantify.types import EnsembleObjects
 from sotif.runtime.tracking import Tracker, TrackerConfig
 
 CLASSES = ("person", "traffic_cone")

@@ -4,9 +4,9 @@ import numpy as np
 
 from sotif.perception.backends.onnx import OnnxDetector
 from sotif.perception.ensemble import Ensemble, builtin_manifest_path
-from sotif.perception.manifest import load_manifest
-from sotif.perception.nms import box_iou
-from sotif.perception.types import PESOTIF_CLASSES
+from sotif.data.manifest import load_manifest
+from sotif.quantify.nms import box_iou
+from sotif.quantify.types import PESOTIF_CLASSES
 from sotif.synth.camera import Camera
 from sotif.synth.render import render_frame
 from sotif.synth.world import Actor, EgoPose

@@ -3,8 +3,8 @@ import json
 import numpy as np
 import pytest
 
-from sotif.evaluation.datasets import read_dataset
-from sotif.perception.types import PESOTIF_CLASSES
+from sotif.data.datasets import read_dataset
+from sotif.quantify.types import PESOTIF_CLASSES
 from sotif.synth.camera import Camera
 from sotif.synth.dataset import frame_rng, generate_dataset, sample_frame
 from sotif.synth.labels import CocoWriter, ObjectLabel, yolo_lines

@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from sotif.evaluation.datasets import GroundTruthFrame
-from sotif.perception.merge import merge_members
-from sotif.perception.types import MemberDetections
-from sotif.synth.metrics import auroc, gt_matches, split_metrics
+from sotif.data.datasets import GroundTruthFrame
+from sotif.quantify.merge import merge_members
+from sotif.quantify.types import MemberDetections
+from sotif.training.model_card import auroc, gt_matches, split_metrics
 
 CAR, PERSON, CONE = 0, 6, 10
 

@@ -9,9 +9,9 @@ pytest.importorskip("onnx")
 from sotif.cli import main  # noqa: E402
 from sotif.perception.backends.onnx import OnnxDetector  # noqa: E402
 from sotif.perception.ensemble import Ensemble  # noqa: E402
-from sotif.perception.manifest import load_manifest  # noqa: E402
-from sotif.perception.types import PESOTIF_CLASSES  # noqa: E402
-from sotif.synth.train import Recipe, assign_cells, cell_grid, export_onnx  # noqa: E402
+from sotif.data.manifest import load_manifest  # noqa: E402
+from sotif.quantify.types import PESOTIF_CLASSES  # noqa: E402
+from sotif.training.builtin_recipe import Recipe, assign_cells, cell_grid, export_onnx  # noqa: E402
 
 
 def test_train_builtin_tiny_budget_end_to_end(tmp_path, capsys):
@@ -44,7 +44,7 @@ def test_train_builtin_tiny_budget_end_to_end(tmp_path, capsys):
 
 
 def test_exported_graph_matches_the_torch_model(tmp_path):
-    from sotif.synth.detector import TinyDetector, UltralyticsHead
+    from sotif.training.tiny_detector import TinyDetector, UltralyticsHead
 
     torch.manual_seed(0)
     recipe = Recipe(widths=(4, 8, 8, 8, 8), neck=8)

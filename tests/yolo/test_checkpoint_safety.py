@@ -12,7 +12,7 @@ import pytest
 
 from sotif.cli import main
 from sotif.errors import InputError
-from sotif.perception.backends.checkpoint import inspect_checkpoint, require_trust
+from sotif.training.checkpoint import inspect_checkpoint, require_trust
 
 
 class _Trap:

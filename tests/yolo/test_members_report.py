@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sotif.evaluation.datasets import GroundTruth, GroundTruthFrame
+from sotif.data.datasets import GroundTruth, GroundTruthFrame
 from sotif.evaluation.members import disagreement, member_maps
 from sotif.evaluation.pesotif import evaluate
-from sotif.perception.entropy import penalized_entropy, sotif_entropy
-from sotif.perception.merge import merge_members
-from sotif.perception.types import MemberDetections
+from sotif.quantify.entropy import penalized_entropy, sotif_entropy
+from sotif.quantify.merge import merge_members
+from sotif.quantify.types import MemberDetections
 
 from yolo_builders import requires_ultralytics
 

@@ -11,7 +11,7 @@ import yaml
 from sotif.cli import main
 from sotif.errors import InputError
 from sotif.evaluation.members import training_ground_truth
-from sotif.perception.train_data import read_training_data, stage
+from sotif.data.train_data import read_training_data, stage
 
 from yolo_builders import NAMES, SIZE, requires_ultralytics, write_dataset
 
@@ -108,7 +108,7 @@ def test_ground_truth_boxes_in_pixels(data):
 
 @requires_ultralytics
 def test_corrupt_image_is_bad_input_even_after_ultralytics_is_loaded(data, tmp_path, capsys):
-    from sotif.perception.backends.torch_common import import_ultralytics
+    from sotif.training.torch_common import import_ultralytics
 
     import_ultralytics()  # it would otherwise turn PIL's error into an attempt to pip-install a plugin
     (data.parent / "images" / "train" / "1.png").write_bytes(b"not a png")

@@ -10,8 +10,8 @@ import numpy as np
 
 from sotif.cli import main
 from sotif.perception.backends.onnx import OnnxDetector, preprocess
-from sotif.perception.manifest import load_manifest
-from sotif.perception.sources import read_image
+from sotif.data.manifest import load_manifest
+from sotif.data.sources import read_image
 
 from yolo_builders import NAMES, requires_ultralytics
 

@@ -13,7 +13,7 @@ import pytest
 
 from sotif.cli import main
 from sotif.perception.backends.onnx import OnnxDetector, preprocess
-from sotif.perception.sources import read_image
+from sotif.data.sources import read_image
 
 from yolo_builders import requires_yolov5
 

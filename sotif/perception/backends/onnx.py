@@ -9,7 +9,7 @@
                  is objectness^0.6 · score^0.4 per class (the authors' ranking, applied per class).
 
 Each detector returns raw candidates with their full class vector, in original-image pixels;
-NMS happens afterwards, per member (:mod:`sotif.perception.nms`).
+NMS happens afterwards, per member (:mod:`sotif.quantify.nms`).
 """
 
 from __future__ import annotations
@@ -23,7 +23,8 @@ import cv2
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.perception.types import MemberDetections, validate_member
+from sotif.quantify.types import MemberDetections, validate_member
+from sotif.timing import median_call_ms
 
 LAYOUTS = ("ultralytics", "yolov5", "fastestdet")
 Layout = Literal["ultralytics", "yolov5", "fastestdet"]
@@ -290,3 +291,12 @@ class OnnxDetector:
     def __call__(self, image: np.ndarray, member: int = 0) -> MemberDetections:
         tensor, transform = preprocess(image, self.spec)
         return self.candidates(tensor, transform, member)
+
+
+def member_latency(path: str | Path, repeats: int = 100, threads: int = 1) -> dict:
+    """Median ONNX Runtime time of one member's forward pass at its own input size."""
+    det = OnnxDetector(path, threads=threads)
+    tensor = np.random.default_rng(0).random((1, 3, det.spec.height, det.spec.width), dtype=np.float32)
+    ms = median_call_ms(lambda: det.session.run(None, {det.input_name: tensor}), repeats)
+    return {"onnx": Path(path).name, "input": [det.spec.height, det.spec.width],
+            "size_bytes": Path(path).stat().st_size, "median_ms": round(ms, 3)}

@@ -7,11 +7,11 @@ from typing import Literal, Sequence
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.perception.entropy import (
+from sotif.quantify.entropy import (
     DEFAULT_PENALTY, DEFAULT_THRESHOLDS, penalized_entropy, sotif_entropy, uncertainty_level,
 )
-from sotif.perception.nms import box_iou
-from sotif.perception.types import EnsembleObjects, MemberDetections
+from sotif.quantify.nms import box_iou
+from sotif.quantify.types import EnsembleObjects, MemberDetections
 
 DEFAULT_AFFINITY = 0.95
 

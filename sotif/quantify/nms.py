@@ -6,7 +6,7 @@ from typing import Sequence
 
 import numpy as np
 
-from sotif.perception.types import MemberDetections
+from sotif.quantify.types import MemberDetections
 
 def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Pairwise IoU of xyxy boxes, ``(len(a), len(b))``."""

@@ -12,8 +12,8 @@ from pathlib import Path
 from typing import Callable
 
 from sotif.errors import InputError
-from sotif.perception.backends.checkpoint import CheckpointInfo, inspect_checkpoint, require_trust
-from sotif.perception.backends.torch_common import (
+from sotif.training.checkpoint import CheckpointInfo, inspect_checkpoint, require_trust
+from sotif.training.torch_common import (
     LoadedModel, checkpoint_model, class_names, import_ultralytics, load_trusted,
 )
 

@@ -22,8 +22,8 @@ from typing import Callable
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.perception.backends.checkpoint import CheckpointInfo, inspect_checkpoint
-from sotif.perception.backends.torch_common import (
+from sotif.training.checkpoint import CheckpointInfo, inspect_checkpoint
+from sotif.training.torch_common import (
     LoadedModel, checkpoint_model, class_names, import_torch, import_ultralytics, load_trusted,
 )
 
@@ -153,7 +153,7 @@ def train(*, start: Path, trusted: bool, data_yaml: Path, out: Path, seed: int, 
     """Train one member with YOLOv5's recipe; writes ``out`` (a YOLOv5 checkpoint) and returns metrics.
 
     ``start`` is a checkpoint (fine-tune; loaded only if ``trusted``) or a model ``.yaml`` (from
-    scratch); ``data_yaml`` a staged dataset (:func:`sotif.perception.train_data.stage`). The loop is
+    scratch); ``data_yaml`` a staged dataset (:func:`sotif.data.train_data.stage`). The loop is
     YOLOv5 ``train.py``'s, kept to what a CPU fine-tune needs: its data loader with mosaic and
     HSV/flip augmentation, SGD with its three parameter groups, warm-up, linear LR decay, gradient
     accumulation to 64 images and EMA. Auto-anchor, multi-scale, AMP, DDP, the loggers and the

@@ -22,8 +22,8 @@ from typing import Sequence
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.perception.nms import box_iou
-from sotif.perception.types import PESOTIF_CLASSES, EnsembleObjects
+from sotif.quantify.nms import box_iou
+from sotif.quantify.types import PESOTIF_CLASSES, EnsembleObjects
 from sotif.synth.camera import Camera
 from sotif.synth.render import Backdrop, render_frame
 from sotif.synth.world import POSTURES, Actor, EgoPose, Road
@@ -59,7 +59,7 @@ def auroc(positive: Sequence[float], negative: Sequence[float]) -> float | None:
 def split_metrics(frames, predicted: Sequence[EnsembleObjects]) -> dict:
     """mAP50 on non-key objects, and entropy of key vs non-key objects (see the module doc)."""
     from sotif.evaluation.coco import coco_map
-    from sotif.evaluation.datasets import GroundTruthFrame
+    from sotif.data.datasets import GroundTruthFrame
 
     easy_frames, easy_predicted = [], []
     entropy = {True: [], False: []}

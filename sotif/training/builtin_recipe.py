@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.perception.types import PESOTIF_CLASSES
+from sotif.quantify.types import PESOTIF_CLASSES
 from sotif.synth.camera import Camera
 from sotif.synth.dataset import frame_rng, sample_frame
 from sotif.synth.scenes import profile as get_profile
@@ -203,7 +203,7 @@ def train_member(ts: TrainingSet, recipe: Recipe, seed: int, threads: int = 1, l
     """One member from ``seed`` (initial weights and batch order); returns the model in eval mode."""
     import torch
 
-    from sotif.synth.detector import TinyDetector, cell_centres, decode_boxes, giou_loss
+    from sotif.training.tiny_detector import TinyDetector, cell_centres, decode_boxes, giou_loss
 
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
@@ -259,7 +259,7 @@ def export_onnx(model, path: Path, recipe: Recipe, seed: int) -> Path:
     import onnx
     import torch
 
-    from sotif.synth.detector import UltralyticsHead
+    from sotif.training.tiny_detector import UltralyticsHead
 
     head = UltralyticsHead(model, recipe.height, recipe.width).eval()
     dummy = torch.zeros(1, 3, recipe.height, recipe.width)

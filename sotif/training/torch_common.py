@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from sotif.errors import InputError
-from sotif.perception.backends.checkpoint import CheckpointInfo, require_trust
+from sotif.training.checkpoint import CheckpointInfo, require_trust
 
 
 def _config_dir() -> Path:

@@ -15,10 +15,10 @@ from typing import Callable
 
 from sotif.errors import InputError
 from sotif.evaluation.members import score_member
-from sotif.perception.backends.checkpoint import FRAMEWORKS, inspect_checkpoint, require_trust
-from sotif.perception.export import backend, export_onnx
-from sotif.perception.manifest import EnsembleManifest, MemberEntry, load_manifest
-from sotif.perception.train_data import read_training_data, stage
+from sotif.training.checkpoint import FRAMEWORKS, inspect_checkpoint, require_trust
+from sotif.training.export import backend, export_onnx
+from sotif.data.manifest import EnsembleManifest, MemberEntry, load_manifest
+from sotif.data.train_data import read_training_data, stage
 
 MANIFEST = "ensemble.json"
 

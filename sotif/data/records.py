@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import IO, Any, Iterator
 
 from sotif.errors import InputError
-from sotif.perception.types import EnsembleObjects
+from sotif.quantify.types import EnsembleObjects
 
 
 @dataclass

@@ -29,8 +29,8 @@ from pathlib import Path
 import yaml
 
 from sotif.errors import InputError
-from sotif.evaluation.datasets import image_size
-from sotif.perception.sources import IMAGE_SUFFIXES
+from sotif.data.datasets import image_size
+from sotif.data.sources import IMAGE_SUFFIXES
 
 SPLITS = ("train", "val")
 

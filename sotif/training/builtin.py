@@ -16,9 +16,9 @@ from pathlib import Path
 from typing import Sequence
 
 from sotif.errors import InputError
-from sotif.perception.manifest import EnsembleManifest, MemberEntry
-from sotif.perception.types import PESOTIF_CLASSES
-from sotif.synth.train import Log, Recipe, train_members
+from sotif.data.manifest import EnsembleManifest, MemberEntry
+from sotif.quantify.types import PESOTIF_CLASSES
+from sotif.training.builtin_recipe import Log, Recipe, train_members
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "assets" / "builtin"
 TEST_PROFILE = "test"
@@ -40,7 +40,7 @@ def train_builtin(out: Path, work: Path, recipe: Recipe, seeds: Sequence[int], *
                   test_frames: int = 300, test_seed: int = 2024, sweep_frames: int = 40,
                   log: Log = print) -> EnsembleManifest:
     """The whole recipe; returns the manifest written to ``out/ensemble.json``."""
-    from sotif.benchmarks.builtin import member_latency
+    from sotif.perception.backends.onnx import member_latency
 
     if not seeds:
         raise InputError("at least one seed is needed")
@@ -90,11 +90,11 @@ def train_builtin(out: Path, work: Path, recipe: Recipe, seeds: Sequence[int], *
 def evaluate_builtin(manifest: EnsembleManifest, work: Path, test_frames: int, test_seed: int,
                      sweep_frames: int, log: Log = print) -> dict:
     """Test-split metrics and the posture sweep of the ensemble in ``manifest``."""
-    from sotif.evaluation.datasets import read_yolo_dataset
+    from sotif.data.datasets import read_yolo_dataset
     from sotif.evaluation.pesotif import detect_frames
     from sotif.perception.ensemble import Ensemble, PostprocessConfig
     from sotif.synth.dataset import generate_dataset
-    from sotif.synth.metrics import posture_sweep, split_metrics
+    from sotif.training.model_card import posture_sweep, split_metrics
 
     test_dir = work / f"test-{TEST_PROFILE}-{test_seed}-{test_frames}"
     if test_dir.exists() and not (test_dir / "generation.json").is_file():

@@ -27,8 +27,8 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from sotif.errors import InputError
-from sotif.perception.sources import IMAGE_SUFFIXES
-from sotif.perception.types import PESOTIF_CLASSES
+from sotif.data.sources import IMAGE_SUFFIXES
+from sotif.quantify.types import PESOTIF_CLASSES
 
 LABEL_COLUMNS = 6  # class cx cy w h key
 

@@ -22,12 +22,12 @@ from pathlib import Path
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.perception.backends.checkpoint import inspect_checkpoint, require_trust
+from sotif.training.checkpoint import inspect_checkpoint, require_trust
 
 PARITY_TOLERANCE = 1e-4
 OPSET = 17
-_BACKENDS = {"yolov5": "sotif.perception.backends.yolov5_torch",
-             "ultralytics": "sotif.perception.backends.ultralytics_torch"}
+_BACKENDS = {"yolov5": "sotif.training.yolov5_torch",
+             "ultralytics": "sotif.training.ultralytics_torch"}
 
 
 def backend(framework: str):
@@ -38,7 +38,7 @@ def backend(framework: str):
 
 
 def load_checkpoint(path: str | Path, *, trusted: bool):
-    """A checkpoint of either framework as a :class:`~sotif.perception.backends.torch_common.LoadedModel`."""
+    """A checkpoint of either framework as a :class:`~sotif.training.torch_common.LoadedModel`."""
     info = inspect_checkpoint(path)
     require_trust(info, trusted)  # before the framework is even imported
     return backend(info.framework).load(info, trusted)
@@ -103,7 +103,7 @@ def export_onnx(checkpoint: str | Path, output: str | Path, *, imgsz=640, truste
     import onnx
     import torch
 
-    from sotif.perception.backends.torch_common import raw_output
+    from sotif.training.torch_common import raw_output
 
     size = image_size(imgsz, loaded.stride)
     module = raw_output(torch)(loaded.module).eval()

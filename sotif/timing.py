@@ -1,0 +1,22 @@
+"""Wall-clock timing shared by the benchmarks and the built-in ensemble's model card."""
+
+from __future__ import annotations
+
+import statistics
+import time
+from typing import Callable
+
+from sotif.errors import InputError
+
+
+def median_call_ms(fn: Callable[[], object], repeats: int) -> float:
+    """Median wall time of ``fn()`` in milliseconds, after one warm-up call (imports, allocator)."""
+    if repeats < 1:
+        raise InputError(f"repeats must be at least 1, got {repeats}")
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
