@@ -20,7 +20,7 @@ from __future__ import annotations
 import copy
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Protocol, Sequence
 
 import cv2
@@ -59,6 +59,20 @@ class Budgets:
     member_deadline_ms: float = 60.0
 
 
+@dataclass(frozen=True)
+class LoopConfig:
+    """Everything the online loop's own stages are tuned by (Table II and the loop's defaults)."""
+
+    tracker: TrackerConfig = TrackerConfig()
+    ranging: RangingConfig = RangingConfig(camera_ahead_of_cg_m=1.0)
+    risk: RiskConfig = RiskConfig()
+    budgets: Budgets = Budgets()
+    field: FieldConfig = FieldConfig()
+    relevant_ahead_m: float = 60.0     # tracks farther ahead do not matter within the horizon
+    relevant_margin_m: float = 2.0     # ... nor tracks farther than this off the road's edges
+    jpeg_quality: int = 80             # of the logged camera frames
+
+
 @dataclass
 class StepRecord:
     step: int
@@ -90,10 +104,9 @@ def _to_ego(state: np.ndarray, x: float, y: float) -> tuple[float, float]:
     return dx * c + dy * s, -dx * s + dy * c
 
 
-def _external_field(ego_x: float, ego_y: float, objects: Sequence[PlanningObject]) -> float:
+def _external_field(ego_x: float, ego_y: float, objects: Sequence[PlanningObject], config: FieldConfig) -> float:
     """Peak-relative value of the nearest object field at the ego position, with the class-only
     field size: how deep the vehicle is inside an object's zone, irrespective of uncertainty."""
-    config = FieldConfig()
     best = 0.0
     for obj in objects:
         length, width = field_size(obj.class_name, 0, False, config)
@@ -106,31 +119,26 @@ class OnlineLoop:
     """Wires the stages; :meth:`run` drives ``steps`` steps and logs every one."""
 
     def __init__(self, *, ensemble: Ensemble, planner: Planner, plant: VehiclePlant, frames: FrameProvider,
-                 camera, lane_offset: float, nominal_speed: float, dt: float,
-                 tracker: Tracker | None = None, risk_config: RiskConfig = RiskConfig(),
-                 budgets: Budgets = Budgets(), faults: FaultInjector | None = None,
-                 log: RunLog | None = None, topic_prefix: str = "", camera_ahead_m: float = 1.0,
-                 truth: Callable[[float], dict] | None = None, jpeg_quality: int = 80,
-                 relevant_ahead_m: float = 60.0, relevant_margin_m: float = 2.0):
+                 camera, lane_offset: float, nominal_speed: float, dt: float, config: LoopConfig = LoopConfig(),
+                 faults: FaultInjector | None = None, log: RunLog | None = None, topic_prefix: str = "",
+                 truth: Callable[[float], dict] | None = None):
         self.ensemble = ensemble
         self.planner = planner
         self.plant = plant
         self.frames = frames
         self.lane_offset = lane_offset
         self.dt = dt
+        self.config = config
         # The track's level is what PUADM sizes its fields from, so it must use the ensemble's
         # (possibly calibrated) thresholds, never Table II's by default.
-        self.tracker = tracker or Tracker(TrackerConfig(thresholds=ensemble.config.thresholds))
-        self.ranger = Ranger(camera, RangingConfig(camera_ahead_of_cg_m=camera_ahead_m))
-        self.supervisor = Supervisor(nominal_speed, risk_config)
-        self.budgets = budgets
+        self.tracker = Tracker(replace(config.tracker, thresholds=ensemble.config.thresholds))
+        self.ranger = Ranger(camera, config.ranging)
+        self.supervisor = Supervisor(nominal_speed, config.risk)
+        self.budgets = config.budgets
         self.faults = faults or FaultInjector()
         self.log = log
         self.prefix = topic_prefix.rstrip("/")
         self.truth = truth
-        self.jpeg_quality = jpeg_quality
-        self.relevant_ahead_m = relevant_ahead_m
-        self.relevant_margin_m = relevant_margin_m
         self.num_classes = len(ensemble.class_names)
         self._rear = plant.params.length / 2
         self.faults.install(ensemble)
@@ -157,9 +165,9 @@ class OnlineLoop:
         for r in ranged:
             y = r.y - self.lane_offset
             rel = _to_ego(state, r.x, y)[0]
-            if rel < -self._rear - 1.0 or rel > self.relevant_ahead_m:
+            if rel < -self._rear - 1.0 or rel > self.config.relevant_ahead_m:
                 continue  # behind the vehicle, or too far to matter within the horizon
-            if not road.right_edge - self.relevant_margin_m <= y <= road.left_edge + self.relevant_margin_m:
+            if not road.right_edge - self.config.relevant_margin_m <= y <= road.left_edge + self.config.relevant_margin_m:
                 continue  # off the road and its shoulders
             # A class the planner has no field for (a user's own taxonomy) is planned as a person,
             # the largest field: the conservative reading of "unknown".
@@ -178,7 +186,7 @@ class OnlineLoop:
         ttc, _ = ttc_risk(ego_speed, rel, self.supervisor.config)
         # A fallback is a planning failure; bounds the plan leans on are a milder sign of strain.
         planning = 0.0 if plan is None else (1.0 if not plan.ok else 0.5 * min(1.0, plan.constraint_activity))
-        field_term = self.supervisor.config.field_weight * _external_field(state[IX], state[IY], objects)
+        field_term = self.supervisor.config.field_weight * _external_field(state[IX], state[IY], objects, self.config.field)
         relevant = {o.track_id for o in objects}
         entropies = [r.track.entropy for r in ranged if r.track.id in relevant]
         return RiskTerms(perception=perception_risk(entropies, self.num_classes),
@@ -257,7 +265,7 @@ class OnlineLoop:
     def _log(self, r: StepRecord) -> None:
         log, t = self.log, r.t
         if r.image is not None:
-            ok, jpeg = cv2.imencode(".jpg", r.image, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+            ok, jpeg = cv2.imencode(".jpg", r.image, [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality])
             if ok:
                 log.write(self._topic("/camera/image"), t, image_message(jpeg.tobytes(), t))
         log.write(self._topic("/perception/objects"), t, {

@@ -13,14 +13,12 @@ from sotif.planning.vehicle import VehiclePlant
 from sotif.runtime.faults import Fault, FaultInjector
 from sotif.runtime.frames import RecordedFrames, SyntheticFrames
 from sotif.runtime.log import RunLog
-from sotif.runtime.loop import Budgets, OnlineLoop, RunSummary
-from sotif.runtime.risk import RiskConfig
+from sotif.runtime.loop import LoopConfig, OnlineLoop, RunSummary
 from sotif.scenario.sanitation import make_problem
 from sotif.scenario.world import SanitationWorld
 from sotif.synth.camera import Camera, camera_for_fov
 
 SCENARIOS = ("sanitation-worker",)
-CAMERA_AHEAD_M = 1.0
 MAX_PLANNING_OBJECTS = 4   # the nearest relevant objects; each count's solver is built before the run
 
 
@@ -30,8 +28,7 @@ class RunOptions:
     solver: str = "realtime"
     world: SanitationWorld = field(default_factory=SanitationWorld)
     faults: Sequence[Fault] = ()
-    budgets: Budgets = field(default_factory=Budgets)
-    risk: RiskConfig = field(default_factory=RiskConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
     source: str | None = None          # a video / image folder instead of the synthetic world
     camera_hfov_deg: float = 50.0      # for recorded frames: the camera used for ranging
     camera_height_m: float = 1.5
@@ -56,7 +53,7 @@ def run_loop(ensemble: Ensemble, options: RunOptions, log: RunLog | None, topic_
     scenario = options.world.scenario
     problem = make_problem(scenario, MPCConfig(max_objects=MAX_PLANNING_OBJECTS))
     planner = make_planner(options.planner, options.solver, road=scenario.road, problem=problem,
-                           target_speed=scenario.ego_speed, time_budget_s=options.budgets.planning_ms / 1e3)
+                           target_speed=scenario.ego_speed, time_budget_s=options.loop.budgets.planning_ms / 1e3)
     planner.prepare(range(MAX_PLANNING_OBJECTS + 1))
     plant = VehiclePlant(problem.model.params, scenario.dt)
     if options.source is not None:
@@ -68,14 +65,13 @@ def run_loop(ensemble: Ensemble, options: RunOptions, log: RunLog | None, topic_
         truth = None
     else:
         camera = model_camera(ensemble)
-        frames = SyntheticFrames(options.world, camera, CAMERA_AHEAD_M)
+        frames = SyntheticFrames(options.world, camera, options.loop.ranging.camera_ahead_of_cg_m)
         steps = scenario.steps
         truth = frames.truth
     loop = OnlineLoop(ensemble=ensemble, planner=planner, plant=plant, frames=frames, camera=camera,
                       lane_offset=options.world.lane_offset if options.source is None else 0.0,
-                      nominal_speed=scenario.ego_speed, dt=scenario.dt, risk_config=options.risk,
-                      budgets=options.budgets, faults=FaultInjector(options.faults), log=log,
-                      topic_prefix=topic_prefix, camera_ahead_m=CAMERA_AHEAD_M, truth=truth)
+                      nominal_speed=scenario.ego_speed, dt=scenario.dt, config=options.loop,
+                      faults=FaultInjector(options.faults), log=log, topic_prefix=topic_prefix, truth=truth)
     if log is not None:
         log.write(f"{topic_prefix}/run", 0.0, {
             "planner": options.planner, "solver": options.solver, "dt": scenario.dt,

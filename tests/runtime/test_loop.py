@@ -5,7 +5,7 @@ import pytest
 from sotif.perception.ensemble import Ensemble
 from sotif.runtime.faults import Fault
 from sotif.runtime.log import RunLog, read_log
-from sotif.runtime.loop import Budgets
+from sotif.runtime.loop import Budgets, LoopConfig
 from sotif.runtime.risk import MINIMAL_RISK, RiskConfig
 from sotif.runtime.session import RunOptions, run_loop
 from sotif.scenario.sanitation import SanitationScenario
@@ -22,7 +22,8 @@ def run(model, tmp_path, faults=(), risk=RiskConfig(), budgets=Budgets(**RELAXED
     path = tmp_path / "run.mcap"
     with RunLog(path) as log:
         summary = run_loop(ensemble, RunOptions(world=SHORT, faults=tuple(Fault.parse(f) for f in faults),
-                                                risk=risk, budgets=budgets, progress=False), log, "/puadm")
+                                                loop=LoopConfig(risk=risk, budgets=budgets), progress=False),
+                           log, "/puadm")
     events = [m for topic, _, m in read_log(path) if topic == "/puadm/events"]
     return summary, events
 
@@ -116,7 +117,8 @@ def test_one_thresholds_value_drives_every_level(person_model, tmp_path, thresho
     ensemble = Ensemble.from_paths([person_model] * 3, config=PostprocessConfig(thresholds=thresholds))
     path = tmp_path / "run.mcap"
     with RunLog(path) as log:
-        summary = run_loop(ensemble, RunOptions(world=SHORT, budgets=Budgets(**RELAXED), progress=False),
+        summary = run_loop(ensemble, RunOptions(world=SHORT, loop=LoopConfig(budgets=Budgets(**RELAXED)),
+                                                progress=False),
                            log, "/puadm")
     planned = [o for s in summary.steps for o in s.planning_objects]
     assert planned, "the person must become a planning object"
