@@ -142,16 +142,6 @@ class EnsembleObjects(_ClassVectorRows):
         """The winning label's probability in the mean class vector."""
         return self._winning_probability()
 
-    @property
-    def outer_boxes(self) -> np.ndarray:
-        """The 3σ box outside the mean box: each corner moved out by three standard deviations."""
-        return three_sigma_boxes(self.boxes, self.box_std)[1]
-
-    @property
-    def inner_boxes(self) -> np.ndarray:
-        """The 3σ box inside the mean box (collapsed to the centre where 3σ exceeds half the size)."""
-        return three_sigma_boxes(self.boxes, self.box_std)[0]
-
     def label_names(self) -> list[str]:
         return [self.class_name(int(c)) for c in self.labels]
 

@@ -96,10 +96,6 @@ class Tracker:
         self.tracks: list[Track] = []
         self._next_id = 1
 
-    def reset(self) -> None:
-        self.tracks = []
-        self._next_id = 1
-
     def update(self, objects: EnsembleObjects | None, t: float) -> list[Track]:
         """One frame's objects (``None``: the frame was lost) → the live tracks."""
         c = self.config

@@ -120,10 +120,6 @@ class Camera:
         x, y = self.ground_point((b[:, 0] + b[:, 2]) / 2.0, b[:, 3])
         return np.atleast_1d(x), np.atleast_1d(y)
 
-    def pixels_per_metre(self, depth) -> np.ndarray | float:
-        """Image scale of a fronto-parallel object at the given optical depth."""
-        return self.focal / np.asarray(depth, dtype=np.float64)
-
 
 def camera_for_fov(width: int, height: int, hfov_deg: float = 50.0, **kwargs) -> Camera:
     """A camera with the given horizontal field of view."""
