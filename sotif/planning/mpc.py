@@ -4,7 +4,8 @@ Every cost term of eq 20 is written as a residual whose square is that term: lat
 speed tracking (‖Δy‖²_Q), the potential field (√PF, whose square is eq 13 exactly), input and
 input-rate costs (‖u‖²_R, ‖Δu‖²_S), and an optional heading term. The problem is condensed (single
 shooting): the only unknowns are the N_c inputs, held after N_c, and the states follow from the
-RK4 model. Bounds on u and Δu are linear in the unknowns.
+controller's model, one Heun step per Δt (:class:`sotif.planning.vehicle.VehicleModel`; the
+simulated plant integrates with RK4). Bounds on u and Δu are linear in the unknowns.
 
 - :class:`ReferenceSolver` hands the problem to IPOPT (exact Hessian) and solves it to convergence.
 - :class:`RealtimeSolver` takes one Gauss-Newton step per call (real-time iteration): the residual
