@@ -1,27 +1,32 @@
 """The evaluation report: ``metrics.json``, ``report.md`` / ``report.html`` and their figures.
 
-Both documents are rendered from one list of blocks, so the Markdown and the HTML always say the
-same thing. Figures: the ACR–FAR curve over the warning threshold, the E* histogram of accurate
-vs inaccurate results, and the worst frames drawn Fig-10 style (box in the level's colour —
-white low, yellow medium, red high —, the 3σ boxes dashed, class/confidence/E* above it) with the
-ground truth and each result's outcome overlaid.
+Both documents are rendered from one list of blocks (:mod:`sotif.outputs.document`), so the
+Markdown and the HTML always say the same thing; the HTML embeds the figures. Figures: the ACR–FAR
+curve over the warning threshold, the E* histogram of accurate vs inaccurate results, and the
+worst frames drawn Fig-10 style (box in the level's colour — white low, yellow medium, red high —,
+the 3σ boxes dashed, class/confidence/E* above it) with the ground truth and each result's outcome
+overlaid. They are drawn on plain matplotlib ``Figure`` objects, not pyplot, so making them never
+switches the user's matplotlib backend.
 """
 
 from __future__ import annotations
 
-import html
 import json
+from collections.abc import Sequence
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
+from sotif.data.sources import read_image
 from sotif.errors import InputError
 from sotif.evaluation.pesotif import Evaluation
 from sotif.evaluation.protocol import CELLS, CORRECT, GHOST, INDICATORS, MISS, OUTCOME_NAMES
+from sotif.outputs import document as doc
+from sotif.outputs import prepare_out_dir
 from sotif.perception.render import dashed_rectangle, draw_objects
-from sotif.data.sources import read_image
 
 WORST_FRAMES = 12
 _MAX_SIDE = 640  # px: worst-frame thumbnails are drawn at most this wide
@@ -30,8 +35,7 @@ _MAX_SIDE = 640  # px: worst-frame thumbnails are drawn at most this wide
 def write_report(ev: Evaluation, out: str | Path, *, title: str = "PeSOTIF evaluation",
                  worst: int = WORST_FRAMES, inputs: dict[str, Any] | None = None) -> dict[str, Path]:
     """Write metrics.json, report.md, report.html and the figures under ``out``; returns their paths."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = prepare_out_dir(out)
     metrics = {**ev.metrics, "inputs": inputs or {}}
     paths = {"metrics": out / "metrics.json"}
     paths["metrics"].write_text(json.dumps(metrics, indent=2, ensure_ascii=False) + "\n", encoding="utf-8")
@@ -40,9 +44,9 @@ def write_report(ev: Evaluation, out: str | Path, *, title: str = "PeSOTIF evalu
     paths["worst"] = _plot_worst(ev, out / "worst_frames.png", worst)
     blocks = _blocks(metrics, title, paths)
     paths["markdown"] = out / "report.md"
-    paths["markdown"].write_text(_markdown(blocks), encoding="utf-8")
+    paths["markdown"].write_text(doc.markdown(blocks), encoding="utf-8")
     paths["html"] = out / "report.html"
-    paths["html"].write_text(_html(blocks, title), encoding="utf-8")
+    paths["html"].write_text(doc.html(blocks, title), encoding="utf-8")
     return paths
 
 
@@ -56,105 +60,65 @@ def operating_points(metrics: dict[str, Any]) -> dict[str, dict[str, Any]]:
 
 
 # --------------------------------------------------------------------------------- documents
-def _fmt(value: Any) -> str:
-    if value is None:
-        return "null"
-    if isinstance(value, float):
-        return f"{value:.4f}"
-    return str(value)
+# As metrics.json says them: a missing value is null.
+_fmt = partial(doc.format_value, digits=4, missing="null")
 
 
-def _blocks(m: dict[str, Any], title: str, paths: dict[str, Path]) -> list[tuple]:
+def _blocks(m: dict[str, Any], title: str, paths: dict[str, Path]) -> list[doc.Block]:
     c, th, rule = m["counts"], m["thresholds"], m["rule"]
-    blocks: list[tuple] = [("h1", title)]
-    blocks.append(("p", f"Dataset `{m['dataset']}`: {c['frames_scored']} of {c['frames']} frames scored, "
-                        f"{c['ground_truth_objects']} ground-truth objects ({c['key_objects']} key), "
-                        f"{c['objects_scored']} of {c['objects']} ensemble objects in the dataset's classes."))
+    blocks: list[doc.Block] = [doc.Heading(title, 1)]
+    blocks.append(doc.Paragraph(
+        f"Dataset `{m['dataset']}`: {c['frames_scored']} of {c['frames']} frames scored, "
+        f"{c['ground_truth_objects']} ground-truth objects ({c['key_objects']} key), "
+        f"{c['objects_scored']} of {c['objects']} ensemble objects in the dataset's classes."))
     for name, value in (m.get("inputs") or {}).items():
-        blocks.append(("p", f"{name}: " + ", ".join(f"`{v}`" for v in (value if isinstance(value, list) else [value]))))
-    blocks.append(("p", f"Warned: E* ≥ {th['warn_threshold']:g} (levels {', '.join(rule['warned_levels'])}; "
-                        f"θ_lm = {th['theta_lm']:g}, θ_mh = {th['theta_mh']:g}, {th['source']}). "
-                        f"Matching: IoU ≥ {rule['iou_threshold']:g}, {rule['matching']}. "
-                        f"Misses: {rule['misses']}. Ghosts: {rule['ghosts']}."))
-    blocks.append(("h2", "Indicators"))
+        blocks.append(doc.Paragraph(
+            f"{name}: " + ", ".join(f"`{v}`" for v in (value if isinstance(value, list) else [value]))))
+    blocks.append(doc.Paragraph(
+        f"Warned: E* ≥ {th['warn_threshold']:g} (levels {', '.join(rule['warned_levels'])}; "
+        f"θ_lm = {th['theta_lm']:g}, θ_mh = {th['theta_mh']:g}, {th['source']}). "
+        f"Matching: IoU ≥ {rule['iou_threshold']:g}, {rule['matching']}. "
+        f"Misses: {rule['misses']}. Ghosts: {rule['ghosts']}."))
+    blocks.append(doc.Heading("Indicators"))
     keys = [*INDICATORS, "mAP50", "mAP50_95", "AUROC"]
-    blocks.append(("table", ["indicator", "value", "why null"],
-                   [[k, _fmt(m[k]), m["null_reasons"].get(k, "")] for k in keys]))
+    blocks.append(doc.Table(["indicator", "value", "why null"],
+                            [[k, _fmt(m[k]), m["null_reasons"].get(k, "")] for k in keys]))
     other = m["other_warned_level"]
-    blocks.append(("p", "With warned = " + ", ".join(other["warned_levels"]) + ": "
-                   + "; ".join(f"{k} {_fmt(other[k])}" for k in INDICATORS) + "."))
-    blocks.append(("h2", "Counts"))
-    blocks.append(("p", "Each result is one cell of accurate/inaccurate × uncertain/certain × easy/hard; "
-                        "every set and indicator above is a sum of these cells."))
-    blocks.append(("table", ["cell", "count"], [[k.replace("_", " ∩ "), str(c[k])] for k in CELLS]))
-    blocks.append(("table", ["outcome", "count"], [[k, str(c[k])] for k in OUTCOME_NAMES]))
-    blocks.append(("h2", "Per scenario category"))
-    blocks.append(("table", ["group", "category", "frames", *INDICATORS, "|I|", "|A|", "|U|"],
-                   [[r["group"], r["category"], str(r["frames"]), *(_fmt(r[k]) for k in INDICATORS),
-                     str(r["sets"]["I"]), str(r["sets"]["A"]), str(r["sets"]["U"])] for r in m["per_category"]]))
-    blocks.append(("h2", "Figures"))
-    blocks.append(("img", paths["acr_far"].name, "ACR–FAR curve over the warning threshold"))
-    blocks.append(("img", paths["entropy"].name, "E* of accurate vs inaccurate results"))
-    blocks.append(("img", paths["worst"].name, "Worst frames (most unwarned inaccurate results and false alerts)"))
+    blocks.append(doc.Paragraph("With warned = " + ", ".join(other["warned_levels"]) + ": "
+                                + "; ".join(f"{k} {_fmt(other[k])}" for k in INDICATORS) + "."))
+    blocks.append(doc.Heading("Counts"))
+    blocks.append(doc.Paragraph("Each result is one cell of accurate/inaccurate × uncertain/certain × easy/hard; "
+                                "every set and indicator above is a sum of these cells."))
+    blocks.append(doc.Table(["cell", "count"], [[k.replace("_", " ∩ "), str(c[k])] for k in CELLS]))
+    blocks.append(doc.Table(["outcome", "count"], [[k, str(c[k])] for k in OUTCOME_NAMES]))
+    blocks.append(doc.Heading("Per scenario category"))
+    blocks.append(doc.Table(["group", "category", "frames", *INDICATORS, "|I|", "|A|", "|U|"],
+                            [[r["group"], r["category"], str(r["frames"]), *(_fmt(r[k]) for k in INDICATORS),
+                              str(r["sets"]["I"]), str(r["sets"]["A"]), str(r["sets"]["U"])]
+                             for r in m["per_category"]]))
+    blocks.append(doc.Heading("Figures"))
+    for key, caption in (("acr_far", "ACR–FAR curve over the warning threshold"),
+                         ("entropy", "E* of accurate vs inaccurate results"),
+                         ("worst", "Worst frames (most unwarned inaccurate results and false alerts)")):
+        blocks.append(doc.Figure(paths[key].read_bytes(), caption, caption, paths[key].name))
     if m["problems"]:
-        blocks.append(("h2", f"Problems ({len(m['problems'])})"))
-        blocks.append(("table", ["file", "line", "problem"],
-                       [[p["source"], "" if p["line"] is None else str(p["line"]), p["message"]]
-                        for p in m["problems"]]))
+        blocks.append(doc.Heading(f"Problems ({len(m['problems'])})"))
+        blocks.append(doc.Table(["file", "line", "problem"],
+                                [[p["source"], "" if p["line"] is None else str(p["line"]), p["message"]]
+                                 for p in m["problems"]]))
     return blocks
-
-
-def _markdown(blocks: Sequence[tuple]) -> str:
-    lines: list[str] = []
-    for kind, *rest in blocks:
-        if kind == "h1":
-            lines += [f"# {rest[0]}", ""]
-        elif kind == "h2":
-            lines += [f"## {rest[0]}", ""]
-        elif kind == "p":
-            lines += [rest[0], ""]
-        elif kind == "table":
-            header, rows = rest
-            cell = lambda s: str(s).replace("|", "\\|")  # noqa: E731 - table cells only
-            lines += ["| " + " | ".join(cell(h) for h in header) + " |", "|" + "---|" * len(header)]
-            lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
-            lines.append("")
-        elif kind == "img":
-            lines += [f"![{rest[1]}]({rest[0]})", ""]
-    return "\n".join(lines)
-
-
-def _html(blocks: Sequence[tuple], title: str) -> str:
-    body: list[str] = []
-    for kind, *rest in blocks:
-        if kind in ("h1", "h2"):
-            body.append(f"<{kind}>{html.escape(rest[0])}</{kind}>")
-        elif kind == "p":
-            body.append(f"<p>{html.escape(rest[0])}</p>")
-        elif kind == "table":
-            header, rows = rest
-            head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
-            trs = "".join("<tr>" + "".join(f"<td>{html.escape(str(v))}</td>" for v in row) + "</tr>" for row in rows)
-            body.append(f"<table><tr>{head}</tr>{trs}</table>")
-        elif kind == "img":
-            body.append(f'<figure><img src="{html.escape(rest[0])}" alt="{html.escape(rest[1])}">'
-                        f"<figcaption>{html.escape(rest[1])}</figcaption></figure>")
-    style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto}table{border-collapse:collapse;"
-             "margin:1em 0}td,th{border:1px solid #aaa;padding:2px 8px}img{max-width:100%}")
-    return (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-            f"<style>{style}</style></head><body>{''.join(body)}</body></html>\n")
 
 
 # ----------------------------------------------------------------------------------- figures
 def plot_acr_far(curve: Sequence[dict[str, Any]], marks: dict[str, dict[str, Any]], path: Path) -> Path:
     """ACR against FAR over the warning threshold (points ``{"threshold", "ACR", "FAR"}``), with
     ``marks`` (label -> a point with ``ACR`` and ``FAR``) drawn as operating points."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
+
     far = np.array([np.nan if p["FAR"] is None else p["FAR"] for p in curve])
     acr = np.array([np.nan if p["ACR"] is None else p["ACR"] for p in curve])
-    fig, ax = plt.subplots(figsize=(5, 4), dpi=100)
+    fig = Figure(figsize=(5, 4), dpi=100)
+    ax = fig.subplots()
     ax.plot(far, acr, ".-", color="0.3", lw=1.2, ms=3, label="warn iff E* ≥ θ")
     for (label, point), colour in zip(marks.items(), ("goldenrod", "red", "tab:blue")):
         if point.get("FAR") is not None and point.get("ACR") is not None:
@@ -168,15 +132,16 @@ def plot_acr_far(curve: Sequence[dict[str, Any]], marks: dict[str, dict[str, Any
     ax.set_title("ACR–FAR over the warning threshold", fontsize=10)
     fig.tight_layout()
     fig.savefig(path)
-    plt.close(fig)
     return path
 
 
 def _plot_entropy(ev: Evaluation, path: Path) -> Path:
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
+
     r = ev.results
     scored = r.scored
-    fig, ax = plt.subplots(figsize=(5, 3.5), dpi=100)
+    fig = Figure(figsize=(5, 3.5), dpi=100)
+    ax = fig.subplots()
     values = r.score[scored]
     bins = np.linspace(0.0, max(float(values.max()) if values.size else 1.0, ev.thresholds[1] * 1.2), 31)
     ax.hist([values[r.accurate[scored]], values[~r.accurate[scored]]], bins=bins,
@@ -189,7 +154,6 @@ def _plot_entropy(ev: Evaluation, path: Path) -> Path:
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
-    plt.close(fig)
     return path
 
 
@@ -207,11 +171,13 @@ def worst_frames(ev: Evaluation, count: int) -> list[int]:
 
 
 def _plot_worst(ev: Evaluation, path: Path, count: int) -> Path:
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
+
     frames = worst_frames(ev, count)
     cols = min(3, max(1, len(frames)))
     rows = max(1, -(-len(frames) // cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.2 * rows), dpi=120, squeeze=False)
+    fig = Figure(figsize=(5.2 * cols, 3.2 * rows), dpi=120)
+    axes = fig.subplots(rows, cols, squeeze=False)
     for ax in axes.flat:
         ax.axis("off")
     if not frames:
@@ -224,7 +190,6 @@ def _plot_worst(ev: Evaluation, path: Path, count: int) -> Path:
                  "objects Fig-10 style (white low, yellow medium, red high)", fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
-    plt.close(fig)
     return path
 
 

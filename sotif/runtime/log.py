@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from sotif.errors import InputError
+from sotif.outputs import jsonable
 
 _OBJ = {"type": "object"}
 SCHEMAS: dict[str, dict[str, Any]] = {
@@ -95,7 +96,7 @@ class RunLog:
     def write(self, topic: str, t: float, message: dict[str, Any]) -> None:
         stamp = int(round(t * 1e9))
         self._writer.add_message(self._channel(topic), log_time=stamp, publish_time=stamp,
-                                 data=json.dumps(message, separators=(",", ":"), default=_jsonable).encode())
+                                 data=json.dumps(message, separators=(",", ":"), default=jsonable).encode())
 
     def end_step(self) -> None:
         """Push the step to the OS: after this a SIGKILL cannot lose it."""
@@ -112,16 +113,6 @@ class RunLog:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def _jsonable(value: Any) -> Any:
-    import numpy as np
-
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    raise TypeError(f"cannot log a {type(value).__name__}")
 
 
 def read_log(path: str | Path) -> Iterator[tuple[str, float, dict[str, Any]]]:

@@ -2,34 +2,35 @@
 
 From an MCAP log: the Fig. 9 plots of every run in it, the worker's entropy over time (Fig. 5),
 the risk and supervisor-state timeline, the annotated video and a strip of annotated frames, the
-per-planner summary, and one self-contained ``report.html`` holding all of it.
+per-planner summary, and one self-contained ``report.html`` holding all of it (written by
+:mod:`sotif.outputs.document`). Figures are plain matplotlib ``Figure`` objects, not pyplot: saving
+one as PNG renders it with Agg, so importing or using this module never switches the user's backend.
 """
 
 from __future__ import annotations
 
 import base64
-import html
 import io
 import json
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import cv2
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402 - the backend must be chosen first
-import numpy as np  # noqa: E402
-
-from sotif.errors import InputError  # noqa: E402
-from sotif.quantify.nms import box_iou  # noqa: E402
-from sotif.perception.render import VideoWriter, draw_objects  # noqa: E402
-from sotif.quantify.types import EnsembleObjects  # noqa: E402
-from sotif.runtime.log import TOPIC_ROOTS, read_log  # noqa: E402
-from sotif.scenario.closed_loop import Trace  # noqa: E402
-from sotif.scenario.plots import plot_fig9  # noqa: E402
-from sotif.scenario.sanitation import SanitationScenario, summarize  # noqa: E402
+from sotif.errors import InputError
+from sotif.outputs import document as doc
+from sotif.outputs import jsonable, prepare_out_dir
+from sotif.perception.render import VideoWriter, draw_objects
+from sotif.quantify.nms import box_iou
+from sotif.quantify.types import EnsembleObjects
+from sotif.runtime.log import TOPIC_ROOTS, read_log
+from sotif.scenario.closed_loop import Trace
+from sotif.scenario.plots import plot_fig9
+from sotif.scenario.sanitation import SanitationScenario, summarize
 
 STATE_COLOURS = {"nominal": "#2ca02c", "degraded": "#ff7f0e", "minimal_risk": "#d62728"}
 _VEHICLE_KEYS = ("u", "v", "r", "phi", "X", "Y")
@@ -155,16 +156,16 @@ def run_summary(run: RunData) -> dict:
 
 
 # ----------------------------------------------------------------------------------- figures
-def _png(fig) -> bytes:
+def _png(fig: Figure) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
-    plt.close(fig)
     return buf.getvalue()
 
 
 def entropy_figure(runs: Mapping[str, RunData], thresholds: Sequence[float]) -> bytes:
     """Fig. 5: the worker's E* over time, raw and filtered, with the posture script shaded."""
-    fig, ax = plt.subplots(figsize=(9, 3.6), constrained_layout=True)
+    fig = Figure(figsize=(9, 3.6), constrained_layout=True)
+    ax = fig.subplots()
     first = next(iter(runs.values()))
     if first.truth:
         postures = [tr["posture"] for tr in first.truth]
@@ -192,7 +193,8 @@ def entropy_figure(runs: Mapping[str, RunData], thresholds: Sequence[float]) -> 
 
 
 def risk_figure(runs: Mapping[str, RunData]) -> bytes:
-    fig, axes = plt.subplots(len(runs), 1, figsize=(9, 2.4 * len(runs)), constrained_layout=True, squeeze=False)
+    fig = Figure(figsize=(9, 2.4 * len(runs)), constrained_layout=True)
+    axes = fig.subplots(len(runs), 1, squeeze=False)
     for ax, (name, run) in zip(axes[:, 0], runs.items()):
         t = np.array(run.t)
         for key, style in (("overall", dict(color="k", lw=2)), ("inherent", dict(color="tab:purple")),
@@ -246,22 +248,8 @@ def frame_strip(frames: Sequence[tuple[float, np.ndarray]], count: int = 6) -> n
 
 
 # ------------------------------------------------------------------------------------ report
-def _img_tag(png: bytes, alt: str) -> str:
-    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{base64.b64encode(png).decode()}">'
-
-
-def _table(rows: Sequence[Sequence[Any]], header: Sequence[str]) -> str:
-    head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
-    body = "".join("<tr>" + "".join(f"<td>{html.escape(_fmt(v))}</td>" for v in row) + "</tr>" for row in rows)
-    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
-
-
-def _fmt(value: Any) -> str:
-    if value is None:
-        return "–"
-    if isinstance(value, float):
-        return f"{value:.3f}"
-    return str(value)
+def _table(rows: Sequence[Sequence[Any]], header: Sequence[str]) -> doc.Table:
+    return doc.Table(header, [[doc.format_value(v) for v in row] for row in rows])
 
 
 SUMMARY_KEYS = ("max_lateral_offset_m", "min_distance_m", "min_lateral_clearance_m", "evasion_onset_s", "collision",
@@ -271,7 +259,7 @@ SUMMARY_KEYS = ("max_lateral_offset_m", "min_distance_m", "min_lateral_clearance
 def write_outputs(runs: Mapping[str, RunData], out: Path, *, title: str, cases: Mapping[str, dict] | None = None,
                   case_figures: Mapping[str, Path] | None = None, video: bool = True) -> dict:
     """Plots, annotated video(s), summary.json and report.html under ``out``; returns the summary."""
-    out.mkdir(parents=True, exist_ok=True)
+    out = prepare_out_dir(out)
     summary: dict[str, Any] = {"runs": {name: run_summary(run) for name, run in runs.items()}}
     if cases:
         summary["cases"] = cases
@@ -303,50 +291,38 @@ def write_outputs(runs: Mapping[str, RunData], out: Path, *, title: str, cases: 
         if strip is not None:
             ok, png = cv2.imencode(".png", strip)
             strips.append((f"{name}: annotated frames", png.tobytes()))
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_jsonable) + "\n")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=jsonable) + "\n")
     (out / "report.html").write_text(_html(title, summary, figures, strips, runs, case_figures or {}), encoding="utf-8")
     return summary
 
 
-def _jsonable(value):
-    if isinstance(value, np.generic):
-        return value.item()
-    raise TypeError(type(value).__name__)
-
-
 def _html(title: str, summary: dict, figures, strips, runs: Mapping[str, RunData], case_figures) -> str:
     run_rows = [[name] + [s.get(k) for k in SUMMARY_KEYS] for name, s in summary["runs"].items()]
-    parts = [f"<h1>{html.escape(title)}</h1>",
-             "<h2>Summary</h2>", _table(run_rows, ["run"] + list(SUMMARY_KEYS))]
+    blocks = [doc.Heading(title, 1), doc.Heading("Summary"), _table(run_rows, ["run"] + list(SUMMARY_KEYS))]
     posture_rows = [[name, p, v["frames"], v["mean_filtered_entropy"], v["mean_raw_entropy"], v["traffic_cone_share"]]
                     for name, s in summary["runs"].items() for p, v in s["worker_entropy_by_posture"].items()]
     if posture_rows:
-        parts += ["<h2>The worker by posture</h2>",
-                  _table(posture_rows, ["run", "posture", "frames", "mean filtered E*", "mean per-frame E*",
-                                        "share labelled traffic_cone"])]
+        blocks += [doc.Heading("The worker by posture"),
+                   _table(posture_rows, ["run", "posture", "frames", "mean filtered E*", "mean per-frame E*",
+                                         "share labelled traffic_cone"])]
     for caption, png in figures:
-        parts += [f"<h2>{html.escape(caption)}</h2>", _img_tag(png, caption)]
+        blocks += [doc.Heading(caption), doc.Figure(png, caption)]
     for caption, png in strips:
-        parts += [f"<h2>{html.escape(caption)}</h2>", _img_tag(png, caption)]
+        blocks += [doc.Heading(caption), doc.Figure(png, caption)]
     if summary.get("cases"):
         rows = []
         for case, s in summary["cases"].items():
             for planner in ("baseline", "puadm"):
                 if planner in s:
                     rows.append([case, planner] + [s[planner].get(k) for k in SUMMARY_KEYS[:7]])
-        parts += ["<h2>The paper's four scripted cases (Fig. 9)</h2>",
-                  _table(rows, ["case", "planner"] + list(SUMMARY_KEYS[:7]))]
+        blocks += [doc.Heading("The paper's four scripted cases (Fig. 9)"),
+                   _table(rows, ["case", "planner"] + list(SUMMARY_KEYS[:7]))]
         for case, path in case_figures.items():
-            parts.append(_img_tag(Path(path).read_bytes(), f"case {case}"))
+            blocks.append(doc.Figure(Path(path).read_bytes(), f"case {case}"))
     events = [(name, t, e) for name, run in runs.items() for t, e in run.events if e.get("kind") == "transition"]
     faults = {name: sum(1 for _, e in run.events if e.get("kind") == "fault") for name, run in runs.items()}
-    parts += ["<h2>State transitions</h2>",
-              _table([[n, round(t, 3), e.get("from"), e.get("to"), e.get("reason")] for n, t, e in events],
-                     ["run", "t (s)", "from", "to", "reason"]),
-              f"<p>Fault events logged: {html.escape(json.dumps(faults))}</p>"]
-    style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}"
-             "table{border-collapse:collapse;margin:1em 0;font-size:13px}"
-             "td,th{border:1px solid #bbb;padding:3px 7px;text-align:right}th{background:#eee}"
-             "img{max-width:100%;border:1px solid #ddd;margin:.5em 0}")
-    return (f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-            f"<style>{style}</style></head><body>{''.join(parts)}</body></html>\n")
+    blocks += [doc.Heading("State transitions"),
+               _table([[n, round(t, 3), e.get("from"), e.get("to"), e.get("reason")] for n, t, e in events],
+                      ["run", "t (s)", "from", "to", "reason"]),
+               doc.Paragraph(f"Fault events logged: {json.dumps(faults)}")]
+    return doc.html(blocks, title)

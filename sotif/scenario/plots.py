@@ -6,14 +6,11 @@ import textwrap
 from pathlib import Path
 from typing import Mapping, Sequence
 
-import matplotlib
+from matplotlib.figure import Figure  # not pyplot: saving a Figure renders it with Agg, no backend switch
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402 - the backend must be chosen first
-
-from sotif.planning.vehicle import IU, IX, IY  # noqa: E402
-from sotif.scenario.closed_loop import Trace  # noqa: E402
-from sotif.scenario.sanitation import Case, SanitationScenario  # noqa: E402
+from sotif.planning.vehicle import IU, IX, IY
+from sotif.scenario.closed_loop import Trace
+from sotif.scenario.sanitation import Case, SanitationScenario
 
 _STYLE = {"baseline": dict(color="tab:blue", label="MPC-YOLO (baseline)"),
           "puadm": dict(color="tab:red", label="PUADM")}
@@ -30,7 +27,8 @@ def plot_fig9(traces: Mapping[str, Trace], scenario: SanitationScenario, path: s
               markers: Sequence[tuple[float, str]] = ()) -> Path:
     """Fig. 9's four panels (trajectory, longitudinal velocity, longitudinal force, steering angle)
     for every run in ``traces``, with vertical ``markers`` (time, label); returns the written path."""
-    fig, axes = plt.subplots(4, 1, figsize=(8, 10), constrained_layout=True)
+    fig = Figure(figsize=(8, 10), constrained_layout=True)
+    axes = fig.subplots(4, 1)
     traj, speed, force, steer = axes
     road = scenario.road
     x_end = max(float(tr.final_state[IX]) for tr in traces.values())
@@ -60,5 +58,4 @@ def plot_fig9(traces: Mapping[str, Trace], scenario: SanitationScenario, path: s
     speed.legend(loc="lower left", fontsize=8)
     path = Path(path)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path

@@ -17,14 +17,15 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
 
 import cv2
 import numpy as np
 
 from sotif.errors import InputError
+from sotif.outputs import prepare_out_dir
 from sotif.synth.camera import Camera
 from sotif.synth.labels import CocoWriter, ObjectLabel, write_classes, write_yolo
 from sotif.synth.render import render_frame
@@ -77,17 +78,6 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def prepare_output(out: Path) -> None:
-    if out.exists() and not out.is_dir():
-        raise InputError("output path exists and is not a folder", source=str(out))
-    if out.is_dir() and any(out.iterdir()):
-        raise InputError("output folder is not empty; choose a new one", source=str(out))
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"cannot create output folder ({exc.strerror})", source=str(out)) from None
-
-
 def generate_dataset(out: str | Path, n: int, seed: int, *, profile: str = "test",
                      triggers: Sequence[tuple[str, float | None]] | None = None,
                      size: tuple[int, int] = (640, 384), camera: Camera | None = None,
@@ -97,8 +87,7 @@ def generate_dataset(out: str | Path, n: int, seed: int, *, profile: str = "test
     if not isinstance(n, int) or n < 1:
         raise InputError(f"number of frames must be at least 1, got {n}")
     prof = get_profile(profile)
-    out = Path(out)
-    prepare_output(out)
+    out = prepare_out_dir(out, require_empty=True)
     camera = (camera or Camera()).scaled(*size)
     info = {"generator": "sotif.synth", "seed": seed, "profile": profile, "size": list(size),
             "triggers": [list(t) for t in triggers] if triggers else None,

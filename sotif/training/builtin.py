@@ -11,12 +11,15 @@ from __future__ import annotations
 import platform
 import shutil
 import time
+from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Sequence
 
-from sotif.errors import InputError
 from sotif.data.manifest import EnsembleManifest, MemberEntry
+from sotif.errors import InputError
+from sotif.outputs import document as doc
+from sotif.outputs import prepare_out_dir
+from sotif.outputs.document import format_value as _fmt
 from sotif.quantify.types import PESOTIF_CLASSES
 from sotif.training.builtin_recipe import Log, Recipe, train_members
 
@@ -25,15 +28,6 @@ TEST_PROFILE = "test"
 # The θ_aff the manifest recommends (and the card reports beside Table II's 0.95): independent
 # small members rarely agree on a box to IoU 0.95, so at 0.95 one object splits into clusters.
 LOOSE_AFFINITY = 0.5
-
-
-def _check_folder(path: Path, what: str) -> None:
-    if path.exists() and not path.is_dir():
-        raise InputError(f"{what} exists and is not a folder", source=str(path))
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"cannot create {what} ({exc.strerror})", source=str(path)) from None
 
 
 def train_builtin(out: Path, work: Path, recipe: Recipe, seeds: Sequence[int], *, threads: int = 1,
@@ -53,8 +47,8 @@ def train_builtin(out: Path, work: Path, recipe: Recipe, seeds: Sequence[int], *
     if threads < 1:
         raise InputError("--threads must be >= 1")
     recipe.validate()
-    _check_folder(out, "output folder")
-    _check_folder(work, "work folder")
+    prepare_out_dir(out)
+    prepare_out_dir(work, what="work")
     trained = train_members(recipe, seeds, work, threads, log)
     entries = []
     for m in trained["members"]:
@@ -116,7 +110,8 @@ def evaluate_builtin(manifest: EnsembleManifest, work: Path, test_frames: int, t
             metrics.update(seed=test_seed, profile=TEST_PROFILE, size=[640, 384])
             log(f"test split, θ_aff {config.affinity_threshold}: mAP50 non-key {metrics['mAP50_non_key']}, "
                 f"E* key {metrics['mean_penalized_entropy']['key']} vs non-key "
-                f"{metrics['mean_penalized_entropy']['non_key']}, AUROC {metrics['auroc_penalized_entropy_key_vs_non_key']}")
+                f"{metrics['mean_penalized_entropy']['non_key']}, "
+                f"AUROC {metrics['auroc_penalized_entropy_key_vs_non_key']}")
             sweep = [asdict(r) for r in posture_sweep(ensemble, sweep_frames)] if sweep_frames else []
         finally:
             ensemble.close()
@@ -140,138 +135,127 @@ def _profile_text(name: str | None) -> str:
                f", severity uniform in [{prof.mild[0]}, {prof.mild[1]}]."))
 
 
-def _fmt(value, digits: int = 3) -> str:
-    if value is None:
-        return "–"
-    return f"{value:.{digits}f}" if isinstance(value, float) else str(value)
-
-
 def model_card(manifest: EnsembleManifest) -> str:
     """The README of the built-in ensemble, from what its manifest records."""
     r = manifest.recipe
     ev = r.get("evaluation", {})
     test = ev.get("test_split", {})
-    lines = [
-        "# sotif built-in Deep Ensemble",
-        "",
-        f"The embedded default of `sotif detect` (and of `make demo`): {len(manifest.members)} small detectors of the",
-        "project's own, trained on the synthetic SOTIF world (`sotif.synth`) by one recipe with seeds",
-        f"{', '.join(str(m.seed) for m in manifest.members)}. It is a stand-in that lets the whole system run on a fresh",
-        "machine without downloads; it has never seen a real image and is no driving detector.",
-        "",
-        "Reproduce (CPU only): `sotif synth train-builtin` (writes this folder; caches in `out/train-builtin`).",
-        "",
-        "## Classes",
-        "",
-        "The 11 PeSOTIF classes in PeSOTIF index order: " + ", ".join(f"{i} `{n}`" for i, n in enumerate(manifest.classes)) + ".",
-        "The world draws car, bus, truck, person, traffic_sign, traffic_light and traffic_cone; train, bike,",
-        "motor and rider never occur, so the members learn to keep those probabilities near zero.",
-        "",
-        "## Model and ONNX interface",
-        "",
-        f"- Anchor-free, one stride-8 head over a three-level pyramid (widths {r.get('widths')}, neck {r.get('neck')});",
-        "  per cell: distances to the four box sides and 11 independent sigmoid class probabilities",
-        "  (no objectness, so eq 3's binary entropies apply to the outputs as they are).",
-        f"- Input `images` (1, 3, {manifest.image_size[0]}, {manifest.image_size[1]}) float32 RGB in [0, 1], the image **plainly",
-        "  resized** (metadata `preprocess` = `resize`; synthetic frames are 5:3 like the input, so letterbox",
-        "  would give the same tensor).",
-        "- Output `output0` (1, 15, N): cx, cy, w, h in input pixels, then the 11 probabilities — the",
-        "  ultralytics layout. Metadata: `names` (a dict literal), `imgsz`, `stride`, `layout`, `seed`, `recipe`.",
-        "",
-        "## Data",
-        "",
-        f"- Training: {r.get('frames')} frames of profile `{r.get('profile')}`, data seed {r.get('data_seed')}:",
-        "  half rendered at the input size, half at twice it and resized (as the backend does for 640x384",
-        f"  frames), half of each through a JPEG round trip. {_profile_text(r.get('profile'))}",
-        "  Low postures and severe weather are rare on purpose: that is where the members must extrapolate.",
-        f"  ({r.get('training_set', {}).get('objects')} objects, {r.get('training_set', {}).get('key_objects')} of them key.)",
-        f"- Test: a fresh split of profile `{TEST_PROFILE}` (seed {test.get('seed')}, {test.get('frames')} frames at 640x384).",
-        f"  {_profile_text(TEST_PROFILE)} Key objects per `docs/fidelity.md`, \"Synthetic world\".",
-        "",
-        "## Recipe",
-        "",
-        f"AdamW, lr {r.get('lr')} with warm-up and cosine decay, weight decay {r.get('weight_decay')}, batch {r.get('batch')},",
-        f"{r.get('epochs')} epochs; loss = BCE over all cells and classes (per positive) + {r.get('box_weight')} × GIoU on",
-        f"positive cells (centre sampling, radius {r.get('centre_radius')} strides). Every member sees the same data; the seed",
-        "sets the initial weights and the batch order (Deep Ensembles, as in the paper).",
-        "",
-        "CPU time (one thread, `time.process_time`): rendering the training set "
-        f"{_fmt(r.get('data_cpu_s'), 0)} s, training all members {_fmt(r.get('train_cpu_s_total'), 0)} s, evaluation "
-        f"{_fmt(ev.get('cpu_s'), 0)} s, on {r.get('machine')}.",
-        "",
-        "## Members",
-        "",
-        "| member | seed | size | latency (1 CPU thread, ONNX Runtime, median) | training CPU s |",
-        "|---|---|---|---|---|",
+    blocks: list[doc.Block] = [
+        doc.Heading("sotif built-in Deep Ensemble", 1),
+        doc.Paragraph(
+            f"The embedded default of `sotif detect` (and of `make demo`): {len(manifest.members)} small detectors"
+            " of the\nproject's own, trained on the synthetic SOTIF world (`sotif.synth`) by one recipe with seeds\n"
+            f"{', '.join(str(m.seed) for m in manifest.members)}. It is a stand-in that lets the whole system run"
+            " on a fresh\nmachine without downloads; it has never seen a real image and is no driving detector."),
+        doc.Paragraph("Reproduce (CPU only): `sotif synth train-builtin` (writes this folder; caches in "
+                      "`out/train-builtin`)."),
+        doc.Heading("Classes"),
+        doc.Paragraph(
+            "The 11 PeSOTIF classes in PeSOTIF index order: "
+            + ", ".join(f"{i} `{n}`" for i, n in enumerate(manifest.classes)) + ".\n"
+            "The world draws car, bus, truck, person, traffic_sign, traffic_light and traffic_cone; train, bike,\n"
+            "motor and rider never occur, so the members learn to keep those probabilities near zero."),
+        doc.Heading("Model and ONNX interface"),
+        doc.Bullets([
+            f"Anchor-free, one stride-8 head over a three-level pyramid (widths {r.get('widths')}, neck "
+            f"{r.get('neck')});\nper cell: distances to the four box sides and 11 independent sigmoid class "
+            "probabilities\n(no objectness, so eq 3's binary entropies apply to the outputs as they are).",
+            f"Input `images` (1, 3, {manifest.image_size[0]}, {manifest.image_size[1]}) float32 RGB in [0, 1], "
+            "the image **plainly\nresized** (metadata `preprocess` = `resize`; synthetic frames are 5:3 like the "
+            "input, so letterbox\nwould give the same tensor).",
+            "Output `output0` (1, 15, N): cx, cy, w, h in input pixels, then the 11 probabilities — the\n"
+            "ultralytics layout. Metadata: `names` (a dict literal), `imgsz`, `stride`, `layout`, `seed`, `recipe`.",
+        ]),
+        doc.Heading("Data"),
+        doc.Bullets([
+            f"Training: {r.get('frames')} frames of profile `{r.get('profile')}`, data seed {r.get('data_seed')}:\n"
+            "half rendered at the input size, half at twice it and resized (as the backend does for 640x384\n"
+            f"frames), half of each through a JPEG round trip. {_profile_text(r.get('profile'))}\n"
+            "Low postures and severe weather are rare on purpose: that is where the members must extrapolate.\n"
+            f"({r.get('training_set', {}).get('objects')} objects, "
+            f"{r.get('training_set', {}).get('key_objects')} of them key.)",
+            f"Test: a fresh split of profile `{TEST_PROFILE}` (seed {test.get('seed')}, {test.get('frames')} "
+            f"frames at 640x384).\n{_profile_text(TEST_PROFILE)} Key objects per `docs/fidelity.md`, "
+            "\"Synthetic world\".",
+        ]),
+        doc.Heading("Recipe"),
+        doc.Paragraph(
+            f"AdamW, lr {r.get('lr')} with warm-up and cosine decay, weight decay {r.get('weight_decay')}, "
+            f"batch {r.get('batch')},\n{r.get('epochs')} epochs; loss = BCE over all cells and classes (per "
+            f"positive) + {r.get('box_weight')} × GIoU on\npositive cells (centre sampling, radius "
+            f"{r.get('centre_radius')} strides). Every member sees the same data; the seed\n"
+            "sets the initial weights and the batch order (Deep Ensembles, as in the paper)."),
+        doc.Paragraph(
+            "CPU time (one thread, `time.process_time`): rendering the training set "
+            f"{_fmt(r.get('data_cpu_s'), 0)} s, training all members {_fmt(r.get('train_cpu_s_total'), 0)} s, "
+            f"evaluation {_fmt(ev.get('cpu_s'), 0)} s, on {r.get('machine')}."),
+        doc.Heading("Members"),
+        doc.Table(["member", "seed", "size", "latency (1 CPU thread, ONNX Runtime, median)", "training CPU s"],
+                  [[f"`{m.onnx}`", str(m.seed), f"{m.metrics.get('size_bytes', 0) / 1e6:.2f} MB",
+                    f"{_fmt(m.metrics.get('latency_ms_1_thread'), 2)} ms", _fmt(m.metrics.get("train_cpu_s"), 0)]
+                   for m in manifest.members]),
     ]
-    for m in manifest.members:
-        lines.append(f"| `{m.onnx}` | {m.seed} | {m.metrics.get('size_bytes', 0) / 1e6:.2f} MB | "
-                     f"{_fmt(m.metrics.get('latency_ms_1_thread'), 2)} ms | {_fmt(m.metrics.get('train_cpu_s'), 0)} |")
     loose = ev.get("loose_affinity", {})
     loose_test = loose.get("test_split", {})
     if test:
         pp = ev.get("postprocess", {})
-        a, b = f"θ_aff {pp.get('affinity_threshold')}", f"θ_aff {loose.get('postprocess', {}).get('affinity_threshold')}"
+        a = f"θ_aff {pp.get('affinity_threshold')}"
+        b = f"θ_aff {loose.get('postprocess', {}).get('affinity_threshold')}"
 
         def row(label, get):
-            return f"| {label} | {get(test)} | {get(loose_test) if loose_test else '–'} |"
+            return [label, get(test), get(loose_test) if loose_test else "–"]
 
         def pair(key, sub):
             return lambda t: f"{_fmt(t[key]['key'])} / {_fmt(t[key]['non_key'])}" if sub else _fmt(t.get(key))
-        lines += [
-            "",
-            "## Metrics (test split)",
-            "",
-            f"Post-processing as Table II (confidence ≥ {pp.get('conf_threshold')}, NMS IoU {pp.get('iou_threshold')}, "
-            f"f_p = {pp.get('penalty')}), once with the paper's θ_aff and once with a loose one.",
-            "",
-            f"| metric | {a} (Table II) | {b} (recommended in `ensemble.json`, what `sotif detect` uses) |",
-            "|---|---|---|",
-            row("mAP50, non-key objects", pair("mAP50_non_key", False)),
-            row("mAP50-95, non-key objects", pair("mAP50_95_non_key", False)),
-            row("mAP50, all objects", pair("mAP50_all", False)),
-            row("objects (key / non-key)", lambda t: f"{t['objects']['key']} / {t['objects']['non_key']}"),
-            row("miss rate (key / non-key)", pair("miss_rate", True)),
-            row("mean E_pe (key / non-key)", pair("mean_entropy", True)),
-            row("mean E* (key / non-key)", pair("mean_penalized_entropy", True)),
-            row("AUROC of E_pe, key vs non-key", pair("auroc_entropy_key_vs_non_key", False)),
-            row("AUROC of E*, key vs non-key", pair("auroc_penalized_entropy_key_vs_non_key", False)),
-            "",
-            "mAP via faster-coco-eval on the non-key objects (ensemble objects matching a key object are",
-            "left out); entropies over ground-truth objects matched by an ensemble object (IoU ≥ 0.5, own",
-            "class first). At θ_aff = 0.95 the members' boxes of one object must overlap with IoU ≥ 0.95 to",
-            "form one cluster; these small members' boxes rarely agree that closely, so an object often",
-            "splits into several clusters of d < T members, each a duplicate detection that lowers precision",
-            "(and carries the eq 4 penalty). The manifest's `postprocess` therefore recommends the loose",
-            "θ_aff, at which the members' boxes of one object cluster together; command-line options override it.",
+        blocks += [
+            doc.Heading("Metrics (test split)"),
+            doc.Paragraph(f"Post-processing as Table II (confidence ≥ {pp.get('conf_threshold')}, NMS IoU "
+                          f"{pp.get('iou_threshold')}, f_p = {pp.get('penalty')}), once with the paper's θ_aff and "
+                          "once with a loose one."),
+            doc.Table(["metric", f"{a} (Table II)",
+                       f"{b} (recommended in `ensemble.json`, what `sotif detect` uses)"], [
+                row("mAP50, non-key objects", pair("mAP50_non_key", False)),
+                row("mAP50-95, non-key objects", pair("mAP50_95_non_key", False)),
+                row("mAP50, all objects", pair("mAP50_all", False)),
+                row("objects (key / non-key)", lambda t: f"{t['objects']['key']} / {t['objects']['non_key']}"),
+                row("miss rate (key / non-key)", pair("miss_rate", True)),
+                row("mean E_pe (key / non-key)", pair("mean_entropy", True)),
+                row("mean E* (key / non-key)", pair("mean_penalized_entropy", True)),
+                row("AUROC of E_pe, key vs non-key", pair("auroc_entropy_key_vs_non_key", False)),
+                row("AUROC of E*, key vs non-key", pair("auroc_penalized_entropy_key_vs_non_key", False)),
+            ]),
+            doc.Paragraph(
+                "mAP via faster-coco-eval on the non-key objects (ensemble objects matching a key object are\n"
+                "left out); entropies over ground-truth objects matched by an ensemble object (IoU ≥ 0.5, own\n"
+                "class first). At θ_aff = 0.95 the members' boxes of one object must overlap with IoU ≥ 0.95 to\n"
+                "form one cluster; these small members' boxes rarely agree that closely, so an object often\n"
+                "splits into several clusters of d < T members, each a duplicate detection that lowers precision\n"
+                "(and carries the eq 4 penalty). The manifest's `postprocess` therefore recommends the loose\n"
+                "θ_aff, at which the members' boxes of one object cluster together; command-line options override it."),
         ]
     for label, run in (("Table II", ev), ("recommended", loose)):
         sweep = run.get("posture_sweep")
         if not sweep:
             continue
-        lines += [
-            "",
-            f"## Sanitation-worker posture sweep (20 m ahead, clear weather; {label}, "
-            f"θ_aff {run['postprocess']['affinity_threshold']})",
-            "",
-            f"The same worker in each posture over {sweep[0]['frames']} frames whose surroundings differ.",
-            "",
-            "| posture | detected | mean E_pe | mean E* | labelled traffic_cone | labelled person | warned (E* ≥ θ_lm) |",
-            "|---|---|---|---|---|---|---|",
+        blocks += [
+            doc.Heading(f"Sanitation-worker posture sweep (20 m ahead, clear weather; {label}, "
+                        f"θ_aff {run['postprocess']['affinity_threshold']})"),
+            doc.Paragraph(f"The same worker in each posture over {sweep[0]['frames']} frames whose surroundings "
+                          "differ."),
+            doc.Table(["posture", "detected", "mean E_pe", "mean E*", "labelled traffic_cone", "labelled person",
+                       "warned (E* ≥ θ_lm)"],
+                      [[r_["posture"], _fmt(r_["detected"], 2), _fmt(r_["mean_entropy"]),
+                        _fmt(r_["mean_penalized_entropy"]), _fmt(r_["cone_share"], 2), _fmt(r_["person_share"], 2),
+                        _fmt(r_["warned"], 2)] for r_ in sweep]),
         ]
-        for r_ in sweep:
-            lines.append(f"| {r_['posture']} | {_fmt(r_['detected'], 2)} | {_fmt(r_['mean_entropy'])} | "
-                         f"{_fmt(r_['mean_penalized_entropy'])} | {_fmt(r_['cone_share'], 2)} | "
-                         f"{_fmt(r_['person_share'], 2)} | {_fmt(r_['warned'], 2)} |")
-    lines += [
-        "",
-        "## Limitations",
-        "",
-        "Trained and measured on the synthetic world only; real images (PeSOTIF, dashcams) are far outside",
-        "its training distribution, so expect low accuracy and high entropy there. Use your own",
-        "ensemble (`sotif detect --models ...` or `--ensemble`) for real data. The levels above use Table II's",
-        "θ_lm = 1.2 and θ_mh = 1.6, set for the paper's YOLOv5s ensemble; another ensemble's entropies live",
-        "on their own scale, so calibrate the thresholds for it (`sotif evaluate calibrate`) before relying on them.",
-        "",
+    blocks += [
+        doc.Heading("Limitations"),
+        doc.Paragraph(
+            "Trained and measured on the synthetic world only; real images (PeSOTIF, dashcams) are far outside\n"
+            "its training distribution, so expect low accuracy and high entropy there. Use your own\n"
+            "ensemble (`sotif detect --models ...` or `--ensemble`) for real data. The levels above use Table II's\n"
+            "θ_lm = 1.2 and θ_mh = 1.6, set for the paper's YOLOv5s ensemble; another ensemble's entropies live\n"
+            "on their own scale, so calibrate the thresholds for it (`sotif evaluate calibrate`) before relying on "
+            "them."),
     ]
-    return "\n".join(lines)
+    return doc.markdown(blocks)

@@ -15,6 +15,7 @@ from typing import Callable
 
 from sotif.errors import InputError
 from sotif.evaluation.members import score_member
+from sotif.outputs import prepare_out_dir
 from sotif.training.checkpoint import FRAMEWORKS, inspect_checkpoint, require_trust
 from sotif.training.export import backend, export_onnx
 from sotif.data.manifest import EnsembleManifest, MemberEntry, load_manifest
@@ -74,7 +75,7 @@ def train_ensemble(*, model: str | Path, data: str | Path, out: str | Path, memb
         "export_imgsz": export_imgsz or imgsz, "first_seed": seed, "members": members,
         "trainer": trainer.RECIPE,
     }
-    out.mkdir(parents=True, exist_ok=True)
+    prepare_out_dir(out)
     path = out / MANIFEST
     done = [m for m in _resumable(path, recipe) if m.seed is not None and m.seed < seed + members]
     size = export_imgsz or imgsz

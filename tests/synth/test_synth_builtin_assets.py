@@ -2,9 +2,9 @@
 
 import numpy as np
 
+from sotif.data.manifest import load_manifest
 from sotif.perception.backends.onnx import OnnxDetector
 from sotif.perception.ensemble import Ensemble, builtin_manifest_path
-from sotif.data.manifest import load_manifest
 from sotif.quantify.nms import box_iou
 from sotif.quantify.types import PESOTIF_CLASSES
 from sotif.synth.camera import Camera
@@ -37,3 +37,10 @@ def test_builtin_ensemble_sees_a_rendered_car():
     assert len(cars) >= 1
     best = cars.boxes[np.argmax(cars.confidence)]
     assert box_iou(best, np.array(label.box))[0, 0] > 0.5
+
+
+def test_the_committed_model_card_is_what_its_manifest_renders():
+    from sotif.training.builtin import model_card
+
+    path = builtin_manifest_path()
+    assert model_card(load_manifest(path)) == (path.parent / "README.md").read_text(encoding="utf-8")
