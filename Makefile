@@ -1,6 +1,6 @@
 # Two set-up commands, both creating or reusing .venv:
 #   make demo  - installs the core and runs the main job on the embedded default, writing under out/
-#   make test  - installs the core with the test extras and runs the test suite
+#   make test  - installs the core with the test extras, lints and runs the test suite
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -22,8 +22,10 @@ $(VENV)/.test-installed: pyproject.toml | $(BIN)/python
 demo: $(VENV)/.core-installed
 	$(BIN)/sotif demo --out out/demo
 
-# pytest exits 5 when it collected nothing; that is a broken suite here, not a pass.
+# The linter first (its rules: [tool.ruff] in pyproject.toml), then the suite. pytest exits 5
+# when it collected nothing; that is a broken suite here, not a pass.
 test: $(VENV)/.test-installed
+	$(BIN)/ruff check sotif tests
 	@OMP_NUM_THREADS=2 $(BIN)/python -m pytest -q; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: the suite is broken" >&2; exit 1; fi; exit $$rc
 

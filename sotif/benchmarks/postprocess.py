@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from sotif.timing import median_call_ms
+from sotif.errors import InputError
 from sotif.quantify.merge import merge_members
 from sotif.quantify.nms import nms_members
 from sotif.quantify.types import MemberDetections
+from sotif.timing import median_call_ms
 
 IMAGE_W, IMAGE_H = 1280.0, 720.0
 
@@ -35,7 +36,11 @@ def synthetic_members(members: int, boxes: int, classes: int, seed: int = 0) -> 
 
 
 def run(members: int = 5, boxes: int = 100, classes: int = 11, repeats: int = 200) -> dict:
-    from ensemble_boxes import weighted_boxes_fusion
+    try:
+        from ensemble_boxes import weighted_boxes_fusion
+    except ImportError:
+        raise InputError("the weighted-boxes-fusion baseline needs ensemble-boxes: "
+                         "pip install 'sotif[bench]'") from None
 
     raw = synthetic_members(members, boxes, classes)
 

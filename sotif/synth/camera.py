@@ -56,7 +56,7 @@ class Camera:
         """(width, height) in pixels, OpenCV's order."""
         return self.image_width, self.image_height
 
-    def scaled(self, width: int, height: int) -> "Camera":
+    def scaled(self, width: int, height: int) -> Camera:
         """The same camera seen at another resolution (focal scales with the width)."""
         return replace(self, image_width=int(width), image_height=int(height),
                        focal=self.focal * width / self.image_width)

@@ -9,9 +9,10 @@ so analyses can slice by them. Both are read back by :mod:`sotif.data.datasets`.
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from sotif.quantify.types import PESOTIF_CLASSES
 

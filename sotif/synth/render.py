@@ -14,8 +14,8 @@ lower the worker's posture, the more cone-like the silhouette.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import cv2
 import numpy as np
@@ -25,8 +25,17 @@ from sotif.synth.camera import Camera
 from sotif.synth.labels import ObjectLabel
 from sotif.synth.triggers import KEY_DEGRADATION, LightSource, Trigger, apply_triggers, degradation
 from sotif.synth.world import (
-    CONE_SIZE, LIGHT_BOTTOM, LIGHT_HOUSING, POSTURE_FOOTPRINT, POSTURE_HEIGHT, SIGN_BOTTOM, SIGN_PLATE,
-    VEHICLE_SIZE, Actor, EgoPose, Road,
+    CONE_SIZE,
+    LIGHT_BOTTOM,
+    LIGHT_HOUSING,
+    POSTURE_FOOTPRINT,
+    POSTURE_HEIGHT,
+    SIGN_BOTTOM,
+    SIGN_PLATE,
+    VEHICLE_SIZE,
+    Actor,
+    EgoPose,
+    Road,
 )
 
 _NEAR = 0.5            # near clipping plane (m of optical depth)
@@ -74,7 +83,7 @@ class Backdrop:
     dash_phase: float = 0.0
 
     @classmethod
-    def random(cls, rng: np.random.Generator, road: Road, x_from: float, x_to: float) -> "Backdrop":
+    def random(cls, rng: np.random.Generator, road: Road, x_from: float, x_to: float) -> Backdrop:
         """Buildings, trees and street lamps along both sides of ``road`` from ``x_from`` to ``x_to``."""
         sky = int(rng.integers(0, 3))
         tops = ((205, 150, 105), (170, 170, 170), (215, 180, 140))
@@ -518,7 +527,7 @@ def _draw_backdrop(canvas: _Canvas, ego: EgoPose, road: Road, backdrop: Backdrop
             if not _in_view(cam, corners):
                 continue
 
-            def windows(name, face, bh=bh):
+            def windows(name, face, bh=bh, dist=dist, ident=ident):  # called at once, in this iteration
                 if name == "top" or dist > 90:
                     return
                 rows = min(4, max(1, int(bh / 4.0)))
@@ -584,8 +593,8 @@ def _extent(p: _Placed) -> np.ndarray:
     if a.cls == "person":
         return _person_box_corners(p)
     if a.cls == "traffic_cone":
-        l, w, hgt = CONE_SIZE
-        return _box_corners(p.cx, p.cy, math.atan2(p.cy, p.cx), l, w, 0.0, hgt)
+        length, width, height = CONE_SIZE
+        return _box_corners(p.cx, p.cy, math.atan2(p.cy, p.cx), length, width, 0.0, height)
     if a.cls == "traffic_sign":
         return _box_corners(p.cx, p.cy, math.atan2(p.cy, p.cx), 0.05, SIGN_PLATE, SIGN_BOTTOM, SIGN_BOTTOM + SIGN_PLATE)
     d, w, hgt = LIGHT_HOUSING

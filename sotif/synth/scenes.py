@@ -9,8 +9,8 @@ the paper's phenomenon). ``test`` spreads postures and severities evenly, like a
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Sequence
 
 import numpy as np
 

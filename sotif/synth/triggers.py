@@ -9,8 +9,8 @@ trigger at this object's range", never a second, unrelated knob.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Iterable, Sequence
 
 import cv2
 import numpy as np

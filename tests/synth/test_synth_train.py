@@ -7,9 +7,9 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("onnx")
 
 from sotif.cli import main  # noqa: E402
+from sotif.data.manifest import load_manifest  # noqa: E402
 from sotif.perception.backends.onnx import OnnxDetector  # noqa: E402
 from sotif.perception.ensemble import Ensemble  # noqa: E402
-from sotif.data.manifest import load_manifest  # noqa: E402
 from sotif.quantify.types import PESOTIF_CLASSES  # noqa: E402
 from sotif.training.builtin_recipe import Recipe, assign_cells, cell_grid, export_onnx  # noqa: E402
 
