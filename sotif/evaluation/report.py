@@ -24,8 +24,7 @@ from sotif.data.sources import read_image
 from sotif.errors import InputError
 from sotif.evaluation.pesotif import Evaluation
 from sotif.evaluation.protocol import CELLS, CORRECT, GHOST, INDICATORS, MISS, OUTCOME_NAMES
-from sotif.outputs import document as doc
-from sotif.outputs import prepare_out_dir
+from sotif.outputs import document as doc, prepare_out_dir
 from sotif.perception.render import dashed_rectangle, draw_objects
 
 WORST_FRAMES = 12

@@ -22,8 +22,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from sotif.errors import InputError
-from sotif.outputs import document as doc
-from sotif.outputs import jsonable, prepare_out_dir
+from sotif.outputs import document as doc, jsonable, prepare_out_dir
 from sotif.perception.render import VideoWriter, draw_objects
 from sotif.quantify.nms import box_iou
 from sotif.quantify.types import EnsembleObjects

@@ -17,8 +17,7 @@ from pathlib import Path
 
 from sotif.data.manifest import EnsembleManifest, MemberEntry
 from sotif.errors import InputError
-from sotif.outputs import document as doc
-from sotif.outputs import prepare_out_dir
+from sotif.outputs import document as doc, prepare_out_dir
 from sotif.outputs.document import format_value as _fmt
 from sotif.quantify.types import PESOTIF_CLASSES
 from sotif.training.builtin_recipe import Log, Recipe, train_members
