@@ -56,7 +56,7 @@ class Camera:
         """(width, height) in pixels, OpenCV's order."""
         return self.image_width, self.image_height
 
-    def scaled(self, width: int, height: int) -> "Camera":
+    def scaled(self, width: int, height: int) -> Camera:
         """The same camera seen at another resolution (focal scales with the width)."""
         return replace(self, image_width=int(width), image_height=int(height),
                        focal=self.focal * width / self.image_width)
@@ -119,10 +119,6 @@ class Camera:
         b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
         x, y = self.ground_point((b[:, 0] + b[:, 2]) / 2.0, b[:, 3])
         return np.atleast_1d(x), np.atleast_1d(y)
-
-    def pixels_per_metre(self, depth) -> np.ndarray | float:
-        """Image scale of a fronto-parallel object at the given optical depth."""
-        return self.focal / np.asarray(depth, dtype=np.float64)
 
 
 def camera_for_fov(width: int, height: int, hfov_deg: float = 50.0, **kwargs) -> Camera:
