@@ -30,6 +30,8 @@ def _print_json(data) -> None:
 # ---------------------------------------------------------------------------- ensemble options
 def add_ensemble_arguments(p: argparse.ArgumentParser) -> None:
     """The options that pick the models and the post-processing; shared by every model-running command."""
+    from sotif.perception.layouts import layout_names
+
     g = p.add_argument_group("ensemble")
     pick = g.add_mutually_exclusive_group()
     pick.add_argument("--models", nargs="+", metavar="MODEL.onnx",
@@ -38,7 +40,7 @@ def add_ensemble_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--classes", help="report in this taxonomy: 'pesotif' or a comma-separated list")
     g.add_argument("--class-map", metavar="MAP.json", help='{"target": ["source", ...]} per output class')
     g.add_argument("--names", metavar="FILE", help="class names of the models, one per line")
-    g.add_argument("--layout", choices=["ultralytics", "yolov5", "fastestdet"], help="model output layout")
+    g.add_argument("--layout", choices=layout_names(), help="model output layout")
     g.add_argument("--device", default="cpu", help="cpu (default), cuda, tensorrt or auto")
     g.add_argument("--threads", type=int, default=1, help="ONNX Runtime intra-op threads per member")
     g.add_argument("--conf", type=float, help="confidence threshold before NMS (0.25)")

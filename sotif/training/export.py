@@ -3,8 +3,9 @@
 The graph is the framework's eval-mode network up to its decoded dense output (no NMS): every
 candidate box with its whole class-probability vector, which the ensemble needs. Metadata keys
 follow ultralytics' exports so either reader understands them: ``names`` (a Python dict literal),
-``imgsz`` (``[h, w]``), ``stride``, ``task``, plus ``layout`` (``ultralytics`` = ``(B, 4+C, N)``,
-``yolov5`` = ``(B, N, 5+C)``) and ``framework``.
+``imgsz`` (``[h, w]``), ``stride``, ``task``, plus ``layout`` (a name from the core's layout registry,
+:mod:`sotif.perception.layouts`: ``ultralytics`` = ``(B, 4+C, N)``, ``yolov5`` = ``(B, N, 5+C)``) and
+``framework``.
 
 Every export is verified: the ONNX model and the framework model see the same images and their
 outputs must agree to :data:`PARITY_TOLERANCE` (probabilities as they are, boxes as fractions of
@@ -22,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from sotif.errors import InputError
+from sotif.perception.layouts import get_layout
 from sotif.training.checkpoint import inspect_checkpoint, require_trust
 
 PARITY_TOLERANCE = 1e-4
@@ -56,7 +58,7 @@ def onnx_metadata(loaded, size: tuple[int, int]) -> dict[str, str]:
         "description": f"{loaded.framework} detector exported by sotif from {Path(loaded.source).name}",
         "task": "detect",
         "framework": loaded.framework,
-        "layout": loaded.layout,
+        "layout": get_layout(loaded.layout).name,   # a layout the core can read back, or no export
         "stride": str(loaded.stride),
         "imgsz": str(list(size)),
         "names": str(loaded.names),
@@ -72,8 +74,10 @@ def _session(path: Path):
 
 
 def channels_last(output: np.ndarray, layout: str) -> np.ndarray:
-    """``(B, N, 4 + K)`` whatever the layout: the four box channels first, then the probabilities."""
-    return output.transpose(0, 2, 1) if layout == "ultralytics" else output
+    """``(B, N, 4 + K)``: one row per candidate, the four box channels first (as in every layout a
+    training backend exports), then the probabilities."""
+    head = get_layout(layout)
+    return np.stack([head.rows(image) for image in output])
 
 
 def parity(module, onnx_path: Path, images: np.ndarray, layout: str) -> dict[str, float]:

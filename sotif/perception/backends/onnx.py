@@ -1,34 +1,25 @@
-"""ONNX Runtime detector backend for the head layouts users actually have.
+"""ONNX Runtime detector backend: a model file, its metadata and its head layout.
 
-``ultralytics``  (B, 4+C, N): cx, cy, w, h in input pixels, then C per-class sigmoid
-                 probabilities (YOLOv5u/v8/11 exports, and sotif's own built-in members).
-``yolov5``       (B, N, 5+C): cx, cy, w, h in input pixels, objectness, C class probabilities;
-                 the class vector reported is objectness × class probability, as YOLOv5 scores.
-``fastestdet``   (B, 5+C, H, W): one candidate per grid cell: objectness, tanh centre offsets,
-                 sigmoid width/height as image fractions, C softmax class scores; the class vector
-                 is objectness^0.6 · score^0.4 per class (the authors' ranking, applied per class).
-
-Each detector returns raw candidates with their full class vector, in original-image pixels;
-NMS happens afterwards, per member (:mod:`sotif.quantify.nms`).
+The head layouts (ultralytics, yolov5, fastestdet, and any registered later) live in
+:mod:`sotif.perception.layouts`; this module reads the model, finds its input size, layout and
+class names, and runs it. Each detector returns raw candidates with their full class vector, in
+original-image pixels; NMS happens afterwards, per member (:mod:`sotif.quantify.nms`).
 """
 
 from __future__ import annotations
 
 import ast
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import Sequence
 
-import cv2
 import numpy as np
 
 from sotif.errors import InputError
+from sotif.perception.detector import RESIZES, Detector, InputSpec, Resize, Transform
+from sotif.perception.detector import preprocess  # noqa: F401 - its import path before detector.py
+from sotif.perception.layouts import resolve_layout
 from sotif.quantify.types import MemberDetections, validate_member
 from sotif.timing import median_call_ms
-
-LAYOUTS = ("ultralytics", "yolov5", "fastestdet")
-Layout = Literal["ultralytics", "yolov5", "fastestdet"]
-Resize = Literal["letterbox", "resize"]
 
 PROVIDERS = {
     "cpu": "CPUExecutionProvider",
@@ -36,87 +27,6 @@ PROVIDERS = {
     "tensorrt": "TensorrtExecutionProvider",
 }
 _DEFAULT_IMGSZ = 640
-_LETTERBOX_PAD = 114
-
-
-@dataclass(frozen=True)
-class InputSpec:
-    """What a model expects; detectors with equal specs share one pre-processed tensor."""
-
-    height: int
-    width: int
-    resize: Resize
-    channels: Literal["rgb", "bgr"]
-
-
-@dataclass(frozen=True)
-class Transform:
-    """How input-pixel boxes map back to the original image."""
-
-    scale_x: float
-    scale_y: float
-    pad_x: float
-    pad_y: float
-    width: int
-    height: int
-
-    def to_original(self, boxes: np.ndarray) -> np.ndarray:
-        out = np.empty_like(boxes)
-        # Fancy-indexed views are copies: assign the clipped values back rather than clip in place.
-        out[:, [0, 2]] = np.clip((boxes[:, [0, 2]] - self.pad_x) / self.scale_x, 0, self.width)
-        out[:, [1, 3]] = np.clip((boxes[:, [1, 3]] - self.pad_y) / self.scale_y, 0, self.height)
-        return out
-
-
-def preprocess(image: np.ndarray, spec: InputSpec) -> tuple[np.ndarray, Transform]:
-    """BGR uint8 image → (1, 3, H, W) float32 in [0, 1] per the spec, and its back-transform."""
-    h, w = image.shape[:2]
-    if spec.resize == "letterbox":
-        r = min(spec.height / h, spec.width / w)
-        nw, nh = int(round(w * r)), int(round(h * r))
-        pad_x, pad_y = (spec.width - nw) / 2, (spec.height - nh) / 2
-        resized = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_LINEAR) if (nw, nh) != (w, h) else image
-        top, left = int(round(pad_y - 0.1)), int(round(pad_x - 0.1))
-        canvas = np.full((spec.height, spec.width, 3), _LETTERBOX_PAD, dtype=np.uint8)
-        canvas[top:top + nh, left:left + nw] = resized
-        transform = Transform(r, r, left, top, w, h)
-    else:
-        canvas = cv2.resize(image, (spec.width, spec.height), interpolation=cv2.INTER_LINEAR)
-        transform = Transform(spec.width / w, spec.height / h, 0.0, 0.0, w, h)
-    if spec.channels == "rgb":
-        canvas = canvas[..., ::-1]
-    tensor = np.ascontiguousarray(canvas.transpose(2, 0, 1)[None], dtype=np.float32)
-    tensor *= 1.0 / 255.0
-    return tensor, transform
-
-
-def _sigmoid(x: np.ndarray) -> np.ndarray:
-    return 1.0 / (1.0 + np.exp(-x))
-
-
-def _cxcywh_to_xyxy(b: np.ndarray) -> np.ndarray:
-    half = b[:, 2:4] / 2
-    return np.concatenate([b[:, :2] - half, b[:, :2] + half], axis=1)
-
-
-def decode(output: np.ndarray, layout: Layout, spec: InputSpec) -> tuple[np.ndarray, np.ndarray]:
-    """One image's raw head output → (boxes xyxy in input pixels, class probabilities)."""
-    if layout == "ultralytics":
-        rows = output.T                      # (N, 4+C)
-        return _cxcywh_to_xyxy(rows[:, :4]), rows[:, 4:]
-    if layout == "yolov5":
-        return _cxcywh_to_xyxy(output[:, :4]), output[:, 5:] * output[:, 4:5]
-    channels, gh, gw = output.shape
-    grid_y, grid_x = np.mgrid[0:gh, 0:gw]
-    cells = output.reshape(channels, -1)
-    cx = (np.tanh(cells[1]) + grid_x.ravel()) / gw * spec.width
-    cy = (np.tanh(cells[2]) + grid_y.ravel()) / gh * spec.height
-    bw = _sigmoid(cells[3]) * spec.width
-    bh = _sigmoid(cells[4]) * spec.height
-    boxes = _cxcywh_to_xyxy(np.stack([cx, cy, bw, bh], axis=1))
-    obj = np.clip(cells[0], 0.0, 1.0)[:, None]
-    scores = np.clip(cells[5:].T, 0.0, 1.0)
-    return boxes, obj ** 0.6 * scores ** 0.4
 
 
 def _parse_names(text: str) -> list[str] | None:
@@ -178,10 +88,10 @@ def resolve_providers(device: str) -> list[str]:
     return [wanted] + ([PROVIDERS["cpu"]] if wanted != PROVIDERS["cpu"] else [])
 
 
-class OnnxDetector:
-    """One ensemble member: an ONNX model, its input spec, layout and class names."""
+class OnnxDetector(Detector):
+    """One ensemble member: an ONNX model, its input spec, head layout and class names."""
 
-    def __init__(self, path: str | Path, *, layout: Layout | None = None,
+    def __init__(self, path: str | Path, *, layout: str | None = None,
                  class_names: Sequence[str] | None = None, resize: Resize | None = None,
                  imgsz: int | tuple[int, int] | None = None, providers: Sequence[str] = ("CPUExecutionProvider",),
                  threads: int = 1, name: str | None = None):
@@ -195,11 +105,11 @@ class OnnxDetector:
         meta = self.session.get_modelmeta().custom_metadata_map
         height, width = self._input_size(inputs[0].shape, meta, imgsz)
         probe_shape = self._output_shape(height, width)
-        self.layout = self._detect_layout(probe_shape, meta, layout, class_names)
-        self.num_classes = self._num_classes(probe_shape)
-        if self.num_classes < 1:
-            raise InputError(f"output shape {probe_shape} leaves no class channels for layout "
-                             f"{self.layout!r}", source=self.name)
+        known = len(class_names) if class_names is not None else (
+            len(_parse_names(meta["names"]) or []) if "names" in meta else 0)
+        self.head = resolve_layout(probe_shape, layout or meta.get("layout"), known, source=self.name)
+        self.layout = self.head.name
+        self.num_classes = self.head.num_classes(probe_shape)
         names = list(class_names) if class_names is not None else (
             _parse_names(meta["names"]) if "names" in meta else None) or _sidecar_names(self.path, self.num_classes)
         if names is None:
@@ -208,10 +118,8 @@ class OnnxDetector:
             raise InputError(f"{len(names)} class names for a model with {self.num_classes} classes",
                              source=self.name)
         self.class_names = tuple(names)
-        default_resize: Resize = "resize" if self.layout == "fastestdet" else "letterbox"
-        self.spec = InputSpec(height, width, resize or meta.get("preprocess", default_resize),
-                              "bgr" if self.layout == "fastestdet" else "rgb")
-        if self.spec.resize not in ("letterbox", "resize"):
+        self.spec = InputSpec(height, width, resize or meta.get("preprocess", self.head.resize), self.head.channels)
+        if self.spec.resize not in RESIZES:
             raise InputError(f"unknown pre-processing {self.spec.resize!r} in model metadata", source=self.name)
 
     def _input_size(self, shape, meta, imgsz) -> tuple[int, int]:
@@ -233,44 +141,9 @@ class OnnxDetector:
         # Symbolic dimensions: one probe run tells the real shape.
         return self._run(np.zeros((1, 3, height, width), dtype=np.float32)).shape
 
-    def _detect_layout(self, shape, meta, stated, class_names) -> Layout:
-        known = len(class_names) if class_names is not None else (
-            len(_parse_names(meta["names"]) or []) if "names" in meta else 0)
-        choice = stated or meta.get("layout")
-        if choice is not None:
-            if choice not in LAYOUTS:
-                raise InputError(f"unknown layout {choice!r}; choose from {', '.join(LAYOUTS)}", source=self.name)
-            if len(shape) != (4 if choice == "fastestdet" else 3):
-                raise InputError(f"output shape {tuple(shape)} does not fit layout {choice!r}", source=self.name)
-            return choice
-        if len(shape) == 4 and shape[1] > 5:
-            return "fastestdet"
-        if len(shape) == 3:
-            _, a, b = shape
-            if known:
-                if a == 4 + known:
-                    return "ultralytics"
-                if b == 5 + known:
-                    return "yolov5"
-            else:
-                # Without class names: the class axis is the shorter one, when both could be.
-                fits_ultralytics, fits_yolov5 = a >= 5, b >= 6
-                if fits_ultralytics and (not fits_yolov5 or a < b):
-                    return "ultralytics"
-                if fits_yolov5:
-                    return "yolov5"
-        raise InputError(
-            f"output shape {tuple(shape)} matches none of the known layouts (ultralytics (B, 4+C, N), "
-            "yolov5 (B, N, 5+C), fastestdet (B, 5+C, H, W)); state one with --layout", source=self.name)
-
-    def _num_classes(self, shape) -> int:
-        if self.layout == "ultralytics":
-            return shape[1] - 4
-        if self.layout == "yolov5":
-            return shape[2] - 5
-        return shape[1] - 5
-
     def _run(self, tensor: np.ndarray) -> np.ndarray:
+        if self.session is None:
+            raise RuntimeError(f"{self.name} is closed")
         return self.session.run(None, {self.input_name: tensor})[0]
 
     def candidates(self, tensor: np.ndarray, transform: Transform, member: int = 0,
@@ -280,7 +153,7 @@ class OnnxDetector:
         Every candidate is validated (NaN, range), then those whose winning class scores below
         ``min_score`` are dropped before the float64 copy: a 640 px YOLO head has 25,200 rows.
         """
-        boxes, probs = decode(self._run(tensor)[0], self.layout, self.spec)
+        boxes, probs = self.head.decode(self._run(tensor)[0], self.spec)
         best = validate_member(boxes, probs, name or self.name)
         if min_score > 0.0:
             keep = best >= min_score
@@ -288,9 +161,9 @@ class OnnxDetector:
         return MemberDetections.validated(transform.to_original(boxes.astype(np.float64)), probs, member,
                                           name or self.name)
 
-    def __call__(self, image: np.ndarray, member: int = 0) -> MemberDetections:
-        tensor, transform = preprocess(image, self.spec)
-        return self.candidates(tensor, transform, member)
+    def close(self) -> None:
+        """Release the ONNX Runtime session (a run still in flight keeps it until it returns)."""
+        self.session = None
 
 
 def member_latency(path: str | Path, repeats: int = 100, threads: int = 1) -> dict:
@@ -298,5 +171,6 @@ def member_latency(path: str | Path, repeats: int = 100, threads: int = 1) -> di
     det = OnnxDetector(path, threads=threads)
     tensor = np.random.default_rng(0).random((1, 3, det.spec.height, det.spec.width), dtype=np.float32)
     ms = median_call_ms(lambda: det.session.run(None, {det.input_name: tensor}), repeats)
+    det.close()
     return {"onnx": Path(path).name, "input": [det.spec.height, det.spec.width],
             "size_bytes": Path(path).stat().st_size, "median_ms": round(ms, 3)}
