@@ -364,7 +364,8 @@ def _add_demo(sub) -> None:
     def run(a):
         from sotif.runtime.demo import run_demo
 
-        summary = run_demo(a.out, lambda: ensemble_from_args(a), options=_loop_options(a), progress=not a.quiet)
+        with ensemble_from_args(a) as ensemble:
+            summary = run_demo(a.out, ensemble, options=_loop_options(a), progress=not a.quiet)
         out = Path(a.out)
         for name, s in summary["runs"].items():
             print(f"{name:9s} max offset {s['max_lateral_offset_m']:.2f} m, min lateral clearance "

@@ -1,15 +1,19 @@
 """The Deep Ensemble runner: one frame in, T members' detections and the ensemble objects out.
 
-Pre-processing is done once per distinct input spec, the members run concurrently (ONNX Runtime
-releases the GIL during inference), and each member's candidates go through class mapping and
-NMS before BSAS-excl merges them.
+A member is anything that satisfies :class:`~sotif.perception.detector.Detector`. Pre-processing
+is done once per distinct input spec, the members run concurrently (ONNX Runtime releases the GIL
+during inference), and each member's candidates go through class mapping and NMS before BSAS-excl
+merges them. An ensemble is a context manager: leaving it closes its thread pool and the sessions
+it opened.
 """
 
 from __future__ import annotations
 
+import copy
 import time
 from concurrent.futures import ThreadPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
+from contextlib import ExitStack
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -18,7 +22,8 @@ from typing import Sequence
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.perception.backends.onnx import InputSpec, OnnxDetector, Transform, preprocess
+from sotif.perception.backends.onnx import OnnxDetector, resolve_providers
+from sotif.perception.detector import Detector, InputSpec, Transform, preprocess
 from sotif.perception.classmap import ClassMap
 from sotif.quantify.entropy import DEFAULT_PENALTY, DEFAULT_THRESHOLDS, validate_thresholds
 from sotif.data.manifest import EnsembleManifest, load_manifest
@@ -61,9 +66,6 @@ class MemberFault:
     kind: str       # "raised", "invalid_output" (NaN, out-of-range) or "deadline"
     message: str
 
-    def record(self) -> dict:
-        return {"member": self.member, "name": self.name, "kind": self.kind, "message": self.message}
-
 
 def builtin_manifest_path() -> Path:
     return Path(str(resources.files("sotif") / "assets" / "builtin" / "ensemble.json"))
@@ -74,14 +76,16 @@ class Ensemble:
 
     ``class_names`` sets the output taxonomy (e.g. PeSOTIF's 11 classes); each member's classes are
     mapped onto it by name (:class:`ClassMap`), or by ``class_map_file``. Without it, all members
-    must share their class list.
+    must share their class list. Members passed in stay their caller's to close; those
+    :meth:`from_paths` opens are closed with the ensemble.
     """
 
-    def __init__(self, members: Sequence[OnnxDetector], *, class_names: Sequence[str] | None = None,
+    def __init__(self, members: Sequence[Detector], *, class_names: Sequence[str] | None = None,
                  class_map_file: str | Path | None = None, config: PostprocessConfig = PostprocessConfig(),
                  workers: int | None = None):
         if not members:
             raise InputError("an ensemble needs at least one member model")
+        _check_detectors(members)
         self.members = list(members)
         self.member_names = [m.name for m in self.members]
         self.config = config
@@ -109,12 +113,12 @@ class Ensemble:
             self.class_maps = [None] * len(self.members)
         # Twice the members: a member stuck past its deadline must not starve the next frame.
         self._pool = ThreadPoolExecutor(max_workers=workers or 2 * len(self.members))
+        self._resources = ExitStack()
+        self._resources.callback(self._pool.shutdown, wait=False)
 
     @classmethod
     def from_paths(cls, paths: Sequence[str | Path], *, layout=None, names_file: str | Path | None = None,
                    device: str = "cpu", threads: int = 1, **kwargs) -> "Ensemble":
-        from sotif.perception.backends.onnx import resolve_providers
-
         providers = resolve_providers(device)
         names = None
         if names_file is not None:
@@ -132,6 +136,8 @@ class Ensemble:
             loaded[key] = det
             members.append(det)
         ensemble = cls(members, **kwargs)
+        for det in loaded.values():
+            ensemble._resources.callback(det.close)
         ensemble.member_names = [f"member {t} ({path})" for t, path in enumerate(paths)]
         return ensemble
 
@@ -151,6 +157,21 @@ class Ensemble:
         if not path.is_file():
             raise InputError("the built-in ensemble is not installed; pass --models or --ensemble", source=str(path))
         return cls.from_manifest(path, **kwargs)
+
+    def with_members(self, members: Sequence[Detector]) -> "Ensemble":
+        """This ensemble with ``members`` in place of its own, one for one (e.g. members wrapped for
+        fault injection), sharing its taxonomy, class maps, member names, settings and thread pool.
+        Closing the result closes nothing: this ensemble still owns the pool and the sessions."""
+        if len(members) != len(self.members):
+            raise ValueError(f"{len(members)} members in place of {len(self.members)}")
+        _check_detectors(members)
+        for new, old in zip(members, self.members):
+            if tuple(new.class_names) != tuple(old.class_names):
+                raise ValueError(f"{new.name} reports other classes than the member it replaces")
+        view = copy.copy(self)
+        view.members = list(members)
+        view._resources = ExitStack()
+        return view
 
     def __len__(self) -> int:
         return len(self.members)
@@ -216,4 +237,18 @@ class Ensemble:
         return self.merge(self.member_detections(image))
 
     def close(self) -> None:
-        self._pool.shutdown(wait=False)
+        """Shut the thread pool down and close the sessions :meth:`from_paths` opened; idempotent.
+        A member stuck past its deadline is not waited for."""
+        self._resources.close()
+
+    def __enter__(self) -> "Ensemble":
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+
+def _check_detectors(members: Sequence[Detector]) -> None:
+    for m in members:
+        if not isinstance(m, Detector):
+            raise TypeError(f"{m!r} is not a Detector (name, class_names, spec, candidates)")

@@ -118,12 +118,15 @@ class Planner:
         for n in object_counts:
             self.solver.prepare(min(int(n), self.problem.config.max_objects))
 
-    def step(self, ego_state, objects: Sequence[PlanningObject], target_speed: float | None = None) -> PlanResult:
+    def step(self, ego_state, objects: Sequence[PlanningObject], target_speed: float | None = None,
+             time_budget_s: float | None = None) -> PlanResult:
         """Plan from ``ego_state`` (an :class:`EgoState` or ``[u, v, r, φ, X, Y]``) around ``objects``.
 
         ``target_speed`` (m/s) overrides the planner's reference speed for this step, so that a
-        supervisor can degrade the speed. Never raises: see the module docstring for the fallback.
+        supervisor can degrade the speed; ``time_budget_s`` overrides its time budget for this step
+        (fault injection). Never raises: see the module docstring for the fallback.
         """
+        budget_s = self.time_budget_s if time_budget_s is None else time_budget_s
         start = time.perf_counter()
         try:
             x0, objects, speed = self._checked(ego_state, objects, target_speed)
@@ -150,8 +153,8 @@ class Planner:
         if not (np.isfinite(states).all() and np.isfinite(residuals).all()):
             return self._fallback(x0, "non-finite plan", start, solve_ms, out.iterations)
         step_ms = (time.perf_counter() - start) * 1e3
-        if self.time_budget_s is not None and step_ms > self.time_budget_s * 1e3:
-            return self._fallback(x0, f"time budget exceeded ({step_ms:.2f} ms > {self.time_budget_s * 1e3:.2f} ms)",
+        if budget_s is not None and step_ms > budget_s * 1e3:
+            return self._fallback(x0, f"time budget exceeded ({step_ms:.2f} ms > {budget_s * 1e3:.2f} ms)",
                                   start, solve_ms, out.iterations)
         inputs = problem.inputs(out.z)
         active = self._active_constraints(out.z)

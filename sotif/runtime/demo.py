@@ -8,7 +8,6 @@ scripted cases; then the report, built from the run log exactly as ``sotif repla
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable
 
 from sotif.outputs import prepare_out_dir
 from sotif.perception.ensemble import Ensemble
@@ -21,14 +20,13 @@ from sotif.scenario.sanitation import CASES, SanitationScenario
 TITLE = "sotif: the sanitation worker, closed loop"
 
 
-def run_demo(out: str | Path, make_ensemble: Callable[[], Ensemble], *, options: RunOptions | None = None,
+def run_demo(out: str | Path, ensemble: Ensemble, *, options: RunOptions | None = None,
              planners=("puadm", "baseline"), cases=tuple(CASES), progress: bool = True) -> dict:
     out = prepare_out_dir(out)
     options = options or RunOptions()
     with RunLog(out / "run.mcap") as log:
         for planner in planners:
-            # A fresh ensemble per run: fault injection wraps members in place.
-            run_loop(make_ensemble(), RunOptions(**{**options.__dict__, "planner": planner, "progress": progress}),
+            run_loop(ensemble, RunOptions(**{**options.__dict__, "planner": planner, "progress": progress}),
                      log, topic_prefix=f"/{planner}")
     case_summaries, case_figures = {}, {}
     scenario: SanitationScenario = options.world.scenario

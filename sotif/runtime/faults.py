@@ -5,12 +5,13 @@ raises on steps 10..20), ``member_nan@30-31:0``, ``member_slow@5-6:1`` (misses i
 ``corrupt_frame@40-44``, ``mpc_failure@60-62``, ``stage_overrun@70-70:tracking``.
 Each is produced through the real failure path: an exception from the member's inference, a NaN
 head output that validation rejects, a late future, an undecodable frame, a planner whose time
-budget is exceeded, a stage that sleeps past its budget.
+budget is exceeded, a stage that sleeps past its budget. Faults reach the ensemble and the planner
+through wrappers made for one run (:meth:`FaultInjector.ensemble`, :meth:`FaultInjector.planner`):
+the ensemble and planner themselves are never changed, so one ensemble serves several runs.
 """
 
 from __future__ import annotations
 
-import contextlib
 import re
 import time
 from dataclasses import dataclass
@@ -20,6 +21,9 @@ import cv2
 import numpy as np
 
 from sotif.errors import InputError
+from sotif.perception.detector import Detector
+from sotif.perception.ensemble import Ensemble
+from sotif.planning.planner import PlanResult, Planner
 from sotif.quantify.types import MemberDetections
 
 MEMBER_FAULTS = ("member_raise", "member_nan", "member_slow")
@@ -63,10 +67,10 @@ class Fault:
         return cls(m["kind"], start, stop)
 
 
-class _FaultyMember:
+class _FaultyMember(Detector):
     """Wraps one ensemble member; misbehaves on the steps its faults name."""
 
-    def __init__(self, member, injector: "FaultInjector", index: int):
+    def __init__(self, member: Detector, injector: "FaultInjector", index: int):
         self._member = member
         self._injector = injector
         self._index = index
@@ -87,25 +91,54 @@ class _FaultyMember:
         return dets
 
 
+class _FaultyPlanner:
+    """Wraps the run's planner; on an ``mpc_failure`` step it plans with a time budget no solve
+    meets, so the planner takes its own failure path."""
+
+    def __init__(self, planner: Planner, injector: "FaultInjector"):
+        self._planner = planner
+        self._injector = injector
+
+    def __getattr__(self, name: str):
+        return getattr(self._planner, name)
+
+    def step(self, ego_state, objects, target_speed: float | None = None) -> PlanResult:
+        budget = 1e-9 if self._injector.planner_fails() else None
+        return self._planner.step(ego_state, objects, target_speed, time_budget_s=budget)
+
+
 class FaultInjector:
+    """The faults of one run; the loop tells it the step (:meth:`set_step`) before each step's stages."""
+
     def __init__(self, faults: Sequence[Fault] = (), slow_s: float = 0.25, overrun_s: float = 0.12):
         self.faults = list(faults)
         self.slow_s = slow_s
         self.overrun_s = overrun_s
         self._step = -1
 
-    def install(self, ensemble) -> None:
-        members = {f.member for f in self.faults if f.kind in MEMBER_FAULTS}
-        for t in sorted(members):
-            if t >= len(ensemble.members):
-                raise InputError(f"fault names member {t} but the ensemble has {len(ensemble.members)}")
-            ensemble.members[t] = _FaultyMember(ensemble.members[t], self, t)
+    def ensemble(self, ensemble: Ensemble) -> Ensemble:
+        """``ensemble`` with the members that faults name wrapped (itself when no fault names one)."""
+        named = {f.member for f in self.faults if f.kind in MEMBER_FAULTS}
+        if not named:
+            return ensemble
+        outside = sorted(t for t in named if t >= len(ensemble))
+        if outside:
+            raise InputError(f"fault names member {outside[0]} but the ensemble has {len(ensemble)}")
+        return ensemble.with_members([_FaultyMember(m, self, t) if t in named else m
+                                      for t, m in enumerate(ensemble.members)])
+
+    def planner(self, planner: Planner) -> Planner:
+        """``planner`` failing on the ``mpc_failure`` steps (itself when there are none)."""
+        return _FaultyPlanner(planner, self) if any(f.kind == "mpc_failure" for f in self.faults) else planner
 
     def set_step(self, step: int) -> None:
         self._step = step
 
     def member_faults(self, member: int) -> set[str]:
         return {f.kind for f in self.faults if f.kind in MEMBER_FAULTS and f.member == member and f.active(self._step)}
+
+    def planner_fails(self) -> bool:
+        return self._active("mpc_failure", self._step)
 
     def _active(self, kind: str, step: int, stage: str | None = None) -> bool:
         return any(f.kind == kind and f.active(step) and (stage is None or f.stage == stage) for f in self.faults)
@@ -120,15 +153,3 @@ class FaultInjector:
     def stall(self, stage: str, step: int) -> None:
         if self._active("stage_overrun", step, stage):
             time.sleep(self.overrun_s)
-
-    @contextlib.contextmanager
-    def planner_failure(self, planner, step: int):
-        if not self._active("mpc_failure", step):
-            yield
-            return
-        saved = planner.time_budget_s
-        planner.time_budget_s = 1e-9    # any solve now exceeds its budget: the planner's failure path
-        try:
-            yield
-        finally:
-            planner.time_budget_s = saved

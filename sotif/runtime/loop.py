@@ -141,14 +141,12 @@ class OnlineLoop:
         self.truth = truth
         self.num_classes = len(ensemble.class_names)
         self._rear = plant.params.length / 2
-        self.faults.install(ensemble)
 
     # -------------------------------------------------------------------------------- stages
     def _perceive(self, step: int, image: np.ndarray | None, faults: list[str]) -> EnsembleObjects | None:
         if image is None:
             faults.append("frame lost or corrupt: tracks coast with growing uncertainty")
             return None
-        self.faults.set_step(step)
         try:
             dets, member_faults = self.ensemble.tolerant_member_candidates(
                 image, deadline_s=self.budgets.member_deadline_ms / 1e3)
@@ -197,6 +195,7 @@ class OnlineLoop:
         t = step * self.dt
         faults: list[str] = []
         timings: dict[str, float] = {}
+        self.faults.set_step(step)
 
         t0 = time.perf_counter()
         self.faults.stall("render", step)
@@ -224,8 +223,7 @@ class OnlineLoop:
 
         t0 = time.perf_counter()
         self.faults.stall("planning", step)
-        with self.faults.planner_failure(self.planner, step):
-            plan = self.planner.step(state, planning_objects, target_speed)
+        plan = self.planner.step(state, planning_objects, target_speed)
         timings["planning"] = (time.perf_counter() - t0) * 1e3
         if not plan.ok:
             faults.append(f"planner fallback: {plan.fallback_reason}")

@@ -68,10 +68,12 @@ def run_loop(ensemble: Ensemble, options: RunOptions, log: RunLog | None, topic_
         frames = SyntheticFrames(options.world, camera, options.loop.ranging.camera_ahead_of_cg_m)
         steps = scenario.steps
         truth = frames.truth
-    loop = OnlineLoop(ensemble=ensemble, planner=planner, plant=plant, frames=frames, camera=camera,
+    faults = FaultInjector(options.faults)
+    loop = OnlineLoop(ensemble=faults.ensemble(ensemble), planner=faults.planner(planner), plant=plant,
+                      frames=frames, camera=camera,
                       lane_offset=options.world.lane_offset if options.source is None else 0.0,
                       nominal_speed=scenario.ego_speed, dt=scenario.dt, config=options.loop,
-                      faults=FaultInjector(options.faults), log=log, topic_prefix=topic_prefix, truth=truth)
+                      faults=faults, log=log, topic_prefix=topic_prefix, truth=truth)
     if log is not None:
         log.write(f"{topic_prefix}/run", 0.0, {
             "planner": options.planner, "solver": options.solver, "dt": scenario.dt,

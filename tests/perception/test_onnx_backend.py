@@ -116,8 +116,8 @@ def test_coco_to_pesotif_class_map():
 def test_ensemble_of_one_model_listed_three_times(tmp_path):
     head = ultralytics_head(np.array([[32.0, 32.0, 20.0, 10.0]]), np.array([[0.1, 0.9, 0.3]]))
     path = constant_head_model(tmp_path / "u.onnx", head)
-    ensemble = Ensemble.from_paths([path] * 3)
-    objects = ensemble(np.zeros((64, 64, 3), np.uint8))
+    with Ensemble.from_paths([path] * 3) as ensemble:
+        objects = ensemble(np.zeros((64, 64, 3), np.uint8))
     assert len(objects) == 1 and objects.detected[0] == 3 and objects.members == 3
     assert ensemble.member_names[2].startswith("member 2")
 
@@ -132,8 +132,8 @@ def test_ensemble_members_with_different_class_counts(tmp_path):
 def test_member_returning_nan_is_named(tmp_path):
     head = ultralytics_head(np.array([[32.0, 32.0, 20.0, 10.0]]), np.array([[np.nan, 0.9]]))
     path = constant_head_model(tmp_path / "nan.onnx", head)
-    ensemble = Ensemble.from_paths([path, path])
-    with pytest.raises(InputError, match=r"member 0 \(.*nan.onnx\).*NaN"):
+    with Ensemble.from_paths([path, path]) as ensemble, \
+            pytest.raises(InputError, match=r"member 0 \(.*nan.onnx\).*NaN"):
         ensemble(np.zeros((64, 64, 3), np.uint8))
 
 
