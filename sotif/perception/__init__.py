@@ -1,1 +1,1 @@
-"""Perception: detector backends, per-member NMS, BSAS-excl merging, SOTIF entropy, rendering."""
+"""Perception: the Detector protocol, head layouts, detector backends, the ensemble runner, rendering."""

@@ -127,7 +127,8 @@ def test_a_toy_layout_is_detected_from_its_output_shape(toy_layout, toy_model):
 
 
 def test_a_toy_layout_stated_in_the_model_metadata(toy_layout, tmp_path):
-    path = constant_head_model(tmp_path / "meta.onnx", TOY_OUTPUT, metadata={"layout": "toy", "preprocess": "letterbox"})
+    path = constant_head_model(tmp_path / "meta.onnx", TOY_OUTPUT,
+                               metadata={"layout": "toy", "preprocess": "letterbox"})
     det = OnnxDetector(path)
     assert det.layout == "toy" and det.spec == InputSpec(64, 64, "letterbox", "bgr")
 
