@@ -23,6 +23,7 @@ class Frame:
     index: int            # frame index within the source sequence
     image: np.ndarray | None
     error: str | None = None
+    size: tuple[int, int] | None = None  # (width, height) a dataset labels it with; None: the image's
 
 
 def read_image(path: str | Path) -> np.ndarray:

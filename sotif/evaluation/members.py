@@ -9,20 +9,19 @@ the paper's premise is that the former are the uncertain ones.
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-from tqdm import tqdm
 
-from sotif.errors import InputError
 from sotif.evaluation.coco import map_from_arrays
-from sotif.data.datasets import DatasetProblem, GroundTruth, GroundTruthFrame, read_dataset
-from sotif.evaluation.pesotif import Evaluation, class_mapping, evaluate, pair_detections
+from sotif.data.datasets import GroundTruth, GroundTruthFrame, read_dataset
+from sotif.evaluation.pesotif import Evaluation, class_mapping, detect_dataset, evaluate, pair_detections
 from sotif.evaluation.protocol import CORRECT, GHOST, MISCLASSIFIED, MISS, MatchRule
-from sotif.data.records import JsonlWriter, error_record, frame_record, read_detections
-from sotif.data.sources import read_image
-from sotif.quantify.types import EnsembleObjects, MemberDetections
+from sotif.data.records import JsonlWriter, read_detections
+from sotif.perception.ensemble import Ensemble, PostprocessConfig
+from sotif.quantify.types import MemberDetections
 
 
 def training_ground_truth(data, split: str = "val") -> GroundTruth:
@@ -47,30 +46,6 @@ def load_ground_truth(path: str | Path, split: str = "val") -> GroundTruth:
 
         return training_ground_truth(read_training_data(path), split)
     return read_dataset(path)
-
-
-def run_ensemble(ensemble, ground_truth: GroundTruth, *, writer: JsonlWriter | None = None,
-                 progress: bool = False):
-    """Each frame's per-member detections (after NMS) and merged objects; a bad frame is skipped."""
-    members: list[list[MemberDetections] | None] = []
-    objects: list[EnsembleObjects | None] = []
-    problems: list[DatasetProblem] = []
-    for k, frame in enumerate(tqdm(ground_truth.frames, desc="ensemble", unit="frame", disable=not progress)):
-        try:
-            dets = ensemble.member_detections(read_image(frame.source))
-        except InputError as exc:
-            problems.append(DatasetProblem(frame.source, f"detection failed ({exc}); frame skipped"))
-            if writer is not None:
-                writer.write(error_record(frame.source, k, str(exc)))
-            members.append(None)
-            objects.append(None)
-            continue
-        merged = ensemble.merge(dets)
-        if writer is not None:
-            writer.write(frame_record(frame.source, k, frame.width, frame.height, merged))
-        members.append(dets)
-        objects.append(merged)
-    return members, objects, problems
 
 
 def _stats(values: np.ndarray) -> dict[str, float | None]:
@@ -135,11 +110,8 @@ def member_maps(ground_truth: GroundTruth, members: Sequence[list[MemberDetectio
 def evaluate_ensemble(ensemble, ground_truth: GroundTruth, *, rule: MatchRule = MatchRule(),
                       detections_out: str | Path | None = None, progress: bool = False) -> dict[str, Any]:
     """Members' and ensemble's mAP plus :func:`disagreement`, as one JSON-ready dict."""
-    if detections_out is None:
-        members, objects, problems = run_ensemble(ensemble, ground_truth, progress=progress)
-    else:
-        with JsonlWriter(detections_out) as writer:
-            members, objects, problems = run_ensemble(ensemble, ground_truth, writer=writer, progress=progress)
+    with (JsonlWriter(detections_out) if detections_out is not None else contextlib.nullcontext()) as writer:
+        members, objects, problems = detect_dataset(ensemble, ground_truth, writer, progress=progress)
     ev = evaluate(ground_truth, objects, rule=rule, thresholds=ensemble.config.thresholds, problems=problems)
     return {
         "dataset": str(ground_truth.root), "frames": len(ground_truth.frames),
@@ -169,13 +141,11 @@ def evaluate_saved(detections: str | Path, ground_truth: GroundTruth, *, thresho
 def score_member(onnx: str | Path, data, split: str = "val") -> dict[str, Any]:
     """COCO mAP of one exported member on a training set's ``split``, at the usual mAP settings
     (confidence 0.001, NMS IoU 0.6: every candidate that could raise the precision-recall curve)."""
-    from sotif.perception.ensemble import Ensemble, PostprocessConfig
-
     member = Ensemble.from_paths([onnx], class_names=data.names,
                                  config=PostprocessConfig(conf_threshold=0.001, iou_threshold=0.6))
     try:
         ground_truth = training_ground_truth(data, split)
-        members, _, _ = run_ensemble(member, ground_truth)
+        members, _, _ = detect_dataset(member, ground_truth)
         return member_maps(ground_truth, members, member.class_names)[0]
     finally:
         member.close()

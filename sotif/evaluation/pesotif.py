@@ -2,13 +2,15 @@
 ``metrics.json`` (indicators overall and per scenario category, mAP, AUROC, every count).
 
 Predictions come from a saved ``detections.jsonl`` (:func:`pair_detections`) or from running the
-ensemble on the dataset's images; either way :func:`evaluate` sees one :class:`EnsembleObjects`
-per ground-truth frame.
+ensemble on the dataset's images; either way a :class:`PesotifScorer` sees one
+:class:`EnsembleObjects` per ground-truth frame. The scorer's state merges, so a dataset can be
+scored in shards (separate processes) and merged into exactly the single-process metrics.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import contextlib
+from dataclasses import dataclass, field, replace
 from pathlib import Path, PurePosixPath
 from typing import Any, Callable, Iterable, Sequence
 
@@ -20,13 +22,14 @@ from sotif.evaluation.calibration import sweep
 from sotif.evaluation.coco import map_from_arrays
 from sotif.data.datasets import DatasetProblem, GroundTruth, GroundTruthFrame, read_dataset
 from sotif.evaluation.protocol import (
-    INDICATORS, MatchRule, Results, auroc, count_cells, frame_results, indicators, outcome_counts,
+    INDICATORS, MatchRule, Results, count_cells, entropy_auroc, frame_results, indicators, outcome_counts,
     set_sizes,
 )
 from sotif.perception.classmap import ClassMap
-from sotif.data.records import FrameDetections, JsonlWriter, error_record, frame_record, read_detections
-from sotif.data.sources import read_image
-from sotif.quantify.types import EnsembleObjects
+from sotif.perception.detect import DatasetFrames, DetectedFrame, detect_frames
+from sotif.perception.ensemble import Ensemble
+from sotif.data.records import FrameDetections, JsonlWriter, read_detections
+from sotif.quantify.types import EnsembleObjects, MemberDetections
 
 METRICS_FORMAT = "sotif-pesotif-metrics/1"
 
@@ -95,26 +98,25 @@ def _find_frame(source: str, by_path: dict[str, int], by_name: dict[str, int]) -
     return None
 
 
-def detect_frames(ensemble: Callable[[np.ndarray], EnsembleObjects], ground_truth: GroundTruth,
-                  writer: JsonlWriter | None = None, *, progress: bool = False,
-                  ) -> tuple[list[EnsembleObjects | None], list[DatasetProblem]]:
-    """Run ``ensemble`` on every frame's image; ``writer`` gets each frame's detections line as it
-    completes. A frame that fails is recorded (and its line says why) and the run goes on."""
-    found: list[EnsembleObjects | None] = []
+def detection_problem(done: DetectedFrame) -> DatasetProblem:
+    """Why a frame the ensemble could not process has no objects."""
+    return DatasetProblem(done.source, f"detection failed ({done.error}); frame skipped")
+
+
+def detect_dataset(ensemble: Ensemble, ground_truth: GroundTruth, writer: JsonlWriter | None = None, *,
+                   progress: bool = False) -> tuple[list[list[MemberDetections] | None],
+                                                    list[EnsembleObjects | None], list[DatasetProblem]]:
+    """:func:`~sotif.perception.detect.detect_frames` over the dataset's images: each frame's member
+    detections and objects (``None`` for a frame that failed, which gets a problem)."""
+    members: list[list[MemberDetections] | None] = []
+    objects: list[EnsembleObjects | None] = []
     problems: list[DatasetProblem] = []
-    for k, frame in enumerate(tqdm(ground_truth.frames, desc="detect", unit="frame", disable=not progress)):
-        try:
-            objects = ensemble(read_image(frame.source))
-        except InputError as exc:
-            problems.append(DatasetProblem(frame.source, f"detection failed ({exc}); frame skipped"))
-            if writer is not None:
-                writer.write(error_record(frame.source, k, str(exc)))
-            found.append(None)
-            continue
-        if writer is not None:
-            writer.write(frame_record(frame.source, k, frame.width, frame.height, objects))
-        found.append(objects)
-    return found, problems
+    for done in detect_frames(ensemble, DatasetFrames(ground_truth), writer=writer, progress=progress):
+        members.append(done.members)
+        objects.append(done.objects)
+        if done.error is not None:
+            problems.append(detection_problem(done))
+    return members, objects, problems
 
 
 @dataclass
@@ -135,6 +137,128 @@ class Evaluation:
         return self.ground_truth.frames
 
 
+@dataclass(frozen=True)
+class ScoringSetup:
+    """What every shard of one evaluation shares: the dataset, how results are matched and warned,
+    and what went wrong before any frame was scored (reading the dataset, pairing detections)."""
+
+    dataset: str
+    class_names: tuple[str, ...]
+    thresholds: tuple[float, float]
+    rule: MatchRule = MatchRule()
+    thresholds_source: str = ""
+    unread_frames: int = 0  # frames lenient reading left out: counted, never scored
+    problems: tuple[DatasetProblem, ...] = ()
+
+    @classmethod
+    def for_dataset(cls, ground_truth: GroundTruth, *, thresholds: tuple[float, float],
+                    rule: MatchRule = MatchRule(), thresholds_source: str = "",
+                    problems: Sequence[DatasetProblem] = ()) -> "ScoringSetup":
+        return cls(str(ground_truth.root), tuple(ground_truth.class_names), tuple(thresholds), rule,
+                   thresholds_source, ground_truth.skipped, (*ground_truth.problems, *problems))
+
+
+@dataclass(frozen=True)
+class _FrameScore:
+    """One frame's share of the scorer's state (``objects`` is None for a frame that was skipped)."""
+
+    ground_truth: GroundTruthFrame
+    objects: EnsembleObjects | None
+    labels: np.ndarray | None   # dataset class of each scored object
+    keep: np.ndarray | None     # rows of ``objects`` that were scored
+    results: Results | None
+    unmapped: dict[str, int]    # objects of a class the dataset does not annotate, by class name
+    problems: tuple[DatasetProblem, ...]
+
+
+class PesotifScorer:
+    """PeSOTIF scoring as a mergeable metric: :meth:`update` frame by frame, :meth:`merge` the
+    scorers of other shards, :meth:`compute` the metrics of every frame seen.
+
+    The state is one entry per frame, keyed by its index in the dataset; nothing is aggregated
+    before :meth:`compute`, which concatenates the frames in index order. So every floating-point
+    aggregate (the AUROC's ranks, the threshold sweep, faster-coco-eval's mAP) sees the same
+    sequence whichever shard finished first, and scoring shards in separate processes and merging
+    them gives exactly the single-process ``metrics.json``. A scorer pickles (to come back from a
+    worker process) as long as its frames do.
+    """
+
+    def __init__(self, setup: ScoringSetup):
+        self.setup = setup
+        self._frames: dict[int, _FrameScore] = {}
+        self._mappings: dict[tuple[tuple[str, ...], int], np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    def update(self, frame: int, ground_truth: GroundTruthFrame, objects: EnsembleObjects | None,
+               problems: Sequence[DatasetProblem] = ()) -> None:
+        """Score frame ``frame`` (its index in the dataset): match ``objects`` to ``ground_truth``.
+
+        ``objects`` is None for a frame that could not be scored; ``problems`` say why.
+        """
+        if frame in self._frames:
+            raise ValueError(f"frame {frame} was scored twice")
+        if objects is None:
+            self._frames[frame] = _FrameScore(ground_truth, None, None, None, None, {}, tuple(problems))
+            return
+        mapped = self._mapping(objects)[objects.labels]
+        rows = np.flatnonzero(mapped >= 0)
+        unmapped: dict[str, int] = {}
+        for name in (objects.class_name(int(c)) for c in objects.labels[mapped < 0]):
+            unmapped[name] = unmapped.get(name, 0) + 1
+        results = frame_results(frame, ground_truth.boxes, ground_truth.labels, ground_truth.key,
+                                objects.boxes[rows], mapped[rows], objects.confidence[rows],
+                                objects.penalized_entropy[rows], self.setup.rule)
+        self._frames[frame] = _FrameScore(ground_truth, objects, mapped[rows], rows, results, unmapped,
+                                          tuple(problems))
+
+    def _mapping(self, objects: EnsembleObjects) -> np.ndarray:
+        key = (tuple(objects.class_names), objects.num_classes)
+        if key not in self._mappings:
+            names = self.setup.class_names
+            mapping = class_mapping(objects.class_names, names, objects.num_classes)
+            if len(objects) and (mapping < 0).all() and names:
+                raise InputError(f"none of the detector's classes ({', '.join(objects.class_names[:8])}"
+                                 f"{', ...' if len(objects.class_names) > 8 else ''}) is a class of the "
+                                 f"dataset ({', '.join(names)})")
+            self._mappings[key] = mapping
+        return self._mappings[key]
+
+    def merge(self, other: "PesotifScorer") -> "PesotifScorer":
+        """Take in the frames ``other`` scored (a shard of the same evaluation); returns self."""
+        if other.setup != self.setup:
+            raise ValueError("only scorers of the same evaluation (dataset, rule, thresholds, problems) merge")
+        both = self._frames.keys() & other._frames.keys()
+        if both:
+            raise ValueError(f"frame {min(both)} was scored by both scorers")
+        self._frames.update(other._frames)
+        return self
+
+    def compute(self) -> dict[str, Any]:
+        """The ``metrics.json`` of every frame seen (see :meth:`evaluation`)."""
+        return self.evaluation().metrics
+
+    def evaluation(self) -> Evaluation:
+        """The frames in index order (a frame's position is its index in the result), their results
+        and the metrics."""
+        scores = [self._frames[k] for k in sorted(self._frames)]
+        results = Results.concatenate([replace(s.results, frame=np.full(len(s.results), position, dtype=np.int64))
+                                       for position, s in enumerate(scores) if s.results is not None])
+        setup = self.setup
+        ground_truth = GroundTruth([s.ground_truth for s in scores], setup.class_names, Path(setup.dataset),
+                                   list(setup.problems), setup.unread_frames)
+        result = Evaluation(ground_truth, [s.objects for s in scores], [s.labels for s in scores],
+                            [s.keep for s in scores], results, setup.rule, setup.thresholds)
+        unmapped: dict[str, int] = {}
+        for s in scores:
+            for name, count in s.unmapped.items():
+                unmapped[name] = unmapped.get(name, 0) + count
+        problems = [*setup.problems, *(p for s in scores for p in s.problems)]
+        result.metrics = _metrics(result, setup.thresholds_source, problems, unmapped)
+        return result
+
+
 def evaluate(ground_truth: GroundTruth, predictions: Sequence[EnsembleObjects | None], *,
              rule: MatchRule = MatchRule(), thresholds: tuple[float, float],
              thresholds_source: str = "", problems: Sequence[DatasetProblem] = (),
@@ -142,37 +266,12 @@ def evaluate(ground_truth: GroundTruth, predictions: Sequence[EnsembleObjects | 
     """Match, sort and count; ``predictions[i]`` belongs to ``ground_truth.frames[i]`` (None = skipped)."""
     if len(predictions) != len(ground_truth.frames):
         raise ValueError("one prediction set per ground-truth frame")
-    num_dataset = len(ground_truth.class_names)
-    mappings: dict[tuple[tuple[str, ...], int], np.ndarray] = {}
-    parts: list[Results] = []
-    labels: list[np.ndarray | None] = []
-    keep: list[np.ndarray | None] = []
-    unmapped: dict[str, int] = {}
+    scorer = PesotifScorer(ScoringSetup.for_dataset(ground_truth, thresholds=thresholds, rule=rule,
+                                                    thresholds_source=thresholds_source, problems=problems))
     for k, (frame, objects) in enumerate(tqdm(list(zip(ground_truth.frames, predictions)), desc="scoring",
                                               unit="frame", disable=not progress)):
-        if objects is None:
-            labels.append(None)
-            keep.append(None)
-            continue
-        key = (tuple(objects.class_names), objects.num_classes)
-        if key not in mappings:
-            mappings[key] = class_mapping(objects.class_names, ground_truth.class_names, objects.num_classes)
-            if len(objects) and (mappings[key] < 0).all() and num_dataset:
-                raise InputError(f"none of the detector's classes ({', '.join(objects.class_names[:8])}"
-                                 f"{', ...' if len(objects.class_names) > 8 else ''}) is a class of the "
-                                 f"dataset ({', '.join(ground_truth.class_names)})")
-        mapped = mappings[key][objects.labels]
-        rows = np.flatnonzero(mapped >= 0)
-        for name in (objects.class_name(int(c)) for c in objects.labels[mapped < 0]):
-            unmapped[name] = unmapped.get(name, 0) + 1
-        labels.append(mapped[rows])
-        keep.append(rows)
-        parts.append(frame_results(k, frame.boxes, frame.labels, frame.key, objects.boxes[rows], mapped[rows],
-                                   objects.confidence[rows], objects.penalized_entropy[rows], rule))
-    results = Results.concatenate(parts)
-    result = Evaluation(ground_truth, list(predictions), labels, keep, results, rule, thresholds)
-    result.metrics = _metrics(result, thresholds_source, list(ground_truth.problems) + list(problems), unmapped)
-    return result
+        scorer.update(k, frame, objects)
+    return scorer.evaluation()
 
 
 def _block(results: Results, warn_threshold: float) -> dict[str, Any]:
@@ -204,7 +303,7 @@ def _metrics(ev: Evaluation, thresholds_source: str, problems: list[DatasetProbl
     warn_t = rule.warn_threshold(ev.thresholds)
     scored = [k for k, p in enumerate(ev.predictions) if p is not None]
     overall = _block(results, warn_t)
-    value, reason = auroc(results)
+    value, reason = entropy_auroc(results)
     coco = map_from_arrays([ev.frames[k] for k in scored],
                            [(ev.predictions[k].boxes[ev.keep[k]], ev.labels[k],
                              ev.predictions[k].confidence[ev.keep[k]]) for k in scored],
@@ -258,28 +357,29 @@ def _num(value: float) -> float | None:
 
 
 def score_dataset(dataset: str | Path, *, detections: str | Path | None = None,
-                  ensemble: Callable[[GroundTruth], Callable[[np.ndarray], EnsembleObjects]] | None = None,
+                  ensemble: Callable[[GroundTruth], Ensemble] | None = None,
                   detections_out: str | Path | None = None, rule: MatchRule = MatchRule(),
                   thresholds: tuple[float, float], thresholds_source: str = "", lenient: bool = False,
                   progress: bool = False) -> Evaluation:
-    """Read the dataset, get one prediction set per frame and :func:`evaluate` them.
+    """Read the dataset, get one prediction set per frame and score them with a :class:`PesotifScorer`.
 
     Predictions come from the saved ``detections`` file, or else from ``ensemble(ground_truth)``
     (a factory, so the models are loaded only after the dataset proved readable) run on every
-    image, its lines written to ``detections_out`` as frames complete.
+    image, its lines written to ``detections_out`` and each frame scored as it completes.
     """
     ground_truth = read_dataset(dataset, lenient=lenient)
     if detections is not None:
         predictions, problems = pair_detections(ground_truth, read_detections(detections),
                                                 detections=str(detections), lenient=lenient)
-    elif ensemble is not None:
-        runner = ensemble(ground_truth)
-        if detections_out is None:
-            predictions, problems = detect_frames(runner, ground_truth, progress=progress)
-        else:
-            with JsonlWriter(detections_out) as writer:
-                predictions, problems = detect_frames(runner, ground_truth, writer, progress=progress)
-    else:
+        return evaluate(ground_truth, predictions, rule=rule, thresholds=thresholds,
+                        thresholds_source=thresholds_source, problems=problems, progress=progress)
+    if ensemble is None:
         raise ValueError("score_dataset needs saved detections or an ensemble")
-    return evaluate(ground_truth, predictions, rule=rule, thresholds=thresholds,
-                    thresholds_source=thresholds_source, problems=problems, progress=progress)
+    scorer = PesotifScorer(ScoringSetup.for_dataset(ground_truth, thresholds=thresholds, rule=rule,
+                                                    thresholds_source=thresholds_source))
+    runner = ensemble(ground_truth)
+    with (JsonlWriter(detections_out) if detections_out is not None else contextlib.nullcontext()) as writer:
+        for done in detect_frames(runner, DatasetFrames(ground_truth), writer=writer, progress=progress):
+            scorer.update(done.index, ground_truth.frames[done.index], done.objects,
+                          () if done.error is None else (detection_problem(done),))
+    return scorer.evaluation()

@@ -244,21 +244,32 @@ def indicators(cells: Mapping[str, int]) -> tuple[dict[str, float | None], dict[
     return out, reasons
 
 
-def auroc(results: Results) -> tuple[float | None, str | None]:
-    """AUROC of E* for telling inaccurate (positive) from accurate results; misses carry no E*.
+def auroc(positive: Sequence[float] | np.ndarray, negative: Sequence[float] | np.ndarray) -> float | None:
+    """P(score of a random positive > score of a random negative), a tie counting one half; None
+    when either sample is empty.
 
-    The Mann-Whitney statistic with tied scores ranked by their mean rank (a tie counts one half).
+    The Mann-Whitney U statistic of the positives over ``n_pos * n_neg``, tied scores ranked by
+    their mean rank.
     """
+    positive = np.asarray(positive, dtype=np.float64).reshape(-1)
+    negative = np.asarray(negative, dtype=np.float64).reshape(-1)
+    n_pos, n_neg = positive.size, negative.size
+    if n_pos == 0 or n_neg == 0:
+        return None
+    ranks = rankdata(np.concatenate([positive, negative]))
+    return float((ranks[:n_pos].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
+
+
+def entropy_auroc(results: Results) -> tuple[float | None, str | None]:
+    """:func:`auroc` of E* for telling inaccurate (positive) from accurate results, and why it is
+    undefined when it is; misses carry no E*."""
     scored = results.scored
     score, positive = results.score[scored], ~results.accurate[scored]
-    n_pos, n_neg = int(positive.sum()), int((~positive).sum())
-    if n_pos == 0:
+    if not positive.any():
         return None, "no inaccurate results with an entropy"
-    if n_neg == 0:
+    if positive.all():
         return None, "no accurate results"
-    ranks = rankdata(score)
-    value = (ranks[positive].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg)
-    return round(float(value), 6), None
+    return round(auroc(score[positive], score[~positive]), 6), None
 
 
 def outcome_counts(results: Results) -> dict[str, int]:

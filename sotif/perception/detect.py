@@ -1,20 +1,104 @@
-"""The batch detection job behind ``sotif detect``: frames → ensemble objects → JSONL + pictures."""
+"""The frame loop every batch job shares (frames → ensemble objects → JSONL), and ``sotif detect``.
+
+:func:`detect_frames` is the one place that runs the ensemble over a sequence of frames, records a
+frame that failed and writes ``detections.jsonl``; ``sotif detect`` (:func:`run_detect`), ``sotif
+evaluate`` and ``sotif ensemble evaluate`` all iterate it.
+"""
 
 from __future__ import annotations
 
 import json
 import time
+from collections.abc import Iterable, Iterator, Sized
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
 from tqdm import tqdm
 
+from sotif.data.datasets import GroundTruth
+from sotif.data.records import JsonlWriter, error_record, frame_record
+from sotif.data.sources import Frame, FrameSource, read_image
 from sotif.errors import InputError
 from sotif.outputs import prepare_out_dir
 from sotif.perception.ensemble import Ensemble
-from sotif.data.records import JsonlWriter, error_record, frame_record
 from sotif.perception.render import VideoWriter, draw_objects
-from sotif.data.sources import FrameSource
+from sotif.quantify.types import EnsembleObjects, MemberDetections
+
+
+@dataclass
+class DetectedFrame:
+    """One frame through the ensemble: each member's detections (after NMS) and the merged objects
+    (Algorithm 1), or, for a frame that failed, ``error`` and no objects."""
+
+    frame: Frame
+    members: list[MemberDetections] | None
+    objects: EnsembleObjects | None
+
+    @property
+    def source(self) -> str:
+        return self.frame.source
+
+    @property
+    def index(self) -> int:
+        return self.frame.index
+
+    @property
+    def error(self) -> str | None:
+        return self.frame.error
+
+
+class DatasetFrames:
+    """A labelled dataset's images as a frame source, in the dataset's order; an unreadable image is
+    a frame with ``error`` set, and every frame keeps the size its labels were read with."""
+
+    def __init__(self, ground_truth: GroundTruth):
+        self.frames = ground_truth.frames
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __iter__(self) -> Iterator[Frame]:
+        for index, frame in enumerate(self.frames):
+            size = (frame.width, frame.height)
+            try:
+                yield Frame(frame.source, index, read_image(frame.source), size=size)
+            except InputError as exc:
+                yield Frame(frame.source, index, None, str(exc), size=size)
+
+
+def detect_frames(ensemble: Ensemble, frames: Iterable[Frame], *, writer: JsonlWriter | None = None,
+                  progress: bool = False, skip_failures: bool = True,
+                  record_timing: bool = False) -> Iterator[DetectedFrame]:
+    """Run ``ensemble`` on every frame, yielding each as it completes; ``writer`` gets its line.
+
+    A frame that could not be read, or (with ``skip_failures``) on which the ensemble raised
+    :class:`InputError`, is yielded with ``error`` set and its line says why; the run goes on.
+    Without ``skip_failures`` the error propagates: a lone image or a video is the whole job's input.
+    ``record_timing`` adds the ensemble's wall time to each line (``ensemble_ms``).
+    """
+    total = len(frames) if isinstance(frames, Sized) else 0  # a video may not know its length: 0
+    for frame in tqdm(frames, total=total or None, desc="detect", unit="frame", disable=not progress):
+        if frame.error is None:
+            try:
+                started = time.perf_counter()
+                members = ensemble.member_detections(frame.image)
+                objects = ensemble.merge(members)
+                elapsed_ms = (time.perf_counter() - started) * 1e3
+            except InputError as exc:
+                if not skip_failures:
+                    raise
+                frame = replace(frame, error=str(exc))
+        if frame.error is not None:
+            if writer is not None:
+                writer.write(error_record(frame.source, frame.index, frame.error))
+            yield DetectedFrame(frame, None, None)
+            continue
+        width, height = frame.size or (frame.image.shape[1], frame.image.shape[0])
+        timing = {"ensemble_ms": round(elapsed_ms, 3)} if record_timing else {}
+        if writer is not None:
+            writer.write(frame_record(frame.source, frame.index, width, height, objects, **timing))
+        yield DetectedFrame(frame, members, objects)
 
 
 def _annotated_path(out: Path, source_root: Path, image_path: str) -> Path:
@@ -25,7 +109,7 @@ def _annotated_path(out: Path, source_root: Path, image_path: str) -> Path:
 
 def run_detect(ensemble: Ensemble, source: str | Path, out: str | Path, *, render: bool = True,
                progress: bool = True) -> dict:
-    """Process every frame; a frame that fails is recorded in the JSONL and skipped."""
+    """Process every frame; in a folder a frame that fails is recorded in the JSONL and skipped."""
     frames = FrameSource(source)
     out = prepare_out_dir(out)
     summary = {"source": str(source), "frames": 0, "objects": 0, "errors": [], "members": len(ensemble),
@@ -34,34 +118,19 @@ def run_detect(ensemble: Ensemble, source: str | Path, out: str | Path, *, rende
     started = time.perf_counter()
     try:
         with JsonlWriter(out / "detections.jsonl") as writer:
-            bar = tqdm(frames, total=len(frames) or None, desc="detect", unit="frame",
-                       disable=not progress or len(frames) <= 1)
-            for frame in bar:
-                if frame.error is not None:
-                    writer.write(error_record(frame.source, frame.index, frame.error))
-                    summary["errors"].append({"source": frame.source, "frame": frame.index, "error": frame.error})
+            for done in detect_frames(ensemble, frames, writer=writer, progress=progress and len(frames) > 1,
+                                      skip_failures=frames.kind == "folder", record_timing=True):
+                if done.error is not None:
+                    summary["errors"].append({"source": done.source, "frame": done.index, "error": done.error})
                     continue
-                try:
-                    t0 = time.perf_counter()
-                    objects = ensemble(frame.image)
-                    elapsed_ms = (time.perf_counter() - t0) * 1e3
-                except InputError as exc:
-                    if frames.kind != "folder":
-                        raise
-                    writer.write(error_record(frame.source, frame.index, str(exc)))
-                    summary["errors"].append({"source": frame.source, "frame": frame.index, "error": str(exc)})
-                    continue
-                h, w = frame.image.shape[:2]
-                writer.write(frame_record(frame.source, frame.index, w, h, objects,
-                                          ensemble_ms=round(elapsed_ms, 3)))
                 summary["frames"] += 1
-                summary["objects"] += len(objects)
+                summary["objects"] += len(done.objects)
                 if render:
-                    picture = draw_objects(frame.image, objects)
+                    picture = draw_objects(done.frame.image, done.objects)
                     if video is not None:
                         video.write(picture)
                     else:
-                        path = _annotated_path(out, frames.path, frame.source)
+                        path = _annotated_path(out, frames.path, done.source)
                         path.parent.mkdir(parents=True, exist_ok=True)
                         cv2.imwrite(str(path), picture)
     finally:

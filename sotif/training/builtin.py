@@ -91,7 +91,7 @@ def evaluate_builtin(manifest: EnsembleManifest, work: Path, test_frames: int, t
                      sweep_frames: int, log: Log = print) -> dict:
     """Test-split metrics and the posture sweep of the ensemble in ``manifest``."""
     from sotif.data.datasets import read_yolo_dataset
-    from sotif.evaluation.pesotif import detect_frames
+    from sotif.evaluation.pesotif import detect_dataset
     from sotif.perception.ensemble import Ensemble, PostprocessConfig
     from sotif.synth.dataset import generate_dataset
     from sotif.training.model_card import posture_sweep, split_metrics
@@ -109,7 +109,7 @@ def evaluate_builtin(manifest: EnsembleManifest, work: Path, test_frames: int, t
                          ("loose", PostprocessConfig(affinity_threshold=LOOSE_AFFINITY))):
         ensemble = Ensemble.from_manifest(manifest, config=config)
         try:
-            predicted, problems = detect_frames(ensemble, gt)
+            _, predicted, problems = detect_dataset(ensemble, gt)
             if problems:
                 raise InputError(f"the ensemble failed on {len(problems)} test frames, first: {problems[0]}")
             metrics = split_metrics(gt.frames, predicted)

@@ -22,6 +22,7 @@ from typing import Sequence
 import numpy as np
 
 from sotif.errors import InputError
+from sotif.evaluation.protocol import auroc
 from sotif.quantify.nms import box_iou
 from sotif.quantify.types import PESOTIF_CLASSES, EnsembleObjects
 from sotif.synth.camera import Camera
@@ -44,16 +45,6 @@ def gt_matches(gt_boxes: np.ndarray, gt_labels: np.ndarray, objects: EnsembleObj
     hit = match >= 0
     out[match[hit]] = np.flatnonzero(hit)
     return out
-
-
-def auroc(positive: Sequence[float], negative: Sequence[float]) -> float | None:
-    """P(score of a random positive > score of a random negative), ties counting half."""
-    from scipy.stats import mannwhitneyu
-
-    if len(positive) == 0 or len(negative) == 0:
-        return None
-    u = mannwhitneyu(np.asarray(positive, float), np.asarray(negative, float), alternative="two-sided").statistic
-    return float(u) / (len(positive) * len(negative))
 
 
 def split_metrics(frames, predicted: Sequence[EnsembleObjects]) -> dict:

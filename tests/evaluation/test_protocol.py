@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from sotif.evaluation.protocol import (
-    CELLS, CORRECT, GHOST, MISCLASSIFIED, MISS, MatchRule, Results, auroc, count_cells, frame_results,
+    CELLS, CORRECT, GHOST, MISCLASSIFIED, MISS, MatchRule, Results, count_cells, entropy_auroc, frame_results,
     indicators, match_frame, set_sizes, sweep_cells,
 )
 
@@ -85,7 +85,7 @@ def test_misses_ignored():
 
 def test_auroc_by_hand():
     # positives (I): 1.3, 0.1, 1.7; negatives (A): 0.5, 2.0, 1.4 -> 1 + 0 + 2 of 9 pairs ordered.
-    value, reason = auroc(_results())
+    value, reason = entropy_auroc(_results())
     assert value == pytest.approx(3 / 9) and reason is None
 
 
@@ -96,7 +96,7 @@ def test_empty_sets_are_null_with_reasons():
     assert values == {"ACR": None, "FAR": None, "CQS": None, "UQS": None}
     assert reasons["ACR"].startswith("no inaccurate") and reasons["FAR"].startswith("no warned")
     assert reasons["CQS"].startswith("no results")
-    assert auroc(empty) == (None, "no inaccurate results with an entropy")
+    assert entropy_auroc(empty) == (None, "no inaccurate results with an entropy")
 
     all_right = _results(objects=[(_box(0), CAR, 0.9, 0.2)],
                          gt=(GT_BOXES[:1], GT_LABELS[:1], GT_KEY[:1]))
@@ -110,7 +110,7 @@ def test_empty_sets_are_null_with_reasons():
     values, reasons = indicators(count_cells(only_ghosts, 1.2))
     assert values["ACR"] == 1.0 and values["FAR"] == 0.0 and values["CQS"] == 1.0
     assert reasons == {"UQS": "no accurate results (|A| = 0)"}
-    assert auroc(only_ghosts) == (None, "no accurate results")
+    assert entropy_auroc(only_ghosts) == (None, "no accurate results")
 
 
 def test_matching_prefers_own_class_then_any():
