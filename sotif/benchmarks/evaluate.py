@@ -54,21 +54,27 @@ def write_synthetic_set(root: Path, frames: int, objects_per_frame: int = 8, mem
                                           for c, (x, y), (w, h), q in zip(labels, centre, wh, key)))
             scale = np.array([WIDTH, HEIGHT, WIDTH, HEIGHT])
             gt_boxes = np.concatenate([centre - wh / 2, centre + wh / 2], axis=1) * scale
-            found = rng.random(n) < 0.85
-            ghosts = int(rng.integers(0, 4))
-            ghost_xy = rng.uniform(0, [WIDTH - 40, HEIGHT - 40], (ghosts, 2))
-            boxes = np.concatenate([gt_boxes[found] + rng.normal(0, 2.0, (int(found.sum()), 4)),
-                                    np.concatenate([ghost_xy, ghost_xy + rng.uniform(10, 40, (ghosts, 2))], 1)])
-            winner = np.concatenate([np.where(rng.random(int(found.sum())) < 0.1,
-                                              rng.integers(0, classes, int(found.sum())), labels[found]),
-                                     rng.integers(0, classes, ghosts)])
             writer.write(frame_record(str(image), k, WIDTH, HEIGHT,
-                                      _objects(boxes, winner, members, rng), ensemble_ms=0.0))
+                                      simulated_objects(gt_boxes, labels, WIDTH, HEIGHT, rng, members),
+                                      ensemble_ms=0.0))
     return detections
 
 
-def _objects(boxes: np.ndarray, winner: np.ndarray, members: int, rng: np.random.Generator) -> EnsembleObjects:
-    m, classes = len(winner), len(PESOTIF_CLASSES)
+def simulated_objects(gt_boxes: np.ndarray, gt_labels: np.ndarray, width: int, height: int,
+                      rng: np.random.Generator, members: int = 5) -> EnsembleObjects:
+    """An ensemble's objects for one labelled frame, as the module doc describes: each ground-truth
+    object found with probability 0.85 (box jittered, misclassified with probability 0.1), a few
+    ghosts, and class vectors noisy around the winning class."""
+    classes = len(PESOTIF_CLASSES)
+    found = rng.random(len(gt_labels)) < 0.85
+    ghosts = int(rng.integers(0, 4))
+    ghost_xy = rng.uniform(0, [width - 40, height - 40], (ghosts, 2))
+    boxes = np.concatenate([gt_boxes[found] + rng.normal(0, 2.0, (int(found.sum()), 4)),
+                            np.concatenate([ghost_xy, ghost_xy + rng.uniform(10, 40, (ghosts, 2))], 1)])
+    winner = np.concatenate([np.where(rng.random(int(found.sum())) < 0.1,
+                                      rng.integers(0, classes, int(found.sum())), gt_labels[found]),
+                             rng.integers(0, classes, ghosts)])
+    m = len(winner)
     probs = rng.uniform(0.0, 0.2, (m, classes))
     probs[np.arange(m), winner] = rng.uniform(0.3, 0.98, m)
     detected = rng.integers(1, members + 1, m)

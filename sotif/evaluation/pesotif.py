@@ -259,6 +259,16 @@ class PesotifScorer:
         return result
 
 
+def score_detected(scorer: PesotifScorer, ground_truth: GroundTruth,
+                   detected: Iterable[DetectedFrame]) -> PesotifScorer:
+    """Update ``scorer`` with each frame as the ensemble completes it; a frame that failed is
+    scored as skipped, with its problem. Returns ``scorer``."""
+    for done in detected:
+        scorer.update(done.index, ground_truth.frames[done.index], done.objects,
+                      () if done.error is None else (detection_problem(done),))
+    return scorer
+
+
 def evaluate(ground_truth: GroundTruth, predictions: Sequence[EnsembleObjects | None], *,
              rule: MatchRule = MatchRule(), thresholds: tuple[float, float],
              thresholds_source: str = "", problems: Sequence[DatasetProblem] = (),
@@ -379,7 +389,6 @@ def score_dataset(dataset: str | Path, *, detections: str | Path | None = None,
                                                     thresholds_source=thresholds_source))
     runner = ensemble(ground_truth)
     with (JsonlWriter(detections_out) if detections_out is not None else contextlib.nullcontext()) as writer:
-        for done in detect_frames(runner, DatasetFrames(ground_truth), writer=writer, progress=progress):
-            scorer.update(done.index, ground_truth.frames[done.index], done.objects,
-                          () if done.error is None else (detection_problem(done),))
+        score_detected(scorer, ground_truth,
+                       detect_frames(runner, DatasetFrames(ground_truth), writer=writer, progress=progress))
     return scorer.evaluation()

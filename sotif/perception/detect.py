@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterable, Iterator, Sized
+from collections.abc import Iterable, Iterator, Sequence, Sized
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -49,17 +49,20 @@ class DetectedFrame:
 
 
 class DatasetFrames:
-    """A labelled dataset's images as a frame source, in the dataset's order; an unreadable image is
-    a frame with ``error`` set, and every frame keeps the size its labels were read with."""
+    """A labelled dataset's images as a frame source, in the dataset's order (or only the frames at
+    ``indices``: a shard); an unreadable image is a frame with ``error`` set, and every frame keeps
+    its index in the dataset and the size its labels were read with."""
 
-    def __init__(self, ground_truth: GroundTruth):
+    def __init__(self, ground_truth: GroundTruth, indices: Sequence[int] | None = None):
         self.frames = ground_truth.frames
+        self.indices = range(len(self.frames)) if indices is None else sorted(indices)
 
     def __len__(self) -> int:
-        return len(self.frames)
+        return len(self.indices)
 
     def __iter__(self) -> Iterator[Frame]:
-        for index, frame in enumerate(self.frames):
+        for index in self.indices:
+            frame = self.frames[index]
             size = (frame.width, frame.height)
             try:
                 yield Frame(frame.source, index, read_image(frame.source), size=size)

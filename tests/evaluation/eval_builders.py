@@ -12,9 +12,9 @@ from sotif.data.records import JsonlWriter, frame_record
 from sotif.quantify.types import PESOTIF_CLASSES, EnsembleObjects
 
 
-def write_image(path: Path, width: int = 100, height: int = 50) -> Path:
+def write_image(path: Path, width: int = 100, height: int = 50, grey: int = 90) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(np.full((height, width, 3), 90, dtype=np.uint8)).save(path)
+    Image.fromarray(np.full((height, width, 3), grey, dtype=np.uint8)).save(path)
     return path
 
 
@@ -54,4 +54,33 @@ def write_detections(path: Path, frames: list[tuple[str, int, int, EnsembleObjec
     with JsonlWriter(path) as writer:
         for k, (source, width, height, objects) in enumerate(frames):
             writer.write(frame_record(source, k, width, height, objects))
+    return path
+
+
+def score_shard(dataset: str, detections: str, frames: list[int], thresholds: tuple[float, float]):
+    """A fresh scorer over the dataset frames ``frames`` (a shard), from saved detections read
+    leniently: what one worker process of a sharded evaluation returns."""
+    from sotif.data.datasets import read_dataset
+    from sotif.data.records import read_detections
+    from sotif.evaluation.pesotif import PesotifScorer, ScoringSetup, pair_detections
+
+    ground_truth = read_dataset(dataset, lenient=True)
+    predictions, problems = pair_detections(ground_truth, read_detections(detections), detections=detections,
+                                            lenient=True)
+    scorer = PesotifScorer(ScoringSetup.for_dataset(ground_truth, thresholds=thresholds, problems=problems))
+    for k in frames:
+        scorer.update(k, ground_truth.frames[k], predictions[k])
+    return scorer
+
+
+def write_simulated_detections(ground_truth, path: Path, seed: int = 0) -> Path:
+    """A ``detections.jsonl`` for a labelled dataset, as a noisy ensemble would have saved it
+    (:func:`sotif.benchmarks.evaluate.simulated_objects`: misses, jitter, misclassifications, ghosts)."""
+    from sotif.benchmarks.evaluate import simulated_objects
+
+    rng = np.random.default_rng(seed)
+    with JsonlWriter(path) as writer:
+        for k, frame in enumerate(ground_truth.frames):
+            objects = simulated_objects(frame.boxes, frame.labels, frame.width, frame.height, rng)
+            writer.write(frame_record(frame.source, k, frame.width, frame.height, objects))
     return path

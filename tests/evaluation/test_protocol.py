@@ -5,8 +5,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from sotif.evaluation.protocol import (
-    CELLS, CORRECT, GHOST, MISCLASSIFIED, MISS, MatchRule, Results, count_cells, entropy_auroc, frame_results,
-    indicators, match_frame, set_sizes, sweep_cells,
+    CELLS, CORRECT, GHOST, MISCLASSIFIED, MISS, MatchRule, Results, auroc, count_cells, entropy_auroc,
+    frame_results, indicators, match_frame, set_sizes, sweep_cells,
 )
 
 CAR, PERSON, TRUCK = 0, 6, 2
@@ -147,3 +147,20 @@ def test_sweep_equals_direct_counting(rows, thresholds):
             mask = (r.accurate if a == "A" else ~r.accurate) & (warned if u == "U" else ~warned) \
                 & (r.hard if d == "H" else ~r.hard)
             assert swept[cell][k] == mask.sum()
+
+
+def test_auroc_of_two_samples_is_the_mann_whitney_statistic():
+    from scipy.stats import mannwhitneyu
+
+    assert auroc([3.0, 4.0], [1.0, 2.0]) == 1.0 and auroc([1.0, 2.0], [3.0, 4.0]) == 0.0
+    assert auroc([1.0], [1.0]) == 0.5  # a tie counts one half
+    assert auroc([], [1.0]) is None and auroc([1.0], np.zeros(0)) is None
+    rng = np.random.default_rng(0)
+    positive, negative = rng.integers(0, 6, 40).astype(float), rng.integers(0, 5, 25).astype(float)  # many ties
+    u = mannwhitneyu(positive, negative, alternative="two-sided").statistic
+    assert auroc(positive, negative) == pytest.approx(u / (40 * 25), abs=1e-12)
+    # The results' AUROC is this one over E* of the inaccurate vs the accurate results.
+    r = _results()
+    scored = r.scored
+    value, _ = entropy_auroc(r)
+    assert value == round(auroc(r.score[scored & ~r.accurate], r.score[scored & r.accurate]), 6)

@@ -112,3 +112,55 @@ def test_bad_input_exits_2_with_one_line_naming_the_culprit(tmp_path, model, cas
     err = result.stderr.strip()
     assert len(err.splitlines()) == 1 and "Traceback" not in err
     assert culprit in err
+
+
+class _Ensemble:
+    """Two members that each see one box; a frame whose top-left pixel is 7 makes a member fail."""
+
+    def member_detections(self, image):
+        from sotif.errors import InputError
+        from sotif.quantify.types import MemberDetections
+
+        if image[0, 0, 0] == 7:
+            raise InputError("member 1 returned NaN probabilities")
+        return [MemberDetections(np.array([[2.0, 2.0, 20.0, 12.0]]), np.array([[0.8, 0.1]]), t) for t in range(2)]
+
+    def merge(self, members):
+        from sotif.quantify.merge import merge_members
+
+        return merge_members(members, class_names=("car", "person"))
+
+
+def test_frame_loop_records_failed_frames_and_keeps_the_labelled_size(tmp_path):
+    from sotif.data.datasets import GroundTruth, GroundTruthFrame
+    from sotif.data.records import JsonlWriter, read_detections
+    from sotif.errors import InputError
+    from sotif.perception.detect import DatasetFrames, detect_frames
+
+    sources = []
+    for k, first in enumerate((0, 7, 0)):
+        image = np.zeros((30, 40, 3), np.uint8)
+        image[0, 0] = first
+        sources.append(str(tmp_path / f"{k}.png"))
+        cv2.imwrite(sources[-1], image)
+    sources.append(str(tmp_path / "missing.png"))
+    # Labelled as 80 x 60: the records carry the labels' size, not the decoded image's.
+    gt = GroundTruth([GroundTruthFrame(s, 80, 60, np.zeros((0, 4)), [], [], s) for s in sources], ("car",), tmp_path)
+    with JsonlWriter(tmp_path / "d.jsonl") as writer:
+        done = list(detect_frames(_Ensemble(), DatasetFrames(gt), writer=writer))
+    assert [d.index for d in done] == [0, 1, 2, 3]
+    assert [d.error is None for d in done] == [True, False, True, False]
+    assert "NaN" in done[1].error and "image not found" in done[3].error
+    assert done[0].objects.detected.tolist() == [2] and len(done[0].members) == 2 and done[1].objects is None
+    lines = [json.loads(line) for line in (tmp_path / "d.jsonl").read_text().splitlines()]
+    assert [("error" in line, line["frame"]) for line in lines] == [(False, 0), (True, 1), (False, 2), (True, 3)]
+    assert (lines[0]["width"], lines[0]["height"]) == (80, 60) and "ensemble_ms" not in lines[0]
+    assert [f.frame for f in read_detections(tmp_path / "d.jsonl")] == [0, 2]
+    # A shard of the dataset keeps each frame's dataset index; timing goes into the line when asked.
+    with JsonlWriter(tmp_path / "shard.jsonl") as writer:
+        shard = list(detect_frames(_Ensemble(), DatasetFrames(gt, [2, 0]), writer=writer, record_timing=True))
+    assert [d.index for d in shard] == [0, 2]
+    assert json.loads((tmp_path / "shard.jsonl").read_text().splitlines()[0])["ensemble_ms"] >= 0
+    # Where one frame is the whole job, the ensemble's error is the job's.
+    with pytest.raises(InputError, match="NaN"):
+        list(detect_frames(_Ensemble(), DatasetFrames(gt, [1]), skip_failures=False))
