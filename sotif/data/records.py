@@ -7,10 +7,11 @@ A frame that could not be processed is a line with ``error`` instead of ``object
 
 from __future__ import annotations
 
+import contextlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any, Iterator
+from typing import IO, Any, ContextManager, Iterator
 
 from sotif.errors import InputError
 from sotif.quantify.types import EnsembleObjects
@@ -58,6 +59,11 @@ class JsonlWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def optional_writer(path: str | Path | None) -> ContextManager[JsonlWriter | None]:
+    """A :class:`JsonlWriter` for ``path``, or nothing to write to when ``path`` is None."""
+    return JsonlWriter(path) if path is not None else contextlib.nullcontext()
 
 
 def read_detections(path: str | Path, *, skip_errors: bool = True) -> Iterator[FrameDetections]:

@@ -9,7 +9,6 @@ the paper's premise is that the former are the uncertain ones.
 
 from __future__ import annotations
 
-import contextlib
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -19,7 +18,7 @@ from sotif.evaluation.coco import map_from_arrays
 from sotif.data.datasets import GroundTruth, GroundTruthFrame, read_dataset
 from sotif.evaluation.pesotif import Evaluation, class_mapping, detect_dataset, evaluate, pair_detections
 from sotif.evaluation.protocol import CORRECT, GHOST, MISCLASSIFIED, MISS, MatchRule
-from sotif.data.records import JsonlWriter, read_detections
+from sotif.data.records import optional_writer, read_detections
 from sotif.perception.ensemble import Ensemble, PostprocessConfig
 from sotif.quantify.types import MemberDetections
 
@@ -110,7 +109,7 @@ def member_maps(ground_truth: GroundTruth, members: Sequence[list[MemberDetectio
 def evaluate_ensemble(ensemble, ground_truth: GroundTruth, *, rule: MatchRule = MatchRule(),
                       detections_out: str | Path | None = None, progress: bool = False) -> dict[str, Any]:
     """Members' and ensemble's mAP plus :func:`disagreement`, as one JSON-ready dict."""
-    with (JsonlWriter(detections_out) if detections_out is not None else contextlib.nullcontext()) as writer:
+    with optional_writer(detections_out) as writer:
         members, objects, problems = detect_dataset(ensemble, ground_truth, writer, progress=progress)
     ev = evaluate(ground_truth, objects, rule=rule, thresholds=ensemble.config.thresholds, problems=problems)
     return {

@@ -9,7 +9,6 @@ scored in shards (separate processes) and merged into exactly the single-process
 
 from __future__ import annotations
 
-import contextlib
 from dataclasses import dataclass, field, replace
 from pathlib import Path, PurePosixPath
 from typing import Any, Callable, Iterable, Sequence
@@ -28,7 +27,7 @@ from sotif.evaluation.protocol import (
 from sotif.perception.classmap import ClassMap
 from sotif.perception.detect import DatasetFrames, DetectedFrame, detect_frames
 from sotif.perception.ensemble import Ensemble
-from sotif.data.records import FrameDetections, JsonlWriter, read_detections
+from sotif.data.records import FrameDetections, JsonlWriter, optional_writer, read_detections
 from sotif.quantify.types import EnsembleObjects, MemberDetections
 
 METRICS_FORMAT = "sotif-pesotif-metrics/1"
@@ -388,7 +387,7 @@ def score_dataset(dataset: str | Path, *, detections: str | Path | None = None,
     scorer = PesotifScorer(ScoringSetup.for_dataset(ground_truth, thresholds=thresholds, rule=rule,
                                                     thresholds_source=thresholds_source))
     runner = ensemble(ground_truth)
-    with (JsonlWriter(detections_out) if detections_out is not None else contextlib.nullcontext()) as writer:
+    with optional_writer(detections_out) as writer:
         score_detected(scorer, ground_truth,
                        detect_frames(runner, DatasetFrames(ground_truth), writer=writer, progress=progress))
     return scorer.evaluation()
