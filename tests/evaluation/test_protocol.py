@@ -5,8 +5,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from sotif.evaluation.protocol import (
-    CELLS, CORRECT, GHOST, MISCLASSIFIED, MISS, MatchRule, Results, auroc, count_cells, frame_results,
-    indicators, match_frame, set_sizes, sweep_cells,
+    CELLS, CORRECT, GHOST, MISCLASSIFIED, MISS, MatchRule, Results, auroc, count_cells, entropy_auroc,
+    frame_results, indicators, match_frame, set_sizes, sweep_cells,
 )
 
 CAR, PERSON, TRUCK = 0, 6, 2
@@ -85,7 +85,7 @@ def test_misses_ignored():
 
 def test_auroc_by_hand():
     # positives (I): 1.3, 0.1, 1.7; negatives (A): 0.5, 2.0, 1.4 -> 1 + 0 + 2 of 9 pairs ordered.
-    value, reason = auroc(_results())
+    value, reason = entropy_auroc(_results())
     assert value == pytest.approx(3 / 9) and reason is None
 
 
@@ -96,7 +96,7 @@ def test_empty_sets_are_null_with_reasons():
     assert values == {"ACR": None, "FAR": None, "CQS": None, "UQS": None}
     assert reasons["ACR"].startswith("no inaccurate") and reasons["FAR"].startswith("no warned")
     assert reasons["CQS"].startswith("no results")
-    assert auroc(empty) == (None, "no inaccurate results with an entropy")
+    assert entropy_auroc(empty) == (None, "no inaccurate results with an entropy")
 
     all_right = _results(objects=[(_box(0), CAR, 0.9, 0.2)],
                          gt=(GT_BOXES[:1], GT_LABELS[:1], GT_KEY[:1]))
@@ -110,7 +110,7 @@ def test_empty_sets_are_null_with_reasons():
     values, reasons = indicators(count_cells(only_ghosts, 1.2))
     assert values["ACR"] == 1.0 and values["FAR"] == 0.0 and values["CQS"] == 1.0
     assert reasons == {"UQS": "no accurate results (|A| = 0)"}
-    assert auroc(only_ghosts) == (None, "no accurate results")
+    assert entropy_auroc(only_ghosts) == (None, "no accurate results")
 
 
 def test_matching_prefers_own_class_then_any():
@@ -147,3 +147,20 @@ def test_sweep_equals_direct_counting(rows, thresholds):
             mask = (r.accurate if a == "A" else ~r.accurate) & (warned if u == "U" else ~warned) \
                 & (r.hard if d == "H" else ~r.hard)
             assert swept[cell][k] == mask.sum()
+
+
+def test_auroc_of_two_samples_is_the_mann_whitney_statistic():
+    from scipy.stats import mannwhitneyu
+
+    assert auroc([3.0, 4.0], [1.0, 2.0]) == 1.0 and auroc([1.0, 2.0], [3.0, 4.0]) == 0.0
+    assert auroc([1.0], [1.0]) == 0.5  # a tie counts one half
+    assert auroc([], [1.0]) is None and auroc([1.0], np.zeros(0)) is None
+    rng = np.random.default_rng(0)
+    positive, negative = rng.integers(0, 6, 40).astype(float), rng.integers(0, 5, 25).astype(float)  # many ties
+    u = mannwhitneyu(positive, negative, alternative="two-sided").statistic
+    assert auroc(positive, negative) == pytest.approx(u / (40 * 25), abs=1e-12)
+    # The results' AUROC is this one over E* of the inaccurate vs the accurate results.
+    r = _results()
+    scored = r.scored
+    value, _ = entropy_auroc(r)
+    assert value == round(auroc(r.score[scored & ~r.accurate], r.score[scored & r.accurate]), 6)
