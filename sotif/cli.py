@@ -311,17 +311,16 @@ def _loop_options(a: argparse.Namespace, planner: str = "puadm"):
 
     from sotif.runtime.faults import Fault
     from sotif.runtime.session import RunOptions
-    from sotif.scenario.sanitation import SanitationScenario
-    from sotif.scenario.world import SanitationWorld
+    from sotif.scenario.registry import DEFAULT_SCENARIO, build_scenario
     from sotif.synth.triggers import Trigger, parse_trigger
 
     triggers = []
     for text in a.trigger:
         name, severity = parse_trigger(text)
         triggers.append(Trigger(name, 0.5 if severity is None else severity))
-    scenario = SanitationScenario() if a.duration is None else SanitationScenario(duration=a.duration)
-    world = SanitationWorld(scenario=scenario, triggers=tuple(triggers), seed=a.seed)
-    options = RunOptions(planner=planner, solver=a.solver, world=world,
+    scenario = build_scenario(getattr(a, "scenario", DEFAULT_SCENARIO),
+                              {} if a.duration is None else {"duration": a.duration}, source="--duration")
+    options = RunOptions(planner=planner, solver=a.solver, scenario=scenario, triggers=tuple(triggers), seed=a.seed,
                          faults=tuple(Fault.parse(f) for f in a.inject), progress=not a.quiet)
     return replace(options, source=getattr(a, "source", None))
 
@@ -337,11 +336,10 @@ def _add_run(sub) -> None:
 
     def run(a):
         from sotif.outputs import prepare_out_dir
-        from sotif.runtime.log import RunLog
-        from sotif.runtime.report import load_runs, write_outputs
-        from sotif.runtime.session import check_scenario, run_loop
+        from sotif.runtime.log import RunLog, load_runs
+        from sotif.runtime.report import write_outputs
+        from sotif.runtime.session import run_loop
 
-        check_scenario(a.scenario)
         options = _loop_options(a, a.planner)
         ensemble = ensemble_from_args(a)
         out = prepare_out_dir(a.out)
@@ -378,7 +376,8 @@ def _add_replay(sub) -> None:
 
     def run(a):
         from sotif.outputs import prepare_out_dir
-        from sotif.runtime.report import load_runs, write_outputs
+        from sotif.runtime.log import load_runs
+        from sotif.runtime.report import write_outputs
 
         runs = load_runs(a.log)
         summary = write_outputs(runs, prepare_out_dir(a.out), title=f"sotif replay: {Path(a.log).name}")
@@ -610,15 +609,15 @@ def _add_simulate(sub) -> None:
     def run(a):
         from sotif.planning.planner import PLANNERS
         from sotif.scenario.experiment import run_experiment
-        from sotif.scenario.sanitation import SanitationScenario, get_case
+        from sotif.scenario.registry import get_scenario
         overrides = {name: getattr(a, name) for _, name, _ in _SCENARIO_OPTIONS if getattr(a, name) is not None}
-        scenario = (SanitationScenario.from_file(a.config, overrides) if a.config
-                    else SanitationScenario.from_mapping(overrides))
+        kind = get_scenario(a.scenario)
+        scenario = kind.from_file(a.config, overrides) if a.config else kind.from_mapping(overrides)
         if a.time_budget_ms is not None and not a.time_budget_ms > 0:
             raise InputError(f"--time-budget-ms must be > 0, got {a.time_budget_ms}")
         budget = None if a.time_budget_ms is None else a.time_budget_ms / 1e3
         planners = PLANNERS if a.planner == "both" else (a.planner,)
-        summary = run_experiment(scenario, get_case(a.case), planners, a.out, a.solver, budget)
+        summary = run_experiment(scenario, int(a.case), planners, a.out, a.solver, budget)
         _print_json({name: summary[name] for name in planners})
     s.set_defaults(func=run)
 

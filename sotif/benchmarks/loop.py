@@ -1,7 +1,8 @@
 """``sotif bench loop``: the whole online loop (render + ensemble + merge + track + plan + plant).
 
-Runs the sanitation-worker scenario closed-loop with the given ensemble (the built-in one by
-default) and reports steps per second over the whole run and the median time of every stage.
+Runs a scenario (the sanitation worker by default) closed-loop with the given ensemble (the
+built-in one by default) and reports steps per second over the whole run and the median time of
+every stage.
 ONNX Runtime gets one intra-op thread per member; the members run concurrently.
 """
 
@@ -14,20 +15,20 @@ import time
 from sotif.perception.ensemble import Ensemble
 from sotif.runtime.log import RunLog
 from sotif.runtime.session import RunOptions, run_loop
-from sotif.scenario.sanitation import SanitationScenario
-from sotif.scenario.world import SanitationWorld
+from sotif.scenario.registry import DEFAULT_SCENARIO, build_scenario
 
 STAGES = ("render", "perception", "tracking", "planning", "plant")
 
 
-def run(ensemble: Ensemble, duration_s: float = 3.0, log_path: str | None = None, warmup_s: float = 0.3) -> dict:
-    world = SanitationWorld(scenario=SanitationScenario(duration=warmup_s))
-    run_loop(ensemble, RunOptions(world=world, progress=False), None)   # builds solvers, warms sessions
-    world = SanitationWorld(scenario=SanitationScenario(duration=duration_s))
+def run(ensemble: Ensemble, duration_s: float = 3.0, log_path: str | None = None, warmup_s: float = 0.3,
+        scenario: str = DEFAULT_SCENARIO) -> dict:
+    warmup = build_scenario(scenario, {"duration": warmup_s})
+    run_loop(ensemble, RunOptions(scenario=warmup, progress=False), None)   # builds solvers, warms sessions
     log = RunLog(log_path) if log_path else None
     start = time.perf_counter()
     try:
-        summary = run_loop(ensemble, RunOptions(world=world, progress=False), log)
+        summary = run_loop(ensemble, RunOptions(scenario=build_scenario(scenario, {"duration": duration_s}),
+                                                progress=False), log)
     finally:
         if log is not None:
             log.close()
@@ -36,6 +37,7 @@ def run(ensemble: Ensemble, duration_s: float = 3.0, log_path: str | None = None
     per_step = [sum(s.timings_ms.get(k, 0.0) for k in STAGES) for s in steps]
     return {
         "benchmark": "loop",
+        "scenario": scenario,
         "members": len(ensemble),
         "input_size": [ensemble.members[0].spec.width, ensemble.members[0].spec.height],
         "steps": len(steps),

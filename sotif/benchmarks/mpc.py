@@ -1,8 +1,8 @@
 """``sotif bench mpc``: per-step solve time of the real-time and the reference MPC solver.
 
-Both solvers run the sanitation-worker scenario closed loop, for every case and both planners,
-at the same horizon; every planning step's solver call is timed. No time budget applies, so a slow
-step is measured rather than replaced by the fallback.
+Both solvers run a scenario's scripted cases (the sanitation worker's by default) closed loop, for
+every case and both planners, at the same horizon; every planning step's solver call is timed. No
+time budget applies, so a slow step is measured rather than replaced by the fallback.
 """
 
 from __future__ import annotations
@@ -14,23 +14,25 @@ import numpy as np
 
 from sotif.planning.mpc import MPCConfig
 from sotif.planning.planner import PLANNERS
-from sotif.scenario.sanitation import CASES, SanitationScenario, get_case, make_problem, max_lateral_deviation, run_case
+from sotif.scenario.closed_loop import make_problem, run_case
+from sotif.scenario.record import max_lateral_deviation
+from sotif.scenario.registry import DEFAULT_SCENARIO, build_scenario
 
 
-def run(horizon: int = 30, control_horizon: int = 10, cases: Sequence[int] = tuple(CASES),
-        duration: float | None = None) -> dict:
-    scenario = SanitationScenario() if duration is None else SanitationScenario(duration=duration)
+def run(horizon: int = 30, control_horizon: int = 10, cases: Sequence[int] | None = None,
+        duration: float | None = None, scenario: str = DEFAULT_SCENARIO) -> dict:
+    world = build_scenario(scenario, {} if duration is None else {"duration": duration})
+    cases = world.case_numbers if cases is None else tuple(cases)
     config = MPCConfig(horizon=horizon, control_horizon=min(control_horizon, horizon))
-    problem = make_problem(scenario, config)
+    problem = make_problem(world, config)
     times: dict[str, list[np.ndarray]] = {"realtime": [], "reference": []}
     cpu: dict[str, list[np.ndarray]] = {"realtime": [], "reference": []}
     deviation = 0.0
     for number in cases:
-        case = get_case(number)
-        runs = {solver: run_case(scenario, case, PLANNERS, solver, None, problem) for solver in times}
-        for solver, traces in runs.items():
-            times[solver] += [tr.solve_ms for tr in traces.values()]
-            cpu[solver] += [tr.solve_cpu_ms for tr in traces.values()]
+        runs = {solver: run_case(world, number, PLANNERS, solver, None, problem) for solver in times}
+        for solver, records in runs.items():
+            times[solver] += [r.plan_values("solve_ms") for r in records.values()]
+            cpu[solver] += [r.plan_values("solve_cpu_ms") for r in records.values()]
         for name in PLANNERS:
             deviation = max(deviation, max_lateral_deviation(runs["realtime"][name], runs["reference"][name]))
     rt, ref = (np.concatenate(times[s]) for s in ("realtime", "reference"))
@@ -51,10 +53,11 @@ def run(horizon: int = 30, control_horizon: int = 10, cases: Sequence[int] = tup
         "steps_per_solver": int(rt.size),
         "horizon": horizon,
         "control_horizon": config.control_horizon,
+        "scenario": scenario,
         "cases": list(cases),
         "planners": list(PLANNERS),
         "realtime_vs_reference_max_lateral_m": round(deviation, 5),
-        "budget_ms": round(scenario.dt * 1e3, 1),
+        "budget_ms": round(world.dt * 1e3, 1),
     }
 
 

@@ -1,47 +1,52 @@
-"""Frame providers for the online loop: the synthetic world seen from the ego pose, or recorded
-frames (a video or an image folder) replayed one per step."""
+"""Frame providers for the online loop: a scenario's synthetic world seen from the ego pose, or
+recorded frames (a video or an image folder) replayed one per step."""
 
 from __future__ import annotations
 
-import math
+from dataclasses import replace
+from typing import Sequence
 
 import numpy as np
 
 from sotif.data.sources import FrameSource
-from sotif.planning.vehicle import IPHI, IX, IY
-from sotif.scenario.world import SanitationWorld
+from sotif.scenario.base import Scenario
+from sotif.scenario.geometry import ego_pose, from_ego
+from sotif.scenario.record import ActorState
 from sotif.synth.camera import Camera
 from sotif.synth.render import Backdrop, render_frame
+from sotif.synth.triggers import Trigger
 from sotif.synth.world import EgoPose
 
 
 class SyntheticFrames:
-    """Renders the world from where the ego vehicle actually is; keeps the last frame's labels."""
+    """Renders the scenario's world from where the ego vehicle actually is; keeps the last frame's
+    labels for the ground truth."""
 
-    def __init__(self, world: SanitationWorld, camera: Camera, camera_ahead_m: float = 1.0, route_m: float = 400.0):
-        self.world = world
+    def __init__(self, scenario: Scenario, camera: Camera, camera_ahead_m: float = 1.0,
+                 triggers: Sequence[Trigger] = (), seed: int = 0, route_m: float = 400.0):
+        self.scenario = scenario
         self.camera = camera
         self.camera_ahead_m = camera_ahead_m
+        self.triggers = tuple(triggers)
+        self.seed = seed
         # One backdrop for the whole run: the street must not change between frames.
-        self.backdrop = Backdrop.random(np.random.default_rng(world.seed), world.road, -30.0, route_m)
+        self.backdrop = Backdrop.random(np.random.default_rng(seed), scenario.world_road, -30.0, route_m)
         self.last_labels: list = []
 
     def __call__(self, step: int, t: float, state: np.ndarray) -> np.ndarray:
-        phi = float(state[IPHI])
-        ego = EgoPose(x=float(state[IX]) + self.camera_ahead_m * math.cos(phi),
-                      y=float(state[IY]) + self.world.lane_offset + self.camera_ahead_m * math.sin(phi), heading=phi)
-        image, self.last_labels = render_frame(self.camera, ego, self.world.actors(t), self.world.triggers,
-                                               seed=self.world.seed * 100_003 + step, backdrop=self.backdrop,
-                                               road=self.world.road)
+        x, y, heading = (float(v) for v in ego_pose(state))
+        wx, wy = self.scenario.to_world(*from_ego(self.camera_ahead_m, 0.0, x, y, heading))
+        image, self.last_labels = render_frame(self.camera, EgoPose(x=float(wx), y=float(wy), heading=heading),
+                                               self.scenario.world_actors(t), self.triggers,
+                                               seed=self.seed * 100_003 + step, backdrop=self.backdrop,
+                                               road=self.scenario.world_road)
         return image
 
-    def truth(self, t: float) -> dict:
-        """What the logs keep as ground truth: the worker's planning-frame position and posture."""
-        wx, wy = self.world.scenario.worker_position(t)
-        worker = [lab for lab in self.last_labels if lab.ident == 1]
-        return {"worker_x": float(wx), "worker_y": float(wy), "posture": self.world.posture_at(t),
-                "worker_box": list(worker[0].box) if worker else None,
-                "worker_key": bool(worker[0].key) if worker else None}
+    def truth(self, t: float) -> list[ActorState]:
+        """The actors' true states, with the box and key flag of their label in the last frame."""
+        labels = {lab.ident: lab for lab in self.last_labels}
+        return [replace(a, box=[float(v) for v in labels[a.ident].box], hard=bool(labels[a.ident].key))
+                if a.ident in labels else a for a in self.scenario.actors(t)]
 
 
 class RecordedFrames:

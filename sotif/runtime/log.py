@@ -1,66 +1,26 @@
-"""The run log: every step of the online loop as JSON messages in an MCAP file (Foxglove-viewable).
+"""The run log: every step of a run as JSON messages in an MCAP file (Foxglove-viewable).
 
-Messages are written unchunked and the file is flushed after every step, so a run killed with
-SIGKILL loses at most the step it was writing; :func:`read_log` reads such a truncated file up to
-its last complete message.
+The topics, their JSON schemas, the writer and the reader all come from the typed messages of
+:mod:`sotif.scenario.record`: a run's topics are ``PREFIX + Message.TOPIC`` (the prefix names the
+run, e.g. ``/puadm``). Messages are written unchunked and the file is flushed after every step, so
+a run killed with SIGKILL loses at most the step it was writing; :func:`read_log` reads such a
+truncated file up to its last complete message and :func:`load_runs` drops the incomplete step.
 """
 
 from __future__ import annotations
 
-import base64
 import json
 from pathlib import Path
 from typing import Any, Iterator
 
 from sotif.errors import InputError
+from sotif.scenario.record import (MESSAGE_TYPES, STEP_MESSAGES, RunInfo, RunRecord, Step, from_json, json_schema,
+                                   to_json)
 
-_OBJ = {"type": "object"}
-SCHEMAS: dict[str, dict[str, Any]] = {
-    "/camera/image": {
-        "title": "foxglove.CompressedImage", "type": "object",
-        "properties": {"timestamp": {"type": "object", "properties": {"sec": {"type": "integer"},
-                                                                       "nsec": {"type": "integer"}}},
-                       "frame_id": {"type": "string"}, "format": {"type": "string"},
-                       "data": {"type": "string", "contentEncoding": "base64"}},
-    },
-    "/perception/members": {"title": "sotif.MemberDetections", "type": "object",
-                            "properties": {"members": {"type": "array", "items": _OBJ},
-                                           "faults": {"type": "array", "items": _OBJ}}},
-    "/perception/objects": {"title": "sotif.EnsembleObjects", "type": "object",
-                            "properties": {"objects": {"type": "array", "items": _OBJ},
-                                           "class_names": {"type": "array", "items": {"type": "string"}}}},
-    "/tracks": {"title": "sotif.Tracks", "type": "object",
-                "properties": {"tracks": {"type": "array", "items": _OBJ}}},
-    "/risk": {"title": "sotif.Risk", "type": "object",
-              "properties": {"inherent": {"type": "number"}, "external": {"type": "number"},
-                             "overall": {"type": "number"}, "terms": _OBJ}},
-    "/state": {"title": "sotif.SupervisorState", "type": "object",
-               "properties": {"state": {"type": "string"}, "target_speed": {"type": "number"},
-                              "transition": {"type": ["object", "null"]}}},
-    "/plan": {"title": "sotif.Plan", "type": "object",
-              "properties": {"status": {"type": "string"}, "force": {"type": "number"},
-                             "steer": {"type": "number"}, "solve_ms": {"type": "number"},
-                             "trajectory": {"type": "array"}}},
-    "/vehicle": {"title": "sotif.VehicleState", "type": "object",
-                 "properties": {k: {"type": "number"} for k in ("t", "u", "v", "r", "phi", "X", "Y")}},
-    "/timings": {"title": "sotif.StageTimings", "type": "object",
-                 "properties": {"stages_ms": _OBJ, "over_budget": {"type": "array"}}},
-    "/events": {"title": "sotif.Event", "type": "object",
-                "properties": {"kind": {"type": "string"}, "message": {"type": "string"}}},
-    "/truth": {"title": "sotif.GroundTruth", "type": "object",
-               "properties": {"worker_x": {"type": "number"}, "worker_y": {"type": "number"},
-                              "posture": {"type": "string"}, "worker_box": {"type": ["array", "null"]},
-                              "worker_key": {"type": ["boolean", "null"]}}},
-    "/run": {"title": "sotif.RunInfo", "type": "object"},
-}
-# First path segment of every topic the loop writes; anything before it is a run's prefix.
+SCHEMAS: dict[str, dict[str, Any]] = {tp.TOPIC: json_schema(tp) for tp in MESSAGE_TYPES}
+# First path segment of every topic a run writes; anything before it is a run's prefix.
 TOPIC_ROOTS = frozenset(topic.strip("/").split("/")[0] for topic in SCHEMAS)
-
-
-def image_message(jpeg: bytes, t: float, frame_id: str = "camera") -> dict[str, Any]:
-    sec = int(t)
-    return {"timestamp": {"sec": sec, "nsec": int(round((t - sec) * 1e9))}, "frame_id": frame_id,
-            "format": "jpeg", "data": base64.b64encode(jpeg).decode("ascii")}
+_OBJECT = {"type": "object"}
 
 
 class RunLog:
@@ -84,7 +44,7 @@ class RunLog:
 
     def _channel(self, topic: str) -> int:
         if topic not in self._channels:
-            schema = SCHEMAS.get(topic, _OBJ)
+            schema = SCHEMAS.get(split_topic(topic)[1], _OBJECT)
             schema_id = self._writer.register_schema(
                 name=schema.get("title", topic.strip("/").replace("/", ".")), encoding="jsonschema",
                 data=json.dumps(schema).encode())
@@ -93,9 +53,22 @@ class RunLog:
         return self._channels[topic]
 
     def write(self, topic: str, t: float, message: dict[str, Any]) -> None:
+        """One JSON message; a known topic (after the run prefix) gets its message type's schema."""
         stamp = int(round(t * 1e9))
         self._writer.add_message(self._channel(topic), log_time=stamp, publish_time=stamp,
-                                 data=json.dumps(message, separators=(",", ":"), default=_jsonable).encode())
+                                 data=json.dumps(message, separators=(",", ":")).encode())
+
+    def write_info(self, prefix: str, info: RunInfo) -> None:
+        self.write(prefix.rstrip("/") + RunInfo.TOPIC, 0.0, to_json(info))
+
+    def write_step(self, prefix: str, step: Step) -> None:
+        """Every message of ``step`` on the run's topics, then :meth:`end_step`."""
+        prefix = prefix.rstrip("/")
+        for name, (tp, many) in STEP_MESSAGES.items():
+            value = getattr(step, name)
+            for message in (value if many else [] if value is None else [value]):
+                self.write(prefix + tp.TOPIC, step.t, to_json(message))
+        self.end_step()
 
     def end_step(self) -> None:
         """Push the step to the OS: after this a SIGKILL cannot lose it."""
@@ -114,14 +87,12 @@ class RunLog:
         self.close()
 
 
-def _jsonable(value: Any) -> Any:
-    import numpy as np
-
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    raise TypeError(f"cannot log a {type(value).__name__}")
+def split_topic(topic: str) -> tuple[str, str]:
+    """(run name, topic within the run): ``/puadm/plan`` → ("puadm", "/plan"); no prefix → "run"."""
+    parts = topic.strip("/").split("/")
+    if parts[0] in TOPIC_ROOTS or len(parts) == 1:
+        return "run", "/" + "/".join(parts)
+    return parts[0], "/" + "/".join(parts[1:])
 
 
 def read_log(path: str | Path) -> Iterator[tuple[str, float, dict[str, Any]]]:
@@ -150,3 +121,43 @@ def read_log(path: str | Path) -> Iterator[tuple[str, float, dict[str, Any]]]:
             elif isinstance(record, Message):
                 yield channels[record.channel_id], record.log_time / 1e9, json.loads(record.data)
 
+
+_STEP_TOPICS = {tp.TOPIC: (name, tp, many) for name, (tp, many) in STEP_MESSAGES.items()}
+
+
+def load_runs(path: str | Path) -> dict[str, RunRecord]:
+    """Every run in a log, by name (its topic prefix), with its complete steps in order."""
+    infos: dict[str, RunInfo] = {}
+    steps: dict[str, list[Step]] = {}
+    open_steps: dict[str, dict[str, Any]] = {}   # per run, the fields of the step being read
+
+    def close(run: str) -> None:
+        parts = open_steps.pop(run, None)
+        if parts is not None and all(k in parts for k in ("plan", "vehicle")):
+            steps.setdefault(run, []).append(Step(**parts))
+
+    for topic, t, msg in read_log(path):
+        run, key = split_topic(topic)
+        if key == RunInfo.TOPIC:
+            infos[run] = from_json(RunInfo, msg, source=f"{path}: {topic}")
+            continue
+        if key not in _STEP_TOPICS:
+            continue   # a topic of a later version: not ours to read
+        name, tp, many = _STEP_TOPICS[key]
+        if run in open_steps and open_steps[run]["t"] != t:
+            close(run)
+        parts = open_steps.setdefault(run, {"t": t})
+        value = from_json(tp, msg, source=f"{path}: {topic}")
+        if many:
+            parts.setdefault(name, []).append(value)
+        else:
+            parts[name] = value
+    # A killed run can end mid-step: a step whose plan and vehicle state were not written is dropped.
+    for run in list(open_steps):
+        close(run)
+    missing = sorted(set(steps) - set(infos))
+    if missing:
+        raise InputError(f"run {missing[0]} has no {RunInfo.TOPIC} message", source=str(path))
+    if not steps:
+        raise InputError("the log holds no complete loop step", source=str(path))
+    return {run: RunRecord(run, infos[run], steps.get(run, [])) for run in infos}

@@ -35,10 +35,14 @@ from sotif.planning.objects import PlanningObject
 from sotif.planning.planner import Planner, PlanResult
 from sotif.planning.vehicle import IPHI, IX, IY, IU, VehiclePlant
 from sotif.runtime.faults import FaultInjector
-from sotif.runtime.log import RunLog, image_message
+from sotif.runtime.log import RunLog
 from sotif.runtime.ranging import Ranger, RangedTrack, RangingConfig
-from sotif.runtime.risk import RiskConfig, RiskTerms, Supervisor, perception_risk, ttc_risk
+from sotif.runtime.risk import RiskConfig, RiskTerms, Supervisor, Transition, perception_risk, ttc_risk
 from sotif.runtime.tracking import Tracker, TrackerConfig
+from sotif.scenario.geometry import ego_pose, to_ego
+from sotif.scenario.record import (FRAME_LOST, MEMBER_FAULT, OVER_BUDGET, PERCEPTION_FAILED, PLANNER_FALLBACK,
+                                   ActorState, CompressedImage, Event, Perception, Plan, Risk, StateChange, Step,
+                                   SupervisorState, Timings, Tracks, TrackState, Truth, VehicleState, from_json)
 
 
 class FrameProvider(Protocol):
@@ -75,6 +79,9 @@ class LoopConfig:
 
 @dataclass
 class StepRecord:
+    """One step as the stages left it (live objects); :meth:`OnlineLoop.message` turns it into the
+    step's logged :class:`~sotif.scenario.record.Step`."""
+
     step: int
     t: float
     state: np.ndarray
@@ -85,23 +92,16 @@ class StepRecord:
     target_speed: float
     plan: PlanResult
     timings_ms: dict[str, float]
-    faults: list[str]
-    transition: dict | None
+    faults: list[Event]
+    transition: Transition | None
     planning_objects: list[PlanningObject] = field(default_factory=list)
-    truth: dict | None = None
+    truth: list[ActorState] | None = None
     image: np.ndarray | None = None   # kept only until the step is logged
 
 
 @dataclass
 class RunSummary:
     steps: list[StepRecord] = field(default_factory=list)
-
-
-def _to_ego(state: np.ndarray, x: float, y: float) -> tuple[float, float]:
-    """A road-frame point in the ego body frame: (ahead of the CG, left of it), metres."""
-    dx, dy = x - state[IX], y - state[IY]
-    c, s = math.cos(state[IPHI]), math.sin(state[IPHI])
-    return dx * c + dy * s, -dx * s + dy * c
 
 
 def _external_field(ego_x: float, ego_y: float, objects: Sequence[PlanningObject], config: FieldConfig) -> float:
@@ -119,14 +119,15 @@ class OnlineLoop:
     """Wires the stages; :meth:`run` drives ``steps`` steps and logs every one."""
 
     def __init__(self, *, ensemble: Ensemble, planner: Planner, plant: VehiclePlant, frames: FrameProvider,
-                 camera, lane_offset: float, nominal_speed: float, dt: float, config: LoopConfig = LoopConfig(),
+                 camera, nominal_speed: float, dt: float, config: LoopConfig = LoopConfig(),
                  faults: FaultInjector | None = None, log: RunLog | None = None, topic_prefix: str = "",
-                 truth: Callable[[float], dict] | None = None):
+                 truth: Callable[[float], list[ActorState]] | None = None):
+        """Everything is in the planning frame: ``frames`` renders from a planning-frame ego state,
+        ranging places tracks in it, and ``truth`` gives the actors' true states in it."""
         self.ensemble = ensemble
         self.planner = planner
         self.plant = plant
         self.frames = frames
-        self.lane_offset = lane_offset
         self.dt = dt
         self.config = config
         # The track's level is what PUADM sizes its fields from, so it must use the ensemble's
@@ -144,18 +145,21 @@ class OnlineLoop:
         self.faults.install(ensemble)
 
     # -------------------------------------------------------------------------------- stages
-    def _perceive(self, step: int, image: np.ndarray | None, faults: list[str]) -> EnsembleObjects | None:
+    def _perceive(self, step: int, image: np.ndarray | None, faults: list[Event]) -> EnsembleObjects | None:
         if image is None:
-            faults.append("frame lost or corrupt: tracks coast with growing uncertainty")
+            faults.append(Event.of_fault(FRAME_LOST, "render",
+                                         "frame lost or corrupt: tracks coast with growing uncertainty"))
             return None
         self.faults.set_step(step)
         try:
             dets, member_faults = self.ensemble.tolerant_member_candidates(
                 image, deadline_s=self.budgets.member_deadline_ms / 1e3)
-            faults += [f"member {f.member} {f.kind}: {f.message}" for f in member_faults]
+            faults += [Event.of_fault(MEMBER_FAULT, "perception", f"member {f.member} {f.kind}: {f.message}",
+                                      member=f.member, detail=f.kind) for f in member_faults]
             return self.ensemble.merge(self.ensemble.suppress(dets))
         except Exception as exc:  # noqa: BLE001 - perception must never end the loop
-            faults.append(f"perception failed ({type(exc).__name__}: {exc}); frame treated as lost")
+            faults.append(Event.of_fault(PERCEPTION_FAILED, "perception",
+                                         f"perception failed ({type(exc).__name__}: {exc}); frame treated as lost"))
             return None
 
     def _planning_objects(self, ranged: Sequence[RangedTrack], state: np.ndarray) -> list[PlanningObject]:
@@ -163,17 +167,15 @@ class OnlineLoop:
         out = []
         road = self.planner.road
         for r in ranged:
-            y = r.y - self.lane_offset
-            rel = _to_ego(state, r.x, y)[0]
+            rel = float(to_ego(r.x, r.y, *ego_pose(state))[0])
             if rel < -self._rear - 1.0 or rel > self.config.relevant_ahead_m:
                 continue  # behind the vehicle, or too far to matter within the horizon
-            if not road.right_edge - self.config.relevant_margin_m <= y <= road.left_edge + self.config.relevant_margin_m:
+            if not road.right_edge - self.config.relevant_margin_m <= r.y <= road.left_edge + self.config.relevant_margin_m:
                 continue  # off the road and its shoulders
             # A class the planner has no field for (a user's own taxonomy) is planned as a person,
             # the largest field: the conservative reading of "unknown".
             name = r.track.class_name if r.track.class_name in PESOTIF_CLASSES else "person"
-            out.append(PlanningObject(name, r.x, r.y - self.lane_offset, r.heading, r.speed, r.track.level,
-                                      track_id=r.track.id))
+            out.append(PlanningObject(name, r.x, r.y, r.heading, r.speed, r.track.level, track_id=r.track.id))
         return out
 
     def _risk(self, state: np.ndarray, ranged: Sequence[RangedTrack], objects: Sequence[PlanningObject],
@@ -181,7 +183,7 @@ class OnlineLoop:
         ego_speed = float(state[IU])
         rel = []
         for obj in objects:
-            ahead, left = _to_ego(state, obj.x, obj.y)
+            ahead, left = (float(v) for v in to_ego(obj.x, obj.y, *ego_pose(state)))
             rel.append((ahead - self._rear, left, obj.speed * math.cos(obj.heading)))
         ttc, _ = ttc_risk(ego_speed, rel, self.supervisor.config)
         # A fallback is a planning failure; bounds the plan leans on are a milder sign of strain.
@@ -195,7 +197,7 @@ class OnlineLoop:
     # ---------------------------------------------------------------------------------- step
     def step(self, step: int, state: np.ndarray, previous_plan: PlanResult | None) -> StepRecord:
         t = step * self.dt
-        faults: list[str] = []
+        faults: list[Event] = []
         timings: dict[str, float] = {}
 
         t0 = time.perf_counter()
@@ -213,13 +215,13 @@ class OnlineLoop:
         # Snapshots: the tracker mutates its tracks, the step record must keep this step's values.
         tracks = [copy.copy(tr) for tr in self.tracker.update(objects, t) if tr.confirmed]
         ranged = self.ranger.update([tr for tr in tracks if tr.misses == 0], t, float(state[IX]),
-                                    float(state[IY]) + self.lane_offset, float(state[IPHI]),
+                                    float(state[IY]), float(state[IPHI]),
                                     coasting=[tr for tr in tracks if tr.misses > 0])
         planning_objects = self._planning_objects(ranged, state)
         timings["tracking"] = (time.perf_counter() - t0) * 1e3
 
         terms = self._risk(state, ranged, planning_objects, previous_plan)
-        transition = self.supervisor.step(t, terms, faults)
+        transition = self.supervisor.step(t, terms, [f.message for f in faults])
         target_speed = self.supervisor.target_speed()
 
         t0 = time.perf_counter()
@@ -228,16 +230,16 @@ class OnlineLoop:
             plan = self.planner.step(state, planning_objects, target_speed)
         timings["planning"] = (time.perf_counter() - t0) * 1e3
         if not plan.ok:
-            faults.append(f"planner fallback: {plan.fallback_reason}")
+            faults.append(Event.of_fault(PLANNER_FALLBACK, "planning", f"planner fallback: {plan.fallback_reason}"))
 
         for stage, limit in (("render", self.budgets.render_ms), ("perception", self.budgets.perception_ms),
                              ("tracking", self.budgets.tracking_ms), ("planning", self.budgets.planning_ms)):
             if timings[stage] > limit:
-                faults.append(f"stage {stage} over budget ({timings[stage]:.1f} ms > {limit:.0f} ms)")
-        record = StepRecord(step, t, state.copy(), objects, ranged, terms, self.supervisor.state, target_speed,
-                            plan, timings, faults, transition.record() if transition else None,
-                            planning_objects, self.truth(t) if self.truth else None, image)
-        return record
+                faults.append(Event.of_fault(OVER_BUDGET, stage,
+                                             f"stage {stage} over budget ({timings[stage]:.1f} ms > {limit:.0f} ms)"))
+        return StepRecord(step, t, state.copy(), objects, ranged, terms, self.supervisor.state, target_speed,
+                          plan, timings, faults, transition, planning_objects, self.truth(t) if self.truth else None,
+                          image)
 
     def run(self, steps: int, x0, progress: bool = True, desc: str = "loop") -> RunSummary:
         if steps < 1:
@@ -253,44 +255,28 @@ class OnlineLoop:
             state = self.plant.step(state, plan.command)
             record.timings_ms["plant"] = (time.perf_counter() - t0) * 1e3
             if self.log is not None:
-                self._log(record)
-                self.log.end_step()
+                self.log.write_step(self.prefix, self.message(record))
             record.image = None
         return summary
 
     # ----------------------------------------------------------------------------------- log
-    def _topic(self, name: str) -> str:
-        return f"{self.prefix}{name}"
-
-    def _log(self, r: StepRecord) -> None:
-        log, t = self.log, r.t
+    def message(self, r: StepRecord) -> Step:
+        """The step as the run log keeps it."""
+        image = None
         if r.image is not None:
             ok, jpeg = cv2.imencode(".jpg", r.image, [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality])
-            if ok:
-                log.write(self._topic("/camera/image"), t, image_message(jpeg.tobytes(), t))
-        log.write(self._topic("/perception/objects"), t, {
-            "objects": r.objects.records() if r.objects is not None else [],
-            "class_names": list(self.ensemble.class_names), "members": len(self.ensemble),
-            "lost": r.objects is None})
-        log.write(self._topic("/tracks"), t, {"tracks": [dict(x.track.record(), **x.record()) for x in r.ranged]})
-        log.write(self._topic("/risk"), t, r.risk.record())
-        log.write(self._topic("/state"), t, {"state": r.state_name, "target_speed": r.target_speed,
-                                             "transition": r.transition})
-        p = r.plan
-        log.write(self._topic("/plan"), t, {
-            "status": p.status, "fallback_reason": p.fallback_reason, "force": p.F_xT, "steer": p.delta_f,
-            "solve_ms": p.solve_ms, "solve_cpu_ms": p.solve_cpu_ms, "step_ms": p.step_ms, "cost": p.cost, "cost_terms": p.cost_terms,
-            "constraint_activity": p.constraint_activity,
-            "trajectory": [[round(float(x), 3), round(float(y), 3)] for x, y in p.predicted_states[:, [IX, IY]]]})
-        s = r.state
-        log.write(self._topic("/vehicle"), t, {"t": t, "u": s[0], "v": s[1], "r": s[2], "phi": s[3], "X": s[4],
-                                               "Y": s[5]})
-        log.write(self._topic("/timings"), t, {"stages_ms": {k: round(v, 3) for k, v in r.timings_ms.items()},
-                                               "over_budget": [f for f in r.faults if "over budget" in f]})
-        if r.truth is not None:
-            log.write(self._topic("/truth"), t, r.truth)
-        for fault in r.faults:
-            log.write(self._topic("/events"), t, {"kind": "fault", "message": fault})
-        if r.transition is not None:
-            log.write(self._topic("/events"), t, {"kind": "transition", "message": r.transition["reason"],
-                                                  **r.transition})
+            image = CompressedImage.from_jpeg(jpeg.tobytes(), r.t) if ok else None
+        transition = None if r.transition is None else from_json(StateChange, r.transition.record())
+        events = list(r.faults) + ([] if transition is None else [Event.of_transition(transition)])
+        return Step(
+            t=r.t, image=image,
+            perception=Perception(r.objects.records() if r.objects is not None else [],
+                                  list(self.ensemble.class_names), len(self.ensemble), r.objects is None),
+            tracks=Tracks([from_json(TrackState, {**x.track.record(), **x.record()}) for x in r.ranged]),
+            risk=from_json(Risk, r.risk.record()),
+            state=SupervisorState(r.state_name, float(r.target_speed), transition),
+            plan=Plan.of(r.plan), vehicle=VehicleState.of(r.t, r.state),
+            timings=Timings({k: round(v, 3) for k, v in r.timings_ms.items()},
+                            [e.stage for e in r.faults if e.fault == OVER_BUDGET]),
+            truth=None if r.truth is None else Truth(r.truth),
+            events=events)

@@ -17,6 +17,7 @@ from typing import Sequence
 import numpy as np
 
 from sotif.runtime.tracking import Track
+from sotif.scenario.geometry import from_ego, to_ego
 
 
 @dataclass(frozen=True)
@@ -106,8 +107,7 @@ class Ranger:
             for tr, r, l in zip(tracks, np.asarray(rng, float), np.asarray(lat, float)):
                 if not (np.isfinite(r) and np.isfinite(l)) or r <= 0 or r > c.max_range_m:
                     continue
-                ahead = r + c.camera_ahead_of_cg_m
-                z = np.array([ego_x + ahead * cos_h - l * sin_h, ego_y + ahead * sin_h + l * cos_h])
+                z = np.array(from_ego(r + c.camera_ahead_of_cg_m, l, ego_x, ego_y, ego_heading))
                 sigma_r = max(c.min_sigma_m, r * r / (self.camera.focal * self.camera.mount_height) * c.pixel_sigma)
                 sigma_l = max(c.min_sigma_m, math.hypot(r / self.camera.focal * c.pixel_sigma, l / r * sigma_r))
                 noise = rotation @ np.diag([sigma_r ** 2, sigma_l ** 2]) @ rotation.T
@@ -128,9 +128,8 @@ class Ranger:
                 continue
             kf.predict(t, c.accel_sigma)
             alive.add(tr.id)
-            dx, dy = kf.mean[0] - ego_x, kf.mean[1] - ego_y
-            out.append(self._ranged(tr, kf, dx * cos_h + dy * sin_h - c.camera_ahead_of_cg_m,
-                                    -dx * sin_h + dy * cos_h))
+            ahead, left = to_ego(kf.mean[0], kf.mean[1], ego_x, ego_y, ego_heading)
+            out.append(self._ranged(tr, kf, float(ahead) - c.camera_ahead_of_cg_m, float(left)))
         for dead in set(self._filters) - alive:
             del self._filters[dead]
         return out

@@ -1,8 +1,10 @@
 """Everything a person looks at after a run, rebuilt from the run log alone (``sotif replay``).
 
-From an MCAP log: the Fig. 9 plots of every run in it, the worker's entropy over time (Fig. 5),
-the risk and supervisor-state timeline, the annotated video and a strip of annotated frames, the
-per-planner summary, and one self-contained ``report.html`` holding all of it.
+From the runs of an MCAP log (:func:`sotif.runtime.log.load_runs`): the Fig. 9 plots of every run
+in it, the SOTIF entropy of the scenario's key actors over time (Fig. 5), the risk and
+supervisor-state timeline, the annotated video and a strip of annotated frames, the per-planner
+summary (the scenario's own, :meth:`~sotif.scenario.base.Scenario.summarise`), and one
+self-contained ``report.html`` holding all of it.
 """
 
 from __future__ import annotations
@@ -11,7 +13,6 @@ import base64
 import html
 import io
 import json
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -22,132 +23,39 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402 - the backend must be chosen first
 import numpy as np  # noqa: E402
 
-from sotif.errors import InputError  # noqa: E402
-from sotif.quantify.nms import box_iou  # noqa: E402
 from sotif.perception.render import VideoWriter, draw_objects  # noqa: E402
 from sotif.quantify.types import EnsembleObjects  # noqa: E402
-from sotif.runtime.log import TOPIC_ROOTS, read_log  # noqa: E402
-from sotif.scenario.closed_loop import Trace  # noqa: E402
+from sotif.scenario.base import ReportTable, Scenario  # noqa: E402
 from sotif.scenario.plots import plot_fig9  # noqa: E402
-from sotif.scenario.sanitation import SanitationScenario, summarize  # noqa: E402
+from sotif.scenario.record import RunRecord, to_json  # noqa: E402
+from sotif.scenario.registry import build_scenario  # noqa: E402
+from sotif.scenario.summary import posture_of, track_on  # noqa: E402
 
 STATE_COLOURS = {"nominal": "#2ca02c", "degraded": "#ff7f0e", "minimal_risk": "#d62728"}
-_VEHICLE_KEYS = ("u", "v", "r", "phi", "X", "Y")
+STAGES = ("render", "perception", "tracking", "planning", "plant")
 
 
-@dataclass
-class RunData:
-    """One run's messages, by topic, in step order."""
-
-    name: str
-    info: dict[str, Any] = field(default_factory=dict)
-    t: list[float] = field(default_factory=list)
-    vehicle: list[dict] = field(default_factory=list)
-    plan: list[dict] = field(default_factory=list)
-    state: list[dict] = field(default_factory=list)
-    risk: list[dict] = field(default_factory=list)
-    objects: list[dict] = field(default_factory=list)
-    tracks: list[dict] = field(default_factory=list)
-    truth: list[dict] = field(default_factory=list)
-    images: dict[float, bytes] = field(default_factory=dict)
-    events: list[tuple[float, dict]] = field(default_factory=list)
-    timings: list[dict] = field(default_factory=list)
-
-    @property
-    def steps(self) -> int:
-        return len(self.plan)
-
-    def trace(self) -> Trace:
-        n = self.steps
-        states = np.array([[v[k] for k in _VEHICLE_KEYS] for v in self.vehicle[:n]])
-        commands = np.array([[p["force"], p["steer"]] for p in self.plan[:n]])
-        return Trace(t=np.array(self.t[:n]), states=states, commands=commands, final_state=states[-1],
-                     solve_ms=np.array([p["solve_ms"] for p in self.plan]),
-                     solve_cpu_ms=np.array([p.get("solve_cpu_ms", np.nan) for p in self.plan]),
-                     step_ms=np.array([p["step_ms"] for p in self.plan]), status=[p["status"] for p in self.plan],
-                     fallback_reasons=[p.get("fallback_reason") for p in self.plan], objects=[[] for _ in range(n)],
-                     planner=self.name, solver=self.info.get("solver", ""))
-
-    def scenario(self) -> SanitationScenario:
-        return SanitationScenario.from_mapping(self.info.get("scenario", {}), source=f"run {self.name} info")
+def scenario_of(run: RunRecord) -> Scenario | None:
+    """The scenario a run ran in the synthetic world of (None for recorded frames)."""
+    if run.info.scenario is None:
+        return None
+    return build_scenario(run.info.scenario, run.info.params or {}, source=f"run {run.name} info")
 
 
-def load_runs(path: str | Path) -> dict[str, RunData]:
-    """Group a log's messages by run (the topic prefix, e.g. ``/puadm/...``); only complete steps."""
-    runs: dict[str, RunData] = {}
-    for topic, t, msg in read_log(path):
-        parts = topic.strip("/").split("/")
-        name, rest = ("run", parts) if parts[0] in TOPIC_ROOTS else (parts[0], parts[1:])
-        run = runs.setdefault(name, RunData(name))
-        key = "/".join(rest)
-        if key == "run":
-            run.info = msg
-        elif key == "camera/image":
-            run.images[round(t, 6)] = base64.b64decode(msg["data"])
-        elif key == "perception/objects":
-            run.objects.append(msg)
-        elif key == "tracks":
-            run.tracks.append(msg)
-        elif key == "vehicle":
-            run.t.append(t)
-            run.vehicle.append(msg)
-        elif key == "events":
-            run.events.append((t, msg))
-        elif key in ("plan", "state", "risk", "truth", "timings"):
-            getattr(run, key).append(msg)
-    # A killed run can end mid-step: keep the steps whose plan (logged after the plant step) exists.
-    for run in runs.values():
-        n = min(len(run.plan), len(run.vehicle))
-        for key in ("t", "vehicle", "plan", "state", "risk", "objects", "tracks"):
-            setattr(run, key, getattr(run, key)[:n])
-    if not runs or not any(r.steps for r in runs.values()):
-        raise InputError("the log holds no complete loop step", source=str(path))
-    return runs
-
-
-def worker_track(run: RunData) -> list[dict | None]:
-    """Per step, the track on the worker (best IoU with the rendered worker box), if any."""
-    out: list[dict | None] = []
-    for k in range(run.steps):
-        truth = run.truth[k] if k < len(run.truth) else None
-        tracks = run.tracks[k]["tracks"] if k < len(run.tracks) else []
-        if not truth or truth.get("worker_box") is None or not tracks:
-            out.append(None)
-            continue
-        iou = box_iou(np.array([truth["worker_box"]]), np.array([tr["box"] for tr in tracks]))[0]
-        best = int(np.argmax(iou))
-        out.append(tracks[best] if iou[best] >= 0.2 else None)
-    return out
-
-
-def entropy_by_posture(run: RunData) -> dict[str, dict]:
-    """Mean filtered entropy and traffic-cone share of the worker's track per posture."""
-    rows: dict[str, list[dict]] = {}
-    for k, tr in enumerate(worker_track(run)):
-        if tr is None or k >= len(run.truth) or not run.truth[k]:
-            continue
-        rows.setdefault(run.truth[k]["posture"], []).append(tr)
-    return {p: {"frames": len(v), "mean_filtered_entropy": round(float(np.mean([x["entropy"] for x in v])), 4),
-                "mean_raw_entropy": round(float(np.mean([x["raw_entropy"] for x in v])), 4),
-                "traffic_cone_share": round(float(np.mean([x["class"] == "traffic_cone" for x in v])), 4)}
-            for p, v in rows.items()}
-
-
-def run_summary(run: RunData) -> dict:
-    trace = run.trace()
-    summary: dict[str, Any] = {}
-    if run.info.get("scenario") is not None and run.truth:
-        summary.update(summarize(trace, run.scenario()))
+def run_summary(run: RunRecord) -> dict:
+    scenario = scenario_of(run)
+    has_truth = any(s.truth is not None for s in run.steps)
+    if scenario is not None and has_truth:
+        summary: dict[str, Any] = scenario.summarise(run)
     else:
-        summary.update({"steps": run.steps, "fallback_steps": trace.fallback_steps})
-    faults = [e for _, e in run.events if e.get("kind") == "fault"]
-    summary["transitions"] = [e for _, e in run.events if e.get("kind") == "transition"]
-    summary["fault_events"] = len(faults)
-    summary["final_state"] = run.state[-1]["state"] if run.state else None
-    summary["worker_entropy_by_posture"] = entropy_by_posture(run)
+        summary = {"steps": len(run), "fallback_steps": run.fallback_steps}
+    events = [e for s in run.steps for e in s.events]
+    summary["transitions"] = [to_json(e) for e in events if e.kind == "transition"]
+    summary["fault_events"] = sum(e.kind == "fault" for e in events)
+    summary["final_state"] = run.steps[-1].state.state if run.steps and run.steps[-1].state else None
     stages = {}
-    for stage in ("render", "perception", "tracking", "planning", "plant"):
-        values = [t["stages_ms"][stage] for t in run.timings if stage in t.get("stages_ms", {})]
+    for stage in STAGES:
+        values = [s.timings.stages_ms[stage] for s in run.steps if s.timings and stage in s.timings.stages_ms]
         if values:
             stages[stage] = round(float(np.median(values)), 3)
     summary["stage_ms_median"] = stages
@@ -162,45 +70,57 @@ def _png(fig) -> bytes:
     return buf.getvalue()
 
 
-def entropy_figure(runs: Mapping[str, RunData], thresholds: Sequence[float]) -> bytes:
-    """Fig. 5: the worker's E* over time, raw and filtered, with the posture script shaded."""
+def _whose(scenario: Scenario) -> str:
+    keys = [a for a in scenario.actors(0.0) if a.key]
+    return f"The {keys[0].name}'s" if len(keys) == 1 and keys[0].name else "The key objects'"
+
+
+def entropy_figure(runs: Mapping[str, RunRecord], scenario: Scenario, thresholds: Sequence[float]) -> bytes:
+    """Fig. 5: the key actors' E* over time, raw and filtered, with the first one's posture
+    script shaded."""
     fig, ax = plt.subplots(figsize=(9, 3.6), constrained_layout=True)
     first = next(iter(runs.values()))
-    if first.truth:
-        postures = [tr["posture"] for tr in first.truth]
+    keys = [a for a in scenario.actors(0.0) if a.key]
+    if keys:
+        postures = [posture_of(step, keys[0].ident) for step in first.steps]
+        times = first.t
         start = 0
         for k in range(1, len(postures) + 1):
             if k == len(postures) or postures[k] != postures[start]:
-                ax.axvspan(first.t[start], first.t[min(k, len(first.t) - 1)], alpha=0.08 + 0.08 * (start % 2),
-                           color="gray")
-                ax.text(first.t[start], 0.02, postures[start], transform=ax.get_xaxis_transform(), fontsize=8)
+                if postures[start] is not None:
+                    ax.axvspan(times[start], times[min(k, len(times) - 1)], alpha=0.08 + 0.08 * (start % 2),
+                               color="gray")
+                    ax.text(times[start], 0.02, postures[start], transform=ax.get_xaxis_transform(), fontsize=8)
                 start = k
+    t = np.zeros(0)
     for name, run in runs.items():
-        wt = worker_track(run)
-        t = np.array(run.t)
-        filtered = np.array([np.nan if w is None else w["entropy"] for w in wt])
-        raw = np.array([np.nan if w is None else w["raw_entropy"] for w in wt])
-        line, = ax.plot(t, filtered, lw=2, label=f"{name}: filtered E*")
-        ax.plot(t, raw, lw=0.8, alpha=0.6, color=line.get_color(), label=f"{name}: per-frame E*")
+        t = run.t
+        for actor in keys:
+            tracks = [track_on(step, actor.ident) for step in run.steps]
+            filtered = np.array([np.nan if tr is None else tr.entropy for tr in tracks])
+            raw = np.array([np.nan if tr is None else tr.raw_entropy for tr in tracks])
+            who = name if len(keys) == 1 else f"{name}, {actor.name or actor.cls}"
+            line, = ax.plot(t, filtered, lw=2, label=f"{who}: filtered E*")
+            ax.plot(t, raw, lw=0.8, alpha=0.6, color=line.get_color(), label=f"{who}: per-frame E*")
     for th, label in zip(thresholds, ("θ_lm", "θ_mh")):
         ax.axhline(th, color="k", ls="--", lw=0.8)
         ax.text(t[-1] if len(t) else 0, th, f" {label}", va="bottom", fontsize=8)
-    ax.set(xlabel="t (s)", ylabel="SOTIF entropy E*", title="The worker's SOTIF entropy (cf. Fig. 5)")
+    ax.set(xlabel="t (s)", ylabel="SOTIF entropy E*", title=f"{_whose(scenario)} SOTIF entropy (cf. Fig. 5)")
     ax.legend(fontsize=7, loc="upper left")
     ax.grid(alpha=0.3)
     return _png(fig)
 
 
-def risk_figure(runs: Mapping[str, RunData]) -> bytes:
+def risk_figure(runs: Mapping[str, RunRecord]) -> bytes:
     fig, axes = plt.subplots(len(runs), 1, figsize=(9, 2.4 * len(runs)), constrained_layout=True, squeeze=False)
     for ax, (name, run) in zip(axes[:, 0], runs.items()):
-        t = np.array(run.t)
+        t = run.t
         for key, style in (("overall", dict(color="k", lw=2)), ("inherent", dict(color="tab:purple")),
                            ("external", dict(color="tab:orange"))):
-            ax.plot(t, [r[key] for r in run.risk], label=key, **style)
-        for k, s in enumerate(run.state):
-            if k + 1 < len(t):
-                ax.axvspan(t[k], t[k + 1], color=STATE_COLOURS.get(s["state"], "gray"), alpha=0.15, lw=0)
+            ax.plot(t, [getattr(s.risk, key) if s.risk else np.nan for s in run.steps], label=key, **style)
+        for k, s in enumerate(run.steps):
+            if k + 1 < len(t) and s.state is not None:
+                ax.axvspan(t[k], t[k + 1], color=STATE_COLOURS.get(s.state.state, "gray"), alpha=0.15, lw=0)
         ax.set(ylim=(0, 1.05), ylabel="risk", title=f"{name}: risk and supervisor state "
                                                       "(green nominal, orange degraded, red minimal risk)")
         ax.legend(fontsize=7, loc="upper left")
@@ -208,25 +128,23 @@ def risk_figure(runs: Mapping[str, RunData]) -> bytes:
     return _png(fig)
 
 
-def annotated_frames(run: RunData) -> list[tuple[float, np.ndarray]]:
+def annotated_frames(run: RunRecord) -> list[tuple[float, np.ndarray]]:
     """Every logged camera frame drawn Fig-10 style, with the loop's state in the corner."""
     out = []
-    for k in range(run.steps):
-        t = run.t[k]
-        jpeg = run.images.get(round(t, 6))
-        if jpeg is None:
+    for step in run.steps:
+        if step.image is None or step.perception is None:
             continue
-        image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
-        msg = run.objects[k]
-        objects = EnsembleObjects.from_records(msg["objects"], msg["members"], msg["class_names"],
-                                               num_classes=len(msg["class_names"]))
+        image = cv2.imdecode(np.frombuffer(step.image.jpeg, np.uint8), cv2.IMREAD_COLOR)
+        p = step.perception
+        objects = EnsembleObjects.from_records(p.objects, p.members, p.class_names, num_classes=len(p.class_names))
         picture = draw_objects(image, objects, scale=0.32)
-        state, risk = run.state[k], run.risk[k]
-        text = f"{run.name} t={t:.2f}s {state['state']} R={risk['overall']:.2f} v={run.vehicle[k]['u']:.1f}"
+        state = step.state.state if step.state else "-"
+        risk = step.risk.overall if step.risk else float("nan")
+        text = f"{run.name} t={step.t:.2f}s {state} R={risk:.2f} v={step.vehicle.u:.1f}"
         cv2.rectangle(picture, (0, 0), (picture.shape[1], 14), (0, 0, 0), -1)
         cv2.putText(picture, text, (3, 10), cv2.FONT_HERSHEY_SIMPLEX, 0.33,
                     (255, 255, 255), 1, cv2.LINE_AA)
-        out.append((t, picture))
+        out.append((step.t, picture))
     return out
 
 
@@ -268,25 +186,29 @@ SUMMARY_KEYS = ("max_lateral_offset_m", "min_distance_m", "min_lateral_clearance
                 "solve_ms_median", "solve_ms_p99", "fallback_steps", "fault_events", "final_state")
 
 
-def write_outputs(runs: Mapping[str, RunData], out: Path, *, title: str, cases: Mapping[str, dict] | None = None,
+def write_outputs(runs: Mapping[str, RunRecord], out: Path, *, title: str, cases: Mapping[str, dict] | None = None,
                   case_figures: Mapping[str, Path] | None = None, video: bool = True) -> dict:
     """Plots, annotated video(s), summary.json and report.html under ``out``; returns the summary."""
     out.mkdir(parents=True, exist_ok=True)
+    runs = {name: run for name, run in runs.items() if len(run)}
     summary: dict[str, Any] = {"runs": {name: run_summary(run) for name, run in runs.items()}}
     if cases:
         summary["cases"] = cases
     first = next(iter(runs.values()))
-    thresholds = first.info.get("thresholds", (1.2, 1.6))
+    thresholds = first.info.thresholds or (1.2, 1.6)
     figures: list[tuple[str, bytes]] = []
-    with_scenario = {n: r for n, r in runs.items() if r.info.get("scenario") is not None and r.truth}
+    tables: list[ReportTable] = []
+    with_scenario = {n: r for n, r in runs.items()
+                     if scenario_of(r) is not None and any(s.truth is not None for s in r.steps)}
     if with_scenario:
-        fig9 = plot_fig9({n: r.trace() for n, r in with_scenario.items()}, first.scenario(),
-                         out / "fig9_closed_loop.png", f"{title}: closed loop with the ensemble in the loop",
-                         [(t, p) for t, p in first.info.get("postures", []) if t > 0])
+        scenario = scenario_of(next(iter(with_scenario.values())))
+        fig9 = plot_fig9(with_scenario, scenario, out / "fig9_closed_loop.png",
+                         f"{title}: closed loop with the ensemble in the loop", scenario.markers())
         figures.append(("Fig. 9 (closed loop): trajectory, speed, force, steering", fig9.read_bytes()))
-        entropy_png = entropy_figure(with_scenario, thresholds)
+        entropy_png = entropy_figure(with_scenario, scenario, thresholds)
         (out / "entropy.png").write_bytes(entropy_png)
-        figures.append(("The worker's SOTIF entropy over time (cf. Fig. 5)", entropy_png))
+        figures.append((f"{_whose(scenario)} SOTIF entropy over time (cf. Fig. 5)", entropy_png))
+        tables = scenario.report_tables({n: summary["runs"][n] for n in with_scenario})
     risk_png = risk_figure(runs)
     (out / "risk.png").write_bytes(risk_png)
     figures.append(("Risk and supervisor state", risk_png))
@@ -295,7 +217,7 @@ def write_outputs(runs: Mapping[str, RunData], out: Path, *, title: str, cases: 
         frames = annotated_frames(run)
         if video and frames:
             writer = VideoWriter(out / ("annotated.mp4" if i == 0 else f"annotated-{name}.mp4"),
-                                 fps=1.0 / max(run.info.get("dt", 0.033), 1e-3))
+                                 fps=1.0 / max(run.info.dt, 1e-3))
             for _, picture in frames:
                 writer.write(picture)
             writer.close()
@@ -304,7 +226,8 @@ def write_outputs(runs: Mapping[str, RunData], out: Path, *, title: str, cases: 
             ok, png = cv2.imencode(".png", strip)
             strips.append((f"{name}: annotated frames", png.tobytes()))
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_jsonable) + "\n")
-    (out / "report.html").write_text(_html(title, summary, figures, strips, runs, case_figures or {}), encoding="utf-8")
+    (out / "report.html").write_text(_html(title, summary, figures, strips, runs, case_figures or {}, tables),
+                                     encoding="utf-8")
     return summary
 
 
@@ -314,16 +237,13 @@ def _jsonable(value):
     raise TypeError(type(value).__name__)
 
 
-def _html(title: str, summary: dict, figures, strips, runs: Mapping[str, RunData], case_figures) -> str:
+def _html(title: str, summary: dict, figures, strips, runs: Mapping[str, RunRecord], case_figures,
+          tables: Sequence[ReportTable] = ()) -> str:
     run_rows = [[name] + [s.get(k) for k in SUMMARY_KEYS] for name, s in summary["runs"].items()]
     parts = [f"<h1>{html.escape(title)}</h1>",
              "<h2>Summary</h2>", _table(run_rows, ["run"] + list(SUMMARY_KEYS))]
-    posture_rows = [[name, p, v["frames"], v["mean_filtered_entropy"], v["mean_raw_entropy"], v["traffic_cone_share"]]
-                    for name, s in summary["runs"].items() for p, v in s["worker_entropy_by_posture"].items()]
-    if posture_rows:
-        parts += ["<h2>The worker by posture</h2>",
-                  _table(posture_rows, ["run", "posture", "frames", "mean filtered E*", "mean per-frame E*",
-                                        "share labelled traffic_cone"])]
+    for table in tables:
+        parts += [f"<h2>{html.escape(table.caption)}</h2>", _table(table.rows, table.header)]
     for caption, png in figures:
         parts += [f"<h2>{html.escape(caption)}</h2>", _img_tag(png, caption)]
     for caption, png in strips:
@@ -338,10 +258,10 @@ def _html(title: str, summary: dict, figures, strips, runs: Mapping[str, RunData
                   _table(rows, ["case", "planner"] + list(SUMMARY_KEYS[:7]))]
         for case, path in case_figures.items():
             parts.append(_img_tag(Path(path).read_bytes(), f"case {case}"))
-    events = [(name, t, e) for name, run in runs.items() for t, e in run.events if e.get("kind") == "transition"]
-    faults = {name: sum(1 for _, e in run.events if e.get("kind") == "fault") for name, run in runs.items()}
+    events = [(name, s.t, e) for name, run in runs.items() for s in run.steps for e in s.transitions]
+    faults = {name: sum(len(s.faults) for s in run.steps) for name, run in runs.items()}
     parts += ["<h2>State transitions</h2>",
-              _table([[n, round(t, 3), e.get("from"), e.get("to"), e.get("reason")] for n, t, e in events],
+              _table([[n, round(t, 3), e.source, e.target, e.reason] for n, t, e in events],
                      ["run", "t (s)", "from", "to", "reason"]),
               f"<p>Fault events logged: {html.escape(json.dumps(faults))}</p>"]
     style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}"

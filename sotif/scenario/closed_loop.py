@@ -1,72 +1,54 @@
 """The closed loop, kept apart from the planner and the plant: perception source → planner → plant.
 
-A perception source is any callable ``source(t, ego_state) -> Sequence[PlanningObject]`` (the
-scripted cases here; the ensemble in the runtime). It receives the ego state so that it can model
-what a sensor on the vehicle sees.
+A perception source (:class:`~sotif.scenario.base.PerceptionSource`) is any callable
+``source(t, ego_state) -> Sequence[PlanningObject]``: a scenario's scripted cases here, the
+ensemble in the runtime.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Protocol, Sequence
+from typing import Sequence
 
 import numpy as np
 
-from sotif.planning.objects import PlanningObject
-from sotif.planning.planner import Planner, PlanResult
-from sotif.planning.vehicle import NX, VehiclePlant
+from sotif.planning.mpc import MPCConfig, MPCProblem
+from sotif.planning.planner import PLANNERS, Planner, make_planner
+from sotif.planning.vehicle import VehicleModel, VehiclePlant
+from sotif.scenario.base import PerceptionSource, Scenario, ScriptedPerception
+from sotif.scenario.record import Plan, RunInfo, RunRecord, Step, VehicleState
 
 
-class PerceptionSource(Protocol):
-    def __call__(self, t: float, ego_state: np.ndarray) -> Sequence[PlanningObject]: ...
-
-
-@dataclass
-class Trace:
-    """One closed-loop run. Row k of ``states`` is the state at ``t[k]``, when ``commands[k]`` was
-    planned from ``objects[k]``; ``final_state`` is the state after the last command."""
-
-    t: np.ndarray
-    states: np.ndarray
-    commands: np.ndarray
-    final_state: np.ndarray
-    solve_ms: np.ndarray
-    solve_cpu_ms: np.ndarray
-    step_ms: np.ndarray
-    status: list[str]
-    fallback_reasons: list[str | None]
-    objects: list[list[PlanningObject]] = field(repr=False)
-    planner: str = ""
-    solver: str = ""
-
-    @property
-    def fallback_steps(self) -> int:
-        return sum(s != "ok" for s in self.status)
-
-
-def simulate(planner: Planner, plant: VehiclePlant, source: PerceptionSource, x0, steps: int,
-             target_speed: float | None = None) -> Trace:
-    """Run ``steps`` steps of Δt = ``plant.dt`` from state ``x0``."""
-    dt = plant.dt
+def simulate(planner: Planner, plant: VehiclePlant, source: PerceptionSource, x0, steps: int, info: RunInfo,
+             target_speed: float | None = None) -> RunRecord:
+    """Run ``steps`` steps of Δt = ``plant.dt`` from state ``x0``; the record is named after the planner."""
     x = np.asarray(x0, dtype=float).copy()
-    states = np.zeros((steps, NX))
-    commands = np.zeros((steps, 2))
-    solve_ms = np.zeros(steps)
-    solve_cpu_ms = np.zeros(steps)
-    step_ms = np.zeros(steps)
-    status, reasons, seen = [], [], []
+    record = RunRecord(planner.name, info)
     for k in range(steps):
-        t = k * dt
-        objects = list(source(t, x))
-        result: PlanResult = planner.step(x, objects, target_speed)
-        states[k] = x
-        commands[k] = result.command
-        solve_ms[k] = result.solve_ms
-        solve_cpu_ms[k] = result.solve_cpu_ms
-        step_ms[k] = result.step_ms
-        status.append(result.status)
-        reasons.append(result.fallback_reason)
-        seen.append(objects)
+        t = k * plant.dt
+        result = planner.step(x, list(source(t, x)), target_speed)
+        record.steps.append(Step(t=t, plan=Plan.of(result), vehicle=VehicleState.of(t, x)))
         x = plant.step(x, result.command)
-    return Trace(np.arange(steps) * dt, states, commands, x, solve_ms, solve_cpu_ms, step_ms, status, reasons, seen,
-                 planner.name, planner.solver.name)
+    record.final_state = x
+    return record
+
+
+def make_problem(scenario: Scenario, config: MPCConfig | None = None) -> MPCProblem:
+    return MPCProblem(VehicleModel(dt=scenario.dt), config)
+
+
+def run_case(scenario: Scenario, case: int, planners: Sequence[str] = PLANNERS, solver: str = "realtime",
+             time_budget_s: float | None = None, problem: MPCProblem | None = None) -> dict[str, RunRecord]:
+    """Closed-loop runs of the scenario's scripted case ``case`` for each planner (sharing one MPC
+    problem)."""
+    scripted = scenario.scripted_case(case)
+    problem = problem or make_problem(scenario)
+    plant = VehiclePlant(problem.model.params, scenario.dt)
+    records = {}
+    for name in planners:
+        planner = make_planner(name, solver, road=scenario.road, problem=problem,
+                               target_speed=scenario.ego_speed, time_budget_s=time_budget_s)
+        planner.prepare((0, 1))
+        source = ScriptedPerception(scenario, scripted.report, problem.model.params)
+        info = RunInfo(name, planner.solver.name, scenario.dt, scenario.name, scenario.params())
+        records[name] = simulate(planner, plant, source, scenario.initial_state(), scenario.steps, info)
+    return records

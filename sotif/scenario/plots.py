@@ -12,40 +12,47 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402 - the backend must be chosen first
 
 from sotif.planning.vehicle import IU, IX, IY  # noqa: E402
-from sotif.scenario.closed_loop import Trace  # noqa: E402
-from sotif.scenario.sanitation import Case, SanitationScenario  # noqa: E402
+from sotif.scenario.base import Scenario, ScriptedCase  # noqa: E402
+from sotif.scenario.record import RunRecord  # noqa: E402
 
 _STYLE = {"baseline": dict(color="tab:blue", label="MPC-YOLO (baseline)"),
           "puadm": dict(color="tab:red", label="PUADM")}
+_ACTOR_COLOURS = ("tab:green", "tab:olive", "tab:cyan", "tab:brown")
 
 
-def plot_case(traces: Mapping[str, Trace], scenario: SanitationScenario, case: Case, path: str | Path) -> Path:
-    """One figure for one case with every planner in ``traces``; returns the written path."""
-    switch = case.switch_time(scenario)
-    markers = [] if switch is None else [(switch, f"class switch ({case.first_class} → {case.second_class})")]
-    return plot_fig9(traces, scenario, path, f"Case {case.number}: {case.description}", markers)
+def plot_case(records: Mapping[str, RunRecord], scenario: Scenario, case: ScriptedCase, path: str | Path) -> Path:
+    """One figure for one scripted case with every planner in ``records``; returns the written path."""
+    return plot_fig9(records, scenario, path, f"Case {case.number}: {case.description}", case.markers)
 
 
-def plot_fig9(traces: Mapping[str, Trace], scenario: SanitationScenario, path: str | Path, title: str,
+def plot_fig9(records: Mapping[str, RunRecord], scenario: Scenario, path: str | Path, title: str,
               markers: Sequence[tuple[float, str]] = ()) -> Path:
     """Fig. 9's four panels (trajectory, longitudinal velocity, longitudinal force, steering angle)
-    for every run in ``traces``, with vertical ``markers`` (time, label); returns the written path."""
+    for every run in ``records``, the scenario's key actors' paths, and vertical ``markers``
+    (time, label); returns the written path."""
     fig, axes = plt.subplots(4, 1, figsize=(8, 10), constrained_layout=True)
     traj, speed, force, steer = axes
     road = scenario.road
-    x_end = max(float(tr.final_state[IX]) for tr in traces.values())
+    x_end = max(float(r.last_state[IX]) for r in records.values())
     for y in (road.right_edge, road.left_edge):
         traj.axhline(y, color="black", lw=1.2)
     for lane in range(1, road.lanes):
         traj.axhline(road.right_edge + lane * road.lane_width, color="gray", lw=1, ls="--")
-    wx, wy = scenario.worker_position(next(iter(traces.values())).t)
-    traj.plot(wx, wy, color="tab:green", lw=3, alpha=0.6, label="sanitation worker")
-    for name, tr in traces.items():
+    trails: dict[int, list] = {}   # each key actor's states over the run
+    for t in next(iter(records.values())).t:
+        for actor in scenario.actors(float(t)):
+            if actor.key:
+                trails.setdefault(actor.ident, []).append(actor)
+    for colour, trail in zip(_ACTOR_COLOURS, trails.values()):
+        traj.plot([a.x for a in trail], [a.y for a in trail], color=colour, lw=3, alpha=0.6,
+                  label=trail[0].name or trail[0].cls)
+    for name, r in records.items():
         style = _STYLE.get(name, dict(label=name))
-        traj.plot(tr.states[:, IX], tr.states[:, IY], **style)
-        speed.plot(tr.t, tr.states[:, IU], **style)
-        force.plot(tr.t, tr.commands[:, 0], **style)
-        steer.plot(tr.t, tr.commands[:, 1], **style)
+        states, commands = r.states, r.commands
+        traj.plot(states[:, IX], states[:, IY], **style)
+        speed.plot(r.t, states[:, IU], **style)
+        force.plot(r.t, commands[:, 0], **style)
+        steer.plot(r.t, commands[:, 1], **style)
     traj.set(xlim=(0, x_end), xlabel="X (m)", ylabel="Y (m)")
     traj.set_title(textwrap.fill(title, 90), fontsize=10)
     speed.set(ylabel="u (m/s)")

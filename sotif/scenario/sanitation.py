@@ -1,36 +1,46 @@
-"""The sanitation-worker scenario of Section V.B and its four perception cases (Fig. 9).
+"""The sanitation-worker scenario of Section V.B, its four perception cases (Fig. 9) and its world.
 
 A straight two-lane road (the ego vehicle in the right lane, centred on Y = 0, Y to the left), the
 ego vehicle at 15 m/s, a sanitation worker ``x0`` = 30 m ahead and ``y0`` = 1 m to the right of
 the lane centre, walking forward at 1 m/s; Δt = 0.033 s (Table II). The perception input is
 scripted per case; class switches happen at a fixed time, when the nominal (constant-speed) ego
 vehicle would be ``switch_gap_m`` behind the worker, so both planners get the same stream.
+
+Rendered, the worker changes posture on a script (upright with the back to the vehicle, then
+bending and squatting over the work, as the tester did in the paper's videos), which is what makes
+the built-in ensemble uncertain (the paper's Fig. 5); cones on the shoulder beyond the right road
+edge make "traffic cone" a plausible label.
 """
 
 from __future__ import annotations
 
-import json
-import math
-from dataclasses import dataclass, fields
-from pathlib import Path
-from typing import Mapping, Sequence
+from dataclasses import dataclass
+from typing import ClassVar, Mapping
 
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.planning.field import Road
-from sotif.planning.mpc import MPCConfig, MPCProblem
-from sotif.planning.objects import PlanningObject
-from sotif.planning.planner import PLANNERS, make_planner
-from sotif.planning.vehicle import IPHI, IX, IY, VehicleModel, VehicleParams, VehiclePlant
-from sotif.scenario.closed_loop import Trace, simulate
+from sotif.planning.vehicle import VehicleParams
+from sotif.scenario.base import LaneScenario, ReportTable, ScriptedCase
+from sotif.scenario.record import ActorState, RunRecord
+from sotif.scenario.summary import entropy_by_posture
+from sotif.synth.world import CONE_SIZE, POSTURES
 
-EVASION_THRESHOLD_M = 0.1   # lateral offset from the lane centre that counts as evading
+WORKER = 1                      # the worker's actor ident
+FIRST_SHOULDER_CONE = 10        # the first shoulder cone's ident
+
+# (start time s, posture)
+DEFAULT_POSTURES: tuple[tuple[float, str], ...] = ((0.0, "back"), (0.6, "bending"), (1.2, "squatting"))
+SHOULDER_CONES_X: tuple[float, ...] = (18.0, 26.0, 42.0, 50.0)
+SHOULDER_CONE_OUTSIDE_M = 0.6   # beyond the right road edge
 
 
 @dataclass(frozen=True)
-class SanitationScenario:
+class SanitationScenario(LaneScenario):
     """Table II's scenario; every field can be overridden (SI units)."""
+
+    name: ClassVar[str] = "sanitation-worker"
+    title: ClassVar[str] = "the sanitation worker"
 
     ego_speed: float = 15.0        # v_e, m/s (also the MPC's reference speed)
     x0: float = 30.0               # worker ahead of the ego CG at t = 0, m
@@ -40,60 +50,35 @@ class SanitationScenario:
     dt: float = 0.033              # Δt, s
     duration: float = 5.0          # s
     worker_radius: float = 0.3     # body radius for clearance and collision, m
+    postures: tuple[tuple[float, str], ...] = DEFAULT_POSTURES   # the rendered worker's script
+    shoulder_cones: bool = True
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise InputError(f"scenario parameter {f.name} must be a finite number, got {value!r}")
-            object.__setattr__(self, f.name, float(value))
-        if self.ego_speed < 0:
-            raise InputError(f"ego speed must be >= 0 m/s, got {self.ego_speed}")
+        super().__post_init__()
         if self.worker_speed < 0:
             raise InputError(f"worker speed must be >= 0 m/s, got {self.worker_speed}")
         if self.ego_speed <= self.worker_speed:
             raise InputError(f"ego speed ({self.ego_speed} m/s) must exceed the worker's ({self.worker_speed} m/s) "
                              "for the ego vehicle to reach the worker")
-        if self.lane_width <= 0:
-            raise InputError(f"lane width must be > 0 m, got {self.lane_width}")
         if self.x0 <= 0:
             raise InputError(f"worker distance x0 must be > 0 m, got {self.x0}")
-        for name in ("dt", "duration"):
-            if getattr(self, name) <= 0:
-                raise InputError(f"{name} must be > 0 s, got {getattr(self, name)}")
         if self.worker_radius < 0:
             raise InputError(f"worker radius must be >= 0 m, got {self.worker_radius}")
-
-    @classmethod
-    def from_mapping(cls, values: Mapping, source: str = "scenario config") -> "SanitationScenario":
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise InputError(f"unknown scenario parameter(s) {', '.join(unknown)} "
-                             f"(expected {', '.join(sorted(known))})", source=source)
-        return cls(**values)
-
-    @classmethod
-    def from_file(cls, path: str | Path, overrides: Mapping | None = None) -> "SanitationScenario":
-        """A JSON object of scenario fields; ``overrides`` (e.g. from the command line) win."""
-        path = Path(path)
+        if not isinstance(self.shoulder_cones, bool):
+            raise InputError(f"shoulder_cones must be true or false, got {self.shoulder_cones!r}")
         try:
-            values = json.loads(path.read_text())
-        except OSError as exc:
-            raise InputError(f"cannot read scenario config: {exc.strerror}", source=str(path)) from None
-        except json.JSONDecodeError as exc:
-            raise InputError(f"not valid JSON ({exc.msg})", source=str(path), line=exc.lineno) from None
-        if not isinstance(values, dict):
-            raise InputError("scenario config must be a JSON object", source=str(path))
-        return cls.from_mapping({**values, **(overrides or {})}, source=str(path))
-
-    @property
-    def road(self) -> Road:
-        return Road(lane_width=self.lane_width, lanes=2)
-
-    @property
-    def steps(self) -> int:
-        return math.ceil(self.duration / self.dt - 1e-9)
+            postures = tuple((float(t), str(p)) for t, p in self.postures)
+        except (TypeError, ValueError):
+            raise InputError("the posture script must be a list of [start time s, posture]") from None
+        if not postures or postures[0][0] > 0.0:
+            raise InputError("the posture script must start at t = 0")
+        times = [t for t, _ in postures]
+        if times != sorted(times):
+            raise InputError("posture script times must increase")
+        for _, posture in postures:
+            if posture not in POSTURES:
+                raise InputError(f"unknown posture {posture!r}; expected one of {', '.join(POSTURES)}")
+        object.__setattr__(self, "postures", postures)
 
     def worker_position(self, t) -> tuple[np.ndarray, np.ndarray]:
         t = np.asarray(t, dtype=float)
@@ -103,8 +88,53 @@ class SanitationScenario:
         """When the nominal ego vehicle (at ``ego_speed``) is ``gap`` metres behind the worker."""
         return max(self.x0 - gap, 0.0) / (self.ego_speed - self.worker_speed)
 
-    def initial_state(self) -> np.ndarray:
-        return np.array([self.ego_speed, 0.0, 0.0, 0.0, 0.0, 0.0])
+    def posture_at(self, t: float) -> str:
+        current = self.postures[0][1]
+        for start, posture in self.postures:
+            if t >= start:
+                current = posture
+        return current
+
+    def actors(self, t: float) -> list[ActorState]:
+        wx, wy = self.worker_position(t)
+        actors = [ActorState(WORKER, "person", float(wx), float(wy), speed=self.worker_speed,
+                             radius=self.worker_radius, key=True, name="sanitation worker",
+                             posture=self.posture_at(t), look="sanitation")]
+        if self.shoulder_cones:
+            y = self.road.right_edge - SHOULDER_CONE_OUTSIDE_M
+            actors += [ActorState(FIRST_SHOULDER_CONE + i, "traffic_cone", x, y, radius=CONE_SIZE[0] / 2)
+                       for i, x in enumerate(SHOULDER_CONES_X)]
+        return actors
+
+    # --------------------------------------------------------------------------- open loop
+    @property
+    def case_numbers(self) -> tuple[int, ...]:
+        return tuple(CASES)
+
+    def scripted_case(self, number: int) -> ScriptedCase:
+        case = get_case(number)
+        switch = case.switch_time(self)
+        markers = () if switch is None else ((switch, f"class switch ({case.first_class} → {case.second_class})"),)
+        return ScriptedCase(case.number, case.description, lambda t, actor: (case.class_at(t, self), case.level),
+                            markers, case_summary(self, case))
+
+    # --------------------------------------------------------------------------------- run
+    def markers(self) -> list[tuple[float, str]]:
+        return [(t, posture) for t, posture in self.postures if t > 0]
+
+    def summarise(self, record: RunRecord, vehicle: VehicleParams | None = None) -> dict:
+        summary = super().summarise(record, vehicle)
+        if record.with_perception():
+            summary["worker_entropy_by_posture"] = entropy_by_posture(record, WORKER)
+        return summary
+
+    def report_tables(self, summaries: Mapping[str, dict]) -> list[ReportTable]:
+        rows = [[name, p, v["frames"], v["mean_filtered_entropy"], v["mean_raw_entropy"], v["traffic_cone_share"]]
+                for name, s in summaries.items() for p, v in s.get("worker_entropy_by_posture", {}).items()]
+        if not rows:
+            return []
+        return [ReportTable("The worker by posture", ("run", "posture", "frames", "mean filtered E*",
+                                                      "mean per-frame E*", "share labelled traffic_cone"), rows)]
 
 
 @dataclass(frozen=True)
@@ -141,102 +171,6 @@ def get_case(number) -> Case:
         return CASES[int(number)]
     except (KeyError, TypeError, ValueError):
         raise InputError(f"unknown case {number!r} (expected one of {', '.join(map(str, CASES))})") from None
-
-
-class ScriptedPerception:
-    """The perception stream of one case: the worker's true position with the scripted class and
-    level, reported until the worker is behind the ego vehicle's rear end (a forward sensor with a
-    tracker that holds the object while it is alongside)."""
-
-    def __init__(self, scenario: SanitationScenario, case: Case, vehicle: VehicleParams | None = None):
-        self.scenario = scenario
-        self.case = case
-        self._rear = (vehicle or VehicleParams()).length / 2
-
-    def __call__(self, t: float, ego_state) -> list[PlanningObject]:
-        sc = self.scenario
-        wx, wy = sc.worker_position(t)
-        if wx + sc.worker_radius < ego_state[IX] - self._rear:
-            return []
-        return [PlanningObject(self.case.class_at(t, sc), float(wx), float(wy), 0.0, sc.worker_speed,
-                               self.case.level, track_id=1)]
-
-
-# ---------------------------------------------------------------------------------- running
-def make_problem(scenario: SanitationScenario, config: MPCConfig | None = None) -> MPCProblem:
-    return MPCProblem(VehicleModel(dt=scenario.dt), config)
-
-
-def run_case(scenario: SanitationScenario, case: Case, planners: Sequence[str] = PLANNERS,
-             solver: str = "realtime", time_budget_s: float | None = None,
-             problem: MPCProblem | None = None) -> dict[str, Trace]:
-    """Closed-loop runs of ``case`` for each planner (sharing one MPC problem)."""
-    problem = problem or make_problem(scenario)
-    plant = VehiclePlant(problem.model.params, scenario.dt)
-    traces = {}
-    for name in planners:
-        planner = make_planner(name, solver, road=scenario.road, problem=problem,
-                               target_speed=scenario.ego_speed, time_budget_s=time_budget_s)
-        planner.prepare((0, 1))
-        source = ScriptedPerception(scenario, case, problem.model.params)
-        traces[name] = simulate(planner, plant, source, scenario.initial_state(), scenario.steps)
-    return traces
-
-
-# ---------------------------------------------------------------------------------- metrics
-def _ego_frame(trace: Trace, scenario: SanitationScenario) -> tuple[np.ndarray, np.ndarray]:
-    """The worker's position in the ego body frame at every step."""
-    wx, wy = scenario.worker_position(trace.t)
-    dx, dy = wx - trace.states[:, IX], wy - trace.states[:, IY]
-    phi = trace.states[:, IPHI]
-    return dx * np.cos(phi) + dy * np.sin(phi), -dx * np.sin(phi) + dy * np.cos(phi)
-
-
-def _quantile(values: np.ndarray, q: float) -> float:
-    return round(float(np.percentile(values, q)), 4) if len(values) else None
-
-
-def summarize(trace: Trace, scenario: SanitationScenario, vehicle: VehicleParams | None = None) -> dict:
-    """The per-planner numbers of ``summary.json`` (distances in m, times in s and ms).
-
-    ``min_distance_m`` is between the ego body (a rectangle) and the worker's body (a disc), 0 on
-    contact; ``min_lateral_clearance_m`` is the lateral gap between the two bodies while they
-    overlap along the road (negative: they overlap laterally too), null if they never do;
-    ``evasion_onset_s`` is when the lateral offset first exceeds 0.1 m, null if it never does.
-    """
-    vehicle = vehicle or VehicleParams()
-    half_l, half_w = vehicle.length / 2, vehicle.width / 2
-    radius = scenario.worker_radius
-    along, across = _ego_frame(trace, scenario)
-    outside = np.hypot(np.maximum(np.abs(along) - half_l, 0.0), np.maximum(np.abs(across) - half_w, 0.0))
-    alongside = np.abs(along) <= half_l + radius
-    gaps = np.abs(across[alongside]) - half_w - radius
-    offset = trace.states[:, IY] - scenario.road.lane_centre(0)
-    evading = np.flatnonzero(np.abs(offset) > EVASION_THRESHOLD_M)
-    wx, _ = scenario.worker_position(trace.t)
-    passed = np.flatnonzero(trace.states[:, IX] >= wx)
-    return {
-        "max_lateral_offset_m": round(float(np.abs(offset).max()), 4),
-        "min_distance_m": round(float(max(outside.min() - radius, 0.0)), 4),
-        "min_lateral_clearance_m": round(float(gaps.min()), 4) if gaps.size else None,
-        "evasion_onset_s": round(float(trace.t[evading[0]]), 4) if evading.size else None,
-        "collision": bool((outside < radius).any()),
-        "solve_ms_median": _quantile(trace.solve_ms, 50),
-        "solve_ms_p99": _quantile(trace.solve_ms, 99),
-        "step_ms_median": _quantile(trace.step_ms, 50),
-        "step_ms_p99": _quantile(trace.step_ms, 99),
-        "lateral_offset_at_pass_m": round(float(offset[passed[0]]), 4) if passed.size else None,
-        "pass_time_s": round(float(trace.t[passed[0]]), 4) if passed.size else None,
-        "fallback_steps": trace.fallback_steps,
-        "steps": len(trace.t),
-        "solver": trace.solver,
-    }
-
-
-def max_lateral_deviation(a: Trace, b: Trace) -> float:
-    """Largest lateral distance between two runs on the same time grid."""
-    n = min(len(a.t), len(b.t))
-    return float(np.abs(a.states[:n, IY] - b.states[:n, IY]).max())
 
 
 def case_summary(scenario: SanitationScenario, case: Case) -> dict:

@@ -6,8 +6,10 @@ import pytest
 from sotif.cli import main
 from sotif.errors import InputError
 from sotif.planning.vehicle import IX
-from sotif.scenario.sanitation import (CASES, SanitationScenario, ScriptedPerception, make_problem,
-                                       max_lateral_deviation, run_case)
+from sotif.scenario.base import ScriptedPerception
+from sotif.scenario.closed_loop import make_problem, run_case
+from sotif.scenario.record import max_lateral_deviation
+from sotif.scenario.sanitation import CASES, SanitationScenario
 
 REQUIRED = ("max_lateral_offset_m", "min_distance_m", "min_lateral_clearance_m", "evasion_onset_s", "collision",
             "solve_ms_median", "solve_ms_p99")
@@ -77,7 +79,7 @@ def test_puadm_never_collides(summaries):
 
 def test_case4_trajectories_within_10_cm():
     sc = SanitationScenario()
-    traces = run_case(sc, CASES[4])
+    traces = run_case(sc, 4)
     assert max_lateral_deviation(traces["baseline"], traces["puadm"]) < 0.1
 
 
@@ -89,8 +91,8 @@ def problem():
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_realtime_solver_within_5cm_of_reference(case, problem):
     sc = SanitationScenario()
-    rt = run_case(sc, CASES[case], solver="realtime", problem=problem)
-    ref = run_case(sc, CASES[case], solver="reference", problem=problem)
+    rt = run_case(sc, case, solver="realtime", problem=problem)
+    ref = run_case(sc, case, solver="reference", problem=problem)
     for planner in rt:
         assert ref[planner].fallback_steps == 0
         assert max_lateral_deviation(rt[planner], ref[planner]) < 0.05
@@ -98,7 +100,7 @@ def test_realtime_solver_within_5cm_of_reference(case, problem):
 
 def test_scripted_perception_switches_class_and_drops_the_worker_once_behind():
     sc = SanitationScenario()
-    source = ScriptedPerception(sc, CASES[1])
+    source = ScriptedPerception(sc, sc.scripted_case(1).report)
     switch = CASES[1].switch_time(sc)
     assert switch == pytest.approx((30.0 - 15.0) / 14.0)
     ego = np.array([15.0, 0, 0, 0, 0, 0])

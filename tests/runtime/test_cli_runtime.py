@@ -7,8 +7,7 @@ import time
 import cv2
 import pytest
 
-from sotif.runtime.log import read_log
-from sotif.runtime.report import load_runs
+from sotif.runtime.log import load_runs, read_log
 
 
 def sotif(*args, **kwargs):
@@ -40,7 +39,7 @@ def test_sigkill_mid_run_loses_at_most_the_last_step(person_model, tmp_path):
     assert len(complete) >= 12 and len(step_times) - len(complete) <= 1
     assert complete == step_times[:len(complete)]           # every step but the last is whole
     runs = load_runs(log)                                   # and the report still reads it
-    assert runs["puadm"].steps >= len(complete)
+    assert len(runs["puadm"]) >= len(complete)
 
 
 def test_run_writes_log_report_video_and_summary(person_model, tmp_path):

@@ -3,8 +3,8 @@
 import pytest
 
 from sotif.perception.ensemble import Ensemble
-from sotif.runtime.log import RunLog
-from sotif.runtime.report import load_runs, run_summary
+from sotif.runtime.log import RunLog, load_runs
+from sotif.runtime.report import run_summary
 from sotif.runtime.session import RunOptions, run_loop
 
 

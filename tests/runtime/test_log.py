@@ -6,11 +6,13 @@ from sotif.runtime.log import RunLog, read_log
 
 def test_round_trip_and_truncated_tail(tmp_path):
     path = tmp_path / "run.mcap"
+    step_ends = []   # file size once each step is flushed: the steps a cut after it must keep
     with RunLog(path) as log:
         for i in range(50):
             log.write("/vehicle", i * 0.033, {"t": i * 0.033, "X": float(i)})
             log.write("/state", i * 0.033, {"state": "nominal"})
             log.end_step()
+            step_ends.append(path.stat().st_size)
     messages = list(read_log(path))
     assert len(messages) == 100 and messages[-2][2]["X"] == 49.0
     data = path.read_bytes()
@@ -19,6 +21,8 @@ def test_round_trip_and_truncated_tail(tmp_path):
         partial = list(read_log(tmp_path / "cut.mcap"))
         xs = [m["X"] for topic, _, m in partial if topic == "/vehicle"]
         assert xs == [float(i) for i in range(len(xs))]      # a clean prefix, nothing garbled
+        whole = sum(end <= cut for end in step_ends)
+        assert whole >= 20 and len(xs) >= whole              # ... holding every step on disk before the cut
 
 
 def test_bad_paths(tmp_path):

@@ -9,9 +9,8 @@ from sotif.runtime.loop import Budgets, LoopConfig
 from sotif.runtime.risk import MINIMAL_RISK, RiskConfig
 from sotif.runtime.session import RunOptions, run_loop
 from sotif.scenario.sanitation import SanitationScenario
-from sotif.scenario.world import SanitationWorld
 
-SHORT = SanitationWorld(scenario=SanitationScenario(duration=0.5))   # 16 steps
+SHORT = SanitationScenario(duration=0.5)   # 16 steps
 # Budgets no shared CI machine can overrun, so only the injected faults are faults; a test that
 # checks one budget tightens just that one.
 RELAXED = dict(render_ms=1e4, perception_ms=1e4, tracking_ms=1e4, planning_ms=1e4, member_deadline_ms=1e4)
@@ -21,7 +20,7 @@ def run(model, tmp_path, faults=(), risk=RiskConfig(), budgets=Budgets(**RELAXED
     ensemble = Ensemble.from_paths([model] * members)
     path = tmp_path / "run.mcap"
     with RunLog(path) as log:
-        summary = run_loop(ensemble, RunOptions(world=SHORT, faults=tuple(Fault.parse(f) for f in faults),
+        summary = run_loop(ensemble, RunOptions(scenario=SHORT, faults=tuple(Fault.parse(f) for f in faults),
                                                 loop=LoopConfig(risk=risk, budgets=budgets), progress=False),
                            log, "/puadm")
     events = [m for topic, _, m in read_log(path) if topic == "/puadm/events"]
@@ -29,7 +28,7 @@ def run(model, tmp_path, faults=(), risk=RiskConfig(), budgets=Budgets(**RELAXED
 
 
 def faults_at(summary, step):
-    return summary.steps[step].faults
+    return [f.message for f in summary.steps[step].faults]
 
 
 def test_a_clean_run_has_no_faults_and_logs_every_step(person_model, tmp_path):
@@ -117,7 +116,7 @@ def test_one_thresholds_value_drives_every_level(person_model, tmp_path, thresho
     ensemble = Ensemble.from_paths([person_model] * 3, config=PostprocessConfig(thresholds=thresholds))
     path = tmp_path / "run.mcap"
     with RunLog(path) as log:
-        summary = run_loop(ensemble, RunOptions(world=SHORT, loop=LoopConfig(budgets=Budgets(**RELAXED)),
+        summary = run_loop(ensemble, RunOptions(scenario=SHORT, loop=LoopConfig(budgets=Budgets(**RELAXED)),
                                                 progress=False),
                            log, "/puadm")
     planned = [o for s in summary.steps for o in s.planning_objects]

@@ -1,0 +1,235 @@
+"""What a scenario is: the :class:`Scenario` protocol, and :class:`LaneScenario`, a base for scenarios
+on the straight synthetic road that supplies everything but the actors and the scripted cases.
+
+Two frames meet here. The planning frame has the ego lane centred on Y = 0 (the planner's
+:class:`~sotif.planning.field.Road`); the synthetic world's road is centred on y = 0 with lanes
+counted from the right (:class:`~sotif.synth.world.Road`). A scenario states its actors in the
+planning frame and alone knows the shift to the world (:meth:`Scenario.to_world`), so the loop,
+the log, the report and the plots never see it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import typing
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Callable, ClassVar, Mapping, Protocol, Sequence
+
+import numpy as np
+
+from sotif.errors import InputError
+from sotif.planning.field import Road
+from sotif.planning.objects import PlanningObject
+from sotif.planning.vehicle import IX, VehicleParams
+from sotif.scenario.record import ActorState, RunRecord
+from sotif.scenario.summary import clearance_summary
+from sotif.synth import world as synth
+
+
+class PerceptionSource(Protocol):
+    """What the planner is told each step; it gets the ego state, to model a sensor on the vehicle."""
+
+    def __call__(self, t: float, ego_state: np.ndarray) -> Sequence[PlanningObject]: ...
+
+
+# What scripted perception reports about one key actor at time t: (class name, eq 5 level).
+Report = Callable[[float, ActorState], tuple[str, int]]
+
+
+@dataclass(frozen=True)
+class ScriptedCase:
+    """An open-loop case: what scripted perception reports, the moments worth marking on the time
+    plots (time, label), and what ``summary.json`` records about the case."""
+
+    number: int
+    description: str
+    report: Report
+    markers: tuple[tuple[float, str], ...] = ()
+    summary: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ReportTable:
+    """A table a scenario adds to the run report."""
+
+    caption: str
+    header: tuple[str, ...]
+    rows: list[list[Any]]
+
+
+class Scenario(Protocol):
+    """Everything the simulation, the online loop, the log, the report and the benchmarks ask of a
+    scenario. Positions are in the planning frame; build one with
+    :func:`sotif.scenario.registry.build_scenario`."""
+
+    name: ClassVar[str]                  # the registered name (``sotif run --scenario NAME``)
+    title: ClassVar[str]                 # for people: "the sanitation worker"
+    dt: float                            # Δt, s
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any], source: str = "scenario config") -> "Scenario":
+        """Validated parameters → scenario; bad ones raise InputError naming ``source`` and the key."""
+
+    def params(self) -> dict[str, Any]:
+        """The parameters as JSON values: ``from_mapping(params())`` rebuilds the scenario."""
+
+    @property
+    def steps(self) -> int: ...
+
+    @property
+    def road(self) -> Road: ...
+
+    @property
+    def ego_speed(self) -> float:
+        """The nominal speed (the planners' reference), m/s."""
+
+    def initial_state(self) -> np.ndarray: ...
+
+    def actors(self, t: float) -> list[ActorState]:
+        """Every actor's true state at ``t``; ``key`` marks those the summary is about."""
+
+    # --- open loop: scripted perception
+    @property
+    def case_numbers(self) -> tuple[int, ...]: ...
+
+    def scripted_case(self, number: int) -> ScriptedCase:
+        """Case ``number``; an unknown one raises InputError."""
+
+    # --- the rendered world
+    @property
+    def world_road(self) -> synth.Road: ...
+
+    def world_actors(self, t: float) -> list[synth.Actor]:
+        """What the synthetic camera sees at ``t``, in the world frame."""
+
+    def to_world(self, x, y) -> tuple:
+        """Planning-frame points in the world frame."""
+
+    # --- a run
+    def markers(self) -> list[tuple[float, str]]:
+        """Moments of the scenario's own script worth marking on a closed-loop run's time plots."""
+
+    def summarise(self, record: RunRecord, vehicle: VehicleParams | None = None) -> dict[str, Any]:
+        """The numbers ``summary.json`` holds for one run of this scenario."""
+
+    def report_tables(self, summaries: Mapping[str, dict]) -> list[ReportTable]:
+        """Tables the run report adds, from the runs' summaries (by run name)."""
+
+
+class ScriptedPerception:
+    """The perception stream of a scripted case: every key actor at its true position with the
+    class and level ``report`` gives, until it is behind the ego vehicle's rear end (a forward
+    sensor with a tracker that holds the object while it is alongside)."""
+
+    def __init__(self, scenario: Scenario, report: Report, vehicle: VehicleParams | None = None):
+        self.scenario = scenario
+        self.report = report
+        self._rear = (vehicle or VehicleParams()).length / 2
+
+    def __call__(self, t: float, ego_state) -> list[PlanningObject]:
+        out = []
+        for actor in self.scenario.actors(t):
+            if not actor.key or actor.x + actor.radius < ego_state[IX] - self._rear:
+                continue
+            cls, level = self.report(t, actor)
+            out.append(PlanningObject(cls, actor.x, actor.y, actor.heading, actor.speed, level, track_id=actor.ident))
+        return out
+
+
+@dataclass(frozen=True)
+class LaneScenario:
+    """Base of a scenario on the synthetic straight road: a frozen dataclass of its parameters.
+
+    A subclass adds its parameters as fields (it needs ``ego_speed``, ``lane_width``, ``dt`` and
+    ``duration``), sets ``name`` and ``title`` and implements :meth:`actors`, :attr:`case_numbers` and
+    :meth:`scripted_case`; it may extend :meth:`__post_init__` (calling this one first) with its own
+    checks. Every ``float`` field must be a finite number.
+    """
+
+    name: ClassVar[str] = ""
+    title: ClassVar[str] = ""
+    lanes: ClassVar[int] = 2             # the ego vehicle drives in the rightmost
+
+    def __post_init__(self) -> None:
+        hints = typing.get_type_hints(type(self))
+        for f in fields(self):
+            if hints[f.name] is not float:
+                continue
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise InputError(f"scenario parameter {f.name} must be a finite number, got {value!r}")
+            object.__setattr__(self, f.name, float(value))
+        if self.ego_speed < 0:
+            raise InputError(f"ego speed must be >= 0 m/s, got {self.ego_speed}")
+        if self.lane_width <= 0:
+            raise InputError(f"lane width must be > 0 m, got {self.lane_width}")
+        for name in ("dt", "duration"):
+            if getattr(self, name) <= 0:
+                raise InputError(f"{name} must be > 0 s, got {getattr(self, name)}")
+
+    # ----------------------------------------------------------------------------- parameters
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any], source: str = "scenario config"):
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise InputError(f"unknown scenario parameter(s) {', '.join(unknown)} "
+                             f"(expected {', '.join(sorted(known))})", source=source)
+        return cls(**values)
+
+    @classmethod
+    def from_file(cls, path: str | Path, overrides: Mapping[str, Any] | None = None):
+        """A JSON object of scenario parameters; ``overrides`` (e.g. from the command line) win."""
+        path = Path(path)
+        try:
+            values = json.loads(path.read_text())
+        except OSError as exc:
+            raise InputError(f"cannot read scenario config: {exc.strerror}", source=str(path)) from None
+        except json.JSONDecodeError as exc:
+            raise InputError(f"not valid JSON ({exc.msg})", source=str(path), line=exc.lineno) from None
+        if not isinstance(values, dict):
+            raise InputError("scenario config must be a JSON object", source=str(path))
+        return cls.from_mapping({**values, **(overrides or {})}, source=str(path))
+
+    def params(self) -> dict[str, Any]:
+        return json.loads(json.dumps(asdict(self)))
+
+    # ------------------------------------------------------------------------------- planning
+    @property
+    def road(self) -> Road:
+        return Road(lane_width=self.lane_width, lanes=self.lanes)
+
+    @property
+    def steps(self) -> int:
+        return math.ceil(self.duration / self.dt - 1e-9)
+
+    def initial_state(self) -> np.ndarray:
+        return np.array([self.ego_speed, 0.0, 0.0, 0.0, 0.0, 0.0])
+
+    # -------------------------------------------------------------------------- rendered world
+    @property
+    def world_road(self) -> synth.Road:
+        return synth.Road(lanes=self.lanes, lane_width=self.lane_width)
+
+    def to_world(self, x, y) -> tuple:
+        return x, y + self.world_road.lane_centre(0)
+
+    def world_actors(self, t: float) -> list[synth.Actor]:
+        out = []
+        for a in self.actors(t):
+            x, y = self.to_world(a.x, a.y)
+            out.append(synth.Actor(a.cls, x, y, heading=a.heading, posture=a.posture or "facing",
+                                   look=a.look or "casual", ident=a.ident))
+        return out
+
+    # ------------------------------------------------------------------------------------ run
+    def markers(self) -> list[tuple[float, str]]:
+        return []
+
+    def summarise(self, record: RunRecord, vehicle: VehicleParams | None = None) -> dict[str, Any]:
+        return clearance_summary(record, self, vehicle)
+
+    def report_tables(self, summaries: Mapping[str, dict]) -> list[ReportTable]:
+        return []

@@ -1,0 +1,495 @@
+"""One record of a run: typed messages per step, the shape every stage writes and reads.
+
+A closed-loop simulation (:func:`sotif.scenario.closed_loop.simulate`), the online loop and a
+run log read back all give a :class:`RunRecord`: a :class:`RunInfo` and one :class:`Step` per
+planning step. Each message is a dataclass that names its log topic; the JSON schemas, the log
+writer and the log reader (:mod:`sotif.runtime.log`) are derived from these definitions by
+:func:`json_schema`, :func:`to_json` and :func:`from_json`, so nothing here is written twice.
+
+Field metadata: ``"json"`` renames a field in the JSON form (``class``, ``from`` are Python
+keywords); ``"schema"`` adds JSON-schema keywords. A field whose default is ``None`` is left out of
+the JSON form while it is ``None``.
+"""
+
+from __future__ import annotations
+
+import base64
+import functools
+import numbers
+import types
+import typing
+from dataclasses import MISSING, dataclass, field, fields, is_dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+
+from sotif.errors import InputError
+from sotif.planning.planner import PlanResult
+from sotif.planning.vehicle import IX, IY, NX
+
+JSON = dict[str, Any]
+
+
+# ------------------------------------------------------------------------------------ codec
+@functools.cache
+def _hints(cls) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _json_name(f) -> str:
+    return f.metadata.get("json", f.name)
+
+
+def _required(f) -> bool:
+    return f.default is MISSING and f.default_factory is MISSING
+
+
+def _optional_inner(tp) -> Any | None:
+    """``X`` of ``X | None``, else None."""
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1 and len(typing.get_args(tp)) == 2:
+            return args[0]
+    return None
+
+
+def _type_schema(tp) -> JSON:
+    inner = _optional_inner(tp)
+    if inner is not None:
+        schema = _type_schema(inner)
+        return {**schema, "type": [schema["type"], "null"]} if "type" in schema else {}
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is list:
+        return {"type": "array", "items": _type_schema(args[0])}
+    if origin is dict:
+        values = _type_schema(args[1])
+        return {"type": "object", **({"additionalProperties": values} if values else {})}
+    if is_dataclass(tp):
+        return _object_schema(tp)
+    return {bool: {"type": "boolean"}, int: {"type": "integer"}, float: {"type": "number"},
+            str: {"type": "string"}}.get(tp, {})
+
+
+def _object_schema(cls) -> JSON:
+    hints = _hints(cls)
+    fs = fields(cls)
+    return {"type": "object",
+            "properties": {_json_name(f): {**_type_schema(hints[f.name]), **f.metadata.get("schema", {})}
+                           for f in fs},
+            "required": [_json_name(f) for f in fs if _required(f)]}
+
+
+def json_schema(cls) -> JSON:
+    """The JSON schema of a message type (its title is the type's ``TITLE``)."""
+    return {"title": cls.TITLE, **_object_schema(cls)}
+
+
+def to_json(message) -> JSON:
+    """A message as plain JSON values."""
+    out = {}
+    for f in fields(message):
+        value = getattr(message, f.name)
+        if value is None and f.default is None:
+            continue
+        out[_json_name(f)] = _encode(value)
+    return out
+
+
+def _encode(value):
+    if is_dataclass(value):
+        return to_json(value)
+    if isinstance(value, (list, tuple)):
+        return [_encode(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _encode(v) for k, v in value.items()}
+    return value
+
+
+def from_json(cls, data: Any, source: str = "message"):
+    """Inverse of :func:`to_json`; keys the type does not know are ignored. Numpy scalars become
+    Python values, so a stage's own record (``Track.record()``, ...) converts the same way."""
+    try:
+        return _decode(cls, data)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"malformed {getattr(cls, 'TITLE', cls.__name__)} message ({exc})", source=source) from None
+
+
+def _decode(tp, value):
+    inner = _optional_inner(tp)
+    if inner is not None:
+        return None if value is None else _decode(inner, value)
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is list:
+        if not isinstance(value, list):
+            raise TypeError(f"expected a list, got {type(value).__name__}")
+        return [_decode(args[0], v) for v in value]
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise TypeError(f"expected an object, got {type(value).__name__}")
+        return {k: _decode(args[1], v) for k, v in value.items()}
+    if is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise TypeError(f"expected an object, got {type(value).__name__}")
+        hints, kwargs = _hints(tp), {}
+        for f in fields(tp):
+            name = _json_name(f)
+            if name in value:
+                kwargs[f.name] = _decode(hints[f.name], value[name])
+            elif _required(f):
+                raise KeyError(name)
+        return tp(**kwargs)
+    if tp is bool:
+        if not isinstance(value, (bool, np.bool_)):
+            raise TypeError(f"expected true or false, got {value!r}")
+        return bool(value)
+    if tp in (int, float):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral if tp is int else numbers.Real):
+            raise TypeError(f"expected {'an integer' if tp is int else 'a number'}, got {value!r}")
+        return tp(value)
+    if tp is str and not isinstance(value, str):
+        raise TypeError(f"expected a string, got {value!r}")
+    return value
+
+
+# --------------------------------------------------------------------------------- messages
+@dataclass(frozen=True)
+class ActorState:
+    """An actor's true state at one time, in the planning frame (m, rad, m/s).
+
+    ``key`` marks the scenario's key objects, the ones its summary is about; ``name`` is what
+    plots call them. ``box`` (xyxy px) and ``hard`` (the PeSOTIF key flag of its label) are what
+    the rendered frame showed of it, when perception ran on a rendered frame.
+    """
+
+    ident: int
+    cls: str
+    x: float
+    y: float
+    heading: float = 0.0
+    speed: float = 0.0
+    radius: float = 0.0
+    key: bool = False
+    name: str = ""
+    posture: str | None = None
+    look: str | None = None
+    box: list[float] | None = None
+    hard: bool | None = None
+
+
+@dataclass
+class VehicleState:
+    TOPIC: ClassVar[str] = "/vehicle"
+    TITLE: ClassVar[str] = "sotif.VehicleState"
+
+    t: float
+    u: float
+    v: float
+    r: float
+    phi: float
+    X: float
+    Y: float
+
+    @classmethod
+    def of(cls, t: float, state) -> "VehicleState":
+        return cls(float(t), *(float(v) for v in state))
+
+    @property
+    def state(self) -> np.ndarray:
+        return np.array([self.u, self.v, self.r, self.phi, self.X, self.Y])
+
+
+@dataclass
+class Plan:
+    TOPIC: ClassVar[str] = "/plan"
+    TITLE: ClassVar[str] = "sotif.Plan"
+
+    status: str
+    fallback_reason: str | None
+    force: float
+    steer: float
+    solve_ms: float
+    solve_cpu_ms: float
+    step_ms: float
+    cost: float
+    cost_terms: dict[str, float]
+    constraint_activity: float
+    trajectory: list[list[float]]    # the predicted (X, Y), m
+
+    @classmethod
+    def of(cls, p: PlanResult) -> "Plan":
+        return cls(p.status, p.fallback_reason, float(p.F_xT), float(p.delta_f), float(p.solve_ms),
+                   float(p.solve_cpu_ms), float(p.step_ms), float(p.cost),
+                   {k: float(v) for k, v in p.cost_terms.items()}, float(p.constraint_activity),
+                   [[round(float(x), 3), round(float(y), 3)] for x, y in p.predicted_states[:, [IX, IY]]])
+
+    @property
+    def command(self) -> np.ndarray:
+        return np.array([self.force, self.steer])
+
+
+@dataclass
+class Perception:
+    TOPIC: ClassVar[str] = "/perception/objects"
+    TITLE: ClassVar[str] = "sotif.EnsembleObjects"
+
+    objects: list[dict[str, Any]]   # EnsembleObjects.records()
+    class_names: list[str]
+    members: int
+    lost: bool                      # no usable frame: the tracks coasted
+
+
+@dataclass
+class TrackState:
+    """A confirmed track and where ranging places it (road frame)."""
+
+    id: int
+    box: list[float]
+    class_name: str = field(metadata={"json": "class"})
+    confidence: float
+    entropy: float                  # filtered E*
+    raw_entropy: float              # E* of the last matched object
+    level: int
+    detected: int
+    members: int
+    hits: int
+    misses: int
+    confirmed: bool
+    born: float
+    x: float
+    y: float
+    vx: float
+    vy: float
+    range: float
+    lateral: float
+
+
+@dataclass
+class Tracks:
+    TOPIC: ClassVar[str] = "/tracks"
+    TITLE: ClassVar[str] = "sotif.Tracks"
+
+    tracks: list[TrackState]
+
+
+@dataclass
+class Risk:
+    TOPIC: ClassVar[str] = "/risk"
+    TITLE: ClassVar[str] = "sotif.Risk"
+
+    inherent: float
+    external: float
+    overall: float
+    terms: dict[str, float]
+
+
+@dataclass
+class StateChange:
+    """A supervisor transition."""
+
+    t: float
+    source: str = field(metadata={"json": "from"})
+    target: str = field(metadata={"json": "to"})
+    reason: str
+
+
+@dataclass
+class SupervisorState:
+    TOPIC: ClassVar[str] = "/state"
+    TITLE: ClassVar[str] = "sotif.SupervisorState"
+
+    state: str
+    target_speed: float
+    transition: StateChange | None
+
+
+@dataclass
+class Timings:
+    TOPIC: ClassVar[str] = "/timings"
+    TITLE: ClassVar[str] = "sotif.StageTimings"
+
+    stages_ms: dict[str, float]
+    over_budget: list[str]          # the stages over their budget this step
+
+
+# Fault kinds (``Event.fault``): what went wrong, whatever the message says.
+MEMBER_FAULT = "member"             # with ``member`` and ``detail`` (raised, invalid_output, deadline)
+FRAME_LOST = "frame_lost"
+PERCEPTION_FAILED = "perception_failed"
+PLANNER_FALLBACK = "planner_fallback"
+OVER_BUDGET = "over_budget"
+
+
+@dataclass
+class Event:
+    """A fault (``kind`` "fault": ``fault``, ``stage``, maybe ``member``/``detail``) or a supervisor
+    transition (``kind`` "transition": ``t``, ``from``, ``to``, ``reason``); ``message`` is for people."""
+
+    TOPIC: ClassVar[str] = "/events"
+    TITLE: ClassVar[str] = "sotif.Event"
+
+    kind: str
+    message: str
+    fault: str | None = None
+    stage: str | None = None
+    member: int | None = None
+    detail: str | None = None
+    t: float | None = None
+    source: str | None = field(default=None, metadata={"json": "from"})
+    target: str | None = field(default=None, metadata={"json": "to"})
+    reason: str | None = None
+
+    @classmethod
+    def of_fault(cls, fault: str, stage: str, message: str, member: int | None = None,
+                 detail: str | None = None) -> "Event":
+        return cls("fault", message, fault=fault, stage=stage, member=member, detail=detail)
+
+    @classmethod
+    def of_transition(cls, transition: StateChange) -> "Event":
+        return cls("transition", transition.reason, t=transition.t, source=transition.source,
+                   target=transition.target, reason=transition.reason)
+
+
+@dataclass
+class Truth:
+    TOPIC: ClassVar[str] = "/truth"
+    TITLE: ClassVar[str] = "sotif.GroundTruth"
+
+    actors: list[ActorState]
+
+
+@dataclass
+class Timestamp:
+    sec: int
+    nsec: int
+
+
+@dataclass
+class CompressedImage:
+    """foxglove.CompressedImage, so Foxglove shows the camera."""
+
+    TOPIC: ClassVar[str] = "/camera/image"
+    TITLE: ClassVar[str] = "foxglove.CompressedImage"
+
+    timestamp: Timestamp
+    frame_id: str
+    format: str
+    data: str = field(metadata={"schema": {"contentEncoding": "base64"}})
+
+    @classmethod
+    def from_jpeg(cls, data: bytes, t: float, frame_id: str = "camera") -> "CompressedImage":
+        sec = int(t)
+        return cls(Timestamp(sec, int(round((t - sec) * 1e9))), frame_id, "jpeg", base64.b64encode(data).decode("ascii"))
+
+    @property
+    def jpeg(self) -> bytes:
+        return base64.b64decode(self.data)
+
+
+@dataclass
+class RunInfo:
+    """What a run was: written once, before its first step."""
+
+    TOPIC: ClassVar[str] = "/run"
+    TITLE: ClassVar[str] = "sotif.RunInfo"
+
+    planner: str
+    solver: str
+    dt: float
+    scenario: str | None             # registered name; None for recorded frames
+    params: dict[str, Any] | None    # the scenario's parameters
+    source: str | None = None        # recorded frames instead of the synthetic world
+    thresholds: list[float] = field(default_factory=list)
+    members: list[str] = field(default_factory=list)
+    class_names: list[str] = field(default_factory=list)
+    faults: list[dict[str, Any]] = field(default_factory=list)   # injected
+
+
+@dataclass(kw_only=True)
+class Step:
+    """One planning step at time ``t``: the state then, and what each stage made of it. The field
+    order is the order a log writes them: the plan and the vehicle state come late, so a step cut
+    short by a kill lacks them and is dropped as a whole."""
+
+    t: float
+    image: CompressedImage | None = None
+    perception: Perception | None = None
+    tracks: Tracks | None = None
+    risk: Risk | None = None
+    state: SupervisorState | None = None
+    plan: Plan
+    vehicle: VehicleState
+    timings: Timings | None = None
+    truth: Truth | None = None
+    events: list[Event] = field(default_factory=list)
+
+    @property
+    def faults(self) -> list[Event]:
+        return [e for e in self.events if e.kind == "fault"]
+
+    @property
+    def transitions(self) -> list[Event]:
+        return [e for e in self.events if e.kind == "transition"]
+
+
+def _step_messages() -> dict[str, tuple[type, bool]]:
+    out = {}
+    for f in fields(Step):
+        tp = _hints(Step)[f.name]
+        tp = _optional_inner(tp) or tp
+        if typing.get_origin(tp) is list:
+            out[f.name] = (typing.get_args(tp)[0], True)
+        elif is_dataclass(tp):
+            out[f.name] = (tp, False)
+    return out
+
+
+# The Step fields that hold messages, in log order: field name -> (message type, a list of them?).
+STEP_MESSAGES: dict[str, tuple[type, bool]] = _step_messages()
+MESSAGE_TYPES: tuple[type, ...] = (RunInfo, *(tp for tp, _ in STEP_MESSAGES.values()))
+
+
+@dataclass
+class RunRecord:
+    """One run (a planner's closed loop): its info and its steps in order; ``final_state`` is the
+    state after the last step's command where it is known (a log keeps the states planned from)."""
+
+    name: str
+    info: RunInfo
+    steps: list[Step] = field(default_factory=list)
+    final_state: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.steps)
+
+    @property
+    def t(self) -> np.ndarray:
+        return np.array([s.t for s in self.steps])
+
+    @property
+    def states(self) -> np.ndarray:
+        return np.array([s.vehicle.state for s in self.steps]).reshape(-1, NX)
+
+    @property
+    def last_state(self) -> np.ndarray:
+        return self.final_state if self.final_state is not None else self.states[-1]
+
+    @property
+    def commands(self) -> np.ndarray:
+        return np.array([s.plan.command for s in self.steps]).reshape(-1, 2)
+
+    def plan_values(self, name: str) -> np.ndarray:
+        """A numeric field of every step's plan (``solve_ms``, ``step_ms``, ...)."""
+        return np.array([getattr(s.plan, name) for s in self.steps], dtype=float)
+
+    @property
+    def fallback_steps(self) -> int:
+        return sum(s.plan.status != "ok" for s in self.steps)
+
+    def with_perception(self) -> bool:
+        return any(s.tracks is not None for s in self.steps)
+
+
+def max_lateral_deviation(a: RunRecord, b: RunRecord) -> float:
+    """Largest lateral distance between two runs on the same time grid."""
+    n = min(len(a), len(b))
+    return float(np.abs(a.states[:n, IY] - b.states[:n, IY]).max())
