@@ -34,5 +34,5 @@ def run_demo(out: str | Path, make_ensemble: Callable[[], Ensemble], *, options:
         summary = run_experiment(scenario, number, ("baseline", "puadm"), out / "cases" / f"case{number}")
         case_summaries[str(number)] = summary
         case_figures[str(number)] = out / "cases" / f"case{number}" / summary["figure"]
-    return write_outputs(load_runs(out / "run.mcap"), out, title=f"sotif: {scenario.title}, closed loop", cases=case_summaries,
-                         case_figures=case_figures)
+    return write_outputs(load_runs(out / "run.mcap"), out, title=f"sotif: {scenario.title}, closed loop",
+                         cases=case_summaries, case_figures=case_figures)

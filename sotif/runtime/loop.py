@@ -170,7 +170,8 @@ class OnlineLoop:
             rel = float(to_ego(r.x, r.y, *ego_pose(state))[0])
             if rel < -self._rear - 1.0 or rel > self.config.relevant_ahead_m:
                 continue  # behind the vehicle, or too far to matter within the horizon
-            if not road.right_edge - self.config.relevant_margin_m <= r.y <= road.left_edge + self.config.relevant_margin_m:
+            margin = self.config.relevant_margin_m
+            if not road.right_edge - margin <= r.y <= road.left_edge + margin:
                 continue  # off the road and its shoulders
             # A class the planner has no field for (a user's own taxonomy) is planned as a person,
             # the largest field: the conservative reading of "unknown".

@@ -72,6 +72,10 @@ class Scenario(Protocol):
     def from_mapping(cls, values: Mapping[str, Any], source: str = "scenario config") -> "Scenario":
         """Validated parameters → scenario; bad ones raise InputError naming ``source`` and the key."""
 
+    @classmethod
+    def from_file(cls, path: str | Path, overrides: Mapping[str, Any] | None = None) -> "Scenario":
+        """A JSON object of parameters; ``overrides`` (e.g. from the command line) win."""
+
     def params(self) -> dict[str, Any]:
         """The parameters as JSON values: ``from_mapping(params())`` rebuilds the scenario."""
 

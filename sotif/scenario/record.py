@@ -143,7 +143,8 @@ def _decode(tp, value):
             raise TypeError(f"expected true or false, got {value!r}")
         return bool(value)
     if tp in (int, float):
-        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral if tp is int else numbers.Real):
+        kind = numbers.Integral if tp is int else numbers.Real
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, kind):
             raise TypeError(f"expected {'an integer' if tp is int else 'a number'}, got {value!r}")
         return tp(value)
     if tp is str and not isinstance(value, str):
@@ -378,7 +379,8 @@ class CompressedImage:
     @classmethod
     def from_jpeg(cls, data: bytes, t: float, frame_id: str = "camera") -> "CompressedImage":
         sec = int(t)
-        return cls(Timestamp(sec, int(round((t - sec) * 1e9))), frame_id, "jpeg", base64.b64encode(data).decode("ascii"))
+        return cls(Timestamp(sec, int(round((t - sec) * 1e9))), frame_id, "jpeg",
+                   base64.b64encode(data).decode("ascii"))
 
     @property
     def jpeg(self) -> bytes:
@@ -485,7 +487,8 @@ class RunRecord:
     def fallback_steps(self) -> int:
         return sum(s.plan.status != "ok" for s in self.steps)
 
-    def with_perception(self) -> bool:
+    @property
+    def has_perception(self) -> bool:
         return any(s.tracks is not None for s in self.steps)
 
 

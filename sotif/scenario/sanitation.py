@@ -124,7 +124,7 @@ class SanitationScenario(LaneScenario):
 
     def summarise(self, record: RunRecord, vehicle: VehicleParams | None = None) -> dict:
         summary = super().summarise(record, vehicle)
-        if record.with_perception():
+        if record.has_perception:
             summary["worker_entropy_by_posture"] = entropy_by_posture(record, WORKER)
         return summary
 

@@ -31,3 +31,79 @@ def test_bad_paths(tmp_path):
     (tmp_path / "x.mcap").write_text("not an mcap file at all")
     with pytest.raises(InputError, match="not an MCAP file"):
         list(read_log(tmp_path / "x.mcap"))
+
+
+# ------------------------------------------------------------------------ typed run record
+def _step(t, **extra):
+    from sotif.scenario.record import Plan, Step, VehicleState
+
+    plan = Plan("ok", None, 10.0, 0.01, 1.0, 0.9, 1.2, 3.5, {"tracking": 3.5}, 0.0, [[0.0, 0.0], [0.5, 0.0]])
+    return Step(t=t, plan=plan, vehicle=VehicleState(t, 15.0, 0.0, 0.0, 0.0, 15.0 * t, 0.0), **extra)
+
+
+def test_schemas_follow_the_message_types():
+    from sotif.runtime.log import SCHEMAS
+    from sotif.scenario.record import MESSAGE_TYPES, Event, Tracks, json_schema
+
+    assert set(SCHEMAS) == {tp.TOPIC for tp in MESSAGE_TYPES} and "/perception/members" not in SCHEMAS
+    track = json_schema(Tracks)["properties"]["tracks"]["items"]
+    assert track["properties"]["class"] == {"type": "string"} and "class" in track["required"]
+    event = json_schema(Event)
+    assert event["required"] == ["kind", "message"] and event["properties"]["from"]["type"] == ["string", "null"]
+    assert SCHEMAS["/camera/image"]["properties"]["data"]["contentEncoding"] == "base64"
+
+
+def test_messages_round_trip_and_bad_ones_name_the_topic():
+    from sotif.scenario.record import ActorState, Event, StateChange, Truth, from_json, to_json
+
+    event = Event.of_transition(StateChange(1.5, "nominal", "degraded", "risk"))
+    assert to_json(event) == {"kind": "transition", "message": "risk", "t": 1.5, "from": "nominal",
+                              "to": "degraded", "reason": "risk"}   # unset optional fields are left out
+    assert from_json(Event, to_json(event)) == event
+    truth = Truth([ActorState(1, "person", 30.0, -1.0, key=True, posture="back", box=[1.0, 2.0, 3.0, 4.0])])
+    assert from_json(Truth, to_json(truth)) == truth
+    with pytest.raises(InputError, match="/x/truth.*malformed sotif.GroundTruth"):
+        from_json(Truth, {"actors": [{"ident": "one", "cls": "person", "x": 0, "y": 0}]}, source="/x/truth")
+    with pytest.raises(InputError, match="'message'"):
+        from_json(Event, {"kind": "fault"})
+
+
+def test_steps_written_under_a_prefix_come_back_as_the_same_run(tmp_path):
+    from mcap.reader import make_reader
+
+    from sotif.runtime.log import load_runs
+    from sotif.scenario.record import Event, Risk, RunInfo, Timings, to_json
+
+    info = RunInfo("puadm", "realtime", 0.033, "sanitation-worker", {"duration": 0.1})
+    steps = [_step(k * 0.033, timings=Timings({"render": 1.0}, []),
+                   events=[Event.of_fault("over_budget", "tracking", "slow")] * (k == 1)) for k in range(3)]
+    path = tmp_path / "run.mcap"
+    with RunLog(path) as log:
+        log.write_info("/puadm", info)
+        for step in steps:
+            log.write_step("/puadm", step)
+        log.write("/puadm/risk", 0.099, to_json(Risk(0.1, 0.0, 0.1, {})))   # a step cut short by a kill
+    runs = load_runs(path)
+    assert list(runs) == ["puadm"] and runs["puadm"].info == info and runs["puadm"].steps == steps
+    assert runs["puadm"].steps[1].faults[0].stage == "tracking"
+    with open(path, "rb") as f:   # each channel carries its message type's schema, prefix or not
+        reader = make_reader(f)
+        titles = {c.topic: reader.get_summary().schemas[c.schema_id].name
+                  for c in reader.get_summary().channels.values()}
+    assert titles["/puadm/plan"] == "sotif.Plan" and titles["/puadm/run"] == "sotif.RunInfo"
+
+
+def test_a_log_without_complete_steps_is_an_input_error(tmp_path):
+    from sotif.runtime.log import load_runs
+    from sotif.scenario.record import Risk, RunInfo, to_json
+
+    path = tmp_path / "run.mcap"
+    with RunLog(path) as log:
+        log.write_info("/puadm", RunInfo("puadm", "realtime", 0.033, None, None))
+        log.write("/puadm/risk", 0.0, to_json(Risk(0.1, 0.0, 0.1, {})))
+    with pytest.raises(InputError, match="no complete loop step"):
+        load_runs(path)
+    with RunLog(path) as log:
+        log.write("/puadm/vehicle", 0.0, {"t": 0.0, "X": 0.0})
+    with pytest.raises(InputError, match="/puadm/vehicle: malformed sotif.VehicleState message"):
+        load_runs(path)
