@@ -35,17 +35,17 @@ class PerceptionSource(Protocol):
 
 
 # What scripted perception reports about one key actor at time t: (class name, eq 5 level).
-Report = Callable[[float, ActorState], tuple[str, int]]
+Label = Callable[[float, ActorState], tuple[str, int]]
 
 
 @dataclass(frozen=True)
 class ScriptedCase:
-    """An open-loop case: what scripted perception reports, the moments worth marking on the time
-    plots (time, label), and what ``summary.json`` records about the case."""
+    """An open-loop case: what scripted perception reports (``label``), the moments worth marking on
+    the time plots (time, text), and what ``summary.json`` records about the case."""
 
     number: int
     description: str
-    report: Report
+    label: Label
     markers: tuple[tuple[float, str], ...] = ()
     summary: Mapping[str, Any] = field(default_factory=dict)
 
@@ -124,12 +124,12 @@ class Scenario(Protocol):
 
 class ScriptedPerception:
     """The perception stream of a scripted case: every key actor at its true position with the
-    class and level ``report`` gives, until it is behind the ego vehicle's rear end (a forward
+    class and level ``label`` gives, until it is behind the ego vehicle's rear end (a forward
     sensor with a tracker that holds the object while it is alongside)."""
 
-    def __init__(self, scenario: Scenario, report: Report, vehicle: VehicleParams | None = None):
+    def __init__(self, scenario: Scenario, label: Label, vehicle: VehicleParams | None = None):
         self.scenario = scenario
-        self.report = report
+        self.label = label
         self._rear = (vehicle or VehicleParams()).length / 2
 
     def __call__(self, t: float, ego_state) -> list[PlanningObject]:
@@ -137,7 +137,7 @@ class ScriptedPerception:
         for actor in self.scenario.actors(t):
             if not actor.key or actor.x + actor.radius < ego_state[IX] - self._rear:
                 continue
-            cls, level = self.report(t, actor)
+            cls, level = self.label(t, actor)
             out.append(PlanningObject(cls, actor.x, actor.y, actor.heading, actor.speed, level, track_id=actor.ident))
         return out
 

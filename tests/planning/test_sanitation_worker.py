@@ -100,7 +100,7 @@ def test_realtime_solver_within_5cm_of_reference(case, problem):
 
 def test_scripted_perception_switches_class_and_drops_the_worker_once_behind():
     sc = SanitationScenario()
-    source = ScriptedPerception(sc, sc.scripted_case(1).report)
+    source = ScriptedPerception(sc, sc.scripted_case(1).label)
     switch = CASES[1].switch_time(sc)
     assert switch == pytest.approx((30.0 - 15.0) / 14.0)
     ego = np.array([15.0, 0, 0, 0, 0, 0])
