@@ -12,9 +12,8 @@ from sotif.runtime.log import RunLog, read_log
 from sotif.runtime.loop import Budgets, LoopConfig
 from sotif.runtime.session import RunOptions, run_loop
 from sotif.scenario.sanitation import SanitationScenario
-from sotif.scenario.world import SanitationWorld
 
-SHORT = SanitationWorld(scenario=SanitationScenario(duration=0.5))   # 16 steps
+SHORT = SanitationScenario(duration=0.5)   # 16 steps
 RELAXED = LoopConfig(budgets=Budgets(render_ms=1e4, perception_ms=1e4, tracking_ms=1e4, planning_ms=1e4,
                                      member_deadline_ms=1e4))
 IMAGE = np.zeros((192, 320, 3), np.uint8)
@@ -74,16 +73,16 @@ def test_an_mpc_failure_tightens_the_budget_of_its_steps_only():
 
 def test_one_ensemble_serves_runs_with_different_faults(ensemble, tmp_path):
     with RunLog(tmp_path / "run.mcap") as log:
-        faulty = run_loop(ensemble, RunOptions(world=SHORT, loop=RELAXED, progress=False,
+        faulty = run_loop(ensemble, RunOptions(scenario=SHORT, loop=RELAXED, progress=False,
                                                faults=(Fault.parse("member_raise@0-15:1"),)), log, "/a")
-        clean = run_loop(ensemble, RunOptions(world=SHORT, loop=RELAXED, progress=False), log, "/b")
-    assert all(any("member 1 raised" in f for f in s.faults) for s in faulty.steps)
+        clean = run_loop(ensemble, RunOptions(scenario=SHORT, loop=RELAXED, progress=False), log, "/b")
+    assert all(any("member 1 raised" in f.message for f in s.faults) for s in faulty.steps)
     assert not any(s.faults for s in clean.steps)
     assert all(s.objects.detected.tolist() == [3] for s in clean.steps)
 
 
 def test_the_demo_runs_both_planners_on_one_ensemble(ensemble, tmp_path):
-    options = RunOptions(world=SHORT, loop=RELAXED, faults=(Fault.parse("member_nan@3-5:2"),))
+    options = RunOptions(scenario=SHORT, loop=RELAXED, faults=(Fault.parse("member_nan@3-5:2"),))
     summary = run_demo(tmp_path / "demo", ensemble, options=options, cases=(), progress=False)
     assert set(summary["runs"]) == {"puadm", "baseline"}
     for planner in ("puadm", "baseline"):
