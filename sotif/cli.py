@@ -27,88 +27,105 @@ def _print_json(data) -> None:
     print(json.dumps(data, indent=2, sort_keys=False))
 
 
+# ------------------------------------------------------------------------------ configuration
+# Options that set a key of the config tree (sotif.config.RunConfig), by dest: given, they win
+# over the config file; left out (None), the file, the ensemble manifest or the defaults decide.
+_CONFIG_OPTIONS: dict[str, tuple[str, Callable | None]] = {}
+
+
+def _config_option(p, flag: str, key: str, to_values: Callable | None = None, **kwargs) -> None:
+    """``flag`` sets ``key``; ``to_values`` turns its value into ``{dotted key: value}``."""
+    registered = _CONFIG_OPTIONS.setdefault(key, (flag, to_values))
+    assert registered == (flag, to_values), f"{key} is set by {registered[0]} already"
+    if kwargs.get("action") is None and "choices" not in kwargs and "metavar" not in kwargs:
+        kwargs["metavar"] = flag.lstrip("-").replace("-", "_").upper()
+    p.add_argument(flag, dest=key, default=None, **kwargs)
+
+
+def add_config_argument(p: argparse.ArgumentParser, text: str = "") -> None:
+    p.add_argument("--config", metavar="FILE", help="settings as JSON or TOML (see README: Configuration); "
+                                                    "command-line options override it" + text)
+
+
+def _config_layers(a: argparse.Namespace) -> list:
+    """The config file, then every option given; :func:`sotif.config.resolve` puts them over the
+    manifest and the defaults."""
+    from sotif.config import Layer, nest, read_config_file, read_thresholds_file
+
+    layers = [Layer(a.config, read_config_file(a.config))] if getattr(a, "config", None) else []
+    for key, (flag, to_values) in _CONFIG_OPTIONS.items():
+        value = getattr(a, key, None)
+        if value is not None:
+            layers.append(Layer(flag, nest(to_values(value) if to_values else {key: value})))
+    if getattr(a, "thresholds_file", None):   # last: it wins over --thresholds, as it always did
+        layers.append(Layer(a.thresholds_file,
+                            nest({"postprocess.thresholds": read_thresholds_file(a.thresholds_file)})))
+    return layers
+
+
+def resolve_config(a: argparse.Namespace, *, defaults: dict | None = None, use_manifest: bool = True):
+    from sotif.config import resolve
+
+    return resolve(_config_layers(a), defaults=defaults, use_manifest=use_manifest)
+
+
+def _target_classes(spec: str) -> dict:
+    from sotif.perception.classmap import resolve_target_classes
+
+    return {"ensemble.classes": list(resolve_target_classes(spec))}
+
+
+def _member_models(paths: list[str]) -> dict:
+    return {"ensemble.models": paths, "ensemble.manifest": None}
+
+
+def _member_manifest(path: str) -> dict:
+    return {"ensemble.manifest": path, "ensemble.models": []}
+
+
+def _triggers(texts: list[str]) -> dict:
+    from sotif.synth.triggers import parse_trigger
+
+    parsed = [parse_trigger(text) for text in texts]
+    return {"world.triggers": [{"name": name, "severity": 0.5 if severity is None else severity}
+                               for name, severity in parsed]}
+
+
 # ---------------------------------------------------------------------------- ensemble options
 def add_ensemble_arguments(p: argparse.ArgumentParser) -> None:
     """The options that pick the models and the post-processing; shared by every model-running command."""
+    add_config_argument(p)
     g = p.add_argument_group("ensemble")
     pick = g.add_mutually_exclusive_group()
-    pick.add_argument("--models", nargs="+", metavar="MODEL.onnx",
-                      help="member ONNX models (one model listed T times is a valid ensemble)")
-    pick.add_argument("--ensemble", metavar="ensemble.json", help="an ensemble manifest")
-    g.add_argument("--classes", help="report in this taxonomy: 'pesotif' or a comma-separated list")
-    g.add_argument("--class-map", metavar="MAP.json", help='{"target": ["source", ...]} per output class')
-    g.add_argument("--names", metavar="FILE", help="class names of the models, one per line")
-    g.add_argument("--layout", choices=["ultralytics", "yolov5", "fastestdet"], help="model output layout")
-    g.add_argument("--device", default="cpu", help="cpu (default), cuda, tensorrt or auto")
-    g.add_argument("--threads", type=int, default=1, help="ONNX Runtime intra-op threads per member")
-    g.add_argument("--conf", type=float, help="confidence threshold before NMS (0.25)")
-    g.add_argument("--iou", type=float, help="NMS IoU threshold (0.45)")
-    g.add_argument("--agnostic", action="store_true", help="class-agnostic NMS")
-    g.add_argument("--affinity", type=float, help="BSAS-excl IoU threshold θ_aff (0.95, Table II)")
-    g.add_argument("--representative", choices=["mean", "seed"], default="mean")
-    g.add_argument("--assignment", choices=["first", "best"], default="first")
-    g.add_argument("--penalty", type=float, help="partial-detection penalty f_p, eq 4 (0.1)")
-    g.add_argument("--thresholds", type=float, nargs=2, metavar=("LM", "MH"),
+    _config_option(pick, "--models", "ensemble.models", _member_models, nargs="+", metavar="MODEL.onnx",
+                   help="member ONNX models (one model listed T times is a valid ensemble)")
+    _config_option(pick, "--ensemble", "ensemble.manifest", _member_manifest,
+                   metavar="ensemble.json", help="an ensemble manifest")
+    _config_option(g, "--classes", "ensemble.classes", _target_classes,
+                   help="report in this taxonomy: 'pesotif' or a comma-separated list")
+    _config_option(g, "--class-map", "ensemble.class_map", metavar="MAP.json",
+                   help='{"target": ["source", ...]} per output class')
+    _config_option(g, "--names", "ensemble.names", metavar="FILE", help="class names of the models, one per line")
+    _config_option(g, "--layout", "ensemble.layout", choices=["ultralytics", "yolov5", "fastestdet"],
+                   help="model output layout")
+    _config_option(g, "--device", "ensemble.device", help="cpu (default), cuda, tensorrt or auto")
+    _config_option(g, "--threads", "ensemble.threads", type=int, help="ONNX Runtime intra-op threads per member (1)")
+    _config_option(g, "--conf", "postprocess.conf_threshold", type=float,
+                   help="confidence threshold before NMS (0.25)")
+    _config_option(g, "--iou", "postprocess.iou_threshold", type=float, help="NMS IoU threshold (0.45)")
+    _config_option(g, "--agnostic", "postprocess.agnostic", action="store_true", help="class-agnostic NMS")
+    _config_option(g, "--affinity", "postprocess.affinity_threshold", type=float,
+                   help="BSAS-excl IoU threshold θ_aff (0.95, Table II)")
+    _config_option(g, "--representative", "postprocess.representative", choices=["mean", "seed"],
+                   help="box of a merged object (default: mean)")
+    _config_option(g, "--assignment", "postprocess.assignment", choices=["first", "best"],
+                   help="BSAS-excl cluster assignment (default: first)")
+    _config_option(g, "--penalty", "postprocess.penalty", type=float,
+                   help="partial-detection penalty f_p, eq 4 (0.1)")
+    _config_option(g, "--thresholds", "postprocess.thresholds", type=float, nargs=2, metavar=("LM", "MH"),
                    help="entropy thresholds θ_lm θ_mh, eq 5 (1.2 1.6)")
     g.add_argument("--thresholds-file", metavar="FILE.json",
                    help='thresholds written by `sotif evaluate calibrate` ({"thresholds": [LM, MH]})')
-
-
-def _manifest_postprocess(args: argparse.Namespace) -> dict:
-    """The post-processing an ensemble manifest recommends (the built-in one's when no models are
-    named); options given on the command line override it, Table II fills the rest."""
-    from sotif.perception.ensemble import builtin_manifest_path
-    from sotif.data.manifest import load_manifest
-
-    if getattr(args, "models", None):
-        return {}
-    path = getattr(args, "ensemble", None) or builtin_manifest_path()
-    return load_manifest(path).postprocess if Path(path).is_file() else {}
-
-
-def thresholds_from_args(args: argparse.Namespace, recommended: dict | None = None) -> tuple[float, float]:
-    """--thresholds-file, else --thresholds, else the manifest's ``recommended`` post-processing
-    (read here when not given), else Table II."""
-    from sotif.quantify.entropy import DEFAULT_THRESHOLDS
-
-    if args.thresholds_file:
-        path = Path(args.thresholds_file)
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-            lm, mh = (float(v) for v in data["thresholds"])
-        except FileNotFoundError:
-            raise InputError("thresholds file not found", source=str(path)) from None
-        except (OSError, ValueError, KeyError, TypeError):
-            raise InputError('expected {"thresholds": [LM, MH]}', source=str(path)) from None
-        return lm, mh
-    if args.thresholds:
-        return tuple(args.thresholds)
-    if recommended is None:
-        recommended = _manifest_postprocess(args)
-    return tuple(recommended.get("thresholds", DEFAULT_THRESHOLDS))
-
-
-def ensemble_from_args(args: argparse.Namespace):
-    from sotif.perception.classmap import resolve_target_classes
-    from sotif.perception.ensemble import Ensemble, PostprocessConfig
-
-    if args.threads < 1:
-        raise InputError("--threads must be >= 1")
-    given = {"conf_threshold": args.conf, "iou_threshold": args.iou, "affinity_threshold": args.affinity,
-             "penalty": args.penalty}
-    recommended = _manifest_postprocess(args)
-    settings = {**recommended, **{k: v for k, v in given.items() if v is not None}}
-    settings["thresholds"] = thresholds_from_args(args, recommended)
-    config = PostprocessConfig(agnostic=args.agnostic, representative=args.representative,
-                               assignment=args.assignment, **settings)
-    common = dict(device=args.device, threads=args.threads, config=config,
-                  class_names=resolve_target_classes(args.classes) if args.classes else None,
-                  class_map_file=args.class_map)
-    if args.models:
-        return Ensemble.from_paths(args.models, layout=args.layout, names_file=args.names, **common)
-    if args.ensemble:
-        return Ensemble.from_manifest(args.ensemble, **common)
-    return Ensemble.builtin(**common)
 
 
 # ------------------------------------------------------------------------------------- detect
@@ -116,14 +133,18 @@ def _add_detect(sub) -> None:
     p = sub.add_parser("detect", help="run the Deep Ensemble on an image, folder or video")
     add_ensemble_arguments(p)
     p.add_argument("--source", required=True, help="an image, a folder of images, or a video")
-    p.add_argument("--out", required=True, help="output folder (detections.jsonl, annotated frames)")
+    p.add_argument("--out", required=True, help="output folder (detections.jsonl, annotated frames, config.json)")
     p.add_argument("--no-render", action="store_true", help="skip the annotated images/video")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
     def run(a):
+        from sotif.config import open_ensemble, write_config
+        from sotif.outputs import prepare_out_dir
         from sotif.perception.detect import run_detect
 
-        ensemble = ensemble_from_args(a)
+        resolved = resolve_config(a)
+        ensemble = open_ensemble(resolved)
+        write_config(resolved, prepare_out_dir(a.out))
         summary = run_detect(ensemble, a.source, a.out, render=not a.no_render, progress=not a.quiet)
         print(f"{summary['frames']} frames, {summary['objects']} objects, {len(summary['errors'])} "
               f"skipped -> {Path(a.out) / 'detections.jsonl'}")
@@ -139,8 +160,9 @@ def _evaluation_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--detections", metavar="detections.jsonl",
                    help="score saved detections instead of running the models")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--match-iou", type=float, default=0.5, help="IoU for a result to match ground truth")
-    p.add_argument("--misses", choices=["inaccurate", "ignore"], default="inaccurate",
+    _config_option(p, "--match-iou", "evaluation.iou_threshold", type=float,
+                   help="IoU for a result to match ground truth (0.5)")
+    _config_option(p, "--misses", "evaluation.misses", choices=["inaccurate", "ignore"],
                    help="count a missed ground-truth object as an inaccurate, certain result (default)")
     p.add_argument("--lenient", action="store_true",
                    help="skip bad frames (label lines, images, annotations) and list them in the report")
@@ -148,39 +170,37 @@ def _evaluation_arguments(p: argparse.ArgumentParser) -> None:
     add_ensemble_arguments(p)
 
 
-def _score(a, warn: str = "medium"):
-    """The dataset scored as the arguments say (saved detections, or the ensemble run on it)."""
-    from sotif.evaluation.pesotif import score_dataset
-    from sotif.evaluation.protocol import MatchRule
-    from sotif.outputs import prepare_out_dir
-    from sotif.quantify.entropy import validate_thresholds
-
-    if a.detections and (a.models or a.ensemble):
+def _reject_detections_with_models(a) -> None:
+    if a.detections and (getattr(a, "ensemble.models") or getattr(a, "ensemble.manifest")):
         raise InputError("--detections scores saved results; it cannot be combined with --models/--ensemble")
-    try:
-        rule = MatchRule(a.match_iou, warn, a.misses)
-    except ValueError as exc:
-        raise InputError(str(exc)) from None
+
+
+def _score(a):
+    """The dataset scored as the configuration says (saved detections, or the ensemble run on it)."""
+    from sotif.config import DEFAULT_ORIGIN, check_thresholds, open_ensemble, write_config
+    from sotif.evaluation.pesotif import score_dataset
+    from sotif.outputs import prepare_out_dir
+
+    _reject_detections_with_models(a)
+    resolved = resolve_config(a)
+    config = resolved.config
     out = prepare_out_dir(a.out)
-
-    def ensemble(ground_truth):
-        # Report in the dataset's taxonomy unless told otherwise, so entropy is over its classes.
-        if not a.classes and not a.class_map:
-            a.classes = ",".join(ground_truth.class_names)
-        return ensemble_from_args(a)
-
-    try:
-        thresholds = validate_thresholds(thresholds_from_args(a))
-    except ValueError as exc:
-        raise InputError(str(exc)) from None
-    source = a.thresholds_file or ("--thresholds" if a.thresholds else "paper default (Table II)")
-    ev = score_dataset(a.dataset, detections=a.detections, ensemble=ensemble,
-                       detections_out=out / "detections.jsonl", rule=rule, thresholds=thresholds,
-                       thresholds_source=source, lenient=a.lenient, progress=not a.quiet)
-    models = a.models or a.ensemble or (None if a.detections else "built-in ensemble")
+    write_config(resolved, out)
+    source = resolved.origin("postprocess.thresholds")
+    ev = score_dataset(a.dataset, detections=a.detections,
+                       # Report in the dataset's taxonomy unless told otherwise, so entropy is over its classes.
+                       ensemble=lambda ground_truth: open_ensemble(resolved, ground_truth.class_names),
+                       detections_out=out / "detections.jsonl", rule=config.evaluation,
+                       thresholds=config.postprocess.thresholds,
+                       thresholds_source="paper default (Table II)" if source == DEFAULT_ORIGIN else source,
+                       lenient=a.lenient, progress=not a.quiet)
+    if a.detections:
+        check_thresholds(resolved, len(ev.ground_truth.class_names))
+    e = config.ensemble
+    models = None if a.detections else (list(e.models) or e.manifest or "built-in ensemble")
     inputs = {k: v for k, v in (("dataset", a.dataset), ("detections", a.detections), ("models", models))
               if v is not None}
-    return ev, out, inputs
+    return ev, out, inputs, config
 
 
 def _add_evaluate(sub) -> None:
@@ -189,14 +209,14 @@ def _add_evaluate(sub) -> None:
 
     q = ev.add_parser("pesotif", help="ACR, FAR, CQS, UQS, mAP and AUROC with a report")
     _evaluation_arguments(q)
-    q.add_argument("--warn", choices=["medium", "high"], default="medium",
+    _config_option(q, "--warn", "evaluation.warn", choices=["medium", "high"],
                    help="lowest uncertainty level that counts as warned (default: medium, i.e. medium+high)")
     q.add_argument("--worst", type=int, default=12, help="worst frames drawn in the report")
 
     def pesotif(a):
         from sotif.evaluation.report import write_report
 
-        evaluation, out, inputs = _score(a, a.warn)
+        evaluation, out, inputs, _ = _score(a)
         paths = write_report(evaluation, out, worst=a.worst, inputs=inputs)
         m = evaluation.metrics
         print(" ".join(f"{k}={'null' if m[k] is None else format(m[k], '.4f')}"
@@ -207,15 +227,15 @@ def _add_evaluate(sub) -> None:
 
     c = ev.add_parser("calibrate", help="θ_lm/θ_mh that maximise CQS, with a FAR ceiling on high warnings")
     _evaluation_arguments(c)
-    c.add_argument("--far-ceiling", type=float, default=0.15,
+    _config_option(c, "--far-ceiling", "calibration.far_ceiling", type=float,
                    help="highest acceptable FAR of high-level warnings (default 0.15)")
 
     def calibrate(a):
         from sotif.evaluation.calibration import calibrate as run_calibration
         from sotif.evaluation.report import plot_acr_far
 
-        evaluation, out, _ = _score(a)
-        result = run_calibration(evaluation.results, a.far_ceiling)
+        evaluation, out, _, config = _score(a)
+        result = run_calibration(evaluation.results, config.calibration.far_ceiling)
         path = out / "thresholds.json"
         path.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
         lm, mh = result["thresholds"]
@@ -294,60 +314,51 @@ def _add_synth(sub) -> None:
 # ------------------------------------------------------------------------- run / demo / replay
 def _add_loop_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("online loop")
-    g.add_argument("--solver", choices=["realtime", "reference"], default="realtime")
-    g.add_argument("--inject", nargs="+", default=[], metavar="FAULT",
+    _config_option(g, "--solver", "planning.solver", choices=["realtime", "reference"],
+                   help="MPC solver (default: realtime)")
+    _config_option(g, "--inject", "faults.inject", nargs="+", metavar="FAULT",
                    help="faults to inject, KIND@START[-STOP][:ARG] (steps), e.g. member_raise@10-20:2, "
                         "member_nan@30:0, member_slow@5-6:1, corrupt_frame@40-44, mpc_failure@60-62, "
                         "stage_overrun@70:tracking")
-    g.add_argument("--trigger", nargs="+", default=[], metavar="NAME:SEVERITY",
+    _config_option(g, "--trigger", "world.triggers", _triggers, nargs="+", metavar="NAME:SEVERITY",
                    help="trigger conditions over the whole run, e.g. rain:0.5")
-    g.add_argument("--seed", type=int, default=0, help="the world's random seed (backdrop, noise)")
-    g.add_argument("--duration", type=float, help="simulated time, s (default 5)")
+    _config_option(g, "--seed", "world.seed", type=int, help="the world's random seed (backdrop, noise; 0)")
+    _config_option(g, "--duration", "scenario.duration", type=float, help="simulated time, s (default 5)")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def _loop_options(a: argparse.Namespace, planner: str = "puadm"):
-    from dataclasses import replace
-
-    from sotif.runtime.faults import Fault
-    from sotif.runtime.session import RunOptions
-    from sotif.scenario.sanitation import SanitationScenario
-    from sotif.scenario.world import SanitationWorld
-    from sotif.synth.triggers import Trigger, parse_trigger
-
-    triggers = []
-    for text in a.trigger:
-        name, severity = parse_trigger(text)
-        triggers.append(Trigger(name, 0.5 if severity is None else severity))
-    scenario = SanitationScenario() if a.duration is None else SanitationScenario(duration=a.duration)
-    world = SanitationWorld(scenario=scenario, triggers=tuple(triggers), seed=a.seed)
-    options = RunOptions(planner=planner, solver=a.solver, world=world,
-                         faults=tuple(Fault.parse(f) for f in a.inject), progress=not a.quiet)
-    return replace(options, source=getattr(a, "source", None))
+_ONE_SOLVER = ("realtime", "reference")
 
 
 def _add_run(sub) -> None:
     p = sub.add_parser("run", help="the online loop: perception in the loop, risk, degradation, planning")
-    p.add_argument("--scenario", default="sanitation-worker", help="scenario (sanitation-worker)")
-    p.add_argument("--planner", choices=["puadm", "baseline"], default="puadm")
+    _config_option(p, "--scenario", "scenario.name", help="scenario (sanitation-worker)")
+    _config_option(p, "--planner", "planning.planner", choices=["puadm", "baseline"], help="default: puadm")
     p.add_argument("--source", help="a video or image folder instead of the synthetic world (open loop)")
-    p.add_argument("--out", required=True, help="output folder (run.mcap, report.html, annotated.mp4, summary.json)")
+    p.add_argument("--out", required=True,
+                   help="output folder (run.mcap, report.html, annotated.mp4, summary.json, config.json)")
     add_ensemble_arguments(p)
     _add_loop_arguments(p)
 
     def run(a):
+        from sotif.config import open_ensemble, require_choice, run_options, write_config
         from sotif.outputs import prepare_out_dir
+        from sotif.planning.planner import PLANNERS
         from sotif.runtime.log import RunLog
         from sotif.runtime.report import load_runs, write_outputs
-        from sotif.runtime.session import check_scenario, run_loop
+        from sotif.runtime.session import run_loop
 
-        check_scenario(a.scenario)
-        options = _loop_options(a, a.planner)
-        ensemble = ensemble_from_args(a)
+        resolved = resolve_config(a)
+        planner = require_choice(resolved, "planning.planner", PLANNERS, "run")
+        require_choice(resolved, "planning.solver", _ONE_SOLVER, "run")
+        options = run_options(resolved, planner, source=a.source, progress=not a.quiet)
+        ensemble = open_ensemble(resolved)
         out = prepare_out_dir(a.out)
+        write_config(resolved, out)
         with RunLog(out / "run.mcap") as log:
-            run_loop(ensemble, options, log, topic_prefix=f"/{a.planner}")
-        summary = write_outputs(load_runs(out / "run.mcap"), out, title=f"sotif run: {a.scenario} ({a.planner})")
+            run_loop(ensemble, options, log, topic_prefix=f"/{planner}")
+        summary = write_outputs(load_runs(out / "run.mcap"), out,
+                                title=f"sotif run: {resolved.config.scenario.name} ({planner})")
         _print_json(summary["runs"])
     p.set_defaults(func=run)
 
@@ -360,10 +371,19 @@ def _add_demo(sub) -> None:
     _add_loop_arguments(p)
 
     def run(a):
+        from sotif.config import open_ensemble, require_choice, run_options, write_config
+        from sotif.outputs import prepare_out_dir
         from sotif.runtime.demo import run_demo
 
-        summary = run_demo(a.out, lambda: ensemble_from_args(a), options=_loop_options(a), progress=not a.quiet)
-        out = Path(a.out)
+        resolved = resolve_config(a, defaults={"planning.planner": "both"})
+        planner = require_choice(resolved, "planning.planner", ("both", "puadm", "baseline"), "demo")
+        planners = ("puadm", "baseline") if planner == "both" else (planner,)
+        require_choice(resolved, "planning.solver", _ONE_SOLVER, "demo")
+        options = run_options(resolved, planners[0], progress=not a.quiet)
+        out = prepare_out_dir(a.out)
+        write_config(resolved, out)
+        summary = run_demo(out, lambda: open_ensemble(resolved), options=options, planners=planners,
+                           progress=not a.quiet)
         for name, s in summary["runs"].items():
             print(f"{name:9s} max offset {s['max_lateral_offset_m']:.2f} m, min lateral clearance "
                   f"{s['min_lateral_clearance_m']} m, collision {s['collision']}, final state {s['final_state']}")
@@ -478,7 +498,8 @@ def _bench_loop(bench) -> None:
 
     def run(a):
         from sotif.benchmarks.loop import run
-        return run(ensemble_from_args(a), duration_s=a.duration, log_path=a.log)
+        from sotif.config import open_ensemble
+        return run(open_ensemble(resolve_config(a)), duration_s=a.duration, log_path=a.log)
     p.set_defaults(bench=run)
 
 
@@ -552,30 +573,28 @@ def _add_ensemble(sub) -> None:
     v.add_argument("--split", choices=("train", "val"), default="val", help="split of a dataset .yaml")
     v.add_argument("--detections", metavar="detections.jsonl", help="score saved detections instead")
     v.add_argument("--save-detections", metavar="FILE.jsonl", help="write the ensemble's objects here")
-    v.add_argument("--match-iou", type=float, default=0.5, help="IoU for an object to match a label")
+    _config_option(v, "--match-iou", "evaluation.iou_threshold", type=float,
+                   help="IoU for an object to match a label (0.5)")
     v.add_argument("--quiet", action="store_true", help="no progress bar")
     add_ensemble_arguments(v)
 
     def evaluate(a):
+        from sotif.config import check_thresholds, open_ensemble
         from sotif.evaluation.members import evaluate_ensemble, evaluate_saved, load_ground_truth
-        from sotif.evaluation.protocol import MatchRule
 
-        try:
-            rule = MatchRule(a.match_iou)
-        except ValueError as exc:
-            raise InputError(str(exc)) from None
+        resolved = resolve_config(a)
+        config = resolved.config
         ground_truth = load_ground_truth(a.dataset, a.split)
         if a.detections:
-            if a.models or a.ensemble:
-                raise InputError("--detections scores saved results; it cannot be combined with --models/--ensemble")
-            _print_json(evaluate_saved(a.detections, ground_truth, thresholds=thresholds_from_args(a), rule=rule))
+            _reject_detections_with_models(a)
+            check_thresholds(resolved, len(ground_truth.class_names))
+            _print_json(evaluate_saved(a.detections, ground_truth, thresholds=config.postprocess.thresholds,
+                                       rule=config.evaluation))
             return
-        if not a.classes and not a.class_map:
-            a.classes = ",".join(ground_truth.class_names)  # score in the dataset's taxonomy
-        ensemble = ensemble_from_args(a)
-        report = evaluate_ensemble(ensemble, ground_truth, rule=rule, detections_out=a.save_detections,
+        ensemble = open_ensemble(resolved, ground_truth.class_names)   # score in the dataset's taxonomy
+        report = evaluate_ensemble(ensemble, ground_truth, rule=config.evaluation, detections_out=a.save_detections,
                                    progress=not a.quiet)
-        _print_json({"conf": a.conf, "iou": a.iou, **report})
+        _print_json({"conf": config.postprocess.conf_threshold, "iou": config.postprocess.iou_threshold, **report})
     v.set_defaults(func=evaluate)
 
 
@@ -596,29 +615,35 @@ def _add_simulate(sub) -> None:
     s = scenarios.add_parser("sanitation-worker", help="Section V.B / Fig. 9: the sanitation worker, four cases")
     s.add_argument("--case", required=True, choices=["1", "2", "3", "4"],
                    help="1 person→cone, 2 cone→person (both high entropy), 3 person high, 4 person low")
-    s.add_argument("--planner", choices=["baseline", "puadm", "both"], default="both")
-    s.add_argument("--solver", choices=["realtime", "reference", "both"], default="realtime",
-                   help="MPC solver; 'both' also reports the real-time vs reference deviation")
-    s.add_argument("--out", required=True, help="output directory (summary.json, fig9_case<N>.png)")
-    s.add_argument("--config", help="JSON file of scenario parameters (command-line options override it)")
-    for flag, _, text in _SCENARIO_OPTIONS:
-        s.add_argument(flag, type=float, help=text)
-    s.add_argument("--time-budget-ms", type=float, default=None,
+    _config_option(s, "--planner", "planning.planner", choices=["baseline", "puadm", "both"], help="default: both")
+    _config_option(s, "--solver", "planning.solver", choices=["realtime", "reference", "both"],
+                   help="MPC solver (default: realtime); 'both' also reports the real-time vs reference deviation")
+    s.add_argument("--out", required=True, help="output directory (summary.json, fig9_case<N>.png, config.json)")
+    add_config_argument(s, "; a JSON object of scenario parameters alone is the scenario section")
+    for flag, name, text in _SCENARIO_OPTIONS:
+        _config_option(s, flag, f"scenario.{name}", type=float, help=text)
+    _config_option(s, "--time-budget-ms", "planning.time_budget_ms", type=float,
                    help="per-step planning budget; a slower step brakes in lane (default: no budget, so "
                         "results do not depend on machine load)")
 
     def run(a):
+        from sotif.config import require_choice, write_config
+        from sotif.outputs import prepare_out_dir
         from sotif.planning.planner import PLANNERS
         from sotif.scenario.experiment import run_experiment
-        from sotif.scenario.sanitation import SanitationScenario, get_case
-        overrides = {name: getattr(a, name) for _, name, _ in _SCENARIO_OPTIONS if getattr(a, name) is not None}
-        scenario = (SanitationScenario.from_file(a.config, overrides) if a.config
-                    else SanitationScenario.from_mapping(overrides))
-        if a.time_budget_ms is not None and not a.time_budget_ms > 0:
-            raise InputError(f"--time-budget-ms must be > 0, got {a.time_budget_ms}")
-        budget = None if a.time_budget_ms is None else a.time_budget_ms / 1e3
-        planners = PLANNERS if a.planner == "both" else (a.planner,)
-        summary = run_experiment(scenario, get_case(a.case), planners, a.out, a.solver, budget)
+        from sotif.scenario.sanitation import get_case
+
+        resolved = resolve_config(a, defaults={"planning.planner": "both", "scenario.name": a.scenario},
+                                  use_manifest=False)
+        require_choice(resolved, "scenario.name", (a.scenario,), f"simulate {a.scenario}")
+        config = resolved.config
+        planning = config.planning
+        planners = PLANNERS if planning.planner == "both" else (planning.planner,)
+        budget = None if planning.time_budget_ms is None else planning.time_budget_ms / 1e3
+        out = prepare_out_dir(a.out)
+        write_config(resolved, out)
+        summary = run_experiment(config.scenario.params, get_case(a.case), planners, out, planning.solver, budget,
+                                 config.mpc)
         _print_json({name: summary[name] for name in planners})
     s.set_defaults(func=run)
 

@@ -33,7 +33,8 @@ def run_demo(out: str | Path, make_ensemble: Callable[[], Ensemble], *, options:
     case_summaries, case_figures = {}, {}
     scenario: SanitationScenario = options.world.scenario
     for number in cases:
-        summary = run_experiment(scenario, CASES[number], ("baseline", "puadm"), out / "cases" / f"case{number}")
+        summary = run_experiment(scenario, CASES[number], ("baseline", "puadm"), out / "cases" / f"case{number}",
+                                 options.solver, config=options.mpc)
         case_summaries[str(number)] = summary
         case_figures[str(number)] = out / "cases" / f"case{number}" / summary["figure"]
     return write_outputs(load_runs(out / "run.mcap"), out, title=TITLE, cases=case_summaries,

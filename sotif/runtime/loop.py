@@ -20,7 +20,7 @@ from __future__ import annotations
 import copy
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Callable, Protocol, Sequence
 
 import cv2
@@ -58,6 +58,11 @@ class Budgets:
     planning_ms: float = 33.0
     member_deadline_ms: float = 60.0
 
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            if not getattr(self, f.name) > 0:   # NaN included
+                raise InputError(f"budget {f.name} must be > 0 ms, got {getattr(self, f.name)}")
+
 
 @dataclass(frozen=True)
 class LoopConfig:
@@ -71,6 +76,12 @@ class LoopConfig:
     relevant_ahead_m: float = 60.0     # tracks farther ahead do not matter within the horizon
     relevant_margin_m: float = 2.0     # ... nor tracks farther than this off the road's edges
     jpeg_quality: int = 80             # of the logged camera frames
+
+    def __post_init__(self) -> None:
+        if not (self.relevant_ahead_m > 0 and self.relevant_margin_m >= 0):
+            raise InputError("relevant_ahead_m must be > 0 m and relevant_margin_m >= 0 m")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise InputError(f"jpeg_quality must lie in [1, 100], got {self.jpeg_quality}")
 
 
 @dataclass

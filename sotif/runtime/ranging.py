@@ -35,6 +35,17 @@ class RangingConfig:
         ("traffic_sign", 0.5), ("traffic_light", 0.5))
     default_max_speed_mps: float = 40.0
 
+    def __post_init__(self) -> None:
+        # A zero noise makes the Kalman filter trust one pixel row; NaN fails every comparison.
+        for name in ("max_range_m", "pixel_sigma", "min_sigma_m", "accel_sigma", "initial_speed_sigma",
+                     "default_max_speed_mps"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not self.still_below_mps >= 0:
+            raise ValueError(f"still_below_mps must be >= 0, got {self.still_below_mps}")
+        if not all(speed > 0 for _, speed in self.max_speed_mps):
+            raise ValueError("every max_speed_mps entry must be > 0")
+
 
 @dataclass
 class RangedTrack:

@@ -45,6 +45,11 @@ class RiskConfig:
             raise ValueError("TTC thresholds need 0 <= critical < warn")
         if self.calm_steps < 1 or self.fault_window_steps < 1 or self.faults_for_minimal_risk < 1:
             raise ValueError("step counts must be >= 1")
+        # Degraded must mean slower, and a zero corridor or field weight would blind R_e.
+        if not 0.0 <= self.degraded_speed_factor < 1.0:
+            raise ValueError(f"degraded_speed_factor must lie in [0, 1), got {self.degraded_speed_factor}")
+        if not (self.corridor_half_width_m > 0 and self.field_weight > 0):
+            raise ValueError("corridor_half_width_m and field_weight must be > 0")
 
 
 @dataclass

@@ -29,10 +29,12 @@ class RunOptions:
     world: SanitationWorld = field(default_factory=SanitationWorld)
     faults: Sequence[Fault] = ()
     loop: LoopConfig = field(default_factory=LoopConfig)
+    mpc: MPCConfig = field(default_factory=lambda: MPCConfig(max_objects=MAX_PLANNING_OBJECTS))
     source: str | None = None          # a video / image folder instead of the synthetic world
     camera_hfov_deg: float = 50.0      # for recorded frames: the camera used for ranging
     camera_height_m: float = 1.5
     progress: bool = True
+    config: dict | None = None         # the whole configuration tree (sotif.config), logged with the run
 
 
 def check_scenario(name: str) -> str:
@@ -51,10 +53,10 @@ def run_loop(ensemble: Ensemble, options: RunOptions, log: RunLog | None, topic_
     if options.planner not in PLANNERS:
         raise InputError(f"unknown planner {options.planner!r} (expected one of {', '.join(PLANNERS)})")
     scenario = options.world.scenario
-    problem = make_problem(scenario, MPCConfig(max_objects=MAX_PLANNING_OBJECTS))
+    problem = make_problem(scenario, options.mpc)
     planner = make_planner(options.planner, options.solver, road=scenario.road, problem=problem,
                            target_speed=scenario.ego_speed, time_budget_s=options.loop.budgets.planning_ms / 1e3)
-    planner.prepare(range(MAX_PLANNING_OBJECTS + 1))
+    planner.prepare(range(options.mpc.max_objects + 1))
     plant = VehiclePlant(problem.model.params, scenario.dt)
     if options.source is not None:
         frames = RecordedFrames(options.source)
@@ -79,7 +81,7 @@ def run_loop(ensemble: Ensemble, options: RunOptions, log: RunLog | None, topic_
             "postures": [list(p) for p in options.world.postures] if options.source is None else [],
             "source": options.source, "thresholds": list(ensemble.config.thresholds),
             "members": ensemble.member_names, "class_names": list(ensemble.class_names),
-            "faults": [asdict(f) for f in options.faults]})
+            "faults": [asdict(f) for f in options.faults], "config": options.config})
     return loop.run(steps, scenario.initial_state(), progress=options.progress,
                     desc=f"{options.planner} loop")
 

@@ -1,0 +1,505 @@
+"""One configuration tree for every command, with one precedence rule and the origin of every value.
+
+    RunConfig
+      ensemble     EnsembleConfig      the members (models, a manifest, or the built-in), taxonomy, device
+      postprocess  PostprocessConfig   NMS, BSAS-excl θ_aff, eq 4's f_p, eq 5's θ_lm/θ_mh
+      evaluation   MatchRule           PeSOTIF matching and which levels count as warned
+      calibration  CalibrationConfig   the FAR ceiling of `sotif evaluate calibrate`
+      loop         LoopConfig          tracker, ranging, risk, stage budgets, potential field, relevance
+      mpc          MPCConfig           eq 20's horizons, weights and actuator bounds
+      planning     PlanningConfig      planner(s), solver(s), the scripted cases' time budget
+      scenario     ScenarioConfig      {"name": ..., <that scenario's parameters>}
+      world        WorldConfig         the rendered world's seed and trigger conditions
+      faults       FaultsConfig        faults to inject, KIND@START[-STOP][:ARG]
+
+Every field follows one rule: code defaults (Table II) < the ensemble manifest's recommended
+post-processing < the config file (JSON or TOML) < command-line options. θ_lm/θ_mh live once, in
+``postprocess.thresholds``; the tracker's levels follow them (``loop.tracker.thresholds`` is derived,
+not a key). Loading and writing back are generic over dataclass fields: an unknown key, a value of
+the wrong type, a NaN or infinite number, or a value a stage's own constructor rejects is an
+:class:`InputError` naming the layer it came from (a file, an option) and the dotted key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import tomllib
+import types
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any, Iterable, Literal, Sequence, Union, get_args, get_origin, get_type_hints
+
+from sotif.data.manifest import EnsembleManifest, load_manifest
+from sotif.errors import InputError
+from sotif.evaluation.protocol import MatchRule
+from sotif.perception.ensemble import Ensemble, PostprocessConfig, builtin_manifest_path
+from sotif.planning.mpc import MPCConfig
+from sotif.quantify.entropy import max_entropy
+from sotif.runtime.faults import Fault
+from sotif.runtime.loop import LoopConfig
+from sotif.runtime.session import MAX_PLANNING_OBJECTS, RunOptions, check_scenario
+from sotif.scenario.sanitation import SanitationScenario
+from sotif.scenario.world import SanitationWorld
+from sotif.synth.triggers import Trigger
+
+DEFAULT_ORIGIN = "default"
+DEFAULT_SCENARIO = "sanitation-worker"
+CONFIG_FILE = "config.json"
+# Keys that follow another one instead of being set: one value drives every level of a run.
+DERIVED = {"loop.tracker.thresholds": "postprocess.thresholds"}
+
+
+# ------------------------------------------------------------------------------- the scenario
+def scenario_params_type(name: str) -> type:
+    """The parameters dataclass of the scenario registered as ``name``.
+
+    With :func:`build_world` the only place that knows which scenarios exist: both move to the
+    scenario registry.
+    """
+    check_scenario(name)
+    return SanitationScenario
+
+
+def build_world(config: "RunConfig") -> SanitationWorld:
+    """The rendered world of the configured scenario, seed and triggers."""
+    return SanitationWorld(scenario=config.scenario.params, triggers=config.world.triggers, seed=config.world.seed)
+
+
+# --------------------------------------------------------------------- the sections sotif owns
+@dataclass(frozen=True)
+class EnsembleConfig:
+    """Which members run: ``models`` (ONNX files), else ``manifest`` (an ensemble.json), else the
+    built-in ensemble. ``classes`` is the output taxonomy (default: the members' own; the dataset's
+    when evaluating), ``class_map`` a JSON file of target → source classes; ``names`` and
+    ``layout`` apply to ``models`` (a manifest names its own)."""
+
+    models: tuple[str, ...] = ()
+    manifest: str | None = None
+    classes: tuple[str, ...] | None = None
+    class_map: str | None = None
+    names: str | None = None
+    layout: str | None = None
+    device: str = "cpu"
+    threads: int = 1
+
+    def __post_init__(self) -> None:
+        if self.models and self.manifest is not None:
+            raise InputError("give models or manifest, not both")
+        if self.classes is not None and not self.classes:
+            raise InputError("classes needs at least one class name")
+        if self.threads < 1:
+            raise InputError(f"threads must be >= 1, got {self.threads}")
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    far_ceiling: float = 0.15   # highest acceptable FAR of high-level warnings
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.far_ceiling <= 1.0:
+            raise InputError(f"far_ceiling must lie in [0, 1], got {self.far_ceiling}")
+
+
+PlannerChoice = Literal["puadm", "baseline", "both"]
+SolverChoice = Literal["realtime", "reference", "both"]
+
+
+@dataclass(frozen=True)
+class PlanningConfig:
+    """``both`` runs both planners (``simulate``, ``demo``) or both solvers and their deviation
+    (``simulate``). ``time_budget_ms`` is the scripted cases' per-step budget (``null``: none, so
+    results do not depend on machine load); the online loop's is ``loop.budgets.planning_ms``."""
+
+    planner: PlannerChoice = "puadm"
+    solver: SolverChoice = "realtime"
+    time_budget_ms: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.time_budget_ms is not None and not self.time_budget_ms > 0:
+            raise InputError(f"time_budget_ms must be > 0, got {self.time_budget_ms}")
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    seed: int = 0                       # backdrop and per-frame noise of the rendered world
+    triggers: tuple[Trigger, ...] = ()  # trigger conditions over the whole run
+
+    def __post_init__(self) -> None:
+        if self.seed < 0:
+            raise InputError(f"seed must be >= 0, got {self.seed}")
+
+
+@dataclass(frozen=True)
+class FaultsConfig:
+    inject: tuple[str, ...] = ()   # e.g. "member_raise@10-20:2", "corrupt_frame@40-44"
+
+    def __post_init__(self) -> None:
+        self.parsed()
+
+    def parsed(self) -> tuple[Fault, ...]:
+        return tuple(Fault.parse(text) for text in self.inject)
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """A registered scenario and its parameters, written flat: ``{"name": ..., <params>}``."""
+
+    name: str = DEFAULT_SCENARIO
+    params: Any = field(default_factory=SanitationScenario)
+
+    def to_config(self) -> dict[str, Any]:
+        return {"name": self.name, **to_dict(self.params)}
+
+    @classmethod
+    def from_config(cls, value: Any, key: str, loader: "_Loader") -> "ScenarioConfig":
+        loader.expect_table(value, key)
+        name = loader.load(str, value.get("name", DEFAULT_SCENARIO), f"{key}.name")
+        try:
+            params_type = scenario_params_type(name)
+        except InputError as exc:
+            raise InputError(f"{key}.name: {exc}", source=loader.origin(f"{key}.name")) from None
+        params = {k: v for k, v in value.items() if k != "name"}
+        return cls(name, loader.load(params_type, params, key))
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
+    postprocess: PostprocessConfig = field(default_factory=PostprocessConfig)
+    evaluation: MatchRule = field(default_factory=MatchRule)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    # The loop builds a solver for every object count up to this before the run starts.
+    mpc: MPCConfig = field(default_factory=lambda: MPCConfig(max_objects=MAX_PLANNING_OBJECTS))
+    planning: PlanningConfig = field(default_factory=PlanningConfig)
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    world: WorldConfig = field(default_factory=WorldConfig)
+    faults: FaultsConfig = field(default_factory=FaultsConfig)
+
+    def __post_init__(self) -> None:
+        tracker = replace(self.loop.tracker, thresholds=self.postprocess.thresholds)
+        object.__setattr__(self, "loop", replace(self.loop, tracker=tracker))
+
+
+# ------------------------------------------------------------------ generic loading and dumping
+def to_dict(obj: Any, key: str = "") -> Any:
+    """A config object as JSON-ready data (tables, lists, numbers, strings, null), derived keys left out."""
+    if hasattr(obj, "to_config"):
+        return obj.to_config()
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_dict(getattr(obj, f.name), _join(key, f.name)) for f in fields(obj)
+                if f.init and _join(key, f.name) not in DERIVED}
+    if isinstance(obj, Mapping):
+        return {str(k): to_dict(v) for k, v in obj.items()}
+    if isinstance(obj, (tuple, list)):
+        return [to_dict(v) for v in obj]
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    raise TypeError(f"{key or 'config'}: {type(obj).__name__} is not a config value")
+
+
+def from_mapping(cls: type, data: Mapping[str, Any], source: str = DEFAULT_ORIGIN) -> Any:
+    """``cls`` (a config dataclass) built from nested ``data`` that came from ``source``."""
+    origins = {key: (0, source) for key in _flatten(data)}
+    return _Loader(origins).load(cls, data, "")
+
+
+def _join(key: str, name: str) -> str:
+    return f"{key}.{name}" if key else name
+
+
+class _Loader:
+    """Converts nested data into a type, naming the key and its origin in every error."""
+
+    def __init__(self, origins: Mapping[str, tuple[int, str]]):
+        self.origins = origins
+
+    def origin(self, key: str) -> str:
+        """The layer(s) that set ``key`` or anything below it, lowest precedence first."""
+        found = sorted({o for k, o in self.origins.items() if k == key or k.startswith(f"{key}.") or not key})
+        named = [name for _, name in found if name != DEFAULT_ORIGIN] or [DEFAULT_ORIGIN]
+        return ", ".join(dict.fromkeys(named))
+
+    def error(self, key: str, message: str) -> InputError:
+        return InputError(f"{key}: {message}" if key else message, source=self.origin(key))
+
+    def expect_table(self, value: Any, key: str) -> None:
+        if not isinstance(value, Mapping):
+            raise self.error(key, f"expected a table of settings, got {value!r}")
+
+    def load(self, tp: Any, value: Any, key: str) -> Any:
+        if isinstance(tp, type) and hasattr(tp, "from_config"):
+            return tp.from_config(value, key, self)
+        if dataclasses.is_dataclass(tp):
+            return self._dataclass(tp, value, key)
+        origin, args = get_origin(tp), get_args(tp)
+        if origin is Literal:
+            if value not in args:
+                raise self.error(key, f"expected one of {', '.join(map(repr, args))}, got {value!r}")
+            return value
+        if origin in (Union, types.UnionType):
+            if value is None and type(None) in args:
+                return None
+            (inner,) = [a for a in args if a is not type(None)]
+            return self.load(inner, value, key)
+        if tp is Any:
+            return value
+        if tp is bool:
+            if not isinstance(value, bool):
+                raise self.error(key, f"expected true or false, got {value!r}")
+            return value
+        if tp is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise self.error(key, f"expected an integer, got {value!r}")
+            return value
+        if tp is float:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise self.error(key, f"expected a number, got {value!r}")
+            if not math.isfinite(value):
+                raise self.error(key, f"must be a finite number, got {value!r}")
+            return float(value)
+        if tp is str:
+            if not isinstance(value, str):
+                raise self.error(key, f"expected a string, got {value!r}")
+            return value
+        if origin is tuple:
+            return self._tuple(args, value, key)
+        if origin is Mapping or origin is dict:
+            self.expect_table(value, key)
+            return types.MappingProxyType({self.load(args[0], k, key): self.load(args[1], v, _join(key, k))
+                                           for k, v in value.items()})
+        raise TypeError(f"{key}: config type {tp!r} is not supported")
+
+    def _tuple(self, args: tuple, value: Any, key: str) -> tuple:
+        if not isinstance(value, (list, tuple)):
+            raise self.error(key, f"expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(self.load(args[0], v, f"{key}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise self.error(key, f"expected {len(args)} values, got {len(value)}")
+        return tuple(self.load(a, v, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+
+    def _dataclass(self, cls: type, value: Any, key: str) -> Any:
+        self.expect_table(value, key)
+        hints = get_type_hints(cls)
+        names = [f.name for f in fields(cls) if f.init and _join(key, f.name) not in DERIVED]
+        for name in value:
+            if _join(key, name) in DERIVED:
+                raise self.error(_join(key, name), f"follows {DERIVED[_join(key, name)]}; set that instead")
+            if name not in names:
+                raise self.error(_join(key, name), f"unknown key (expected one of {', '.join(names)})")
+        kwargs = {name: self.load(hints[name], value[name], _join(key, name)) for name in names if name in value}
+        try:
+            return cls(**kwargs)
+        except ValueError as exc:   # the stage's own range checks
+            raise self.error(key, str(exc)) from None
+
+
+# ------------------------------------------------------------------------- layers and precedence
+@dataclass(frozen=True)
+class Layer:
+    """One source of settings: a file, a command-line option, a manifest, the defaults."""
+
+    name: str
+    values: Mapping[str, Any]   # nested, as in a config file
+
+
+def nest(dotted: Mapping[str, Any]) -> dict[str, Any]:
+    """``{"a.b": 1}`` → ``{"a": {"b": 1}}``."""
+    out: dict[str, Any] = {}
+    for key, value in dotted.items():
+        *parents, leaf = key.split(".")
+        node = out
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return out
+
+
+def _flatten(values: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for name, value in values.items():
+        key = _join(prefix, str(name))
+        if isinstance(value, Mapping) and value:
+            out.update(_flatten(value, key))
+        else:
+            out[key] = value
+    return out
+
+
+def _merge(layers: Sequence[Layer]) -> tuple[dict[str, Any], dict[str, tuple[int, str]]]:
+    """Dotted leaves, each from the last layer that sets it, with (rank, layer name) per leaf."""
+    merged: dict[str, Any] = {}
+    origins: dict[str, tuple[int, str]] = {}
+    for rank, layer in enumerate(layers):
+        for key, value in _flatten(layer.values).items():
+            # A leaf replaces a table of the same name and the other way round.
+            parts = key.split(".")
+            replaced = [k for k in merged if k.startswith(f"{key}.")]
+            replaced += [p for p in (".".join(parts[:i]) for i in range(1, len(parts))) if p in merged]
+            for k in replaced:
+                del merged[k], origins[k]
+            merged[key] = value
+            origins[key] = (rank, layer.name)
+    return merged, origins
+
+
+@dataclass(frozen=True)
+class ResolvedConfig:
+    """The config of one command, the manifest it read (once), and where every value came from."""
+
+    config: RunConfig
+    manifest: EnsembleManifest | None
+    origins: Mapping[str, str]
+
+    def origin(self, key: str) -> str:
+        return self.origins.get(key, DEFAULT_ORIGIN)
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_dict(self.config)
+
+
+def resolve(layers: Sequence[Layer], *, defaults: Mapping[str, Any] | None = None,
+            use_manifest: bool = True) -> ResolvedConfig:
+    """The config of ``layers`` (lowest precedence first: the config file, then options) over the
+    ensemble manifest's recommended post-processing over ``defaults`` (a command's own, dotted
+    keys) over the tree's. ``use_manifest``: read the manifest (when no models are named), once."""
+    user, _ = _merge(layers)
+    name = user.get("scenario.name", (defaults or {}).get("scenario.name", DEFAULT_SCENARIO))
+    base = RunConfig()
+    if isinstance(name, str) and name != base.scenario.name:
+        try:
+            base = RunConfig(scenario=ScenarioConfig(name, scenario_params_type(name)()))
+        except InputError:
+            pass   # the loader reports the unknown name with its origin
+    below = [Layer(DEFAULT_ORIGIN, to_dict(base)), Layer(DEFAULT_ORIGIN, nest(defaults or {}))]
+    manifest = _read_manifest(user) if use_manifest else None
+    if manifest is not None:
+        below.append(Layer(str(manifest.path), {"postprocess": dict(manifest.postprocess)}))
+    merged, origins = _merge(below + list(layers))
+    config = _Loader(origins).load(RunConfig, nest(merged), "")
+    resolved = ResolvedConfig(config, manifest, {k: name for k, (_, name) in origins.items()})
+    check_thresholds(resolved)
+    return resolved
+
+
+def _read_manifest(user: Mapping[str, Any]) -> EnsembleManifest | None:
+    """The named manifest, else the built-in one (if installed); none when models are named."""
+    if user.get("ensemble.models"):
+        return None
+    path = user.get("ensemble.manifest")
+    if path is None:
+        path = builtin_manifest_path()
+        return load_manifest(path) if path.is_file() else None
+    return load_manifest(path) if isinstance(path, str) else None   # a non-string: the loader says so
+
+
+def check_thresholds(resolved: ResolvedConfig, num_classes: int | None = None) -> None:
+    """θ_lm and θ_mh within [0, C·ln 2], eq 3's range: E* is never negative, and a coasting
+    track's entropy stops at C·ln 2, so a threshold above it would never warn."""
+    thresholds = resolved.config.postprocess.thresholds
+    top = math.inf if num_classes is None else max_entropy(num_classes)
+    if not all(0.0 <= t <= top for t in thresholds):
+        bound = "[0, C·ln 2]" if num_classes is None else f"[0, C·ln 2 = {top:.4g}] (C = {num_classes} classes)"
+        raise InputError(f"postprocess.thresholds: θ_lm and θ_mh must lie in {bound}, got {list(thresholds)}",
+                         source=resolved.origin("postprocess.thresholds"))
+
+
+# ----------------------------------------------------------------------------------- files
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """A config file: JSON (``.json``) or TOML (``.toml``), the tree's sections at the top level.
+
+    A JSON object of scenario parameters alone (what ``sotif simulate --config`` read before the
+    tree existed) is the ``scenario`` section.
+    """
+    path = Path(path)
+    if path.suffix.lower() not in (".json", ".toml"):
+        raise InputError("expected a .json or .toml config file", source=str(path))
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError("config file not found", source=str(path)) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read the config file ({exc})", source=str(path)) from None
+    if path.suffix.lower() == ".toml":
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise InputError(f"not valid TOML ({exc})", source=str(path)) from None
+    else:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise InputError(f"not valid JSON ({exc.msg})", source=str(path), line=exc.lineno) from None
+    if not isinstance(data, dict):
+        raise InputError("a config file must hold a table of sections", source=str(path))
+    sections = {f.name for f in fields(RunConfig)}
+    scenario_keys = {f.name for f in fields(scenario_params_type(DEFAULT_SCENARIO))}
+    if data and not set(data) & sections and set(data) <= scenario_keys:
+        return {"scenario": data}
+    return data
+
+
+def read_thresholds_file(path: str | Path) -> tuple[float, float]:
+    """θ_lm, θ_mh from what ``sotif evaluate calibrate`` wrote (``{"thresholds": [LM, MH]}``)."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        low_medium, medium_high = (float(v) for v in data["thresholds"])
+    except FileNotFoundError:
+        raise InputError("thresholds file not found", source=str(path)) from None
+    except (OSError, ValueError, KeyError, TypeError):
+        raise InputError('expected {"thresholds": [LM, MH]}', source=str(path)) from None
+    return low_medium, medium_high
+
+
+def write_config(resolved: ResolvedConfig, out: str | Path) -> Path:
+    """``out/config.json``: the whole tree, every value pinned, readable back with ``--config``."""
+    path = Path(out) / CONFIG_FILE
+    path.write_text(json.dumps(resolved.to_dict(), indent=2) + "\n", encoding="utf-8")
+    return path
+
+
+# -------------------------------------------------------------------------- building the stages
+def open_ensemble(resolved: ResolvedConfig, taxonomy: Iterable[str] | None = None) -> Ensemble:
+    """The configured ensemble; ``taxonomy`` is the output classes when none are configured
+    (evaluation scores in the dataset's). Thresholds are checked against its class count."""
+    c = resolved.config
+    e = c.ensemble
+    classes = e.classes if e.classes is not None else (None if e.class_map or taxonomy is None else tuple(taxonomy))
+    common = dict(device=e.device, threads=e.threads, config=c.postprocess, class_names=classes,
+                  class_map_file=e.class_map)
+    if e.models:
+        ensemble = Ensemble.from_paths(list(e.models), layout=e.layout, names_file=e.names, **common)
+    elif resolved.manifest is not None:
+        ensemble = Ensemble.from_manifest(resolved.manifest, **common)
+    else:
+        raise InputError("the built-in ensemble is not installed; pass --models or --ensemble",
+                         source=str(builtin_manifest_path()))
+    try:
+        check_thresholds(resolved, len(ensemble.class_names))
+    except InputError:
+        ensemble.close()
+        raise
+    return ensemble
+
+
+def require_choice(resolved: ResolvedConfig, key: str, allowed: Sequence[str], command: str) -> str:
+    """A value the tree allows but this command does not (e.g. ``planner = "both"`` for ``run``)."""
+    section, name = key.split(".")
+    value = getattr(getattr(resolved.config, section), name)
+    if value not in allowed:
+        raise InputError(f"{key}: {command} takes one of {', '.join(map(repr, allowed))}, got {value!r}",
+                         source=resolved.origin(key))
+    return value
+
+
+def run_options(resolved: ResolvedConfig, planner: str, *, source: str | None = None,
+                progress: bool = True) -> RunOptions:
+    """What :func:`sotif.runtime.session.run_loop` needs, the whole tree included for the log."""
+    c = resolved.config
+    return RunOptions(planner=planner, solver=c.planning.solver, world=build_world(c), faults=c.faults.parsed(),
+                      loop=c.loop, mpc=c.mpc, source=source, progress=progress, config=resolved.to_dict())
