@@ -177,7 +177,7 @@ def _reject_detections_with_models(a) -> None:
 
 def _score(a):
     """The dataset scored as the configuration says (saved detections, or the ensemble run on it)."""
-    from sotif.config import DEFAULT_ORIGIN, check_thresholds, open_ensemble, write_config
+    from sotif.config import DEFAULT_ORIGIN, open_ensemble, write_config
     from sotif.evaluation.pesotif import score_dataset
     from sotif.outputs import prepare_out_dir
 
@@ -194,8 +194,6 @@ def _score(a):
                        thresholds=config.postprocess.thresholds,
                        thresholds_source="paper default (Table II)" if source == DEFAULT_ORIGIN else source,
                        lenient=a.lenient, progress=not a.quiet)
-    if a.detections:
-        check_thresholds(resolved, len(ev.ground_truth.class_names))
     e = config.ensemble
     models = None if a.detections else (list(e.models) or e.manifest or "built-in ensemble")
     inputs = {k: v for k, v in (("dataset", a.dataset), ("detections", a.detections), ("models", models))
@@ -579,7 +577,7 @@ def _add_ensemble(sub) -> None:
     add_ensemble_arguments(v)
 
     def evaluate(a):
-        from sotif.config import check_thresholds, open_ensemble
+        from sotif.config import open_ensemble
         from sotif.evaluation.members import evaluate_ensemble, evaluate_saved, load_ground_truth
 
         resolved = resolve_config(a)
@@ -587,7 +585,6 @@ def _add_ensemble(sub) -> None:
         ground_truth = load_ground_truth(a.dataset, a.split)
         if a.detections:
             _reject_detections_with_models(a)
-            check_thresholds(resolved, len(ground_truth.class_names))
             _print_json(evaluate_saved(a.detections, ground_truth, thresholds=config.postprocess.thresholds,
                                        rule=config.evaluation))
             return

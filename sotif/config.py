@@ -219,6 +219,7 @@ class _Loader:
 
     def origin(self, key: str) -> str:
         """The layer(s) that set ``key`` or anything below it, lowest precedence first."""
+        key = key.split("[")[0]   # an item of a list comes from where the list came from
         found = sorted({o for k, o in self.origins.items() if k == key or k.startswith(f"{key}.") or not key})
         named = [name for _, name in found if name != DEFAULT_ORIGIN] or [DEFAULT_ORIGIN]
         return ", ".join(dict.fromkeys(named))
@@ -397,15 +398,22 @@ def _read_manifest(user: Mapping[str, Any]) -> EnsembleManifest | None:
     return load_manifest(path) if isinstance(path, str) else None   # a non-string: the loader says so
 
 
-def check_thresholds(resolved: ResolvedConfig, num_classes: int | None = None) -> None:
-    """θ_lm and θ_mh within [0, C·ln 2], eq 3's range: E* is never negative, and a coasting
-    track's entropy stops at C·ln 2, so a threshold above it would never warn."""
+def check_thresholds(resolved: ResolvedConfig, num_classes: int | None = None, members: int | None = None) -> None:
+    """θ_lm and θ_mh that were set (Table II's hold for any C) must lie in [0, max E*]: E* is never
+    negative, and by eqs 3-4 it never exceeds C·ln 2·(1 + f_p·(T − 1)), so a threshold above that
+    would switch its level off."""
     thresholds = resolved.config.postprocess.thresholds
-    top = math.inf if num_classes is None else max_entropy(num_classes)
+    origin = resolved.origin("postprocess.thresholds")
+    if origin == DEFAULT_ORIGIN:
+        return
+    top = math.inf
+    if num_classes is not None and members is not None:
+        top = max_entropy(num_classes) * (1.0 + resolved.config.postprocess.penalty * (members - 1))
     if not all(0.0 <= t <= top for t in thresholds):
-        bound = "[0, C·ln 2]" if num_classes is None else f"[0, C·ln 2 = {top:.4g}] (C = {num_classes} classes)"
+        bound = ("[0, C·ln 2·(1 + f_p·(T − 1))]" if math.isinf(top) else
+                 f"[0, {top:.4g}] (C·ln 2·(1 + f_p·(T − 1)), C = {num_classes} classes, T = {members} members)")
         raise InputError(f"postprocess.thresholds: θ_lm and θ_mh must lie in {bound}, got {list(thresholds)}",
-                         source=resolved.origin("postprocess.thresholds"))
+                         source=origin)
 
 
 # ----------------------------------------------------------------------------------- files
@@ -466,7 +474,7 @@ def write_config(resolved: ResolvedConfig, out: str | Path) -> Path:
 # -------------------------------------------------------------------------- building the stages
 def open_ensemble(resolved: ResolvedConfig, taxonomy: Iterable[str] | None = None) -> Ensemble:
     """The configured ensemble; ``taxonomy`` is the output classes when none are configured
-    (evaluation scores in the dataset's). Thresholds are checked against its class count."""
+    (evaluation scores in the dataset's). Thresholds are checked against its classes and members."""
     c = resolved.config
     e = c.ensemble
     classes = e.classes if e.classes is not None else (None if e.class_map or taxonomy is None else tuple(taxonomy))
@@ -480,7 +488,7 @@ def open_ensemble(resolved: ResolvedConfig, taxonomy: Iterable[str] | None = Non
         raise InputError("the built-in ensemble is not installed; pass --models or --ensemble",
                          source=str(builtin_manifest_path()))
     try:
-        check_thresholds(resolved, len(ensemble.class_names))
+        check_thresholds(resolved, len(ensemble.class_names), len(ensemble))
     except InputError:
         ensemble.close()
         raise
