@@ -27,10 +27,10 @@ import json
 import math
 import tomllib
 import types
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Iterable, Literal, Sequence, Union, get_args, get_origin, get_type_hints
+from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 from sotif.data.manifest import EnsembleManifest, load_manifest
 from sotif.errors import InputError
@@ -63,7 +63,7 @@ def scenario_params_type(name: str) -> type:
     return SanitationScenario
 
 
-def build_world(config: "RunConfig") -> SanitationWorld:
+def build_world(config: RunConfig) -> SanitationWorld:
     """The rendered world of the configured scenario, seed and triggers."""
     return SanitationWorld(scenario=config.scenario.params, triggers=config.world.triggers, seed=config.world.seed)
 
@@ -154,7 +154,7 @@ class ScenarioConfig:
         return {"name": self.name, **to_dict(self.params)}
 
     @classmethod
-    def from_config(cls, value: Any, key: str, loader: "_Loader") -> "ScenarioConfig":
+    def from_config(cls, value: Any, key: str, loader: _Loader) -> ScenarioConfig:
         loader.expect_table(value, key)
         name = loader.load(str, value.get("name", DEFAULT_SCENARIO), f"{key}.name")
         try:

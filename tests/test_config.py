@@ -8,11 +8,21 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from onnx_models import constant_head_model, ultralytics_head
+
 from sotif.cli import build_parser, main, resolve_config
-from sotif.config import (DEFAULT_ORIGIN, Layer, RunConfig, ScenarioConfig, WorldConfig, from_mapping,
-                          open_ensemble, read_config_file, resolve, to_dict)
+from sotif.config import (
+    DEFAULT_ORIGIN,
+    Layer,
+    RunConfig,
+    ScenarioConfig,
+    WorldConfig,
+    from_mapping,
+    open_ensemble,
+    read_config_file,
+    resolve,
+    to_dict,
+)
 from sotif.data.manifest import EnsembleManifest, MemberEntry
 from sotif.errors import InputError
 from sotif.perception.ensemble import PostprocessConfig, builtin_manifest_path
@@ -166,7 +176,7 @@ def test_the_readme_example_is_a_valid_config():
     ("[postprocess]\nthresholds = [1.6, 1.2]\n", r"run\.toml: postprocess: thresholds need θ_lm ≤ θ_mh"),
     ("[evaluation]\niou_threshold = 0.0\n", r"run\.toml: evaluation: IoU threshold must lie in \(0, 1\]"),
     ("[faults]\ninject = [\"teleport@3\"]\n", r"run\.toml: faults: bad fault 'teleport@3'"),
-    ("[world]\ntriggers = [{ name = \"hail\", severity = 0.5 }]\n", r"run\.toml: world\.triggers\[0\]: unknown trigger"),
+    ('[world]\ntriggers = [{ name = "hail", severity = 0.5 }]\n', r"run\.toml: world\.triggers\[0\]: unknown trigger"),
     ("[scenario]\nname = \"highway\"\n", r"run\.toml: scenario\.name: unknown scenario 'highway'"),
     ("[scenario]\nspeed_of_light = 3e8\n", r"run\.toml: scenario\.speed_of_light: unknown key"),
     ("[planning]\ntime_budget_ms = 0.0\n", r"run\.toml: planning: time_budget_ms must be > 0"),
@@ -189,8 +199,9 @@ def test_an_option_and_a_file_in_one_section_are_both_named(tmp_path):
 
 
 def test_nan_from_the_command_line_and_a_missing_file_exit_2(tmp_path, capsys):
+    missing = tmp_path / "none.toml"
     for argv, culprit in [(["--conf", "nan"], "--conf: postprocess.conf_threshold: must be a finite number"),
-                          (["--config", str(tmp_path / "none.toml")], f"{tmp_path / 'none.toml'}: config file not found"),
+                          (["--config", str(missing)], f"{missing}: config file not found"),
                           (["--config", str(tmp_path / "x.yaml")], "expected a .json or .toml config file")]:
         assert main(["detect", "--source", "x", "--out", str(tmp_path / "o"), *argv]) == 2
         err = capsys.readouterr().err.strip()
@@ -244,22 +255,6 @@ def test_detect_reads_the_manifest_once(tmp_path, manifest, monkeypatch):
     # The written tree is the whole config: reading it back gives the same one.
     again = resolve_config(args("detect", "--config", str(out / "config.json"), "--source", "x", "--out", "o"))
     assert to_dict(again.config) == written
-
-
-def test_demo_reads_the_manifest_once_for_both_planners(tmp_path, manifest, monkeypatch):
-    import sotif.runtime.demo as demo
-
-    made = []
-
-    def fake_run_demo(out, make_ensemble, *, options, planners, progress):
-        made.extend(make_ensemble() for _ in planners)
-        return {"runs": {}}
-    monkeypatch.setattr(demo, "run_demo", fake_run_demo)
-    reads = _count_manifest_reads(monkeypatch, manifest)
-    out = tmp_path / "demo"
-    assert main(["demo", "--ensemble", str(manifest), "--out", str(out), "--quiet"]) == 0
-    assert len(made) == 2 and len(reads) == 1
-    assert json.loads((out / "config.json").read_text())["planning"]["planner"] == "both"
 
 
 def test_run_refuses_both_planners_from_a_file(tmp_path, capsys):

@@ -1,8 +1,11 @@
 """`sotif run --config`: the file reaches every stage, and a run reproduces itself from its outputs."""
 
 import json
+from pathlib import Path
 
 from sotif.cli import main
+from sotif.data.manifest import EnsembleManifest, MemberEntry
+from sotif.quantify.types import PESOTIF_CLASSES
 from sotif.runtime.log import read_log
 
 RELAXED = "\n".join(f"{name} = 1e4" for name in
@@ -57,4 +60,30 @@ def test_run_reproduces_itself_from_its_config_json(person_model, tmp_path, caps
     assert json.loads((second / "config.json").read_text()) == written
     a, b = (json.loads((d / "summary.json").read_text()) for d in (first, second))
     assert untimed(a) == untimed(b) and a["runs"]["puadm"]["steps"] == 10
+    capsys.readouterr()
+
+
+def test_demo_reads_the_manifest_once_and_logs_the_config_with_both_runs(person_model, tmp_path, monkeypatch,
+                                                                          capsys):
+    manifest = EnsembleManifest(classes=list(PESOTIF_CLASSES), members=[MemberEntry(str(person_model))] * 2,
+                                postprocess={"thresholds": (2.5, 3.0)}).save(tmp_path / "ensemble.json")
+    reads = []
+    read_text = Path.read_text
+
+    def counting(self, *args, **kwargs):
+        if self.resolve() == manifest.resolve():
+            reads.append(self)
+        return read_text(self, *args, **kwargs)
+    monkeypatch.setattr(Path, "read_text", counting)
+    path = tmp_path / "demo.toml"
+    path.write_text(f"[loop.budgets]\n{RELAXED}\n")
+    out = tmp_path / "demo"
+    assert main(["demo", "--ensemble", str(manifest), "--config", str(path), "--duration", "0.2", "--out", str(out),
+                 "--quiet"]) == 0
+    assert len(reads) == 1
+    written = json.loads((out / "config.json").read_text())
+    assert written["planning"]["planner"] == "both" and written["postprocess"]["thresholds"] == [2.5, 3.0]
+    infos = {topic: m for topic, _, m in read_log(out / "run.mcap") if topic.endswith("/run")}
+    assert set(infos) == {"/puadm/run", "/baseline/run"}
+    assert all(info["config"] == written for info in infos.values())
     capsys.readouterr()
