@@ -137,7 +137,7 @@ class FaultsConfig:
     inject: tuple[str, ...] = ()   # e.g. "member_raise@10-20:2", "corrupt_frame@40-44"
 
     def __post_init__(self) -> None:
-        self.parsed()
+        self.parsed()   # a spec that does not parse is refused here, with its key, not mid-run
 
     def parsed(self) -> tuple[Fault, ...]:
         return tuple(Fault.parse(text) for text in self.inject)
@@ -321,10 +321,11 @@ def nest(dotted: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _flatten(values: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Dotted leaves; an empty table sets nothing (a bare ``[postprocess]`` keeps the manifest's)."""
     out: dict[str, Any] = {}
     for name, value in values.items():
         key = _join(prefix, str(name))
-        if isinstance(value, Mapping) and value:
+        if isinstance(value, Mapping):
             out.update(_flatten(value, key))
         else:
             out[key] = value
@@ -382,7 +383,7 @@ def resolve(layers: Sequence[Layer], *, defaults: Mapping[str, Any] | None = Non
         below.append(Layer(str(manifest.path), {"postprocess": dict(manifest.postprocess)}))
     merged, origins = _merge(below + list(layers))
     config = _Loader(origins).load(RunConfig, nest(merged), "")
-    resolved = ResolvedConfig(config, manifest, {k: name for k, (_, name) in origins.items()})
+    resolved = ResolvedConfig(config, manifest, {key: layer for key, (_, layer) in origins.items()})
     check_thresholds(resolved)
     return resolved
 

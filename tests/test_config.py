@@ -91,6 +91,11 @@ def test_precedence_defaults_manifest_file_options(tmp_path):
     assert r.config.postprocess.affinity_threshold == BUILTIN_AFFINITY
     assert r.origin("postprocess.affinity_threshold") == str(builtin_manifest_path())
     assert r.config.postprocess.penalty == 0.1 and r.origin("postprocess.penalty") == DEFAULT_ORIGIN
+    # A bare section in a file sets nothing.
+    bare = tmp_path / "bare.toml"
+    bare.write_text("[postprocess]\n")
+    r = resolve_config(args("detect", "--config", str(bare), "--source", "x", "--out", "o"))
+    assert r.config.postprocess.affinity_threshold == BUILTIN_AFFINITY
     # < the config file
     r = resolve_config(args("detect", "--config", str(file), "--source", "x", "--out", "o"))
     assert (r.config.postprocess.affinity_threshold, r.config.postprocess.penalty) == (0.7, 0.2)
