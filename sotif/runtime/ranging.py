@@ -16,6 +16,7 @@ from typing import Sequence
 
 import numpy as np
 
+from sotif.errors import InputError
 from sotif.runtime.tracking import Track
 
 
@@ -40,11 +41,11 @@ class RangingConfig:
         for name in ("max_range_m", "pixel_sigma", "min_sigma_m", "accel_sigma", "initial_speed_sigma",
                      "default_max_speed_mps"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+                raise InputError(f"{name} must be > 0, got {getattr(self, name)}")
         if not self.still_below_mps >= 0:
-            raise ValueError(f"still_below_mps must be >= 0, got {self.still_below_mps}")
+            raise InputError(f"still_below_mps must be >= 0, got {self.still_below_mps}")
         if not all(speed > 0 for _, speed in self.max_speed_mps):
-            raise ValueError("every max_speed_mps entry must be > 0")
+            raise InputError("every max_speed_mps entry must be > 0")
 
 
 @dataclass
