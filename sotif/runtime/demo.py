@@ -30,7 +30,8 @@ def run_demo(out: str | Path, ensemble: Ensemble, *, options: RunOptions | None 
                      log, topic_prefix=f"/{planner}")
     case_summaries, case_figures = {}, {}
     for number in scenario.case_numbers if cases is None else cases:
-        summary = run_experiment(scenario, number, ("baseline", "puadm"), out / "cases" / f"case{number}")
+        summary = run_experiment(scenario, number, ("baseline", "puadm"), out / "cases" / f"case{number}",
+                                 options.solver, config=options.mpc)
         case_summaries[str(number)] = summary
         case_figures[str(number)] = out / "cases" / f"case{number}" / summary["figure"]
     return write_outputs(load_runs(out / "run.mcap"), out, title=f"sotif: {scenario.title}, closed loop",

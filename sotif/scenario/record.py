@@ -404,6 +404,7 @@ class RunInfo:
     members: list[str] = field(default_factory=list)
     class_names: list[str] = field(default_factory=list)
     faults: list[dict[str, Any]] = field(default_factory=list)   # injected
+    config: dict[str, Any] | None = None   # the run's whole configuration, to reproduce it from the log
 
 
 @dataclass(kw_only=True)
