@@ -332,7 +332,9 @@ _ONE_SOLVER = ("realtime", "reference")
 
 def _add_run(sub) -> None:
     p = sub.add_parser("run", help="the online loop: perception in the loop, risk, degradation, planning")
-    _config_option(p, "--scenario", "scenario.name", help="scenario (sanitation-worker)")
+    from sotif.scenario.registry import scenario_names
+
+    _config_option(p, "--scenario", "scenario.name", help=f"scenario ({', '.join(scenario_names())})")
     _config_option(p, "--planner", "planning.planner", choices=["puadm", "baseline"], help="default: puadm")
     p.add_argument("--source", help="a video or image folder instead of the synthetic world (open loop)")
     p.add_argument("--out", required=True,
@@ -599,51 +601,65 @@ def _add_ensemble(sub) -> None:
 
 
 # ------------------------------------------------------------------------------------ simulate
-_SCENARIO_OPTIONS = (  # (flag, SanitationScenario field, help)
-    ("--ego-speed", "ego_speed", "ego speed and MPC reference speed, m/s (15)"),
-    ("--x0", "x0", "worker ahead of the ego vehicle at t = 0, m (30)"),
-    ("--y0", "y0", "worker to the right of the lane centre, m (1)"),
-    ("--worker-speed", "worker_speed", "worker walking speed along the road, m/s (1)"),
-    ("--lane-width", "lane_width", "lane width, m (3.5)"),
-    ("--duration", "duration", "simulated time, s (5)"),
-)
+def _scenario_flags(kind: type) -> list[tuple[str, str, object]]:
+    """(flag, parameter, default) for every numeric parameter of a scenario class: each one is a
+    command-line option of ``sotif simulate NAME``, so a new scenario needs no CLI code."""
+    from dataclasses import MISSING, fields
+
+    out = []
+    for f in fields(kind):
+        default = f.default if f.default is not MISSING else None
+        if f.type in ("float", "int", float, int) and isinstance(default, (int, float)) and not isinstance(default, bool):
+            out.append((f"--{f.name.replace('_', '-')}", f.name, default))
+    return out
 
 
 def _add_simulate(sub) -> None:
+    from sotif.scenario.registry import get_scenario, scenario_names
+
     p = sub.add_parser("simulate", help="closed-loop planning scenarios: PUADM vs the MPC-YOLO baseline")
     scenarios = p.add_subparsers(dest="scenario", required=True, parser_class=_Parser)
-    s = scenarios.add_parser("sanitation-worker", help="Section V.B / Fig. 9: the sanitation worker, four cases")
-    s.add_argument("--case", required=True, choices=["1", "2", "3", "4"],
-                   help="1 person→cone, 2 cone→person (both high entropy), 3 person high, 4 person low")
-    _config_option(s, "--planner", "planning.planner", choices=["baseline", "puadm", "both"], help="default: both")
-    _config_option(s, "--solver", "planning.solver", choices=["realtime", "reference", "both"],
-                   help="MPC solver (default: realtime); 'both' also reports the real-time vs reference deviation")
-    s.add_argument("--out", required=True, help="output directory (summary.json, fig9_case<N>.png, config.json)")
-    add_config_argument(s, "; a JSON object of scenario parameters alone is the scenario section")
-    for flag, name, text in _SCENARIO_OPTIONS:
-        _config_option(s, flag, f"scenario.{name}", type=float, help=text)
-    _config_option(s, "--time-budget-ms", "planning.time_budget_ms", type=float,
-                   help="per-step planning budget; a slower step brakes in lane (default: no budget, so "
-                        "results do not depend on machine load)")
+    for name in scenario_names():
+        kind = get_scenario(name)
+        example = kind()
+        cases = example.case_numbers
+        if not cases:
+            continue   # nothing to script: the scenario runs closed-loop only (`sotif run`)
+        s = scenarios.add_parser(name, help=f"{example.title}: scripted cases {', '.join(map(str, cases))}")
+        s.add_argument("--case", required=True, choices=[str(n) for n in cases],
+                       help="; ".join(f"{n} {example.scripted_case(n).description}" for n in cases))
+        _config_option(s, "--planner", "planning.planner", choices=["baseline", "puadm", "both"], help="default: both")
+        _config_option(s, "--solver", "planning.solver", choices=["realtime", "reference", "both"],
+                       help="MPC solver (default: realtime); 'both' also reports the real-time vs reference deviation")
+        s.add_argument("--out", required=True, help="output directory (summary.json, fig9_case<N>.png, config.json)")
+        add_config_argument(s, "; a JSON object of scenario parameters alone is the scenario section")
+        for flag, param, default in _scenario_flags(kind):
+            text = getattr(kind, "parameter_help", {}).get(param, f"scenario parameter {param}")
+            _config_option(s, flag, f"scenario.{param}", type=float, help=f"{text} ({default})")
+        _config_option(s, "--time-budget-ms", "planning.time_budget_ms", type=float,
+                       help="per-step planning budget; a slower step brakes in lane (default: no budget, so "
+                            "results do not depend on machine load)")
+        s.set_defaults(func=_simulate)
 
-    def run(a):
-        from sotif.config import require_choice, write_config
-        from sotif.outputs import prepare_out_dir
-        from sotif.planning.planner import PLANNERS
-        from sotif.scenario.experiment import run_experiment
-        resolved = resolve_config(a, defaults={"planning.planner": "both", "scenario.name": a.scenario},
-                                  use_manifest=False)
-        require_choice(resolved, "scenario.name", (a.scenario,), f"simulate {a.scenario}")
-        config = resolved.config
-        planning = config.planning
-        planners = PLANNERS if planning.planner == "both" else (planning.planner,)
-        budget = None if planning.time_budget_ms is None else planning.time_budget_ms / 1e3
-        out = prepare_out_dir(a.out)
-        write_config(resolved, out)
-        summary = run_experiment(config.scenario.params, int(a.case), planners, out, planning.solver, budget,
-                                 config.mpc)
-        _print_json({name: summary[name] for name in planners})
-    s.set_defaults(func=run)
+
+def _simulate(a) -> None:
+    from sotif.config import require_choice, write_config
+    from sotif.outputs import prepare_out_dir
+    from sotif.planning.planner import PLANNERS
+    from sotif.scenario.experiment import run_experiment
+
+    resolved = resolve_config(a, defaults={"planning.planner": "both", "scenario.name": a.scenario},
+                              use_manifest=False)
+    require_choice(resolved, "scenario.name", (a.scenario,), f"simulate {a.scenario}")
+    config = resolved.config
+    planning = config.planning
+    planners = PLANNERS if planning.planner == "both" else (planning.planner,)
+    budget = None if planning.time_budget_ms is None else planning.time_budget_ms / 1e3
+    out = prepare_out_dir(a.out)
+    write_config(resolved, out)
+    summary = run_experiment(config.scenario.params, int(a.case), planners, out, planning.solver, budget,
+                             config.mpc)
+    _print_json({name: summary[name] for name in planners})
 
 
 SUBCOMMANDS: list[Callable] = [_add_detect, _add_synth, _add_evaluate, _add_simulate, _add_run, _add_demo,

@@ -66,6 +66,7 @@ class Scenario(Protocol):
 
     name: ClassVar[str]                  # the registered name (``sotif run --scenario NAME``)
     title: ClassVar[str]                 # for people: "the sanitation worker"
+    parameter_help: ClassVar[dict[str, str]]   # what each parameter means, with its unit (CLI help)
     dt: float                            # Δt, s
 
     @classmethod
@@ -154,6 +155,7 @@ class LaneScenario:
 
     name: ClassVar[str] = ""
     title: ClassVar[str] = ""
+    parameter_help: ClassVar[dict[str, str]] = {}
     lanes: ClassVar[int] = 2             # the ego vehicle drives in the rightmost
 
     def __post_init__(self) -> None:

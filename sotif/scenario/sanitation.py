@@ -41,6 +41,11 @@ class SanitationScenario(LaneScenario):
 
     name: ClassVar[str] = "sanitation-worker"
     title: ClassVar[str] = "the sanitation worker"
+    parameter_help: ClassVar[dict[str, str]] = {
+        "ego_speed": "ego speed and MPC reference speed, m/s", "x0": "worker ahead of the ego vehicle at t = 0, m",
+        "y0": "worker to the right of the lane centre, m", "worker_speed": "worker walking speed along the road, m/s",
+        "lane_width": "lane width, m", "dt": "time step, s", "duration": "simulated time, s",
+        "worker_radius": "worker's body radius for clearance and collision, m"}
 
     ego_speed: float = 15.0        # v_e, m/s (also the MPC's reference speed)
     x0: float = 30.0               # worker ahead of the ego CG at t = 0, m

@@ -73,6 +73,19 @@ def test_simulate_runs_the_scripted_case_and_puadm_clears_the_cone(tmp_path):
     assert baseline["collision"] and baseline["max_lateral_offset_m"] < puadm["max_lateral_offset_m"]
 
 
+def test_sotif_simulate_offers_it_with_its_cases_and_parameters(tmp_path, capsys):
+    out = tmp_path / "simulated"
+    assert main(["simulate", "static-cone", "--case", "1", "--planner", "puadm", "--cone-x", "20",
+                 "--out", str(out)]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert set(printed) == {"puadm"} and not printed["puadm"]["collision"]
+    assert json.loads((out / "summary.json").read_text())["scenario"]["cone_x"] == 20.0
+    assert json.loads((out / "config.json").read_text())["scenario"]["name"] == "static-cone"
+    with pytest.raises(SystemExit) as refused:   # argparse: a case the scenario does not script
+        main(["simulate", "static-cone", "--case", "2", "--out", str(tmp_path / "bad")])
+    assert refused.value.code == 2
+
+
 def test_run_puts_the_ensemble_in_the_loop_and_the_report_reads_it(tmp_path):
     """`sotif run --scenario static-cone` with the built-in ensemble: at 10 m/s for 3 s the vehicle
     would reach the cone unless the loop reacts to what the camera shows."""
