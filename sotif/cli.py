@@ -609,7 +609,8 @@ def _scenario_flags(kind: type) -> list[tuple[str, str, object]]:
     out = []
     for f in fields(kind):
         default = f.default if f.default is not MISSING else None
-        if f.type in ("float", "int", float, int) and isinstance(default, (int, float)) and not isinstance(default, bool):
+        numeric = isinstance(default, (int, float)) and not isinstance(default, bool)
+        if f.type in ("float", "int", float, int) and numeric:
             out.append((f"--{f.name.replace('_', '-')}", f.name, default))
     return out
 

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from sotif.perception.backends.onnx import member_latency
 from sotif.timing import median_call_ms
 
@@ -18,8 +16,8 @@ MEMBER_BYTES_MAX = 3_000_000
 
 
 def run(manifest: str | Path | None = None, repeats: int = 100) -> dict:
-    from sotif.perception.ensemble import Ensemble, builtin_manifest_path
     from sotif.data.manifest import load_manifest
+    from sotif.perception.ensemble import Ensemble, builtin_manifest_path
     from sotif.synth.camera import Camera
     from sotif.synth.dataset import frame_rng, sample_frame
     from sotif.synth.scenes import profile

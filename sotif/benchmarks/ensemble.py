@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from sotif.timing import median_call_ms
+from sotif.data.sources import read_image
 from sotif.errors import InputError
 from sotif.perception.backends.onnx import preprocess
 from sotif.perception.ensemble import Ensemble
-from sotif.data.sources import read_image
+from sotif.timing import median_call_ms
 
 OVERHEAD_MS = 2.0
 

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from sotif.quantify.entropy import DEFAULT_THRESHOLDS, penalized_entropy, sotif_entropy, uncertainty_level
 from sotif.data.records import JsonlWriter, frame_record
+from sotif.quantify.entropy import DEFAULT_THRESHOLDS, penalized_entropy, sotif_entropy, uncertainty_level
 from sotif.quantify.types import PESOTIF_CLASSES, EnsembleObjects
 
 WIDTH, HEIGHT = 320, 192

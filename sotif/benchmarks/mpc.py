@@ -8,7 +8,7 @@ time budget applies, so a slow step is measured rather than replaced by the fall
 from __future__ import annotations
 
 import os
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

@@ -19,15 +19,16 @@ always recorded there (it cannot be scored), and an image without a label file h
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from sotif.errors import InputError
 from sotif.data.sources import IMAGE_SUFFIXES
+from sotif.errors import InputError
 from sotif.quantify.types import PESOTIF_CLASSES
 
 LABEL_COLUMNS = 6  # class cx cy w h key
@@ -289,7 +290,7 @@ def read_coco_dataset(path: str | Path, *, image_root: str | Path | None = None,
             continue
         images[im["id"]] = {"entry": im, "rows": []}
 
-    for i, ann in enumerate(data["annotations"]):
+    for ann in data["annotations"]:
         row = _parse_coco_annotation(ann, category_index)
         image_id = ann.get("image_id") if isinstance(ann, dict) else None
         if isinstance(row, str) or image_id not in images:

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import contextlib
 import json
+from collections.abc import Iterator
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any, ContextManager, Iterator
+from typing import IO, Any
 
 from sotif.errors import InputError
 from sotif.quantify.types import EnsembleObjects
@@ -54,14 +56,14 @@ class JsonlWriter:
     def close(self) -> None:
         self._file.close()
 
-    def __enter__(self) -> "JsonlWriter":
+    def __enter__(self) -> JsonlWriter:
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
 
 
-def optional_writer(path: str | Path | None) -> ContextManager[JsonlWriter | None]:
+def optional_writer(path: str | Path | None) -> AbstractContextManager[JsonlWriter | None]:
     """A :class:`JsonlWriter` for ``path``, or nothing to write to when ``path`` is None."""
     return JsonlWriter(path) if path is not None else contextlib.nullcontext()
 

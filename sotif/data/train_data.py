@@ -28,9 +28,9 @@ from pathlib import Path
 
 import yaml
 
-from sotif.errors import InputError
 from sotif.data.datasets import image_size
 from sotif.data.sources import IMAGE_SUFFIXES
+from sotif.errors import InputError
 
 SPLITS = ("train", "val")
 

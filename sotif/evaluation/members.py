@@ -9,16 +9,17 @@ the paper's premise is that the former are the uncertain ones.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
-from sotif.evaluation.coco import map_from_arrays
 from sotif.data.datasets import GroundTruth, GroundTruthFrame, read_dataset
+from sotif.data.records import optional_writer, read_detections
+from sotif.evaluation.coco import map_from_arrays
 from sotif.evaluation.pesotif import Evaluation, class_mapping, detect_dataset, evaluate, pair_detections
 from sotif.evaluation.protocol import CORRECT, GHOST, MISCLASSIFIED, MISS, MatchRule
-from sotif.data.records import optional_writer, read_detections
 from sotif.perception.ensemble import Ensemble, PostprocessConfig
 from sotif.quantify.types import MemberDetections
 

@@ -9,25 +9,33 @@ scored in shards (separate processes) and merged into exactly the single-process
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path, PurePosixPath
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
+from sotif.data.datasets import DatasetProblem, GroundTruth, GroundTruthFrame, read_dataset
+from sotif.data.records import FrameDetections, JsonlWriter, optional_writer, read_detections
 from sotif.errors import InputError
 from sotif.evaluation.calibration import sweep
 from sotif.evaluation.coco import map_from_arrays
-from sotif.data.datasets import DatasetProblem, GroundTruth, GroundTruthFrame, read_dataset
 from sotif.evaluation.protocol import (
-    INDICATORS, MatchRule, Results, count_cells, entropy_auroc, frame_results, indicators, outcome_counts,
+    INDICATORS,
+    MatchRule,
+    Results,
+    count_cells,
+    entropy_auroc,
+    frame_results,
+    indicators,
+    outcome_counts,
     set_sizes,
 )
 from sotif.perception.classmap import ClassMap
 from sotif.perception.detect import DatasetFrames, DetectedFrame, detect_frames
 from sotif.perception.ensemble import Ensemble
-from sotif.data.records import FrameDetections, JsonlWriter, optional_writer, read_detections
 from sotif.quantify.types import EnsembleObjects, MemberDetections
 
 METRICS_FORMAT = "sotif-pesotif-metrics/1"
@@ -152,7 +160,7 @@ class ScoringSetup:
     @classmethod
     def for_dataset(cls, ground_truth: GroundTruth, *, thresholds: tuple[float, float],
                     rule: MatchRule = MatchRule(), thresholds_source: str = "",
-                    problems: Sequence[DatasetProblem] = ()) -> "ScoringSetup":
+                    problems: Sequence[DatasetProblem] = ()) -> ScoringSetup:
         return cls(str(ground_truth.root), tuple(ground_truth.class_names), tuple(thresholds), rule,
                    thresholds_source, ground_truth.skipped, (*ground_truth.problems, *problems))
 
@@ -224,7 +232,7 @@ class PesotifScorer:
             self._mappings[key] = mapping
         return self._mappings[key]
 
-    def merge(self, other: "PesotifScorer") -> "PesotifScorer":
+    def merge(self, other: PesotifScorer) -> PesotifScorer:
         """Take in the frames ``other`` scored (a shard of the same evaluation); returns self."""
         if other.setup != self.setup:
             raise ValueError("only scorers of the same evaluation (dataset, rule, thresholds, problems) merge")

@@ -14,8 +14,9 @@ The results are columnar (:class:`Results`) so that a threshold sweep is a sort 
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Literal, Mapping, Sequence
+from typing import Literal
 
 import numpy as np
 from scipy.stats import rankdata
@@ -128,7 +129,7 @@ class Results:
         """Results that carry an entropy (every result but the misses)."""
         return self.outcome != MISS
 
-    def select(self, mask: np.ndarray) -> "Results":
+    def select(self, mask: np.ndarray) -> Results:
         return Results(*(getattr(self, f)[mask] for f in self.__dataclass_fields__))
 
     def levels(self, thresholds: tuple[float, float]) -> np.ndarray:
@@ -136,7 +137,7 @@ class Results:
         return np.where(self.scored, uncertainty_level(np.where(self.scored, self.score, 0.0), thresholds), -1)
 
     @classmethod
-    def concatenate(cls, parts: Sequence["Results"]) -> "Results":
+    def concatenate(cls, parts: Sequence[Results]) -> Results:
         if not parts:
             ints = np.zeros(0, dtype=np.int64)
             return cls(ints, ints, ints, ints, np.zeros(0, dtype=bool), np.zeros(0), ints, ints, np.zeros(0))

@@ -8,8 +8,8 @@ plus the aliases below, so `motorcycle` feeds PeSOTIF's `motor` and `stop sign` 
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -46,7 +46,7 @@ class ClassMap:
             self.sources.append(np.asarray(sorted(set(cols)), dtype=np.int64))
 
     @classmethod
-    def by_name(cls, source_names: Sequence[str], target_names: Sequence[str]) -> "ClassMap":
+    def by_name(cls, source_names: Sequence[str], target_names: Sequence[str]) -> ClassMap:
         """Match target classes to source classes by (normalised) name and the alias table."""
         by_norm: dict[str, list[str]] = {}
         for s in source_names:
@@ -58,7 +58,7 @@ class ClassMap:
         return cls(source_names, target_names, sources_of)
 
     @classmethod
-    def from_file(cls, path: str | Path, source_names: Sequence[str]) -> "ClassMap":
+    def from_file(cls, path: str | Path, source_names: Sequence[str]) -> ClassMap:
         """A JSON object ``{"target class": ["source class", ...], ...}`` in target order."""
         path = Path(path)
         try:

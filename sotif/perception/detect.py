@@ -117,7 +117,8 @@ def run_detect(ensemble: Ensemble, source: str | Path, out: str | Path, *, rende
     out = prepare_out_dir(out)
     summary = {"source": str(source), "frames": 0, "objects": 0, "errors": [], "members": len(ensemble),
                "class_names": list(ensemble.class_names)}
-    video = VideoWriter(out / "annotated.mp4", getattr(frames, "fps", 30.0)) if render and frames.kind == "video" else None
+    video = (VideoWriter(out / "annotated.mp4", getattr(frames, "fps", 30.0))
+             if render and frames.kind == "video" else None)
     started = time.perf_counter()
     try:
         with JsonlWriter(out / "detections.jsonl") as writer:

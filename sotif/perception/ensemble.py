@@ -11,22 +11,21 @@ from __future__ import annotations
 
 import copy
 import time
-from concurrent.futures import ThreadPoolExecutor
-from concurrent.futures import TimeoutError as FutureTimeout
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor, TimeoutError as FutureTimeout
 from contextlib import ExitStack
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
+from sotif.data.manifest import EnsembleManifest, load_manifest
 from sotif.errors import InputError
 from sotif.perception.backends.onnx import OnnxDetector, resolve_providers
-from sotif.perception.detector import Detector, InputSpec, Transform, preprocess
 from sotif.perception.classmap import ClassMap
+from sotif.perception.detector import Detector, InputSpec, Transform, preprocess
 from sotif.quantify.entropy import DEFAULT_PENALTY, DEFAULT_THRESHOLDS, validate_thresholds
-from sotif.data.manifest import EnsembleManifest, load_manifest
 from sotif.quantify.merge import DEFAULT_AFFINITY, Assignment, Representative, merge_members
 from sotif.quantify.nms import nms_members
 from sotif.quantify.types import EnsembleObjects, MemberDetections
@@ -118,7 +117,7 @@ class Ensemble:
 
     @classmethod
     def from_paths(cls, paths: Sequence[str | Path], *, layout=None, names_file: str | Path | None = None,
-                   device: str = "cpu", threads: int = 1, **kwargs) -> "Ensemble":
+                   device: str = "cpu", threads: int = 1, **kwargs) -> Ensemble:
         providers = resolve_providers(device)
         names = None
         if names_file is not None:
@@ -128,7 +127,7 @@ class Ensemble:
             names = [ln.strip() for ln in p.read_text(encoding="utf-8").splitlines() if ln.strip()]
         loaded: dict[Path, OnnxDetector] = {}
         members = []
-        for t, path in enumerate(paths):
+        for path in paths:
             key = Path(path).resolve()
             # The same file listed T times is still T members, but one session serves them all.
             det = loaded.get(key) or OnnxDetector(path, layout=layout, class_names=names,
@@ -142,7 +141,7 @@ class Ensemble:
         return ensemble
 
     @classmethod
-    def from_manifest(cls, manifest: str | Path | EnsembleManifest, **kwargs) -> "Ensemble":
+    def from_manifest(cls, manifest: str | Path | EnsembleManifest, **kwargs) -> Ensemble:
         m = manifest if isinstance(manifest, EnsembleManifest) else load_manifest(manifest)
         if kwargs.get("config") is None:
             kwargs["config"] = PostprocessConfig(**m.postprocess)   # what the ensemble was calibrated for
@@ -152,13 +151,13 @@ class Ensemble:
         return cls.from_paths(m.member_paths(), layout=m.layout, **kwargs)
 
     @classmethod
-    def builtin(cls, **kwargs) -> "Ensemble":
+    def builtin(cls, **kwargs) -> Ensemble:
         path = builtin_manifest_path()
         if not path.is_file():
             raise InputError("the built-in ensemble is not installed; pass --models or --ensemble", source=str(path))
         return cls.from_manifest(path, **kwargs)
 
-    def with_members(self, members: Sequence[Detector]) -> "Ensemble":
+    def with_members(self, members: Sequence[Detector]) -> Ensemble:
         """This ensemble with ``members`` in place of its own, one for one (e.g. members wrapped for
         fault injection), sharing its taxonomy, class maps, member names, settings and thread pool.
         Closing the result closes nothing: this ensemble still owns the pool and the sessions."""
@@ -206,7 +205,7 @@ class Ensemble:
             try:
                 left = None if deadline_s is None else max(0.0, deadline_s - (time.perf_counter() - start))
                 dets = future.result(timeout=left)
-            except Exception as exc:  # noqa: BLE001 - any member failure is a fault of that member alone
+            except Exception as exc:
                 if not tolerate_faults:
                     raise
                 kind = "deadline" if isinstance(exc, FutureTimeout) else (
@@ -241,7 +240,7 @@ class Ensemble:
         A member stuck past its deadline is not waited for."""
         self._resources.close()
 
-    def __enter__(self) -> "Ensemble":
+    def __enter__(self) -> Ensemble:
         return self
 
     def __exit__(self, *exc_info) -> None:

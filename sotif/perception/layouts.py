@@ -18,7 +18,8 @@ read this registry; a new layout is one :class:`HeadLayout` subclass under :func
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import TYPE_CHECKING, ClassVar, Sequence
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
@@ -27,7 +28,7 @@ from sotif.errors import InputError
 if TYPE_CHECKING:   # annotations only: the CLI reads the layout names without loading OpenCV
     from sotif.perception.detector import Channels, InputSpec, Resize
 
-LAYOUTS: dict[str, "HeadLayout"] = {}   # by name, in registration order (which breaks ties)
+LAYOUTS: dict[str, HeadLayout] = {}   # by name, in registration order (which breaks ties)
 
 
 class HeadLayout(ABC):

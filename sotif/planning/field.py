@@ -12,15 +12,15 @@ so a higher uncertainty level can only increase the clearance the MPC keeps.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Mapping, Sequence
 
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.quantify.types import PESOTIF_CLASSES
 from sotif.planning.objects import PlanningObject, parse_level
+from sotif.quantify.types import PESOTIF_CLASSES
 
 # Characteristic (length L_x, width L_y) of each class's field, in metres. Person and traffic cone
 # are Table II's; the rest keep the paper's ordering pedestrian > motorbike, vehicle > cone, sign.

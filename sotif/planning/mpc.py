@@ -19,8 +19,9 @@ Unknowns are scaled (kN, centiradians) so that both solvers see a well-condition
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol, Sequence
+from typing import Protocol
 
 import casadi as ca
 import numpy as np
@@ -28,8 +29,15 @@ import osqp
 from scipy import sparse
 
 from sotif.errors import InputError
-from sotif.planning.field import (FieldConfig, Road, field_amplitude, field_size, object_field_root,
-                                  predicted_position, road_field_roots)
+from sotif.planning.field import (
+    FieldConfig,
+    Road,
+    field_amplitude,
+    field_size,
+    object_field_root,
+    predicted_position,
+    road_field_roots,
+)
 from sotif.planning.objects import PlanningObject
 from sotif.planning.vehicle import IPHI, IU, IX, IY, NU, NX, VehicleModel
 

@@ -169,7 +169,7 @@ class EgoState:
         return np.array([self.u, self.v, self.r, self.phi, self.X, self.Y], dtype=float)
 
     @classmethod
-    def from_array(cls, x) -> "EgoState":
+    def from_array(cls, x) -> EgoState:
         x = np.asarray(x, dtype=float).ravel()
         if x.shape != (NX,):
             raise InputError(f"ego state must have {NX} entries {STATE_NAMES}, got shape {x.shape}")

@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
-from typing import Literal, Sequence
+from collections.abc import Sequence
+from typing import Literal
 
 import numpy as np
 
 from sotif.errors import InputError
 from sotif.quantify.entropy import (
-    DEFAULT_PENALTY, DEFAULT_THRESHOLDS, penalized_entropy, sotif_entropy, uncertainty_level,
+    DEFAULT_PENALTY,
+    DEFAULT_THRESHOLDS,
+    penalized_entropy,
+    sotif_entropy,
+    uncertainty_level,
 )
 from sotif.quantify.nms import box_iou
 from sotif.quantify.types import EnsembleObjects, MemberDetections

@@ -8,8 +8,9 @@ per-object view written to ``detections.jsonl``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -96,7 +97,7 @@ class MemberDetections(_ClassVectorRows):
         object.__setattr__(self, "probs", probs)
 
     @classmethod
-    def empty(cls, num_classes: int, member: int = 0, name: str = "") -> "MemberDetections":
+    def empty(cls, num_classes: int, member: int = 0, name: str = "") -> MemberDetections:
         return cls(np.zeros((0, 4)), np.zeros((0, num_classes)), member, name)
 
     @property
@@ -105,15 +106,15 @@ class MemberDetections(_ClassVectorRows):
         return self._winning_probability()
 
     @classmethod
-    def validated(cls, boxes: np.ndarray, probs: np.ndarray, member: int = 0, name: str = "") -> "MemberDetections":
+    def validated(cls, boxes: np.ndarray, probs: np.ndarray, member: int = 0, name: str = "") -> MemberDetections:
         """For arrays already checked with :func:`validate_member`: no second pass on the hot path."""
         out = object.__new__(cls)
-        for key, value in (("boxes", np.asarray(boxes, dtype=np.float64)), ("probs", np.asarray(probs, dtype=np.float64)),
-                           ("member", member), ("name", name)):
+        for key, value in (("boxes", np.asarray(boxes, dtype=np.float64)),
+                           ("probs", np.asarray(probs, dtype=np.float64)), ("member", member), ("name", name)):
             object.__setattr__(out, key, value)
         return out
 
-    def select(self, index: np.ndarray) -> "MemberDetections":
+    def select(self, index: np.ndarray) -> MemberDetections:
         return MemberDetections.validated(self.boxes[index], self.probs[index], self.member, self.name)
 
 
@@ -148,7 +149,7 @@ class EnsembleObjects(_ClassVectorRows):
     def class_name(self, index: int) -> str:
         return self.class_names[index] if index < len(self.class_names) else str(index)
 
-    def select(self, index: np.ndarray | Sequence[int]) -> "EnsembleObjects":
+    def select(self, index: np.ndarray | Sequence[int]) -> EnsembleObjects:
         index = np.asarray(index)
         return EnsembleObjects(
             self.boxes[index], self.box_std[index], self.probs[index], self.detected[index],
@@ -157,7 +158,7 @@ class EnsembleObjects(_ClassVectorRows):
         )
 
     @classmethod
-    def empty(cls, num_classes: int, members: int, class_names: Sequence[str] = ()) -> "EnsembleObjects":
+    def empty(cls, num_classes: int, members: int, class_names: Sequence[str] = ()) -> EnsembleObjects:
         z4 = np.zeros((0, 4))
         z = np.zeros(0)
         return cls(z4, z4.copy(), np.zeros((0, num_classes)), np.zeros(0, dtype=np.int64), members,
@@ -194,7 +195,7 @@ class EnsembleObjects(_ClassVectorRows):
     @classmethod
     def from_records(cls, records: Sequence[dict[str, Any]], members: int,
                      class_names: Sequence[str] = (), num_classes: int | None = None,
-                     source: str = "detections") -> "EnsembleObjects":
+                     source: str = "detections") -> EnsembleObjects:
         """Inverse of :meth:`records` (used to score saved detections without re-running models)."""
         if not records:
             return cls.empty(num_classes if num_classes is not None else len(class_names), members, class_names)

@@ -8,8 +8,8 @@ plus the scenario's scripted cases; then the report, built from the run log exac
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 from sotif.outputs import prepare_out_dir
 from sotif.perception.ensemble import Ensemble

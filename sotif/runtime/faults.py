@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import re
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import cv2
 import numpy as np
@@ -23,7 +23,7 @@ import numpy as np
 from sotif.errors import InputError
 from sotif.perception.detector import Detector
 from sotif.perception.ensemble import Ensemble
-from sotif.planning.planner import PlanResult, Planner
+from sotif.planning.planner import Planner, PlanResult
 from sotif.quantify.types import MemberDetections
 
 MEMBER_FAULTS = ("member_raise", "member_nan", "member_slow")
@@ -44,7 +44,7 @@ class Fault:
         return self.start <= step <= self.stop
 
     @classmethod
-    def parse(cls, text: str) -> "Fault":
+    def parse(cls, text: str) -> Fault:
         m = _PATTERN.match(text.strip())
         if not m or m["kind"] not in KINDS:
             raise InputError(f"bad fault {text!r}: expected KIND@START[-STOP][:ARG] with KIND one of "
@@ -70,7 +70,7 @@ class Fault:
 class _FaultyMember(Detector):
     """Wraps one ensemble member; misbehaves on the steps its faults name."""
 
-    def __init__(self, member: Detector, injector: "FaultInjector", index: int):
+    def __init__(self, member: Detector, injector: FaultInjector, index: int):
         self._member = member
         self._injector = injector
         self._index = index
@@ -95,7 +95,7 @@ class _FaultyPlanner:
     """Wraps the run's planner; on an ``mpc_failure`` step it plans with a time budget no solve
     meets, so the planner takes its own failure path."""
 
-    def __init__(self, planner: Planner, injector: "FaultInjector"):
+    def __init__(self, planner: Planner, injector: FaultInjector):
         self._planner = planner
         self._injector = injector
 

@@ -3,8 +3,8 @@ recorded frames (a video or an image folder) replayed one per step."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import replace
-from typing import Sequence
 
 import numpy as np
 

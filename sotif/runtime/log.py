@@ -10,13 +10,22 @@ truncated file up to its last complete message and :func:`load_runs` drops the i
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from sotif.errors import InputError
 from sotif.outputs import jsonable
-from sotif.scenario.record import (MESSAGE_TYPES, STEP_MESSAGES, RunInfo, RunRecord, Step, from_json, json_schema,
-                                   to_json)
+from sotif.scenario.record import (
+    MESSAGE_TYPES,
+    STEP_MESSAGES,
+    RunInfo,
+    RunRecord,
+    Step,
+    from_json,
+    json_schema,
+    to_json,
+)
 
 SCHEMAS: dict[str, dict[str, Any]] = {tp.TOPIC: json_schema(tp) for tp in MESSAGE_TYPES}
 # First path segment of every topic a run writes; anything before it is a run's prefix.
@@ -81,7 +90,7 @@ class RunLog:
             self._file.close()
             self._closed = True
 
-    def __enter__(self) -> "RunLog":
+    def __enter__(self) -> RunLog:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -20,8 +20,9 @@ from __future__ import annotations
 import copy
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields, replace
-from typing import Callable, Protocol, Sequence
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -29,20 +30,39 @@ from tqdm import tqdm
 
 from sotif.errors import InputError
 from sotif.perception.ensemble import Ensemble
-from sotif.quantify.types import EnsembleObjects, PESOTIF_CLASSES
 from sotif.planning.field import FieldConfig, field_size, object_field_exponent
 from sotif.planning.objects import PlanningObject
 from sotif.planning.planner import Planner, PlanResult
-from sotif.planning.vehicle import IPHI, IX, IY, IU, VehiclePlant
+from sotif.planning.vehicle import IPHI, IU, IX, IY, VehiclePlant
+from sotif.quantify.types import PESOTIF_CLASSES, EnsembleObjects
 from sotif.runtime.faults import FaultInjector
 from sotif.runtime.log import RunLog
-from sotif.runtime.ranging import Ranger, RangedTrack, RangingConfig
+from sotif.runtime.ranging import RangedTrack, Ranger, RangingConfig
 from sotif.runtime.risk import RiskConfig, RiskTerms, Supervisor, Transition, perception_risk, ttc_risk
 from sotif.runtime.tracking import Tracker, TrackerConfig
 from sotif.scenario.geometry import ego_pose, to_ego
-from sotif.scenario.record import (FRAME_LOST, MEMBER_FAULT, OVER_BUDGET, PERCEPTION_FAILED, PLANNER_FALLBACK,
-                                   ActorState, CompressedImage, Event, Perception, Plan, Risk, StateChange, Step,
-                                   SupervisorState, Timings, Tracks, TrackState, Truth, VehicleState, from_json)
+from sotif.scenario.record import (
+    FRAME_LOST,
+    MEMBER_FAULT,
+    OVER_BUDGET,
+    PERCEPTION_FAILED,
+    PLANNER_FALLBACK,
+    ActorState,
+    CompressedImage,
+    Event,
+    Perception,
+    Plan,
+    Risk,
+    StateChange,
+    Step,
+    SupervisorState,
+    Timings,
+    Tracks,
+    TrackState,
+    Truth,
+    VehicleState,
+    from_json,
+)
 
 
 class FrameProvider(Protocol):
@@ -198,7 +218,8 @@ class OnlineLoop:
         ttc, _ = ttc_risk(ego_speed, rel, self.supervisor.config)
         # A fallback is a planning failure; bounds the plan leans on are a milder sign of strain.
         planning = 0.0 if plan is None else (1.0 if not plan.ok else 0.5 * min(1.0, plan.constraint_activity))
-        field_term = self.supervisor.config.field_weight * _external_field(state[IX], state[IY], objects, self.config.field)
+        field_term = self.supervisor.config.field_weight * _external_field(state[IX], state[IY], objects,
+                                                                            self.config.field)
         relevant = {o.track_id for o in objects}
         entropies = [r.track.entropy for r in ranged if r.track.id in relevant]
         return RiskTerms(perception=perception_risk(entropies, self.num_classes),

@@ -11,8 +11,8 @@ feeds the planner's prediction and the time to collision.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 
@@ -116,12 +116,12 @@ class Ranger:
         alive: set[int] = set()
         if tracks:
             rng, lat = self.camera.box_ground_position(np.array([tr.box for tr in tracks]))
-            for tr, r, l in zip(tracks, np.asarray(rng, float), np.asarray(lat, float)):
-                if not (np.isfinite(r) and np.isfinite(l)) or r <= 0 or r > c.max_range_m:
+            for tr, r, lateral in zip(tracks, np.asarray(rng, float), np.asarray(lat, float)):
+                if not (np.isfinite(r) and np.isfinite(lateral)) or r <= 0 or r > c.max_range_m:
                     continue
-                z = np.array(from_ego(r + c.camera_ahead_of_cg_m, l, ego_x, ego_y, ego_heading))
+                z = np.array(from_ego(r + c.camera_ahead_of_cg_m, lateral, ego_x, ego_y, ego_heading))
                 sigma_r = max(c.min_sigma_m, r * r / (self.camera.focal * self.camera.mount_height) * c.pixel_sigma)
-                sigma_l = max(c.min_sigma_m, math.hypot(r / self.camera.focal * c.pixel_sigma, l / r * sigma_r))
+                sigma_l = max(c.min_sigma_m, math.hypot(r / self.camera.focal * c.pixel_sigma, lateral / r * sigma_r))
                 noise = rotation @ np.diag([sigma_r ** 2, sigma_l ** 2]) @ rotation.T
                 kf = self._filters.get(tr.id)
                 if kf is None:
@@ -133,7 +133,7 @@ class Ranger:
                     kf.predict(t, c.accel_sigma)
                     kf.correct(z, noise)
                 alive.add(tr.id)
-                out.append(self._ranged(tr, kf, float(r), float(l)))
+                out.append(self._ranged(tr, kf, float(r), float(lateral)))
         for tr in coasting:
             kf = self._filters.get(tr.id)
             if kf is None:

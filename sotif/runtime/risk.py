@@ -17,8 +17,8 @@ so the vehicle does not oscillate between speeds.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 
@@ -75,7 +75,8 @@ class RiskTerms:
     def record(self) -> dict:
         return {"inherent": round(self.inherent, 4), "external": round(self.external, 4),
                 "overall": round(self.overall, 4),
-                "terms": {k: round(getattr(self, k), 4) for k in ("perception", "prediction", "planning", "ttc", "field")}}
+                "terms": {k: round(getattr(self, k), 4)
+                          for k in ("perception", "prediction", "planning", "ttc", "field")}}
 
 
 def _noisy_or(values: Sequence[float]) -> float:
@@ -89,7 +90,8 @@ def perception_risk(entropies: Sequence[float], num_classes: int) -> float:
     return float(min(max(entropies) / (num_classes * np.log(2.0)), 1.0))
 
 
-def ttc_risk(ego_speed: float, objects_xy_speed: Sequence[tuple[float, float, float]], config: RiskConfig) -> tuple[float, float]:
+def ttc_risk(ego_speed: float, objects_xy_speed: Sequence[tuple[float, float, float]],
+             config: RiskConfig) -> tuple[float, float]:
     """(R_e from TTC, the smallest TTC in s) over objects in the ego corridor ahead.
 
     Each object is (longitudinal gap m, lateral offset m, its forward speed m/s) relative to ego.

@@ -13,9 +13,10 @@ from __future__ import annotations
 import json
 import math
 import typing
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Callable, ClassVar, Mapping, Protocol, Sequence
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
@@ -70,11 +71,11 @@ class Scenario(Protocol):
     dt: float                            # Δt, s
 
     @classmethod
-    def from_mapping(cls, values: Mapping[str, Any], source: str = "scenario config") -> "Scenario":
+    def from_mapping(cls, values: Mapping[str, Any], source: str = "scenario config") -> Scenario:
         """Validated parameters → scenario; bad ones raise InputError naming ``source`` and the key."""
 
     @classmethod
-    def from_file(cls, path: str | Path, overrides: Mapping[str, Any] | None = None) -> "Scenario":
+    def from_file(cls, path: str | Path, overrides: Mapping[str, Any] | None = None) -> Scenario:
         """A JSON object of parameters; ``overrides`` (e.g. from the command line) win."""
 
     def params(self) -> dict[str, Any]:

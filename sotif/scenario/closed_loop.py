@@ -7,7 +7,7 @@ ensemble in the runtime.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

@@ -191,7 +191,7 @@ class VehicleState:
     Y: float
 
     @classmethod
-    def of(cls, t: float, state) -> "VehicleState":
+    def of(cls, t: float, state) -> VehicleState:
         return cls(float(t), *(float(v) for v in state))
 
     @property
@@ -217,7 +217,7 @@ class Plan:
     trajectory: list[list[float]]    # the predicted (X, Y), m
 
     @classmethod
-    def of(cls, p: PlanResult) -> "Plan":
+    def of(cls, p: PlanResult) -> Plan:
         return cls(p.status, p.fallback_reason, float(p.F_xT), float(p.delta_f), float(p.solve_ms),
                    float(p.solve_cpu_ms), float(p.step_ms), float(p.cost),
                    {k: float(v) for k, v in p.cost_terms.items()}, float(p.constraint_activity),
@@ -341,11 +341,11 @@ class Event:
 
     @classmethod
     def of_fault(cls, fault: str, stage: str, message: str, member: int | None = None,
-                 detail: str | None = None) -> "Event":
+                 detail: str | None = None) -> Event:
         return cls("fault", message, fault=fault, stage=stage, member=member, detail=detail)
 
     @classmethod
-    def of_transition(cls, transition: StateChange) -> "Event":
+    def of_transition(cls, transition: StateChange) -> Event:
         return cls("transition", transition.reason, t=transition.t, source=transition.source,
                    target=transition.target, reason=transition.reason)
 
@@ -377,7 +377,7 @@ class CompressedImage:
     data: str = field(metadata={"schema": {"contentEncoding": "base64"}})
 
     @classmethod
-    def from_jpeg(cls, data: bytes, t: float, frame_id: str = "camera") -> "CompressedImage":
+    def from_jpeg(cls, data: bytes, t: float, frame_id: str = "camera") -> CompressedImage:
         sec = int(t)
         return cls(Timestamp(sec, int(round((t - sec) * 1e9))), frame_id, "jpeg",
                    base64.b64encode(data).decode("ascii"))

@@ -7,7 +7,8 @@ mapping (:func:`build_scenario`) and lists its parameters with :func:`scenario_p
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 from sotif.errors import InputError
 from sotif.scenario.base import Scenario

@@ -16,9 +16,9 @@ import json
 import math
 import time
 import warnings
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable, Sequence
 
 import cv2
 import numpy as np
@@ -214,8 +214,10 @@ def train_member(ts: TrainingSet, recipe: Recipe, seed: int, threads: int = 1, l
     steps_per_epoch = max(1, math.ceil(n / recipe.batch))
     total = steps_per_epoch * recipe.epochs
     warmup = min(100, total // 10 + 1)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / warmup) * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(s, total) / total))))
+    def lr_factor(s: int) -> float:   # linear warm-up, then cosine decay to 5 %
+        return min(1.0, (s + 1) / warmup) * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(s, total) / total)))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor)
     centres = cell_centres(recipe.height, recipe.width)
     num_classes = len(PESOTIF_CLASSES)
     all_cls, all_boxes = dense_targets(ts, recipe)
@@ -296,7 +298,7 @@ def member_recipe_key(path: Path) -> str | None:
 
     try:
         proto = onnx.load(str(path), load_external_data=False)
-    except Exception:  # a half-written or foreign file is simply not reusable
+    except Exception:  # noqa: BLE001 - a half-written or foreign file is simply not reusable
         return None
     return {p.key: p.value for p in proto.metadata_props}.get("recipe")
 

@@ -10,16 +10,16 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
+from sotif.data.manifest import EnsembleManifest, MemberEntry, load_manifest
+from sotif.data.train_data import read_training_data, stage
 from sotif.errors import InputError
 from sotif.evaluation.members import score_member
 from sotif.outputs import prepare_out_dir
 from sotif.training.checkpoint import FRAMEWORKS, inspect_checkpoint, require_trust
 from sotif.training.export import backend, export_onnx
-from sotif.data.manifest import EnsembleManifest, MemberEntry, load_manifest
-from sotif.data.train_data import read_training_data, stage
 
 MANIFEST = "ensemble.json"
 

@@ -16,8 +16,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -49,8 +49,8 @@ def gt_matches(gt_boxes: np.ndarray, gt_labels: np.ndarray, objects: EnsembleObj
 
 def split_metrics(frames, predicted: Sequence[EnsembleObjects]) -> dict:
     """mAP50 on non-key objects, and entropy of key vs non-key objects (see the module doc)."""
-    from sotif.evaluation.coco import coco_map
     from sotif.data.datasets import GroundTruthFrame
+    from sotif.evaluation.coco import coco_map
 
     easy_frames, easy_predicted = [], []
     entropy = {True: [], False: []}

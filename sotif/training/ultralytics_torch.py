@@ -8,13 +8,17 @@ input pixels, then the C class probabilities (sigmoid-ed; there is no objectness
 from __future__ import annotations
 
 import shutil
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from sotif.errors import InputError
 from sotif.training.checkpoint import CheckpointInfo, inspect_checkpoint, require_trust
 from sotif.training.torch_common import (
-    LoadedModel, checkpoint_model, class_names, import_ultralytics, load_trusted,
+    LoadedModel,
+    checkpoint_model,
+    class_names,
+    import_ultralytics,
+    load_trusted,
 )
 
 LAYOUT = "ultralytics"

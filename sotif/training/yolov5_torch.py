@@ -15,16 +15,21 @@ import copy
 import pickle
 import time
 import warnings
+from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from sotif.errors import InputError
 from sotif.training.checkpoint import CheckpointInfo, inspect_checkpoint
 from sotif.training.torch_common import (
-    LoadedModel, checkpoint_model, class_names, import_torch, import_ultralytics, load_trusted,
+    LoadedModel,
+    checkpoint_model,
+    class_names,
+    import_torch,
+    import_ultralytics,
+    load_trusted,
 )
 
 LAYOUT = "yolov5"
@@ -68,7 +73,7 @@ def _upgrade(model, yolo) -> None:
     for m in model.modules():
         if isinstance(m, yolo.Detect) and not isinstance(m.anchor_grid, list):
             delattr(m, "anchor_grid")
-            setattr(m, "anchor_grid", [torch.zeros(1)] * m.nl)
+            m.anchor_grid = [torch.zeros(1)] * m.nl
         elif isinstance(m, torch.nn.Upsample) and not hasattr(m, "recompute_scale_factor"):
             m.recompute_scale_factor = None
     if not hasattr(model, "stride"):

@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-
 from eval_builders import ensemble_objects, write_detections, write_yolo_frame
 
 

@@ -1,7 +1,7 @@
 import numpy as np
 
-from sotif.evaluation.coco import coco_map, map_from_arrays
 from sotif.data.datasets import GroundTruthFrame
+from sotif.evaluation.coco import coco_map, map_from_arrays
 from sotif.quantify.types import EnsembleObjects
 
 

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
-
-from sotif.errors import InputError
-from sotif.data.datasets import read_coco_dataset, read_dataset, read_yolo_dataset
 from eval_builders import write_coco, write_image, write_yolo_frame
+
+from sotif.data.datasets import read_coco_dataset, read_dataset, read_yolo_dataset
+from sotif.errors import InputError
 
 
 def test_yolo_boxes_keys_and_taxonomy(tiny_yolo):

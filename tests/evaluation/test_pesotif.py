@@ -4,15 +4,15 @@ import json
 
 import numpy as np
 import pytest
+from eval_builders import ensemble_objects, write_detections
 
 from sotif.cli import main
-from sotif.errors import InputError
 from sotif.data.datasets import read_dataset
+from sotif.data.records import read_detections
+from sotif.errors import InputError
 from sotif.evaluation.pesotif import class_mapping, pair_detections, score_dataset
 from sotif.evaluation.protocol import MatchRule
-from sotif.data.records import read_detections
 
-from eval_builders import ensemble_objects, write_detections
 
 # Rain/Natural/1 (see test_protocol.py) + Snow/Handcraft/1 (A∩U∩H, I∩C∩E), warned from E* 1.2:
 def approx(value):

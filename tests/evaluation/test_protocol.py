@@ -5,8 +5,21 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from sotif.evaluation.protocol import (
-    CELLS, CORRECT, GHOST, MISCLASSIFIED, MISS, MatchRule, Results, auroc, count_cells, entropy_auroc,
-    frame_results, indicators, match_frame, set_sizes, sweep_cells,
+    CELLS,
+    CORRECT,
+    GHOST,
+    MISCLASSIFIED,
+    MISS,
+    MatchRule,
+    Results,
+    auroc,
+    count_cells,
+    entropy_auroc,
+    frame_results,
+    indicators,
+    match_frame,
+    set_sizes,
+    sweep_cells,
 )
 
 CAR, PERSON, TRUCK = 0, 6, 2

@@ -13,13 +13,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from eval_builders import ensemble_objects, score_shard, write_image, write_simulated_detections, write_yolo_frame
 
 from sotif.benchmarks.evaluate import write_synthetic_set
 from sotif.data.datasets import GroundTruthFrame, read_dataset
 from sotif.data.records import JsonlWriter
 from sotif.errors import InputError
 from sotif.evaluation.pesotif import (
-    Evaluation, PesotifScorer, ScoringSetup, score_dataset, score_detected,
+    Evaluation,
+    PesotifScorer,
+    ScoringSetup,
+    score_dataset,
+    score_detected,
 )
 from sotif.evaluation.protocol import MatchRule
 from sotif.evaluation.report import write_report
@@ -27,8 +32,6 @@ from sotif.perception.detect import DatasetFrames, detect_frames
 from sotif.quantify.entropy import DEFAULT_THRESHOLDS
 from sotif.quantify.merge import merge_members
 from sotif.quantify.types import PESOTIF_CLASSES, MemberDetections
-
-from eval_builders import ensemble_objects, score_shard, write_image, write_simulated_detections, write_yolo_frame
 
 THRESHOLDS = tuple(DEFAULT_THRESHOLDS)
 

@@ -5,17 +5,17 @@ import sys
 import cv2
 import numpy as np
 import pytest
+from onnx_models import constant_head_model, ultralytics_head
 
 from sotif.cli import main
-
-from onnx_models import constant_head_model, ultralytics_head
 
 
 @pytest.fixture
 def model(tmp_path):
     head = ultralytics_head(np.array([[32.0, 32.0, 20.0, 10.0], [10, 10, 8, 8]]),
                             np.array([[0.1, 0.9, 0.3], [0.6, 0.1, 0.55]]))
-    return constant_head_model(tmp_path / "m.onnx", head, metadata={"names": "{0: 'car', 1: 'person', 2: 'traffic_cone'}"})
+    return constant_head_model(tmp_path / "m.onnx", head,
+                               metadata={"names": "{0: 'car', 1: 'person', 2: 'traffic_cone'}"})
 
 
 @pytest.fixture
@@ -34,11 +34,11 @@ def test_detect_folder_skips_and_records_a_corrupt_frame(tmp_path, model, images
     rc = main(["detect", "--models", str(model), str(model), str(model), "--source", str(images),
                "--out", str(out), "--quiet"])
     assert rc == 0
-    lines = [json.loads(l) for l in (out / "detections.jsonl").read_text().splitlines()]
+    lines = [json.loads(line) for line in (out / "detections.jsonl").read_text().splitlines()]
     assert len(lines) == 3
-    broken = [l for l in lines if "error" in l]
+    broken = [line for line in lines if "error" in line]
     assert len(broken) == 1 and broken[0]["source"].endswith("broken.jpg")
-    good = [l for l in lines if "error" not in l]
+    good = [line for line in lines if "error" not in line]
     obj = good[0]["objects"][0]
     for key in ("box", "box_std", "inner_box", "outer_box", "probs", "label", "class", "confidence",
                 "detected", "members", "entropy", "penalized_entropy", "level", "level_name", "member_index"):
@@ -57,7 +57,7 @@ def test_detect_video_writes_annotated_video(tmp_path, model):
     out = tmp_path / "vout"
     assert main(["detect", "--models", str(model), "--source", str(video), "--out", str(out), "--quiet"]) == 0
     lines = (out / "detections.jsonl").read_text().splitlines()
-    assert [json.loads(l)["frame"] for l in lines] == [0, 1, 2, 3, 4]
+    assert [json.loads(line)["frame"] for line in lines] == [0, 1, 2, 3, 4]
     cap = cv2.VideoCapture(str(out / "annotated.mp4"))
     assert cap.isOpened() and int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 5
 
@@ -97,7 +97,8 @@ def test_bad_input_exits_2_with_one_line_naming_the_culprit(tmp_path, model, cas
         models = [str(model), str(other)]
         culprit = str(other)
     elif case == "nan_model":
-        bad = constant_head_model(tmp_path / "nan.onnx", ultralytics_head(np.ones((1, 4)), np.array([[np.nan, 0.5, 0.5]])))
+        bad = constant_head_model(tmp_path / "nan.onnx",
+                                  ultralytics_head(np.ones((1, 4)), np.array([[np.nan, 0.5, 0.5]])))
         models = [str(model), str(bad)]
         culprit = "member 1"
     elif case == "prob_above_one":

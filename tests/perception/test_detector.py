@@ -3,13 +3,12 @@ and the ensemble's lifetime: a context manager that closes its pool and the sess
 
 import numpy as np
 import pytest
+from onnx_models import constant_head_model, ultralytics_head
 
 from sotif.perception.backends.onnx import OnnxDetector
 from sotif.perception.detector import Detector, InputSpec
 from sotif.perception.ensemble import Ensemble
 from sotif.quantify.types import MemberDetections
-
-from onnx_models import constant_head_model, ultralytics_head
 
 IMAGE = np.zeros((64, 64, 3), np.uint8)
 

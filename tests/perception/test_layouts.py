@@ -6,14 +6,13 @@ import json
 import cv2
 import numpy as np
 import pytest
+from onnx_models import constant_head_model
 
 from sotif import InputError
 from sotif.cli import main
 from sotif.perception.backends.onnx import OnnxDetector
 from sotif.perception.detector import InputSpec
 from sotif.perception.layouts import LAYOUTS, HeadLayout, layout_names, register_layout, resolve_layout
-
-from onnx_models import constant_head_model
 
 
 class ToyHead(HeadLayout):

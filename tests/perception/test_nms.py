@@ -1,6 +1,5 @@
 import numpy as np
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 from sotif import MemberDetections, nms
 from sotif.quantify.nms import box_iou, nms_indices

@@ -1,12 +1,11 @@
 import numpy as np
 import pytest
+from onnx_models import constant_head_model, ultralytics_head, yolov5_head
 
 from sotif import InputError
-from sotif.perception.backends.onnx import OnnxDetector, InputSpec, preprocess
+from sotif.perception.backends.onnx import InputSpec, OnnxDetector, preprocess
 from sotif.perception.classmap import ClassMap
 from sotif.perception.ensemble import Ensemble
-
-from onnx_models import constant_head_model, ultralytics_head, yolov5_head
 
 
 def test_ultralytics_layout_decodes_letterboxed_boxes_back_to_the_image(tmp_path):

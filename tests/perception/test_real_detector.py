@@ -4,10 +4,10 @@ from pathlib import Path
 
 import numpy as np
 
+from sotif.data.sources import read_image
 from sotif.perception.classmap import resolve_target_classes
 from sotif.perception.ensemble import Ensemble, PostprocessConfig
 from sotif.quantify.nms import box_iou
-from sotif.data.sources import read_image
 
 CHOSEN = ["Environment/Snow/Natural/8.jpg", "Environment/Rain/Natural/6.jpg",
           "Environment/Snow/Natural/6.jpg", "Environment/Particulate/Handcraft/5.jpg"]

@@ -4,11 +4,18 @@ import numpy as np
 import pytest
 
 from sotif.errors import InputError
-from sotif.quantify.types import PESOTIF_CLASSES
-from sotif.planning.field import (CLASS_SIZES, FieldConfig, Road, field_amplitude, field_size, object_field_root,
-                                  potential_field)
+from sotif.planning.field import (
+    CLASS_SIZES,
+    FieldConfig,
+    Road,
+    field_amplitude,
+    field_size,
+    object_field_root,
+    potential_field,
+)
 from sotif.planning.mpc import MPCConfig
 from sotif.planning.objects import PlanningObject, parse_level
+from sotif.quantify.types import PESOTIF_CLASSES
 
 
 def test_eqs_8_to_11_sizes_from_table_ii():

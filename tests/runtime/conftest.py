@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
-
 from onnx_models import constant_head_model, ultralytics_head
+
 from sotif.quantify.types import PESOTIF_CLASSES
 
 NAMES = "{" + ", ".join(f"{i}: '{n}'" for i, n in enumerate(PESOTIF_CLASSES)) + "}"

@@ -78,7 +78,8 @@ def test_report_renders_in_headless_chromium(person_model, tmp_path):
     if browser is None:
         pytest.skip("needs Chromium (apt-get install chromium); .ci/run installs it")
     out = tmp_path / "run"
-    assert sotif("run", "--models", str(person_model), "--out", str(out), "--quiet", "--duration", "0.3").returncode == 0
+    done = sotif("run", "--models", str(person_model), "--out", str(out), "--quiet", "--duration", "0.3")
+    assert done.returncode == 0
     flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
              "--disable-background-networking", "--disable-component-update", "--disable-sync",
              f"--user-data-dir={tmp_path / 'profile'}"]

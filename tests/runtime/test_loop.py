@@ -54,7 +54,8 @@ def test_a_failing_member_counts_as_not_detecting(person_model, tmp_path, fault,
 
 
 def test_a_member_missing_its_deadline(person_model, tmp_path):
-    summary, events = run(person_model, tmp_path, ["member_slow@4:2"], budgets=Budgets(**{**RELAXED, "member_deadline_ms": 100}))
+    summary, events = run(person_model, tmp_path, ["member_slow@4:2"],
+                          budgets=Budgets(**{**RELAXED, "member_deadline_ms": 100}))
     assert any("member 2 deadline" in f for f in faults_at(summary, 4))
     assert summary.steps[4].objects.detected.tolist() == [2]
     assert any("deadline" in e["message"] for e in events)

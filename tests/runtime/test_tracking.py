@@ -10,8 +10,9 @@ CLASSES = ("person", "traffic_cone")
 def objects(boxes, probs, entropy, detected=5):
     n = len(boxes)
     e = np.asarray(entropy, float).reshape(n)
-    return EnsembleObjects(np.asarray(boxes, float).reshape(n, 4), np.zeros((n, 4)), np.asarray(probs, float).reshape(n, 2),
-                           np.full(n, detected), 5, e, e, np.zeros(n, int), np.zeros((n, 5), int), CLASSES)
+    return EnsembleObjects(np.asarray(boxes, float).reshape(n, 4), np.zeros((n, 4)),
+                           np.asarray(probs, float).reshape(n, 2), np.full(n, detected), 5, e, e, np.zeros(n, int),
+                           np.zeros((n, 5), int), CLASSES)
 
 
 def test_class_flip_keeps_one_track_and_filters_class_and_entropy():

@@ -26,7 +26,8 @@ def _frame(rows, name):
 def test_non_key_map_ignores_hard_objects_and_entropy_separates_them():
     frames = [
         _frame([([0, 0, 20, 20], CAR, False), ([50, 0, 60, 30], PERSON, True)], "a"),
-        _frame([([10, 10, 40, 40], CONE, False), ([100, 10, 110, 40], PERSON, True), ([150, 0, 160, 9], CAR, True)], "b"),
+        _frame([([10, 10, 40, 40], CONE, False), ([100, 10, 110, 40], PERSON, True), ([150, 0, 160, 9], CAR, True)],
+               "b"),
     ]
     predicted = [
         _objects([([0, 0, 20, 20], {CAR: 0.95}), ([50, 0, 60, 30], {PERSON: 0.5, CONE: 0.45})]),

@@ -6,7 +6,6 @@ import os
 from pathlib import Path
 
 import pytest
-
 from yolo_builders import requires_ultralytics, write_dataset, write_model
 
 

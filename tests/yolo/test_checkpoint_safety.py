@@ -66,7 +66,8 @@ def test_inspection_names_the_framework_and_classes_without_running_code(trap_ch
     assert not marker.exists()
 
 
-@pytest.mark.parametrize("command", [["ensemble", "export"], ["ensemble", "train", "--data", "x.yaml", "--out", "o", "--model"]])
+@pytest.mark.parametrize("command", [["ensemble", "export"],
+                                     ["ensemble", "train", "--data", "x.yaml", "--out", "o", "--model"]])
 def test_cli_refuses_an_untrusted_pickle(trap_checkpoint, tmp_path, capsys, command, monkeypatch):
     monkeypatch.chdir(tmp_path)
     path, marker = trap_checkpoint

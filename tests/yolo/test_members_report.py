@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from yolo_builders import requires_ultralytics
 
 from sotif.data.datasets import GroundTruth, GroundTruthFrame
 from sotif.evaluation.members import disagreement, member_maps
@@ -14,8 +15,6 @@ from sotif.evaluation.pesotif import evaluate
 from sotif.quantify.entropy import penalized_entropy, sotif_entropy
 from sotif.quantify.merge import merge_members
 from sotif.quantify.types import MemberDetections
-
-from yolo_builders import requires_ultralytics
 
 NAMES = ("car", "person")
 

@@ -7,13 +7,12 @@ import os
 import numpy as np
 import pytest
 import yaml
+from yolo_builders import NAMES, SIZE, requires_ultralytics, write_dataset
 
 from sotif.cli import main
+from sotif.data.train_data import read_training_data, stage
 from sotif.errors import InputError
 from sotif.evaluation.members import training_ground_truth
-from sotif.data.train_data import read_training_data, stage
-
-from yolo_builders import NAMES, SIZE, requires_ultralytics, write_dataset
 
 
 @pytest.fixture
@@ -95,7 +94,8 @@ def test_stage_links_images_and_rewrites_labels(data, tmp_path):
     assert os.path.isabs(spec["path"]) and spec["names"] == {0: "a", 1: "b"}
     images = sorted((staged.parent / "images" / "val").iterdir())
     assert len(images) == 2 and all(p.is_symlink() or p.is_file() for p in images)
-    assert (staged.parent / "labels" / "train" / "000000_0.txt").read_text() == "1 0.500000 0.500000 0.250000 0.500000\n"
+    label = (staged.parent / "labels" / "train" / "000000_0.txt").read_text()
+    assert label == "1 0.500000 0.500000 0.250000 0.500000\n"
     assert (data.parent / "labels").is_dir() and not list(data.parent.rglob("*.cache"))
 
 

@@ -7,13 +7,12 @@ import json
 import shutil
 
 import numpy as np
+from yolo_builders import NAMES, requires_ultralytics
 
 from sotif.cli import main
-from sotif.perception.backends.onnx import OnnxDetector, preprocess
 from sotif.data.manifest import load_manifest
 from sotif.data.sources import read_image
-
-from yolo_builders import NAMES, requires_ultralytics
+from sotif.perception.backends.onnx import OnnxDetector, preprocess
 
 pytestmark = requires_ultralytics
 
@@ -60,8 +59,8 @@ def test_detect_runs_the_trained_ensemble(tiny_ensemble, tiny_data, tmp_path):
 
 
 def test_export_matches_the_framework_and_carries_metadata(tiny_ensemble, tiny_data, tmp_path, capsys):
-    from ultralytics import YOLO
     import torch
+    from ultralytics import YOLO
 
     weights = tiny_ensemble / "member0.pt"
     onnx = tmp_path / "m.onnx"

@@ -10,12 +10,11 @@ import sys
 
 import numpy as np
 import pytest
+from yolo_builders import requires_yolov5
 
 from sotif.cli import main
-from sotif.perception.backends.onnx import OnnxDetector, preprocess
 from sotif.data.sources import read_image
-
-from yolo_builders import requires_yolov5
+from sotif.perception.backends.onnx import OnnxDetector, preprocess
 
 pytestmark = requires_yolov5
 

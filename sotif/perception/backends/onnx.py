@@ -9,14 +9,20 @@ original-image pixels; NMS happens afterwards, per member (:mod:`sotif.quantify.
 from __future__ import annotations
 
 import ast
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.perception.detector import RESIZES, Detector, InputSpec, Resize, Transform
-from sotif.perception.detector import preprocess  # noqa: F401 - its import path before detector.py
+from sotif.perception.detector import (
+    RESIZES,
+    Detector,
+    InputSpec,
+    Resize,
+    Transform,
+    preprocess,  # noqa: F401 - its import path before detector.py
+)
 from sotif.perception.layouts import resolve_layout
 from sotif.quantify.types import MemberDetections, validate_member
 from sotif.timing import median_call_ms
@@ -67,7 +73,7 @@ def _session(path: Path, providers: Sequence[str], threads: int):
     options.log_severity_level = 3
     try:
         return ort.InferenceSession(str(path), sess_options=options, providers=list(providers))
-    except Exception as exc:  # ORT raises its own exception types for every malformed file
+    except Exception as exc:  # noqa: BLE001 - ORT raises its own exception types for every malformed file
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise InputError(f"not a loadable ONNX model ({first[:200]})", source=str(path)) from None
 
