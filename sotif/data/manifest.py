@@ -3,10 +3,17 @@
 Member paths are stored relative to the manifest so an ensemble folder can be moved as a whole.
 
     {"format": "sotif-ensemble/1", "name": "...", "classes": ["car", ...],
-     "image_size": [H, W], "layout": "ultralytics" | "yolov5" | "fastestdet" | null,
+     "image_size": [H, W] | null, "layout": "ultralytics" | "yolov5" | ... | null,
      "recipe": {...}, "postprocess": {"affinity_threshold": 0.5, "thresholds": [LM, MH]},
      "members": [{"onnx": "member0.onnx", "weights": "member0.pt" | null,
-                                   "seed": 0, "metrics": {...}}, ...]}
+                  "seed": 0, "metrics": {...},
+                  "layout": "yolox",                            (optional: the member's own layout)
+                  "preprocess": {"resize": "letterbox", ...}},  (optional: over its layout's)
+                 ...]}
+
+A member's ``layout`` overrides the manifest's; its ``preprocess`` keys (resize, channels, scale,
+mean, std, pad, align: :class:`~sotif.perception.detector.InputSpec`) override its model's metadata
+and its layout's defaults, and are checked when the ensemble opens the member.
 """
 
 from __future__ import annotations
@@ -27,6 +34,15 @@ class MemberEntry:
     seed: int | None = None
     weights: str | None = None
     metrics: dict[str, Any] = field(default_factory=dict)
+    layout: str | None = None
+    preprocess: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        data = asdict(self)
+        for key in ("layout", "preprocess"):   # written only where stated: older manifests read the same
+            if not data[key]:
+                data.pop(key)
+        return data
 
 
 @dataclass
@@ -42,6 +58,9 @@ class EnsembleManifest:
     postprocess: dict[str, Any] = field(default_factory=dict)
     path: Path | None = None  # where it was read from / written to; not serialised
 
+    def member_layout(self, index: int) -> str | None:
+        return self.members[index].layout or self.layout
+
     def member_paths(self) -> list[Path]:
         """Absolute ONNX paths of the members (relative entries resolve against the manifest)."""
         base = self.path.parent if self.path is not None else Path.cwd()
@@ -50,6 +69,7 @@ class EnsembleManifest:
     def to_json(self) -> dict[str, Any]:
         data = asdict(self)
         data.pop("path")
+        data["members"] = [m.to_json() for m in self.members]
         return {"format": FORMAT, **data}
 
     def save(self, path: str | Path) -> Path:
@@ -82,6 +102,12 @@ def load_manifest(path: str | Path) -> EnsembleManifest:
         raise InputError(f"malformed manifest ({exc})", source=str(path)) from None
     if not manifest.members:
         raise InputError("manifest lists no members", source=str(path))
+    for index, member in enumerate(manifest.members):
+        if member.layout is not None and not isinstance(member.layout, str):
+            raise InputError(f"members[{index}].layout must be a layout name, got {member.layout!r}", source=str(path))
+        if not isinstance(member.preprocess, dict):
+            raise InputError(f"members[{index}].preprocess must be an object of pre-processing keys, "
+                             f"got {member.preprocess!r}", source=str(path))
     known = {"conf_threshold", "iou_threshold", "affinity_threshold", "penalty", "thresholds", "max_det"}
     unknown = sorted(set(manifest.postprocess) - known)
     if unknown:

@@ -4,32 +4,106 @@ Any object with a name, its class names, an :class:`InputSpec` and a ``candidate
 a member of :class:`~sotif.perception.ensemble.Ensemble`: an ONNX model
 (:class:`~sotif.perception.backends.onnx.OnnxDetector`), another runtime, or a wrapper around a
 member (fault injection). Members whose specs are equal share one pre-processed tensor per frame.
+
+A spec is the layout's default (:meth:`InputSpec.of_layout`) with what the model's metadata and
+the ensemble manifest state laid over it, key by key (:meth:`InputSpec.stated`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Literal, Protocol, runtime_checkable
+import ast
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Callable, Literal, Mapping, Protocol, runtime_checkable
 
 import cv2
 import numpy as np
 
+from sotif.errors import InputError
 from sotif.quantify.types import MemberDetections
+
+if TYPE_CHECKING:
+    from sotif.perception.layouts import HeadLayout
 
 Resize = Literal["letterbox", "resize"]
 Channels = Literal["rgb", "bgr"]
+Scale = Literal["unit", "raw"]           # unit: x / 255 into [0, 1]; raw: the 0-255 values as they are
+Align = Literal["center", "top-left"]    # where a letterboxed image sits; the rest is padding
 RESIZES = ("letterbox", "resize")
-_LETTERBOX_PAD = 114
+CHANNELS = ("rgb", "bgr")
+SCALES = ("unit", "raw")
+ALIGNS = ("center", "top-left")
+_CHOICES = {"resize": RESIZES, "channels": CHANNELS, "scale": SCALES, "align": ALIGNS}
+PREPROCESS_KEYS = ("resize", "channels", "scale", "mean", "std", "pad", "align")
 
 
 @dataclass(frozen=True)
 class InputSpec:
-    """What a model expects; detectors with equal specs share one pre-processed tensor."""
+    """What a model expects; detectors with equal specs share one pre-processed tensor.
+
+    ``mean`` and ``std`` are per tensor channel (after the colour order is applied) and in the
+    units of ``scale``: the tensor is ``(pixels · scale − mean) / std``.
+    """
 
     height: int
     width: int
     resize: Resize
     channels: Channels
+    scale: Scale = "unit"
+    mean: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    std: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    pad: int = 114
+    align: Align = "center"
+
+    @classmethod
+    def of_layout(cls, head: HeadLayout, height: int, width: int) -> InputSpec:
+        """The pre-processing ``head``'s models get unless they state otherwise."""
+        return cls(height, width, head.resize, head.channels, head.scale, head.mean, head.std, head.pad,
+                   head.align)
+
+    def stated(self, values: Mapping[str, object], source: str | None,
+               key: Callable[[str], str] = str) -> InputSpec:
+        """This spec with ``values`` (:func:`preprocess_settings`) in place of its own."""
+        return replace(self, **preprocess_settings(values, source, key))
+
+
+def preprocess_settings(values: Mapping[str, object], source: str | None,
+                        key: Callable[[str], str] = str) -> dict[str, object]:
+    """``values`` by :data:`PREPROCESS_KEYS` name, checked and typed (mean and std as 3 floats).
+
+    Values may be typed (a manifest's JSON) or text (ONNX metadata). ``key(name)`` is how the
+    source spells a key, so that an :class:`InputError` names the file and the key as written.
+    """
+    unknown = sorted(set(values) - set(PREPROCESS_KEYS))
+    if unknown:
+        raise InputError(f"unknown pre-processing key {key(unknown[0])!r} (known: {', '.join(PREPROCESS_KEYS)})",
+                         source=source)
+    return {name: _parse(name, value, source, key(name)) for name, value in values.items()}
+
+
+def _parse(name: str, value: object, source: str | None, spelled: str) -> object:
+    def bad(expected: str) -> InputError:
+        return InputError(f"pre-processing key {spelled!r}: expected {expected}, got {value!r}", source=source)
+
+    if name in _CHOICES:
+        if value not in _CHOICES[name]:
+            raise bad(" or ".join(repr(choice) for choice in _CHOICES[name]))
+        return value
+    if isinstance(value, str):   # ONNX metadata holds text: a literal only, never code
+        try:
+            value = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            raise bad("a number" if name == "pad" else "3 numbers") from None
+    if name == "pad":
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 255:
+            raise bad("an integer in [0, 255]")
+        return value
+    numbers = value if isinstance(value, (list, tuple)) else ()
+    if len(numbers) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in numbers):
+        raise bad("3 numbers")
+    triple = tuple(float(v) for v in numbers)
+    if not all(np.isfinite(triple)) or (name == "std" and min(triple) <= 0):
+        raise bad("3 finite numbers" + (", all > 0" if name == "std" else ""))
+    return triple
 
 
 @dataclass(frozen=True)
@@ -52,15 +126,18 @@ class Transform:
 
 
 def preprocess(image: np.ndarray, spec: InputSpec) -> tuple[np.ndarray, Transform]:
-    """BGR uint8 image → (1, 3, H, W) float32 in [0, 1] per the spec, and its back-transform."""
+    """BGR uint8 image → (1, 3, H, W) float32 per the spec, and its back-transform."""
     h, w = image.shape[:2]
     if spec.resize == "letterbox":
         r = min(spec.height / h, spec.width / w)
         nw, nh = int(round(w * r)), int(round(h * r))
-        pad_x, pad_y = (spec.width - nw) / 2, (spec.height - nh) / 2
         resized = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_LINEAR) if (nw, nh) != (w, h) else image
-        top, left = int(round(pad_y - 0.1)), int(round(pad_x - 0.1))
-        canvas = np.full((spec.height, spec.width, 3), _LETTERBOX_PAD, dtype=np.uint8)
+        if spec.align == "center":
+            pad_x, pad_y = (spec.width - nw) / 2, (spec.height - nh) / 2
+            top, left = int(round(pad_y - 0.1)), int(round(pad_x - 0.1))
+        else:
+            top = left = 0
+        canvas = np.full((spec.height, spec.width, 3), spec.pad, dtype=np.uint8)
         canvas[top:top + nh, left:left + nw] = resized
         transform = Transform(r, r, left, top, w, h)
     else:
@@ -69,7 +146,11 @@ def preprocess(image: np.ndarray, spec: InputSpec) -> tuple[np.ndarray, Transfor
     if spec.channels == "rgb":
         canvas = canvas[..., ::-1]
     tensor = np.ascontiguousarray(canvas.transpose(2, 0, 1)[None], dtype=np.float32)
-    tensor *= 1.0 / 255.0
+    if spec.scale == "unit":
+        tensor *= 1.0 / 255.0
+    if spec.mean != (0.0, 0.0, 0.0) or spec.std != (1.0, 1.0, 1.0):   # most models: no pass over the tensor
+        tensor -= np.array(spec.mean, np.float32)[:, None, None]
+        tensor /= np.array(spec.std, np.float32)[:, None, None]
     return tensor, transform
 
 

@@ -23,8 +23,9 @@ import numpy as np
 
 from sotif.errors import InputError
 from sotif.perception.backends.onnx import OnnxDetector, resolve_providers
-from sotif.perception.detector import Detector, InputSpec, Transform, preprocess
+from sotif.perception.detector import Detector, InputSpec, Transform, preprocess, preprocess_settings
 from sotif.perception.classmap import ClassMap
+from sotif.perception.layouts import LAYOUTS
 from sotif.quantify.entropy import DEFAULT_PENALTY, DEFAULT_THRESHOLDS, validate_thresholds
 from sotif.data.manifest import EnsembleManifest, load_manifest
 from sotif.quantify.merge import DEFAULT_AFFINITY, Assignment, Representative, merge_members
@@ -67,8 +68,21 @@ class MemberFault:
     message: str
 
 
+# The ensembles the package ships, by name: their folders under sotif/assets/.
+SHIPPED_ENSEMBLES = {
+    "builtin": "builtin",        # synthetic world only (sotif synth train-builtin)
+    "coco-mixed": "coco_mixed",  # four public COCO-80 detectors of four architectures, for real images
+}
+
+
+def shipped_manifest_path(name: str) -> Path:
+    if name not in SHIPPED_ENSEMBLES:
+        raise InputError(f"no shipped ensemble {name!r}; choose from {', '.join(SHIPPED_ENSEMBLES)}")
+    return Path(str(resources.files("sotif") / "assets" / SHIPPED_ENSEMBLES[name] / "ensemble.json"))
+
+
 def builtin_manifest_path() -> Path:
-    return Path(str(resources.files("sotif") / "assets" / "builtin" / "ensemble.json"))
+    return shipped_manifest_path("builtin")
 
 
 class Ensemble:
@@ -119,6 +133,13 @@ class Ensemble:
     @classmethod
     def from_paths(cls, paths: Sequence[str | Path], *, layout=None, names_file: str | Path | None = None,
                    device: str = "cpu", threads: int = 1, **kwargs) -> "Ensemble":
+        return cls._open([(path, layout, {}) for path in paths], names_file=names_file, device=device,
+                         threads=threads, **kwargs)
+
+    @classmethod
+    def _open(cls, members: Sequence[tuple[str | Path, str | None, dict]], *, names_file: str | Path | None = None,
+              device: str = "cpu", threads: int = 1, **kwargs) -> "Ensemble":
+        """Members given as (ONNX path, layout or None, checked pre-processing keys)."""
         providers = resolve_providers(device)
         names = None
         if names_file is not None:
@@ -126,37 +147,53 @@ class Ensemble:
             if not p.is_file():
                 raise InputError("class names file not found", source=str(p))
             names = [ln.strip() for ln in p.read_text(encoding="utf-8").splitlines() if ln.strip()]
-        loaded: dict[Path, OnnxDetector] = {}
-        members = []
-        for t, path in enumerate(paths):
-            key = Path(path).resolve()
+        loaded: dict[tuple, OnnxDetector] = {}
+        detectors = []
+        for path, layout, stated in members:
+            key = (Path(path).resolve(), layout, tuple(sorted(stated.items())))
             # The same file listed T times is still T members, but one session serves them all.
-            det = loaded.get(key) or OnnxDetector(path, layout=layout, class_names=names,
+            det = loaded.get(key) or OnnxDetector(path, layout=layout, class_names=names, preprocess=stated,
                                                   providers=providers, threads=threads, name=str(path))
             loaded[key] = det
-            members.append(det)
-        ensemble = cls(members, **kwargs)
+            detectors.append(det)
+        ensemble = cls(detectors, **kwargs)
         for det in loaded.values():
             ensemble._resources.callback(det.close)
-        ensemble.member_names = [f"member {t} ({path})" for t, path in enumerate(paths)]
+        ensemble.member_names = [f"member {t} ({path})" for t, (path, _, _) in enumerate(members)]
         return ensemble
 
     @classmethod
     def from_manifest(cls, manifest: str | Path | EnsembleManifest, **kwargs) -> "Ensemble":
+        """The manifest's members, each with its own layout and pre-processing where it states them."""
         m = manifest if isinstance(manifest, EnsembleManifest) else load_manifest(manifest)
         if kwargs.get("config") is None:
             kwargs["config"] = PostprocessConfig(**m.postprocess)   # what the ensemble was calibrated for
         kwargs.setdefault("class_names", None)
         if kwargs["class_names"] is None:
             kwargs["class_names"] = m.classes
-        return cls.from_paths(m.member_paths(), layout=m.layout, **kwargs)
+        source = str(m.path) if m.path is not None else None
+        members = []
+        for t, (path, entry) in enumerate(zip(m.member_paths(), m.members)):
+            layout = m.member_layout(t)
+            if layout is not None and layout not in LAYOUTS:
+                raise InputError(f"members[{t}].layout: unknown layout {layout!r}; choose from {', '.join(LAYOUTS)}",
+                                 source=source)
+            stated = preprocess_settings(entry.preprocess, source, lambda key, t=t: f"members[{t}].preprocess.{key}")
+            members.append((path, layout, stated))
+        return cls._open(members, **kwargs)
+
+    @classmethod
+    def named(cls, name: str, **kwargs) -> "Ensemble":
+        """A shipped ensemble (:data:`SHIPPED_ENSEMBLES`): ``builtin`` or ``coco-mixed``."""
+        path = shipped_manifest_path(name)
+        if not path.is_file():
+            raise InputError(f"the shipped ensemble {name!r} is not installed; pass --models or --ensemble",
+                             source=str(path))
+        return cls.from_manifest(path, **kwargs)
 
     @classmethod
     def builtin(cls, **kwargs) -> "Ensemble":
-        path = builtin_manifest_path()
-        if not path.is_file():
-            raise InputError("the built-in ensemble is not installed; pass --models or --ensemble", source=str(path))
-        return cls.from_manifest(path, **kwargs)
+        return cls.named("builtin", **kwargs)
 
     def with_members(self, members: Sequence[Detector]) -> "Ensemble":
         """This ensemble with ``members`` in place of its own, one for one (e.g. members wrapped for

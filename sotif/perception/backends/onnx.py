@@ -1,8 +1,8 @@
 """ONNX Runtime detector backend: a model file, its metadata and its head layout.
 
-The head layouts (ultralytics, yolov5, fastestdet, and any registered later) live in
-:mod:`sotif.perception.layouts`; this module reads the model, finds its input size, layout and
-class names, and runs it. Each detector returns raw candidates with their full class vector, in
+The head layouts (ultralytics, yolov5, fastestdet, yolox, nanodet, picodet, and any registered
+later) live in :mod:`sotif.perception.layouts`; this module reads the model, finds its input size,
+layout, pre-processing and class names, and runs it. Each detector returns raw candidates with their full class vector, in
 original-image pixels; NMS happens afterwards, per member (:mod:`sotif.quantify.nms`).
 """
 
@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import ast
 from pathlib import Path
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.perception.detector import RESIZES, Detector, InputSpec, Resize, Transform
+from sotif.perception.detector import PREPROCESS_KEYS, Detector, InputSpec, Transform
 from sotif.perception.detector import preprocess  # noqa: F401 - its import path before detector.py
 from sotif.perception.layouts import resolve_layout
 from sotif.quantify.types import MemberDetections, validate_member
@@ -27,6 +27,9 @@ PROVIDERS = {
     "tensorrt": "TensorrtExecutionProvider",
 }
 _DEFAULT_IMGSZ = 640
+# Pre-processing in ONNX metadata: "preprocess" names the resize (as sotif's exports always wrote
+# it), "preprocess.<key>" the rest; the prefix keeps clear of other exporters' keys ("channels").
+METADATA_KEYS = {"resize": "preprocess", **{key: f"preprocess.{key}" for key in PREPROCESS_KEYS if key != "resize"}}
 
 
 def _parse_names(text: str) -> list[str] | None:
@@ -89,10 +92,14 @@ def resolve_providers(device: str) -> list[str]:
 
 
 class OnnxDetector(Detector):
-    """One ensemble member: an ONNX model, its input spec, head layout and class names."""
+    """One ensemble member: an ONNX model, its input spec, head layout and class names.
+
+    Its pre-processing is its layout's, with the model metadata's keys (:data:`METADATA_KEYS`) laid
+    over it, then ``preprocess`` (e.g. a manifest entry's, already checked against its file).
+    """
 
     def __init__(self, path: str | Path, *, layout: str | None = None,
-                 class_names: Sequence[str] | None = None, resize: Resize | None = None,
+                 class_names: Sequence[str] | None = None, preprocess: Mapping[str, object] | None = None,
                  imgsz: int | tuple[int, int] | None = None, providers: Sequence[str] = ("CPUExecutionProvider",),
                  threads: int = 1, name: str | None = None):
         self.path = Path(path)
@@ -104,12 +111,12 @@ class OnnxDetector(Detector):
         self.input_name = inputs[0].name
         meta = self.session.get_modelmeta().custom_metadata_map
         height, width = self._input_size(inputs[0].shape, meta, imgsz)
-        probe_shape = self._output_shape(height, width)
+        shapes = self._output_shapes(height, width)
         known = len(class_names) if class_names is not None else (
             len(_parse_names(meta["names"]) or []) if "names" in meta else 0)
-        self.head = resolve_layout(probe_shape, layout or meta.get("layout"), known, source=self.name)
+        self.head = resolve_layout(shapes, layout or meta.get("layout"), known, source=self.name)
         self.layout = self.head.name
-        self.num_classes = self.head.num_classes(probe_shape)
+        self.num_classes = self.head.num_classes(self.head.joined_shape(shapes))
         names = list(class_names) if class_names is not None else (
             _parse_names(meta["names"]) if "names" in meta else None) or _sidecar_names(self.path, self.num_classes)
         if names is None:
@@ -118,9 +125,9 @@ class OnnxDetector(Detector):
             raise InputError(f"{len(names)} class names for a model with {self.num_classes} classes",
                              source=self.name)
         self.class_names = tuple(names)
-        self.spec = InputSpec(height, width, resize or meta.get("preprocess", self.head.resize), self.head.channels)
-        if self.spec.resize not in RESIZES:
-            raise InputError(f"unknown pre-processing {self.spec.resize!r} in model metadata", source=self.name)
+        stated = {key: meta[spelled] for key, spelled in METADATA_KEYS.items() if spelled in meta}
+        spec = InputSpec.of_layout(self.head, height, width).stated(stated, self.name, METADATA_KEYS.get)
+        self.spec = spec.stated(preprocess or {}, self.name)
 
     def _input_size(self, shape, meta, imgsz) -> tuple[int, int]:
         if imgsz is not None:
@@ -133,18 +140,17 @@ class OnnxDetector(Detector):
             return (value, value) if isinstance(value, int) else (int(value[0]), int(value[1]))
         return _DEFAULT_IMGSZ, _DEFAULT_IMGSZ
 
-    def _output_shape(self, height: int, width: int) -> tuple[int, ...]:
-        outputs = self.session.get_outputs()
-        shape = outputs[0].shape
-        if all(isinstance(d, int) and d > 0 for d in shape):
-            return tuple(shape)
-        # Symbolic dimensions: one probe run tells the real shape.
-        return self._run(np.zeros((1, 3, height, width), dtype=np.float32)).shape
+    def _output_shapes(self, height: int, width: int) -> list[tuple[int, ...]]:
+        shapes = [output.shape for output in self.session.get_outputs()]
+        if all(isinstance(d, int) and d > 0 for shape in shapes for d in shape):
+            return [tuple(shape) for shape in shapes]
+        # Symbolic dimensions: one probe run tells the real shapes.
+        return [output.shape for output in self._run(np.zeros((1, 3, height, width), dtype=np.float32))]
 
-    def _run(self, tensor: np.ndarray) -> np.ndarray:
+    def _run(self, tensor: np.ndarray) -> list[np.ndarray]:
         if self.session is None:
             raise RuntimeError(f"{self.name} is closed")
-        return self.session.run(None, {self.input_name: tensor})[0]
+        return self.session.run(None, {self.input_name: tensor})
 
     def candidates(self, tensor: np.ndarray, transform: Transform, member: int = 0,
                    name: str | None = None, min_score: float = 0.0) -> MemberDetections:
@@ -153,7 +159,10 @@ class OnnxDetector(Detector):
         Every candidate is validated (NaN, range), then those whose winning class scores below
         ``min_score`` are dropped before the float64 copy: a 640 px YOLO head has 25,200 rows.
         """
-        boxes, probs = self.head.decode(self._run(tensor)[0], self.spec)
+        try:
+            boxes, probs = self.head.decode(self.head.join(self._run(tensor))[0], self.spec)
+        except InputError as exc:   # the layout's complaint, about this member
+            raise InputError(str(exc), source=name or self.name) from None
         best = validate_member(boxes, probs, name or self.name)
         if min_score > 0.0:
             keep = best >= min_score
