@@ -132,13 +132,13 @@ class Ensemble:
 
     @classmethod
     def from_paths(cls, paths: Sequence[str | Path], *, layout=None, names_file: str | Path | None = None,
-                   device: str = "cpu", threads: int = 1, **kwargs) -> "Ensemble":
+                   device: str = "cpu", threads: int = 1, **kwargs) -> Ensemble:
         return cls._open([(path, layout, {}) for path in paths], names_file=names_file, device=device,
                          threads=threads, **kwargs)
 
     @classmethod
     def _open(cls, members: Sequence[tuple[str | Path, str | None, dict]], *, names_file: str | Path | None = None,
-              device: str = "cpu", threads: int = 1, **kwargs) -> "Ensemble":
+              device: str = "cpu", threads: int = 1, **kwargs) -> Ensemble:
         """Members given as (ONNX path, layout or None, checked pre-processing keys)."""
         providers = resolve_providers(device)
         names = None
@@ -152,7 +152,7 @@ class Ensemble:
         for path, layout, stated in members:
             key = (Path(path).resolve(), layout, tuple(sorted(stated.items())))
             # The same file listed T times is still T members, but one session serves them all.
-            det = loaded.get(key) or OnnxDetector(path, layout=layout, class_names=names, preprocess=stated,
+            det = loaded.get(key) or OnnxDetector(path, layout=layout, class_names=names, preprocessing=stated,
                                                   providers=providers, threads=threads, name=str(path))
             loaded[key] = det
             detectors.append(det)
@@ -183,7 +183,7 @@ class Ensemble:
         return cls._open(members, **kwargs)
 
     @classmethod
-    def named(cls, name: str, **kwargs) -> "Ensemble":
+    def named(cls, name: str, **kwargs) -> Ensemble:
         """A shipped ensemble (:data:`SHIPPED_ENSEMBLES`): ``builtin`` or ``coco-mixed``."""
         path = shipped_manifest_path(name)
         if not path.is_file():

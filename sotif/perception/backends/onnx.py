@@ -2,15 +2,16 @@
 
 The head layouts (ultralytics, yolov5, fastestdet, yolox, nanodet, picodet, and any registered
 later) live in :mod:`sotif.perception.layouts`; this module reads the model, finds its input size,
-layout, pre-processing and class names, and runs it. Each detector returns raw candidates with their full class vector, in
-original-image pixels; NMS happens afterwards, per member (:mod:`sotif.quantify.nms`).
+layout, pre-processing and class names, and runs it. Each detector returns raw candidates with
+their full class vector, in original-image pixels; NMS happens afterwards, per member
+(:mod:`sotif.quantify.nms`).
 """
 
 from __future__ import annotations
 
 import ast
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -95,11 +96,11 @@ class OnnxDetector(Detector):
     """One ensemble member: an ONNX model, its input spec, head layout and class names.
 
     Its pre-processing is its layout's, with the model metadata's keys (:data:`METADATA_KEYS`) laid
-    over it, then ``preprocess`` (e.g. a manifest entry's, already checked against its file).
+    over it, then ``preprocessing`` (e.g. a manifest entry's, already checked against its file).
     """
 
     def __init__(self, path: str | Path, *, layout: str | None = None,
-                 class_names: Sequence[str] | None = None, preprocess: Mapping[str, object] | None = None,
+                 class_names: Sequence[str] | None = None, preprocessing: Mapping[str, object] | None = None,
                  imgsz: int | tuple[int, int] | None = None, providers: Sequence[str] = ("CPUExecutionProvider",),
                  threads: int = 1, name: str | None = None):
         self.path = Path(path)
@@ -127,7 +128,7 @@ class OnnxDetector(Detector):
         self.class_names = tuple(names)
         stated = {key: meta[spelled] for key, spelled in METADATA_KEYS.items() if spelled in meta}
         spec = InputSpec.of_layout(self.head, height, width).stated(stated, self.name, METADATA_KEYS.get)
-        self.spec = spec.stated(preprocess or {}, self.name)
+        self.spec = spec.stated(preprocessing or {}, self.name)
 
     def _input_size(self, shape, meta, imgsz) -> tuple[int, int]:
         if imgsz is not None:
@@ -175,9 +176,9 @@ class OnnxDetector(Detector):
         self.session = None
 
 
-def member_latency(path: str | Path, repeats: int = 100, threads: int = 1) -> dict:
+def member_latency(path: str | Path, repeats: int = 100, threads: int = 1, layout: str | None = None) -> dict:
     """Median ONNX Runtime time of one member's forward pass at its own input size."""
-    det = OnnxDetector(path, threads=threads)
+    det = OnnxDetector(path, threads=threads, layout=layout)
     tensor = np.random.default_rng(0).random((1, 3, det.spec.height, det.spec.width), dtype=np.float32)
     ms = median_call_ms(lambda: det.session.run(None, {det.input_name: tensor}), repeats)
     det.close()
