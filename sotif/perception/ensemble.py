@@ -132,7 +132,7 @@ class Ensemble:
 
     @classmethod
     def from_paths(cls, paths: Sequence[str | Path], *, layout=None, names_file: str | Path | None = None,
-                   device: str = "cpu", threads: int = 1, **kwargs) -> Ensemble:
+                   device: str = "cpu", threads: int = 1, **kwargs) -> "Ensemble":
         return cls._open([(path, layout, {}) for path in paths], names_file=names_file, device=device,
                          threads=threads, **kwargs)
 

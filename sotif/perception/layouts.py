@@ -152,7 +152,7 @@ def _sigmoid(x: np.ndarray) -> np.ndarray:
 
 
 @lru_cache(maxsize=32)
-def grid_cells(height: int, width: int, strides: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+def _grid_cells(height: int, width: int, strides: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
     """Every cell of the grids of ``strides`` over an input, in head order (stride by stride, each
     row-major): (N, 2) column and row, and (N, 1) the cell's stride. A grid has ceil(size / stride)
     cells a side, as a stride-2 convolution with padding leaves them. Read-only (cached)."""
@@ -167,7 +167,7 @@ def grid_cells(height: int, width: int, strides: tuple[int, ...]) -> tuple[np.nd
 
 
 def _cells_of(output: np.ndarray, spec: InputSpec, strides: tuple[int, ...], layout: str):
-    cell, step = grid_cells(spec.height, spec.width, strides)
+    cell, step = _grid_cells(spec.height, spec.width, strides)
     if len(cell) != len(output):
         raise InputError(f"{len(output)} candidates, but the {layout} grids of strides "
                          f"{', '.join(map(str, strides))} over a {spec.height}x{spec.width} input have {len(cell)}")
