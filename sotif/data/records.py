@@ -1,8 +1,10 @@
 """``detections.jsonl``: one JSON line per frame, written as frames complete and read back.
 
 A frame line holds ``source`` (path or video), ``frame`` (index), ``width``/``height``,
-``members`` (T), ``class_names`` and ``objects`` (every field of :meth:`EnsembleObjects.records`).
-A frame that could not be processed is a line with ``error`` instead of ``objects``.
+``members`` (T), ``class_names``, ``score`` (the risk score the levels follow) and ``objects``
+(every field of :meth:`EnsembleObjects.records`, ``scores`` with every risk score among them).
+A frame that could not be processed is a line with ``error`` instead of ``objects``. Lines written
+before scores were saved (no ``score``, no ``scores``) still read: their levels followed E*.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from pathlib import Path
 from typing import IO, Any, ContextManager, Iterator
 
 from sotif.errors import InputError
+from sotif.quantify.scores import DEFAULT_SCORE, SCORES
 from sotif.quantify.types import EnsembleObjects
 
 
@@ -31,7 +34,7 @@ def frame_record(source: str, frame: int, width: int, height: int, objects: Ense
                  **extra: Any) -> dict[str, Any]:
     return {
         "source": source, "frame": frame, "width": width, "height": height,
-        "members": objects.members, "class_names": list(objects.class_names),
+        "members": objects.members, "class_names": list(objects.class_names), "score": objects.score,
         "objects": objects.records(), **extra,
     }
 
@@ -85,15 +88,19 @@ def read_detections(path: str | Path, *, skip_errors: bool = True) -> Iterator[F
                 if skip_errors:
                     continue
                 raise InputError(f"frame failed: {rec['error']}", source=str(path), line=number)
+            score = rec.get("score", DEFAULT_SCORE)
+            if score not in SCORES:
+                raise InputError(f"unknown risk score {score!r}", source=str(path), line=number)
             try:
                 objects = EnsembleObjects.from_records(
                     rec["objects"], int(rec["members"]), rec.get("class_names", ()),
                     num_classes=len(rec.get("class_names", ())) or None,
-                    source=f"{path}:{number}")
+                    source=f"{path}:{number}", score=score)
                 width, height = int(rec["width"]), int(rec["height"])
             except KeyError as exc:
                 raise InputError(f"missing field {exc}", source=str(path), line=number) from None
             extra = {k: v for k, v in rec.items()
-                     if k not in ("source", "frame", "width", "height", "members", "class_names", "objects")}
+                     if k not in ("source", "frame", "width", "height", "members", "class_names", "score",
+                                  "objects")}
             yield FrameDetections(rec["source"], int(rec.get("frame", 0)), width, height, objects, extra)
 

@@ -9,6 +9,7 @@ the paper's premise is that the former are the uncertain ones.
 
 from __future__ import annotations
 
+from dataclasses import fields
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -106,13 +107,25 @@ def member_maps(ground_truth: GroundTruth, members: Sequence[list[MemberDetectio
     return out
 
 
+def postprocess_json(config: PostprocessConfig) -> dict[str, Any]:
+    """The post-processing an ensemble ran with, as JSON (the learned score's model by its weights)."""
+    out = {f.name: getattr(config, f.name) for f in fields(config)}
+    out["thresholds"] = list(config.thresholds)
+    out["learned"] = None if config.learned is None else config.learned.to_json()
+    return out
+
+
 def evaluate_ensemble(ensemble, ground_truth: GroundTruth, *, rule: MatchRule = MatchRule(),
                       detections_out: str | Path | None = None, progress: bool = False) -> dict[str, Any]:
-    """Members' and ensemble's mAP plus :func:`disagreement`, as one JSON-ready dict."""
+    """Members' and ensemble's mAP plus :func:`disagreement`, as one JSON-ready dict, headed by
+    the post-processing the ensemble actually ran with (``conf``, ``iou`` and all of ``postprocess``)."""
     with optional_writer(detections_out) as writer:
         members, objects, problems = detect_dataset(ensemble, ground_truth, writer, progress=progress)
-    ev = evaluate(ground_truth, objects, rule=rule, thresholds=ensemble.config.thresholds, problems=problems)
+    config = ensemble.config
+    ev = evaluate(ground_truth, objects, rule=rule, thresholds=config.thresholds, problems=problems,
+                  score=config.score)
     return {
+        "conf": config.conf_threshold, "iou": config.iou_threshold, "postprocess": postprocess_json(config),
         "dataset": str(ground_truth.root), "frames": len(ground_truth.frames),
         "frames_scored": sum(o is not None for o in objects), "classes": list(ground_truth.class_names),
         "ensemble": {"mAP50": ev.metrics["mAP50"], "mAP50_95": ev.metrics["mAP50_95"]},

@@ -17,17 +17,20 @@ import numpy as np
 from tqdm import tqdm
 
 from sotif.errors import InputError
-from sotif.evaluation.calibration import sweep
+from sotif.evaluation.calibration import DEFAULT_FOLDS, sweep
 from sotif.evaluation.coco import map_from_arrays
 from sotif.data.datasets import DatasetProblem, GroundTruth, GroundTruthFrame, read_dataset
 from sotif.evaluation.protocol import (
-    INDICATORS, MatchRule, Results, count_cells, entropy_auroc, frame_results, indicators, outcome_counts,
+    INDICATORS, MISS, MatchRule, Results, count_cells, entropy_auroc, frame_results, indicators, outcome_counts,
     set_sizes,
 )
+from sotif.evaluation.risk import PAPER_FAR, compare_scores, score_report, score_table_markdown
 from sotif.perception.classmap import ClassMap
 from sotif.perception.detect import DatasetFrames, DetectedFrame, detect_frames
 from sotif.perception.ensemble import Ensemble
 from sotif.data.records import FrameDetections, JsonlWriter, optional_writer, read_detections
+from sotif.quantify.entropy import DEFAULT_THRESHOLDS
+from sotif.quantify.scores import DEFAULT_SCORE, SCORE_NAMES, SCORES, risk_score
 from sotif.quantify.types import EnsembleObjects, MemberDetections
 
 METRICS_FORMAT = "sotif-pesotif-metrics/1"
@@ -126,14 +129,25 @@ class Evaluation:
     predictions: list[EnsembleObjects | None]
     labels: list[np.ndarray | None]   # each scored object's dataset class index
     keep: list[np.ndarray | None]     # rows of each frame's objects that were scored
-    results: Results
+    results: Results                  # as the rule counts them (misses included or not)
     rule: MatchRule
     thresholds: tuple[float, float]
     metrics: dict[str, Any] = field(default_factory=dict)
+    all_results: Results | None = None  # every result, misses included, whatever the rule says
+    score: str = DEFAULT_SCORE          # the risk score ``results.score`` holds and the thresholds are on
+    # Each registered score of every result of ``all_results`` (-inf for a miss), or why it is missing.
+    score_values: dict[str, np.ndarray | str] = field(default_factory=dict)
 
     @property
     def frames(self) -> list[GroundTruthFrame]:
         return self.ground_truth.frames
+
+    @property
+    def counted(self) -> np.ndarray:
+        """Which of ``all_results`` the rule counts: ``results == all_results.select(counted)``."""
+        if self.rule.misses == "ignore":
+            return self.all_results.outcome != MISS
+        return np.ones(len(self.all_results), dtype=bool)
 
 
 @dataclass(frozen=True)
@@ -148,13 +162,20 @@ class ScoringSetup:
     thresholds_source: str = ""
     unread_frames: int = 0  # frames lenient reading left out: counted, never scored
     problems: tuple[DatasetProblem, ...] = ()
+    score: str = DEFAULT_SCORE  # the risk score warned from ``thresholds`` (on its scale)
+
+    def __post_init__(self) -> None:
+        try:
+            risk_score(self.score).validate_thresholds(self.thresholds)
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
 
     @classmethod
     def for_dataset(cls, ground_truth: GroundTruth, *, thresholds: tuple[float, float],
                     rule: MatchRule = MatchRule(), thresholds_source: str = "",
-                    problems: Sequence[DatasetProblem] = ()) -> "ScoringSetup":
+                    problems: Sequence[DatasetProblem] = (), score: str = DEFAULT_SCORE) -> "ScoringSetup":
         return cls(str(ground_truth.root), tuple(ground_truth.class_names), tuple(thresholds), rule,
-                   thresholds_source, ground_truth.skipped, (*ground_truth.problems, *problems))
+                   thresholds_source, ground_truth.skipped, (*ground_truth.problems, *problems), score)
 
 
 @dataclass(frozen=True)
@@ -165,9 +186,10 @@ class _FrameScore:
     objects: EnsembleObjects | None
     labels: np.ndarray | None   # dataset class of each scored object
     keep: np.ndarray | None     # rows of ``objects`` that were scored
-    results: Results | None
+    results: Results | None     # misses included, whatever the rule says (dropped at compute time)
     unmapped: dict[str, int]    # objects of a class the dataset does not annotate, by class name
     problems: tuple[DatasetProblem, ...]
+    scores: dict[str, np.ndarray] | None = None  # each score the objects have, of the scored rows
 
 
 class PesotifScorer:
@@ -206,11 +228,16 @@ class PesotifScorer:
         unmapped: dict[str, int] = {}
         for name in (objects.class_name(int(c)) for c in objects.labels[mapped < 0]):
             unmapped[name] = unmapped.get(name, 0) + 1
+        scores = {name: values[rows] for name, values in objects.scores.items()}
+        selected = self.setup.score
+        if selected not in scores and len(rows):
+            raise InputError(f"frame {ground_truth.name}: the objects carry no {selected!r} score "
+                             f"({SCORES[selected].definition}); they have {', '.join(scores)}")
         results = frame_results(frame, ground_truth.boxes, ground_truth.labels, ground_truth.key,
                                 objects.boxes[rows], mapped[rows], objects.confidence[rows],
-                                objects.penalized_entropy[rows], self.setup.rule)
+                                scores.get(selected, np.zeros(0)), replace(self.setup.rule, misses="inaccurate"))
         self._frames[frame] = _FrameScore(ground_truth, objects, mapped[rows], rows, results, unmapped,
-                                          tuple(problems))
+                                          tuple(problems), scores)
 
     def _mapping(self, objects: EnsembleObjects) -> np.ndarray:
         key = (tuple(objects.class_names), objects.num_classes)
@@ -242,13 +269,16 @@ class PesotifScorer:
         """The frames in index order (a frame's position is its index in the result), their results
         and the metrics."""
         scores = [self._frames[k] for k in sorted(self._frames)]
-        results = Results.concatenate([replace(s.results, frame=np.full(len(s.results), position, dtype=np.int64))
-                                       for position, s in enumerate(scores) if s.results is not None])
+        all_results = Results.concatenate([replace(s.results, frame=np.full(len(s.results), position, dtype=np.int64))
+                                           for position, s in enumerate(scores) if s.results is not None])
         setup = self.setup
         ground_truth = GroundTruth([s.ground_truth for s in scores], setup.class_names, Path(setup.dataset),
                                    list(setup.problems), setup.unread_frames)
         result = Evaluation(ground_truth, [s.objects for s in scores], [s.labels for s in scores],
-                            [s.keep for s in scores], results, setup.rule, setup.thresholds)
+                            [s.keep for s in scores], all_results, setup.rule, setup.thresholds,
+                            all_results=all_results, score=setup.score,
+                            score_values=_score_values([s for s in scores if s.results is not None]))
+        result.results = all_results.select(result.counted)
         unmapped: dict[str, int] = {}
         for s in scores:
             for name, count in s.unmapped.items():
@@ -256,6 +286,25 @@ class PesotifScorer:
         problems = [*setup.problems, *(p for s in scores for p in s.problems)]
         result.metrics = _metrics(result, setup.thresholds_source, problems, unmapped)
         return result
+
+
+def _score_values(scored: Sequence[_FrameScore]) -> dict[str, np.ndarray | str]:
+    """Each score of every result (frames in order, -inf for a miss), or why it is missing: a
+    score is there only if every frame with objects has it."""
+    out: dict[str, np.ndarray | str] = {}
+    for name in SCORE_NAMES:
+        lacking = [s.ground_truth.name for s in scored if name not in s.scores and len(s.keep)]
+        if lacking:
+            why = "needs a fitted model" if SCORES[name].fitted else "needs the members' entropies"
+            out[name] = f"not in the detections of {len(lacking)} frame(s), e.g. {lacking[0]} ({why})"
+            continue
+        parts = []
+        for s in scored:
+            values = s.scores.get(name, np.zeros(0))
+            parts.append(np.where(s.results.obj >= 0, values[np.maximum(s.results.obj, 0)] if values.size else 0.0,
+                                  -np.inf))
+        out[name] = np.concatenate(parts) if parts else np.zeros(0)
+    return out
 
 
 def score_detected(scorer: PesotifScorer, ground_truth: GroundTruth,
@@ -271,12 +320,14 @@ def score_detected(scorer: PesotifScorer, ground_truth: GroundTruth,
 def evaluate(ground_truth: GroundTruth, predictions: Sequence[EnsembleObjects | None], *,
              rule: MatchRule = MatchRule(), thresholds: tuple[float, float],
              thresholds_source: str = "", problems: Sequence[DatasetProblem] = (),
-             progress: bool = False) -> Evaluation:
-    """Match, sort and count; ``predictions[i]`` belongs to ``ground_truth.frames[i]`` (None = skipped)."""
+             progress: bool = False, score: str = DEFAULT_SCORE) -> Evaluation:
+    """Match, sort and count; ``predictions[i]`` belongs to ``ground_truth.frames[i]`` (None = skipped).
+    Results are warned by the risk score ``score`` from ``thresholds`` (on its scale)."""
     if len(predictions) != len(ground_truth.frames):
         raise ValueError("one prediction set per ground-truth frame")
     scorer = PesotifScorer(ScoringSetup.for_dataset(ground_truth, thresholds=thresholds, rule=rule,
-                                                    thresholds_source=thresholds_source, problems=problems))
+                                                    thresholds_source=thresholds_source, problems=problems,
+                                                    score=score))
     for k, (frame, objects) in enumerate(tqdm(list(zip(ground_truth.frames, predictions)), desc="scoring",
                                               unit="frame", disable=not progress)):
         scorer.update(k, frame, objects)
@@ -292,14 +343,23 @@ def _block(results: Results, warn_threshold: float) -> dict[str, Any]:
 
 
 def category_groups(frames: Sequence[GroundTruthFrame]) -> dict[tuple[str, str], list[int]]:
-    """Frame indices per (group, category): the full folder, its trigger (all but the last folder)
-    and its origin (the last folder, e.g. Natural/Handcraft); frames at the root belong to none."""
+    """Frame indices per (group, category): the full folder (scenario), its trigger and its origin
+    (e.g. Natural/Handcraft); frames at the root belong to none.
+
+    The origin is the last level of the taxonomy, so only a folder as deep as the dataset's deepest
+    (and at least two deep) has one: its trigger is the folder without it. A shallower folder is all
+    trigger: beside ``A/B/C/1.jpg``, ``A/D/2.jpg`` has trigger ``A/D`` and no origin (not trigger ``A``
+    and origin ``D``, which would file D as an origin and give ``A`` the A/D frames only).
+    """
+    depth = max((len(frame.category_parts) for frame in frames), default=0)
     groups: dict[tuple[str, str], list[int]] = {}
     for k, frame in enumerate(frames):
         parts = frame.category_parts
         keys = [("scenario", "/".join(parts))] if parts else []
-        if len(parts) >= 2:
+        if len(parts) == depth >= 2:
             keys += [("trigger", "/".join(parts[:-1])), ("origin", parts[-1])]
+        elif parts:
+            keys.append(("trigger", "/".join(parts)))
         for key in keys:
             groups.setdefault(key, []).append(k)
     order = {"trigger": 0, "origin": 1, "scenario": 2}
@@ -351,7 +411,10 @@ def _metrics(ev: Evaluation, thresholds_source: str, problems: list[DatasetProbl
         "thresholds": {"theta_lm": ev.thresholds[0], "theta_mh": ev.thresholds[1],
                        "warn_threshold": warn_t, "source": thresholds_source},
         "rule": rule.to_json(),
-        "score": "penalized SOTIF entropy E* (eq 4) as saved with each object",
+        "score": ("penalized SOTIF entropy E* (eq 4) as saved with each object" if ev.score == DEFAULT_SCORE
+                  else f"the {ev.score} risk score: {SCORES[ev.score].definition}"),
+        "score_name": ev.score,
+        "risk_scores": score_report(ev.all_results, ev.score_values, selected=ev.score),
         "other_warned_level": {"warned_levels": other.to_json()["warned_levels"],
                                **_block(results, other.warn_threshold(ev.thresholds))},
         "per_category": per_category,
@@ -369,25 +432,39 @@ def score_dataset(dataset: str | Path, *, detections: str | Path | None = None,
                   ensemble: Callable[[GroundTruth], Ensemble] | None = None,
                   detections_out: str | Path | None = None, rule: MatchRule = MatchRule(),
                   thresholds: tuple[float, float], thresholds_source: str = "", lenient: bool = False,
-                  progress: bool = False) -> Evaluation:
+                  progress: bool = False, score: str = DEFAULT_SCORE) -> Evaluation:
     """Read the dataset, get one prediction set per frame and score them with a :class:`PesotifScorer`.
 
     Predictions come from the saved ``detections`` file, or else from ``ensemble(ground_truth)``
     (a factory, so the models are loaded only after the dataset proved readable) run on every
-    image, its lines written to ``detections_out`` and each frame scored as it completes.
+    image, its lines written to ``detections_out`` and each frame scored as it completes. Results
+    are warned by the risk score ``score`` from ``thresholds``; every score is in ``risk_scores``.
     """
     ground_truth = read_dataset(dataset, lenient=lenient)
     if detections is not None:
         predictions, problems = pair_detections(ground_truth, read_detections(detections),
                                                 detections=str(detections), lenient=lenient)
         return evaluate(ground_truth, predictions, rule=rule, thresholds=thresholds,
-                        thresholds_source=thresholds_source, problems=problems, progress=progress)
+                        thresholds_source=thresholds_source, problems=problems, progress=progress, score=score)
     if ensemble is None:
         raise ValueError("score_dataset needs saved detections or an ensemble")
     scorer = PesotifScorer(ScoringSetup.for_dataset(ground_truth, thresholds=thresholds, rule=rule,
-                                                    thresholds_source=thresholds_source))
+                                                    thresholds_source=thresholds_source, score=score))
     runner = ensemble(ground_truth)
     with optional_writer(detections_out) as writer:
         score_detected(scorer, ground_truth,
                        detect_frames(runner, DatasetFrames(ground_truth), writer=writer, progress=progress))
     return scorer.evaluation()
+
+
+def measure_scores(dataset: str | Path, *, ensemble: Callable[[GroundTruth], Ensemble] | None = None,
+                   detections: str | Path | None = None, detections_out: str | Path | None = None,
+                   far_ceiling: float = PAPER_FAR, folds: int = DEFAULT_FOLDS, seed: int = 0,
+                   lenient: bool = False) -> tuple[Evaluation, dict[str, Any], str]:
+    """The risk-score table of any ensemble (a factory, as :func:`score_dataset` takes it) or of
+    saved detections on a labelled dataset: the evaluation, its :func:`~sotif.evaluation.risk.compare_scores`
+    report (``learned`` cross-fitted on this data) and that report as a Markdown table."""
+    ev = score_dataset(dataset, detections=detections, ensemble=ensemble, detections_out=detections_out,
+                       thresholds=DEFAULT_THRESHOLDS, lenient=lenient)
+    report = compare_scores(ev, far_ceiling=far_ceiling, folds=folds, seed=seed)
+    return ev, report, score_table_markdown(report)

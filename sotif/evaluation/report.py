@@ -24,8 +24,10 @@ from sotif.data.sources import read_image
 from sotif.errors import InputError
 from sotif.evaluation.pesotif import Evaluation
 from sotif.evaluation.protocol import CELLS, CORRECT, GHOST, INDICATORS, MISS, OUTCOME_NAMES
+from sotif.evaluation.risk import score_table
 from sotif.outputs import document as doc, prepare_out_dir
 from sotif.perception.render import dashed_rectangle, draw_objects
+from sotif.quantify.scores import DEFAULT_SCORE
 
 WORST_FRAMES = 12
 _MAX_SIDE = 640  # px: worst-frame thumbnails are drawn at most this wide
@@ -38,7 +40,8 @@ def write_report(ev: Evaluation, out: str | Path, *, title: str = "PeSOTIF evalu
     metrics = {**ev.metrics, "inputs": inputs or {}}
     paths = {"metrics": out / "metrics.json"}
     paths["metrics"].write_text(json.dumps(metrics, indent=2, ensure_ascii=False) + "\n", encoding="utf-8")
-    paths["acr_far"] = plot_acr_far(metrics["acr_far_curve"], operating_points(metrics), out / "acr_far_curve.png")
+    paths["acr_far"] = plot_acr_far(metrics["acr_far_curve"], operating_points(metrics), out / "acr_far_curve.png",
+                                    score=_symbol(metrics))
     paths["entropy"] = _plot_entropy(ev, out / "entropy_histogram.png")
     paths["worst"] = _plot_worst(ev, out / "worst_frames.png", worst)
     blocks = _blocks(metrics, title, paths)
@@ -58,6 +61,12 @@ def operating_points(metrics: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return {f"θ_lm = {th['theta_lm']:g} (medium+high)": blocks[0], f"θ_mh = {th['theta_mh']:g} (high)": blocks[1]}
 
 
+def _symbol(metrics: dict[str, Any]) -> str:
+    """How the documents name the selected score: E* for the paper's, else its registry name."""
+    name = metrics.get("score_name", DEFAULT_SCORE)
+    return "E*" if name == DEFAULT_SCORE else name
+
+
 # --------------------------------------------------------------------------------- documents
 # As metrics.json says them: a missing value is null.
 _fmt = partial(doc.format_value, digits=4, missing="null")
@@ -74,7 +83,7 @@ def _blocks(m: dict[str, Any], title: str, paths: dict[str, Path]) -> list[doc.B
         blocks.append(doc.Paragraph(
             f"{name}: " + ", ".join(f"`{v}`" for v in (value if isinstance(value, list) else [value]))))
     blocks.append(doc.Paragraph(
-        f"Warned: E* ≥ {th['warn_threshold']:g} (levels {', '.join(rule['warned_levels'])}; "
+        f"Warned: {_symbol(m)} ≥ {th['warn_threshold']:g} (levels {', '.join(rule['warned_levels'])}; "
         f"θ_lm = {th['theta_lm']:g}, θ_mh = {th['theta_mh']:g}, {th['source']}). "
         f"Matching: IoU ≥ {rule['iou_threshold']:g}, {rule['matching']}. "
         f"Misses: {rule['misses']}. Ghosts: {rule['ghosts']}."))
@@ -85,6 +94,17 @@ def _blocks(m: dict[str, Any], title: str, paths: dict[str, Path]) -> list[doc.B
     other = m["other_warned_level"]
     blocks.append(doc.Paragraph("With warned = " + ", ".join(other["warned_levels"]) + ": "
                                 + "; ".join(f"{k} {_fmt(other[k])}" for k in INDICATORS) + "."))
+    risk = m["risk_scores"]
+    blocks.append(doc.Heading("Risk scores"))
+    blocks.append(doc.Paragraph(
+        f"Every score against the warn-all policy, so that warning everything cannot pass for a signal "
+        f"(selected: `{risk['selected']}`). AUROC: {risk['AUROC']}. Operating point: {risk['operating_point']}. "
+        f"Warn rate: {risk['warn_rate']}. A score whose operating point is warn-all's (warn rate 1) "
+        f"separates nothing at that FAR; its AUROC says whether it ranks the results at all."))
+    blocks.append(score_table(risk))
+    blocks.append(doc.Bullets([f"`{name}`: {text}" + ("" if risk["values_from"][name] == "the detections"
+                                                       else f" (values {risk['values_from'][name]})")
+                               for name, text in risk["definitions"].items()]))
     blocks.append(doc.Heading("Counts"))
     blocks.append(doc.Paragraph("Each result is one cell of accurate/inaccurate × uncertain/certain × easy/hard; "
                                 "every set and indicator above is a sum of these cells."))
@@ -97,7 +117,7 @@ def _blocks(m: dict[str, Any], title: str, paths: dict[str, Path]) -> list[doc.B
                              for r in m["per_category"]]))
     blocks.append(doc.Heading("Figures"))
     for key, caption in (("acr_far", "ACR–FAR curve over the warning threshold"),
-                         ("entropy", "E* of accurate vs inaccurate results"),
+                         ("entropy", f"{_symbol(m)} of accurate vs inaccurate results"),
                          ("worst", "Worst frames (most unwarned inaccurate results and false alerts)")):
         blocks.append(doc.Figure(paths[key].read_bytes(), caption, caption, paths[key].name))
     if m["problems"]:
@@ -109,16 +129,17 @@ def _blocks(m: dict[str, Any], title: str, paths: dict[str, Path]) -> list[doc.B
 
 
 # ----------------------------------------------------------------------------------- figures
-def plot_acr_far(curve: Sequence[dict[str, Any]], marks: dict[str, dict[str, Any]], path: Path) -> Path:
-    """ACR against FAR over the warning threshold (points ``{"threshold", "ACR", "FAR"}``), with
-    ``marks`` (label -> a point with ``ACR`` and ``FAR``) drawn as operating points."""
+def plot_acr_far(curve: Sequence[dict[str, Any]], marks: dict[str, dict[str, Any]], path: Path,
+                 score: str = "E*") -> Path:
+    """ACR against FAR over the warning threshold on ``score`` (points ``{"threshold", "ACR", "FAR"}``),
+    with ``marks`` (label -> a point with ``ACR`` and ``FAR``) drawn as operating points."""
     from matplotlib.figure import Figure
 
     far = np.array([np.nan if p["FAR"] is None else p["FAR"] for p in curve])
     acr = np.array([np.nan if p["ACR"] is None else p["ACR"] for p in curve])
     fig = Figure(figsize=(5, 4), dpi=100)
     ax = fig.subplots()
-    ax.plot(far, acr, ".-", color="0.3", lw=1.2, ms=3, label="warn iff E* ≥ θ")
+    ax.plot(far, acr, ".-", color="0.3", lw=1.2, ms=3, label=f"warn iff {score} ≥ θ")
     for (label, point), colour in zip(marks.items(), ("goldenrod", "red", "tab:blue")):
         if point.get("FAR") is not None and point.get("ACR") is not None:
             ax.plot(point["FAR"], point["ACR"], "o", color=colour, label=label)
@@ -148,7 +169,7 @@ def _plot_entropy(ev: Evaluation, path: Path) -> Path:
     for theta, name in zip(ev.thresholds, ("θ_lm", "θ_mh")):
         ax.axvline(theta, color="0.2", ls="--", lw=1)
         ax.text(theta, ax.get_ylim()[1] * 0.95, f" {name}", fontsize=8, va="top")
-    ax.set_xlabel("penalized SOTIF entropy E*")
+    ax.set_xlabel("penalized SOTIF entropy E*" if ev.score == DEFAULT_SCORE else f"{ev.score} risk score")
     ax.set_ylabel("results")
     ax.legend(fontsize=8)
     fig.tight_layout()

@@ -25,10 +25,11 @@ from sotif.errors import InputError
 from sotif.perception.backends.onnx import OnnxDetector, resolve_providers
 from sotif.perception.detector import Detector, InputSpec, Transform, preprocess
 from sotif.perception.classmap import ClassMap
-from sotif.quantify.entropy import DEFAULT_PENALTY, DEFAULT_THRESHOLDS, validate_thresholds
+from sotif.quantify.entropy import DEFAULT_PENALTY, DEFAULT_THRESHOLDS
 from sotif.data.manifest import EnsembleManifest, load_manifest
 from sotif.quantify.merge import DEFAULT_AFFINITY, Assignment, Representative, merge_members
 from sotif.quantify.nms import nms_members
+from sotif.quantify.scores import DEFAULT_SCORE, LogisticScore, risk_score
 from sotif.quantify.types import EnsembleObjects, MemberDetections
 
 
@@ -45,6 +46,8 @@ class PostprocessConfig:
     thresholds: tuple[float, float] = DEFAULT_THRESHOLDS
     representative: Representative = "mean"
     assignment: Assignment = "first"
+    score: str = DEFAULT_SCORE          # the risk score the levels follow; thresholds are on its scale
+    learned: LogisticScore | None = None  # the fitted model of the "learned" score
 
     def __post_init__(self) -> None:
         for name in ("conf_threshold", "iou_threshold", "affinity_threshold"):
@@ -53,10 +56,14 @@ class PostprocessConfig:
                 raise InputError(f"{name.replace('_', ' ')} must lie in [0, 1], got {value}")
         if self.penalty < 0:
             raise InputError(f"penalty factor must be >= 0, got {self.penalty}")
+        spec = risk_score(self.score)
         try:
-            validate_thresholds(self.thresholds)
+            spec.validate_thresholds(self.thresholds)
         except ValueError as exc:
             raise InputError(str(exc)) from None
+        if spec.fitted and self.learned is None:
+            raise InputError(f"the {self.score} score needs its fitted model (a thresholds file written by "
+                             "`sotif evaluate calibrate --fit-score`)")
 
 
 @dataclass(frozen=True)
@@ -231,7 +238,8 @@ class Ensemble:
         c = self.config
         return merge_members(members, affinity_threshold=c.affinity_threshold, penalty=c.penalty,
                              thresholds=c.thresholds, representative=c.representative,
-                             assignment=c.assignment, class_names=self.class_names)
+                             assignment=c.assignment, class_names=self.class_names, score=c.score,
+                             learned=c.learned)
 
     def __call__(self, image: np.ndarray) -> EnsembleObjects:
         return self.merge(self.member_detections(image))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Literal, Sequence
 
 import numpy as np
@@ -11,6 +12,7 @@ from sotif.quantify.entropy import (
     DEFAULT_PENALTY, DEFAULT_THRESHOLDS, penalized_entropy, sotif_entropy, uncertainty_level,
 )
 from sotif.quantify.nms import box_iou
+from sotif.quantify.scores import DEFAULT_SCORE, LogisticScore, learned_features, risk_score
 from sotif.quantify.types import EnsembleObjects, MemberDetections
 
 DEFAULT_AFFINITY = 0.95
@@ -106,18 +108,29 @@ def merge_members(members: Sequence[MemberDetections], *,
                   thresholds: tuple[float, float] = DEFAULT_THRESHOLDS,
                   representative: Representative = "mean",
                   assignment: Assignment = "first",
-                  class_names: Sequence[str] = ()) -> EnsembleObjects:
+                  class_names: Sequence[str] = (),
+                  score: str = DEFAULT_SCORE,
+                  learned: LogisticScore | None = None) -> EnsembleObjects:
     """T members' (post-NMS) detections → ensemble objects with SOTIF entropy.
 
     Each cluster becomes one object: the mean box and per-coordinate standard deviation of its
-    boxes, the mean class vector over the members that detected it (eq 2), E_pe (eq 3), E* (eq 4)
-    and the level (eq 5).
+    boxes, the mean class vector over the members that detected it (eq 2), E_pe (eq 3), E* (eq 4),
+    the mean of the detecting members' own E_pe (for the ``epistemic`` score), the ``learned``
+    score when a fitted model is given, and the level (eq 5) of the selected ``score`` under
+    ``thresholds`` (that score's scale).
     """
+    spec = risk_score(score)
+    try:
+        spec.validate_thresholds(thresholds)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    if spec.fitted and learned is None:
+        raise InputError(f"the {score} score needs a fitted model (sotif evaluate calibrate --fit-score)")
     num_classes = check_members(members)
     num_members = len(members)
     index = bsas_excl(members, affinity_threshold, representative, assignment)
     if index.shape[0] == 0:
-        return EnsembleObjects.empty(num_classes, num_members, class_names)
+        return EnsembleObjects.empty(num_classes, num_members, class_names, score)
     present = index >= 0
     detected = present.sum(axis=1)
     offsets = np.cumsum([0] + [len(m) for m in members[:-1]])
@@ -131,8 +144,11 @@ def merge_members(members: Sequence[MemberDetections], *,
     box_std = np.sqrt(np.add.reduceat((boxes - mean_box[owner]) ** 2, starts, axis=0) / detected[:, None])
     mean_probs = np.add.reduceat(probs, starts, axis=0) / detected[:, None]
     entropy = sotif_entropy(mean_probs)
+    member_entropy = np.add.reduceat(np.atleast_1d(sotif_entropy(probs)), starts) / detected
     penalised = penalized_entropy(entropy, detected, num_members, penalty)
-    level = uncertainty_level(penalised, thresholds)
-    return EnsembleObjects(mean_box, box_std, mean_probs, detected.astype(np.int64), num_members,
-                           np.atleast_1d(entropy), np.atleast_1d(penalised), np.atleast_1d(level),
-                           index, tuple(class_names))
+    objects = EnsembleObjects(mean_box, box_std, mean_probs, detected.astype(np.int64), num_members,
+                              np.atleast_1d(entropy), np.atleast_1d(penalised), np.zeros(len(detected), np.int64),
+                              index, tuple(class_names), member_entropy, score=score)
+    if learned is not None:
+        objects = replace(objects, fitted={"learned": learned(learned_features(objects))})
+    return replace(objects, level=np.atleast_1d(uncertainty_level(objects.risk, thresholds)))

@@ -9,11 +9,12 @@ per-object view written to ``detections.jsonl``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from sotif.errors import InputError
+from sotif.quantify.scores import DEFAULT_SCORE, SCORES
 
 LEVEL_NAMES = ("low", "medium", "high")
 LEVEL_MEANINGS = ("normal", "caution", "warning")
@@ -123,7 +124,8 @@ class EnsembleObjects(_ClassVectorRows):
 
     ``member_index[i, t]`` is the row of object ``i`` in member ``t``'s detections, or -1 where
     member ``t`` did not detect it; ``detected`` is the count of members that did (``d``) and
-    ``members`` the ensemble size ``T``.
+    ``members`` the ensemble size ``T``. ``level`` is eq 5 applied to the selected risk score
+    (``score``, E* by default; :attr:`scores` holds them all, :attr:`risk` the selected one).
     """
 
     boxes: np.ndarray              # (M, 4) mean box, xyxy px
@@ -136,6 +138,30 @@ class EnsembleObjects(_ClassVectorRows):
     level: np.ndarray              # (M,) 0/1/2 (eq 5)
     member_index: np.ndarray       # (M, T) int, -1 = not detected by that member
     class_names: tuple[str, ...] = field(default=())
+    member_entropy: np.ndarray | None = None  # (M,) mean E_pe (eq 3) of the detecting members; None: unknown
+    fitted: Mapping[str, np.ndarray] = field(default_factory=dict)  # (M,) per score a fitted model gave
+    score: str = DEFAULT_SCORE     # the risk score ``level`` follows (see sotif.quantify.scores)
+
+    @property
+    def scores(self) -> dict[str, np.ndarray]:
+        """Every registered risk score these objects have, by name: ``sotif``, ``confidence``, and
+        ``epistemic`` when the members' entropies are known, ``learned`` when a model gave it."""
+        out = {}
+        for name, spec in SCORES.items():
+            values = spec.values(self)
+            if values is not None:
+                out[name] = np.asarray(values, dtype=np.float64)
+        return out
+
+    @property
+    def risk(self) -> np.ndarray:
+        """The values of the selected score (``score``), the one the levels follow."""
+        values = SCORES[self.score].values(self) if self.score in SCORES else None
+        if values is None:
+            raise InputError(f"these objects carry no {self.score!r} score"
+                             + (" (it needs a fitted model)" if self.score in SCORES and SCORES[self.score].fitted
+                                else " (it needs the members' entropies, saved since sotif records scores)"))
+        return np.asarray(values, dtype=np.float64)
 
     @property
     def confidence(self) -> np.ndarray:
@@ -154,23 +180,28 @@ class EnsembleObjects(_ClassVectorRows):
             self.boxes[index], self.box_std[index], self.probs[index], self.detected[index],
             self.members, self.entropy[index], self.penalized_entropy[index], self.level[index],
             self.member_index[index], self.class_names,
+            None if self.member_entropy is None else self.member_entropy[index],
+            {name: values[index] for name, values in self.fitted.items()}, self.score,
         )
 
     @classmethod
-    def empty(cls, num_classes: int, members: int, class_names: Sequence[str] = ()) -> "EnsembleObjects":
+    def empty(cls, num_classes: int, members: int, class_names: Sequence[str] = (),
+              score: str = DEFAULT_SCORE) -> "EnsembleObjects":
         z4 = np.zeros((0, 4))
         z = np.zeros(0)
         return cls(z4, z4.copy(), np.zeros((0, num_classes)), np.zeros(0, dtype=np.int64), members,
                    z, z.copy(), np.zeros(0, dtype=np.int64), np.zeros((0, members), dtype=np.int64),
-                   tuple(class_names))
+                   tuple(class_names), z.copy(), score=score)
 
     def records(self) -> list[dict[str, Any]]:
         """Every field of every object as plain JSON-ready values."""
         inner, outer = three_sigma_boxes(self.boxes, self.box_std)
         labels, conf = self.labels, self.confidence
+        scores = self.scores
         out = []
         for i in range(len(self)):
             level = int(self.level[i])
+            known = {} if self.member_entropy is None else {"member_entropy": round(float(self.member_entropy[i]), 6)}
             out.append({
                 "box": _floats(self.boxes[i]),
                 "box_std": _floats(self.box_std[i]),
@@ -188,16 +219,24 @@ class EnsembleObjects(_ClassVectorRows):
                 "level_name": LEVEL_NAMES[level],
                 "level_meaning": LEVEL_MEANINGS[level],
                 "member_index": [int(v) for v in self.member_index[i]],
+                **known,
+                "scores": {name: round(float(values[i]), 6) for name, values in scores.items()},
             })
         return out
 
     @classmethod
     def from_records(cls, records: Sequence[dict[str, Any]], members: int,
                      class_names: Sequence[str] = (), num_classes: int | None = None,
-                     source: str = "detections") -> "EnsembleObjects":
-        """Inverse of :meth:`records` (used to score saved detections without re-running models)."""
+                     source: str = "detections", score: str = DEFAULT_SCORE) -> "EnsembleObjects":
+        """Inverse of :meth:`records` (used to score saved detections without re-running models).
+
+        Scores that follow from the stored fields are recomputed from them; a fitted score is read
+        from ``scores``. Lines written before sotif saved scores lack ``member_entropy`` (no
+        ``epistemic``) and ``scores`` (no ``learned``): those scores are then simply absent.
+        """
         if not records:
-            return cls.empty(num_classes if num_classes is not None else len(class_names), members, class_names)
+            return cls.empty(num_classes if num_classes is not None else len(class_names), members, class_names,
+                             score)
         try:
             boxes = np.array([r["box"] for r in records], dtype=np.float64).reshape(-1, 4)
             std = np.array([r["box_std"] for r in records], dtype=np.float64).reshape(-1, 4)
@@ -207,11 +246,17 @@ class EnsembleObjects(_ClassVectorRows):
             pen = np.array([r["penalized_entropy"] for r in records], dtype=np.float64)
             level = np.array([r["level"] for r in records], dtype=np.int64)
             member_index = np.array([r["member_index"] for r in records], dtype=np.int64).reshape(len(records), -1)
+            member_entropy = (np.array([r["member_entropy"] for r in records], dtype=np.float64)
+                              if all("member_entropy" in r for r in records) else None)
+            fitted = {name: np.array([r["scores"][name] for r in records], dtype=np.float64)
+                      for name, spec in SCORES.items()
+                      if spec.fitted and all(name in (r.get("scores") or {}) for r in records)}
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"malformed object record ({exc})", source=source) from None
         if probs.ndim != 2:
             raise InputError("objects have class vectors of different lengths", source=source)
-        return cls(boxes, std, probs, detected, members, entropy, pen, level, member_index, tuple(class_names))
+        return cls(boxes, std, probs, detected, members, entropy, pen, level, member_index, tuple(class_names),
+                   member_entropy, fitted, score)
 
 
 def three_sigma_boxes(boxes: np.ndarray, std: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
