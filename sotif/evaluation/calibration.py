@@ -18,7 +18,7 @@ The thresholds are chosen on all the data; the same rule is then cross-validated
 (k folds, deterministic by seed): each fold's thresholds are chosen on the other folds and counted
 on it, and the held-out cells summed over the folds give the operating point a new set of frames
 can expect. A FAR ceiling that this held-out operating point exceeds is refused. A rule that warns
-every object or none is reported in ``warnings``.
+every object (or nearly: ≥ 95 %) or none is reported in ``warnings``.
 """
 
 from __future__ import annotations
@@ -42,6 +42,7 @@ THRESHOLDS_FORMAT = "sotif-thresholds/1"
 MAX_GRID = 512
 DEFAULT_FOLDS = 5
 MIN_FRAMES_PER_FOLD = 2
+NEARLY_ALL = 0.95  # a rule warning at least this share of the objects is reported as close to warn-all
 
 
 def threshold_grid(scores: np.ndarray, max_points: int = MAX_GRID, upper: float | None = None) -> np.ndarray:
@@ -140,10 +141,14 @@ def _rule_warnings(results: Results, theta_lm: float, theta_mh: float, score: st
     values = results.score[results.scored]
     out = []
     for name, theta, level in (("theta_lm", theta_lm, "medium and high"), ("theta_mh", theta_mh, "high")):
-        if values.size and (values >= theta).all():
+        rate = float((values >= theta).mean()) if values.size else 0.0
+        if rate == 1.0:
             out.append(f"{name} = {theta:.4g} warns every object ({level} level): the best rule is 'warn all', "
                        f"so the {score} score does not separate inaccurate from accurate results here")
-        elif not (values >= theta).any():
+        elif rate >= NEARLY_ALL:
+            out.append(f"{name} = {theta:.4g} warns {100 * rate:.1f} % of the objects ({level} level): the best "
+                       f"rule is close to 'warn all'")
+        elif rate == 0.0:
             out.append(f"{name} = {theta:.4g} warns no object ({level} level): the best rule is 'warn none'"
                        + (" — no threshold that warns meets the FAR ceiling" if name == "theta_mh" else ""))
     return out
@@ -190,7 +195,7 @@ class FittedScore:
     seed: int
 
 
-def result_features(ev: "Evaluation", results: Results) -> np.ndarray:
+def result_features(ev: Evaluation, results: Results) -> np.ndarray:
     """The :data:`LEARNED_FEATURES` of each result's object (NaN rows for misses)."""
     out = np.full((len(results), len(LEARNED_FEATURES)), np.nan)
     has = results.obj >= 0
@@ -224,7 +229,7 @@ def fit_logistic(features: np.ndarray, inaccurate: np.ndarray, l2: float = 1.0,
     return LogisticScore(tuple(mean), tuple(scale), tuple(theta[:-1]), float(theta[-1]), fitted_on or {})
 
 
-def fit_score(ev: "Evaluation", *, folds: int = DEFAULT_FOLDS, seed: int = 0, l2: float = 1.0) -> FittedScore:
+def fit_score(ev: Evaluation, *, folds: int = DEFAULT_FOLDS, seed: int = 0, l2: float = 1.0) -> FittedScore:
     """Fit the ``learned`` score (P(inaccurate), :class:`LogisticScore`) on the evaluation's
     objects — accurate (0) vs inaccurate (1); misses have no object and do not take part — and
     cross-fit it over ``folds`` folds of frames (deterministic by ``seed``)."""
@@ -253,7 +258,7 @@ def fit_score(ev: "Evaluation", *, folds: int = DEFAULT_FOLDS, seed: int = 0, l2
     return FittedScore(fit_logistic(x, y, l2, fitted_on), out_of_fold, folds, seed)
 
 
-def calibrate_evaluation(ev: "Evaluation", far_ceiling: float, *, fit: bool = False, folds: int = DEFAULT_FOLDS,
+def calibrate_evaluation(ev: Evaluation, far_ceiling: float, *, fit: bool = False, folds: int = DEFAULT_FOLDS,
                          seed: int = 0) -> dict[str, Any]:
     """``thresholds.json`` for an evaluation: :func:`calibrate` on the evaluation's own score, or
     with ``fit`` the ``learned`` score fitted (:func:`fit_score`) with its thresholds calibrated on

@@ -18,8 +18,9 @@ operating point does not beat it on UQS at a lower warn rate does not separate a
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import replace
-from typing import TYPE_CHECKING, Any, Mapping
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -123,7 +124,7 @@ def score_report(all_results: Results, values: Mapping[str, np.ndarray | str], *
     return out
 
 
-def compare_scores(ev: "Evaluation", *, far_ceiling: float = PAPER_FAR, fit_learned: bool = True,
+def compare_scores(ev: Evaluation, *, far_ceiling: float = PAPER_FAR, fit_learned: bool = True,
                    folds: int = DEFAULT_FOLDS, seed: int = 0) -> dict[str, Any]:
     """:func:`score_report` of an evaluation; with ``fit_learned`` the ``learned`` row is the
     score fitted on this very data, cross-fitted (each frame's objects scored by the model fitted

@@ -150,5 +150,5 @@ def merge_members(members: Sequence[MemberDetections], *,
                               np.atleast_1d(entropy), np.atleast_1d(penalised), np.zeros(len(detected), np.int64),
                               index, tuple(class_names), member_entropy, score=score)
     if learned is not None:
-        objects = replace(objects, fitted={"learned": learned(learned_features(objects))})
+        objects = replace(objects, score_values={"learned": learned(learned_features(objects))})
     return replace(objects, level=np.atleast_1d(uncertainty_level(objects.risk, thresholds)))

@@ -17,8 +17,9 @@ The functions are pure: arrays in, arrays out.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Callable, Mapping
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -63,7 +64,7 @@ def confidence_score(probs: np.ndarray) -> np.ndarray:
 LEARNED_FEATURES = ("entropy", "epistemic", "confidence", "detected_share", "box_spread", "log_box_size")
 
 
-def learned_features(objects: "EnsembleObjects") -> np.ndarray:
+def learned_features(objects: EnsembleObjects) -> np.ndarray:
     """``(M, 6)`` inputs of the learned score, columns as :data:`LEARNED_FEATURES`:
 
     E_pe (eq 3, no penalty); the mutual information (:func:`epistemic_score`; NaN where the
@@ -120,7 +121,7 @@ class LogisticScore:
                 "fitted_on": dict(self.fitted_on)}
 
     @classmethod
-    def from_json(cls, data: Any, source: str = "learned score") -> "LogisticScore":
+    def from_json(cls, data: Any, source: str = "learned score") -> LogisticScore:
         if not isinstance(data, dict) or data.get("kind") != "logistic":
             raise InputError('expected a learned score {"kind": "logistic", ...}', source=source)
         if list(data.get("features", ())) != list(LEARNED_FEATURES):
@@ -141,7 +142,9 @@ class RiskScore:
     definition: str
     default_thresholds: tuple[float, float]
     upper: float | None                                     # None: unbounded above
-    values: Callable[["EnsembleObjects"], np.ndarray | None]  # None: this object set lacks it
+    # The values derived from the objects' fields; None where they cannot be (no member entropies,
+    # or a fitted score, whose values only the model gives: EnsembleObjects.score_values).
+    values: Callable[[EnsembleObjects], np.ndarray | None]
     fitted: bool = False                                    # needs a model fitted on labelled data
 
     def validate_thresholds(self, thresholds) -> tuple[float, float]:
@@ -156,7 +159,7 @@ class RiskScore:
         return low_medium, medium_high
 
 
-def _epistemic(objects: "EnsembleObjects") -> np.ndarray | None:
+def _epistemic(objects: EnsembleObjects) -> np.ndarray | None:
     if objects.member_entropy is None:
         return None
     return epistemic_score(objects.probs, objects.member_entropy, objects.detected, objects.members)
@@ -170,7 +173,7 @@ SCORES: dict[str, RiskScore] = {s.name: s for s in (
     RiskScore("confidence", "1 − max_c p̄_c of the mean class vector (eq 2)", (0.5, 0.7), 1.0,
               lambda objects: confidence_score(objects.probs)),
     RiskScore("learned", "P(inaccurate) of a logistic model over " + ", ".join(LEARNED_FEATURES),
-              (0.5, 0.75), 1.0, lambda objects: objects.fitted.get("learned"), fitted=True),
+              (0.5, 0.75), 1.0, lambda objects: None, fitted=True),
 )}
 SCORE_NAMES = tuple(SCORES)
 

@@ -139,7 +139,9 @@ class EnsembleObjects(_ClassVectorRows):
     member_index: np.ndarray       # (M, T) int, -1 = not detected by that member
     class_names: tuple[str, ...] = field(default=())
     member_entropy: np.ndarray | None = None  # (M,) mean E_pe (eq 3) of the detecting members; None: unknown
-    fitted: Mapping[str, np.ndarray] = field(default_factory=dict)  # (M,) per score a fitted model gave
+    # (M,) per score name: values given with the objects (a fitted model's, or as saved), which take
+    # precedence over those derived from the fields above.
+    score_values: Mapping[str, np.ndarray] = field(default_factory=dict)
     score: str = DEFAULT_SCORE     # the risk score ``level`` follows (see sotif.quantify.scores)
 
     @property
@@ -148,7 +150,9 @@ class EnsembleObjects(_ClassVectorRows):
         ``epistemic`` when the members' entropies are known, ``learned`` when a model gave it."""
         out = {}
         for name, spec in SCORES.items():
-            values = spec.values(self)
+            values = self.score_values.get(name)
+            if values is None:
+                values = spec.values(self)
             if values is not None:
                 out[name] = np.asarray(values, dtype=np.float64)
         return out
@@ -156,12 +160,12 @@ class EnsembleObjects(_ClassVectorRows):
     @property
     def risk(self) -> np.ndarray:
         """The values of the selected score (``score``), the one the levels follow."""
-        values = SCORES[self.score].values(self) if self.score in SCORES else None
+        values = self.scores.get(self.score)
         if values is None:
-            raise InputError(f"these objects carry no {self.score!r} score"
-                             + (" (it needs a fitted model)" if self.score in SCORES and SCORES[self.score].fitted
-                                else " (it needs the members' entropies, saved since sotif records scores)"))
-        return np.asarray(values, dtype=np.float64)
+            needs = "a fitted model" if SCORES[self.score].fitted else \
+                "the members' entropies, saved since sotif records scores"
+            raise InputError(f"these objects carry no {self.score!r} score (it needs {needs})")
+        return values
 
     @property
     def confidence(self) -> np.ndarray:
@@ -181,7 +185,7 @@ class EnsembleObjects(_ClassVectorRows):
             self.members, self.entropy[index], self.penalized_entropy[index], self.level[index],
             self.member_index[index], self.class_names,
             None if self.member_entropy is None else self.member_entropy[index],
-            {name: values[index] for name, values in self.fitted.items()}, self.score,
+            {name: values[index] for name, values in self.score_values.items()}, self.score,
         )
 
     @classmethod
@@ -230,9 +234,10 @@ class EnsembleObjects(_ClassVectorRows):
                      source: str = "detections", score: str = DEFAULT_SCORE) -> "EnsembleObjects":
         """Inverse of :meth:`records` (used to score saved detections without re-running models).
 
-        Scores that follow from the stored fields are recomputed from them; a fitted score is read
-        from ``scores``. Lines written before sotif saved scores lack ``member_entropy`` (no
-        ``epistemic``) and ``scores`` (no ``learned``): those scores are then simply absent.
+        Saved ``scores`` are read as they were written (recomputing them from the rounded fields
+        would add rounding noise to their ranking). Lines written before sotif saved scores have
+        none: the scores that follow from the fields are derived from them, and the others
+        (``epistemic`` without ``member_entropy``, ``learned``) are absent.
         """
         if not records:
             return cls.empty(num_classes if num_classes is not None else len(class_names), members, class_names,
@@ -248,15 +253,14 @@ class EnsembleObjects(_ClassVectorRows):
             member_index = np.array([r["member_index"] for r in records], dtype=np.int64).reshape(len(records), -1)
             member_entropy = (np.array([r["member_entropy"] for r in records], dtype=np.float64)
                               if all("member_entropy" in r for r in records) else None)
-            fitted = {name: np.array([r["scores"][name] for r in records], dtype=np.float64)
-                      for name, spec in SCORES.items()
-                      if spec.fitted and all(name in (r.get("scores") or {}) for r in records)}
+            saved = {name: np.array([r["scores"][name] for r in records], dtype=np.float64)
+                     for name in SCORES if all(name in (r.get("scores") or {}) for r in records)}
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"malformed object record ({exc})", source=source) from None
         if probs.ndim != 2:
             raise InputError("objects have class vectors of different lengths", source=source)
         return cls(boxes, std, probs, detected, members, entropy, pen, level, member_index, tuple(class_names),
-                   member_entropy, fitted, score)
+                   member_entropy, saved, score)
 
 
 def three_sigma_boxes(boxes: np.ndarray, std: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -162,6 +162,11 @@ def test_shards_of_an_ensemble_run_merge_into_the_single_run(tmp_path):
     single = score_dataset(root, ensemble=lambda gt: ensemble, thresholds=THRESHOLDS)
     assert [p["message"] for p in single.metrics["problems"]] == [
         f"detection failed (member 1 returned NaN probabilities on grey {grey}); frame skipped" for grey in (70, 110)]
+    risk = single.metrics["risk_scores"]  # every score is compared, and merges like every other key
+    for policy in ("misses_counted", "misses_ignored"):
+        assert all(risk[policy][name][key] is not None for name in ("sotif", "epistemic", "confidence", "warn_all")
+                   for key in ("threshold", "ACR", "CQS", "warn_rate"))
+        assert "needs a fitted model" in risk[policy]["learned"]["null_reasons"]["score"]
     ground_truth = read_dataset(root)
     setup = ScoringSetup.for_dataset(ground_truth, thresholds=THRESHOLDS)
     scorers = [pickle.loads(pickle.dumps(score_detected(PesotifScorer(setup), ground_truth,
