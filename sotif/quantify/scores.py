@@ -30,6 +30,7 @@ if TYPE_CHECKING:
     from sotif.quantify.types import EnsembleObjects
 
 DEFAULT_SCORE = "sotif"
+MI_RESOLUTION = 1e-9  # nats: a mutual information below this is floating-point residue, i.e. 0
 
 
 def epistemic_score(probs: np.ndarray, member_entropy: np.ndarray, detected: np.ndarray,
@@ -51,7 +52,9 @@ def epistemic_score(probs: np.ndarray, member_entropy: np.ndarray, detected: np.
     share = np.asarray(detected, dtype=np.float64) / float(members)
     probs = np.asarray(probs, dtype=np.float64)
     total = np.atleast_1d(sotif_entropy(probs * share[:, None])) if probs.size else np.zeros(len(share))
-    return np.maximum(total - share * np.asarray(member_entropy, dtype=np.float64), 0.0)
+    mi = total - share * np.asarray(member_entropy, dtype=np.float64)
+    # Identical members leave rounding residue (~1e-16) in the difference; it must not rank objects.
+    return np.where(mi > MI_RESOLUTION, mi, 0.0)
 
 
 def confidence_score(probs: np.ndarray) -> np.ndarray:
@@ -169,7 +172,7 @@ SCORES: dict[str, RiskScore] = {s.name: s for s in (
     RiskScore("sotif", "penalized SOTIF entropy E* = E_pe·(1 + f_p·(T − d)) (eqs 3-4)", (1.2, 1.6), None,
               lambda objects: objects.penalized_entropy),
     RiskScore("epistemic", "mutual information E_pe((d/T)·p̄) − (d/T)·mean member E_pe, absent members "
-              "predicting nothing", (0.1, 0.3), None, _epistemic),
+              "predicting nothing", (0.2, 0.4), None, _epistemic),
     RiskScore("confidence", "1 − max_c p̄_c of the mean class vector (eq 2)", (0.5, 0.7), 1.0,
               lambda objects: confidence_score(objects.probs)),
     RiskScore("learned", "P(inaccurate) of a logistic model over " + ", ".join(LEARNED_FEATURES),
