@@ -25,7 +25,7 @@ from sotif.errors import InputError
 from sotif.perception.backends.onnx import OnnxDetector, resolve_providers
 from sotif.perception.detector import Detector, InputSpec, Transform, preprocess
 from sotif.perception.classmap import ClassMap
-from sotif.quantify.entropy import DEFAULT_PENALTY, DEFAULT_THRESHOLDS
+from sotif.quantify.entropy import DEFAULT_PENALTY, DEFAULT_THRESHOLDS, validate_thresholds
 from sotif.data.manifest import EnsembleManifest, load_manifest
 from sotif.quantify.merge import DEFAULT_AFFINITY, Assignment, Representative, merge_members
 from sotif.quantify.nms import nms_members
@@ -58,7 +58,10 @@ class PostprocessConfig:
             raise InputError(f"penalty factor must be >= 0, got {self.penalty}")
         spec = risk_score(self.score)
         try:
-            spec.validate_thresholds(self.thresholds)
+            # An unbounded score's sensible range depends on C and T (E* ≤ C·ln 2·(1 + f_p·(T − 1))),
+            # which the merge and the config check where they know them; a bounded score's range is
+            # fixed, so thresholds it can never reach are refused here.
+            (spec.validate_thresholds if spec.upper is not None else validate_thresholds)(self.thresholds)
         except ValueError as exc:
             raise InputError(str(exc)) from None
         if spec.fitted and self.learned is None:
