@@ -145,9 +145,14 @@ class Evaluation:
     @property
     def counted(self) -> np.ndarray:
         """Which of ``all_results`` the rule counts: ``results == all_results.select(counted)``."""
-        if self.rule.misses == "ignore":
-            return self.all_results.outcome != MISS
-        return np.ones(len(self.all_results), dtype=bool)
+        return counted_by(self.rule, self.all_results)
+
+
+def counted_by(rule: MatchRule, all_results: Results) -> np.ndarray:
+    """The results (misses included) that ``rule`` counts: all of them, or all but the misses."""
+    if rule.misses == "ignore":
+        return all_results.outcome != MISS
+    return np.ones(len(all_results), dtype=bool)
 
 
 @dataclass(frozen=True)
@@ -275,10 +280,9 @@ class PesotifScorer:
         ground_truth = GroundTruth([s.ground_truth for s in scores], setup.class_names, Path(setup.dataset),
                                    list(setup.problems), setup.unread_frames)
         result = Evaluation(ground_truth, [s.objects for s in scores], [s.labels for s in scores],
-                            [s.keep for s in scores], all_results, setup.rule, setup.thresholds,
-                            all_results=all_results, score=setup.score,
+                            [s.keep for s in scores], all_results.select(counted_by(setup.rule, all_results)),
+                            setup.rule, setup.thresholds, all_results=all_results, score=setup.score,
                             score_values=_score_values([s for s in scores if s.results is not None]))
-        result.results = all_results.select(result.counted)
         unmapped: dict[str, int] = {}
         for s in scores:
             for name, count in s.unmapped.items():

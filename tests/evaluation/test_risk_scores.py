@@ -11,7 +11,7 @@ from test_protocol import _results
 from sotif.data.datasets import GroundTruthFrame, read_dataset
 from sotif.errors import InputError
 from sotif.evaluation.members import evaluate_ensemble
-from sotif.evaluation.pesotif import category_groups, score_dataset
+from sotif.evaluation.pesotif import category_groups, measure_scores, score_dataset
 from sotif.evaluation.protocol import MatchRule
 from sotif.evaluation.risk import PAPER_FAR, operating_point, score_auroc, score_report, score_table_markdown
 from sotif.perception.ensemble import PostprocessConfig
@@ -88,6 +88,17 @@ def test_metrics_compare_every_score(hand_dataset):
     # The selected score's AUROC with misses ignored is the metrics' AUROC (the results carrying a score).
     assert risk["misses_ignored"]["sotif"]["AUROC"] == m["AUROC"] == approx(4 / 16)
     assert risk["misses_ignored"]["confidence"]["AUROC"] is not None
+
+
+def test_the_score_table_of_saved_detections(hand_dataset):
+    ev, report, table = measure_scores(hand_dataset[0], detections=hand_dataset[1], folds=2)
+    # Apart from the learned row, which the table fits itself, it is the metrics' own comparison.
+    for policy in ("misses_counted", "misses_ignored"):
+        for name in ("sotif", "epistemic", "confidence", "warn_all"):
+            assert report[policy][name] == ev.metrics["risk_scores"][policy][name]
+    # The learned score cannot be fitted on objects saved without member entropies: said, not faked.
+    assert "cannot be fitted" in report["misses_ignored"]["learned"]["null_reasons"]["score"]
+    assert table.startswith("## Risk scores") and "| sotif | misses ignored | 0.250 |" in table
 
 
 def test_scoring_by_another_score(hand_dataset):
