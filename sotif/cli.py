@@ -50,7 +50,7 @@ def add_config_argument(p: argparse.ArgumentParser, text: str = "") -> None:
 def _config_layers(a: argparse.Namespace) -> list:
     """The config file, then every option given; :func:`sotif.config.resolve` puts them over the
     manifest and the defaults."""
-    from sotif.config import Layer, nest, read_config_file, read_thresholds_file
+    from sotif.config import Layer, nest, read_config_file, thresholds_file_layer
 
     layers = [Layer(a.config, read_config_file(a.config))] if getattr(a, "config", None) else []
     for key, (flag, to_values) in _CONFIG_OPTIONS.items():
@@ -58,15 +58,27 @@ def _config_layers(a: argparse.Namespace) -> list:
         if value is not None:
             layers.append(Layer(flag, nest(to_values(value) if to_values else {key: value})))
     if getattr(a, "thresholds_file", None):   # last: it wins over --thresholds, as it always did
-        layers.append(Layer(a.thresholds_file,
-                            nest({"postprocess.thresholds": read_thresholds_file(a.thresholds_file)})))
+        layers.append(thresholds_file_layer(a.thresholds_file, getattr(a, "postprocess.score", None)))
     return layers
 
 
-def resolve_config(a: argparse.Namespace, *, defaults: dict | None = None, use_manifest: bool = True):
+# The shipped ensemble a command runs when none is named: real images get the COCO detectors (in
+# PeSOTIF's taxonomy, the one the thresholds and the planner's fields are for), the synthetic
+# world the built-in ensemble trained on it.
+REAL_IMAGES = {"ensemble.manifest": "coco-mixed"}
+SYNTHETIC_WORLD = {"ensemble.manifest": "builtin"}
+
+
+def _real_images_in_pesotif() -> dict:
+    return {**REAL_IMAGES, **_target_classes("pesotif")}
+
+
+def resolve_config(a: argparse.Namespace, *, defaults: dict | None = None, use_manifest: bool = True,
+                   default_ensemble: dict | None = None):
     from sotif.config import resolve
 
-    return resolve(_config_layers(a), defaults=defaults, use_manifest=use_manifest)
+    return resolve(_config_layers(a), defaults=defaults, use_manifest=use_manifest,
+                   default_ensemble=default_ensemble)
 
 
 def _target_classes(spec: str) -> dict:
@@ -101,8 +113,10 @@ def add_ensemble_arguments(p: argparse.ArgumentParser) -> None:
     pick = g.add_mutually_exclusive_group()
     _config_option(pick, "--models", "ensemble.models", _member_models, nargs="+", metavar="MODEL.onnx",
                    help="member ONNX models (one model listed T times is a valid ensemble)")
-    _config_option(pick, "--ensemble", "ensemble.manifest", _member_manifest,
-                   metavar="ensemble.json", help="an ensemble manifest")
+    _config_option(pick, "--ensemble", "ensemble.manifest", _member_manifest, metavar="ensemble.json|NAME",
+                   help="an ensemble manifest, or a shipped ensemble: coco-mixed (four COCO detectors, the "
+                        "default for real images: detect, evaluate, run --source) or builtin (trained on the "
+                        "synthetic world, the default of run and demo)")
     _config_option(g, "--classes", "ensemble.classes", _target_classes,
                    help="report in this taxonomy: 'pesotif' or a comma-separated list")
     _config_option(g, "--class-map", "ensemble.class_map", metavar="MAP.json",
@@ -122,10 +136,16 @@ def add_ensemble_arguments(p: argparse.ArgumentParser) -> None:
                    help="box of a merged object (default: mean)")
     _config_option(g, "--assignment", "postprocess.assignment", choices=["first", "best"],
                    help="BSAS-excl cluster assignment (default: first)")
+    from sotif.quantify.scores import SCORE_NAMES
+
+    _config_option(g, "--score", "postprocess.score", choices=list(SCORE_NAMES),
+                   help="risk score the levels follow: sotif (the paper's E*, default), epistemic (the members' "
+                        "mutual information), confidence (1 - max p) or learned (fitted by `evaluate calibrate "
+                        "--fit-score`); every object carries all of them")
     _config_option(g, "--penalty", "postprocess.penalty", type=float,
                    help="partial-detection penalty f_p, eq 4 (0.1)")
     _config_option(g, "--thresholds", "postprocess.thresholds", type=float, nargs=2, metavar=("LM", "MH"),
-                   help="entropy thresholds θ_lm θ_mh, eq 5 (1.2 1.6)")
+                   help="level thresholds θ_lm θ_mh, eq 5, on the selected score's scale (sotif: 1.2 1.6)")
     g.add_argument("--thresholds-file", metavar="FILE.json",
                    help='thresholds written by `sotif evaluate calibrate` ({"thresholds": [LM, MH]})')
 
@@ -144,7 +164,7 @@ def _add_detect(sub) -> None:
         from sotif.outputs import prepare_out_dir
         from sotif.perception.detect import run_detect
 
-        resolved = resolve_config(a)
+        resolved = resolve_config(a, default_ensemble=_real_images_in_pesotif())
         ensemble = open_ensemble(resolved)
         write_config(resolved, prepare_out_dir(a.out))
         summary = run_detect(ensemble, a.source, a.out, render=not a.no_render, progress=not a.quiet)
@@ -184,7 +204,7 @@ def _score(a):
     from sotif.outputs import prepare_out_dir
 
     _reject_detections_with_models(a)
-    resolved = resolve_config(a)
+    resolved = resolve_config(a, default_ensemble=REAL_IMAGES)
     config = resolved.config
     out = prepare_out_dir(a.out)
     write_config(resolved, out)
@@ -195,7 +215,7 @@ def _score(a):
                        detections_out=out / "detections.jsonl", rule=config.evaluation,
                        thresholds=config.postprocess.thresholds,
                        thresholds_source="paper default (Table II)" if source == DEFAULT_ORIGIN else source,
-                       lenient=a.lenient, progress=not a.quiet)
+                       lenient=a.lenient, progress=not a.quiet, score=config.postprocess.score)
     e = config.ensemble
     models = None if a.detections else (list(e.models) or e.manifest or "built-in ensemble")
     inputs = {k: v for k, v in (("dataset", a.dataset), ("detections", a.detections), ("models", models))
@@ -229,13 +249,18 @@ def _add_evaluate(sub) -> None:
     _evaluation_arguments(c)
     _config_option(c, "--far-ceiling", "calibration.far_ceiling", type=float,
                    help="highest acceptable FAR of high-level warnings (default 0.15)")
+    c.add_argument("--fit-score", action="store_true",
+                   help="fit the learned score (logistic over E, MI, 1 - max p, d/T, box spread and size) and "
+                        "calibrate its thresholds; its model is stored in thresholds.json (use --score learned)")
 
     def calibrate(a):
-        from sotif.evaluation.calibration import calibrate as run_calibration
+        from sotif.evaluation.calibration import calibrate_evaluation
         from sotif.evaluation.report import plot_acr_far
 
         evaluation, out, _, config = _score(a)
-        result = run_calibration(evaluation.results, config.calibration.far_ceiling)
+        result = calibrate_evaluation(evaluation, config.calibration.far_ceiling, fit=a.fit_score)
+        for warning in result.get("warnings", []):
+            print(f"sotif: warning: {warning}", file=sys.stderr)
         path = out / "thresholds.json"
         path.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
         lm, mh = result["thresholds"]
@@ -350,7 +375,8 @@ def _add_run(sub) -> None:
         from sotif.runtime.report import write_outputs
         from sotif.runtime.session import run_loop
 
-        resolved = resolve_config(a)
+        recorded = a.source is not None
+        resolved = resolve_config(a, default_ensemble=_real_images_in_pesotif() if recorded else SYNTHETIC_WORLD)
         planner = require_choice(resolved, "planning.planner", PLANNERS, "run")
         require_choice(resolved, "planning.solver", _ONE_SOLVER, "run")
         options = run_options(resolved, planner, source=a.source, progress=not a.quiet)
@@ -377,7 +403,7 @@ def _add_demo(sub) -> None:
         from sotif.outputs import prepare_out_dir
         from sotif.runtime.demo import run_demo
 
-        resolved = resolve_config(a, defaults={"planning.planner": "both"})
+        resolved = resolve_config(a, defaults={"planning.planner": "both"}, default_ensemble=SYNTHETIC_WORLD)
         planner = require_choice(resolved, "planning.planner", ("both", "puadm", "baseline"), "demo")
         planners = ("puadm", "baseline") if planner == "both" else (planner,)
         require_choice(resolved, "planning.solver", _ONE_SOLVER, "demo")
@@ -502,7 +528,8 @@ def _bench_loop(bench) -> None:
     def run(a):
         from sotif.benchmarks.loop import run
         from sotif.config import open_ensemble
-        return run(open_ensemble(resolve_config(a)), duration_s=a.duration, log_path=a.log)
+        ensemble = open_ensemble(resolve_config(a, default_ensemble=SYNTHETIC_WORLD))
+        return run(ensemble, duration_s=a.duration, log_path=a.log)
     p.set_defaults(bench=run)
 
 
@@ -585,7 +612,7 @@ def _add_ensemble(sub) -> None:
         from sotif.config import open_ensemble
         from sotif.evaluation.members import evaluate_ensemble, evaluate_saved, load_ground_truth
 
-        resolved = resolve_config(a)
+        resolved = resolve_config(a, default_ensemble=REAL_IMAGES)
         config = resolved.config
         ground_truth = load_ground_truth(a.dataset, a.split)
         if a.detections:
@@ -596,7 +623,7 @@ def _add_ensemble(sub) -> None:
         ensemble = open_ensemble(resolved, ground_truth.class_names)   # score in the dataset's taxonomy
         report = evaluate_ensemble(ensemble, ground_truth, rule=config.evaluation, detections_out=a.save_detections,
                                    progress=not a.quiet)
-        _print_json({"conf": config.postprocess.conf_threshold, "iou": config.postprocess.iou_threshold, **report})
+        _print_json(report)
     v.set_defaults(func=evaluate)
 
 

@@ -34,10 +34,12 @@ from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 from sotif.data.manifest import EnsembleManifest, load_manifest
 from sotif.errors import InputError
+from sotif.evaluation.calibration import read_thresholds
 from sotif.evaluation.protocol import MatchRule
-from sotif.perception.ensemble import Ensemble, PostprocessConfig, builtin_manifest_path
+from sotif.perception.ensemble import SHIPPED_ENSEMBLES, Ensemble, PostprocessConfig, shipped_manifest_path
 from sotif.planning.mpc import MPCConfig
 from sotif.quantify.entropy import max_entropy
+from sotif.quantify.scores import DEFAULT_SCORE, risk_score
 from sotif.runtime.faults import Fault
 from sotif.runtime.loop import LoopConfig
 from sotif.runtime.session import MAX_PLANNING_OBJECTS, RunOptions
@@ -53,10 +55,11 @@ DERIVED = {"loop.tracker.thresholds": "postprocess.thresholds"}
 # --------------------------------------------------------------------- the sections sotif owns
 @dataclass(frozen=True)
 class EnsembleConfig:
-    """Which members run: ``models`` (ONNX files), else ``manifest`` (an ensemble.json), else the
-    built-in ensemble. ``classes`` is the output taxonomy (default: the members' own; the dataset's
-    when evaluating), ``class_map`` a JSON file of target → source classes; ``names`` and
-    ``layout`` apply to ``models`` (a manifest names its own)."""
+    """Which members run: ``models`` (ONNX files), else ``manifest`` (an ensemble.json, or the name of
+    a shipped one: ``builtin``, ``coco-mixed``), else the command's default (``coco-mixed`` for real
+    images, ``builtin`` for the synthetic world). ``classes`` is the output taxonomy (default: the
+    members' own; the dataset's when evaluating), ``class_map`` a JSON file of target → source
+    classes; ``names`` and ``layout`` apply to ``models`` (a manifest names its own)."""
 
     models: tuple[str, ...] = ()
     manifest: str | None = None
@@ -347,11 +350,19 @@ class ResolvedConfig:
 
 
 def resolve(layers: Sequence[Layer], *, defaults: Mapping[str, Any] | None = None,
-            use_manifest: bool = True) -> ResolvedConfig:
+            use_manifest: bool = True, default_ensemble: Mapping[str, Any] | None = None) -> ResolvedConfig:
     """The config of ``layers`` (lowest precedence first: the config file, then options) over the
     ensemble manifest's recommended post-processing over ``defaults`` (a command's own, dotted
-    keys) over the tree's. ``use_manifest``: read the manifest (when no models are named), once."""
+    keys) over the tree's. ``use_manifest``: read the manifest (when no models are named), once.
+    ``default_ensemble`` (dotted ``ensemble.*`` keys, e.g. a shipped manifest and its taxonomy)
+    applies as one bundle, only when the layers name neither models nor a manifest.
+
+    Thresholds are on the selected score's scale: unless a layer above the manifest sets them, or
+    the manifest recommends them for that same score, they are the score's defaults."""
     user, _ = _merge(layers)
+    defaults = dict(defaults or {})
+    if use_manifest and not user.get("ensemble.models") and user.get("ensemble.manifest") is None:
+        defaults.update(default_ensemble or {"ensemble.manifest": "builtin"})
     name = user.get("scenario.name", (defaults or {}).get("scenario.name", DEFAULT_SCENARIO))
     base = RunConfig()
     if isinstance(name, str) and name != base.scenario.name:
@@ -360,25 +371,37 @@ def resolve(layers: Sequence[Layer], *, defaults: Mapping[str, Any] | None = Non
         except InputError:
             pass   # the loader reports the unknown name with its origin
     below = [Layer(DEFAULT_ORIGIN, to_dict(base)), Layer(DEFAULT_ORIGIN, nest(defaults or {}))]
-    manifest = _read_manifest(user) if use_manifest else None
+    manifest = _read_manifest({**defaults, **user}) if use_manifest else None
     if manifest is not None:
         below.append(Layer(str(manifest.path), {"postprocess": dict(manifest.postprocess)}))
     merged, origins = _merge(below + list(layers))
+    score = merged.get("postprocess.score", DEFAULT_SCORE)
+    set_by = origins.get("postprocess.thresholds", (0, DEFAULT_ORIGIN))[1]
+    recommended_for = (manifest.postprocess.get("score", DEFAULT_SCORE) if manifest is not None
+                       and set_by == str(manifest.path) else None)
+    if set_by == DEFAULT_ORIGIN or (recommended_for is not None and recommended_for != score):
+        merged["postprocess.thresholds"] = list(risk_score(score).default_thresholds)
+        origins["postprocess.thresholds"] = (0, DEFAULT_ORIGIN)
     config = _Loader(origins).load(RunConfig, nest(merged), "")
     resolved = ResolvedConfig(config, manifest, {key: layer for key, (_, layer) in origins.items()})
     check_thresholds(resolved)
     return resolved
 
 
-def _read_manifest(user: Mapping[str, Any]) -> EnsembleManifest | None:
-    """The named manifest, else the built-in one (if installed); none when models are named."""
-    if user.get("ensemble.models"):
+def _read_manifest(settings: Mapping[str, Any]) -> EnsembleManifest | None:
+    """The named manifest (a path, or a shipped ensemble's name); none when models are named."""
+    if settings.get("ensemble.models"):
         return None
-    path = user.get("ensemble.manifest")
-    if path is None:
-        path = builtin_manifest_path()
-        return load_manifest(path) if path.is_file() else None
-    return load_manifest(path) if isinstance(path, str) else None   # a non-string: the loader says so
+    path = settings.get("ensemble.manifest")
+    if not isinstance(path, str):
+        return None   # a non-string: the loader reports it with its origin
+    if path in SHIPPED_ENSEMBLES:
+        shipped = shipped_manifest_path(path)
+        if not shipped.is_file():
+            raise InputError(f"the shipped ensemble {path!r} is not installed; pass --models or --ensemble FILE",
+                             source=str(shipped))
+        return load_manifest(shipped)
+    return load_manifest(path)
 
 
 def check_thresholds(resolved: ResolvedConfig, num_classes: int | None = None, members: int | None = None) -> None:
@@ -387,8 +410,8 @@ def check_thresholds(resolved: ResolvedConfig, num_classes: int | None = None, m
     would switch its level off."""
     thresholds = resolved.config.postprocess.thresholds
     origin = resolved.origin("postprocess.thresholds")
-    if origin == DEFAULT_ORIGIN:
-        return
+    if origin == DEFAULT_ORIGIN or resolved.config.postprocess.score != DEFAULT_SCORE:
+        return   # the defaults hold for any C; other scores' ranges are PostprocessConfig's to check
     top = math.inf
     if num_classes is not None and members is not None:
         top = max_entropy(num_classes) * (1.0 + resolved.config.postprocess.penalty * (members - 1))
@@ -434,17 +457,19 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
     return data
 
 
-def read_thresholds_file(path: str | Path) -> tuple[float, float]:
-    """θ_lm, θ_mh from what ``sotif evaluate calibrate`` wrote (``{"thresholds": [LM, MH]}``)."""
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-        low_medium, medium_high = (float(v) for v in data["thresholds"])
-    except FileNotFoundError:
-        raise InputError("thresholds file not found", source=str(path)) from None
-    except (OSError, ValueError, KeyError, TypeError):
-        raise InputError('expected {"thresholds": [LM, MH]}', source=str(path)) from None
-    return low_medium, medium_high
+def thresholds_file_layer(path: str | Path, score: str | None) -> Layer:
+    """What ``sotif evaluate calibrate`` wrote, as settings: the thresholds, their score and, for
+    ``learned``, its model. ``score`` is the one asked for (None: the file's); a file calibrated
+    for another score would put its thresholds on the wrong scale, so it is refused."""
+    calibrated = read_thresholds(path)
+    if score is not None and score != calibrated.score:
+        raise InputError(f"holds thresholds of the {calibrated.score!r} score, but {score!r} is selected",
+                         source=str(path))
+    values: dict[str, Any] = {"postprocess.thresholds": list(calibrated.thresholds),
+                              "postprocess.score": calibrated.score}
+    if calibrated.model is not None:
+        values["postprocess.learned"] = to_dict(calibrated.model)
+    return Layer(str(path), nest(values))
 
 
 def write_config(resolved: ResolvedConfig, out: str | Path) -> Path:
@@ -468,8 +493,7 @@ def open_ensemble(resolved: ResolvedConfig, taxonomy: Iterable[str] | None = Non
     elif resolved.manifest is not None:
         ensemble = Ensemble.from_manifest(resolved.manifest, **common)
     else:
-        raise InputError("the built-in ensemble is not installed; pass --models or --ensemble",
-                         source=str(builtin_manifest_path()))
+        raise InputError("no ensemble configured: pass --models or --ensemble")
     try:
         check_thresholds(resolved, len(ensemble.class_names), len(ensemble))
     except InputError:
