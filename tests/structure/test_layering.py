@@ -19,7 +19,7 @@ LAYERS = [
     {"quantify"},
     {"data", "outputs"},
     {"synth", "perception", "planning"},
-    {"evaluation", "scenario"},
+    {"evaluation", "scenario", "sil"},
     {"runtime"},
     {"training"},
     {"config"},
