@@ -70,7 +70,7 @@ class VehicleDbc:
     """Loads and checks a DBC of the interface; encodes and decodes its frames.
 
     Signals are quantised by the DBC's resolution and saturated at its range, as a real gateway
-    does; the heading travels wrapped to (-π, π].
+    does; the heading travels wrapped to [-π, π].
     """
 
     def __init__(self, path: str | Path = DEFAULT_DBC):

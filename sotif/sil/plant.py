@@ -88,34 +88,60 @@ class PlantNode:
         self.command = np.zeros(2)
         self.stats = PlantStats()
         self._pending: np.ndarray | None = None     # fresh valid command for the next period
-        self._last_counter: int | None = None
+        self._last_valid: int | None = None        # E2E freshness: the last valid counter
+        self._virtual_counter: int | None = None   # lock-step: the counter of the last period counted
+        self._last_received: int | None = None
         self._echo = 0
         self._stale = 0
         self._publish_counter = 0
 
     def receive(self, frame: Frame) -> int:
-        """Take in one actuation frame. Returns the periods it accounts for in lock-step."""
+        """Take in one actuation frame. Returns the periods it accounts for in lock-step: the jump
+        of its counter over the one expected, 1 for a frame whose counter did not advance."""
         self.stats.commands += 1
         if frame.counter >= 0:
             self._echo = frame.counter
+        periods = self._lockstep_periods(frame.counter)
         if not frame.valid:
             self.stats.bad_checksum += 1
-            return 1
-        delta = 1 if self._last_counter is None else (frame.counter - self._last_counter) % COUNTER_MODULO
+            return periods
+        delta = 1 if self._last_valid is None else (frame.counter - self._last_valid) % COUNTER_MODULO
         if delta == 0:
             self.stats.frozen_counter += 1
-            return 1
-        self._last_counter = frame.counter
+            return periods
+        self._last_valid = frame.counter
         if delta > MAX_COUNTER_DELTA:   # out of sequence: resynchronise on it, but do not use it
             self.stats.wrong_sequence += 1
-            return 1
+            return periods
         self.stats.lost_commands += delta - 1
         self._pending = self.dbc.command_of(frame)
-        return delta
+        return periods
 
-    def tick(self) -> None:
-        """One period: apply the fresh command if one came, else hold it (or brake)."""
+    def _lockstep_periods(self, counter: int) -> int:
+        # Counted from the counter a frame of the next period would carry, so that a frame that
+        # repeats its predecessor's counter (a frozen sender) still accounts for its own period,
+        # and only a jump means periods whose frames were lost.
+        repeated = counter == self._last_received
+        expected, self._last_received = self._virtual_counter, counter
+        if expected is None or counter < 0:
+            self._virtual_counter = counter if counter >= 0 else None
+            return 1
+        jump = (counter - expected) % COUNTER_MODULO
+        if not repeated and 1 <= jump <= MAX_COUNTER_DELTA:
+            self._virtual_counter = counter
+            return jump
+        self._virtual_counter = (expected + 1) % COUNTER_MODULO if repeated else counter
+        return 1
+
+    def advance(self, periods: int = 1) -> None:
+        """``periods`` periods; a fresh command received since the last call applies to the last
+        one (the earlier ones are those whose command was lost: they hold the previous one)."""
         fresh, self._pending = self._pending, None
+        for _ in range(periods - 1):
+            self._tick(None)
+        self._tick(fresh)
+
+    def _tick(self, fresh: np.ndarray | None) -> None:
         if fresh is not None and self.mode != PlantMode.SAFE_STOP:
             self.command, self._stale, self.mode = fresh, 0, PlantMode.FOLLOWING
         elif self.mode == PlantMode.WAITING:
@@ -184,8 +210,7 @@ def _serve(can_bus, node: PlantNode, dbc: VehicleDbc, config: PlantConfig, max_p
             periods = node.receive(frame)
             last_command = time.monotonic()
             if not clocked:
-                for _ in range(periods):
-                    node.tick()
+                node.advance(periods)
                 send(node.publish())
                 next_tick = time.monotonic() + dt
             continue
@@ -197,8 +222,7 @@ def _serve(can_bus, node: PlantNode, dbc: VehicleDbc, config: PlantConfig, max_p
             continue
         behind = int((now - next_tick) // dt)    # a plant late by whole periods still lives them
         node.stats.overruns += behind
-        for _ in range(behind + 1):
-            node.tick()
+        node.advance(behind + 1)
         send(node.publish())
         next_tick += (behind + 1) * dt
 
