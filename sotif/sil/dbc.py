@@ -33,6 +33,15 @@ STATE_SIGNALS = (("SOTIF_VehicleMotion", "LongitudinalVelocity"), ("SOTIF_Vehicl
                  ("SOTIF_VehiclePose", "PositionX"), ("SOTIF_VehiclePose", "PositionY"))
 STATUS_SIGNALS = (("SOTIF_VehicleStatus", "PlantMode"), ("SOTIF_VehicleStatus", "CommandEcho"))
 COUNTER, CHECKSUM = "Counter", "Checksum"
+# The run log's channel for every frame (JSON schema of :meth:`VehicleDbc.record`).
+FRAME_TOPIC = "/can/frames"
+FRAME_SCHEMA = {
+    "title": "sotif.CanFrame", "type": "object",
+    "properties": {"period": {"type": "integer"}, "direction": {"type": "string", "enum": ["tx", "rx"]},
+                   "timestamp": {"type": "number"}, "id": {"type": "integer"}, "extended": {"type": "boolean"},
+                   "dlc": {"type": "integer"}, "data": {"type": "string"}, "name": {"type": ["string", "null"]},
+                   "signals": {"type": "object"}, "checksum_ok": {"type": ["boolean", "null"]}},
+}
 COUNTER_MODULO = 16
 _STATE_HEADING = 3
 

@@ -7,7 +7,7 @@ import pytest
 
 from sotif.errors import InputError
 from sotif.planning.vehicle import STATE_NAMES
-from sotif.sil.dbc import (COMMAND_MESSAGE, DEFAULT_DBC, STATE_MESSAGES, PlantMode, VehicleDbc,
+from sotif.sil.dbc import (COMMAND_MESSAGE, DEFAULT_DBC, FRAME_SCHEMA, STATE_MESSAGES, PlantMode, VehicleDbc,
                            crc8_sae_j1850)
 
 # Half the DBC's resolution of each state entry: the most quantisation can move it.
@@ -79,6 +79,7 @@ def test_frame_record_is_json_ready(dbc):
     msg.timestamp = 12.5
     record = dbc.record(msg, "tx", period=7)
     assert json.loads(json.dumps(record)) == record
+    assert set(record) == set(FRAME_SCHEMA["properties"])
     assert record["id"] == 0x100 and record["data"] == bytes(msg.data).hex() and record["direction"] == "tx"
     assert record["signals"]["ForceRequest"] == 250 and record["checksum_ok"] and record["period"] == 7
     other = dbc.record(can.Message(arbitration_id=0x123, data=b"\x01"), "rx", 0)
