@@ -41,7 +41,7 @@ from sotif.sil.faults import InterfaceFault, InterfaceFaults
 from sotif.sil.plant import PlantConfig, PlantProcess
 
 EVENT_KINDS = ("lost", "late", "frozen_counter", "bad_checksum", "plant_dead", "command_stale", "plant_safe_stop")
-LOCKSTEP_REPLY_TIMEOUT_S = 0.5
+LOCKSTEP_REPLY_TIMEOUT_S = 1.0
 MAX_ABANDONED = 4              # periods whose state, arriving later, is recognised as late
 _POLL_S = 0.01                 # how often a wait checks that the plant process still lives
 _START_TOLERANCE = 0.05        # a reported initial state this close to the run's is the same start

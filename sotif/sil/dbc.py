@@ -21,6 +21,7 @@ import can
 import numpy as np
 
 from sotif.errors import InputError
+from sotif.planning.vehicle import IPHI
 
 DEFAULT_DBC = Path(__file__).resolve().parents[1] / "assets" / "can" / "sotif_vehicle.dbc"
 
@@ -43,7 +44,6 @@ FRAME_SCHEMA = {
                    "signals": {"type": "object"}, "checksum_ok": {"type": ["boolean", "null"]}},
 }
 COUNTER_MODULO = 16
-_STATE_HEADING = 3
 
 
 class PlantMode(enum.IntEnum):
@@ -83,7 +83,7 @@ class VehicleDbc:
     """
 
     def __init__(self, path: str | Path = DEFAULT_DBC):
-        import cantools
+        import cantools   # its parsers load slowly; only a run over CAN needs them
 
         self.path = Path(path)
         source = str(self.path)
@@ -168,7 +168,7 @@ class VehicleDbc:
         x = np.asarray(state, dtype=float)
         values: dict[str, dict[str, float]] = {name: {} for name in STATE_MESSAGES}
         for i, (message, signal) in enumerate(STATE_SIGNALS):
-            values[message][signal] = math.remainder(x[i], 2 * math.pi) if i == _STATE_HEADING else x[i]
+            values[message][signal] = math.remainder(x[i], 2 * math.pi) if i == IPHI else x[i]
         (mode_msg, mode_sig), (echo_msg, echo_sig) = STATUS_SIGNALS
         values[mode_msg][mode_sig] = int(mode)
         values[echo_msg][echo_sig] = echo % COUNTER_MODULO

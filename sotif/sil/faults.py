@@ -96,7 +96,7 @@ class InterfaceFaults:
 
     def apply(self, msg: can.Message, period: int) -> can.Message | None:
         """``msg`` as the fault of ``period`` leaves it (None: lost or held back for later)."""
-        direction = self._direction(msg)
+        direction = self._direction(msg) if self.faults else None
         if direction is None:
             return msg
         if self._active("can_drop", direction, period):

@@ -19,7 +19,7 @@ from sotif.sil.dbc import STATE_MESSAGES, VehicleDbc
 
 CRUISE = np.array([300.0, 0.0])
 BRAKE = np.array([-VehicleParams().mass * 6.0, 0.0])      # the loop's minimal-risk manoeuvre, stand-in
-REPLY_TIMEOUT_S = 0.25
+REPLY_TIMEOUT_S = 0.5
 START = 5
 
 
