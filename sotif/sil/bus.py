@@ -33,6 +33,22 @@ class BusConfig:
                 return cls("socketcan", name)
         return cls()
 
+    @classmethod
+    def resolve(cls, interface: str | None = None, channel: str | None = None) -> "BusConfig":
+        """The bus a user named with ``--bus``/``--channel``, either or both left out."""
+        if interface is None and channel is None:
+            return cls.default()
+        if interface is None:
+            interface = "socketcan" if (_NET / channel).exists() else LOOPBACK
+        if channel is None:
+            if interface == LOOPBACK:
+                channel = LOOPBACK_CHANNEL
+            elif interface == "socketcan":
+                channel = next((n for n in SOCKETCAN_CHANNELS if (_NET / n).exists()), SOCKETCAN_CHANNELS[0])
+            else:
+                raise InputError(f"CAN bus {interface} needs a channel")
+        return cls(interface, channel).check()
+
     def check(self) -> "BusConfig":
         """Rejects an unknown interface, or a SocketCAN channel the machine does not have."""
         if self.interface != LOOPBACK and self.interface not in can.interfaces.VALID_INTERFACES:

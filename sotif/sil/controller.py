@@ -60,7 +60,8 @@ class InterfaceEvent:
         return f"CAN {self.kind}: {self.message}"
 
     def record(self) -> dict:
-        return {"kind": "interface", "event": self.kind, "period": self.period, "message": self.message}
+        """The run log's ``/events`` record: a fault (the report counts it), with its interface kind."""
+        return {"kind": "fault", "interface_event": self.kind, "period": self.period, "message": str(self)}
 
 
 class CanPlant:

@@ -102,3 +102,13 @@ def test_default_bus_is_socketcan_only_where_the_machine_has_it():
     config = BusConfig.default()
     has_socketcan = any(Path("/sys/class/net", n).exists() for n in ("vcan0", "can0"))
     assert (config.interface == "socketcan") == has_socketcan
+
+
+def test_bus_from_user_arguments_fills_in_what_was_left_out():
+    assert BusConfig.resolve() == BusConfig.default()
+    assert BusConfig.resolve(INTERFACE) == BusConfig(INTERFACE, "sil0")
+    assert BusConfig.resolve(channel="sil-somewhere") == BusConfig(INTERFACE, "sil-somewhere")
+    with pytest.raises(InputError, match="CAN bus pcan needs a channel"):
+        BusConfig.resolve("pcan")
+    with pytest.raises(InputError, match="unknown CAN bus type 'nosuchbus'"):
+        BusConfig.resolve("nosuchbus", "x")

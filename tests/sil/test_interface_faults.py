@@ -57,6 +57,8 @@ def test_state_frame_faults_are_detected_in_their_period_and_the_vehicle_stops(s
     assert by_period(events) == STATE_FAULTS[spec]
     assert min(e.period for e in events) == START
     assert all(e.message and str(e).startswith("CAN ") for e in events)
+    assert all(e.record() == {"kind": "fault", "interface_event": e.kind, "period": e.period, "message": str(e)}
+               for e in events)
     assert x[IU] == 0.0 and plant.mode == PlantMode.FOLLOWING     # braked to standstill on command
     # The discarded frames are in the frame log all the same, marked for what they were.
     frames = plant.take_frames()
