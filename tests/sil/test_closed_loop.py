@@ -14,8 +14,10 @@ import pytest
 
 from sotif.planning.planner import make_planner
 from sotif.planning.vehicle import IU, IX, IY, VehicleParams, VehiclePlant
-from sotif.scenario.closed_loop import simulate
-from sotif.scenario.sanitation import SanitationScenario, ScriptedPerception, get_case, make_problem
+from sotif.scenario.base import ScriptedPerception
+from sotif.scenario.closed_loop import make_problem, simulate
+from sotif.scenario.record import RunInfo
+from sotif.scenario.sanitation import SanitationScenario
 from sil_helpers import X0
 
 DT = 0.033
@@ -63,8 +65,9 @@ def test_puadm_closed_loop_over_the_bus_matches_the_in_process_plant(spawn):
         planner = make_planner("puadm", "realtime", road=scenario.road, problem=problem,
                                target_speed=scenario.ego_speed, time_budget_s=None)
         planner.prepare((0, 1))
-        source = ScriptedPerception(scenario, get_case(1), problem.model.params)
-        return simulate(planner, plant, source, scenario.initial_state(), scenario.steps)
+        source = ScriptedPerception(scenario, scenario.scripted_case(1).label, problem.model.params)
+        info = RunInfo("puadm", "realtime", scenario.dt, scenario.name, scenario.params())
+        return simulate(planner, plant, source, scenario.initial_state(), scenario.steps, info)
 
     reference = run(VehiclePlant(problem.model.params, scenario.dt))
     plant = spawn(scenario.initial_state(), params=problem.model.params, dt=scenario.dt)
