@@ -19,10 +19,10 @@ from collections import Counter
 import numpy as np
 
 from sotif.errors import InputError
+from sotif.scenario.sanitation import SanitationScenario
 from sotif.sil.bus import BusConfig
 from sotif.sil.controller import CanPlant
 from sotif.sil.dbc import DEFAULT_DBC, VehicleDbc
-from sotif.scenario.sanitation import SanitationScenario
 
 WARMUP_PERIODS = 20
 

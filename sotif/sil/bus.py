@@ -26,7 +26,7 @@ class BusConfig:
         return f"{self.interface}:{self.channel}"
 
     @classmethod
-    def default(cls) -> "BusConfig":
+    def default(cls) -> BusConfig:
         """SocketCAN's ``vcan0`` or ``can0`` if the machine has one, else the loopback bus."""
         for name in SOCKETCAN_CHANNELS:
             if (_NET / name).exists():
@@ -34,7 +34,7 @@ class BusConfig:
         return cls()
 
     @classmethod
-    def resolve(cls, interface: str | None = None, channel: str | None = None) -> "BusConfig":
+    def resolve(cls, interface: str | None = None, channel: str | None = None) -> BusConfig:
         """The bus a user named with ``--bus``/``--channel``, either or both left out."""
         if interface is None and channel is None:
             return cls.default()
@@ -49,7 +49,7 @@ class BusConfig:
                 raise InputError(f"CAN bus {interface} needs a channel")
         return cls(interface, channel).check()
 
-    def check(self) -> "BusConfig":
+    def check(self) -> BusConfig:
         """Rejects an unknown interface, or a SocketCAN channel the machine does not have."""
         if self.interface != LOOPBACK and self.interface not in can.interfaces.VALID_INTERFACES:
             raise InputError(f"unknown CAN bus type {self.interface!r} (expected {LOOPBACK}, socketcan or another "

@@ -27,9 +27,9 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -103,7 +103,7 @@ class CanPlant:
     @classmethod
     def spawn(cls, bus: BusConfig, x0, *, params: VehicleParams | None = None, dt: float = 0.033,
               dbc_path: str | Path = DEFAULT_DBC, lockstep: bool = True, plant: PlantConfig | None = None,
-              connect_timeout_s: float = 60.0, **kwargs) -> "CanPlant":
+              connect_timeout_s: float = 60.0, **kwargs) -> CanPlant:
         """Start the plant in its own process at ``x0``, connect, and own the process (``close`` stops it)."""
         config = plant or PlantConfig(dt=dt, lockstep=lockstep)
         process = PlantProcess(bus, x0=x0, params=params, config=config, dbc_path=dbc_path)
@@ -188,7 +188,7 @@ class CanPlant:
         if self._owns_process:
             self.process.stop()
 
-    def __enter__(self) -> "CanPlant":
+    def __enter__(self) -> CanPlant:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -83,7 +83,7 @@ class VehicleDbc:
     """
 
     def __init__(self, path: str | Path = DEFAULT_DBC):
-        import cantools   # its parsers load slowly; only a run over CAN needs them
+        import cantools  # its parsers load slowly; only a run over CAN needs them
 
         self.path = Path(path)
         source = str(self.path)

@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import re
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import can
 
@@ -43,7 +43,7 @@ class InterfaceFault:
         return self.start <= period <= self.stop
 
     @classmethod
-    def parse(cls, text: str) -> "InterfaceFault":
+    def parse(cls, text: str) -> InterfaceFault:
         m = _PATTERN.match(text.strip())
         if not m or m["kind"] not in KINDS:
             raise InputError(f"bad interface fault {text!r}: expected KIND@START[-STOP][:DIRECTION] with KIND one "

@@ -25,9 +25,9 @@ import math
 import multiprocessing
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -276,7 +276,7 @@ class PlantProcess:
             self.kill()
         self._process.join(timeout)
 
-    def __enter__(self) -> "PlantProcess":
+    def __enter__(self) -> PlantProcess:
         return self
 
     def __exit__(self, *exc) -> None:

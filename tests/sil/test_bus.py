@@ -49,7 +49,8 @@ def test_frames_cross_processes_and_a_dead_peer_is_removed(channel):
     """)
     env = dict(os.environ, PYTHONPATH=str(REPO))
     bus = LoopbackBus(channel.channel)
-    proc = subprocess.Popen([sys.executable, "-c", child], stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, text=True)
+    proc = subprocess.Popen([sys.executable, "-c", child], stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
+                            text=True)
     try:
         assert proc.stdout.readline().strip() == "ready"
         bus.send(frame(3))
@@ -73,7 +74,8 @@ def test_python_can_finds_the_bus_by_its_entry_point_name(channel, monkeypatch):
     # What python-can does with an installed entry point, without reinstalling the package here.
     monkeypatch.setitem(can.interfaces.BACKENDS, INTERFACE, (module, cls))
     monkeypatch.setattr(can.util, "VALID_INTERFACES", can.util.VALID_INTERFACES | {INTERFACE})
-    with can.Bus(interface=INTERFACE, channel=channel.channel) as a, can.Bus(interface=INTERFACE, channel=channel.channel) as b:
+    with (can.Bus(interface=INTERFACE, channel=channel.channel) as a,
+          can.Bus(interface=INTERFACE, channel=channel.channel) as b):
         assert isinstance(a, LoopbackBus)
         a.send(frame(5))
         assert b.recv(timeout=2.0).arbitration_id == 0x105
@@ -89,7 +91,8 @@ def test_a_named_channel_lives_in_the_temporary_folder():
 @pytest.mark.parametrize("config, message", [
     (BusConfig("nosuchbus", "x"), "unknown CAN bus type 'nosuchbus'"),
     (BusConfig("socketcan", "vcan-absent9"), "no CAN network interface 'vcan-absent9'"),
-    (BusConfig(INTERFACE, "/nonexistent-dir-for-sil/bus"), "cannot open CAN bus sotif-loopback:/nonexistent-dir-for-sil/bus"),
+    (BusConfig(INTERFACE, "/nonexistent-dir-for-sil/bus"),
+     "cannot open CAN bus sotif-loopback:/nonexistent-dir-for-sil/bus"),
     (BusConfig(INTERFACE, ""), "needs a channel"),
 ])
 def test_unknown_bus_or_channel_is_bad_input_on_one_line(config, message):

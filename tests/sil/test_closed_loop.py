@@ -11,6 +11,7 @@ move Y by 7.5 cm over the lane change (the last test).
 
 import numpy as np
 import pytest
+from sil_helpers import X0
 
 from sotif.planning.planner import make_planner
 from sotif.planning.vehicle import IU, IX, IY, VehicleParams, VehiclePlant
@@ -18,7 +19,6 @@ from sotif.scenario.base import ScriptedPerception
 from sotif.scenario.closed_loop import make_problem, simulate
 from sotif.scenario.record import RunInfo
 from sotif.scenario.sanitation import SanitationScenario
-from sil_helpers import X0
 
 DT = 0.033
 # Quantisation's share of the difference, per state entry (u, v, r, φ, X, Y): the DBC's half-step

@@ -7,8 +7,15 @@ import pytest
 
 from sotif.errors import InputError
 from sotif.planning.vehicle import STATE_NAMES
-from sotif.sil.dbc import (COMMAND_MESSAGE, DEFAULT_DBC, FRAME_SCHEMA, STATE_MESSAGES, PlantMode, VehicleDbc,
-                           crc8_sae_j1850)
+from sotif.sil.dbc import (
+    COMMAND_MESSAGE,
+    DEFAULT_DBC,
+    FRAME_SCHEMA,
+    STATE_MESSAGES,
+    PlantMode,
+    VehicleDbc,
+    crc8_sae_j1850,
+)
 
 # Half the DBC's resolution of each state entry: the most quantisation can move it.
 HALF_STEP = dict(zip(STATE_NAMES, (0.005, 0.0005, 0.00005, 0.00005, 0.005, 0.005)))
@@ -54,7 +61,8 @@ def test_state_round_trip_within_half_a_step_and_heading_wrapped(dbc):
         assert mode == PlantMode.FOLLOWING and echo == 9
         for i, name in enumerate(STATE_NAMES):
             assert abs(y[i] - x[i]) <= HALF_STEP[name] + 1e-9, name
-    frames = {f.name: f for f in map(dbc.decode, dbc.state_frames([1, 0, 0, 3 * math.pi, 0, 0], PlantMode.HOLDING, 0, 0))}
+    wrapped = dbc.state_frames([1, 0, 0, 3 * math.pi, 0, 0], PlantMode.HOLDING, 0, 0)
+    frames = {f.name: f for f in map(dbc.decode, wrapped)}
     heading = dbc.state_of(frames)[0][3]
     assert abs(heading) <= math.pi + 1e-4 and abs(math.remainder(heading - 3 * math.pi, 2 * math.pi)) < 1e-4
 
@@ -101,7 +109,8 @@ def _one_line_naming(exc, path) -> None:
      "defines no message SOTIF_VehicleStatus"),
     (lambda t: t.replace("SG_ YawRate ", "SG_ Yaw ").replace("SG_ 512 YawRate", "SG_ 512 Yaw"),
      "message SOTIF_VehicleMotion has no signal YawRate"),
-    (lambda t: t.replace("SG_ Counter : 48|4@1+ (1,0) [0|15] \"\" Plant", "SG_ Counter : 48|3@1+ (1,0) [0|7] \"\" Plant"),
+    (lambda t: t.replace("SG_ Counter : 48|4@1+ (1,0) [0|15] \"\" Plant",
+                         "SG_ Counter : 48|3@1+ (1,0) [0|7] \"\" Plant"),
      "SOTIF_Actuation.Counter must be an unsigned 4-bit integer"),
     (lambda t: t.replace('BA_ "GenMsgCycleTime" BO_ 256 33;', 'BA_ "GenMsgCycleTime" BO_ 256 20;'),
      "must share one GenMsgCycleTime"),
@@ -119,8 +128,9 @@ def test_missing_dbc_and_a_period_the_loop_does_not_use(tmp_path):
     with pytest.raises(InputError, match="no such DBC file") as info:
         VehicleDbc(tmp_path / "absent.dbc")
     _one_line_naming(info.value, tmp_path / "absent.dbc")
-    path = _write(tmp_path, DEFAULT_DBC.read_text().replace("BO_ 256 33;", "BO_ 256 20;").replace("BO_ 512 33;", "BO_ 512 20;")
-                  .replace("BO_ 513 33;", "BO_ 513 20;").replace("BO_ 514 33;", "BO_ 514 20;"))
+    path = _write(tmp_path, DEFAULT_DBC.read_text().replace("BO_ 256 33;", "BO_ 256 20;")
+                  .replace("BO_ 512 33;", "BO_ 512 20;").replace("BO_ 513 33;", "BO_ 513 20;")
+                  .replace("BO_ 514 33;", "BO_ 514 20;"))
     dbc = VehicleDbc(path)
     assert dbc.period_s == pytest.approx(0.020)
     with pytest.raises(InputError, match="GenMsgCycleTime is 20 ms but the loop's period is 33 ms") as info:
@@ -131,7 +141,8 @@ def test_missing_dbc_and_a_period_the_loop_does_not_use(tmp_path):
 def test_another_layout_of_the_same_signals_works(tmp_path):
     # Identifiers and resolution are the DBC's to choose; the code only needs the names.
     text = DEFAULT_DBC.read_text().replace("BO_ 256 ", "BO_ 288 ").replace("SG_ 256 ", "SG_ 288 ") \
-        .replace("BO_ 256 33;", "BO_ 288 33;").replace('SG_ PositionX : 0|24@1- (0.01,0)', 'SG_ PositionX : 0|24@1- (0.02,0)')
+        .replace("BO_ 256 33;", "BO_ 288 33;") \
+        .replace('SG_ PositionX : 0|24@1- (0.01,0)', 'SG_ PositionX : 0|24@1- (0.02,0)')
     dbc = VehicleDbc(_write(tmp_path, text))
     assert dbc.command_id == 288
     frames = {f.name: f for f in map(dbc.decode, dbc.state_frames([1, 0, 0, 0, 100.013, 0], PlantMode.FOLLOWING, 0, 0))}
