@@ -312,6 +312,19 @@ def _add_synth(sub) -> None:
 
 
 # ------------------------------------------------------------------------- run / demo / replay
+def _add_bus_arguments(g) -> None:
+    """Where the plant over CAN and the loop meet, and on which terms (the config's plant section)."""
+    _config_option(g, "--bus", "plant.bus",
+                   help="python-can interface: sotif-loopback (between processes of this machine), socketcan, ...")
+    _config_option(g, "--channel", "plant.channel",
+                   help="its channel: a folder or a name for sotif-loopback (sil0), a network interface for socketcan")
+    _config_option(g, "--dbc", "plant.dbc", metavar="FILE.dbc",
+                   help="the vehicle interface's DBC (default: the shipped sotif_vehicle.dbc)")
+    _config_option(g, "--clock", "plant.clock", choices=["lockstep", "realtime"],
+                   help="the plant's clock: lockstep (default; a period per command, results independent of "
+                        "load) or realtime (its own 33 ms)")
+
+
 def _add_loop_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("online loop")
     _config_option(g, "--solver", "planning.solver", choices=["realtime", "reference"],
@@ -319,12 +332,19 @@ def _add_loop_arguments(p: argparse.ArgumentParser) -> None:
     _config_option(g, "--inject", "faults.inject", nargs="+", metavar="FAULT",
                    help="faults to inject, KIND@START[-STOP][:ARG] (steps), e.g. member_raise@10-20:2, "
                         "member_nan@30:0, member_slow@5-6:1, corrupt_frame@40-44, mpc_failure@60-62, "
-                        "stage_overrun@70:tracking")
+                        "stage_overrun@70:tracking; with --plant can also at the vehicle interface "
+                        "(docs/sil.md): can_drop@10-19, can_delay@10, can_freeze@10-14[:command], "
+                        "can_checksum@10[:command], plant_kill@40")
     _config_option(g, "--trigger", "world.triggers", _triggers, nargs="+", metavar="NAME:SEVERITY",
                    help="trigger conditions over the whole run, e.g. rain:0.5")
     _config_option(g, "--seed", "world.seed", type=int, help="the world's random seed (backdrop, noise; 0)")
     _config_option(g, "--duration", "scenario.duration", type=float, help="simulated time, s (default 5)")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
+    v = p.add_argument_group("vehicle plant")
+    _config_option(v, "--plant", "plant.kind", choices=["model", "can"],
+                   help="model (default): in process; can: in its own process over CAN, the loop using only the "
+                        "state it receives. Without --bus/--channel each run starts a private plant process")
+    _add_bus_arguments(v)
 
 
 _ONE_SOLVER = ("realtime", "reference")
@@ -380,6 +400,9 @@ def _add_demo(sub) -> None:
         resolved = resolve_config(a, defaults={"planning.planner": "both"})
         planner = require_choice(resolved, "planning.planner", ("both", "puadm", "baseline"), "demo")
         planners = ("puadm", "baseline") if planner == "both" else (planner,)
+        if resolved.config.plant.external and len(planners) > 1:
+            raise InputError("demo runs both planners from the start, but a plant on a named bus serves one run: "
+                             "leave out --bus and --channel (each run then starts its own plant process)")
         require_choice(resolved, "planning.solver", _ONE_SOLVER, "demo")
         options = run_options(resolved, planners[0], progress=not a.quiet)
         out = prepare_out_dir(a.out)
@@ -390,6 +413,43 @@ def _add_demo(sub) -> None:
             print(f"{name:9s} max offset {s['max_lateral_offset_m']:.2f} m, min lateral clearance "
                   f"{s['min_lateral_clearance_m']} m, collision {s['collision']}, final state {s['final_state']}")
         print(f"report: {out / 'report.html'}  video: {out / 'annotated.mp4'}  log: {out / 'run.mcap'}")
+    p.set_defaults(func=run)
+
+
+def _add_plant(sub) -> None:
+    from sotif.scenario.registry import scenario_names
+
+    p = sub.add_parser("plant", help="the vehicle plant in its own process, serving the vehicle interface on a CAN "
+                                     "bus (for `sotif run --plant can --bus ... --channel ...`)")
+    add_config_argument(p)
+    _config_option(p, "--scenario", "scenario.name",
+                   help=f"whose start and time step the plant takes ({', '.join(scenario_names())})")
+    p.add_argument("--periods", type=int,
+                   help="stop after this many periods of motion (default: until interrupted)")
+    _add_bus_arguments(p.add_argument_group("vehicle interface (default bus: vcan0 or can0 if the machine has one, "
+                                            "else sotif-loopback sil0)"))
+
+    def run(a):
+        import signal
+
+        from sotif.config import require_choice
+        from sotif.runtime.plant import serve_plant
+
+        resolved = resolve_config(a, defaults={"plant.kind": "can"}, use_manifest=False)
+        require_choice(resolved, "plant.kind", ("can",), "plant")
+        config = resolved.config
+        bus = config.plant.bus_config()
+        stop: list[int] = []
+        previous = {s: signal.signal(s, lambda signum, _: stop.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
+        print(f"plant of {config.scenario.name} on CAN bus {bus} ({config.plant.clock}); Ctrl-C stops it",
+              file=sys.stderr, flush=True)
+        try:
+            stats = serve_plant(config.plant, bus, config.scenario.params, periods=a.periods,
+                                should_stop=lambda: bool(stop))
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+        _print_json(stats.record())
     p.set_defaults(func=run)
 
 
@@ -506,8 +566,27 @@ def _bench_loop(bench) -> None:
     p.set_defaults(bench=run)
 
 
+def _bench_can(bench) -> None:
+    p = bench.add_parser("can", help="vehicle interface over the cross-process CAN bus: round trip median, p99, "
+                                     "share within 33 ms")
+    p.add_argument("--periods", type=int, default=1000)
+    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep", help="the plant's clock")
+    p.add_argument("--bus", help="python-can interface (default: a private sotif-loopback channel)")
+    p.add_argument("--channel", help="its channel")
+    p.add_argument("--unpaced", action="store_true", help="each command as soon as the last state is in, not "
+                                                          "every 33 ms")
+
+    def run(a):
+        from sotif.benchmarks.can import run
+        from sotif.sil import BusConfig
+
+        bus = BusConfig.resolve(a.bus, a.channel) if a.bus or a.channel else None
+        return run(periods=a.periods, bus=bus, lockstep=a.clock == "lockstep", paced=not a.unpaced)
+    p.set_defaults(bench=run)
+
+
 BENCHMARKS: list[Callable] = [_bench_postprocess, _bench_evaluate, _bench_mpc, _bench_render, _bench_builtin,
-                              _bench_loop, _bench_ensemble]
+                              _bench_loop, _bench_ensemble, _bench_can]
 
 
 def _add_bench(sub) -> None:
@@ -664,7 +743,7 @@ def _simulate(a) -> None:
 
 
 SUBCOMMANDS: list[Callable] = [_add_detect, _add_synth, _add_evaluate, _add_simulate, _add_run, _add_demo,
-                               _add_replay, _add_bench, _add_ensemble]
+                               _add_plant, _add_replay, _add_bench, _add_ensemble]
 
 
 def build_parser() -> argparse.ArgumentParser:

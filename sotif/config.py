@@ -11,6 +11,7 @@
       scenario     ScenarioConfig      {"name": ..., <that scenario's parameters>}
       world        WorldConfig         the rendered world's seed and trigger conditions
       faults       FaultsConfig        faults to inject, KIND@START[-STOP][:ARG]
+      plant        PlantSetup          the vehicle plant: the model in process, or over CAN (bus, channel, DBC, clock)
 
 Every field follows one rule: code defaults (Table II) < the ensemble manifest's recommended
 post-processing < the config file (JSON or TOML) < command-line options. θ_lm/θ_mh live once, in
@@ -40,8 +41,10 @@ from sotif.planning.mpc import MPCConfig
 from sotif.quantify.entropy import max_entropy
 from sotif.runtime.faults import Fault
 from sotif.runtime.loop import LoopConfig
+from sotif.runtime.plant import PlantSetup
 from sotif.runtime.session import MAX_PLANNING_OBJECTS, RunOptions
 from sotif.scenario.registry import DEFAULT_SCENARIO, get_scenario
+from sotif.sil import InterfaceFault
 from sotif.synth.triggers import Trigger
 
 DEFAULT_ORIGIN = "default"
@@ -116,12 +119,12 @@ class WorldConfig:
 
 @dataclass(frozen=True)
 class FaultsConfig:
-    inject: tuple[str, ...] = ()   # e.g. "member_raise@10-20:2", "corrupt_frame@40-44"
+    inject: tuple[str, ...] = ()   # e.g. "member_raise@10-20:2", "corrupt_frame@40-44", "can_drop@10-19"
 
     def __post_init__(self) -> None:
         self.parsed()   # a spec that does not parse is refused here, with its key, not mid-run
 
-    def parsed(self) -> tuple[Fault, ...]:
+    def parsed(self) -> tuple[Fault | InterfaceFault, ...]:
         return tuple(Fault.parse(text) for text in self.inject)
 
 
@@ -160,6 +163,7 @@ class RunConfig:
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
     faults: FaultsConfig = field(default_factory=FaultsConfig)
+    plant: PlantSetup = field(default_factory=PlantSetup)
 
     def __post_init__(self) -> None:
         tracker = replace(self.loop.tracker, thresholds=self.postprocess.thresholds)
@@ -493,5 +497,5 @@ def run_options(resolved: ResolvedConfig, planner: str, *, source: str | None = 
     """What :func:`sotif.runtime.session.run_loop` needs, the whole tree included for the log."""
     c = resolved.config
     return RunOptions(planner=planner, solver=c.planning.solver, scenario=c.scenario.params,
-                      triggers=c.world.triggers, seed=c.world.seed, faults=c.faults.parsed(),
+                      triggers=c.world.triggers, seed=c.world.seed, faults=c.faults.parsed(), plant=c.plant,
                       loop=c.loop, mpc=c.mpc, source=source, progress=progress, config=resolved.to_dict())

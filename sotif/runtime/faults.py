@@ -2,7 +2,10 @@
 
 A fault is ``KIND@START-STOP[:ARG]`` (steps, inclusive), e.g. ``member_raise@10-20:2`` (member 2
 raises on steps 10..20), ``member_nan@30-31:0``, ``member_slow@5-6:1`` (misses its deadline),
-``corrupt_frame@40-44``, ``mpc_failure@60-62``, ``stage_overrun@70-70:tracking``.
+``corrupt_frame@40-44``, ``mpc_failure@60-62``, ``stage_overrun@70-70:tracking``. The faults at
+the vehicle interface (``can_drop``, ``can_delay``, ``can_freeze``, ``can_checksum``, ``plant_kill``)
+parse to :class:`sotif.sil.InterfaceFault`: they act on the CAN frames, so they need the plant over
+CAN (``--plant can``), and the plant's controller applies them, not this module.
 Each is produced through the real failure path: an exception from the member's inference, a NaN
 head output that validation rejects, a late future, an undecodable frame, a planner whose time
 budget is exceeded, a stage that sleeps past its budget. Faults reach the ensemble and the planner
@@ -12,7 +15,6 @@ the ensemble and planner themselves are never changed, so one ensemble serves se
 
 from __future__ import annotations
 
-import re
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -25,11 +27,11 @@ from sotif.perception.detector import Detector
 from sotif.perception.ensemble import Ensemble
 from sotif.planning.planner import Planner, PlanResult
 from sotif.quantify.types import MemberDetections
+from sotif.sil.faults import KINDS as INTERFACE_KINDS, SPEC_PATTERN, InterfaceFault
 
 MEMBER_FAULTS = ("member_raise", "member_nan", "member_slow")
-KINDS = MEMBER_FAULTS + ("corrupt_frame", "mpc_failure", "stage_overrun")
+KINDS = MEMBER_FAULTS + ("corrupt_frame", "mpc_failure", "stage_overrun")   # the loop's own
 STAGES = ("render", "perception", "tracking", "planning")
-_PATTERN = re.compile(r"^(?P<kind>[a-z_]+)@(?P<start>\d+)(?:-(?P<stop>\d+))?(?::(?P<arg>[a-z0-9_]+))?$")
 
 
 @dataclass(frozen=True)
@@ -44,11 +46,14 @@ class Fault:
         return self.start <= step <= self.stop
 
     @classmethod
-    def parse(cls, text: str) -> Fault:
-        m = _PATTERN.match(text.strip())
+    def parse(cls, text: str) -> Fault | InterfaceFault:
+        """A fault of the loop's stages, or one at the vehicle interface (an :class:`InterfaceFault`)."""
+        m = SPEC_PATTERN.match(text.strip())
+        if m and m["kind"] in INTERFACE_KINDS:
+            return InterfaceFault.parse(text)
         if not m or m["kind"] not in KINDS:
             raise InputError(f"bad fault {text!r}: expected KIND@START[-STOP][:ARG] with KIND one of "
-                             f"{', '.join(KINDS)}")
+                             f"{', '.join(KINDS + INTERFACE_KINDS)}")
         start = int(m["start"])
         stop = int(m["stop"]) if m["stop"] is not None else start
         if stop < start:

@@ -12,6 +12,11 @@ the run log; no fault ends the loop:
     corrupt or lost frame        → tracks coast on their prediction with growing entropy
     MPC failure                  → the planner's fallback (brake in lane), E_pl = 1
     stage over its time budget   → recorded as a fault
+    vehicle interface fault      → a fault of the step whose period it hit (a plant over CAN:
+                                   lost, late, frozen or corrupted frames); the supervisor's next
+                                   decision is the first to count it
+    plant gone or in its safe stop → the minimal-risk manoeuvre at once (the vehicle no longer
+                                   follows the loop's commands)
     repeated faults              → the supervisor's minimal-risk manoeuvre
 """
 
@@ -43,11 +48,13 @@ from sotif.runtime.tracking import Tracker, TrackerConfig
 from sotif.scenario.geometry import ego_pose, to_ego
 from sotif.scenario.record import (
     FRAME_LOST,
+    INTERFACE,
     MEMBER_FAULT,
     OVER_BUDGET,
     PERCEPTION_FAILED,
     PLANNER_FALLBACK,
     ActorState,
+    CanFrame,
     CompressedImage,
     Event,
     Perception,
@@ -63,6 +70,7 @@ from sotif.scenario.record import (
     VehicleState,
     from_json,
 )
+from sotif.sil import LOSS_OF_CONTROL, CanPlant
 
 
 class FrameProvider(Protocol):
@@ -128,6 +136,7 @@ class StepRecord:
     planning_objects: list[PlanningObject] = field(default_factory=list)
     truth: list[ActorState] | None = None
     image: np.ndarray | None = None   # kept only until the step is logged
+    can_frames: list[CanFrame] = field(default_factory=list)
 
 
 @dataclass
@@ -149,7 +158,7 @@ def _external_field(ego_x: float, ego_y: float, objects: Sequence[PlanningObject
 class OnlineLoop:
     """Wires the stages; :meth:`run` drives ``steps`` steps and logs every one."""
 
-    def __init__(self, *, ensemble: Ensemble, planner: Planner, plant: VehiclePlant, frames: FrameProvider,
+    def __init__(self, *, ensemble: Ensemble, planner: Planner, plant: VehiclePlant | CanPlant, frames: FrameProvider,
                  camera, nominal_speed: float, dt: float, config: LoopConfig = LoopConfig(),
                  faults: FaultInjector | None = None, log: RunLog | None = None, topic_prefix: str = "",
                  truth: Callable[[float], list[ActorState]] | None = None):
@@ -173,6 +182,7 @@ class OnlineLoop:
         self.truth = truth
         self.num_classes = len(ensemble.class_names)
         self._rear = plant.params.length / 2
+        self._interface_faults: list[Event] = []   # of the last plant step, for the next decision
 
     # -------------------------------------------------------------------------------- stages
     def _perceive(self, step: int, image: np.ndarray | None, faults: list[Event]) -> EnsembleObjects | None:
@@ -253,7 +263,9 @@ class OnlineLoop:
         timings["tracking"] = (time.perf_counter() - t0) * 1e3
 
         terms = self._risk(state, ranged, planning_objects, previous_plan)
-        transition = self.supervisor.step(t, terms, [f.message for f in faults])
+        interface, self._interface_faults = self._interface_faults, []
+        urgent = [f.message for f in interface if f.detail in LOSS_OF_CONTROL]
+        transition = self.supervisor.step(t, terms, [f.message for f in faults + interface], urgent)
         target_speed = self.supervisor.target_speed()
 
         t0 = time.perf_counter()
@@ -285,10 +297,20 @@ class OnlineLoop:
             t0 = time.perf_counter()
             state = self.plant.step(state, plan.command)
             record.timings_ms["plant"] = (time.perf_counter() - t0) * 1e3
+            if isinstance(self.plant, CanPlant):
+                self._take_interface(record)
             if self.log is not None:
                 self.log.write_step(self.prefix, self.message(record))
             record.image = None
         return summary
+
+    def _take_interface(self, record: StepRecord) -> None:
+        """What the step's period brought at the vehicle interface: its faults join the step's, its
+        frames the step's log."""
+        self._interface_faults = [Event.of_fault(INTERFACE, "plant", str(e), detail=e.kind)
+                                  for e in self.plant.take_events()]
+        record.faults += self._interface_faults
+        record.can_frames = [from_json(CanFrame, f) for f in self.plant.take_frames()]
 
     # ----------------------------------------------------------------------------------- log
     def message(self, r: StepRecord) -> Step:
@@ -310,4 +332,4 @@ class OnlineLoop:
             timings=Timings({k: round(v, 3) for k, v in r.timings_ms.items()},
                             [e.stage for e in r.faults if e.fault == OVER_BUDGET]),
             truth=None if r.truth is None else Truth(r.truth),
-            events=events)
+            events=events, can_frames=r.can_frames)

@@ -10,7 +10,8 @@ either alone can make it high.
 Policy (states and the reasons for every transition are logged):
     nominal   R < elevated           adapt: PUADM at the route's target speed
     degraded  elevated ≤ R < too_high  lower the target speed
-    minimal_risk  R ≥ too_high, or repeated faults: stop in lane (latched for the rest of the run)
+    minimal_risk  R ≥ too_high, repeated faults, or the vehicle no longer under command (its
+                  interface lost): stop in lane (latched for the rest of the run)
 A state is left downwards only after ``calm_steps`` consecutive steps below its entry threshold,
 so the vehicle does not oscillate between speeds.
 """
@@ -137,7 +138,10 @@ class Supervisor:
             return self.nominal_speed * self.config.degraded_speed_factor
         return self.nominal_speed
 
-    def step(self, t: float, terms: RiskTerms, faults: Sequence[str] = ()) -> Transition | None:
+    def step(self, t: float, terms: RiskTerms, faults: Sequence[str] = (),
+             urgent: Sequence[str] = ()) -> Transition | None:
+        """One decision. ``faults`` make this a faulty step; ``urgent`` ones (among them) call for the
+        minimal-risk manoeuvre at once: the vehicle no longer follows the loop's commands."""
         c = self.config
         self._step += 1
         if faults:
@@ -146,6 +150,8 @@ class Supervisor:
         risk = terms.overall
         if self.state == MINIMAL_RISK:
             return None
+        if urgent:
+            return self._go(t, MINIMAL_RISK, f"vehicle not under command ({', '.join(urgent)})")
         if len(self._fault_steps) >= c.faults_for_minimal_risk:
             return self._go(t, MINIMAL_RISK, f"{len(self._fault_steps)} faulty steps in the last "
                                              f"{c.fault_window_steps} ({', '.join(faults) or 'recent faults'})")

@@ -9,15 +9,16 @@ from sotif.errors import InputError
 from sotif.perception.ensemble import Ensemble
 from sotif.planning.mpc import MPCConfig
 from sotif.planning.planner import PLANNERS, make_planner
-from sotif.planning.vehicle import VehiclePlant
 from sotif.runtime.faults import Fault, FaultInjector
 from sotif.runtime.frames import RecordedFrames, SyntheticFrames
 from sotif.runtime.log import RunLog
 from sotif.runtime.loop import LoopConfig, OnlineLoop, RunSummary
+from sotif.runtime.plant import PlantSetup, check_faults, open_plant
 from sotif.scenario.base import Scenario
 from sotif.scenario.closed_loop import make_problem
 from sotif.scenario.record import RunInfo
 from sotif.scenario.registry import DEFAULT_SCENARIO, build_scenario
+from sotif.sil import InterfaceFault
 from sotif.synth.camera import Camera, camera_for_fov
 from sotif.synth.triggers import Trigger
 
@@ -31,7 +32,8 @@ class RunOptions:
     scenario: Scenario = field(default_factory=lambda: build_scenario(DEFAULT_SCENARIO))
     triggers: Sequence[Trigger] = ()   # over the whole run, in the synthetic world
     seed: int = 0                      # the synthetic world's (backdrop, noise)
-    faults: Sequence[Fault] = ()
+    faults: Sequence[Fault | InterfaceFault] = ()
+    plant: PlantSetup = field(default_factory=PlantSetup)
     loop: LoopConfig = field(default_factory=LoopConfig)
     mpc: MPCConfig = field(default_factory=lambda: MPCConfig(max_objects=MAX_PLANNING_OBJECTS))
     source: str | None = None          # a video / image folder instead of the synthetic world
@@ -39,6 +41,9 @@ class RunOptions:
     camera_height_m: float = 1.5
     progress: bool = True
     config: dict | None = None         # the whole configuration tree (sotif.config), logged with the run
+
+    def __post_init__(self) -> None:
+        check_faults(self.plant, self.faults)
 
 
 def model_camera(ensemble: Ensemble) -> Camera:
@@ -55,7 +60,6 @@ def run_loop(ensemble: Ensemble, options: RunOptions, log: RunLog | None, topic_
     planner = make_planner(options.planner, options.solver, road=scenario.road, problem=problem,
                            target_speed=scenario.ego_speed, time_budget_s=options.loop.budgets.planning_ms / 1e3)
     planner.prepare(range(options.mpc.max_objects + 1))
-    plant = VehiclePlant(problem.model.params, scenario.dt)
     synthetic = options.source is None
     if synthetic:
         camera = model_camera(ensemble)
@@ -70,16 +74,17 @@ def run_loop(ensemble: Ensemble, options: RunOptions, log: RunLog | None, topic_
         h, w = first.shape[:2] if first is not None else (192, 320)
         camera = camera_for_fov(w, h, options.camera_hfov_deg, mount_height=options.camera_height_m)
         truth = None
-    faults = FaultInjector(options.faults)
-    loop = OnlineLoop(ensemble=faults.ensemble(ensemble), planner=faults.planner(planner), plant=plant,
-                      frames=frames, camera=camera,
-                      nominal_speed=scenario.ego_speed, dt=scenario.dt, config=options.loop,
-                      faults=faults, log=log, topic_prefix=topic_prefix, truth=truth)
-    if log is not None:
-        log.write_info(topic_prefix, RunInfo(
-            options.planner, options.solver, scenario.dt, scenario.name if synthetic else None,
-            scenario.params() if synthetic else None, options.source, list(ensemble.config.thresholds),
-            list(ensemble.member_names), list(ensemble.class_names), [asdict(f) for f in options.faults],
-            options.config))
-    return loop.run(steps, scenario.initial_state(), progress=options.progress,
-                    desc=f"{options.planner} loop")
+    faults = FaultInjector([f for f in options.faults if isinstance(f, Fault)])
+    with open_plant(options.plant, scenario, options.faults) as plant:
+        loop = OnlineLoop(ensemble=faults.ensemble(ensemble), planner=faults.planner(planner), plant=plant,
+                          frames=frames, camera=camera,
+                          nominal_speed=scenario.ego_speed, dt=scenario.dt, config=options.loop,
+                          faults=faults, log=log, topic_prefix=topic_prefix, truth=truth)
+        if log is not None:
+            log.write_info(topic_prefix, RunInfo(
+                options.planner, options.solver, scenario.dt, scenario.name if synthetic else None,
+                scenario.params() if synthetic else None, options.source, list(ensemble.config.thresholds),
+                list(ensemble.member_names), list(ensemble.class_names), [asdict(f) for f in options.faults],
+                options.config))
+        return loop.run(steps, scenario.initial_state(), progress=options.progress,
+                        desc=f"{options.planner} loop")

@@ -318,6 +318,7 @@ FRAME_LOST = "frame_lost"
 PERCEPTION_FAILED = "perception_failed"
 PLANNER_FALLBACK = "planner_fallback"
 OVER_BUDGET = "over_budget"
+INTERFACE = "interface"             # at the vehicle interface (stage "plant"), ``detail`` what: lost, late, ...
 
 
 @dataclass
@@ -348,6 +349,27 @@ class Event:
     def of_transition(cls, transition: StateChange) -> Event:
         return cls("transition", transition.reason, t=transition.t, source=transition.source,
                    target=transition.target, reason=transition.reason)
+
+
+@dataclass
+class CanFrame:
+    """A CAN frame the controller sent (``tx``) or received (``rx``) in period ``period``: the raw
+    frame and, for a frame of the vehicle interface's DBC, its message, decoded signals and whether
+    its checksum held (``sotif.sil.dbc.VehicleDbc.record`` makes one)."""
+
+    TOPIC: ClassVar[str] = "/can/frames"
+    TITLE: ClassVar[str] = "sotif.CanFrame"
+
+    period: int
+    direction: str = field(metadata={"schema": {"enum": ["tx", "rx"]}})
+    timestamp: float                # s since the epoch, when it went out or came in
+    id: int                         # arbitration id
+    extended: bool
+    dlc: int
+    data: str = field(metadata={"schema": {"contentEncoding": "base16"}})   # the payload, hex
+    name: str | None = None         # its DBC message; None for other traffic
+    signals: dict[str, float] = field(default_factory=dict)
+    checksum_ok: bool | None = None
 
 
 @dataclass
@@ -424,6 +446,7 @@ class Step:
     timings: Timings | None = None
     truth: Truth | None = None
     events: list[Event] = field(default_factory=list)
+    can_frames: list[CanFrame] = field(default_factory=list)   # a run whose plant is reached over CAN
 
     @property
     def faults(self) -> list[Event]:

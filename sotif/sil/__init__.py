@@ -9,12 +9,12 @@ between processes (:mod:`sotif.sil.loopback`). See docs/sil.md.
 """
 
 from sotif.sil.bus import BusConfig, open_bus
-from sotif.sil.controller import EVENT_KINDS, CanPlant, InterfaceEvent
+from sotif.sil.controller import EVENT_KINDS, LOSS_OF_CONTROL, CanPlant, InterfaceEvent
 from sotif.sil.dbc import DEFAULT_DBC, PlantMode, VehicleDbc
 from sotif.sil.faults import KINDS as FAULT_KINDS, InterfaceFault
 from sotif.sil.plant import PlantConfig, PlantProcess, run_plant
 
 __all__ = [
     "BusConfig", "CanPlant", "DEFAULT_DBC", "EVENT_KINDS", "FAULT_KINDS", "InterfaceEvent", "InterfaceFault",
-    "PlantConfig", "PlantMode", "PlantProcess", "VehicleDbc", "open_bus", "run_plant",
+    "LOSS_OF_CONTROL", "PlantConfig", "PlantMode", "PlantProcess", "VehicleDbc", "open_bus", "run_plant",
 ]

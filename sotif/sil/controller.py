@@ -41,6 +41,9 @@ from sotif.sil.faults import InterfaceFault, InterfaceFaults
 from sotif.sil.plant import PlantConfig, PlantProcess
 
 EVENT_KINDS = ("lost", "late", "frozen_counter", "bad_checksum", "plant_dead", "command_stale", "plant_safe_stop")
+# After these the controller no longer commands the vehicle: the plant is gone, or it has taken
+# over with its own safe stop. The online loop answers them with the minimal-risk manoeuvre at once.
+LOSS_OF_CONTROL = frozenset({"plant_dead", "plant_safe_stop"})
 LOCKSTEP_REPLY_TIMEOUT_S = 1.0
 MAX_ABANDONED = 4              # periods whose state, arriving later, is recognised as late
 _POLL_S = 0.01                 # how often a wait checks that the plant process still lives
@@ -60,7 +63,8 @@ class InterfaceEvent:
         return f"CAN {self.kind}: {self.message}"
 
     def record(self) -> dict:
-        """The run log's ``/events`` record: a fault (the report counts it), with its interface kind."""
+        """A JSON record of the event for a log outside the online loop (the loop logs it as a typed
+        ``/events`` fault of the run record, ``fault`` "interface", ``detail`` the kind)."""
         return {"kind": "fault", "interface_event": self.kind, "period": self.period, "message": str(self)}
 
 

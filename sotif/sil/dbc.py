@@ -34,15 +34,6 @@ STATE_SIGNALS = (("SOTIF_VehicleMotion", "LongitudinalVelocity"), ("SOTIF_Vehicl
                  ("SOTIF_VehiclePose", "PositionX"), ("SOTIF_VehiclePose", "PositionY"))
 STATUS_SIGNALS = (("SOTIF_VehicleStatus", "PlantMode"), ("SOTIF_VehicleStatus", "CommandEcho"))
 COUNTER, CHECKSUM = "Counter", "Checksum"
-# The run log's channel for every frame (JSON schema of :meth:`VehicleDbc.record`).
-FRAME_TOPIC = "/can/frames"
-FRAME_SCHEMA = {
-    "title": "sotif.CanFrame", "type": "object",
-    "properties": {"period": {"type": "integer"}, "direction": {"type": "string", "enum": ["tx", "rx"]},
-                   "timestamp": {"type": "number"}, "id": {"type": "integer"}, "extended": {"type": "boolean"},
-                   "dlc": {"type": "integer"}, "data": {"type": "string"}, "name": {"type": ["string", "null"]},
-                   "signals": {"type": "object"}, "checksum_ok": {"type": ["boolean", "null"]}},
-}
 COUNTER_MODULO = 16
 
 
@@ -213,8 +204,8 @@ class VehicleDbc:
         return x, PlantMode(int(frames[mode_msg].signals[mode_sig])), int(frames[echo_msg].signals[echo_sig])
 
     def record(self, msg: can.Message, direction: str, period: int) -> dict:
-        """One frame as a JSON-ready log record: the raw frame and, for an interface frame, its
-        decoded signals (``checksum_ok`` false for a corrupted one)."""
+        """One frame as a JSON-ready log record, the run record's ``sotif.CanFrame``: the raw frame
+        and, for an interface frame, its decoded signals (``checksum_ok`` false for a corrupted one)."""
         frame = self.decode(msg)
         return {
             "period": period, "direction": direction, "timestamp": round(float(msg.timestamp), 6),

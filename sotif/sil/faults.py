@@ -29,7 +29,8 @@ from sotif.sil.dbc import VehicleDbc
 KINDS = ("can_drop", "can_delay", "can_freeze", "can_checksum", "plant_kill")
 DIRECTIONS = ("state", "command")
 DELAY_PERIODS = 1
-_PATTERN = re.compile(r"^(?P<kind>[a-z_]+)@(?P<start>\d+)(?:-(?P<stop>\d+))?(?::(?P<arg>[a-z0-9_]+))?$")
+# KIND@START[-STOP][:ARG]: every --inject fault's grammar (sotif.runtime.faults parses the loop's own with it).
+SPEC_PATTERN = re.compile(r"^(?P<kind>[a-z_]+)@(?P<start>\d+)(?:-(?P<stop>\d+))?(?::(?P<arg>[a-z0-9_]+))?$")
 
 
 @dataclass(frozen=True)
@@ -44,7 +45,7 @@ class InterfaceFault:
 
     @classmethod
     def parse(cls, text: str) -> InterfaceFault:
-        m = _PATTERN.match(text.strip())
+        m = SPEC_PATTERN.match(text.strip())
         if not m or m["kind"] not in KINDS:
             raise InputError(f"bad interface fault {text!r}: expected KIND@START[-STOP][:DIRECTION] with KIND one "
                              f"of {', '.join(KINDS)}")

@@ -45,7 +45,9 @@ class PlantConfig:
     lockstep: bool = False
     stale_periods: int = 3          # periods without a fresh valid command before the safe stop
     safe_decel: float = 5.0         # m/s², the safe stop's braking
-    patience_s: float = 1.0         # lock-step: silence after which the plant runs on its own clock
+    # Lock-step: silence after which the plant runs on its own clock. Longer than the controller's
+    # reply deadline (1 s) plus a loop step, so a period whose reply was lost never trips it.
+    patience_s: float = 3.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.dt) and self.dt > 0):

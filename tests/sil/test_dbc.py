@@ -7,15 +7,10 @@ import pytest
 
 from sotif.errors import InputError
 from sotif.planning.vehicle import STATE_NAMES
-from sotif.sil.dbc import (
-    COMMAND_MESSAGE,
-    DEFAULT_DBC,
-    FRAME_SCHEMA,
-    STATE_MESSAGES,
-    PlantMode,
-    VehicleDbc,
-    crc8_sae_j1850,
-)
+from sotif.scenario.record import CanFrame, json_schema
+from sotif.sil.dbc import COMMAND_MESSAGE, DEFAULT_DBC, STATE_MESSAGES, PlantMode, VehicleDbc, crc8_sae_j1850
+
+FRAME_SCHEMA = json_schema(CanFrame)
 
 # Half the DBC's resolution of each state entry: the most quantisation can move it.
 HALF_STEP = dict(zip(STATE_NAMES, (0.005, 0.0005, 0.00005, 0.00005, 0.005, 0.005)))
