@@ -441,11 +441,13 @@ def _add_plant(sub) -> None:
         bus = config.plant.bus_config()
         stop: list[int] = []
         previous = {s: signal.signal(s, lambda signum, _: stop.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
-        print(f"plant of {config.scenario.name} on CAN bus {bus} ({config.plant.clock}); Ctrl-C stops it",
-              file=sys.stderr, flush=True)
+
+        def ready() -> None:
+            print(f"plant of {config.scenario.name} on CAN bus {bus} ({config.plant.clock}); Ctrl-C stops it",
+                  file=sys.stderr, flush=True)
         try:
             stats = serve_plant(config.plant, bus, config.scenario.params, periods=a.periods,
-                                should_stop=lambda: bool(stop))
+                                should_stop=lambda: bool(stop), on_ready=ready)
         finally:
             for s, handler in previous.items():
                 signal.signal(s, handler)

@@ -42,8 +42,8 @@ class PlantSetup:
         named = [name for name in ("bus", "channel", "dbc") if getattr(self, name) is not None]
         if self.kind == "model":
             if named:
-                raise InputError(f"{' and '.join(named)} set, but they are for the plant over CAN (kind 'can', "
-                                 f"--plant can)")
+                raise InputError(f"{', '.join(named)} {'is' if len(named) == 1 else 'are'} for the plant over "
+                                 f"CAN: add --plant can (plant.kind 'can')")
             return
         if self.external:
             self.bus_config()     # an unknown bus type or a SocketCAN channel the machine lacks
@@ -104,11 +104,12 @@ def open_plant(setup: PlantSetup, scenario: Scenario, faults: Sequence = ()) -> 
 
 
 def serve_plant(setup: PlantSetup, bus: BusConfig, scenario: Scenario, *, periods: int | None = None,
-                should_stop: Callable[[], bool] | None = None) -> PlantStats:
+                should_stop: Callable[[], bool] | None = None,
+                on_ready: Callable[[], None] | None = None) -> PlantStats:
     """``sotif plant``: the plant of ``scenario`` (its start, its Δt) on ``bus`` until it has moved
-    ``periods`` periods or ``should_stop()``."""
+    ``periods`` periods or ``should_stop()``; ``on_ready()`` once it serves."""
     if periods is not None and periods < 1:
         raise InputError(f"--periods must be >= 1, got {periods}")
     return run_plant(bus, x0=scenario.initial_state(), params=vehicle_params(scenario),
                      config=PlantConfig(dt=scenario.dt, lockstep=setup.lockstep), dbc_path=setup.dbc or DEFAULT_DBC,
-                     max_periods=periods, should_stop=should_stop)
+                     max_periods=periods, should_stop=should_stop, on_ready=on_ready)

@@ -8,11 +8,16 @@ from pathlib import Path
 import can
 
 from sotif.errors import InputError
-from sotif.sil.loopback import INTERFACE as LOOPBACK, LoopbackBus
+from sotif.sil.loopback import INTERFACE as LOOPBACK, LoopbackBus, channel_dir, is_named_channel
 
 _NET = Path("/sys/class/net")
 SOCKETCAN_CHANNELS = ("vcan0", "can0")
 LOOPBACK_CHANNEL = "sil0"
+
+
+def _network_interface(name: str) -> bool:
+    """A network interface of this machine (a path, as a loopback channel may be, never is one)."""
+    return "/" not in name and (_NET / name).exists()
 
 
 @dataclass(frozen=True)
@@ -29,7 +34,7 @@ class BusConfig:
     def default(cls) -> BusConfig:
         """SocketCAN's ``vcan0`` or ``can0`` if the machine has one, else the loopback bus."""
         for name in SOCKETCAN_CHANNELS:
-            if (_NET / name).exists():
+            if _network_interface(name):
                 return cls("socketcan", name)
         return cls()
 
@@ -39,27 +44,32 @@ class BusConfig:
         if interface is None and channel is None:
             return cls.default()
         if interface is None:
-            interface = "socketcan" if (_NET / channel).exists() else LOOPBACK
+            interface = "socketcan" if _network_interface(channel) else LOOPBACK
         if channel is None:
             if interface == LOOPBACK:
                 channel = LOOPBACK_CHANNEL
             elif interface == "socketcan":
-                channel = next((n for n in SOCKETCAN_CHANNELS if (_NET / n).exists()), SOCKETCAN_CHANNELS[0])
+                channel = next((n for n in SOCKETCAN_CHANNELS if _network_interface(n)), SOCKETCAN_CHANNELS[0])
             else:
                 raise InputError(f"CAN bus {interface} needs a channel")
         return cls(interface, channel).check()
 
     def check(self) -> BusConfig:
-        """Rejects an unknown interface, or a SocketCAN channel the machine does not have."""
+        """Rejects an unknown interface, a SocketCAN channel the machine does not have, or a loopback
+        channel folder whose parent folder does not exist (a typo)."""
         if self.interface != LOOPBACK and self.interface not in can.interfaces.VALID_INTERFACES:
             raise InputError(f"unknown CAN bus type {self.interface!r} (expected {LOOPBACK}, socketcan or another "
                              f"python-can interface: {', '.join(sorted(can.interfaces.VALID_INTERFACES))})")
         if not self.channel:
             raise InputError(f"CAN bus {self.interface} needs a channel")
-        if self.interface == "socketcan" and not (_NET / self.channel).exists():
+        if self.interface == "socketcan" and not _network_interface(self.channel):
             raise InputError(f"no CAN network interface {self.channel!r} on this machine (create one with "
                              f"`ip link add dev {self.channel} type vcan && ip link set up {self.channel}`, or use "
                              f"--bus {LOOPBACK})")
+        if self.interface == LOOPBACK and not is_named_channel(self.channel):
+            parent = channel_dir(self.channel).parent
+            if not parent.is_dir():
+                raise InputError(f"cannot open CAN bus {self} (no folder {parent} to hold the channel)")
         return self
 
 

@@ -35,13 +35,16 @@ _MAX_DATAGRAM = _HEADER.size + 64
 _MAX_SOCKET_PATH = 107              # sun_path holds 108 bytes with the terminating NUL
 
 
-def _is_name(channel: str) -> bool:
+def is_named_channel(channel: str) -> bool:
+    """A bare name (a folder under the temporary folder, created on use), not a path."""
     return os.sep not in channel and not channel.startswith(".")
 
 
 def channel_dir(channel: str) -> Path:
     """The directory a channel names: a path as given, a bare name under the temporary folder."""
-    return Path(tempfile.gettempdir()) / f"sotif-can-{os.getuid()}" / channel if _is_name(channel) else Path(channel)
+    if is_named_channel(channel):
+        return Path(tempfile.gettempdir()) / f"sotif-can-{os.getuid()}" / channel
+    return Path(channel)
 
 
 class LoopbackBus(can.BusABC):
@@ -54,7 +57,7 @@ class LoopbackBus(can.BusABC):
         self.dir = channel_dir(channel)
         try:
             # A named channel's folder is ours to create; a path's parent must exist (a typo fails).
-            self.dir.mkdir(mode=0o700, parents=_is_name(channel), exist_ok=True)
+            self.dir.mkdir(mode=0o700, parents=is_named_channel(channel), exist_ok=True)
         except OSError as exc:
             raise can.CanInitializationError(f"cannot use {self.dir} as a sotif-loopback channel "
                                              f"({exc.strerror})") from None

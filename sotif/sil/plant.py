@@ -170,8 +170,9 @@ class PlantNode:
 
 def run_plant(bus: BusConfig, *, x0, params: VehicleParams | None = None, config: PlantConfig = PlantConfig(),
               dbc_path: str | Path = DEFAULT_DBC, max_periods: int | None = None,
-              should_stop: Callable[[], bool] | None = None) -> PlantStats:
-    """Serve the plant on ``bus`` until ``max_periods`` periods passed or ``should_stop()``.
+              should_stop: Callable[[], bool] | None = None, on_ready: Callable[[], None] | None = None) -> PlantStats:
+    """Serve the plant on ``bus`` until ``max_periods`` periods passed or ``should_stop()``;
+    ``on_ready()`` once the bus is open and the plant about to publish.
 
     Returns the plant's counts (commands, faults seen, the period the safe stop began)."""
     dbc = VehicleDbc(dbc_path)
@@ -179,6 +180,8 @@ def run_plant(bus: BusConfig, *, x0, params: VehicleParams | None = None, config
     node = PlantNode(dbc, VehiclePlant(params or VehicleParams(), config.dt), x0, config)
     stop = should_stop or (lambda: False)
     can_bus = open_bus(bus)
+    if on_ready is not None:
+        on_ready()
     try:
         _serve(can_bus, node, dbc, config, max_periods, stop)
     finally:

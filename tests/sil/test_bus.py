@@ -107,10 +107,14 @@ def test_default_bus_is_socketcan_only_where_the_machine_has_it():
     assert (config.interface == "socketcan") == has_socketcan
 
 
-def test_bus_from_user_arguments_fills_in_what_was_left_out():
+def test_bus_from_user_arguments_fills_in_what_was_left_out(tmp_path):
     assert BusConfig.resolve() == BusConfig.default()
     assert BusConfig.resolve(INTERFACE) == BusConfig(INTERFACE, "sil0")
     assert BusConfig.resolve(channel="sil-somewhere") == BusConfig(INTERFACE, "sil-somewhere")
+    # A channel that is a folder is a loopback channel, even where the folder exists.
+    assert BusConfig.resolve(channel=str(tmp_path)) == BusConfig(INTERFACE, str(tmp_path))
+    with pytest.raises(InputError, match="no CAN network interface"):
+        BusConfig("socketcan", str(tmp_path)).check()
     with pytest.raises(InputError, match="CAN bus pcan needs a channel"):
         BusConfig.resolve("pcan")
     with pytest.raises(InputError, match="unknown CAN bus type 'nosuchbus'"):
