@@ -2,23 +2,27 @@
 
 The topics, their JSON schemas, the writer and the reader all come from the typed messages of
 :mod:`sotif.scenario.record`: a run's topics are ``PREFIX + Message.TOPIC`` (the prefix names the
-run, e.g. ``/puadm``). Messages are written unchunked and the file is flushed after every step, so
-a run killed with SIGKILL loses at most the step it was writing; :func:`read_log` reads such a
-truncated file up to its last complete message and :func:`load_runs` drops the incomplete step.
+run, e.g. ``/puadm``); a run whose plant is reached over CAN also writes every frame of the vehicle
+interface on ``PREFIX/can/frames`` (:class:`~sotif.scenario.record.CanFrame`). Messages are written
+unchunked and the file is flushed after every step, so a run killed with SIGKILL loses at most the
+step it was writing; :func:`read_log` reads such a truncated file up to its last complete message
+and :func:`load_runs` drops the incomplete step.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 from sotif.errors import InputError
 from sotif.outputs import jsonable
 from sotif.scenario.record import (
+    INTERFACE_TYPES,
     MESSAGE_TYPES,
     STEP_MESSAGES,
+    CanFrame,
     RunInfo,
     RunRecord,
     Step,
@@ -28,8 +32,10 @@ from sotif.scenario.record import (
 )
 
 SCHEMAS: dict[str, dict[str, Any]] = {tp.TOPIC: json_schema(tp) for tp in MESSAGE_TYPES}
+# A run whose plant is reached over CAN also writes these.
+INTERFACE_SCHEMAS: dict[str, dict[str, Any]] = {tp.TOPIC: json_schema(tp) for tp in INTERFACE_TYPES}
 # First path segment of every topic a run writes; anything before it is a run's prefix.
-TOPIC_ROOTS = frozenset(topic.strip("/").split("/")[0] for topic in SCHEMAS)
+TOPIC_ROOTS = frozenset(topic.strip("/").split("/")[0] for topic in SCHEMAS | INTERFACE_SCHEMAS)
 _OBJECT = {"type": "object"}
 
 
@@ -54,7 +60,8 @@ class RunLog:
 
     def _channel(self, topic: str) -> int:
         if topic not in self._channels:
-            schema = SCHEMAS.get(split_topic(topic)[1], _OBJECT)
+            key = split_topic(topic)[1]
+            schema = SCHEMAS.get(key) or INTERFACE_SCHEMAS.get(key, _OBJECT)
             schema_id = self._writer.register_schema(
                 name=schema.get("title", topic.strip("/").replace("/", ".")), encoding="jsonschema",
                 data=json.dumps(schema).encode())
@@ -79,6 +86,11 @@ class RunLog:
             for message in (value if many else [] if value is None else [value]):
                 self.write(prefix + tp.TOPIC, step.t, to_json(message))
         self.end_step()
+
+    def write_frames(self, prefix: str, t: float, frames: Sequence[CanFrame]) -> None:
+        """The vehicle interface's frames of the step at ``t`` (before :meth:`write_step` flushes it)."""
+        for frame in frames:
+            self.write(prefix.rstrip("/") + CanFrame.TOPIC, t, to_json(frame))
 
     def end_step(self) -> None:
         """Push the step to the OS: after this a SIGKILL cannot lose it."""
@@ -139,6 +151,7 @@ def load_runs(path: str | Path) -> dict[str, RunRecord]:
     """Every run in a log, by name (its topic prefix), with its complete steps in order."""
     infos: dict[str, RunInfo] = {}
     steps: dict[str, list[Step]] = {}
+    frames: dict[str, list[CanFrame]] = {}
     open_steps: dict[str, dict[str, Any]] = {}   # per run, the fields of the step being read
 
     def close(run: str) -> None:
@@ -150,6 +163,9 @@ def load_runs(path: str | Path) -> dict[str, RunRecord]:
         run, key = split_topic(topic)
         if key == RunInfo.TOPIC:
             infos[run] = from_json(RunInfo, msg, source=f"{path}: {topic}")
+            continue
+        if key == CanFrame.TOPIC:
+            frames.setdefault(run, []).append(from_json(CanFrame, msg, source=f"{path}: {topic}"))
             continue
         if key not in _STEP_TOPICS:
             continue   # a topic of a later version: not ours to read
@@ -170,4 +186,4 @@ def load_runs(path: str | Path) -> dict[str, RunRecord]:
         raise InputError(f"run {missing[0]} has no {RunInfo.TOPIC} message", source=str(path))
     if not steps:
         raise InputError("the log holds no complete loop step", source=str(path))
-    return {run: RunRecord(run, infos[run], steps.get(run, [])) for run in infos}
+    return {run: RunRecord(run, infos[run], steps.get(run, []), can_frames=frames.get(run, [])) for run in infos}

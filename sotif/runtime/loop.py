@@ -300,6 +300,7 @@ class OnlineLoop:
             if isinstance(self.plant, CanPlant):
                 self._take_interface(record)
             if self.log is not None:
+                self.log.write_frames(self.prefix, record.t, record.can_frames)
                 self.log.write_step(self.prefix, self.message(record))
             record.image = None
         return summary
@@ -332,4 +333,4 @@ class OnlineLoop:
             timings=Timings({k: round(v, 3) for k, v in r.timings_ms.items()},
                             [e.stage for e in r.faults if e.fault == OVER_BUDGET]),
             truth=None if r.truth is None else Truth(r.truth),
-            events=events, can_frames=r.can_frames)
+            events=events)

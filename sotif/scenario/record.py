@@ -446,7 +446,6 @@ class Step:
     timings: Timings | None = None
     truth: Truth | None = None
     events: list[Event] = field(default_factory=list)
-    can_frames: list[CanFrame] = field(default_factory=list)   # a run whose plant is reached over CAN
 
     @property
     def faults(self) -> list[Event]:
@@ -471,18 +470,22 @@ def _step_messages() -> dict[str, tuple[type, bool]]:
 
 # The Step fields that hold messages, in log order: field name -> (message type, a list of them?).
 STEP_MESSAGES: dict[str, tuple[type, bool]] = _step_messages()
-MESSAGE_TYPES: tuple[type, ...] = (RunInfo, *(tp for tp, _ in STEP_MESSAGES.values()))
+MESSAGE_TYPES: tuple[type, ...] = (RunInfo, *(tp for tp, _ in STEP_MESSAGES.values()))   # every run's
+# Only a run whose plant is reached over CAN has these: a stream beside the steps, not a stage's output.
+INTERFACE_TYPES: tuple[type, ...] = (CanFrame,)
 
 
 @dataclass
 class RunRecord:
     """One run (a planner's closed loop): its info and its steps in order; ``final_state`` is the
-    state after the last step's command where it is known (a log keeps the states planned from)."""
+    state after the last step's command where it is known (a log keeps the states planned from);
+    ``can_frames`` every frame on the vehicle interface, in order, where the plant is reached over CAN."""
 
     name: str
     info: RunInfo
     steps: list[Step] = field(default_factory=list)
     final_state: np.ndarray | None = None
+    can_frames: list[CanFrame] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.steps)

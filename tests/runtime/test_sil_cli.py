@@ -53,9 +53,9 @@ def test_run_over_a_plant_started_with_sotif_plant(person_model, tmp_path, chann
     written = json.loads((out / "config.json").read_text())
     assert written["plant"] == {"kind": "can", "bus": None, "channel": channel, "dbc": None, "clock": "lockstep"}
     run = load_runs(out / "run.mcap")["puadm"]
-    assert len(run.steps) == 16 and all(step.can_frames for step in run.steps)
+    assert len(run.steps) == 16 and {f.period for f in run.can_frames} == set(range(16))
     # What the run got back last is the plant's final state, quantised.
-    pose = next(f.signals for f in run.steps[-1].can_frames if f.name == "SOTIF_VehiclePose" and f.period == 15)
+    pose = next(f.signals for f in run.can_frames if f.name == "SOTIF_VehiclePose" and f.period == 15)
     assert stats["final_state"][4] == pytest.approx(pose["PositionX"], abs=0.005)
 
 

@@ -64,13 +64,14 @@ def test_every_frame_is_a_typed_message_of_the_log_and_the_loop_uses_only_what_i
     summary, path = run(person_model, tmp_path, duration=0.5)
     record = load_runs(path)["puadm"]
     assert len(record.steps) == len(summary.steps) == 16
-    for step, following in zip(record.steps, record.steps[1:]):
-        frames = step.can_frames
-        assert all(isinstance(f, CanFrame) for f in frames)
+    assert all(isinstance(f, CanFrame) for f in record.can_frames)
+    assert [f for s in summary.steps for f in s.can_frames] == record.can_frames     # every one, in order
+    for k, (step, following) in enumerate(zip(record.steps, record.steps[1:])):
+        frames = [f for f in record.can_frames if f.period == k]
         (command,) = [f for f in frames if f.direction == "tx"]
         assert command.name == "SOTIF_Actuation" and command.checksum_ok and len(command.data) == 16
         assert command.signals["ForceRequest"] == round(step.plan.force)
-        replies = {f.name: f.signals for f in frames if f.direction == "rx" and f.period == command.period}
+        replies = {f.name: f.signals for f in frames if f.direction == "rx"}
         assert set(replies) == {"SOTIF_VehicleMotion", "SOTIF_VehiclePose", "SOTIF_VehicleStatus"}
         # The state planned from next is the one the plant reported, decoded: nothing else.
         pose, motion = replies["SOTIF_VehiclePose"], replies["SOTIF_VehicleMotion"]
