@@ -318,6 +318,7 @@ FRAME_LOST = "frame_lost"
 PERCEPTION_FAILED = "perception_failed"
 PLANNER_FALLBACK = "planner_fallback"
 OVER_BUDGET = "over_budget"
+INTERFACE = "interface"             # at the vehicle interface (stage "plant"), ``detail`` what: lost, late, ...
 
 
 @dataclass
@@ -348,6 +349,27 @@ class Event:
     def of_transition(cls, transition: StateChange) -> Event:
         return cls("transition", transition.reason, t=transition.t, source=transition.source,
                    target=transition.target, reason=transition.reason)
+
+
+@dataclass
+class CanFrame:
+    """A CAN frame the controller sent (``tx``) or received (``rx``) in period ``period``: the raw
+    frame and, for a frame of the vehicle interface's DBC, its message, decoded signals and whether
+    its checksum held (``sotif.sil.dbc.VehicleDbc.record`` makes one)."""
+
+    TOPIC: ClassVar[str] = "/can/frames"
+    TITLE: ClassVar[str] = "sotif.CanFrame"
+
+    period: int
+    direction: str = field(metadata={"schema": {"enum": ["tx", "rx"]}})
+    timestamp: float                # s since the epoch, when it went out or came in
+    id: int                         # arbitration id
+    extended: bool
+    dlc: int
+    data: str = field(metadata={"schema": {"contentEncoding": "base16"}})   # the payload, hex
+    name: str | None = None         # its DBC message; None for other traffic
+    signals: dict[str, float] = field(default_factory=dict)
+    checksum_ok: bool | None = None
 
 
 @dataclass
@@ -448,18 +470,22 @@ def _step_messages() -> dict[str, tuple[type, bool]]:
 
 # The Step fields that hold messages, in log order: field name -> (message type, a list of them?).
 STEP_MESSAGES: dict[str, tuple[type, bool]] = _step_messages()
-MESSAGE_TYPES: tuple[type, ...] = (RunInfo, *(tp for tp, _ in STEP_MESSAGES.values()))
+MESSAGE_TYPES: tuple[type, ...] = (RunInfo, *(tp for tp, _ in STEP_MESSAGES.values()))   # every run's
+# Only a run whose plant is reached over CAN has these: a stream beside the steps, not a stage's output.
+INTERFACE_TYPES: tuple[type, ...] = (CanFrame,)
 
 
 @dataclass
 class RunRecord:
     """One run (a planner's closed loop): its info and its steps in order; ``final_state`` is the
-    state after the last step's command where it is known (a log keeps the states planned from)."""
+    state after the last step's command where it is known (a log keeps the states planned from);
+    ``can_frames`` every frame on the vehicle interface, in order, where the plant is reached over CAN."""
 
     name: str
     info: RunInfo
     steps: list[Step] = field(default_factory=list)
     final_state: np.ndarray | None = None
+    can_frames: list[CanFrame] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.steps)
