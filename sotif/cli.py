@@ -599,6 +599,34 @@ def _add_ensemble(sub) -> None:
         _print_json({"conf": config.postprocess.conf_threshold, "iou": config.postprocess.iou_threshold, **report})
     v.set_defaults(func=evaluate)
 
+    c = ens.add_parser("calibrate", help="fit each member's score calibration and recommend θ_aff; "
+                                         "write both into the manifest")
+    c.add_argument("--ensemble", required=True, metavar="ensemble.json",
+                   help="the manifest to calibrate, or a shipped ensemble's name (coco-mixed)")
+    c.add_argument("--dataset", required=True,
+                   help="labelled calibration data: a dataset .yaml (its --split), a PeSOTIF-style folder or a "
+                        "COCO .json; not the data you evaluate on")
+    c.add_argument("--split", choices=("train", "val"), default="val", help="split of a dataset .yaml")
+    c.add_argument("--out", metavar="ensemble.json",
+                   help="write the calibrated manifest here (default: in place, the original kept as .bak)")
+    c.add_argument("--min-positives", type=int, default=30,
+                   help="correct (and wrong) detections a class needs for its own map; fewer: the member's "
+                        "pooled map (30)")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    def calibrate(a):
+        from sotif.evaluation.member_calibration import calibrate_manifest
+        from sotif.evaluation.members import load_ground_truth
+        from sotif.perception.ensemble import SHIPPED_ENSEMBLES, shipped_manifest_path
+
+        manifest = a.ensemble
+        if manifest in SHIPPED_ENSEMBLES and not Path(manifest).exists():
+            manifest = shipped_manifest_path(manifest)
+        ground_truth = load_ground_truth(a.dataset, a.split)
+        _print_json(calibrate_manifest(manifest, ground_truth, out=a.out, min_positives=a.min_positives,
+                                       dataset_label=a.dataset, progress=not a.quiet))
+    c.set_defaults(func=calibrate)
+
 
 # ------------------------------------------------------------------------------------ simulate
 def _scenario_flags(kind: type) -> list[tuple[str, str, object]]:

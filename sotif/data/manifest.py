@@ -8,17 +8,28 @@ Member paths are stored relative to the manifest so an ensemble folder can be mo
      "members": [{"onnx": "member0.onnx", "weights": "member0.pt" | null,
                   "seed": 0, "metrics": {...},
                   "layout": "yolox",                            (optional: the member's own layout)
-                  "preprocess": {"resize": "letterbox", ...}},  (optional: over its layout's)
+                  "preprocess": {"resize": "letterbox", ...},   (optional: over its layout's)
+                  "calibration": {"pooled": {"score": [0, ..., 1], "probability": [0, ...]},
+                                  "classes": {"person": {...}}, ...}},  (optional, see below)
                  ...]}
 
 A member's ``layout`` overrides the manifest's; its ``preprocess`` keys (resize, channels, scale,
 mean, std, pad, align: :class:`~sotif.perception.detector.InputSpec`) override its model's metadata
 and its layout's defaults, and are checked when the ensemble opens the member.
+
+A member's ``calibration`` (written by ``sotif ensemble calibrate``) maps its raw class scores onto
+the probability that a box is a correct detection of that class, before NMS: ``classes`` holds a
+map for each class the calibration data had enough of, ``pooled`` serves every other class. A map
+is monotone and piecewise linear through its knots: ``score`` rises strictly from 0 to 1,
+``probability`` never falls and stays in [0, 1]. ``method``, ``fit`` and ``ece`` say how it was
+fitted and how well it did on held-out frames.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,10 +47,11 @@ class MemberEntry:
     metrics: dict[str, Any] = field(default_factory=dict)
     layout: str | None = None
     preprocess: dict[str, Any] = field(default_factory=dict)
+    calibration: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         data = asdict(self)
-        for key in ("layout", "preprocess"):   # written only where stated: older manifests read the same
+        for key in ("layout", "preprocess", "calibration"):   # written only where stated: older manifests read the same
             if not data[key]:
                 data.pop(key)
         return data
@@ -73,7 +85,14 @@ class EnsembleManifest:
         return {"format": FORMAT, **data}
 
     def save(self, path: str | Path) -> Path:
+        """Write the manifest to ``path``; a manifest read from another folder keeps pointing at
+        its member files (their relative paths are rewritten against the new folder)."""
         path = Path(path)
+        if self.path is not None and path.resolve().parent != self.path.resolve().parent:
+            for entry, member_path in zip(self.members, self.member_paths()):
+                entry.onnx = os.path.relpath(member_path, path.resolve().parent)
+                if entry.weights is not None:
+                    entry.weights = os.path.relpath(self.path.parent / entry.weights, path.resolve().parent)
         tmp = path.with_suffix(path.suffix + ".tmp")
         tmp.write_text(json.dumps(self.to_json(), indent=2) + "\n", encoding="utf-8")
         tmp.replace(path)  # atomic: a resumed training never sees a half-written manifest
@@ -108,6 +127,7 @@ def load_manifest(path: str | Path) -> EnsembleManifest:
         if not isinstance(member.preprocess, dict):
             raise InputError(f"members[{index}].preprocess must be an object of pre-processing keys, "
                              f"got {member.preprocess!r}", source=str(path))
+        validate_calibration(member.calibration, str(path), f"members[{index}].calibration")
     known = {"conf_threshold", "iou_threshold", "affinity_threshold", "penalty", "thresholds", "max_det"}
     unknown = sorted(set(manifest.postprocess) - known)
     if unknown:
@@ -119,3 +139,51 @@ def load_manifest(path: str | Path) -> EnsembleManifest:
         if not member_path.is_file():
             raise InputError(f"member model {member_path} is missing", source=str(path))
     return manifest
+
+
+CALIBRATION_KEYS = ("method", "pooled", "classes", "fit", "ece")
+
+
+def validate_calibration(record: Any, source: str | None, key: str) -> None:
+    """A member's ``calibration`` record as the module docstring describes it (empty: none);
+    an :class:`InputError` names ``source`` and the key at fault, spelt from ``key``."""
+    if not isinstance(record, dict):
+        raise InputError(f"{key} must be an object, got {record!r}", source=source)
+    if not record:
+        return
+    unknown = sorted(set(record) - set(CALIBRATION_KEYS))
+    if unknown:
+        raise InputError(f"{key}.{unknown[0]}: unknown calibration key (known: {', '.join(CALIBRATION_KEYS)})",
+                         source=source)
+    if "pooled" not in record:
+        raise InputError(f"{key}.pooled is missing: the map of every class without its own", source=source)
+    _check_knots(record["pooled"], source, f"{key}.pooled")
+    classes = record.get("classes", {})
+    if not isinstance(classes, dict):
+        raise InputError(f"{key}.classes must be an object of class name → map, got {classes!r}", source=source)
+    for name, knots in classes.items():
+        _check_knots(knots, source, f"{key}.classes.{name}")
+    for info in ("fit", "ece"):
+        if info in record and not isinstance(record[info], dict):
+            raise InputError(f"{key}.{info} must be an object, got {record[info]!r}", source=source)
+
+
+def _check_knots(knots: Any, source: str | None, key: str) -> None:
+    if not isinstance(knots, dict) or set(knots) != {"score", "probability"}:
+        raise InputError(f"{key} must be an object with exactly the lists score and probability, got {knots!r}",
+                         source=source)
+    lists = [knots["score"], knots["probability"]]
+    for name, values in zip(("score", "probability"), lists):
+        if not isinstance(values, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                   for v in values):
+            raise InputError(f"{key}.{name} must be a list of numbers, got {values!r}", source=source)
+        if not all(math.isfinite(v) and 0.0 <= v <= 1.0 for v in values):
+            raise InputError(f"{key}.{name}: every value must lie in [0, 1]", source=source)
+    score, probability = lists
+    if len(score) < 2 or len(score) != len(probability):
+        raise InputError(f"{key}: score and probability must be lists of one length >= 2 "
+                         f"(got {len(score)} and {len(probability)})", source=source)
+    if score[0] != 0.0 or score[-1] != 1.0 or any(b <= a for a, b in zip(score, score[1:])):
+        raise InputError(f"{key}.score must rise strictly from 0 to 1", source=source)
+    if any(b < a for a, b in zip(probability, probability[1:])):
+        raise InputError(f"{key}.probability must never fall (the map is monotone)", source=source)

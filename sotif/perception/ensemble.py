@@ -2,9 +2,9 @@
 
 A member is anything that satisfies :class:`~sotif.perception.detector.Detector`. Pre-processing
 is done once per distinct input spec, the members run concurrently (ONNX Runtime releases the GIL
-during inference), and each member's candidates go through class mapping and NMS before BSAS-excl
-merges them. An ensemble is a context manager: leaving it closes its thread pool and the sessions
-it opened.
+during inference), and each member's candidates go through its calibration (if it has one),
+class mapping and NMS before BSAS-excl merges them. An ensemble is a context manager: leaving it
+closes its thread pool and the sessions it opened.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import numpy as np
 from sotif.data.manifest import EnsembleManifest, load_manifest
 from sotif.errors import InputError
 from sotif.perception.backends.onnx import OnnxDetector, resolve_providers
+from sotif.perception.calibration import MemberCalibration
 from sotif.perception.classmap import ClassMap
 from sotif.perception.detector import Detector, InputSpec, Transform, preprocess, preprocess_settings
 from sotif.perception.layouts import LAYOUTS
@@ -89,19 +90,25 @@ class Ensemble:
 
     ``class_names`` sets the output taxonomy (e.g. PeSOTIF's 11 classes); each member's classes are
     mapped onto it by name (:class:`ClassMap`), or by ``class_map_file``. Without it, all members
-    must share their class list. Members passed in stay their caller's to close; those
-    :meth:`from_paths` opens are closed with the ensemble.
+    must share their class list. ``calibrations`` (one per member, None for a member without)
+    map each member's raw class scores before anything else sees them. Members passed in stay
+    their caller's to close; those :meth:`from_paths` opens are closed with the ensemble.
     """
 
     def __init__(self, members: Sequence[Detector], *, class_names: Sequence[str] | None = None,
                  class_map_file: str | Path | None = None, config: PostprocessConfig = PostprocessConfig(),
-                 workers: int | None = None):
+                 workers: int | None = None, calibrations: Sequence[MemberCalibration | None] | None = None):
         if not members:
             raise InputError("an ensemble needs at least one member model")
         _check_detectors(members)
         self.members = list(members)
         self.member_names = [m.name for m in self.members]
         self.config = config
+        calibrations = list(calibrations) if calibrations is not None else [None] * len(self.members)
+        if len(calibrations) != len(self.members):
+            raise ValueError(f"{len(calibrations)} calibrations for {len(self.members)} members")
+        self.calibrations = [None if c is None else c.columns(m.class_names)
+                             for c, m in zip(calibrations, self.members)]
         self.class_maps: list[ClassMap | None] = []
         if class_map_file is not None:
             maps = [ClassMap.from_file(class_map_file, m.class_names) for m in self.members]
@@ -179,6 +186,8 @@ class Ensemble:
                                  source=source)
             stated = preprocess_settings(entry.preprocess, source, lambda key, t=t: f"members[{t}].preprocess.{key}")
             members.append((path, layout, stated))
+        kwargs["calibrations"] = [MemberCalibration.from_record(entry.calibration, source, f"members[{t}].calibration")
+                                  for t, entry in enumerate(m.members)]
         return cls._open(members, **kwargs)
 
     @classmethod
@@ -213,7 +222,7 @@ class Ensemble:
         return len(self.members)
 
     def member_candidates(self, image: np.ndarray) -> list[MemberDetections]:
-        """Every member's raw candidates, class-mapped, before NMS; a failing member raises."""
+        """Every member's candidates, calibrated and class-mapped, before NMS; a failing member raises."""
         return self._run_members(image, deadline_s=None, tolerate_faults=False)[0]
 
     def tolerant_member_candidates(self, image: np.ndarray, deadline_s: float | None = None
@@ -232,13 +241,15 @@ class Ensemble:
                 tensors[m.spec] = preprocess(image, m.spec)
         start = time.perf_counter()
         # A class map can only lower the winning score (it keeps a subset of classes), so filtering
-        # at the confidence threshold before mapping drops nothing NMS would have kept.
-        floor = self.config.conf_threshold
+        # at the confidence threshold before mapping drops nothing NMS would have kept; a calibrated
+        # member filters where its maps reach the threshold.
+        conf = self.config.conf_threshold
+        floors = [conf if c is None else c.raw_floor(conf) for c in self.calibrations]
         futures = [self._pool.submit(m.candidates, *tensors[m.spec], t, self.member_names[t], floor)
-                   for t, m in enumerate(self.members)]
+                   for t, (m, floor) in enumerate(zip(self.members, floors))]
         out: list[MemberDetections] = []
         faults: list[MemberFault] = []
-        for t, (future, cmap) in enumerate(zip(futures, self.class_maps)):
+        for t, (future, cmap, calibration) in enumerate(zip(futures, self.class_maps, self.calibrations)):
             try:
                 left = None if deadline_s is None else max(0.0, deadline_s - (time.perf_counter() - start))
                 dets = future.result(timeout=left)
@@ -250,6 +261,8 @@ class Ensemble:
                 faults.append(MemberFault(t, self.member_names[t], kind, str(exc) or type(exc).__name__))
                 out.append(MemberDetections.empty(len(self.class_names), t, self.member_names[t]))
                 continue
+            if calibration is not None:
+                dets = MemberDetections.validated(dets.boxes, calibration.apply(dets.probs), t, dets.name)
             if cmap is not None:
                 dets = MemberDetections(dets.boxes, cmap.apply(dets.probs), t, dets.name)
             out.append(dets)

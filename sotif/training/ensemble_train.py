@@ -4,6 +4,12 @@ Each member is trained by its framework's own trainer (YOLOv5's recipe for origi
 ultralytics' for the rest), written as ``member<i>.pt``, exported to ``member<i>.onnx`` (verified
 against the PyTorch model) and added to ``ensemble.json`` as soon as it is finished. Running the
 same command again resumes: members already in the manifest are kept, the rest are trained.
+
+Once every member is trained, the manifest's ``postprocess`` records the settings the ensemble
+should run at: Table II's confidence and NMS IoU, and θ_aff from the members' agreement on the
+validation split (:func:`~sotif.evaluation.member_calibration.recommend_postprocess`), so that a
+trained ensemble does not run at 0.95, where boxes of different members rarely merge. Member score
+calibration is left to ``sotif ensemble calibrate``, on data the user chooses.
 """
 
 from __future__ import annotations
@@ -16,7 +22,8 @@ from pathlib import Path
 from sotif.data.manifest import EnsembleManifest, MemberEntry, load_manifest
 from sotif.data.train_data import read_training_data, stage
 from sotif.errors import InputError
-from sotif.evaluation.members import score_member
+from sotif.evaluation.member_calibration import recommend_postprocess
+from sotif.evaluation.members import score_member, training_ground_truth
 from sotif.outputs import prepare_out_dir
 from sotif.training.checkpoint import FRAMEWORKS, inspect_checkpoint, require_trust
 from sotif.training.export import backend, export_onnx
@@ -106,4 +113,9 @@ def train_ensemble(*, model: str | Path, data: str | Path, out: str | Path, memb
         progress(f"{tag}: trained in {metrics['train_seconds']} s, val mAP50 {metrics.get('val_mAP50')}")
     if manifest.members:
         manifest.save(path)  # also when nothing was trained: a smaller --members drops the extra entries
+        manifest.postprocess, affinity = recommend_postprocess(manifest, training_ground_truth(dataset, "val"))
+        manifest.save(path)
+        basis = (f"from {affinity['pairs']} pairs of members' boxes on one validation object"
+                 if affinity["affinity_threshold"] is not None else f"Table II's: {affinity['reason']}")
+        progress(f"post-processing written to the manifest: {manifest.postprocess} (θ_aff {basis})")
     return manifest
