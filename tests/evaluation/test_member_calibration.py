@@ -199,3 +199,25 @@ def test_the_recommended_postprocess_of_an_uncalibrated_ensemble(calibration_set
     # Raw scores: A (0.9) and B (0.5) pass 0.25 uncalibrated too; C is never right.
     assert settings == {"conf_threshold": 0.25, "iou_threshold": 0.45, "affinity_threshold": 0.77}
     assert affinity["pairs"] == 14
+
+
+@pytest.mark.slow
+def test_the_shipped_calibration_is_what_coco128_gives(shared_dir, tmp_path):
+    """`sotif ensemble calibrate --ensemble coco-mixed --dataset examples/coco128.yaml` reproduces
+    the committed manifest's maps, ECE and θ_aff."""
+    from pathlib import Path
+
+    from sotif.evaluation.member_calibration import calibrate_manifest
+    from sotif.evaluation.members import load_ground_truth
+    from sotif.perception.ensemble import shipped_manifest_path
+
+    shipped = load_manifest(shipped_manifest_path("coco-mixed"))
+    copy = tmp_path / "ensemble.json"
+    copy.write_text(shipped.path.read_text(encoding="utf-8"))
+    for entry in shipped.members:   # the copy's members are the shipped files, by link
+        (tmp_path / entry.onnx).symlink_to(shipped.path.parent / entry.onnx)
+    yaml = Path(__file__).resolve().parents[2] / "examples" / "coco128.yaml"
+    calibrate_manifest(copy, load_ground_truth(yaml), out=copy, dataset_label="examples/coco128.yaml")
+    again = load_manifest(copy)
+    assert [e.calibration for e in again.members] == [e.calibration for e in shipped.members]
+    assert again.postprocess == shipped.postprocess

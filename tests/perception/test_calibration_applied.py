@@ -137,3 +137,19 @@ def test_a_calibration_is_read_from_its_record():
     calibration = MemberCalibration.from_record({"pooled": HALVING, "classes": {"person": IDENTITY}})
     columns = calibration.columns(("car", "person"))
     assert list(columns.own) == [1] and columns.num_classes == 2
+
+
+def test_the_shipped_coco_mixed_members_are_calibrated_on_coco128_not_pesotif():
+    from sotif.perception.ensemble import shipped_manifest_path
+
+    manifest = load_manifest(shipped_manifest_path("coco-mixed"))
+    card = (manifest.path.parent / "README.md").read_text(encoding="utf-8")
+    for entry in manifest.members:
+        record = entry.calibration
+        assert record["method"] == "isotonic" and record["fit"]["dataset"] == "examples/coco128.yaml"
+        assert record["ece"]["after"] < record["ece"]["before"]
+        assert f"{record['ece']['before']:.4f} → {record['ece']['after']:.4f}" in card
+    theta = manifest.postprocess["affinity_threshold"]
+    assert 0.5 <= theta < 0.95 and f"θ_aff = {theta}" in card
+    with Ensemble.from_manifest(manifest) as ensemble:
+        assert all(c is not None for c in ensemble.calibrations) and ensemble.config.affinity_threshold == theta

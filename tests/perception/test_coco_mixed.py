@@ -63,7 +63,9 @@ def test_shipped_ensembles_by_name():
 
 
 def _alone(manifest, entry, config):
-    return Ensemble.from_manifest(dataclasses.replace(manifest, members=[entry]), config=config)
+    """One member as published: its own scores, without the manifest's calibration."""
+    raw = dataclasses.replace(entry, calibration={})
+    return Ensemble.from_manifest(dataclasses.replace(manifest, members=[raw]), config=config)
 
 
 @pytest.fixture(scope="module")
