@@ -68,13 +68,11 @@ def isotonic_map(scores: np.ndarray, correct: np.ndarray) -> ScoreMap:
     value = fitted[starts]
     top_hits = value[-1] * block_weight[-1]
     ceiling = min(value[-1], (top_hits + 1.0) / (block_weight[-1] + 2.0))
-    value = np.minimum(value, ceiling)
-    knots_x = np.round(np.r_[0.0, centre, 1.0], _DIGITS)
-    knots_y = np.round(np.r_[0.0, value, value[-1]], _DIGITS)
-    keep = np.r_[True, np.diff(knots_x) > 0]   # a centre at 0 or 1 (or rounded onto its neighbour)
-    keep[-1] = True
-    keep[:-1] &= knots_x[:-1] < 1.0
-    return ScoreMap(knots_x[keep], np.maximum.accumulate(knots_y[keep]))
+    value = np.round(np.minimum(value, ceiling), _DIGITS)
+    centre = np.round(centre, _DIGITS)
+    # The anchors at 0 and 1 stand in for a centre that falls on them (or that rounding merged).
+    inner = (centre > 0.0) & (centre < 1.0) & np.r_[True, np.diff(centre) > 0]
+    return ScoreMap(np.r_[0.0, centre[inner], 1.0], np.r_[0.0, value[inner], value[-1]])
 
 
 def expected_calibration_error(confidence: np.ndarray, correct: np.ndarray, bins: int = ECE_BINS) -> float | None:
@@ -175,16 +173,14 @@ def calibrated_winning_score(calibration: ColumnCalibration, samples: Samples) -
 def affinity_pairs(samples: Sequence[Samples], kept: Sequence[np.ndarray]) -> np.ndarray:
     """IoU of every pair of correct boxes from different members matched to the same object
     (``kept[t]``: which of member t's samples count)."""
-    by_object: dict[tuple[int, int], list[tuple[int, np.ndarray]]] = {}
-    for t, (s, mask) in enumerate(zip(samples, kept)):
-        for k, g, box in zip(s.frame[mask & s.correct], s.gt[mask & s.correct], s.boxes[mask & s.correct]):
-            by_object.setdefault((int(k), int(g)), []).append((t, box))
-    ious = []
-    for boxes in by_object.values():
-        for a in range(len(boxes)):
-            for b in range(a + 1, len(boxes)):
-                ious.append(float(box_iou(boxes[a][1], boxes[b][1])[0, 0]))
-    return np.array(ious)
+    # A member matches an object at most once, so two boxes on one object are two members'.
+    by_object: dict[tuple[int, int], list[np.ndarray]] = {}
+    for s, mask in zip(samples, kept):
+        mine = mask & s.correct
+        for k, g, box in zip(s.frame[mine], s.gt[mine], s.boxes[mine]):
+            by_object.setdefault((int(k), int(g)), []).append(box)
+    ious = [box_iou(boxes, boxes)[np.triu_indices(len(boxes), 1)] for boxes in map(np.array, by_object.values())]
+    return np.concatenate(ious) if ious else np.zeros(0)
 
 
 def recommend_affinity(ious: np.ndarray, quantile: float = AFFINITY_QUANTILE) -> dict[str, Any]:
@@ -258,9 +254,9 @@ def calibrate_manifest(manifest_path: str | Path, ground_truth: GroundTruth, *, 
     manifest = load_manifest(manifest_path)
     frames, detections, class_names, deployed = member_detections(manifest, ground_truth, progress=progress)
     samples = member_samples(ground_truth, frames, detections, class_names)
-    held_out = [s.frame % HELD_OUT_EVERY == HELD_OUT_EVERY - 1 for s in samples]
+    held_out = [_held_out(s.frame) for s in samples]
     dataset = dataset_label or str(ground_truth.root)
-    fit_frames = sum(k % HELD_OUT_EVERY != HELD_OUT_EVERY - 1 for k in frames)
+    fit_frames = int((~_held_out(np.array(frames))).sum())
     report_members, calibrations = [], []
     for t, (entry, s, held) in enumerate(zip(manifest.members, samples, held_out)):
         fit, test = s.select(~held), s.select(held)
@@ -304,6 +300,10 @@ def calibrate_manifest(manifest_path: str | Path, ground_truth: GroundTruth, *, 
             "frames": {"fit": fit_frames, "held_out": len(frames) - fit_frames},
             "members": report_members, "affinity": affinity,
             "postprocess": {k: list(v) if isinstance(v, tuple) else v for k, v in manifest.postprocess.items()}}
+
+
+def _held_out(frame: np.ndarray) -> np.ndarray:
+    return frame % HELD_OUT_EVERY == HELD_OUT_EVERY - 1
 
 
 def _round(value: float | None) -> float | None:
