@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.quantify.entropy import sotif_entropy, validate_thresholds
+from sotif.quantify.entropy import max_entropy, sotif_entropy, validate_thresholds
 
 if TYPE_CHECKING:
     from sotif.quantify.types import EnsembleObjects
@@ -149,6 +149,19 @@ class RiskScore:
     # or a fitted score, whose values only the model gives: EnsembleObjects.score_values).
     values: Callable[[EnsembleObjects], np.ndarray | None]
     fitted: bool = False                                    # needs a model fitted on labelled data
+
+    def maximum(self, num_classes: int) -> float:
+        """The value that stands for knowing nothing about an object of ``num_classes`` classes: the
+        one a track's filtered score grows towards while the track is not seen, and the scale the
+        loop's perception risk E_pe is normalised by.
+
+        A bounded score's upper bound. The unbounded ones are in eq 3's nats, and take its maximum
+        C·ln 2: the mutual information never exceeds it (MI ≤ E_pe(p̄) ≤ C·ln 2, the members'
+        entropies being ≥ 0; a class adds ln 2 when half the members give it 1 and half 0), and
+        for E* it is the maximum at full detection: eq 4's penalty reaches C·ln 2·(1 + f_p·(T − 1))
+        only by the members missing the object, which a coasting track's growth does not stand for.
+        """
+        return self.upper if self.upper is not None else max_entropy(num_classes)
 
     def validate_thresholds(self, thresholds) -> tuple[float, float]:
         """Eq 5's (θ_lm, θ_mh) checked against this score's range."""

@@ -39,6 +39,7 @@ from sotif.planning.field import FieldConfig, field_size, object_field_exponent
 from sotif.planning.objects import PlanningObject
 from sotif.planning.planner import Planner, PlanResult
 from sotif.planning.vehicle import IPHI, IU, IX, IY, VehiclePlant
+from sotif.quantify.scores import risk_score
 from sotif.quantify.types import PESOTIF_CLASSES, EnsembleObjects
 from sotif.runtime.faults import FaultInjector
 from sotif.runtime.log import RunLog
@@ -171,7 +172,7 @@ class OnlineLoop:
         self.dt = dt
         self.config = config
         # The track's level is what PUADM sizes its fields from, so it must use the ensemble's
-        # (possibly calibrated) thresholds, never Table II's by default.
+        # (possibly calibrated) thresholds on its selected score's scale, never Table II's by default.
         self.tracker = Tracker(replace(config.tracker, thresholds=ensemble.config.thresholds))
         self.ranger = Ranger(camera, config.ranging)
         self.supervisor = Supervisor(nominal_speed, config.risk)
@@ -180,7 +181,8 @@ class OnlineLoop:
         self.log = log
         self.prefix = topic_prefix.rstrip("/")
         self.truth = truth
-        self.num_classes = len(ensemble.class_names)
+        # E_pe is the tracks' filtered score over that score's maximum (C·ln 2 for E*).
+        self.score_maximum = risk_score(ensemble.config.score).maximum(len(ensemble.class_names))
         self._rear = plant.params.length / 2
         self._interface_faults: list[Event] = []   # of the last plant step, for the next decision
 
@@ -231,8 +233,8 @@ class OnlineLoop:
         field_term = self.supervisor.config.field_weight * _external_field(state[IX], state[IY], objects,
                                                                             self.config.field)
         relevant = {o.track_id for o in objects}
-        entropies = [r.track.entropy for r in ranged if r.track.id in relevant]
-        return RiskTerms(perception=perception_risk(entropies, self.num_classes),
+        scores = [r.track.entropy for r in ranged if r.track.id in relevant]
+        return RiskTerms(perception=perception_risk(scores, self.score_maximum),
                          planning=planning, ttc=ttc, field=field_term)
 
     # ---------------------------------------------------------------------------------- step

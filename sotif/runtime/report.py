@@ -23,6 +23,7 @@ from matplotlib.figure import Figure
 
 from sotif.outputs import document as doc, jsonable, prepare_out_dir
 from sotif.perception.render import VideoWriter, draw_objects
+from sotif.quantify.scores import DEFAULT_SCORE
 from sotif.quantify.types import EnsembleObjects
 from sotif.scenario.base import ReportTable, Scenario
 from sotif.scenario.plots import plot_fig9
@@ -73,9 +74,18 @@ def _whose(scenario: Scenario) -> str:
     return f"The {keys[0].name}'s" if len(keys) == 1 and keys[0].name else "The key objects'"
 
 
+def tracked_score(runs: Mapping[str, RunRecord]) -> tuple[str, str]:
+    """(What the tracks filtered, its symbol): the paper's SOTIF entropy E* unless the run selected
+    another risk score, which its tracks name."""
+    score = next((tr.score for run in runs.values() for s in run.steps if s.tracks for tr in s.tracks.tracks),
+                 DEFAULT_SCORE)
+    return ("SOTIF entropy", "E*") if score == DEFAULT_SCORE else (f"{score} risk score", score)
+
+
 def entropy_figure(runs: Mapping[str, RunRecord], scenario: Scenario, thresholds: Sequence[float]) -> bytes:
-    """Fig. 5: the key actors' E* over time, raw and filtered, with the first one's posture
-    script shaded."""
+    """Fig. 5: the key actors' E* (or the selected risk score) over time, raw and filtered, with the
+    first one's posture script shaded."""
+    what, symbol = tracked_score(runs)
     fig = Figure(figsize=(9, 3.6), constrained_layout=True)
     ax = fig.subplots()
     first = next(iter(runs.values()))
@@ -99,12 +109,13 @@ def entropy_figure(runs: Mapping[str, RunRecord], scenario: Scenario, thresholds
             filtered = np.array([np.nan if tr is None else tr.entropy for tr in tracks])
             raw = np.array([np.nan if tr is None else tr.raw_entropy for tr in tracks])
             who = name if len(keys) == 1 else f"{name}, {actor.name or actor.cls}"
-            line, = ax.plot(t, filtered, lw=2, label=f"{who}: filtered E*")
-            ax.plot(t, raw, lw=0.8, alpha=0.6, color=line.get_color(), label=f"{who}: per-frame E*")
+            line, = ax.plot(t, filtered, lw=2, label=f"{who}: filtered {symbol}")
+            ax.plot(t, raw, lw=0.8, alpha=0.6, color=line.get_color(), label=f"{who}: per-frame {symbol}")
     for th, label in zip(thresholds, ("θ_lm", "θ_mh")):
         ax.axhline(th, color="k", ls="--", lw=0.8)
         ax.text(t[-1] if len(t) else 0, th, f" {label}", va="bottom", fontsize=8)
-    ax.set(xlabel="t (s)", ylabel="SOTIF entropy E*", title=f"{_whose(scenario)} SOTIF entropy (cf. Fig. 5)")
+    ax.set(xlabel="t (s)", ylabel=what if symbol in what else f"{what} {symbol}",
+           title=f"{_whose(scenario)} {what} (cf. Fig. 5)")
     ax.legend(fontsize=7, loc="upper left")
     ax.grid(alpha=0.3)
     return _png(fig)
@@ -193,7 +204,7 @@ def write_outputs(runs: Mapping[str, RunRecord], out: Path, *, title: str, cases
         figures.append(("Fig. 9 (closed loop): trajectory, speed, force, steering", fig9.read_bytes()))
         entropy_png = entropy_figure(with_scenario, scenario, thresholds)
         (out / "entropy.png").write_bytes(entropy_png)
-        figures.append((f"{_whose(scenario)} SOTIF entropy over time (cf. Fig. 5)", entropy_png))
+        figures.append((f"{_whose(scenario)} {tracked_score(with_scenario)[0]} over time (cf. Fig. 5)", entropy_png))
         tables = scenario.report_tables({n: summary["runs"][n] for n in with_scenario})
     risk_png = risk_figure(runs)
     (out / "risk.png").write_bytes(risk_png)

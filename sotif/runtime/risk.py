@@ -1,8 +1,9 @@
 """Risk aggregation and the degradation policy of the self-surveillance loop (paper Section III).
 
 Inherent risk R_i combines the algorithms' own uncertainty: perception E_pe (the tracks' filtered
-E*, normalised by C·ln 2), prediction E_pr and planning E_pl (each in [0, 1]; the planner reports
-E_pl from solver failure, fallback and constraint activity). External risk R_e is the collision
+risk score, E* by default, normalised by the score's maximum: C·ln 2 for E*), prediction E_pr and
+planning E_pl (each in [0, 1]; the planner reports E_pl from solver failure, fallback and
+constraint activity). External risk R_e is the collision
 risk of the scene: time to collision with objects in the ego corridor, and the potential-field value
 at the ego position. The overall risk is the noisy-or of the two, R = 1 − (1 − R_i)(1 − R_e):
 either alone can make it high.
@@ -84,11 +85,12 @@ def _noisy_or(values: Sequence[float]) -> float:
     return float(1.0 - np.prod([1.0 - min(max(v, 0.0), 1.0) for v in values]))
 
 
-def perception_risk(entropies: Sequence[float], num_classes: int) -> float:
-    """E_pe term: the most uncertain track's E* over the maximum C·ln 2, clipped to [0, 1]."""
-    if not len(entropies):
+def perception_risk(scores: Sequence[float], maximum: float) -> float:
+    """E_pe term: the most uncertain track's filtered risk score over the score's maximum
+    (:meth:`sotif.quantify.scores.RiskScore.maximum`; C·ln 2 for E*), clipped to [0, 1]."""
+    if not len(scores):
         return 0.0
-    return float(min(max(entropies) / (num_classes * np.log(2.0)), 1.0))
+    return float(min(max(scores) / maximum, 1.0))
 
 
 def ttc_risk(ego_speed: float, objects_xy_speed: Sequence[tuple[float, float, float]],

@@ -5,10 +5,12 @@ between person and traffic_cone, and that must stay *one* track. Boxes are match
 constant-velocity predictions by IoU with the Hungarian algorithm.
 
 Filtering (the paper's "simple filtering method", documented in docs/fidelity.md): the class vector
-is an exponential moving average; the penalised entropy E* is an asymmetric one that follows a rise
-fast and a fall slowly, so one confident frame does not wipe out a warning. A track that misses a
-frame (or a frame that is lost) coasts on its prediction while its entropy grows towards the
-maximum, and is dropped after ``max_misses`` frames. A track is *confirmed* after ``min_hits``
+is an exponential moving average; the selected risk score (``EnsembleObjects.risk``: the penalised
+entropy E* by default, the values the objects' levels follow) is an asymmetric one that follows a
+rise fast and a fall slowly, so one confident frame does not wipe out a warning. A track that
+misses a frame (or a frame that is lost) coasts on its prediction while its score grows towards
+the score's maximum (:meth:`~sotif.quantify.scores.RiskScore.maximum`), and is dropped after
+``max_misses`` frames. A track is *confirmed* after ``min_hits``
 matches; a tentative one is dropped at its first miss, so one member's one-frame ghost never
 becomes an object the planner avoids.
 """
@@ -22,6 +24,7 @@ from scipy.optimize import linear_sum_assignment
 
 from sotif.quantify.entropy import DEFAULT_THRESHOLDS, max_entropy, uncertainty_level
 from sotif.quantify.nms import box_iou
+from sotif.quantify.scores import DEFAULT_SCORE, risk_score
 from sotif.quantify.types import EnsembleObjects
 
 
@@ -29,10 +32,12 @@ from sotif.quantify.types import EnsembleObjects
 class TrackerConfig:
     iou_threshold: float = 0.2
     class_alpha: float = 0.3          # EMA weight of a new class vector
-    entropy_rise_alpha: float = 0.6   # EMA weight when the new E* is higher
+    entropy_rise_alpha: float = 0.6   # EMA weight when the new risk score is higher
     entropy_fall_alpha: float = 0.1   # ... and when it is lower
     velocity_alpha: float = 0.5
-    miss_entropy_growth: float = 0.25  # added to E* per missed frame, capped at C·ln 2
+    # Added to E* per missed frame, capped at C·ln 2. In nats: another score's growth is this times
+    # its maximum over C·ln 2, so that a coasting track reaches the maximum after as many frames.
+    miss_entropy_growth: float = 0.25
     max_misses: int = 12
     min_hits: int = 3                  # a track is confirmed (planned around) after this many matches
     thresholds: tuple[float, float] = DEFAULT_THRESHOLDS
@@ -51,8 +56,8 @@ class Track:
     box: np.ndarray
     velocity: np.ndarray          # px/s of the four box coordinates
     probs: np.ndarray             # filtered class vector
-    entropy: float                # filtered E*
-    raw_entropy: float            # E* of the last matched object
+    entropy: float                # the filtered risk score (``score``; E* by default)
+    raw_entropy: float            # ... of the last matched object
     detected: int
     members: int
     born: float
@@ -60,8 +65,9 @@ class Track:
     hits: int = 1
     misses: int = 0
     class_names: tuple[str, ...] = field(default=())
-    thresholds: tuple[float, float] = DEFAULT_THRESHOLDS
+    thresholds: tuple[float, float] = DEFAULT_THRESHOLDS   # on the scale of ``score``
     confirmed: bool = False
+    score: str = DEFAULT_SCORE    # the risk score ``entropy`` and the level are of
 
     @property
     def label(self) -> int:
@@ -87,7 +93,7 @@ class Track:
                 "confidence": round(self.confidence, 4), "entropy": round(self.entropy, 4),
                 "raw_entropy": round(self.raw_entropy, 4), "level": self.level, "detected": self.detected,
                 "members": self.members, "hits": self.hits, "misses": self.misses, "confirmed": self.confirmed,
-                "born": round(self.born, 4)}
+                "born": round(self.born, 4), "score": self.score}
 
 
 class Tracker:
@@ -99,6 +105,9 @@ class Tracker:
     def update(self, objects: EnsembleObjects | None, t: float) -> list[Track]:
         """One frame's objects (``None``: the frame was lost) → the live tracks."""
         c = self.config
+        risk = None if objects is None else objects.risk   # computed once: every score is derived anew
+        if objects is not None and any(tr.score != objects.score for tr in self.tracks):
+            raise ValueError(f"tracks of one risk score cannot filter the {objects.score!r} score")
         if objects is None or len(objects) == 0 or not self.tracks:
             matches, unmatched_tracks = [], list(range(len(self.tracks)))
             unmatched_objects = list(range(len(objects))) if objects is not None else []
@@ -111,25 +120,24 @@ class Tracker:
             unmatched_tracks = sorted(set(range(len(self.tracks))) - set(rows[good].tolist()))
             unmatched_objects = sorted(set(range(len(objects))) - set(cols[good].tolist()))
         for ti, oi in matches:
-            self._correct(self.tracks[ti], objects, oi, t)
+            self._correct(self.tracks[ti], objects, risk, oi, t)
         for ti in unmatched_tracks:
             self._coast(self.tracks[ti])
         # A tentative track that misses is a one-off (often a member's ghost): drop it at once.
         self.tracks = [tr for tr in self.tracks if tr.misses <= (c.max_misses if tr.confirmed else 0)]
         for oi in unmatched_objects:
-            self.tracks.append(self._birth(objects, oi, t))
+            self.tracks.append(self._birth(objects, risk, oi, t))
         return list(self.tracks)
 
-    def _birth(self, objects: EnsembleObjects, i: int, t: float) -> Track:
+    def _birth(self, objects: EnsembleObjects, risk: np.ndarray, i: int, t: float) -> Track:
         track = Track(self._next_id, objects.boxes[i].copy(), np.zeros(4), objects.probs[i].copy(),
-                      float(objects.penalized_entropy[i]), float(objects.penalized_entropy[i]),
-                      int(objects.detected[i]), int(objects.members), t, t,
+                      float(risk[i]), float(risk[i]), int(objects.detected[i]), int(objects.members), t, t,
                       class_names=objects.class_names, thresholds=self.config.thresholds,
-                      confirmed=self.config.min_hits <= 1)
+                      confirmed=self.config.min_hits <= 1, score=objects.score)
         self._next_id += 1
         return track
 
-    def _correct(self, track: Track, objects: EnsembleObjects, i: int, t: float) -> None:
+    def _correct(self, track: Track, objects: EnsembleObjects, risk: np.ndarray, i: int, t: float) -> None:
         c = self.config
         dt = t - track.updated
         box = objects.boxes[i]
@@ -137,7 +145,7 @@ class Tracker:
             track.velocity = (1 - c.velocity_alpha) * track.velocity + c.velocity_alpha * (box - track.box) / dt
         track.box = box.copy()
         track.probs = (1 - c.class_alpha) * track.probs + c.class_alpha * objects.probs[i]
-        new = float(objects.penalized_entropy[i])
+        new = float(risk[i])
         alpha = c.entropy_rise_alpha if new > track.entropy else c.entropy_fall_alpha
         track.entropy = (1 - alpha) * track.entropy + alpha * new
         track.raw_entropy = new
@@ -149,6 +157,10 @@ class Tracker:
 
     def _coast(self, track: Track) -> None:
         track.misses += 1
-        # Grow towards C·ln 2 but never lower an E* that the eq 4 penalty already put above it.
-        grown = min(track.entropy + self.config.miss_entropy_growth, max_entropy(len(track.probs)))
+        classes = len(track.probs)
+        maximum = risk_score(track.score).maximum(classes)
+        # Grow towards the maximum but never lower an E* that the eq 4 penalty already put above it.
+        # One factor, exactly 1 for E* and the mutual information: their growth is the configured one to the bit.
+        growth = self.config.miss_entropy_growth * (maximum / max_entropy(classes))
+        grown = min(track.entropy + growth, maximum)
         track.entropy = max(track.entropy, grown)

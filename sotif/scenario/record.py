@@ -26,6 +26,7 @@ import numpy as np
 from sotif.errors import InputError
 from sotif.planning.planner import PlanResult
 from sotif.planning.vehicle import IX, IY, NX
+from sotif.quantify.scores import DEFAULT_SCORE
 
 JSON = dict[str, Any]
 
@@ -247,8 +248,8 @@ class TrackState:
     box: list[float]
     class_name: str = field(metadata={"json": "class"})
     confidence: float
-    entropy: float                  # filtered E*
-    raw_entropy: float              # E* of the last matched object
+    entropy: float                  # the filtered risk score named by ``score`` (E* by default)
+    raw_entropy: float              # ... of the last matched object
     level: int
     detected: int
     members: int
@@ -262,6 +263,7 @@ class TrackState:
     vy: float
     range: float
     lateral: float
+    score: str = DEFAULT_SCORE      # absent from logs written before sotif had other scores
 
 
 @dataclass

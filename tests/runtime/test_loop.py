@@ -4,7 +4,7 @@ import pytest
 
 from sotif.perception.ensemble import Ensemble
 from sotif.runtime.faults import Fault
-from sotif.runtime.log import RunLog, read_log
+from sotif.runtime.log import RunLog, load_runs, read_log
 from sotif.runtime.loop import Budgets, LoopConfig
 from sotif.runtime.risk import MINIMAL_RISK, RiskConfig
 from sotif.runtime.session import RunOptions, run_loop
@@ -127,3 +127,42 @@ def test_one_thresholds_value_drives_every_level(person_model, tmp_path, thresho
     assert {x.track.level for s in summary.steps for x in s.ranged} == {level}
     logged = [tr["level"] for topic, _, m in read_log(path) if topic == "/puadm/tracks" for tr in m["tracks"]]
     assert logged and set(logged) == {level}
+
+
+@pytest.mark.parametrize("thresholds,level", [((0.1, 0.12), 2), ((0.5, 0.7), 0), ((0.1, 0.5), 1)])
+def test_the_selected_score_drives_the_tracks_and_the_planner(person_model, tmp_path, thresholds, level):
+    """With --score confidence the person (1 − max p = 0.15, E* ~1.9: high under Table II) is
+    tracked, leveled and planned on the confidence score and its thresholds, not on E*."""
+    from sotif.perception.ensemble import PostprocessConfig
+
+    ensemble = Ensemble.from_paths([person_model] * 3,
+                                   config=PostprocessConfig(score="confidence", thresholds=thresholds))
+    path = tmp_path / "run.mcap"
+    with RunLog(path) as log:
+        summary = run_loop(ensemble, RunOptions(scenario=SHORT, loop=LoopConfig(budgets=Budgets(**RELAXED)),
+                                                progress=False),
+                           log, "/puadm")
+    objects = summary.steps[5].objects
+    assert objects.risk == pytest.approx([0.15]) and objects.penalized_entropy[0] > 1.6
+    tracked = [x.track for s in summary.steps for x in s.ranged]
+    assert tracked and all(tr.score == "confidence" for tr in tracked)
+    assert [tr.entropy for tr in tracked] == pytest.approx([0.15] * len(tracked))   # the filtered score
+    assert {tr.level for tr in tracked} == {level}
+    planned = [o for s in summary.steps for o in s.planning_objects]
+    assert planned and {o.level for o in planned} == {level}
+    # E_pe: the score over its maximum, 1 for confidence
+    assert {round(s.risk.perception, 6) for s in summary.steps if s.ranged} == {0.15}
+    logged = [tr for topic, _, m in read_log(path) if topic == "/puadm/tracks" for tr in m["tracks"]]
+    assert logged and {(tr["score"], tr["level"]) for tr in logged} == {("confidence", level)}
+    from sotif.runtime.report import tracked_score
+
+    assert tracked_score(load_runs(path)) == ("confidence risk score", "confidence")   # the report's label
+
+
+def test_a_log_from_before_other_scores_reads_as_sotif_entropy(person_model, tmp_path):
+    from sotif.scenario.record import TrackState, from_json
+
+    run(person_model, tmp_path)
+    logged = [tr for topic, _, m in read_log(tmp_path / "run.mcap") if topic == "/puadm/tracks" for tr in m["tracks"]]
+    assert logged and {tr.pop("score") for tr in logged} == {"sotif"}
+    assert {from_json(TrackState, tr).score for tr in logged} == {"sotif"}   # as written before tracks named it

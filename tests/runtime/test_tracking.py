@@ -7,12 +7,12 @@ from sotif.runtime.tracking import Tracker, TrackerConfig
 CLASSES = ("person", "traffic_cone")
 
 
-def objects(boxes, probs, entropy, detected=5):
+def objects(boxes, probs, entropy, detected=5, score="sotif"):
     n = len(boxes)
     e = np.asarray(entropy, float).reshape(n)
     return EnsembleObjects(np.asarray(boxes, float).reshape(n, 4), np.zeros((n, 4)),
                            np.asarray(probs, float).reshape(n, 2), np.full(n, detected), 5, e, e, np.zeros(n, int),
-                           np.zeros((n, 5), int), CLASSES)
+                           np.zeros((n, 5), int), CLASSES, score=score)
 
 
 def test_class_flip_keeps_one_track_and_filters_class_and_entropy():
@@ -41,6 +41,43 @@ def test_entropy_growth_is_capped_at_the_maximum():
     tracker = Tracker(TrackerConfig(miss_entropy_growth=10.0, max_misses=5, min_hits=1))
     tracker.update(objects([[0, 0, 10, 10]], [[0.9, 0.1]], [0.3]), 0.0)
     assert tracker.update(None, 0.1)[0].entropy == pytest.approx(2 * np.log(2))
+
+
+def test_the_selected_score_is_filtered_and_grows_towards_its_own_maximum():
+    """confidence = 1 − max p: 0.1 at birth, its maximum 1; the growth 0.25 nats is 0.25/(2·ln 2) of it."""
+    tracker = Tracker(TrackerConfig(miss_entropy_growth=0.25, max_misses=5, min_hits=1, entropy_rise_alpha=0.5,
+                                    thresholds=(0.3, 0.6)))
+    tracks = tracker.update(objects([[0, 0, 10, 10]], [[0.9, 0.1]], [1.3], score="confidence"), 0.0)
+    assert tracks[0].score == "confidence" and tracks[0].entropy == pytest.approx(0.1) and tracks[0].level == 0
+    tracks = tracker.update(objects([[0, 0, 10, 10]], [[0.5, 0.1]], [1.3], score="confidence"), 0.1)
+    assert tracks[0].entropy == pytest.approx(0.5 * 0.1 + 0.5 * 0.5) and tracks[0].raw_entropy == pytest.approx(0.5)
+    assert tracks[0].level == 1
+    step = 0.25 / (2 * np.log(2))
+    history = [tracker.update(None, 0.1 + 0.1 * k)[0].entropy for k in range(1, 5)]
+    assert history == pytest.approx([0.3 + step, 0.3 + 2 * step, 0.3 + 3 * step, 1.0])   # capped at its maximum
+    assert tracker.tracks[0].level == 2 and tracker.tracks[0].record()["score"] == "confidence"
+
+
+def test_every_score_has_a_maximum():
+    from sotif.quantify.scores import SCORES
+
+    assert {name: spec.maximum(11) for name, spec in SCORES.items()} == pytest.approx(
+        {"sotif": 11 * np.log(2), "epistemic": 11 * np.log(2), "confidence": 1.0, "learned": 1.0})
+
+
+def test_one_tracker_filters_one_score():
+    tracker = Tracker()
+    tracker.update(objects([[0, 0, 10, 10]], [[0.9, 0.1]], [0.3]), 0.0)
+    with pytest.raises(ValueError, match="cannot filter the 'confidence' score"):
+        tracker.update(objects([[0, 0, 10, 10]], [[0.9, 0.1]], [0.3], score="confidence"), 0.1)
+
+
+def test_perception_risk_is_the_worst_track_over_the_score_maximum():
+    from sotif.runtime.risk import perception_risk
+
+    assert perception_risk([], 1.0) == 0.0
+    assert perception_risk([0.2, 0.6], 1.0) == pytest.approx(0.6)
+    assert perception_risk([3.0, 9.0], 11 * np.log(2)) == 1.0     # E* above C·ln 2 is clipped
 
 
 def test_distinct_objects_get_distinct_tracks_and_new_ones_are_born():
