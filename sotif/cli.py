@@ -513,18 +513,32 @@ def _bench_postprocess(bench) -> None:
 
 
 def _bench_ensemble(bench) -> None:
-    p = bench.add_parser("ensemble", help="per-frame latency of T members vs one, and a fused single graph")
-    p.add_argument("--onnx", required=True,
-                   help="an exported member (e.g. from `sotif ensemble export ../shared/models/yolov5n.pt`)")
-    p.add_argument("--members", type=int, default=5)
-    p.add_argument("--imgsz", type=int, default=640, help="the model's input size, checked")
+    from sotif.benchmarks.ensemble import CORES
+
+    p = bench.add_parser("ensemble", help="per-member and per-frame latency of an ensemble on 2 cores (default: "
+                                          "coco-mixed); with --onnx, T copies of one model vs one, and a fused graph")
+    p.add_argument("--onnx", help="instead of an ensemble: an exported member replicated --members times (e.g. "
+                                  "from `sotif ensemble export ../shared/models/yolov5n.pt`)")
+    p.add_argument("--members", type=int, help="with --onnx: the copies (default 5)")
+    p.add_argument("--imgsz", type=int, help="with --onnx: the model's input size, checked (default 640)")
     p.add_argument("--image", help="frame to run on (default: random 1280x720 pixels)")
     p.add_argument("--repeats", type=int, default=20)
-    p.add_argument("--threads", type=int, default=1, help="ONNX Runtime intra-op threads per member")
+    p.add_argument("--cores", type=int, default=CORES,
+                   help=f"the CPUs the ensemble's timings are pinned to (default {CORES})")
+    add_ensemble_arguments(p)
 
     def run(a):
-        from sotif.benchmarks.ensemble import run
-        return run(a.onnx, members=a.members, imgsz=a.imgsz, image=a.image, repeats=a.repeats, threads=a.threads)
+        from sotif.benchmarks.ensemble import run, run_configured
+
+        if a.onnx is None:
+            if a.members is not None or a.imgsz is not None:
+                raise InputError("--members and --imgsz go with --onnx (an ensemble has its own)")
+            resolved = resolve_config(a, default_ensemble=_real_images_in_pesotif())
+            return run_configured(resolved, image=a.image, repeats=a.repeats, cores=a.cores)
+        if getattr(a, "ensemble.models") or getattr(a, "ensemble.manifest"):
+            raise InputError("--onnx replicates one model; it cannot be combined with --models/--ensemble")
+        return run(a.onnx, members=5 if a.members is None else a.members, imgsz=640 if a.imgsz is None else a.imgsz,
+                   image=a.image, repeats=a.repeats, threads=getattr(a, "ensemble.threads") or 1)
     p.set_defaults(bench=run)
 
 

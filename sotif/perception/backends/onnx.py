@@ -10,6 +10,7 @@ their full class vector, in original-image pixels; NMS happens afterwards, per m
 from __future__ import annotations
 
 import ast
+import statistics
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -25,7 +26,7 @@ from sotif.perception.detector import (
 )
 from sotif.perception.layouts import resolve_layout
 from sotif.quantify.types import MemberDetections, validate_member
-from sotif.timing import median_call_ms
+from sotif.timing import call_times_ms
 
 PROVIDERS = {
     "cpu": "CPUExecutionProvider",
@@ -182,10 +183,11 @@ class OnnxDetector(Detector):
 
 
 def member_latency(path: str | Path, repeats: int = 100, threads: int = 1, layout: str | None = None) -> dict:
-    """Median ONNX Runtime time of one member's forward pass at its own input size."""
+    """Median (and min, max) ONNX Runtime time of one member's forward pass at its own input size."""
     det = OnnxDetector(path, threads=threads, layout=layout)
     tensor = np.random.default_rng(0).random((1, 3, det.spec.height, det.spec.width), dtype=np.float32)
-    ms = median_call_ms(lambda: det.session.run(None, {det.input_name: tensor}), repeats)
+    times = call_times_ms(lambda: det.session.run(None, {det.input_name: tensor}), repeats)
     det.close()
     return {"onnx": Path(path).name, "input": [det.spec.height, det.spec.width],
-            "size_bytes": Path(path).stat().st_size, "median_ms": round(ms, 3)}
+            "size_bytes": Path(path).stat().st_size, "median_ms": round(statistics.median(times), 3),
+            "min_ms": round(min(times), 3), "max_ms": round(max(times), 3)}
