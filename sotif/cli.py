@@ -309,6 +309,35 @@ def _add_synth(sub) -> None:
             print(f"frame {fail['frame']} failed: {fail['error']}", file=sys.stderr)
     g.set_defaults(func=generate)
 
+    w = synth.add_parser("sweep", help="the sanitation worker ahead in each posture before an ensemble (default "
+                                       "builtin): the mean of every risk score, the share labelled traffic_cone, "
+                                       "the share warned, as JSON")
+    w.add_argument("--frames", type=int, default=40, help="frames per posture, differing in the surroundings (40)")
+    w.add_argument("--distance", type=float, default=20.0, help="the worker's distance ahead, m (20)")
+    w.add_argument("--seed", type=int, default=7)
+    w.add_argument("--postures", nargs="+", metavar="POSTURE",
+                   help="facing, sideways, back, bending, squatting, sitting (default: all)")
+    add_ensemble_arguments(w)
+
+    def sweep(a):
+        from dataclasses import asdict
+
+        from sotif.config import open_ensemble
+        from sotif.quantify.types import PESOTIF_CLASSES
+        from sotif.synth.world import POSTURES
+        from sotif.training.model_card import posture_sweep
+
+        resolved = resolve_config(a, default_ensemble=SYNTHETIC_WORLD)
+        e, post = resolved.config.ensemble, resolved.config.postprocess
+        # In PeSOTIF's taxonomy unless told otherwise: the one with a traffic_cone and the thresholds' scale.
+        with open_ensemble(resolved, PESOTIF_CLASSES) as ensemble:
+            rows = posture_sweep(ensemble, a.frames, a.seed, a.distance, postures=a.postures or POSTURES)
+            classes = len(ensemble.class_names)
+        _print_json({"ensemble": list(e.models) or e.manifest, "classes": classes, "score": post.score,
+                     "thresholds": list(post.thresholds), "distance_m": a.distance, "frames_per_posture": a.frames,
+                     "seed": a.seed, "postures": [asdict(r) for r in rows]})
+    w.set_defaults(func=sweep)
+
     t = synth.add_parser("train-builtin", help="train, export and document the built-in ensemble (CPU)")
     t.add_argument("--out", help="where the members, ensemble.json and README.md go "
                                  "(default: the package's assets/builtin)")

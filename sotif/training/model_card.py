@@ -8,30 +8,31 @@
   protocol matches to it (IoU ≥ 0.5, own class first, else any class); the means and the AUROC of
   entropy for telling key from non-key objects, over matched objects (misses have no entropy and
   are reported as miss rates).
-- The sanitation-worker posture sweep: the same worker 20 m ahead in each posture, over frames
-  that differ only in the surroundings; mean entropy, the share of frames in which the
-  ensemble's winning label for the worker is traffic_cone, and the share warned (eq 5 level
-  medium or high).
+- The sanitation-worker posture sweep (any ensemble reporting a ``person`` class: ``sotif synth
+  sweep``): the same worker 20 m ahead in each posture, over frames that differ only in the
+  surroundings; the mean of every risk score the objects carry (E_pe, E* = ``sotif``,
+  ``epistemic``, ``confidence``, ``learned`` where a model gives it), the share of frames in which
+  the ensemble's winning label for the worker is traffic_cone (or person), and the share warned
+  (eq 5 level medium or high under the selected score).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from sotif.errors import InputError
 from sotif.evaluation.protocol import auroc
 from sotif.quantify.nms import box_iou
+from sotif.quantify.scores import DEFAULT_SCORE
 from sotif.quantify.types import PESOTIF_CLASSES, EnsembleObjects
 from sotif.synth.camera import Camera
 from sotif.synth.render import Backdrop, render_frame
 from sotif.synth.world import POSTURES, Actor, EgoPose, Road
 
 MATCH_IOU = 0.5
-CONE = PESOTIF_CLASSES.index("traffic_cone")
-PERSON = PESOTIF_CLASSES.index("person")
 
 
 def gt_matches(gt_boxes: np.ndarray, gt_labels: np.ndarray, objects: EnsembleObjects) -> np.ndarray:
@@ -105,7 +106,11 @@ class SweepRow:
     mean_penalized_entropy: float | None
     cone_share: float          # share of frames whose winning label for the worker is traffic_cone
     person_share: float
-    warned: float              # share of frames in which the worker's level (eq 5) is medium or high
+    warned: float              # share of frames in which the worker's level (eq 5, under ``score``) is medium or high
+    score: str = DEFAULT_SCORE   # the risk score the levels follow
+    # Per risk score the objects carry (sotif.quantify.scores), its mean over the frames the worker was
+    # matched in (none where it never was).
+    mean_scores: dict[str, float] = field(default_factory=dict)
 
 
 def posture_sweep(ensemble, frames: int = 40, seed: int = 7, distance: float = 20.0,
@@ -113,10 +118,23 @@ def posture_sweep(ensemble, frames: int = 40, seed: int = 7, distance: float = 2
     """The sanitation worker at ``distance`` m, once per posture per frame, clear weather.
 
     Frame k of every posture shares its surroundings (backdrop, small lateral jitter), so the
-    postures differ in nothing but the worker.
+    postures differ in nothing but the worker. The ensemble's classes are found by name, so any
+    taxonomy with a ``person`` works; one without ``traffic_cone`` never labels the worker a cone.
     """
     if frames < 1:
         raise InputError(f"the posture sweep needs at least one frame per posture, got {frames}")
+    unknown = [p for p in postures if p not in POSTURES]
+    if unknown:
+        raise InputError(f"unknown posture {unknown[0]!r}; expected some of {', '.join(POSTURES)}")
+    if not distance > 0:
+        raise InputError(f"the worker must stand ahead of the camera (distance > 0 m), got {distance}")
+    names = tuple(ensemble.class_names)
+    if "person" not in names:
+        raise InputError(f"the posture sweep needs an ensemble with a person class (its classes: "
+                         f"{', '.join(names[:12])}{', ...' if len(names) > 12 else ''})")
+    person_label = names.index("person")
+    cone_label = names.index("traffic_cone") if "traffic_cone" in names else -1
+    score = ensemble.config.score
     camera = camera or Camera()
     road = Road()
     ego = EgoPose(0.0, road.lane_centre(0), 0.0)
@@ -124,6 +142,7 @@ def posture_sweep(ensemble, frames: int = 40, seed: int = 7, distance: float = 2
     for posture in postures:
         found, cone, person, warned = 0, 0, 0, 0
         ent, pen = [], []
+        scores: dict[str, list[float]] = {}
         for k in range(frames):
             rng = np.random.default_rng([seed, k])
             backdrop = Backdrop.random(rng, road, -20.0, 250.0)
@@ -134,18 +153,23 @@ def posture_sweep(ensemble, frames: int = 40, seed: int = 7, distance: float = 2
             if not labels:
                 continue
             objects = ensemble(image)
-            o = gt_matches(np.array([labels[0].box]), np.array([PERSON]), objects)[0]
+            o = gt_matches(np.array([labels[0].box]), np.array([person_label]), objects)[0]
             if o < 0:
                 continue
             found += 1
             ent.append(float(objects.entropy[o]))
             pen.append(float(objects.penalized_entropy[o]))
+            for name, values in objects.scores.items():
+                scores.setdefault(name, []).append(float(values[o]))
             label = int(objects.labels[o])
-            cone += label == CONE
-            person += label == PERSON
+            cone += label == cone_label
+            person += label == person_label
             warned += int(objects.level[o]) >= 1
-        rows.append(SweepRow(posture, frames, round(found / frames, 4),
-                             round(float(np.mean(ent)), 4) if ent else None,
-                             round(float(np.mean(pen)), 4) if pen else None,
-                             round(cone / frames, 4), round(person / frames, 4), round(warned / frames, 4)))
+        rows.append(SweepRow(posture, frames, round(found / frames, 4), _mean(ent), _mean(pen),
+                             round(cone / frames, 4), round(person / frames, 4), round(warned / frames, 4), score,
+                             {name: _mean(values) for name, values in scores.items()}))
     return rows
+
+
+def _mean(values: Sequence[float]) -> float | None:
+    return round(float(np.mean(values)), 4) if values else None
