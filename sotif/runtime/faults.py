@@ -27,7 +27,7 @@ from sotif.perception.detector import Detector
 from sotif.perception.ensemble import Ensemble
 from sotif.planning.planner import Planner, PlanResult
 from sotif.quantify.types import MemberDetections
-from sotif.sil.faults import KINDS as INTERFACE_KINDS, SPEC_PATTERN, InterfaceFault
+from sotif.sil.faults import KINDS as INTERFACE_KINDS, InterfaceFault, parse_spec, spec_kind
 
 MEMBER_FAULTS = ("member_raise", "member_nan", "member_slow")
 KINDS = MEMBER_FAULTS + ("corrupt_frame", "mpc_failure", "stage_overrun")   # the loop's own
@@ -48,28 +48,20 @@ class Fault:
     @classmethod
     def parse(cls, text: str) -> Fault | InterfaceFault:
         """A fault of the loop's stages, or one at the vehicle interface (an :class:`InterfaceFault`)."""
-        m = SPEC_PATTERN.match(text.strip())
-        if m and m["kind"] in INTERFACE_KINDS:
+        if spec_kind(text) in INTERFACE_KINDS:
             return InterfaceFault.parse(text)
-        if not m or m["kind"] not in KINDS:
-            raise InputError(f"bad fault {text!r}: expected KIND@START[-STOP][:ARG] with KIND one of "
-                             f"{', '.join(KINDS + INTERFACE_KINDS)}")
-        start = int(m["start"])
-        stop = int(m["stop"]) if m["stop"] is not None else start
-        if stop < start:
-            raise InputError(f"bad fault {text!r}: STOP < START")
-        arg = m["arg"]
-        if m["kind"] in MEMBER_FAULTS:
+        kind, start, stop, arg = parse_spec(text, KINDS + INTERFACE_KINDS, "fault", "ARG")
+        if kind in MEMBER_FAULTS:
             if arg is not None and not arg.isdigit():
                 raise InputError(f"bad fault {text!r}: the argument of a member fault is the member index")
-            return cls(m["kind"], start, stop, member=int(arg or 0))
-        if m["kind"] == "stage_overrun":
+            return cls(kind, start, stop, member=int(arg or 0))
+        if kind == "stage_overrun":
             if arg is not None and arg not in STAGES:
                 raise InputError(f"bad fault {text!r}: stage must be one of {', '.join(STAGES)}")
-            return cls(m["kind"], start, stop, stage=arg or "tracking")
+            return cls(kind, start, stop, stage=arg or "tracking")
         if arg is not None:
-            raise InputError(f"bad fault {text!r}: {m['kind']} takes no argument")
-        return cls(m["kind"], start, stop)
+            raise InputError(f"bad fault {text!r}: {kind} takes no argument")
+        return cls(kind, start, stop)
 
 
 class _FaultyMember(Detector):

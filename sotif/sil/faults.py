@@ -33,6 +33,26 @@ DELAY_PERIODS = 1
 SPEC_PATTERN = re.compile(r"^(?P<kind>[a-z_]+)@(?P<start>\d+)(?:-(?P<stop>\d+))?(?::(?P<arg>[a-z0-9_]+))?$")
 
 
+def spec_kind(text: str) -> str | None:
+    """The KIND of a ``KIND@START[-STOP][:ARG]`` spec, or None when it is not one."""
+    m = SPEC_PATTERN.match(text.strip())
+    return m["kind"] if m else None
+
+
+def parse_spec(text: str, kinds: Sequence[str], what: str, arg_name: str) -> tuple[str, int, int, str | None]:
+    """(kind, start, stop, argument) of a fault spec ``KIND@START[-STOP][:ARG]``: the one grammar of
+    the loop's faults and the interface's; the window is inclusive and a lone START is one step."""
+    m = SPEC_PATTERN.match(text.strip())
+    if not m or m["kind"] not in kinds:
+        raise InputError(f"bad {what} {text!r}: expected KIND@START[-STOP][:{arg_name}] with KIND one of "
+                         f"{', '.join(kinds)}")
+    start = int(m["start"])
+    stop = int(m["stop"]) if m["stop"] is not None else start
+    if stop < start:
+        raise InputError(f"bad {what} {text!r}: STOP < START")
+    return m["kind"], start, stop, m["arg"]
+
+
 @dataclass(frozen=True)
 class InterfaceFault:
     kind: str
@@ -45,22 +65,14 @@ class InterfaceFault:
 
     @classmethod
     def parse(cls, text: str) -> InterfaceFault:
-        m = SPEC_PATTERN.match(text.strip())
-        if not m or m["kind"] not in KINDS:
-            raise InputError(f"bad interface fault {text!r}: expected KIND@START[-STOP][:DIRECTION] with KIND one "
-                             f"of {', '.join(KINDS)}")
-        start = int(m["start"])
-        stop = int(m["stop"]) if m["stop"] is not None else start
-        if stop < start:
-            raise InputError(f"bad interface fault {text!r}: STOP < START")
-        arg = m["arg"]
-        if m["kind"] == "plant_kill":
+        kind, start, stop, arg = parse_spec(text, KINDS, "interface fault", "DIRECTION")
+        if kind == "plant_kill":
             if arg is not None or stop != start:
                 raise InputError(f"bad interface fault {text!r}: plant_kill takes one period and no argument")
             return cls("plant_kill", start, stop, "state")
         if arg is not None and arg not in DIRECTIONS:
             raise InputError(f"bad interface fault {text!r}: direction must be one of {', '.join(DIRECTIONS)}")
-        return cls(m["kind"], start, stop, arg or "state")
+        return cls(kind, start, stop, arg or "state")
 
 
 class InterfaceFaults:
