@@ -521,7 +521,11 @@ def _add_replay(sub) -> None:
         from sotif.runtime.report import write_outputs
 
         runs = load_runs(a.log)
-        summary = write_outputs(runs, prepare_out_dir(a.out), title=f"sotif replay: {Path(a.log).name}")
+        out = prepare_out_dir(a.out)
+        summary = write_outputs(runs, out, title=f"sotif replay: {Path(a.log).name}")
+        logged = next((run.info.config for run in runs.values() if run.info.config), None)
+        if logged is not None:   # the run reproduces from the replayed folder as from the original
+            (out / "config.json").write_text(json.dumps(logged, indent=2) + "\n", encoding="utf-8")
         _print_json(summary["runs"])
     p.set_defaults(func=run)
 

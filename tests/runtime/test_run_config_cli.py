@@ -60,6 +60,9 @@ def test_run_reproduces_itself_from_its_config_json(person_model, tmp_path, caps
     assert json.loads((second / "config.json").read_text()) == written
     a, b = (json.loads((d / "summary.json").read_text()) for d in (first, second))
     assert untimed(a) == untimed(b) and a["runs"]["puadm"]["steps"] == 10
+    # A replayed folder carries the logged configuration too.
+    assert main(["replay", str(first / "run.mcap"), "--out", str(tmp_path / "replayed")]) == 0
+    assert json.loads((tmp_path / "replayed" / "config.json").read_text()) == written
     capsys.readouterr()
 
 
