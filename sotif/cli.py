@@ -234,13 +234,13 @@ def _add_evaluate(sub) -> None:
     q.add_argument("--worst", type=int, default=12, help="worst frames drawn in the report")
 
     def pesotif(a):
+        from sotif.evaluation.pesotif import HEADLINE
         from sotif.evaluation.report import write_report
 
         evaluation, out, inputs, _ = _score(a)
         paths = write_report(evaluation, out, worst=a.worst, inputs=inputs)
         m = evaluation.metrics
-        print(" ".join(f"{k}={'null' if m[k] is None else format(m[k], '.4f')}"
-                       for k in ("ACR", "FAR", "CQS", "UQS", "mAP50", "mAP50_95", "AUROC")))
+        print(" ".join(f"{k}={'null' if m[k] is None else format(m[k], '.4f')}" for k in HEADLINE))
         print(f"{m['counts']['frames_scored']} frames scored, {len(m['problems'])} problems -> "
               f"{paths['metrics']}, {paths['html']}")
     q.set_defaults(func=pesotif)

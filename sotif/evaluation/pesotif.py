@@ -58,6 +58,9 @@ def class_mapping(detector_classes: Sequence[str], dataset_classes: Sequence[str
         mapping[sources] = target
     return mapping
 
+# The headline numbers of an evaluation, in the order the report's table and the command print them.
+HEADLINE = (*INDICATORS, "mAP50", "mAP50_95", "AUROC")
+
 
 def pair_detections(ground_truth: GroundTruth, frames: Iterable[FrameDetections], *, detections: str,
                     lenient: bool = False) -> tuple[list[EnsembleObjects | None], list[DatasetProblem]]:

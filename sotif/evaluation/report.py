@@ -22,7 +22,7 @@ import numpy as np
 
 from sotif.data.sources import read_image
 from sotif.errors import InputError
-from sotif.evaluation.pesotif import Evaluation
+from sotif.evaluation.pesotif import HEADLINE, Evaluation
 from sotif.evaluation.protocol import CELLS, CORRECT, GHOST, INDICATORS, MISS, OUTCOME_NAMES
 from sotif.evaluation.risk import score_table
 from sotif.outputs import document as doc, prepare_out_dir
@@ -88,9 +88,8 @@ def _blocks(m: dict[str, Any], title: str, paths: dict[str, Path]) -> list[doc.B
         f"Matching: IoU ≥ {rule['iou_threshold']:g}, {rule['matching']}. "
         f"Misses: {rule['misses']}. Ghosts: {rule['ghosts']}."))
     blocks.append(doc.Heading("Indicators"))
-    keys = [*INDICATORS, "mAP50", "mAP50_95", "AUROC"]
     blocks.append(doc.Table(["indicator", "value", "why null"],
-                            [[k, _fmt(m[k]), m["null_reasons"].get(k, "")] for k in keys]))
+                            [[k, _fmt(m[k]), m["null_reasons"].get(k, "")] for k in HEADLINE]))
     other = m["other_warned_level"]
     blocks.append(doc.Paragraph("With warned = " + ", ".join(other["warned_levels"]) + ": "
                                 + "; ".join(f"{k} {_fmt(other[k])}" for k in INDICATORS) + "."))
