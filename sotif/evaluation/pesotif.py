@@ -43,6 +43,9 @@ from sotif.quantify.scores import DEFAULT_SCORE, SCORE_NAMES, SCORES, risk_score
 from sotif.quantify.types import EnsembleObjects, MemberDetections
 
 METRICS_FORMAT = "sotif-pesotif-metrics/1"
+# The headline numbers of an evaluation, in the order the report's table and the command print them.
+HEADLINE = (*INDICATORS, "mAP50", "mAP50_95", "AUROC")
+
 
 def class_mapping(detector_classes: Sequence[str], dataset_classes: Sequence[str],
                   num_classes: int) -> np.ndarray:
@@ -57,9 +60,6 @@ def class_mapping(detector_classes: Sequence[str], dataset_classes: Sequence[str
     for target, sources in enumerate(ClassMap.by_name(detector_classes, dataset_classes).sources):
         mapping[sources] = target
     return mapping
-
-# The headline numbers of an evaluation, in the order the report's table and the command print them.
-HEADLINE = (*INDICATORS, "mAP50", "mAP50_95", "AUROC")
 
 
 def pair_detections(ground_truth: GroundTruth, frames: Iterable[FrameDetections], *, detections: str,
