@@ -193,6 +193,10 @@ def test_the_readme_example_is_a_valid_config():
     ("[ensemble]\nthreads = 0\n", r"run\.toml: ensemble: threads must be >= 1"),
     ("loop = 3\n", r"run\.toml: loop: expected a table"),
     ("[mpc\n", r"run\.toml: not valid TOML"),
+    ('[plant]\nkind = "hil"\n', r"run\.toml: plant\.kind: expected one of 'model', 'can'"),
+    ('[plant]\nkind = "can"\nbus = "nosuchbus"\nchannel = "x"\n', r"run\.toml: plant: unknown CAN bus type"),
+    ('[plant]\nchannel = "vcan0"\n', r"run\.toml: plant: channel is for the plant over CAN: add --plant can"),
+    ('[plant]\nkind = "can"\nclock = "fast"\n', r"run\.toml: plant\.clock: expected one of"),
 ])
 def test_bad_values_name_the_file_and_the_key(tmp_path, text, message):
     path = tmp_path / "run.toml"

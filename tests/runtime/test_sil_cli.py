@@ -13,7 +13,6 @@ import pytest
 
 from sotif.cli import main
 from sotif.config import Layer, read_config_file, resolve
-from sotif.errors import InputError
 from sotif.runtime.log import load_runs
 from sotif.runtime.plant import PlantSetup
 from sotif.sil import DEFAULT_DBC
@@ -93,19 +92,6 @@ def test_the_plant_section_follows_the_trees_precedence(tmp_path):
                      use_manifest=False)
     assert option.config.plant.clock == "lockstep" and option.origin("plant.clock") == "--clock"
     assert resolve([], use_manifest=False).config.plant == PlantSetup()     # the in-process plant
-
-
-@pytest.mark.parametrize("text,message", [
-    ('[plant]\nkind = "hil"\n', r"run\.toml: plant\.kind: expected one of 'model', 'can'"),
-    ('[plant]\nkind = "can"\nbus = "nosuchbus"\nchannel = "x"\n', r"run\.toml: plant: unknown CAN bus type"),
-    ('[plant]\nchannel = "vcan0"\n', r"run\.toml: plant: channel is for the plant over CAN: add --plant can"),
-    ('[plant]\nkind = "can"\nclock = "fast"\n', r"run\.toml: plant\.clock: expected one of"),
-])
-def test_bad_plant_settings_name_the_file_and_the_key(tmp_path, text, message):
-    path = tmp_path / "run.toml"
-    path.write_text(text)
-    with pytest.raises(InputError, match=message):
-        resolve([Layer(str(path), read_config_file(path))], use_manifest=False)
 
 
 def _dbc_without_the_command(tmp_path) -> str:
