@@ -1,0 +1,36 @@
+import math
+
+import pytest
+
+from sotif.errors import InputError
+from sotif.planning.clearance import ClearanceConfig, required_clearance
+
+
+def test_a_certain_person_gets_the_base_and_an_uncertain_one_the_legal_passing_gap():
+    assert required_clearance("person", "low") == pytest.approx(0.5)
+    assert required_clearance("person", "medium") == pytest.approx(1.0)
+    assert required_clearance("person", 2) == pytest.approx(1.5)
+
+
+def test_an_uncertain_cone_is_held_to_a_persons_clearance():
+    assert required_clearance("traffic_cone", 0) == pytest.approx(0.3)
+    assert required_clearance("traffic_cone", 2) == required_clearance("person", 2)
+
+
+def test_lateral_spread_widens_the_requirement():
+    assert required_clearance("person", 0, sigma_y=0.2) == pytest.approx(0.9)
+    config = ClearanceConfig(sigma_factor=3.0)
+    assert required_clearance("car", 0, sigma_y=0.1, config=config) == pytest.approx(0.6)
+
+
+@pytest.mark.parametrize("sigma", [-0.1, math.nan, math.inf, True, "0.2"])
+def test_a_spread_that_would_drop_the_requirement_is_refused(sigma):
+    with pytest.raises(InputError):
+        required_clearance("person", 0, sigma_y=sigma)
+
+
+@pytest.mark.parametrize("field", ["vulnerable_base", "other_base", "margin_y", "sigma_factor"])
+@pytest.mark.parametrize("value", [-1.0, math.nan])
+def test_bad_parameters_are_refused(field, value):
+    with pytest.raises(InputError):
+        ClearanceConfig(**{field: value})
