@@ -122,24 +122,33 @@ def road_field_roots(y, right_edge, left_edge, config: FieldConfig, m=np):
 @dataclass(frozen=True)
 class Road:
     """A straight road along X of ``lanes`` lanes; the ego lane (index 0, the rightmost) is centred
-    on Y = 0 and the others lie to its left."""
+    on Y = 0 and the others lie to its left. A paved ``shoulder`` (m) lies right of the ego lane:
+    the road's right edge (eq 12) is the shoulder's outer edge, the ego lane's right line is
+    :meth:`lane_line` ``(0)``."""
 
     lane_width: float = 3.5
     lanes: int = 2
+    shoulder: float = 0.0
 
     def __post_init__(self) -> None:
         if not (isinstance(self.lane_width, (int, float)) and math.isfinite(self.lane_width) and self.lane_width > 0):
             raise InputError(f"lane width must be > 0 m, got {self.lane_width!r}")
         if not (isinstance(self.lanes, int) and self.lanes >= 1):
             raise InputError(f"lane count must be a positive integer, got {self.lanes!r}")
+        if not (isinstance(self.shoulder, (int, float)) and math.isfinite(self.shoulder) and self.shoulder >= 0):
+            raise InputError(f"shoulder width must be >= 0 m, got {self.shoulder!r}")
 
     @property
     def right_edge(self) -> float:
-        return -self.lane_width / 2
+        return -self.lane_width / 2 - self.shoulder
 
     @property
     def left_edge(self) -> float:
-        return self.right_edge + self.lanes * self.lane_width
+        return self.lane_line(self.lanes)
+
+    def lane_line(self, index: int) -> float:
+        """Y of lane line ``index``: 0 is the ego lane's right line, ``lanes`` the road's left edge."""
+        return -self.lane_width / 2 + index * self.lane_width
 
     def lane_centre(self, lane: int = 0) -> float:
         return lane * self.lane_width

@@ -34,3 +34,16 @@ def test_a_spread_that_would_drop_the_requirement_is_refused(sigma):
 def test_bad_parameters_are_refused(field, value):
     with pytest.raises(InputError):
         ClearanceConfig(**{field: value})
+
+
+def test_a_shoulder_moves_the_right_edge_but_not_the_lane_lines():
+    from sotif.planning.field import Road
+
+    road = Road(lane_width=3.5, lanes=2, shoulder=1.0)
+    assert road.right_edge == pytest.approx(-2.75)
+    assert road.lane_line(0) == pytest.approx(-1.75)
+    assert road.lane_line(1) == pytest.approx(1.75)
+    assert road.left_edge == pytest.approx(5.25)
+    assert Road().right_edge == pytest.approx(-1.75)
+    with pytest.raises(InputError):
+        Road(shoulder=-0.5)
