@@ -432,10 +432,10 @@ def _add_run(sub) -> None:
         ensemble = open_ensemble(resolved)
         out = prepare_out_dir(a.out)
         write_config(resolved, out)
-        with RunLog(out / "run.mcap") as log:
+        title = f"sotif run: {resolved.config.scenario.name} ({planner})"
+        with RunLog(out / "run.mcap", title=title) as log:
             run_loop(ensemble, options, log, topic_prefix=f"/{planner}")
-        summary = write_outputs(load_runs(out / "run.mcap"), out,
-                                title=f"sotif run: {resolved.config.scenario.name} ({planner})")
+        summary = write_outputs(load_runs(out / "run.mcap"), out, title=title)
         _print_json(summary["runs"])
     p.set_defaults(func=run)
 
@@ -512,17 +512,23 @@ def _add_plant(sub) -> None:
 
 def _add_replay(sub) -> None:
     p = sub.add_parser("replay", help="regenerate the plots, annotated video and report from a run log")
-    p.add_argument("log", help="a run.mcap written by `sotif run` or `sotif demo`")
+    p.add_argument("log", help="a run.mcap written by `sotif run` or `sotif demo`, or the run.partial.mcap "
+                               "a killed run left")
     p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--repair", action="store_true",
+                   help="also write the log's complete messages as OUT/run.mcap, finished and indexed so that "
+                        "any MCAP reader opens it (a killed run's log has no index), with its Foxglove layout")
 
     def run(a):
         from sotif.outputs import prepare_out_dir
-        from sotif.runtime.log import load_runs
+        from sotif.runtime.log import load_runs, log_title, repair_log
         from sotif.runtime.report import write_outputs
 
         runs = load_runs(a.log)
         out = prepare_out_dir(a.out)
-        summary = write_outputs(runs, out, title=f"sotif replay: {Path(a.log).name}")
+        if a.repair:
+            repair_log(a.log, out / "run.mcap")
+        summary = write_outputs(runs, out, title=log_title(a.log) or f"sotif replay: {Path(a.log).name}")
         logged = next((run.info.config for run in runs.values() if run.info.config), None)
         if logged is not None:   # the run reproduces from the replayed folder as from the original
             (out / "config.json").write_text(json.dumps(logged, indent=2) + "\n", encoding="utf-8")

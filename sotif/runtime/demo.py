@@ -24,7 +24,8 @@ def run_demo(out: str | Path, ensemble: Ensemble, *, options: RunOptions | None 
     out = prepare_out_dir(out)
     options = options or RunOptions()
     scenario = options.scenario
-    with RunLog(out / "run.mcap") as log:
+    title = f"sotif: {scenario.title}, closed loop"
+    with RunLog(out / "run.mcap", title=title) as log:
         for planner in planners:
             run_loop(ensemble, RunOptions(**{**options.__dict__, "planner": planner, "progress": progress}),
                      log, topic_prefix=f"/{planner}")
@@ -34,5 +35,5 @@ def run_demo(out: str | Path, ensemble: Ensemble, *, options: RunOptions | None 
                                  options.solver, config=options.mpc)
         case_summaries[str(number)] = summary
         case_figures[str(number)] = out / "cases" / f"case{number}" / summary["figure"]
-    return write_outputs(load_runs(out / "run.mcap"), out, title=f"sotif: {scenario.title}, closed loop",
-                         cases=case_summaries, case_figures=case_figures)
+    return write_outputs(load_runs(out / "run.mcap"), out, title=title, cases=case_summaries,
+                         case_figures=case_figures)

@@ -1,23 +1,41 @@
-"""The run log: every step of a run as JSON messages in an MCAP file (Foxglove-viewable).
+"""The run log: every step of a run as JSON messages in an MCAP file, and what Foxglove draws of it.
 
 The topics, their JSON schemas, the writer and the reader all come from the typed messages of
 :mod:`sotif.scenario.record`: a run's topics are ``PREFIX + Message.TOPIC`` (the prefix names the
 run, e.g. ``/puadm``); a run whose plant is reached over CAN also writes every frame of the vehicle
-interface on ``PREFIX/can/frames`` (:class:`~sotif.scenario.record.CanFrame`). Messages are written
-unchunked and the file is flushed after every step, so a run killed with SIGKILL loses at most the
-step it was writing; :func:`read_log` reads such a truncated file up to its last complete message
-and :func:`load_runs` drops the incomplete step.
+interface on ``PREFIX/can/frames`` (:class:`~sotif.scenario.record.CanFrame`). Beside each step the
+writer puts its Foxglove views (:mod:`sotif.runtime.foxglove`: image annotations, the top-view
+scene, the ego transform, the state log), which the reader leaves alone: a report is rebuilt from
+the typed messages only. Every channel carries its message type's JSON schema, named by its title
+(``sotif.Plan``, ``foxglove.SceneUpdate``, ...).
+
+Crash safety and size: each step's messages form one zstd-compressed MCAP chunk, written and
+flushed when the step ends, so a run killed with SIGKILL loses at most the step it was writing
+(as unchunked messages flushed per step would), while the views' repetitive JSON shrinks several
+fold and every chunk carries a CRC that a reader checks (an unchunked message has none). The
+price: a step is on disk only once it is whole, and a chunk per step compresses less than large
+chunks would. The log is written under a temporary
+name (:func:`partial_path`, ``run.partial.mcap``) and renamed into place when the run ends, so a
+run that fails or is killed leaves the previous complete ``run.mcap`` as it was; :func:`read_log`
+reads a killed run's partial file up to its last complete message, :func:`load_runs` drops the
+incomplete step, and :func:`repair_log` (``sotif replay --repair``) copies it into a well-formed,
+indexed log that any MCAP reader opens. A *finished* log (one that ends in MCAP's magic bytes)
+must read whole: its data section's CRC is checked, and any unreadable record, a message that is
+not JSON or a typed message with missing or mistyped fields is an :class:`~sotif.errors.InputError`
+naming the file, the topic and the time (never a silently shortened report).
 """
 
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 from sotif.errors import InputError
 from sotif.outputs import jsonable
+from sotif.runtime.foxglove import LAYOUT_NAME, VIEW_TYPES, SceneSetup, layout, view_messages
 from sotif.scenario.record import (
     INTERFACE_TYPES,
     MESSAGE_TYPES,
@@ -34,34 +52,56 @@ from sotif.scenario.record import (
 SCHEMAS: dict[str, dict[str, Any]] = {tp.TOPIC: json_schema(tp) for tp in MESSAGE_TYPES}
 # A run whose plant is reached over CAN also writes these.
 INTERFACE_SCHEMAS: dict[str, dict[str, Any]] = {tp.TOPIC: json_schema(tp) for tp in INTERFACE_TYPES}
+# What Foxglove draws of each step (sotif.runtime.foxglove); no report reads them.
+VIEW_SCHEMAS: dict[str, dict[str, Any]] = {tp.TOPIC: json_schema(tp) for tp in VIEW_TYPES}
 # First path segment of every topic a run writes; anything before it is a run's prefix.
-TOPIC_ROOTS = frozenset(topic.strip("/").split("/")[0] for topic in SCHEMAS | INTERFACE_SCHEMAS)
+TOPIC_ROOTS = frozenset(topic.strip("/").split("/")[0] for topic in SCHEMAS | INTERFACE_SCHEMAS | VIEW_SCHEMAS)
 _OBJECT = {"type": "object"}
+_MAGIC = b"\x89MCAP0\r\n"
+_METADATA = "sotif"      # the log's own metadata record: what its report is called
+_CHUNK_BYTES = 16 * 2 ** 20   # above any step's size: a chunk ends only where a step does
+
+
+def partial_path(path: str | Path) -> Path:
+    """Where the log for ``path`` is written until its run ends: ``run.mcap`` → ``run.partial.mcap``."""
+    path = Path(path)
+    return path.with_name(f"{path.stem}.partial{path.suffix}")
 
 
 class RunLog:
-    """Append-only MCAP writer with one JSON-schema channel per topic."""
+    """Append-only MCAP writer with one JSON-schema channel per topic, written to
+    :func:`partial_path` and renamed to ``path`` by :meth:`close`; a run that ends in an exception
+    leaves its log under the partial name (finished, so readable) and ``path`` untouched. Beside the
+    log, :meth:`close` writes a Foxglove layout for its runs (``foxglove_layout.json``). ``title``
+    is what the log's report is called (``sotif replay`` gives it the same title)."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, title: str | None = None):
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
+        self.partial = partial_path(self.path)
         if not self.path.parent.is_dir():
             raise InputError("log folder does not exist", source=str(self.path.parent))
         try:
-            self._file = open(self.path, "wb")
+            self._file = open(self.partial, "wb")
         except OSError as exc:
-            raise InputError(f"cannot write the log ({exc.strerror})", source=str(self.path)) from None
-        self._writer = Writer(self._file, use_chunking=False, compression=CompressionType.NONE,
-                              use_statistics=True, use_summary_offsets=True)
+            raise InputError(f"cannot write the log ({exc.strerror})", source=str(self.partial)) from None
+        # One compressed chunk per step (end_step closes it): see the module docstring.
+        self._writer = Writer(self._file, chunk_size=_CHUNK_BYTES, compression=CompressionType.ZSTD,
+                              use_statistics=True, use_summary_offsets=True, enable_crcs=True,
+                              enable_data_crcs=True)
         self._writer.start(profile="", library="sotif")
+        if title is not None:
+            self._writer.add_metadata(_METADATA, {"title": title})
         self._channels: dict[str, int] = {}
+        self._runs: list[str] = []                  # in the order their info was written
+        self._scenes: dict[str, SceneSetup] = {}    # by prefix
         self._closed = False
 
     def _channel(self, topic: str) -> int:
         if topic not in self._channels:
             key = split_topic(topic)[1]
-            schema = SCHEMAS.get(key) or INTERFACE_SCHEMAS.get(key, _OBJECT)
+            schema = SCHEMAS.get(key) or VIEW_SCHEMAS.get(key) or INTERFACE_SCHEMAS.get(key, _OBJECT)
             schema_id = self._writer.register_schema(
                 name=schema.get("title", topic.strip("/").replace("/", ".")), encoding="jsonschema",
                 data=json.dumps(schema).encode())
@@ -71,20 +111,28 @@ class RunLog:
 
     def write(self, topic: str, t: float, message: dict[str, Any]) -> None:
         """One JSON message; a known topic (after the run prefix) gets its message type's schema."""
+        run, key = split_topic(topic)
+        if key == RunInfo.TOPIC and run not in self._runs:
+            self._runs.append(run)
         stamp = int(round(t * 1e9))
         self._writer.add_message(self._channel(topic), log_time=stamp, publish_time=stamp,
                                  data=json.dumps(message, separators=(",", ":"), default=jsonable).encode())
 
     def write_info(self, prefix: str, info: RunInfo) -> None:
-        self.write(prefix.rstrip("/") + RunInfo.TOPIC, 0.0, to_json(info))
+        prefix = prefix.rstrip("/")
+        self.write(prefix + RunInfo.TOPIC, 0.0, to_json(info))
+        self._scenes[prefix] = SceneSetup.of(split_topic(prefix + RunInfo.TOPIC)[0], info)
 
     def write_step(self, prefix: str, step: Step) -> None:
-        """Every message of ``step`` on the run's topics, then :meth:`end_step`."""
+        """Every message of ``step`` on the run's topics and its Foxglove views, then :meth:`end_step`."""
         prefix = prefix.rstrip("/")
         for name, (tp, many) in STEP_MESSAGES.items():
             value = getattr(step, name)
             for message in (value if many else [] if value is None else [value]):
                 self.write(prefix + tp.TOPIC, step.t, to_json(message))
+        scene = self._scenes.get(prefix) or SceneSetup(split_topic(prefix + RunInfo.TOPIC)[0])
+        for topic, message in view_messages(scene, step):
+            self.write(prefix + topic, step.t, to_json(message))
         self.end_step()
 
     def write_frames(self, prefix: str, t: float, frames: Sequence[CanFrame]) -> None:
@@ -93,20 +141,32 @@ class RunLog:
             self.write(prefix.rstrip("/") + CanFrame.TOPIC, t, to_json(frame))
 
     def end_step(self) -> None:
-        """Push the step to the OS: after this a SIGKILL cannot lose it."""
-        self._file.flush()
+        """Close the step's chunk and push it to the OS: after this a SIGKILL cannot lose it."""
+        self._writer.flush()
+
+    def _finish(self) -> None:
+        self._writer.finish()
+        self._file.close()
+        self._closed = True
 
     def close(self) -> None:
+        """Finish the log, rename it into place and write its Foxglove layout beside it."""
         if not self._closed:
-            self._writer.finish()
-            self._file.close()
-            self._closed = True
+            self._finish()
+            os.replace(self.partial, self.path)
+            if self._runs:
+                target = self.path.parent / LAYOUT_NAME
+                partial_path(target).write_text(json.dumps(layout(self._runs), indent=1) + "\n", encoding="utf-8")
+                os.replace(partial_path(target), target)
 
     def __enter__(self) -> RunLog:
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, *exc) -> None:
+        if exc_type is None:
+            self.close()
+        elif not self._closed:
+            self._finish()   # a failed run's log stays under its partial name; the last good one stays too
 
 
 def split_topic(topic: str) -> tuple[str, str]:
@@ -117,31 +177,80 @@ def split_topic(topic: str) -> tuple[str, str]:
     return parts[0], "/" + "/".join(parts[1:])
 
 
-def read_log(path: str | Path) -> Iterator[tuple[str, float, dict[str, Any]]]:
-    """(topic, time s, message) of every complete message, also of a log cut short by a kill."""
-    from mcap.exceptions import InvalidMagic
-    from mcap.records import Channel, Message
-    from mcap.stream_reader import StreamReader
+def _records(path: Path) -> Iterator[Any]:
+    """Every readable MCAP record of ``path``: a finished log whole (or an InputError), a killed
+    run's up to its first incomplete record."""
+    from mcap.stream_reader import CRCValidationError, StreamReader
 
-    path = Path(path)
     if not path.is_file():
         raise InputError("log not found", source=str(path))
-    channels: dict[int, str] = {}
+    size = path.stat().st_size
     with open(path, "rb") as f:
-        records = StreamReader(f, skip_magic=False).records
+        if f.read(len(_MAGIC)) != _MAGIC:
+            raise InputError("not an MCAP file", source=str(path))
+        f.seek(max(size - len(_MAGIC), 0))
+        finished = size >= 2 * len(_MAGIC) and f.read() == _MAGIC
+        f.seek(0)
+        # No record of a log is larger than the log: a corrupted length fails here, not in memory.
+        records = StreamReader(f, skip_magic=False, validate_crcs=True, record_size_limit=size).records
         while True:
             try:
                 record = next(records)
             except StopIteration:
                 return
-            except InvalidMagic:
-                raise InputError("not an MCAP file", source=str(path)) from None
-            except Exception:  # noqa: BLE001 - a tail cut by a kill surfaces as one of several reader errors
+            except CRCValidationError:   # a chunk or the data section: bytes changed after they were written
+                raise InputError("corrupted log: its data does not match its CRC", source=str(path)) from None
+            except Exception as exc:  # noqa: BLE001 - a tail cut by a kill surfaces as one of several reader errors
+                if finished:
+                    raise InputError(f"corrupted log: unreadable record near byte {f.tell()} "
+                                     f"({type(exc).__name__})", source=str(path)) from None
                 return
-            if isinstance(record, Channel):
-                channels[record.id] = record.topic
-            elif isinstance(record, Message):
-                yield channels[record.channel_id], record.log_time / 1e9, json.loads(record.data)
+            yield record
+
+
+def read_log(path: str | Path) -> Iterator[tuple[str, float, dict[str, Any]]]:
+    """(topic, time s, message) of every complete message, also of a log cut short by a kill."""
+    from mcap.records import Channel, Message
+
+    path = Path(path)
+    channels: dict[int, str] = {}
+    for record in _records(path):
+        if isinstance(record, Channel):
+            channels[record.id] = record.topic
+        elif isinstance(record, Message):
+            if record.channel_id not in channels:
+                raise InputError(f"corrupted log: a message on channel {record.channel_id}, which it never "
+                                 "declared", source=str(path))
+            topic, t = channels[record.channel_id], record.log_time / 1e9
+            try:
+                message = json.loads(record.data)
+            except (ValueError, RecursionError):
+                raise InputError(f"{topic} at t={t:.3f} s: the message is not JSON", source=str(path)) from None
+            yield topic, t, message
+
+
+def log_title(path: str | Path) -> str | None:
+    """What a log's report is called, where its writer said so (:class:`RunLog` ``title``)."""
+    from mcap.records import Metadata
+
+    for record in _records(Path(path)):
+        if isinstance(record, Metadata) and record.name == _METADATA:
+            return record.metadata.get("title")
+    return None
+
+
+def repair_log(source: str | Path, target: str | Path) -> Path:
+    """A well-formed, indexed copy of ``source`` at ``target`` (every complete message, the same
+    topics, schemas and times): what makes a killed run's partial log open in any MCAP reader."""
+    source, target = Path(source), Path(target)
+    if source.resolve() in {target.resolve(), partial_path(target).resolve()}:
+        raise InputError(f"a repaired copy cannot replace the log it is made from: write it elsewhere than {target}",
+                         source=str(source))
+    title = log_title(source)
+    with RunLog(target, title=title) as log:
+        for topic, t, message in read_log(source):
+            log.write(topic, t, message)
+    return log.path
 
 
 _STEP_TOPICS = {tp.TOPIC: (name, tp, many) for name, (tp, many) in STEP_MESSAGES.items()}

@@ -58,6 +58,8 @@ class RangedTrack:
     vy: float
     range_m: float    # ahead of the camera (m)
     lateral_m: float  # left of the camera axis (m)
+    sigma_x: float = 0.0   # standard deviation of x and y, the filter's (m)
+    sigma_y: float = 0.0
 
     @property
     def speed(self) -> float:
@@ -69,7 +71,8 @@ class RangedTrack:
 
     def record(self) -> dict:
         return {"id": self.track.id, "x": round(self.x, 3), "y": round(self.y, 3), "vx": round(self.vx, 3),
-                "vy": round(self.vy, 3), "range": round(self.range_m, 3), "lateral": round(self.lateral_m, 3)}
+                "vy": round(self.vy, 3), "range": round(self.range_m, 3), "lateral": round(self.lateral_m, 3),
+                "sigma_x": round(self.sigma_x, 3), "sigma_y": round(self.sigma_y, 3)}
 
 
 @dataclass
@@ -155,4 +158,5 @@ class Ranger:
             vx, vy = vx * limit / speed, vy * limit / speed
         if speed < c.still_below_mps:
             vx = vy = 0.0
-        return RangedTrack(track, x, y, vx, vy, range_m, lateral_m)
+        return RangedTrack(track, x, y, vx, vy, range_m, lateral_m,
+                           math.sqrt(max(kf.cov[0, 0], 0.0)), math.sqrt(max(kf.cov[1, 1], 0.0)))

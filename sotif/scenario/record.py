@@ -8,12 +8,15 @@ writer and the log reader (:mod:`sotif.runtime.log`) are derived from these defi
 
 Field metadata: ``"json"`` renames a field in the JSON form (``class``, ``from`` are Python
 keywords); ``"schema"`` adds JSON-schema keywords. A field whose default is ``None`` is left out of
-the JSON form while it is ``None``.
+the JSON form while it is ``None``. A dataclass with a ``TITLE`` gives its schema (also where it is
+nested) that title, the name a reader such as Foxglove knows a message type by.
 """
 
 from __future__ import annotations
 
 import base64
+import binascii
+import enum
 import functools
 import numbers
 import types
@@ -67,6 +70,8 @@ def _type_schema(tp) -> JSON:
         return {"type": "object", **({"additionalProperties": values} if values else {})}
     if is_dataclass(tp):
         return _object_schema(tp)
+    if isinstance(tp, type) and issubclass(tp, enum.IntEnum):
+        return {"type": "integer", "oneOf": [{"title": e.name, "const": e.value} for e in tp]}
     return {bool: {"type": "boolean"}, int: {"type": "integer"}, float: {"type": "number"},
             str: {"type": "string"}}.get(tp, {})
 
@@ -74,7 +79,7 @@ def _type_schema(tp) -> JSON:
 def _object_schema(cls) -> JSON:
     hints = _hints(cls)
     fs = fields(cls)
-    return {"type": "object",
+    return {**({"title": cls.TITLE} if hasattr(cls, "TITLE") else {}), "type": "object",
             "properties": {_json_name(f): {**_type_schema(hints[f.name]), **f.metadata.get("schema", {})}
                            for f in fs},
             "required": [_json_name(f) for f in fs if _required(f)]}
@@ -82,7 +87,7 @@ def _object_schema(cls) -> JSON:
 
 def json_schema(cls) -> JSON:
     """The JSON schema of a message type (its title is the type's ``TITLE``)."""
-    return {"title": cls.TITLE, **_object_schema(cls)}
+    return _object_schema(cls)
 
 
 def to_json(message) -> JSON:
@@ -97,6 +102,8 @@ def to_json(message) -> JSON:
 
 
 def _encode(value):
+    if isinstance(value, enum.IntEnum):
+        return int(value)
     if is_dataclass(value):
         return to_json(value)
     if isinstance(value, (list, tuple)):
@@ -143,6 +150,8 @@ def _decode(tp, value):
         if not isinstance(value, (bool, np.bool_)):
             raise TypeError(f"expected true or false, got {value!r}")
         return bool(value)
+    if isinstance(tp, type) and issubclass(tp, enum.IntEnum):
+        return tp(_decode(int, value))
     if tp in (int, float):
         kind = numbers.Integral if tp is int else numbers.Real
         if isinstance(value, (bool, np.bool_)) or not isinstance(value, kind):
@@ -264,6 +273,8 @@ class TrackState:
     range: float
     lateral: float
     score: str = DEFAULT_SCORE      # absent from logs written before sotif had other scores
+    sigma_x: float = 0.0            # standard deviation of x and y, ranging's (m); 0 in older logs
+    sigma_y: float = 0.0
 
 
 @dataclass
@@ -384,8 +395,18 @@ class Truth:
 
 @dataclass
 class Timestamp:
-    sec: int
-    nsec: int
+    """A point in time (Foxglove's ``time``)."""
+
+    TITLE: ClassVar[str] = "time"
+
+    sec: int = field(metadata={"schema": {"minimum": 0}})
+    nsec: int = field(metadata={"schema": {"minimum": 0, "maximum": 999_999_999}})
+
+    @classmethod
+    def of(cls, t: float) -> Timestamp:
+        """``t`` seconds (≥ 0, the log's clock) as whole seconds and nanoseconds."""
+        nanoseconds = int(round(t * 1e9))
+        return cls(nanoseconds // 1_000_000_000, nanoseconds % 1_000_000_000)
 
 
 @dataclass
@@ -400,11 +421,16 @@ class CompressedImage:
     format: str
     data: str = field(metadata={"schema": {"contentEncoding": "base64"}})
 
+    def __post_init__(self) -> None:
+        # A log's image that is not base64 is a malformed message, not a crash of whoever draws it.
+        try:
+            base64.b64decode(self.data, validate=True)
+        except (binascii.Error, TypeError):
+            raise ValueError("image data is not base64") from None
+
     @classmethod
     def from_jpeg(cls, data: bytes, t: float, frame_id: str = "camera") -> CompressedImage:
-        sec = int(t)
-        return cls(Timestamp(sec, int(round((t - sec) * 1e9))), frame_id, "jpeg",
-                   base64.b64encode(data).decode("ascii"))
+        return cls(Timestamp.of(t), frame_id, "jpeg", base64.b64encode(data).decode("ascii"))
 
     @property
     def jpeg(self) -> bytes:

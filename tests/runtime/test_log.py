@@ -12,7 +12,7 @@ def test_round_trip_and_truncated_tail(tmp_path):
             log.write("/vehicle", i * 0.033, {"t": i * 0.033, "X": float(i)})
             log.write("/state", i * 0.033, {"state": "nominal"})
             log.end_step()
-            step_ends.append(path.stat().st_size)
+            step_ends.append(log.partial.stat().st_size)   # written under its partial name until closed
     messages = list(read_log(path))
     assert len(messages) == 100 and messages[-2][2]["X"] == 49.0
     data = path.read_bytes()
