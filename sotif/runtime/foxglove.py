@@ -35,7 +35,7 @@ from sotif.perception.render import LEVEL_COLOURS_BGR, info_lines
 from sotif.planning.clearance import VULNERABLE_CLASSES, required_clearance
 from sotif.planning.field import FieldConfig, Road, field_size
 from sotif.planning.vehicle import VehicleParams
-from sotif.quantify.types import LEVEL_NAMES, PESOTIF_CLASSES, EnsembleObjects
+from sotif.quantify.types import LEVEL_NAMES, PESOTIF_CLASSES, EnsembleObjects, three_sigma_boxes
 from sotif.scenario.record import CompressedImage, Event, Perception, RunInfo, Step, Timestamp, TrackState
 
 MAP_FRAME = "map"
@@ -415,20 +415,21 @@ def image_annotations(perception: Perception, t: float) -> ImageAnnotations:
     objects = EnsembleObjects.from_records(perception.objects, perception.members, perception.class_names,
                                            num_classes=len(perception.class_names))
     stamp = Timestamp.of(t)
+    inner, outer = three_sigma_boxes(objects.boxes, objects.box_std)
     points, texts = [], []
     for i in np.argsort(objects.penalized_entropy, kind="stable"):
         colour = LEVEL_COLOURS[int(objects.level[i])]
-        record = perception.objects[i]
-        points.append(PointsAnnotation(stamp, PointsAnnotationType.LINE_LOOP, _box_points(record["box"]), colour, 2.0))
-        for key in ("outer_box", "inner_box"):
-            points.append(PointsAnnotation(stamp, PointsAnnotationType.LINE_LIST, dashed_box(record[key]), colour, 1.0))
+        box = [round(float(v), 2) for v in objects.boxes[i]]
+        points.append(PointsAnnotation(stamp, PointsAnnotationType.LINE_LOOP, _box_points(box), colour, 2.0))
+        for sigma_box in (outer[i], inner[i]):
+            points.append(PointsAnnotation(stamp, PointsAnnotationType.LINE_LIST, dashed_box(sigma_box), colour, 1.0))
         lines = info_lines(objects, int(i))
-        x1, y1, _, y2 = record["box"]
+        x1, y1, _, y2 = box
         top = y1 - (_FONT_PX + 2) * len(lines)
         top = top if top >= 0 else y2 + 2
         for k, text in enumerate(lines):
-            texts.append(TextAnnotation(stamp, Point2(float(x1), float(top + (_FONT_PX + 2) * (k + 1))), text, _FONT_PX,
-                                        colour, _LABEL_BACKGROUND))
+            texts.append(TextAnnotation(stamp, Point2(x1, top + (_FONT_PX + 2) * (k + 1)), text, _FONT_PX, colour,
+                                        _LABEL_BACKGROUND))
     return ImageAnnotations([], points, texts)
 
 

@@ -190,6 +190,8 @@ def _records(path: Path) -> Iterator[Any]:
             raise InputError("not an MCAP file", source=str(path))
         f.seek(max(size - len(_MAGIC), 0))
         finished = size >= 2 * len(_MAGIC) and f.read() == _MAGIC
+        if finished:
+            _check_summary(f, size, path)
         f.seek(0)
         # No record of a log is larger than the log: a corrupted length fails here, not in memory.
         records = StreamReader(f, skip_magic=False, validate_crcs=True, record_size_limit=size).records
@@ -206,6 +208,22 @@ def _records(path: Path) -> Iterator[Any]:
                                      f"({type(exc).__name__})", source=str(path)) from None
                 return
             yield record
+
+
+def _check_summary(f, size: int, path: Path) -> None:
+    """The summary section of a finished log against its footer's CRC: the reader here streams the
+    data section, but a seeking reader (Foxglove) trusts the summary's indexes and schemas."""
+    import struct
+    import zlib
+
+    footer = size - len(_MAGIC) - 29   # opcode, length, summary start, summary offset start, CRC
+    f.seek(footer)
+    opcode, _, summary_start, _, crc = struct.unpack("<BQQQI", f.read(29))
+    if opcode != 0x02 or summary_start > footer:
+        raise InputError("corrupted log: its footer is unreadable", source=str(path))
+    f.seek(summary_start)
+    if summary_start and crc and zlib.crc32(f.read(footer + 25 - summary_start)) != crc:
+        raise InputError("corrupted log: its summary does not match its CRC", source=str(path))
 
 
 def read_log(path: str | Path) -> Iterator[tuple[str, float, dict[str, Any]]]:

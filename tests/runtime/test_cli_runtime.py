@@ -7,7 +7,7 @@ import time
 import cv2
 import pytest
 
-from sotif.runtime.log import load_runs, read_log
+from sotif.runtime.log import load_runs, partial_path, read_log
 
 
 def sotif(*args, **kwargs):
@@ -19,7 +19,7 @@ def test_sigkill_mid_run_loses_at_most_the_last_step(person_model, tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "sotif", "run", "--models", str(person_model), str(person_model),
                              "--out", str(out), "--quiet", "--duration", "20"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    log = out / "run.mcap"
+    log = partial_path(out / "run.mcap")   # a run's log keeps its partial name until the run ends
     deadline = time.time() + 120
     try:
         while time.time() < deadline:

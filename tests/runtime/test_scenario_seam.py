@@ -9,7 +9,7 @@ import pytest
 
 from sotif.cli import main
 from sotif.errors import InputError
-from sotif.runtime.log import SCHEMAS, load_runs, read_log, split_topic
+from sotif.runtime.log import SCHEMAS, VIEW_SCHEMAS, load_runs, read_log, split_topic
 from sotif.runtime.report import run_summary
 from sotif.scenario.base import LaneScenario, ScriptedCase
 from sotif.scenario.experiment import run_experiment
@@ -103,7 +103,7 @@ def test_run_puts_the_ensemble_in_the_loop_and_the_report_reads_it(tmp_path):
     assert "worker_entropy_by_posture" not in summary
     html = (out / "report.html").read_text()
     assert "The cone&#x27;s SOTIF entropy" in html and "worker" not in html
-    assert {split_topic(topic)[1] for topic, _, _ in read_log(out / "run.mcap")} == set(SCHEMAS)
+    assert {split_topic(topic)[1] for topic, _, _ in read_log(out / "run.mcap")} == set(SCHEMAS) | set(VIEW_SCHEMAS)
     assert main(["replay", str(out / "run.mcap"), "--out", str(tmp_path / "replayed")]) == 0
     replayed = json.loads((tmp_path / "replayed" / "summary.json").read_text())["runs"]["puadm"]
     assert replayed == summary
