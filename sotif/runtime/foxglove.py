@@ -391,7 +391,7 @@ _VEHICLES = ("car", "bus", "truck", "train")
 
 
 def _box_points(box: Sequence[float]) -> list[Point2]:
-    x1, y1, x2, y2 = (float(v) for v in box)
+    x1, y1, x2, y2 = (round(float(v), 1) for v in box)
     return [Point2(x1, y1), Point2(x2, y1), Point2(x2, y2), Point2(x1, y2)]
 
 
@@ -401,11 +401,10 @@ def dashed_box(box: Sequence[float], dash: float = _DASH_PX) -> list[Point2]:
     out = []
     for a, b in zip(corners, corners[1:] + corners[:1]):
         length = math.hypot(b.x - a.x, b.y - a.y)
-        for start in np.arange(0.0, length, 2 * dash):
-            end = min(start + dash, length)
-            for s in (start, end):
+        for k in range(math.ceil(length / (2 * dash))):
+            for s in (2 * dash * k, min(2 * dash * k + dash, length)):
                 f = s / length
-                out.append(Point2(round(a.x + (b.x - a.x) * f, 2), round(a.y + (b.y - a.y) * f, 2)))
+                out.append(Point2(round(a.x + (b.x - a.x) * f, 1), round(a.y + (b.y - a.y) * f, 1)))
     return out
 
 
@@ -419,12 +418,12 @@ def image_annotations(perception: Perception, t: float) -> ImageAnnotations:
     points, texts = [], []
     for i in np.argsort(objects.penalized_entropy, kind="stable"):
         colour = LEVEL_COLOURS[int(objects.level[i])]
-        box = [round(float(v), 2) for v in objects.boxes[i]]
+        box = [float(v) for v in objects.boxes[i]]
         points.append(PointsAnnotation(stamp, PointsAnnotationType.LINE_LOOP, _box_points(box), colour, 2.0))
         for sigma_box in (outer[i], inner[i]):
             points.append(PointsAnnotation(stamp, PointsAnnotationType.LINE_LIST, dashed_box(sigma_box), colour, 1.0))
         lines = info_lines(objects, int(i))
-        x1, y1, _, y2 = box
+        x1, y1, _, y2 = (round(v, 1) for v in box)
         top = y1 - (_FONT_PX + 2) * len(lines)
         top = top if top >= 0 else y2 + 2
         for k, text in enumerate(lines):
@@ -443,8 +442,8 @@ def _line(kind: LineType, xy: Sequence[tuple[float, float]], colour: Color, thic
     return LinePrimitive(kind, Pose(), thickness, False, [Point3(round(x, 3), round(y, 3)) for x, y in xy], colour)
 
 
-def _ellipse(x: float, y: float, half_length: float, half_width: float, n: int = 24) -> list[tuple[float, float]]:
-    angles = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
+def _ellipse(x: float, y: float, half_length: float, half_width: float, n: int = 16) -> list[tuple[float, float]]:
+    angles = [2 * math.pi * k / n for k in range(n)]
     return [(x + half_length * math.cos(a), y + half_width * math.sin(a)) for a in angles]
 
 
@@ -459,16 +458,17 @@ def _text(x: float, y: float, z: float, text: str, colour: Color) -> TextPrimiti
 
 def _road(setup: SceneSetup, t: float, ego_x: float) -> SceneEntity:
     road = setup.road
-    x0, x1 = ego_x - _BEHIND_M, ego_x + _AHEAD_M
+    x0, x1 = float(ego_x) - _BEHIND_M, float(ego_x) + _AHEAD_M
     surface = [(x0, road.right_edge), (x1, road.right_edge), (x1, road.left_edge),
                (x0, road.right_edge), (x1, road.left_edge), (x0, road.left_edge)]
     white = Color(1.0, 1.0, 1.0)
     lines = [_line(LineType.LINE_STRIP, [(x0, y), (x1, y)], white, 0.15) for y in (road.right_edge, road.left_edge)]
     if road.shoulder > 0:   # the ego lane's right line, between the lane and its shoulder
         lines.append(_line(LineType.LINE_STRIP, [(x0, road.lane_line(0)), (x1, road.lane_line(0))], white, 0.12))
-    start = math.floor(x0 / (_LANE_DASH_M + _LANE_GAP_M)) * (_LANE_DASH_M + _LANE_GAP_M)
-    dashes = [(x, y) for i in range(1, road.lanes) for y in [road.lane_line(i)]
-              for a in np.arange(start, x1, _LANE_DASH_M + _LANE_GAP_M) for x in (a, a + _LANE_DASH_M)]
+    period = _LANE_DASH_M + _LANE_GAP_M
+    first = math.floor(x0 / period)   # dashes fixed on the road, not moving with the ego vehicle
+    dashes = [(x, road.lane_line(i)) for i in range(1, road.lanes)
+              for k in range(first, math.ceil(x1 / period)) for x in (k * period, k * period + _LANE_DASH_M)]
     if dashes:
         lines.append(_line(LineType.LINE_LIST, dashes, white, 0.12))
     grey = Color(0.25, 0.25, 0.27)

@@ -93,6 +93,7 @@ class RunLog:
         self._writer.start(profile="", library="sotif")
         if title is not None:
             self._writer.add_metadata(_METADATA, {"title": title})
+        self._file.flush()   # from here on the partial log reads as an MCAP file, if an empty one
         self._channels: dict[str, int] = {}
         self._runs: list[str] = []                  # in the order their info was written
         self._scenes: dict[str, SceneSetup] = {}    # by prefix
@@ -186,7 +187,10 @@ def _records(path: Path) -> Iterator[Any]:
         raise InputError("log not found", source=str(path))
     size = path.stat().st_size
     with open(path, "rb") as f:
-        if f.read(len(_MAGIC)) != _MAGIC:
+        head = f.read(len(_MAGIC))
+        if head != _MAGIC:
+            if _MAGIC.startswith(head):
+                return   # a run killed before its log's header reached the disk: no records
             raise InputError("not an MCAP file", source=str(path))
         f.seek(max(size - len(_MAGIC), 0))
         finished = size >= 2 * len(_MAGIC) and f.read() == _MAGIC

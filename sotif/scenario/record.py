@@ -90,26 +90,38 @@ def json_schema(cls) -> JSON:
     return _object_schema(cls)
 
 
+@functools.cache
+def _json_fields(cls) -> tuple[tuple[str, str, bool], ...]:
+    """(attribute, JSON name, left out while None) of each field: to_json runs per message."""
+    return tuple((f.name, _json_name(f), f.default is None) for f in fields(cls))
+
+
 def to_json(message) -> JSON:
     """A message as plain JSON values."""
     out = {}
-    for f in fields(message):
-        value = getattr(message, f.name)
-        if value is None and f.default is None:
+    for name, json_name, optional in _json_fields(type(message)):
+        value = getattr(message, name)
+        if value is None and optional:
             continue
-        out[_json_name(f)] = _encode(value)
+        out[json_name] = _encode(value)
     return out
 
 
+_PLAIN = (float, int, str, bool, type(None))
+
+
 def _encode(value):
-    if isinstance(value, enum.IntEnum):
-        return int(value)
-    if is_dataclass(value):
+    kind = type(value)
+    if kind in _PLAIN:
+        return value
+    if hasattr(kind, "__dataclass_fields__"):
         return to_json(value)
     if isinstance(value, (list, tuple)):
         return [_encode(v) for v in value]
     if isinstance(value, dict):
         return {k: _encode(v) for k, v in value.items()}
+    if isinstance(value, enum.IntEnum):
+        return int(value)
     return value
 
 

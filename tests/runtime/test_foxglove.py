@@ -349,3 +349,7 @@ def test_a_killed_logs_cut_tail_is_dropped_not_an_error(tmp_path):
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(path.read_bytes()[:-40])     # no footer left: a run killed while finishing
     assert [topic for topic, _, _ in read_log(cut)][:3] == ["/puadm/run", "/puadm/plan", "/puadm/vehicle"]
+    cut.write_bytes(path.read_bytes()[:5])       # killed before its header was whole
+    assert list(read_log(cut)) == []
+    with pytest.raises(InputError, match="no complete loop step"):
+        load_runs(cut)
