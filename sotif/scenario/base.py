@@ -124,10 +124,18 @@ class Scenario(Protocol):
         """Tables the run report adds, from the runs' summaries (by run name)."""
 
 
+def on_road(actor: ActorState, road: Road) -> bool:
+    """Whether any of the actor's body lies between the road's edges (the shoulder included)."""
+    return road.right_edge < actor.y + actor.radius and actor.y - actor.radius < road.left_edge
+
+
 class ScriptedPerception:
-    """The perception stream of a scripted case: every key actor at its true position with the
-    class and level ``label`` gives, until it is behind the ego vehicle's rear end (a forward
-    sensor with a tracker that holds the object while it is alongside)."""
+    """The perception stream of a scripted case: every key actor at its true position and motion
+    with the class and level ``label`` gives, and every other actor on the road (traffic, such as
+    a car in the adjacent lane) as what it is, with certainty (level 0); each until it is behind
+    the ego vehicle's rear end (a forward sensor with a tracker that holds the object while it is
+    alongside). Actors off the road (the shoulder cones beyond its edge) are left out, as the
+    paper's scripted cases have only the worker."""
 
     def __init__(self, scenario: Scenario, label: Label, vehicle: VehicleParams | None = None):
         self.scenario = scenario
@@ -136,10 +144,11 @@ class ScriptedPerception:
 
     def __call__(self, t: float, ego_state) -> list[PlanningObject]:
         out = []
+        road = self.scenario.road
         for actor in self.scenario.actors(t):
-            if not actor.key or actor.x + actor.radius < ego_state[IX] - self._rear:
+            if actor.x + actor.radius < ego_state[IX] - self._rear or not (actor.key or on_road(actor, road)):
                 continue
-            cls, level = self.label(t, actor)
+            cls, level = self.label(t, actor) if actor.key else (actor.cls, 0)
             out.append(PlanningObject(cls, actor.x, actor.y, actor.heading, actor.speed, level, track_id=actor.ident))
         return out
 
@@ -149,15 +158,19 @@ class LaneScenario:
     """Base of a scenario on the synthetic straight road: a frozen dataclass of its parameters.
 
     A subclass adds its parameters as fields (it needs ``ego_speed``, ``lane_width``, ``dt`` and
-    ``duration``), sets ``name`` and ``title`` and implements :meth:`actors`, :attr:`case_numbers` and
+    ``duration``; ``shoulder``, the paved shoulder's width right of the ego lane, is this base's),
+    sets ``name`` and ``title`` and implements :meth:`actors`, :attr:`case_numbers` and
     :meth:`scripted_case`; it may extend :meth:`__post_init__` (calling this one first) with its own
     checks. Every ``float`` field must be a finite number.
     """
 
     name: ClassVar[str] = ""
     title: ClassVar[str] = ""
-    parameter_help: ClassVar[dict[str, str]] = {}
+    parameter_help: ClassVar[dict[str, str]] = {"shoulder": "paved shoulder right of the ego lane, m"}
+    parameter_choices: ClassVar[dict[str, tuple[str, ...]]] = {}   # a text parameter's allowed values
     lanes: ClassVar[int] = 2             # the ego vehicle drives in the rightmost
+
+    shoulder: float = 0.0                # m; the road's right edge (eq 12) is the shoulder's outer edge
 
     def __post_init__(self) -> None:
         hints = typing.get_type_hints(type(self))
@@ -170,6 +183,8 @@ class LaneScenario:
             object.__setattr__(self, f.name, float(value))
         if self.ego_speed < 0:
             raise InputError(f"ego speed must be >= 0 m/s, got {self.ego_speed}")
+        if self.shoulder < 0:
+            raise InputError(f"shoulder must be >= 0 m, got {self.shoulder}")
         if self.lane_width <= 0:
             raise InputError(f"lane width must be > 0 m, got {self.lane_width}")
         for name in ("dt", "duration"):
@@ -206,7 +221,7 @@ class LaneScenario:
     # ------------------------------------------------------------------------------- planning
     @property
     def road(self) -> Road:
-        return Road(lane_width=self.lane_width, lanes=self.lanes)
+        return Road(lane_width=self.lane_width, lanes=self.lanes, shoulder=self.shoulder)
 
     @property
     def steps(self) -> int:

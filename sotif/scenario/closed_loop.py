@@ -49,6 +49,6 @@ def run_case(scenario: Scenario, case: int, planners: Sequence[str] = PLANNERS, 
                                target_speed=scenario.ego_speed, time_budget_s=time_budget_s)
         planner.prepare((0, 1))
         source = ScriptedPerception(scenario, scripted.label, problem.model.params)
-        info = RunInfo(name, planner.solver.name, scenario.dt, scenario.name, scenario.params())
+        info = RunInfo(name, planner.solver.name, scenario.dt, scenario.name, scenario.params(), case=scripted.number)
         records[name] = simulate(planner, plant, source, scenario.initial_state(), scenario.steps, info)
     return records

@@ -429,6 +429,7 @@ class RunInfo:
     class_names: list[str] = field(default_factory=list)
     faults: list[dict[str, Any]] = field(default_factory=list)   # injected
     config: dict[str, Any] | None = None   # the run's whole configuration, to reproduce it from the log
+    case: int | None = None          # the scenario's scripted case whose perception stream it ran on
 
 
 @dataclass(kw_only=True)

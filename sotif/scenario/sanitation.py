@@ -1,10 +1,17 @@
 """The sanitation-worker scenario of Section V.B, its four perception cases (Fig. 9) and its world.
 
-A straight two-lane road (the ego vehicle in the right lane, centred on Y = 0, Y to the left), the
-ego vehicle at 15 m/s, a sanitation worker ``x0`` = 30 m ahead and ``y0`` = 1 m to the right of
-the lane centre, walking forward at 1 m/s; Δt = 0.033 s (Table II). The perception input is
-scripted per case; class switches happen at a fixed time, when the nominal (constant-speed) ego
-vehicle would be ``switch_gap_m`` behind the worker, so both planners get the same stream.
+A straight two-lane road (the ego vehicle in the right lane, centred on Y = 0, Y to the left; the
+adjacent lane left of it; a paved ``shoulder`` right of it, 0 m by default), the ego vehicle at
+15 m/s, a sanitation worker ``x0`` = 30 m ahead and ``y0`` = 1 m to the right of the lane centre,
+walking forward at 1 m/s; Δt = 0.033 s (Table II). The perception input is scripted per case;
+class switches happen at a fixed time, when the nominal (constant-speed) ego vehicle would be
+``switch_gap_m`` behind the worker, so both planners get the same stream.
+
+Beyond Table II's point (issue #11, the scenario space): from ``step_in_at`` the worker steps
+sideways at ``worker_lateral_speed`` towards ``worker_stop_y`` (the lane centre by default) and
+stays there, the paper's motivating hazard of a person moving into the lane; and a car may drive
+in the adjacent lane (``adjacent``: ``same`` direction as the ego vehicle or ``oncoming``), at
+``adjacent_speed``, starting ``adjacent_gap`` ahead of the worker's start ``x0``.
 
 Rendered, the worker changes posture on a script (upright with the back to the vehicle, then
 bending and squatting over the work, as the tester did in the paper's videos), which is what makes
@@ -14,6 +21,7 @@ edge make "traffic cone" a plausible label.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import ClassVar
@@ -25,9 +33,11 @@ from sotif.planning.vehicle import VehicleParams
 from sotif.scenario.base import LaneScenario, ReportTable, ScriptedCase
 from sotif.scenario.record import ActorState, RunRecord
 from sotif.scenario.summary import entropy_by_posture
-from sotif.synth.world import CONE_SIZE, POSTURES
+from sotif.synth.world import CONE_SIZE, POSTURES, VEHICLE_SIZE
 
 WORKER = 1                      # the worker's actor ident
+ADJACENT = 2                    # the adjacent vehicle's actor ident
+ADJACENT_MODES = ("none", "same", "oncoming")
 FIRST_SHOULDER_CONE = 10        # the first shoulder cone's ident
 
 # (start time s, posture)
@@ -46,7 +56,15 @@ class SanitationScenario(LaneScenario):
         "ego_speed": "ego speed and MPC reference speed, m/s", "x0": "worker ahead of the ego vehicle at t = 0, m",
         "y0": "worker to the right of the lane centre, m", "worker_speed": "worker walking speed along the road, m/s",
         "lane_width": "lane width, m", "dt": "time step, s", "duration": "simulated time, s",
-        "worker_radius": "worker's body radius for clearance and collision, m"}
+        "worker_radius": "worker's body radius for clearance and collision, m",
+        "worker_lateral_speed": "worker's sideways speed towards worker_stop_y from step_in_at, m/s",
+        "step_in_at": "when the worker starts stepping sideways, s", "worker_stop_y":
+        "where the sideways step ends, to the right of the lane centre like y0 (on the road), m",
+        "adjacent": "a car in the adjacent lane: none, same (direction as the ego) or oncoming",
+        "adjacent_speed": "the adjacent car's speed, m/s", "adjacent_gap":
+        "where the adjacent car starts, ahead of the worker's start x0 (negative: behind it), m",
+        **LaneScenario.parameter_help}
+    parameter_choices: ClassVar[dict[str, tuple[str, ...]]] = {"adjacent": ADJACENT_MODES}
 
     ego_speed: float = 15.0        # v_e, m/s (also the MPC's reference speed)
     x0: float = 30.0               # worker ahead of the ego CG at t = 0, m
@@ -58,6 +76,12 @@ class SanitationScenario(LaneScenario):
     worker_radius: float = 0.3     # body radius for clearance and collision, m
     postures: tuple[tuple[float, str], ...] = DEFAULT_POSTURES   # the rendered worker's script
     shoulder_cones: bool = True
+    worker_lateral_speed: float = 0.0   # m/s, sideways towards worker_stop_y (0: Table II's straight walk)
+    step_in_at: float = 0.0        # s, when the sideways step starts
+    worker_stop_y: float = 0.0     # m right of the lane centre (like y0) where it ends: the centre
+    adjacent: str = "none"         # a car in the adjacent lane: "none", "same" or "oncoming"
+    adjacent_speed: float = 15.0   # m/s
+    adjacent_gap: float = 30.0     # m from the worker's x0 to the car's start along X (> 0: ahead)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -85,10 +109,42 @@ class SanitationScenario(LaneScenario):
             if posture not in POSTURES:
                 raise InputError(f"unknown posture {posture!r}; expected one of {', '.join(POSTURES)}")
         object.__setattr__(self, "postures", postures)
+        for name in ("worker_lateral_speed", "adjacent_speed"):
+            if getattr(self, name) < 0:
+                raise InputError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.step_in_at < 0:
+            raise InputError(f"step_in_at must be >= 0 s (the run starts at 0), got {self.step_in_at}")
+        road = self.road
+        if not road.right_edge + self.worker_radius <= -self.worker_stop_y <= road.left_edge - self.worker_radius:
+            raise InputError(f"worker_stop_y {self.worker_stop_y} m puts the worker off the road (the body must "
+                             f"lie between {-road.right_edge:g} m right and {road.left_edge:g} m left of the "
+                             "lane centre)")
+        if self.adjacent not in ADJACENT_MODES:
+            raise InputError(f"unknown adjacent mode {self.adjacent!r} (expected one of {', '.join(ADJACENT_MODES)})")
 
     def worker_position(self, t) -> tuple[np.ndarray, np.ndarray]:
+        """The worker's (X, Y) at ``t``: walking along the road, and from ``step_in_at`` stepping
+        sideways towards ``worker_stop_y`` until it is reached."""
         t = np.asarray(t, dtype=float)
-        return self.x0 + self.worker_speed * t, np.full(t.shape, -self.y0)
+        start, stop = -self.y0, -self.worker_stop_y
+        stepped = np.minimum(self.worker_lateral_speed * np.maximum(t - self.step_in_at, 0.0), abs(stop - start))
+        return self.x0 + self.worker_speed * t, start + math.copysign(1.0, stop - start) * stepped
+
+    def worker_velocity(self, t: float) -> tuple[float, float]:
+        """The worker's (dX/dt, dY/dt) at ``t``."""
+        start, stop = -self.y0, -self.worker_stop_y
+        stepping = (self.worker_lateral_speed > 0 and t >= self.step_in_at
+                    and self.worker_lateral_speed * (t - self.step_in_at) < abs(stop - start))
+        return self.worker_speed, math.copysign(self.worker_lateral_speed, stop - start) if stepping else 0.0
+
+    def adjacent_vehicle(self, t: float) -> ActorState | None:
+        """The car in the adjacent lane at ``t`` (on its lane centre), None without one."""
+        if self.adjacent == "none":
+            return None
+        heading = 0.0 if self.adjacent == "same" else math.pi
+        x = self.x0 + self.adjacent_gap + math.cos(heading) * self.adjacent_speed * t
+        return ActorState(ADJACENT, "car", x, self.road.lane_centre(1), heading=heading, speed=self.adjacent_speed,
+                          radius=VEHICLE_SIZE["car"][1] / 2, name="adjacent vehicle")
 
     def time_at_gap(self, gap: float) -> float:
         """When the nominal ego vehicle (at ``ego_speed``) is ``gap`` metres behind the worker."""
@@ -103,9 +159,13 @@ class SanitationScenario(LaneScenario):
 
     def actors(self, t: float) -> list[ActorState]:
         wx, wy = self.worker_position(t)
-        actors = [ActorState(WORKER, "person", float(wx), float(wy), speed=self.worker_speed,
-                             radius=self.worker_radius, key=True, name="sanitation worker",
-                             posture=self.posture_at(t), look="sanitation")]
+        vx, vy = self.worker_velocity(t)
+        actors = [ActorState(WORKER, "person", float(wx), float(wy), heading=math.atan2(vy, vx) if vx or vy else 0.0,
+                             speed=math.hypot(vx, vy), radius=self.worker_radius, key=True,
+                             name="sanitation worker", posture=self.posture_at(t), look="sanitation")]
+        adjacent = self.adjacent_vehicle(t)
+        if adjacent is not None:
+            actors.append(adjacent)
         if self.shoulder_cones:
             y = self.road.right_edge - SHOULDER_CONE_OUTSIDE_M
             actors += [ActorState(FIRST_SHOULDER_CONE + i, "traffic_cone", x, y, radius=CONE_SIZE[0] / 2)

@@ -1,19 +1,34 @@
-"""How a run is summarised, for any scenario: clearance to its key actors, and which track
-perception kept on an actor (and how uncertain it was) step by step."""
+"""How a run is summarised, for any scenario: the outcome measures about its key actors (passed or
+stopped, clearance against d_req, lane departure, collision), and which track perception kept on an
+actor (and how uncertain it was) step by step."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from sotif.planning.vehicle import IX, IY, VehicleParams
+from sotif.planning.clearance import required_clearance
+from sotif.planning.vehicle import IU, VehicleParams
 from sotif.quantify.nms import box_iou
 from sotif.scenario.geometry import ego_pose, to_ego
-from sotif.scenario.record import RunRecord, Step, TrackState
+from sotif.scenario.record import ActorState, RunRecord, Step, TrackState
+from sotif.synth.world import VEHICLE_SIZE
 
-EVASION_THRESHOLD_M = 0.1   # lateral offset from the lane centre that counts as evading
-TRACK_MATCH_IOU = 0.2       # a track closer to an actor's rendered box than this is not on it
+EVASION_THRESHOLD_M = 0.1    # lateral offset from the lane centre that counts as evading
+TRACK_MATCH_IOU = 0.2        # a track closer to an actor's rendered box than this is not on it
+STANDSTILL_MPS = 0.1         # the ego vehicle stands when slower than this
+# The MPC keeps d_req through a heavily weighted slack, not exactly, and the plant is not the
+# model it plans on: a gap short of d_req by less than this still meets it.
+CLEARANCE_TOLERANCE_M = 0.005
+# A vehicle in the adjacent lane occupies it for the ego vehicle while their centres are closer
+# along the road than this, or than the distance they close in OCCUPIED_TIME_GAP_S.
+OCCUPIED_DISTANCE_M = 10.0
+OCCUPIED_TIME_GAP_S = 3.0
+
+# What perception reported about a key actor at step k: (class name, eq 5 level), None if nothing.
+Reading = Callable[[int, ActorState], "tuple[str, int] | None"]
 
 
 def _quantile(values: np.ndarray, q: float) -> float | None:
@@ -24,47 +39,159 @@ def _round(value, ndigits: int = 4) -> float | None:
     return None if value is None else round(float(value), ndigits)
 
 
-def clearance_summary(record: RunRecord, scenario, vehicle: VehicleParams | None = None) -> dict[str, Any]:
-    """The per-planner numbers of ``summary.json`` (distances in m, times in s and ms), over the
-    scenario's key actors.
+def reported_reading(record: RunRecord, scenario) -> Reading | None:
+    """What perception told the planner about a key actor: the track on it (the latest one up to
+    step k) in a run with perception in the loop, the scripted case's label in a scripted run,
+    None when the record says neither."""
+    if record.has_perception:
+        def tracked(k: int, actor: ActorState) -> tuple[str, int] | None:
+            for step in reversed(record.steps[:k + 1]):
+                track = track_on(step, actor.ident)
+                if track is not None:
+                    return track.class_name, track.level
+            return None
+        return tracked
+    if record.info.case is not None:
+        label = scenario.scripted_case(record.info.case).label
+        t = record.t
+        return lambda k, actor: label(float(t[k]), actor)
+    return None
 
-    ``min_distance_m`` is between the ego body (a rectangle) and an actor's body (a disc), 0 on
-    contact; ``min_lateral_clearance_m`` is the lateral gap between the two bodies while they
-    overlap along the road (negative: they overlap laterally too), null if they never do;
-    ``evasion_onset_s`` is when the lateral offset first exceeds 0.1 m, null if it never does;
-    ``pass_time_s`` when the ego CG first draws level with a key actor.
+
+def _rectangles_overlap(a, b) -> np.ndarray:
+    """Whether oriented rectangles ``(x, y, heading, half_length, half_width)`` (arrays broadcast)
+    overlap: the separating-axis test on both rectangles' axes."""
+    def axes(heading):
+        return (np.cos(heading), np.sin(heading)), (-np.sin(heading), np.cos(heading))
+
+    def reach(rect, nx, ny):   # the rectangle's half extent along the direction (nx, ny)
+        (ux, uy), (vx, vy) = axes(rect[2])
+        return rect[3] * np.abs(ux * nx + uy * ny) + rect[4] * np.abs(vx * nx + vy * ny)
+
+    dx, dy = np.subtract(b[0], a[0]), np.subtract(b[1], a[1])
+    overlap = np.ones(np.broadcast(dx, dy).shape, dtype=bool)
+    for nx, ny in axes(a[2]) + axes(b[2]):
+        overlap &= np.abs(dx * nx + dy * ny) <= reach(a, nx, ny) + reach(b, nx, ny)
+    return overlap
+
+
+def _contact(everyone: list[list[ActorState]], X, Y, phi, half_l: float, half_w: float) -> bool:
+    """Whether the ego body at the poses touches any actor's at the same step: a vehicle is its
+    rectangle, anything else its disc."""
+    trails: dict[int, list[tuple[int, ActorState]]] = {}
+    for k, row in enumerate(everyone):
+        for actor in row:
+            trails.setdefault(actor.ident, []).append((k, actor))
+    for trail in trails.values():
+        k = np.array([step for step, _ in trail])
+        x, y, heading, radius = (np.array([getattr(a, name) for _, a in trail])
+                                 for name in ("x", "y", "heading", "radius"))
+        cls = trail[0][1].cls
+        if cls in VEHICLE_SIZE:
+            length, width, _ = VEHICLE_SIZE[cls]
+            touching = _rectangles_overlap((X[k], Y[k], phi[k], half_l, half_w), (x, y, heading, length / 2, width / 2))
+        else:
+            along, across = to_ego(x, y, X[k], Y[k], phi[k])
+            touching = np.hypot(np.maximum(np.abs(along) - half_l, 0.0),
+                                np.maximum(np.abs(across) - half_w, 0.0)) < radius
+        if touching.any():
+            return True
+    return False
+
+
+def clearance_summary(record: RunRecord, scenario, vehicle: VehicleParams | None = None) -> dict[str, Any]:
+    """The per-planner numbers of ``summary.json`` (distances in m, speeds in m/s, times in s and
+    ms), over the scenario's key actors (the README's "Outcome measures" defines each).
+
+    The ego body is a rectangle, an actor's a disc (a vehicle's its rectangle, for contact);
+    "alongside" means the two bodies overlap along the ego's axis; the pass is the first step at
+    which the ego CG draws level with a key actor.
     """
     vehicle = vehicle or VehicleParams()
     half_l, half_w = vehicle.length / 2, vehicle.width / 2
+    road = scenario.road
     t, states = record.t, record.states
-    keys = [sorted((a for a in scenario.actors(tk) if a.key), key=lambda a: a.ident) for tk in t]
+    everyone = [scenario.actors(float(tk)) for tk in t]
+    keys = [sorted((a for a in row if a.key), key=lambda a: a.ident) for row in everyone]
     ax, ay, radius = (np.array([[getattr(a, k) for a in row] for row in keys]).reshape(len(t), -1)
                       for k in ("x", "y", "radius"))
-    X, Y, phi = (v[:, None] for v in ego_pose(states))
-    along, across = to_ego(ax, ay, X, Y, phi)
+    X, Y, phi = ego_pose(states)
+    along, across = to_ego(ax, ay, X[:, None], Y[:, None], phi[:, None])
     outside = np.hypot(np.maximum(np.abs(along) - half_l, 0.0), np.maximum(np.abs(across) - half_w, 0.0))
     alongside = np.abs(along) <= half_l + radius
     gaps = (np.abs(across) - half_w - radius)[alongside]
-    offset = states[:, IY] - scenario.road.lane_centre(0)
+    min_gap = float(gaps.min()) if gaps.size else None
+    offset = Y - road.lane_centre(0)
+    level = np.flatnonzero((X[:, None] >= ax).any(axis=1))
+    pass_index = int(level[0]) if level.size else None
+    got_past = (along < -(half_l + radius)).any(axis=0)
+    passed = bool(ax.shape[1]) and bool(got_past.all())
+    speed = states[:, IU]
+
+    # d_req of what perception reported at the pass or, never level, at the closest approach; the
+    # uncertainty-aware reading for every planner, so the baseline is held to the same gap.
+    reading = reported_reading(record, scenario)
+    required = None
+    if reading is not None and outside.size:
+        moment = pass_index if pass_index is not None else int(np.argmin((outside - radius).min(axis=1)))
+        reports = [reading(moment, actor) for actor in keys[moment]]
+        if all(r is not None for r in reports):
+            required = max(required_clearance(cls, lvl) for cls, lvl in reports)
+
+    collision = _contact(everyone, X, Y, phi, half_l, half_w)
+    clearance_met = None if required is None else bool(
+        not collision and (min_gap is None or min_gap >= required - CLEARANCE_TOLERANCE_M))
+
+    stopped_before = None
+    if not passed and ax.shape[1] and speed[-1] < STANDSTILL_MPS:
+        moving = np.flatnonzero(speed >= STANDSTILL_MPS)
+        standing = slice(int(moving[-1]) + 1 if moving.size else 0, None)
+        stopped_before = float((along - half_l - radius)[standing][:, ~got_past].min())
+
+    reach = half_l * np.abs(np.sin(phi)) + half_w * np.abs(np.cos(phi))   # the body's half extent across the road
+    over_line = Y + reach - road.lane_line(1)
+    departure = max(0.0, float(over_line.max()), float((road.right_edge - (Y - reach)).max()))
+    ego_vx = speed * np.cos(phi)
+    occupied = np.array([any(_occupies(a, road, X[k], ego_vx[k]) for a in row) for k, row in enumerate(everyone)])
+    entered = bool(((over_line > 0) & occupied).any())
+
     evading = np.flatnonzero(np.abs(offset) > EVASION_THRESHOLD_M)
-    passed = np.flatnonzero((states[:, IX][:, None] >= ax).any(axis=1))
+    if pass_index is not None:
+        evading = evading[evading < pass_index]
     solve_ms, step_ms = record.plan_values("solve_ms"), record.plan_values("step_ms")
     return {
-        "max_lateral_offset_m": round(float(np.abs(offset).max()), 4),
+        "passed": passed,
+        "speed_at_pass_mps": _round(speed[pass_index]) if pass_index is not None else None,
+        "min_lateral_clearance_m": _round(min_gap),
+        "required_clearance_m": _round(required),
+        "clearance_met": clearance_met,
+        "stopped_before_m": _round(stopped_before),
+        "lane_departure_m": round(departure, 4),
+        "entered_occupied_lane": entered,
+        "collision": collision,
         "min_distance_m": _round(max((outside - radius).min(), 0.0)) if outside.size else None,
-        "min_lateral_clearance_m": _round(gaps.min()) if gaps.size else None,
+        "max_lateral_offset_m": round(float(np.abs(offset).max()), 4),
         "evasion_onset_s": _round(t[evading[0]]) if evading.size else None,
-        "collision": bool((outside < radius).any()),
         "solve_ms_median": _quantile(solve_ms, 50),
         "solve_ms_p99": _quantile(solve_ms, 99),
         "step_ms_median": _quantile(step_ms, 50),
         "step_ms_p99": _quantile(step_ms, 99),
-        "lateral_offset_at_pass_m": _round(offset[passed[0]]) if passed.size else None,
-        "pass_time_s": _round(t[passed[0]]) if passed.size else None,
+        "lateral_offset_at_pass_m": _round(offset[pass_index]) if pass_index is not None else None,
+        "pass_time_s": _round(t[pass_index]) if pass_index is not None else None,
         "fallback_steps": record.fallback_steps,
         "steps": len(record),
         "solver": record.info.solver,
     }
+
+
+def _occupies(actor: ActorState, road, ego_x: float, ego_vx: float) -> bool:
+    """Whether ``actor`` (not a key actor) is traffic in the lane left of the ego lane, within the
+    occupied window of the ego vehicle at ``ego_x`` moving at ``ego_vx`` along X."""
+    if actor.key or road.lanes < 2 or not road.lane_line(1) < actor.y < road.lane_line(2):
+        return False
+    dx = actor.x - ego_x
+    closing = max(-np.sign(dx) * (actor.speed * np.cos(actor.heading) - ego_vx), 0.0)
+    return abs(dx) <= max(OCCUPIED_DISTANCE_M, OCCUPIED_TIME_GAP_S * closing)
 
 
 def track_on(step: Step, ident: int) -> TrackState | None:
