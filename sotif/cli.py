@@ -415,6 +415,7 @@ def _add_run(sub) -> None:
                    help="output folder (run.mcap, report.html, annotated.mp4, summary.json, config.json)")
     add_ensemble_arguments(p)
     _add_loop_arguments(p)
+    _add_scenario_options(p.add_argument_group("scenario (its parameters; see README: Scenario variables)"))
 
     def run(a):
         from sotif.config import open_ensemble, require_choice, run_options, write_config
@@ -446,6 +447,7 @@ def _add_demo(sub) -> None:
     p.add_argument("--out", required=True, help="output folder")
     add_ensemble_arguments(p)
     _add_loop_arguments(p)
+    _add_scenario_options(p.add_argument_group("scenario (its parameters; see README: Scenario variables)"))
 
     def run(a):
         from sotif.config import open_ensemble, require_choice, run_options, write_config
@@ -784,18 +786,29 @@ def _add_ensemble(sub) -> None:
 
 
 # ------------------------------------------------------------------------------------ simulate
-def _scenario_flags(kind: type) -> list[tuple[str, str, object]]:
-    """(flag, parameter, default) for every numeric parameter of a scenario class: each one is a
-    command-line option of ``sotif simulate NAME``, so a new scenario needs no CLI code."""
+def _add_scenario_options(p: argparse.ArgumentParser, kinds: Sequence[type] | None = None) -> None:
+    """A command-line option ``--NAME`` setting ``scenario.NAME`` for every numeric or text parameter
+    of the scenario classes ``kinds`` (default: every registered one), so a new scenario or
+    parameter needs no CLI code. Options the parser has already (``--duration``) are left as they are."""
     from dataclasses import MISSING, fields
 
-    out = []
-    for f in fields(kind):
-        default = f.default if f.default is not MISSING else None
-        numeric = isinstance(default, (int, float)) and not isinstance(default, bool)
-        if f.type in ("float", "int", float, int) and numeric:
-            out.append((f"--{f.name.replace('_', '-')}", f.name, default))
-    return out
+    from sotif.scenario.registry import get_scenario, scenario_names
+
+    taken = set(p._option_string_actions)
+    for kind in kinds if kinds is not None else [get_scenario(name) for name in scenario_names()]:
+        for f in fields(kind):
+            flag = f"--{f.name.replace('_', '-')}"
+            default = f.default if f.default is not MISSING else None
+            if flag in taken or isinstance(default, bool) or not isinstance(default, (int, float, str)):
+                continue
+            text = f"{kind.parameter_help.get(f.name, f'scenario parameter {f.name}')} ({default})"
+            choices = kind.parameter_choices.get(f.name)
+            if choices is not None:
+                _config_option(p, flag, f"scenario.{f.name}", choices=choices, help=text)
+            else:
+                kind_of = {"int": int, int: int, "str": str, str: str}.get(f.type, float)
+                _config_option(p, flag, f"scenario.{f.name}", type=kind_of, help=text)
+            taken.add(flag)
 
 
 def _add_simulate(sub) -> None:
@@ -817,9 +830,7 @@ def _add_simulate(sub) -> None:
                        help="MPC solver (default: realtime); 'both' also reports the real-time vs reference deviation")
         s.add_argument("--out", required=True, help="output directory (summary.json, fig9_case<N>.png, config.json)")
         add_config_argument(s, "; a JSON object of scenario parameters alone is the scenario section")
-        for flag, param, default in _scenario_flags(kind):
-            text = getattr(kind, "parameter_help", {}).get(param, f"scenario parameter {param}")
-            _config_option(s, flag, f"scenario.{param}", type=float, help=f"{text} ({default})")
+        _add_scenario_options(s, (kind,))
         _config_option(s, "--time-budget-ms", "planning.time_budget_ms", type=float,
                        help="per-step planning budget; a slower step brakes in lane (default: no budget, so "
                             "results do not depend on machine load)")
