@@ -13,6 +13,9 @@ from sotif.scenario.sanitation import CASES, SanitationScenario
 
 REQUIRED = ("max_lateral_offset_m", "min_distance_m", "min_lateral_clearance_m", "evasion_onset_s", "collision",
             "solve_ms_median", "solve_ms_p99")
+# The outcome measures every summary has, per planner (README: Outcome measures).
+OUTCOMES = ("passed", "speed_at_pass_mps", "min_lateral_clearance_m", "required_clearance_m", "clearance_met",
+            "stopped_before_m", "lane_departure_m", "entered_occupied_lane", "collision", "evasion_onset_s")
 
 
 @pytest.fixture(scope="module")
@@ -34,6 +37,23 @@ def test_summary_has_every_key_for_both_planners(summaries):
             assert set(REQUIRED) <= set(summary[planner])
             assert summary[planner]["fallback_steps"] == 0
             assert 0 < summary[planner]["solve_ms_median"] <= summary[planner]["solve_ms_p99"]
+
+
+def test_every_summary_has_the_outcome_measures_judged_by_the_uncertainty_aware_d_req(summaries):
+    for case, summary in summaries.items():
+        # Both planners are held to the gap PUADM's reading asks for: 1.5 m for an uncertain
+        # object (cases 1-3, a person or what may be one), 0.5 m for a certain person (case 4).
+        d_req = 1.5 if CASES[case].level == 2 else 0.5
+        for planner in ("baseline", "puadm"):
+            s = summary[planner]
+            assert set(OUTCOMES) <= set(s)
+            assert s["passed"] is True and s["stopped_before_m"] is None and s["required_clearance_m"] == d_req
+            assert s["speed_at_pass_mps"] > 10.0                 # the paper's outcome: both drive past
+            assert s["clearance_met"] is (not s["collision"] and s["min_lateral_clearance_m"] >= d_req - 0.005)
+            assert s["entered_occupied_lane"] is False        # no car in the adjacent lane
+    # Case 1's baseline grazes the worker (a few mm): contact is a collision, and min_distance_m says how much.
+    assert summaries[1]["baseline"]["collision"] and summaries[1]["baseline"]["min_distance_m"] == 0.0
+    assert summaries[1]["baseline"]["min_lateral_clearance_m"] > -0.05
 
 
 def test_case2_baseline_drives_past_puadm_evades(summaries):
