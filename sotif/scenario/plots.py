@@ -9,7 +9,7 @@ from pathlib import Path
 from matplotlib.figure import Figure  # not pyplot: saving a Figure renders it with Agg, no backend switch
 
 from sotif.planning.vehicle import IU, IX, IY
-from sotif.scenario.base import Scenario, ScriptedCase
+from sotif.scenario.base import Scenario, ScriptedCase, on_road
 from sotif.scenario.record import RunRecord
 
 _STYLE = {"baseline": dict(color="tab:blue", label="MPC-YOLO (baseline)"),
@@ -25,22 +25,27 @@ def plot_case(records: Mapping[str, RunRecord], scenario: Scenario, case: Script
 def plot_fig9(records: Mapping[str, RunRecord], scenario: Scenario, path: str | Path, title: str,
               markers: Sequence[tuple[float, str]] = ()) -> Path:
     """Fig. 9's four panels (trajectory, longitudinal velocity, longitudinal force, steering angle)
-    for every run in ``records``, the scenario's key actors' paths, and vertical ``markers``
+    for every run in ``records``, the paths of the scenario's key actors and of the other road users
+    on the road (a car in the adjacent lane), and vertical ``markers``
     (time, label); returns the written path."""
     fig = Figure(figsize=(8, 10), constrained_layout=True)
     axes = fig.subplots(4, 1)
     traj, speed, force, steer = axes
     road = scenario.road
-    x_end = max(float(r.last_state[IX]) for r in records.values())
     for y in (road.right_edge, road.left_edge):
         traj.axhline(y, color="black", lw=1.2)
+    if road.shoulder > 0:   # the ego lane's right line, the shoulder beyond it
+        traj.axhline(road.lane_line(0), color="gray", lw=1)
     for lane in range(1, road.lanes):
-        traj.axhline(road.right_edge + lane * road.lane_width, color="gray", lw=1, ls="--")
-    trails: dict[int, list] = {}   # each key actor's states over the run
+        traj.axhline(road.lane_line(lane), color="gray", lw=1, ls="--")
+    trails: dict[int, list] = {}   # each key actor's and each other road user's states over the run
     for t in next(iter(records.values())).t:
         for actor in scenario.actors(float(t)):
-            if actor.key:
+            if actor.key or (actor.speed > 0 and on_road(actor, road)):
                 trails.setdefault(actor.ident, []).append(actor)
+    # Far enough to show the key actors when the ego vehicle stopped before them.
+    x_end = max([float(r.last_state[IX]) for r in records.values()]
+                + [a.x + 5.0 for trail in trails.values() for a in trail if a.key])
     for colour, trail in zip(_ACTOR_COLOURS, trails.values()):
         traj.plot([a.x for a in trail], [a.y for a in trail], color=colour, lw=3, alpha=0.6,
                   label=trail[0].name or trail[0].cls)
