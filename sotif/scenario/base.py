@@ -68,6 +68,7 @@ class Scenario(Protocol):
     name: ClassVar[str]                  # the registered name (``sotif run --scenario NAME``)
     title: ClassVar[str]                 # for people: "the sanitation worker"
     parameter_help: ClassVar[dict[str, str]]   # what each parameter means, with its unit (CLI help)
+    parameter_choices: ClassVar[dict[str, tuple[str, ...]]]   # the values a text parameter allows
     dt: float                            # Δt, s
 
     @classmethod
