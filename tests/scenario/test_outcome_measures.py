@@ -9,7 +9,7 @@ import pytest
 
 from sotif.planning.clearance import required_clearance
 from sotif.planning.vehicle import VehicleParams
-from sotif.scenario.record import Plan, RunInfo, RunRecord, Step, VehicleState
+from sotif.scenario.record import ActorState, Plan, RunInfo, RunRecord, Step, Tracks, TrackState, Truth, VehicleState
 from sotif.scenario.sanitation import SanitationScenario
 from sotif.scenario.summary import CLEARANCE_TOLERANCE_M, clearance_summary
 
@@ -152,3 +152,30 @@ def test_without_a_perception_reading_d_req_is_unknown():
     sc = scenario()
     s = clearance_summary(record(sc, *straight(sc, 0.8), case=None), sc, VEHICLE)
     assert s["required_clearance_m"] is None and s["clearance_met"] is None
+
+
+def tracked_step(t: float, x: float, class_name: str | None, level: int = 0) -> Step:
+    """A closed-loop step at ego X = ``x``: the worker's rendered box and, if ``class_name``, a
+    track on it."""
+    box = [100.0, 50.0, 120.0, 90.0]
+    truth = Truth([ActorState(1, "person", 0.0, 0.0, box=box)])
+    tracks = None
+    if class_name is not None:
+        tracks = Tracks([TrackState(1, box, class_name, 0.9, 1.0, 1.0, level, 5, 5, 3, 0, True, 0.0,
+                                    0.0, 0.0, 0.0, 0.0, 10.0, 0.0)])
+    plan = Plan("ok", None, 0.0, 0.0, 0.2, 0.2, 0.3, 0.0, {}, 0.0, [])
+    return Step(t=t, plan=plan, vehicle=VehicleState.of(t, [10.0, 0, 0, 0, x, 0.8]), truth=truth, tracks=tracks)
+
+
+def test_in_the_closed_loop_d_req_is_of_the_track_on_the_worker_at_the_pass():
+    sc = scenario()
+    info = RunInfo("baseline", "realtime", sc.dt, sc.name, sc.params())
+    X = np.arange(sc.steps) * DT * 10.0
+    run = RunRecord("baseline", info)
+    for k, x in enumerate(X):
+        # A certain traffic cone far off, an uncertain person nearer, then lost while alongside.
+        reading = ("traffic_cone", 0) if x < 10.0 else ("person", 1) if x < 15.0 else (None, 0)
+        run.steps.append(tracked_step(k * DT, x, *reading))
+    s = clearance_summary(run, sc, VEHICLE)
+    assert s["pass_time_s"] == pytest.approx(2.0)
+    assert s["required_clearance_m"] == required_clearance("person", 1) == 1.0   # the latest track before the pass
