@@ -22,9 +22,10 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from sotif.outputs import document as doc, jsonable, prepare_out_dir
-from sotif.perception.render import VideoWriter, draw_objects
+from sotif.perception.render import VideoWriter
 from sotif.quantify.scores import DEFAULT_SCORE
-from sotif.quantify.types import EnsembleObjects
+from sotif.runtime.video import annotated_frames
+from sotif.runtime.warning import warning_accuracy
 from sotif.scenario.base import ReportTable, Scenario
 from sotif.scenario.plots import plot_fig9
 from sotif.scenario.record import RunRecord, to_json
@@ -33,6 +34,7 @@ from sotif.scenario.summary import posture_of, track_on
 
 STATE_COLOURS = {"nominal": "#2ca02c", "degraded": "#ff7f0e", "minimal_risk": "#d62728"}
 STAGES = ("render", "perception", "tracking", "planning", "plant")
+STRIP_FRAMES = 6   # annotated frames shown in the report per run
 
 
 def scenario_of(run: RunRecord) -> Scenario | None:
@@ -59,6 +61,9 @@ def run_summary(run: RunRecord) -> dict:
         if values:
             stages[stage] = round(float(np.median(values)), 3)
     summary["stage_ms_median"] = stages
+    accuracy = warning_accuracy(run)
+    if accuracy is not None:
+        summary["warning_accuracy"] = accuracy
     return summary
 
 
@@ -139,32 +144,11 @@ def risk_figure(runs: Mapping[str, RunRecord]) -> bytes:
     return _png(fig)
 
 
-def annotated_frames(run: RunRecord) -> list[tuple[float, np.ndarray]]:
-    """Every logged camera frame drawn Fig-10 style, with the loop's state in the corner."""
-    out = []
-    for step in run.steps:
-        if step.image is None or step.perception is None:
-            continue
-        image = cv2.imdecode(np.frombuffer(step.image.jpeg, np.uint8), cv2.IMREAD_COLOR)
-        p = step.perception
-        objects = EnsembleObjects.from_records(p.objects, p.members, p.class_names, num_classes=len(p.class_names))
-        picture = draw_objects(image, objects, scale=0.32)
-        state = step.state.state if step.state else "-"
-        risk = step.risk.overall if step.risk else float("nan")
-        text = f"{run.name} t={step.t:.2f}s {state} R={risk:.2f} v={step.vehicle.u:.1f}"
-        cv2.rectangle(picture, (0, 0), (picture.shape[1], 14), (0, 0, 0), -1)
-        cv2.putText(picture, text, (3, 10), cv2.FONT_HERSHEY_SIMPLEX, 0.33,
-                    (255, 255, 255), 1, cv2.LINE_AA)
-        out.append((step.t, picture))
-    return out
-
-
-def frame_strip(frames: Sequence[tuple[float, np.ndarray]], count: int = 6) -> np.ndarray | None:
-    if not frames:
+def frame_strip(tiles: Sequence[np.ndarray]) -> np.ndarray | None:
+    """The tiles three to a row, each halved (the video keeps the full size)."""
+    if not tiles:
         return None
-    picks = np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(int)
-    tiles = [frames[i][1] for i in picks]
-    h, w = tiles[0].shape[:2]
+    h, w = tiles[0].shape[0] // 2, tiles[0].shape[1] // 2
     cols = 3
     rows = -(-len(tiles) // cols)
     canvas = np.zeros((rows * h, cols * w, 3), np.uint8)
@@ -211,14 +195,21 @@ def write_outputs(runs: Mapping[str, RunRecord], out: Path, *, title: str, cases
     figures.append(("Risk and supervisor state", risk_png))
     strips = []
     for i, (name, run) in enumerate(runs.items()):
-        frames = annotated_frames(run)
-        if video and frames:
-            writer = VideoWriter(out / ("annotated.mp4" if i == 0 else f"annotated-{name}.mp4"),
-                                 fps=1.0 / max(run.info.dt, 1e-3))
-            for _, picture in frames:
+        scenario = scenario_of(run)
+        with_image = sum(s.image is not None for s in run.steps)
+        picks = set(np.linspace(0, max(with_image - 1, 0), STRIP_FRAMES).round().astype(int).tolist())
+        writer = VideoWriter(out / ("annotated.mp4" if i == 0 else f"annotated-{name}.mp4"),
+                             fps=1.0 / max(run.info.dt, 1e-3)) if video else None
+        tiles = []
+        # Streamed: a run's frames at video size are never all in memory at once.
+        for k, (_, picture) in enumerate(annotated_frames(run, None if scenario is None else scenario.road)):
+            if writer is not None:
                 writer.write(picture)
+            if k in picks:
+                tiles.append(picture)
+        if writer is not None:
             writer.close()
-        strip = frame_strip(frames)
+        strip = frame_strip(tiles)
         if strip is not None:
             ok, png = cv2.imencode(".png", strip)
             strips.append((f"{name}: annotated frames", png.tobytes()))
