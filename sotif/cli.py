@@ -269,6 +269,36 @@ def _add_evaluate(sub) -> None:
         print(f"theta_lm={lm:.6g} theta_mh={mh:.6g} -> {path} (sotif detect --thresholds-file {path})")
     c.set_defaults(func=calibrate)
 
+    v = ev.add_parser("video", help="warning accuracy (Fig. 5) on your own labelled frame sequence")
+    v.add_argument("--source", required=True, help="a video or a folder of images (frames counted from 0)")
+    v.add_argument("--labels", required=True, metavar="FILE",
+                   help="CSV (frame,should_warn[,x1,y1,x2,y2]) or JSONL ({\"frame\", \"should_warn\", \"box\"}) "
+                        "per labelled frame; see sotif.evaluation.video")
+    v.add_argument("--out", required=True, help="output folder (warning_accuracy.json, config.json)")
+    _config_option(v, "--warn", "evaluation.warn", choices=["medium", "high"],
+                   help="lowest uncertainty level that counts as warned (default: medium)")
+    _config_option(v, "--match-iou", "evaluation.iou_threshold", type=float,
+                   help="IoU for an object to be the labelled box's (0.5)")
+    add_ensemble_arguments(v)
+
+    def video(a):
+        from sotif.config import open_ensemble, write_config
+        from sotif.evaluation.video import evaluate_video
+        from sotif.outputs import prepare_out_dir
+
+        resolved = resolve_config(a, default_ensemble=_real_images_in_pesotif())
+        rule = resolved.config.evaluation
+        out = prepare_out_dir(a.out)
+        write_config(resolved, out)
+        with open_ensemble(resolved) as ensemble:
+            result = evaluate_video(ensemble, a.source, a.labels, warn=rule.warn, iou_threshold=rule.iou_threshold)
+        (out / "warning_accuracy.json").write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+        w = result["warning_accuracy"]
+        print(f"warning_accuracy={w['accuracy']:.4f} over {w['frames']} frames (TP {w['true_positive']}, "
+              f"FP {w['false_positive']}, FN {w['false_negative']}, TN {w['true_negative']}) -> "
+              f"{out / 'warning_accuracy.json'}")
+    v.set_defaults(func=video)
+
 
 # -------------------------------------------------------------------------------------- synth
 def _add_synth(sub) -> None:
