@@ -18,6 +18,12 @@ from sotif.synth.triggers import Trigger
 from sotif.synth.world import EgoPose
 
 
+# Low buildings (one band of windows) close to the road read as a bus to the built-in ensemble once
+# the ego turns towards them while evading; taller, set-back fronts do not (docs/fidelity.md,
+# "The annotated video and warning accuracy": bus false positives 0.021 → 0 per frame).
+CLOSED_LOOP_BUILDINGS = {"building_heights": (9.0, 22.0), "building_setback": 4.0}
+
+
 class SyntheticFrames:
     """Renders the scenario's world from where the ego vehicle actually is; keeps the last frame's
     labels for the ground truth."""
@@ -30,7 +36,8 @@ class SyntheticFrames:
         self.triggers = tuple(triggers)
         self.seed = seed
         # One backdrop for the whole run: the street must not change between frames.
-        self.backdrop = Backdrop.random(np.random.default_rng(seed), scenario.world_road, -30.0, route_m)
+        self.backdrop = Backdrop.random(np.random.default_rng(seed), scenario.world_road, -30.0, route_m,
+                                        **CLOSED_LOOP_BUILDINGS)
         self.last_labels: list = []
 
     def __call__(self, step: int, t: float, state: np.ndarray) -> np.ndarray:

@@ -83,8 +83,12 @@ class Backdrop:
     dash_phase: float = 0.0
 
     @classmethod
-    def random(cls, rng: np.random.Generator, road: Road, x_from: float, x_to: float) -> Backdrop:
-        """Buildings, trees and street lamps along both sides of ``road`` from ``x_from`` to ``x_to``."""
+    def random(cls, rng: np.random.Generator, road: Road, x_from: float, x_to: float, *,
+               building_heights: tuple[float, float] = (5.0, 22.0), building_setback: float = 0.0) -> Backdrop:
+        """Buildings, trees and street lamps along both sides of ``road`` from ``x_from`` to ``x_to``;
+        building heights are drawn from ``building_heights`` (m) and their fronts stand
+        ``building_setback`` m further from the road than a dataset frame's (the draws are the same
+        either way, so a seed keeps its street)."""
         sky = int(rng.integers(0, 3))
         tops = ((205, 150, 105), (170, 170, 170), (215, 180, 140))
         horizons = ((235, 220, 205), (200, 200, 200), (230, 225, 215))
@@ -96,12 +100,12 @@ class Backdrop:
                 length = rng.uniform(8, 28)
                 if rng.random() < 0.75:
                     depth = rng.uniform(6, 16)
-                    near = edge + rng.uniform(1.0, 8.0)
+                    near = edge + building_setback + rng.uniform(1.0, 8.0)
                     grey = int(rng.integers(90, 210))
                     tint = rng.integers(-25, 25, 3)
                     colour = tuple(int(np.clip(grey + t, 40, 230)) for t in tint)
                     buildings.append((x + length / 2, side * (near + depth / 2), length, depth,
-                                      rng.uniform(5, 22), colour))
+                                      rng.uniform(*building_heights), colour))
                 x += length + rng.uniform(1, 12)
             x = x_from + rng.uniform(0, 20)
             while x < x_to:
