@@ -17,7 +17,6 @@ from sotif.synth.render import Backdrop, render_frame
 from sotif.synth.triggers import Trigger
 from sotif.synth.world import EgoPose
 
-
 # Low buildings (one band of windows) close to the road read as a bus to the built-in ensemble once
 # the ego turns towards them while evading; taller, set-back fronts do not (docs/fidelity.md,
 # "The annotated video and warning accuracy": bus false positives 0.021 → 0 per frame).

@@ -163,6 +163,7 @@ def _table(rows: Sequence[Sequence[Any]], header: Sequence[str]) -> doc.Table:
     return doc.Table(header, [[doc.format_value(v) for v in row] for row in rows])
 
 
+WARNING_KEYS = ("accuracy", "frames", "true_positive", "false_positive", "false_negative", "true_negative")
 SUMMARY_KEYS = ("max_lateral_offset_m", "min_distance_m", "min_lateral_clearance_m", "evasion_onset_s", "collision",
                 "solve_ms_median", "solve_ms_p99", "fallback_steps", "fault_events", "final_state")
 
@@ -223,6 +224,12 @@ def _html(title: str, summary: dict, figures, strips, runs: Mapping[str, RunReco
           tables: Sequence[ReportTable] = ()) -> str:
     run_rows = [[name] + [s.get(k) for k in SUMMARY_KEYS] for name, s in summary["runs"].items()]
     blocks = [doc.Heading(title, 1), doc.Heading("Summary"), _table(run_rows, ["run"] + list(SUMMARY_KEYS))]
+    warnings = [[name] + [s["warning_accuracy"][k] for k in WARNING_KEYS] + [", ".join(s["warning_accuracy"]
+                                                                                    ["confused_postures"]) or "none"]
+                for name, s in summary["runs"].items() if "warning_accuracy" in s]
+    if warnings:
+        blocks += [doc.Heading("Warning accuracy (cf. Fig. 5): should the key actor be warned, was its track"),
+                   _table(warnings, ["run", *WARNING_KEYS, "confused postures"])]
     for table in tables:
         blocks += [doc.Heading(table.caption), _table(table.rows, table.header)]
     for caption, png in figures:
