@@ -16,6 +16,7 @@ ROOT = Path(sotif.__file__).parent
 LAYERS = [
     {"errors"},
     {"timing"},
+    {"parallel"},
     {"quantify"},
     {"data", "outputs"},
     {"synth", "perception", "planning"},
