@@ -846,7 +846,77 @@ def _simulate(a) -> None:
     _print_json({name: summary[name] for name in planners})
 
 
-SUBCOMMANDS: list[Callable] = [_add_detect, _add_synth, _add_evaluate, _add_simulate, _add_run, _add_demo,
+# --------------------------------------------------------------------------------------- sweep
+def _sweep_axes(text: str) -> dict:
+    return {"sweep.axes": [name.strip() for name in text.split(",")]}
+
+
+def _add_sweep(sub) -> None:
+    from sotif.scenario.registry import get_scenario, scenario_names
+
+    p = sub.add_parser("sweep", help="a scenario's scripted cases over a grid of its parameters, both planners: "
+                                     "runs.jsonl, sweep.json, heat maps, report.html")
+    scenarios = p.add_subparsers(dest="scenario", required=True, parser_class=_Parser)
+    for name in scenario_names():
+        example = get_scenario(name)()
+        if not example.case_numbers:
+            continue   # nothing scripted to sweep
+        s = scenarios.add_parser(name, help=f"{example.title}: the grid over its parameters and case")
+        _config_option(s, "--grid", "sweep.grid", nargs="+", metavar="NAME=A:B:STEP|NAME=V1,V2",
+                       help="any scenario parameter (see `sotif simulate NAME --help`) or case: a range with both "
+                            "ends included, or a list; e.g. y0=0.3:1.5:0.1 ego_speed=8:20:2 case=1,2,3,4 (default "
+                            "case: every scripted case; a parameter left out keeps its value)")
+        _config_option(s, "--axes", "sweep.axes", _sweep_axes, metavar="X,Y",
+                       help="the heat maps' two grid variables, every other one worst-case (default: the first "
+                            "two swept ones other than case)")
+        _config_option(s, "--workers", "sweep.workers", type=int,
+                       help="worker processes (default: every available core; 1 runs in this process)")
+        _config_option(s, "--planner", "planning.planner", choices=["baseline", "puadm", "both"], help="default: both")
+        s.add_argument("--out", required=True, help="output folder; a rerun into it skips the runs it holds")
+        s.add_argument("--quiet", action="store_true", help="no progress bar")
+        add_config_argument(s, "; its scenario section is the point the grid varies")
+        s.set_defaults(func=_sweep)
+
+
+def _sweep(a) -> None:
+    import time
+
+    from sotif.config import require_choice, write_config
+    from sotif.outputs import prepare_out_dir
+    from sotif.planning.planner import PLANNERS
+    from sotif.scenario.sweep import REPORT_FILE, SWEEP_FILE, format_tally, run_sweep
+
+    resolved = resolve_config(a, defaults={"planning.planner": "both", "scenario.name": a.scenario},
+                              use_manifest=False)
+    require_choice(resolved, "scenario.name", (a.scenario,), f"sweep {a.scenario}")
+    solver = require_choice(resolved, "planning.solver", _ONE_SOLVER, "sweep")
+    config = resolved.config
+    planners = PLANNERS if config.planning.planner == "both" else (config.planning.planner,)
+    budget = None if config.planning.time_budget_ms is None else config.planning.time_budget_ms / 1e3
+    out = prepare_out_dir(a.out)
+    write_config(resolved, out)
+
+    def progress(finished, total):
+        from tqdm import tqdm
+        return tqdm(finished, total=total, desc=f"sweep {a.scenario}", unit="run", disable=a.quiet)
+
+    start = time.perf_counter()
+    result = run_sweep(a.scenario, config.scenario.params.params(), config.sweep.grid, out, planners=planners,
+                       workers=config.sweep.workers, axes=config.sweep.axes, mpc=config.mpc, solver=solver,
+                       time_budget_s=budget, progress=progress)
+    wall = time.perf_counter() - start
+    s = result.summary
+    print(f"{s['runs']} parameter sets ({result.ran} run now, {result.resumed} already in {result.out / 'runs.jsonl'}, "
+          f"{len(s['errors'])} raised) in {wall:.1f} s on {result.workers} worker(s), "
+          f"{result.ran / wall:.2f} runs/s -> {out / SWEEP_FILE}, {out / REPORT_FILE}")
+    for planner, by in s["by_planner"].items():
+        stats = by["all"]
+        print(f"{planner:9s} " + ", ".join(f"{label} {format_tally(stats[key])}" for label, key in (
+            ("collisions", "collisions"), ("clearance met", "clearance_met"), ("passed", "passes"),
+            ("stopped", "stops"), ("entered occupied lane", "entered_occupied_lane"))))
+
+
+SUBCOMMANDS: list[Callable] = [_add_detect, _add_synth, _add_evaluate, _add_simulate, _add_sweep, _add_run, _add_demo,
                                _add_plant, _add_replay, _add_bench, _add_ensemble]
 
 

@@ -9,6 +9,7 @@
       mpc          MPCConfig           eq 20's horizons, weights and actuator bounds
       planning     PlanningConfig      planner(s), solver(s), the scripted cases' time budget
       scenario     ScenarioConfig      {"name": ..., <that scenario's parameters>}
+      sweep        SweepConfig         `sotif sweep`: the grid, the heat maps' axes, the workers
       world        WorldConfig         the rendered world's seed and trigger conditions
       faults       FaultsConfig        faults to inject, KIND@START[-STOP][:ARG]
       plant        PlantSetup          the vehicle plant: the model in process, or over CAN (bus, channel, DBC, clock)
@@ -46,6 +47,7 @@ from sotif.runtime.loop import LoopConfig
 from sotif.runtime.plant import PlantSetup
 from sotif.runtime.session import MAX_PLANNING_OBJECTS, RunOptions
 from sotif.scenario.registry import DEFAULT_SCENARIO, get_scenario
+from sotif.scenario.sweep import SweepConfig
 from sotif.sil import InterfaceFault
 from sotif.synth.triggers import Trigger
 
@@ -164,6 +166,7 @@ class RunConfig:
     mpc: MPCConfig = field(default_factory=lambda: MPCConfig(max_objects=MAX_PLANNING_OBJECTS))
     planning: PlanningConfig = field(default_factory=PlanningConfig)
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    sweep: SweepConfig = field(default_factory=SweepConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
     faults: FaultsConfig = field(default_factory=FaultsConfig)
     plant: PlantSetup = field(default_factory=PlantSetup)

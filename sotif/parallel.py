@@ -74,7 +74,7 @@ def make_executor(backend: str = "local", workers: int | None = None) -> Executo
 def _call(fn: Callable[[Any], Any], index: int, item: Any) -> tuple[int, Any]:
     try:
         return index, fn(item)
-    except Exception as exc:   # the item's failure is its result; the other items go on
+    except Exception as exc:  # noqa: BLE001 - an item's failure is its result; the other items go on
         return index, TaskError(type(exc).__name__, str(exc), traceback.format_exc())
 
 

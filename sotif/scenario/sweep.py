@@ -24,19 +24,19 @@ import typing
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
-from matplotlib.figure import Figure
-from matplotlib.patches import Patch
 
 from sotif.errors import InputError
-from sotif.outputs import prepare_out_dir
-from sotif.outputs import document as doc
+from sotif.outputs import document as doc, prepare_out_dir
 from sotif.parallel import TaskError, make_executor
 from sotif.planning.mpc import MPCConfig
 from sotif.scenario.closed_loop import make_problem, run_case
 from sotif.scenario.registry import build_scenario, get_scenario
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 CASE = "case"
 RUNS_FILE = "runs.jsonl"
@@ -203,16 +203,17 @@ class Task:
     case: int
     planners: tuple[str, ...]
     mpc: MPCConfig | None
+    solver: str = "realtime"
+    time_budget_s: float | None = None
 
 
 def run_task(task: Task) -> dict[str, dict]:
-    """Every planner's summary of the scripted case at one parameter set (no time budget, the
-    real-time solver: results do not depend on machine load)."""
+    """Every planner's summary of the scripted case at one parameter set."""
     scenario = build_scenario(task.scenario, task.params)
     # A problem of its own (a few ms): nothing a run leaves in it reaches the next run in the same
     # worker, so a run's result does not depend on which worker ran it, or after what.
     problem = make_problem(scenario, task.mpc)
-    records = run_case(scenario, task.case, task.planners, "realtime", None, problem)
+    records = run_case(scenario, task.case, task.planners, task.solver, task.time_budget_s, problem)
     return {name: scenario.summarise(record, problem.model.params) for name, record in records.items()}
 
 
@@ -268,11 +269,12 @@ class SweepResult:
 
 def run_sweep(scenario_name: str, base: Mapping[str, Any], entries: Sequence[str], out: str | Path, *,
               planners: Sequence[str], workers: int | None = None, axes: Sequence[str] = (),
-              mpc: MPCConfig | None = None,
+              mpc: MPCConfig | None = None, solver: str = "realtime", time_budget_s: float | None = None,
               progress: Callable[[Iterator, int], Iterable] | None = None) -> SweepResult:
     """Run the grid of ``entries`` over the scenario parameters ``base`` into ``out`` and write
     ``sweep.json``, the heat maps and ``report.html``. ``progress(finished, total)`` wraps the
-    stream of finished runs (a progress bar). One worker runs in this process; more, in a process pool."""
+    stream of finished runs (a progress bar). One worker runs in this process; more, in a process pool. Without
+    ``time_budget_s`` (the default) the results do not depend on machine load."""
     grid = parse_grid(scenario_name, entries)
     axes = _heat_map_axes(grid, axes)
     planners = tuple(planners)
@@ -285,11 +287,11 @@ def run_sweep(scenario_name: str, base: Mapping[str, Any], entries: Sequence[str
             build_scenario(scenario_name, params)
         except InputError as exc:
             invalid[index] = str(exc)
-        tasks.append(Task(scenario_name, params, point[CASE], planners, mpc))
+        tasks.append(Task(scenario_name, params, point[CASE], planners, mpc, solver, time_budget_s))
     _refuse_values_no_run_takes(grid, points, invalid)
     out = prepare_out_dir(out)
-    _check_settings(out, {"scenario": scenario_name, "planners": list(planners),
-                          "mpc": None if mpc is None else asdict(mpc)})
+    _check_settings(out, {"scenario": scenario_name, "planners": list(planners), "solver": solver,
+                          "time_budget_s": time_budget_s, "mpc": None if mpc is None else asdict(mpc)})
     runs_path = out / RUNS_FILE
     recorded = read_runs(runs_path)
     keys = [_key(t.params, t.case) for t in tasks]
@@ -482,7 +484,11 @@ def write_heat_maps(grid: Grid, axes: tuple[str, str] | None, planners: Sequence
 
 def _plot_heat_map(tables: Mapping, grid: Grid, axes: tuple[str, str], planners: Sequence[str], columns: list,
                    title: str, outcome_map: bool) -> Figure:
+    # Not pyplot: saving a Figure renders it with Agg, no backend switch. Imported here, so the
+    # config tree (which holds SweepConfig) does not load matplotlib for every command.
     from matplotlib.colors import BoundaryNorm, ListedColormap
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Patch
 
     first, second = (grid.axis(a).values for a in axes)
     fig = Figure(figsize=(3.2 * len(columns) + 1.5, 2.8 * len(planners) + 0.8), constrained_layout=True)
@@ -509,7 +515,8 @@ def _plot_heat_map(tables: Mapping, grid: Grid, axes: tuple[str, str], planners:
     reduced = [n for n in grid.names if n not in axes and n != CASE]
     fig.suptitle(f"{title}, worst case over {', '.join(reduced) or 'nothing else'}", fontsize=10)
     if outcome_map:
-        fig.legend(handles=[Patch(color=c, label=n.replace("_", " ")) for n, c in zip(OUTCOMES, OUTCOME_COLOURS)],
+        labels = [n.replace("_", " ").replace("d req", "d_req") for n in OUTCOMES]
+        fig.legend(handles=[Patch(color=c, label=n) for n, c in zip(labels, OUTCOME_COLOURS)],
                    loc="outside lower center", ncol=4, fontsize=8)
     else:
         fig.colorbar(image, ax=panels, shrink=0.8, label="m (negative: overlapping)")
@@ -518,16 +525,17 @@ def _plot_heat_map(tables: Mapping, grid: Grid, axes: tuple[str, str], planners:
 
 # --------------------------------------------------------------------------------------- report
 REPORT_COLUMNS = (("runs", lambda s: s["runs"]), ("errors", lambda s: s["errors"]),
-                  ("collisions", lambda s: _yes(s["collisions"])),
+                  ("collisions", lambda s: format_tally(s["collisions"])),
                   ("clearance met", lambda s: doc.format_value(s["clearance_met_share"])),
-                  ("passes", lambda s: _yes(s["passes"])), ("stops", lambda s: _yes(s["stops"])),
+                  ("passes", lambda s: format_tally(s["passes"])), ("stops", lambda s: format_tally(s["stops"])),
                   ("clearance p5 m", lambda s: doc.format_value(s["min_lateral_clearance_m"]["p5"])),
                   ("clearance p50 m", lambda s: doc.format_value(s["min_lateral_clearance_m"]["p50"])),
-                  ("lane departures", lambda s: _yes(s["lane_departures"])),
-                  ("entered occupied lane", lambda s: _yes(s["entered_occupied_lane"])))
+                  ("lane departures", lambda s: format_tally(s["lane_departures"])),
+                  ("entered occupied lane", lambda s: format_tally(s["entered_occupied_lane"])))
 
 
-def _yes(tally: Mapping[str, int]) -> str:
+def format_tally(tally: Mapping[str, int]) -> str:
+    """How many said yes, and how many could not say."""
     return f"{tally['yes']} (+{tally['unknown']} unknown)" if tally["unknown"] else str(tally["yes"])
 
 
