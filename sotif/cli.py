@@ -661,8 +661,23 @@ def _bench_can(bench) -> None:
     p.set_defaults(bench=run)
 
 
+def _bench_sweep(bench) -> None:
+    p = bench.add_parser("sweep", help="sotif sweep's scripted runs per second with 1 worker and with every core")
+    p.add_argument("--runs", type=int, default=16, help="parameter sets per sweep (default 16)")
+    p.add_argument("--repeats", type=int, default=3, help="sweeps of each kind; the medians are reported (3)")
+    p.add_argument("--workers", type=int, help="the pool's size (default: every available core)")
+
+    def run(a):
+        from sotif.benchmarks.sweep import run
+        if a.runs < 1 or a.repeats < 1 or (a.workers is not None and a.workers < 1):
+            raise InputError("--runs, --repeats and --workers must be >= 1")
+        return run(runs=a.runs, repeats=a.repeats, workers=a.workers)
+    p.set_defaults(bench=run)
+
+
 BENCHMARKS: list[Callable] = [_bench_postprocess, _bench_evaluate, _bench_mpc, _bench_render, _bench_builtin,
-                              _bench_loop, _bench_ensemble, _bench_can]
+                              _bench_loop, _bench_ensemble, _bench_can,
+                              _bench_sweep]
 
 
 def _add_bench(sub) -> None:

@@ -94,8 +94,10 @@ def _ignore_interrupt() -> None:
 
 
 class ProcessExecutor:
-    """A pool of ``workers`` processes, started by a fork server: a worker does not inherit the
-    driver's threads (solver and BLAS pools), only what it imports itself."""
+    """A pool of ``workers`` processes forked from a fork server that has imported ``fn``'s module:
+    a worker starts without re-importing the stack (seconds on a busy machine) and without the
+    driver's threads (a progress bar's monitor, BLAS pools), which a plain fork would copy in
+    whatever state they were."""
 
     backend = "processes"
 
@@ -104,6 +106,7 @@ class ProcessExecutor:
 
     def map(self, fn, items):
         context = multiprocessing.get_context("forkserver")
+        context.set_forkserver_preload([fn.__module__])   # takes effect when the server starts
         pending: dict[cf.Future, int] = {}
         todo = iter(enumerate(items))
         pool = cf.ProcessPoolExecutor(self.workers, mp_context=context, initializer=_ignore_interrupt)
