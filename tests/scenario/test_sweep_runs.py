@@ -125,3 +125,7 @@ def test_the_command_writes_the_sweep_and_its_config(tmp_path, capsys):
     config = json.loads((out / "config.json").read_text())
     assert config["sweep"]["grid"] == ["y0=0.6,1.0", "case=4", "ego_speed=12,15", "duration=3"]
     assert config["sweep"]["axes"] == ["ego_speed", "y0"] and config["sweep"]["workers"] == 1
+    capsys.readouterr()
+    assert main(["sweep", SCENARIO, "--config", str(out / "config.json"), "--out", str(tmp_path / "again"),
+                 "--quiet"]) == 0   # the written config alone reproduces the sweep
+    assert (tmp_path / "again" / SWEEP_FILE).read_text() == (out / SWEEP_FILE).read_text()
