@@ -99,14 +99,18 @@ class Grid:
 
 def sweepable(scenario_name: str) -> dict[str, type | tuple]:
     """What each grid variable of the scenario takes: a type (float, int, bool, str) or a tuple of
-    the allowed values (``case`` and Literal parameters). Parameters of other types (lists such as
-    a posture script) are not on the grid."""
+    the allowed values (``case``, Literal parameters and those the scenario lists in its
+    ``parameter_choices``). Parameters of other types (lists such as a posture script) are not on
+    the grid."""
     kind = get_scenario(scenario_name)
     hints = typing.get_type_hints(kind)
+    choices = getattr(kind, "parameter_choices", {})
     out: dict[str, type | tuple] = {}
     for f in fields(kind):
         tp = hints[f.name]
-        if typing.get_origin(tp) is Literal:
+        if f.name in choices:
+            out[f.name] = tuple(choices[f.name])
+        elif typing.get_origin(tp) is Literal:
             out[f.name] = typing.get_args(tp)
         elif tp in (float, int, bool, str):
             out[f.name] = tp
