@@ -897,9 +897,8 @@ def _sweep(a) -> None:
     import time
 
     from sotif.config import require_choice, write_config
-    from sotif.outputs import prepare_out_dir
     from sotif.planning.planner import PLANNERS
-    from sotif.scenario.sweep import REPORT_FILE, SWEEP_FILE, format_tally, run_sweep
+    from sotif.scenario.sweep import REPORT_FILE, RUNS_FILE, SWEEP_FILE, format_tally, run_sweep
 
     resolved = resolve_config(a, defaults={"planning.planner": "both", "scenario.name": a.scenario},
                               use_manifest=False)
@@ -908,20 +907,20 @@ def _sweep(a) -> None:
     config = resolved.config
     planners = PLANNERS if config.planning.planner == "both" else (config.planning.planner,)
     budget = None if config.planning.time_budget_ms is None else config.planning.time_budget_ms / 1e3
-    out = prepare_out_dir(a.out)
-    write_config(resolved, out)
 
     def progress(finished, total):
         from tqdm import tqdm
         return tqdm(finished, total=total, desc=f"sweep {a.scenario}", unit="run", disable=a.quiet)
 
     start = time.perf_counter()
-    result = run_sweep(a.scenario, config.scenario.params.params(), config.sweep.grid, out, planners=planners,
+    result = run_sweep(a.scenario, config.scenario.params.params(), config.sweep.grid, a.out, planners=planners,
                        workers=config.sweep.workers, axes=config.sweep.axes, mpc=config.mpc, solver=solver,
                        time_budget_s=budget, progress=progress)
     wall = time.perf_counter() - start
+    out = result.out
+    write_config(resolved, out)   # after the sweep: a folder of other settings is refused, not overwritten
     s = result.summary
-    print(f"{s['runs']} parameter sets ({result.ran} run now, {result.resumed} already in {result.out / 'runs.jsonl'}, "
+    print(f"{s['runs']} parameter sets ({result.ran} run now, {result.resumed} already in {out / RUNS_FILE}, "
           f"{len(s['errors'])} raised) in {wall:.1f} s on {result.workers} worker(s), "
           f"{result.ran / wall:.2f} runs/s -> {out / SWEEP_FILE}, {out / REPORT_FILE}")
     for planner, by in s["by_planner"].items():

@@ -277,8 +277,8 @@ def run_sweep(scenario_name: str, base: Mapping[str, Any], entries: Sequence[str
               progress: Callable[[Iterator, int], Iterable] | None = None) -> SweepResult:
     """Run the grid of ``entries`` over the scenario parameters ``base`` into ``out`` and write
     ``sweep.json``, the heat maps and ``report.html``. ``progress(finished, total)`` wraps the
-    stream of finished runs (a progress bar). One worker runs in this process; more, in a process pool. Without
-    ``time_budget_s`` (the default) the results do not depend on machine load."""
+    stream of finished runs (a progress bar). One worker runs in this process; more, in a process
+    pool. Without ``time_budget_s`` (the default) the results do not depend on machine load."""
     grid = parse_grid(scenario_name, entries)
     axes = _heat_map_axes(grid, axes)
     planners = tuple(planners)
