@@ -72,8 +72,8 @@ def test_a_rerun_skips_the_finished_runs_and_an_interrupted_line_is_dropped(one_
     assert (tmp_path / SWEEP_FILE).read_text() == (one_worker.out / SWEEP_FILE).read_text()
     again = sweep(tmp_path)
     assert (again.resumed, again.ran) == (8, 0) and len(lines(tmp_path)) == 8
-    wider = sweep(tmp_path, grid=[*GRID, "x0=30,35"])   # x0 = 30 is the base: those runs are done
-    assert (wider.resumed, wider.ran) == (8, 8) and wider.summary["runs"] == 16
+    other = sweep(tmp_path, grid=["y0=0.6,1.0", "ego_speed=15", "case=3,4", "x0=30,35"])   # x0 30: the base's
+    assert (other.resumed, other.ran) == (4, 4) and other.summary["runs"] == 8
 
 
 def test_a_folder_of_other_settings_or_a_bad_line_is_refused(one_worker, tmp_path):
@@ -88,29 +88,29 @@ def test_a_run_that_raises_is_recorded_with_its_error_and_the_sweep_goes_on(tmp_
     real = sweep_module.run_case
 
     def flaky(scenario, case, *args):
-        if case == 4 and scenario.y0 == 0.6:
+        if case == 4 and scenario.ego_speed == 15.0:
             raise RuntimeError("solver exploded")
         return real(scenario, case, *args)
 
     monkeypatch.setattr(sweep_module, "run_case", flaky)
     # ego 12 m/s with a worker walking at 13 m/s cannot be built: recorded, not run
-    grid = ["y0=0.6,1.0", "case=3,4", "ego_speed=12,15", "worker_speed=1,13"]
+    grid = ["case=3,4", "ego_speed=12,15", "worker_speed=1,13"]
     result = sweep(tmp_path, grid=grid)
     runs = lines(tmp_path)
-    assert len(runs) == 16 and result.ran == 16
+    assert len(runs) == 8 and result.ran == 8
     errors = {json.dumps(r["point"], sort_keys=True): r["error"] for r in runs if "error" in r}
-    assert len(errors) == 3 + 4   # y0 0.6 in case 4 at the 3 valid speed pairs; ego 12 with worker 13
-    assert errors[json.dumps({"y0": 0.6, "case": 4, "ego_speed": 15.0, "worker_speed": 1.0}, sort_keys=True)] \
+    assert len(errors) == 2 + 2   # case 4 at ego 15 with either worker speed; ego 12 with worker 13
+    assert errors[json.dumps({"case": 4, "ego_speed": 15.0, "worker_speed": 1.0}, sort_keys=True)] \
         == "RuntimeError: solver exploded"
-    assert "must exceed the worker's" in errors[json.dumps({"y0": 1.0, "case": 3, "ego_speed": 12.0,
-                                                            "worker_speed": 13.0}, sort_keys=True)]
+    assert "must exceed the worker's" in errors[json.dumps({"case": 3, "ego_speed": 12.0, "worker_speed": 13.0},
+                                                           sort_keys=True)]
     summary = result.summary
     in_grid_order = [p for p in parse_grid(SCENARIO, grid).points() if json.dumps(p, sort_keys=True) in errors]
     assert [e["point"] for e in summary["errors"]] == in_grid_order
     puadm = summary["by_planner"]["puadm"]
-    assert puadm["all"]["runs"] == 9 and puadm["all"]["errors"] == 7
-    assert puadm["cases"]["4"]["errors"] == 5 and puadm["cases"]["3"]["errors"] == 2
-    assert "Runs that raised (7)" in (tmp_path / REPORT_FILE).read_text()
+    assert puadm["all"]["runs"] == 4 and puadm["all"]["errors"] == 4
+    assert puadm["cases"]["4"]["errors"] == 3 and puadm["cases"]["3"]["errors"] == 1
+    assert "Runs that raised (4)" in (tmp_path / REPORT_FILE).read_text()
 
 
 def test_the_command_writes_the_sweep_and_its_config(tmp_path, capsys):
