@@ -517,7 +517,7 @@ def _plot_heat_map(tables: Mapping, grid: Grid, axes: tuple[str, str], planners:
             ax.set_xlabel(axes[0], fontsize=8)
             ax.set_ylabel(axes[1], fontsize=8)
     reduced = [n for n in grid.names if n not in axes and n != CASE]
-    fig.suptitle(f"{title}, worst case over {', '.join(reduced) or 'nothing else'}", fontsize=10)
+    fig.suptitle(title + (f", worst case over {', '.join(reduced)}" if reduced else ""), fontsize=10)
     if outcome_map:
         labels = [n.replace("_", " ").replace("d req", "d_req") for n in OUTCOMES]
         fig.legend(handles=[Patch(color=c, label=n) for n, c in zip(labels, OUTCOME_COLOURS)],
@@ -558,10 +558,10 @@ def write_report(summary: Mapping[str, Any], out: Path) -> Path:
     maps = summary.get("heat_maps")
     if maps:
         blocks.append(doc.Heading("Heat maps"))
-        reduced = ", ".join(maps["reduced"]) or "no other axis"
+        caption = f"{maps['axes'][0]} × {maps['axes'][1]}" + (
+            f", worst case over {', '.join(maps['reduced'])}" if maps["reduced"] else "")
         for name in maps["files"]:
-            blocks.append(doc.Figure((out / name).read_bytes(), name, f"{maps['axes'][0]} × {maps['axes'][1]}, "
-                                     f"worst case over {reduced}", file=name))
+            blocks.append(doc.Figure((out / name).read_bytes(), name, caption, file=name))
     if summary["errors"]:
         blocks += [doc.Heading(f"Runs that raised ({len(summary['errors'])})"),
                    doc.Table(("point", "error"), [[json.dumps(e["point"]), e["error"]] for e in summary["errors"]])]
