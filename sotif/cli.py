@@ -676,8 +676,7 @@ def _bench_sweep(bench) -> None:
 
 
 BENCHMARKS: list[Callable] = [_bench_postprocess, _bench_evaluate, _bench_mpc, _bench_render, _bench_builtin,
-                              _bench_loop, _bench_ensemble, _bench_can,
-                              _bench_sweep]
+                              _bench_loop, _bench_ensemble, _bench_can, _bench_sweep]
 
 
 def _add_bench(sub) -> None:

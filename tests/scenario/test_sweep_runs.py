@@ -129,3 +129,12 @@ def test_the_command_writes_the_sweep_and_its_config(tmp_path, capsys):
     assert main(["sweep", SCENARIO, "--config", str(out / "config.json"), "--out", str(tmp_path / "again"),
                  "--quiet"]) == 0   # the written config alone reproduces the sweep
     assert (tmp_path / "again" / SWEEP_FILE).read_text() == (out / SWEEP_FILE).read_text()
+
+
+def test_bench_sweep_reports_both_rates(capsys):
+    assert main(["bench", "sweep", "--runs", "2", "--repeats", "1", "--workers", "2"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["cores"] == 2 and report["runs_per_sweep"] == 2
+    assert len(report["one_worker_s"]) == len(report["all_cores_s"]) == 1
+    ratio = report["all_cores_runs_per_s"] / report["one_worker_runs_per_s"]
+    assert report["speedup"] == pytest.approx(ratio, rel=0.02)   # of the rounded rates
