@@ -30,7 +30,7 @@ import numpy as np
 
 from sotif.errors import InputError
 from sotif.outputs import document as doc, prepare_out_dir
-from sotif.parallel import TaskError, make_executor
+from sotif.parallel import TaskError, available_cores, make_executor
 from sotif.planning.mpc import MPCConfig
 from sotif.scenario.closed_loop import make_problem, run_case
 from sotif.scenario.registry import build_scenario, get_scenario
@@ -301,7 +301,8 @@ def run_sweep(scenario_name: str, base: Mapping[str, Any], entries: Sequence[str
     keys = [_key(t.params, t.case) for t in tasks]
     todo = [i for i, key in enumerate(keys) if key not in recorded]
     resumed = len(points) - len(todo)
-    executor = make_executor("local" if workers == 1 else "processes", None if workers == 1 else workers)
+    workers = workers or available_cores()
+    executor = make_executor("local", 1) if workers == 1 else make_executor("processes", workers)
     with runs_path.open("a", encoding="utf-8") as log:
         def record(index: int, outcome: Any) -> None:
             line = {"point": points[index], "params": tasks[index].params, "case": tasks[index].case}

@@ -135,3 +135,15 @@ def test_worst_case_reduces_every_other_axis_on_a_hand_made_table():
     assert worst[:, 1].tolist() == [0, 0, 0]
     nothing = worst_case(points, [None] * len(points), ("y0", "ego_speed"), grid, min)
     assert all(math.isnan(v) for v in nothing.ravel())
+
+
+def test_the_executor_seam_tags_results_and_errors_by_index_and_refuses_bad_settings():
+    from sotif.parallel import TaskError, make_executor
+
+    results = dict(make_executor("local").map(math.sqrt, [4.0, -1.0, 9.0]))
+    assert results[0] == 2.0 and results[2] == 3.0
+    assert isinstance(results[1], TaskError) and str(results[1]) == "ValueError: math domain error"
+    for backend, workers, message in (("ray", None, "unknown backend"), ("local", 2, "workers must be 1"),
+                                      ("processes", 0, "workers must be a whole number")):
+        with pytest.raises(InputError, match=message):
+            make_executor(backend, workers)
