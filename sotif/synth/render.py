@@ -135,16 +135,40 @@ class _Canvas:
         # Camera pixels have centres at +0.5; OpenCV's at integers.
         return np.round((uv - 0.5) * (1 << _SHIFT)).astype(np.int32)
 
-    def fill_px(self, uv: np.ndarray, colour: Colour, ident: int) -> None:
-        pts = self._pts(np.asarray(uv, np.float64))
+    def fill_pts(self, pts: np.ndarray | None, colour: Colour, ident: int, with_ids: bool = True) -> None:
+        """A polygon in OpenCV's fixed-point pixels (None: nothing to draw)."""
+        if pts is None:
+            return
         cv2.fillPoly(self.image, [pts], colour, cv2.LINE_AA, _SHIFT)
-        cv2.fillPoly(self.ids, [pts], ident, cv2.LINE_8, _SHIFT)
+        if with_ids:
+            cv2.fillPoly(self.ids, [pts], ident, cv2.LINE_8, _SHIFT)
 
-    def ellipse_px(self, centre, axes, colour: Colour, ident: int) -> None:
-        c = tuple(int(v) for v in np.round((np.asarray(centre) - 0.5) * (1 << _SHIFT)))
-        a = tuple(max(1, int(v)) for v in np.round(np.asarray(axes) * (1 << _SHIFT)))
+    def fill_px(self, uv: np.ndarray, colour: Colour, ident: int) -> None:
+        self.fill_pts(self._pts(np.asarray(uv, np.float64)), colour, ident)
+
+    def ellipse_px(self, centre, axes, colour: Colour, ident: int | None) -> None:
+        """A filled ellipse; with ``ident`` None it is left out of the id buffer."""
+        scale = 1 << _SHIFT
+        c = (int(round((float(centre[0]) - 0.5) * scale)), int(round((float(centre[1]) - 0.5) * scale)))
+        a = (max(1, int(round(float(axes[0]) * scale))), max(1, int(round(float(axes[1]) * scale))))
         cv2.ellipse(self.image, c, a, 0, 0, 360, colour, -1, cv2.LINE_AA, _SHIFT)
-        cv2.ellipse(self.ids, c, a, 0, 0, 360, ident, -1, cv2.LINE_8, _SHIFT)
+        if ident is not None:
+            cv2.ellipse(self.ids, c, a, 0, 0, 360, ident, -1, cv2.LINE_8, _SHIFT)
+
+    def _uv(self, cam: np.ndarray) -> np.ndarray:
+        return cam[..., :2] * (self.camera.focal / cam[..., 2:3]) + self.centre
+
+    def project_polys(self, polys: np.ndarray) -> list[np.ndarray | None]:
+        """Planar polygons ``(K, n, 3)`` in the vehicle frame, clipped at the near plane, in OpenCV's
+        fixed-point pixels (None for one wholly behind it); one array pass for those in front."""
+        cam = (polys - self.offset) @ self.rotation_t
+        behind = cam[..., 2].min(axis=-1) < _NEAR
+        depth = np.where(behind[:, None, None], 1.0, cam[..., 2:3])
+        out = list(self._pts(cam[..., :2] * (self.camera.focal / depth) + self.centre))
+        for k in np.flatnonzero(behind):
+            clipped = _clip_near(cam[k])
+            out[k] = None if clipped is None else self._pts(self._uv(clipped))
+        return out
 
     def fill_3d(self, poly: np.ndarray, colour: Colour, ident: int) -> np.ndarray | None:
         """A planar polygon in the vehicle frame, clipped at the near plane; returns its pixels."""
@@ -153,7 +177,7 @@ class _Canvas:
             cam = _clip_near(cam)
             if cam is None:
                 return None
-        uv = cam[:, :2] * (self.camera.focal / cam[:, 2:3]) + self.centre
+        uv = self._uv(cam)
         self.fill_px(uv, colour, ident)
         return uv
 
@@ -177,16 +201,20 @@ def _clip_near(cam: np.ndarray) -> np.ndarray | None:
 _UNIT_FOOTPRINT = np.array([[-0.5, -0.5], [-0.5, 0.5], [0.5, 0.5], [0.5, -0.5]])
 
 
-def _box_corners(cx: float, cy: float, heading: float, length: float, width: float,
-                 z0: float, z1: float) -> np.ndarray:
-    """8 corners (vehicle frame): bottom rear-right, rear-left, front-left, front-right, then top."""
-    c, s = math.cos(heading), math.sin(heading)
+def _box_corners(cx, cy, heading, length, width, z0, z1) -> np.ndarray:
+    """8 corners (vehicle frame): bottom rear-right, rear-left, front-left, front-right, then top.
+
+    Scalars give one box ``(8, 3)``; arrays (broadcast together) give ``(..., 8, 3)``.
+    """
+    cx, cy, heading, length, width, z0, z1 = (
+        np.asarray(v, dtype=np.float64)[..., None] for v in np.broadcast_arrays(cx, cy, heading, length, width, z0, z1))
+    c, s = np.cos(heading), np.sin(heading)
     lx, ly = _UNIT_FOOTPRINT[:, 0] * length, _UNIT_FOOTPRINT[:, 1] * width
-    out = np.empty((8, 3))
-    out[:4, 0] = out[4:, 0] = cx + c * lx - s * ly
-    out[:4, 1] = out[4:, 1] = cy + s * lx + c * ly
-    out[:4, 2] = z0
-    out[4:, 2] = z1
+    out = np.empty(cx.shape[:-1] + (8, 3))
+    out[..., :4, 0] = out[..., 4:, 0] = cx + c * lx - s * ly
+    out[..., :4, 1] = out[..., 4:, 1] = cy + s * lx + c * ly
+    out[..., :4, 2] = z0
+    out[..., 4:, 2] = z1
     return out
 
 
@@ -202,26 +230,35 @@ def _shade(colour: Colour, factor: float) -> Colour:
     return tuple(int(min(255, max(0, c * factor))) for c in colour)
 
 
-def _sub_quad(face: np.ndarray, s0: float, s1: float, t0: float, t1: float) -> np.ndarray:
-    """The part of a planar face between fractions s (along the bottom edge) and t (upwards)."""
-    p0, p1, p2, p3 = face
+def _sub_quad(face: np.ndarray, s0, s1, t0, t1) -> np.ndarray:
+    """The part of a planar face ``(..., 4, 3)`` between fractions s (along the bottom edge) and t
+    (upwards); the fractions broadcast against the face's leading axes."""
+    p0, p1, p2, p3 = (face[..., i, :] for i in range(4))
+    s0, s1, t0, t1 = (np.asarray(v, dtype=np.float64)[..., None] for v in (s0, s1, t0, t1))
     bottom0, bottom1 = p0 + s0 * (p1 - p0), p0 + s1 * (p1 - p0)
     top0, top1 = p3 + s0 * (p2 - p3), p3 + s1 * (p2 - p3)
-    return np.array([bottom0 + t0 * (top0 - bottom0), bottom1 + t0 * (top1 - bottom1),
-                     bottom1 + t1 * (top1 - bottom1), bottom0 + t1 * (top0 - bottom0)])
+    return np.stack([bottom0 + t0 * (top0 - bottom0), bottom1 + t0 * (top1 - bottom1),
+                     bottom1 + t1 * (top1 - bottom1), bottom0 + t1 * (top0 - bottom0)], axis=-2)
 
 
 _FACE_INDEX = np.array(list(_FACES.values()))
 _FACE_NAMES = tuple(_FACES)
 
 
+def _box_faces(corners: np.ndarray, cam_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Faces ``(..., 5, 4, 3)`` of boxes ``(..., 8, 3)`` in :data:`_FACES` order, and which of them
+    face the camera ``(..., 5)``."""
+    faces = corners[..., _FACE_INDEX, :]
+    mids = faces.mean(axis=-2)
+    normals = mids - corners.mean(axis=-2)[..., None, :]
+    normals[..., 2] = 0.0
+    normals[..., -1, :] = (0.0, 0.0, 1.0)           # the top face
+    facing = np.einsum("...ij,...ij->...i", normals, cam_pos - mids) > 0
+    return faces, facing
+
+
 def _visible_faces(corners: np.ndarray, cam_pos: np.ndarray):
-    faces = corners[_FACE_INDEX]                    # (5, 4, 3)
-    mids = faces.mean(axis=1)
-    normals = mids - corners.mean(axis=0)
-    normals[:, 2] = 0.0
-    normals[-1] = (0.0, 0.0, 1.0)                   # the top face
-    facing = np.einsum("ij,ij->i", normals, cam_pos - mids) > 0
+    faces, facing = _box_faces(corners, cam_pos)
     for k in np.flatnonzero(facing):
         yield _FACE_NAMES[k], faces[k]
 
@@ -473,8 +510,13 @@ def _ground_shadow(canvas: _Canvas, corners: np.ndarray, grow: float, darkness: 
 # ------------------------------------------------------------------------------- scene
 def _draw_backdrop(canvas: _Canvas, ego: EgoPose, road: Road, backdrop: Backdrop,
                    rng: np.random.Generator, lights: list[LightSource], depth_of: dict[int, float],
-                   max_id: int) -> int:
-    """Sky, ground, road, markings and roadside props (ids below ``max_id``); returns the next free id."""
+                   max_id: int, prop_ids: bool) -> int:
+    """Sky, ground, road, markings and roadside props (ids below ``max_id``); returns the next free id.
+
+    All of it is projected in a few array operations and drawn in the painter's order of the one
+    prop at a time version. The props' ids feed only the depth map (for the triggers), so without
+    ``prop_ids`` they are not drawn: the actors' visible fractions count the actors' own ids.
+    """
     cam = canvas.camera
     w, h = cam.size
     horizon = int(np.clip(math.floor(cam.horizon_row), 0, h))
@@ -483,97 +525,116 @@ def _draw_backdrop(canvas: _Canvas, ego: EgoPose, road: Road, backdrop: Backdrop
         top, bottom = np.array(backdrop.sky_top, np.float32), np.array(backdrop.sky_horizon, np.float32)
         canvas.image[:horizon] = ((1 - ramp) * top + ramp * bottom)[:, None, :].astype(np.uint8)
     canvas.image[horizon:] = backdrop.verge
+
+    # Ground strips and lane dashes as (x from, x to, y from, y to) in the world; their ids stay 0.
     x0, x1 = ego.x - 5.0, ego.x + 400.0
-
-    def world_quad(xa, xb, ya, yb, z=0.0):
-        return ego.to_vehicle(np.array([[xa, ya, z], [xb, ya, z], [xb, yb, z], [xa, yb, z]]))
-
     edge = road.half_width
-    canvas.fill_3d(world_quad(x0, x1, edge, edge + road.sidewalk), backdrop.sidewalk, 0)
-    canvas.fill_3d(world_quad(x0, x1, -edge - road.sidewalk, -edge), backdrop.sidewalk, 0)
-    canvas.fill_3d(world_quad(x0, x1, -edge, edge), backdrop.asphalt, 0)
     paint = (215, 215, 215)
-    for y in (-edge + 0.15, edge - 0.15):
-        canvas.fill_3d(world_quad(x0, x1, y - 0.07, y + 0.07), paint, 0)
+    strips = [(x0, x1, edge, edge + road.sidewalk, backdrop.sidewalk),
+              (x0, x1, -edge - road.sidewalk, -edge, backdrop.sidewalk),
+              (x0, x1, -edge, edge, backdrop.asphalt)]
+    strips += [(x0, x1, y - 0.07, y + 0.07, paint) for y in (-edge + 0.15, edge - 0.15)]
     start = math.floor((ego.x - backdrop.dash_phase) / 9.0) * 9.0 + backdrop.dash_phase
     for lane in range(1, road.lanes):
         y = -edge + lane * road.lane_width
-        for xa in np.arange(start, ego.x + 120.0, 9.0):
-            canvas.fill_3d(world_quad(xa, xa + 3.0, y - 0.07, y + 0.07), paint, 0)
+        strips += [(xa, xa + 3.0, y - 0.07, y + 0.07, paint) for xa in np.arange(start, ego.x + 120.0, 9.0)]
+    rect = np.array([s[:4] for s in strips], dtype=np.float64)
+    quads = np.zeros((len(strips), 4, 3))
+    quads[..., 0] = rect[:, [0, 1, 1, 0]]
+    quads[..., 1] = rect[:, [2, 2, 3, 3]]
+    for pts, strip in zip(canvas.project_polys(ego.to_vehicle(quads)), strips):
+        if pts is not None:
+            cv2.fillPoly(canvas.image, [pts], strip[4], cv2.LINE_AA, _SHIFT)
+    return _draw_props(canvas, ego, backdrop, rng, lights, depth_of, max_id, prop_ids)
+
+
+_PROP_SHADE = np.array([_SHADE[name] for name in _FACE_NAMES])
+_WINDOW_ROWS = 4
+_WINDOWS_MAX_M = 90.0      # farther buildings are drawn without windows
+
+
+def _draw_props(canvas: _Canvas, ego: EgoPose, backdrop: Backdrop, rng: np.random.Generator,
+                lights: list[LightSource], depth_of: dict[int, float], max_id: int, prop_ids: bool) -> int:
+    """Buildings, trees and street lamps, far to near along the road (props beside the road do not
+    overlap much sideways)."""
+    cam = canvas.camera
+    n_b, n_t, n_l = len(backdrop.buildings), len(backdrop.trees), len(backdrop.lamps)
+    n = n_b + n_t + n_l
+    if n == 0:
+        return 1
+    buildings = np.array([b[:5] for b in backdrop.buildings], dtype=np.float64).reshape(n_b, 5)
+    trees = np.array(backdrop.trees, dtype=np.float64).reshape(n_t, 3)
+    lamps = np.array(backdrop.lamps, dtype=np.float64).reshape(n_l, 2)
+    world = np.concatenate([buildings[:, :2], trees[:, :2], lamps])
+    anchor = ego.to_vehicle(np.column_stack([world, np.zeros(n)]))
+    ax, ay = anchor[:, 0], anchor[:, 1]
+    is_building = np.arange(n) < n_b
+    is_tree = (np.arange(n) >= n_b) & (np.arange(n) < n_b + n_t)
+    tree_h = np.zeros(n)
+    tree_h[is_tree] = trees[:, 2]
+
+    # Each prop's box: a building at its size and the road's heading, a tree's trunk, a lamp's pole.
+    length = np.where(is_building, 0.0, np.where(is_tree, 0.3, 0.15))
+    width = length.copy()
+    top = np.where(is_tree, tree_h * 0.55, 6.5)
+    heading = np.where(is_building, -ego.heading, 0.0)
+    length[:n_b], width[:n_b], top[:n_b] = buildings[:, 2], buildings[:, 3], buildings[:, 4]
+    corners = _box_corners(ax, ay, heading, length, width, 0.0, top)
+    # A trunk or pole counts as in view where its crown or lamp (leaning over the road) could be.
+    lean = np.where(is_building, 0.0, np.copysign(np.where(is_tree, tree_h * 0.3, 1.0), -ay))
+    probe = corners + np.stack([np.zeros(n), lean, np.zeros(n)], axis=-1)[:, None, :]
+    drawable = (-30.0 < ax) & (ax < 220.0) & _in_view(cam, probe) & (is_building | (ax >= 1.0))
+
+    faces, facing = _box_faces(corners, canvas.cam_pos)
+    face_pts = canvas.project_polys(faces.reshape(-1, 4, 3))
+    rows = np.minimum(_WINDOW_ROWS, np.maximum(1, (buildings[:, 4] / 4.0).astype(int)))
+    t0 = (np.arange(_WINDOW_ROWS)[None, :] + 0.35) / rows[:, None]                        # (B, R)
+    windows = _sub_quad(faces[:n_b, :4, None], 0.1, 0.9, t0[:, None, :], (t0 + 0.3 / rows[:, None])[:, None, :])
+    window_pts = canvas.project_polys(windows.reshape(-1, 4, 3))                           # (B, 4, R) flat
+    glow = np.column_stack([ax, ay - np.copysign(0.8, ay), np.full(n, 6.4)])
+    glow[is_tree] = np.column_stack([ax, ay, tree_h * 0.68])[is_tree]
+    glow_uv, glow_depth = cam.project(glow)
 
     ident = 1
-    props = []
-    for bx, by, bl, bd, bh, colour in backdrop.buildings:
-        props.append((bx, ("building", bx, by, bl, bd, bh, colour)))
-    for tx, ty, th in backdrop.trees:
-        props.append((tx, ("tree", tx, ty, th)))
-    for lx, ly in backdrop.lamps:
-        props.append((lx, ("lamp", lx, ly)))
-    # Far to near along the road (props beside the road do not overlap much sideways).
-    if props:
-        anchors = ego.to_vehicle(np.array([[x, prop[2], 0.0] for x, prop in props]))
-        ranked = [(float(v[0]), prop) for v, (_, prop) in zip(anchors, props) if -30.0 < v[0] < 220.0]
-    else:
-        ranked = []
-    ranked.sort(key=lambda r: -r[0])
-    for dist, prop in ranked:
+    for k in np.argsort(-ax, kind="stable"):
+        if not drawable[k]:
+            continue
         if ident >= max_id:
             break  # the farthest props go first; the ids left belong to the actors
-        kind = prop[0]
-        if kind == "building":
-            _, bx, by, bl, bd, bh, colour = prop
-            centre = ego.to_vehicle(np.array([[bx, by, 0.0]]))[0]
-            corners = _box_corners(centre[0], centre[1], -ego.heading, bl, bd, 0.0, bh)
-            if not _in_view(cam, corners):
-                continue
-
-            def windows(name, face, bh=bh, dist=dist, ident=ident):  # called at once, in this iteration
-                if name == "top" or dist > 90:
-                    return
-                rows = min(4, max(1, int(bh / 4.0)))
-                for r in range(rows):
-                    t0 = (r + 0.35) / rows
-                    canvas.fill_3d(_sub_quad(face, 0.1, 0.9, t0, t0 + 0.3 / rows), (90, 80, 70), ident)
-            _draw_box(canvas, corners, colour, ident, windows)
-        elif kind == "tree":
-            _, tx, ty, th = prop
-            base = ego.to_vehicle(np.array([[tx, ty, 0.0]]))[0]
-            if base[0] < 1.0:
-                continue
-            trunk = _box_corners(base[0], base[1], 0.0, 0.3, 0.3, 0.0, th * 0.55)
-            if not _in_view(cam, trunk + (0.0, math.copysign(th * 0.3, -base[1]), 0.0)):
-                continue
-            _draw_box(canvas, trunk, (40, 60, 80), ident)
-            uv, d = cam.project(np.array([[base[0], base[1], th * 0.68]]))
-            r = cam.focal * th * 0.28 / max(d[0], _NEAR)
-            canvas.ellipse_px(uv[0], (r, r * 1.1), (40, 110 + int(rng.integers(0, 40)), 50), ident)
+        if is_building[k]:
+            colour = backdrop.buildings[k][5]
         else:
-            _, lx, ly = prop
-            base = ego.to_vehicle(np.array([[lx, ly, 0.0]]))[0]
-            if base[0] < 1.0:
-                continue
-            pole = _box_corners(base[0], base[1], 0.0, 0.15, 0.15, 0.0, 6.5)
-            if not _in_view(cam, pole + (0.0, math.copysign(1.0, -base[1]), 0.0)):
-                continue
-            _draw_box(canvas, pole, (110, 110, 115), ident)
-            uv, d = cam.project(np.array([[base[0], base[1] - math.copysign(0.8, base[1]), 6.4]]))
-            r = cam.focal * 0.25 / max(d[0], _NEAR)
-            canvas.ellipse_px(uv[0], (r * 1.5, r * 0.6), (200, 220, 230), ident)
-            lights.append(LightSource(float(uv[0, 0]), float(uv[0, 1]), max(1.0, r * 0.8), (120, 200, 255), 0.5))
-        depth_of[ident] = max(dist, 1.0)
+            colour = (40, 60, 80) if is_tree[k] else (110, 110, 115)
+        with_windows = is_building[k] and ax[k] <= _WINDOWS_MAX_M
+        for f in np.flatnonzero(facing[k]):
+            canvas.fill_pts(face_pts[k * 5 + f], _shade(colour, _PROP_SHADE[f]), ident, prop_ids)
+            if with_windows and f < 4:
+                for r in range(rows[k]):
+                    canvas.fill_pts(window_pts[(k * 4 + f) * _WINDOW_ROWS + r], (90, 80, 70), ident, prop_ids)
+        if is_tree[k]:
+            r = cam.focal * tree_h[k] * 0.28 / max(glow_depth[k], _NEAR)
+            shade = 110 + int(rng.integers(0, 40))
+            canvas.ellipse_px(glow_uv[k], (r, r * 1.1), (40, shade, 50), ident if prop_ids else None)
+        elif not is_building[k]:
+            r = cam.focal * 0.25 / max(glow_depth[k], _NEAR)
+            canvas.ellipse_px(glow_uv[k], (r * 1.5, r * 0.6), (200, 220, 230), ident if prop_ids else None)
+            lights.append(LightSource(float(glow_uv[k, 0]), float(glow_uv[k, 1]), max(1.0, r * 0.8),
+                                      (120, 200, 255), 0.5))
+        depth_of[ident] = max(float(ax[k]), 1.0)
         ident += 1
     return ident
 
 
-def _in_view(camera: Camera, corners: np.ndarray) -> bool:
-    """False when the box certainly projects outside the image (a cheap frustum test)."""
+def _in_view(camera: Camera, corners: np.ndarray) -> np.ndarray:
+    """Per box ``(..., 8, 3)``: False when it certainly projects outside the image (a cheap frustum test)."""
     uv, depth = camera.project(corners)
     ahead = depth > _NEAR
-    if not ahead.any():
-        return False
-    u = uv[ahead, 0]
-    same_side = (corners[:, 1] > 0).all() or (corners[:, 1] < 0).all()
-    return not (same_side and (u.max() < 0 or u.min() > camera.image_width))
+    u = uv[..., 0]
+    right_most = np.where(ahead, u, -np.inf).max(axis=-1)
+    left_most = np.where(ahead, u, np.inf).min(axis=-1)
+    same_side = (corners[..., 1] > 0).all(axis=-1) | (corners[..., 1] < 0).all(axis=-1)
+    return ahead.any(axis=-1) & ~(same_side & ((right_most < 0) | (left_most > camera.image_width)))
+
 
 
 def _place(actors: Sequence[Actor], ego: EgoPose) -> list[_Placed]:
@@ -681,7 +742,8 @@ def render_frame(camera: Camera, ego: EgoPose, actors: Sequence[Actor], triggers
     depth_of: dict[int, float] = {}
     if len(actors) > _MAX_ACTORS:
         raise InputError(f"at most {_MAX_ACTORS} actors per frame, got {len(actors)}")
-    next_id = _draw_backdrop(canvas, ego, road, backdrop, rng, lights, depth_of, 255 - len(actors))
+    depth_needed = any(t.severity > 0 for t in triggers)
+    next_id = _draw_backdrop(canvas, ego, road, backdrop, rng, lights, depth_of, 255 - len(actors), depth_needed)
 
     placed = [p for p in _place(actors, ego) if p.cx > 0.0]
     for p in placed:
@@ -721,7 +783,7 @@ def render_frame(camera: Camera, ego: EgoPose, actors: Sequence[Actor], triggers
         ))
 
     image = canvas.image
-    if any(t.severity > 0 for t in triggers):
+    if depth_needed:
         depth = _depth_map(camera, canvas.ids, depth_of)
         out = apply_triggers(image.astype(np.float32), depth, triggers, lights, camera.horizon_row, rng)
         image = np.clip(out, 0, 255).astype(np.uint8)
