@@ -13,6 +13,7 @@ lower the worker's posture, the more cone-like the silhouette.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -124,7 +125,7 @@ class _Canvas:
     def __init__(self, camera: Camera):
         self.camera = camera
         w, h = camera.size
-        self.image = np.zeros((h, w, 3), np.uint8)
+        self.image = np.empty((h, w, 3), np.uint8)   # the backdrop fills every pixel
         self.ids = np.zeros((h, w), np.uint8)
         self.cam_pos = np.array([0.0, 0.0, camera.mount_height])
         self.offset = self.cam_pos
@@ -158,17 +159,20 @@ class _Canvas:
     def _uv(self, cam: np.ndarray) -> np.ndarray:
         return cam[..., :2] * (self.camera.focal / cam[..., 2:3]) + self.centre
 
-    def project_polys(self, polys: np.ndarray) -> list[np.ndarray | None]:
-        """Planar polygons ``(K, n, 3)`` in the vehicle frame, clipped at the near plane, in OpenCV's
-        fixed-point pixels (None for one wholly behind it); one array pass for those in front."""
+    def project_polys(self, polys: np.ndarray) -> tuple[list[np.ndarray | None], list[np.ndarray | None]]:
+        """Planar polygons ``(K, n, 3)`` in the vehicle frame, clipped at the near plane: their pixels
+        and the same in OpenCV's fixed-point form (None for one wholly behind it); one array pass
+        for those in front."""
         cam = (polys - self.offset) @ self.rotation_t
         behind = cam[..., 2].min(axis=-1) < _NEAR
         depth = np.where(behind[:, None, None], 1.0, cam[..., 2:3])
-        out = list(self._pts(cam[..., :2] * (self.camera.focal / depth) + self.centre))
+        uv = cam[..., :2] * (self.camera.focal / depth) + self.centre
+        uvs, pts = list(uv), list(self._pts(uv))
         for k in np.flatnonzero(behind):
             clipped = _clip_near(cam[k])
-            out[k] = None if clipped is None else self._pts(self._uv(clipped))
-        return out
+            uvs[k] = None if clipped is None else self._uv(clipped)
+            pts[k] = None if clipped is None else self._pts(uvs[k])
+        return uvs, pts
 
     def fill_3d(self, poly: np.ndarray, colour: Colour, ident: int) -> np.ndarray | None:
         """A planar polygon in the vehicle frame, clipped at the near plane; returns its pixels."""
@@ -284,80 +288,94 @@ class _Placed:
     corners: np.ndarray | None = None   # the 3D extent that bounds the label box
 
 
-def _vehicle_parts(cls: str, length: float, width: float, height: float):
-    """(name, lx0, lx1, width fraction, z0, z1) of each box part, in local metres."""
+def _vehicle_parts(cls: str) -> list[tuple[str, float, float, float, float, float, float]]:
+    """(name, centre ahead, centre left, length, width, z0, z1) of each box part in drawing order,
+    in the vehicle's own metres; the four wheels first."""
+    length, width, height = VEHICLE_SIZE[cls]
+    wl, ww, wh = (0.62, 0.22, 0.62) if cls == "car" else (1.0, 0.3, 1.0)
+    wheels = [("wheels", fx * length, fy * (width / 2 - ww / 2), wl, ww, 0.0, wh)
+              for fx in (-0.32, 0.32) for fy in (-1.0, 1.0)]
     if cls == "car":
-        return [("wheels", None, None, None, 0.0, 0.62), ("body", -length / 2, length / 2, 1.0, 0.25, 0.55 * height),
+        body = [("body", -length / 2, length / 2, 1.0, 0.25, 0.55 * height),
                 ("cabin", -0.32 * length, 0.18 * length, 0.9, 0.55 * height, height)]
-    if cls == "bus":
-        return [("wheels", None, None, None, 0.0, 1.0), ("body", -length / 2, length / 2, 1.0, 0.35, height)]
-    return [("wheels", None, None, None, 0.0, 1.0),
-            ("chassis", -length / 2, length / 2, 0.92, 0.5, 1.05),
-            ("cargo", -length / 2, length / 2 - 2.4, 1.0, 1.0, height),
-            ("cab", length / 2 - 2.2, length / 2, 1.0, 0.75, 0.88 * height)]
+    elif cls == "bus":
+        body = [("body", -length / 2, length / 2, 1.0, 0.35, height)]
+    else:
+        body = [("chassis", -length / 2, length / 2, 0.92, 0.5, 1.05),
+                ("cargo", -length / 2, length / 2 - 2.4, 1.0, 1.0, height),
+                ("cab", length / 2 - 2.2, length / 2, 1.0, 0.75, 0.88 * height)]
+    return wheels + [(name, (lx0 + lx1) / 2, 0.0, lx1 - lx0, width * wf, z0, z1) for name, lx0, lx1, wf, z0, z1 in body]
+
+
+_GLASS: Colour = (70, 55, 45)
+_TAIL: Colour = (30, 30, 210)
+_HEAD: Colour = (200, 240, 255)
+
+
+@functools.lru_cache(maxsize=None)
+def _decorations(cls: str, part: str, face: str) -> tuple[tuple[float, float, float, float, Colour, float | None], ...]:
+    """What is painted on a vehicle part's face, in order: (s0, s1, t0, t1, colour, light strength
+    or None) with the fractions of :func:`_sub_quad`; a strength makes it a lamp (a light source)."""
+    out = []
+    if part in ("body", "chassis"):
+        if face == "rear":
+            out += [(0.03, 0.18, 0.55, 0.85, _TAIL, 0.6), (0.82, 0.97, 0.55, 0.85, _TAIL, 0.6),
+                    (0.4, 0.6, 0.3, 0.55, (210, 210, 210), None)]
+        elif face == "front":
+            out += [(0.3, 0.7, 0.35, 0.7, (40, 40, 40), None), (0.04, 0.22, 0.55, 0.8, _HEAD, 1.0),
+                    (0.78, 0.96, 0.55, 0.8, _HEAD, 1.0)]
+    if part == "body" and cls == "bus" and face != "top":
+        band = (0.05, 0.95, 0.5, 0.88) if face in ("left", "right", "front") else (0.15, 0.85, 0.62, 0.9)
+        out.append((*band, _GLASS, None))
+        if face == "rear":
+            out += [(0.04, 0.18, 0.08, 0.2, _TAIL, 0.6), (0.82, 0.96, 0.08, 0.2, _TAIL, 0.6)]
+        elif face == "front":
+            out += [(0.05, 0.2, 0.05, 0.14, _HEAD, 1.0), (0.8, 0.95, 0.05, 0.14, _HEAD, 1.0)]
+    if part == "cabin" and face != "top":
+        out.append((0.08, 0.92, 0.12, 0.9, _GLASS, None))
+    elif part == "cab" and face in ("front", "left", "right"):
+        out.append((0.08, 0.92, 0.5, 0.9, _GLASS, None))
+    return tuple(out)
 
 
 def _draw_vehicle(canvas: _Canvas, p: _Placed, ident: int, rng: np.random.Generator,
-                  lights: list[LightSource]) -> np.ndarray:
+                  lights: list[LightSource]) -> None:
+    """The vehicle's parts far face first within each part, every face followed by its decorations;
+    projected in one pass."""
     a = p.actor
-    length, width, height = VEHICLE_SIZE[a.cls]
     palette = BUS_PAINT if a.cls == "bus" else VEHICLE_PAINT
     paint = a.colour or palette[int(rng.integers(0, len(palette)))]
     cab_paint = VEHICLE_PAINT[int(rng.integers(0, 10))]
-    glass = (70, 55, 45)
+    parts = _vehicle_parts(a.cls)
+    names, lx, ly, length, width, z0, z1 = zip(*parts)
+    lx, ly = np.array(lx), np.array(ly)
     c, s = math.cos(p.heading), math.sin(p.heading)
-    all_corners = []
-
-    def lamp(face, s0, s1, t0, t1, colour, strength):
-        uv = canvas.fill_3d(_sub_quad(face, s0, s1, t0, t1), colour, ident)
-        if uv is not None:
+    corners = _box_corners(p.cx + c * lx - s * ly, p.cy + s * lx + c * ly, p.heading, length, width, z0, z1)
+    faces, facing = _box_faces(corners, canvas.cam_pos)
+    polys, colours, lamps, specs = [], [], [], []
+    for i, f in zip(*np.nonzero(facing)):
+        part, face = names[i], _FACE_NAMES[f]
+        colour = (25, 25, 25) if part == "wheels" else cab_paint if part == "cab" else (
+            (50, 50, 50) if part == "chassis" else paint)
+        polys.append(faces[i, f])
+        colours.append(_shade(colour, _SHADE[face]))
+        lamps.append(None)
+        for s0, s1, t0, t1, deco, strength in _decorations(a.cls, part, face):
+            specs.append((len(polys), i, f, s0, s1, t0, t1))
+            polys.append(None)
+            colours.append(deco)
+            lamps.append(strength)
+    if specs:
+        at, pi, pf, s0, s1, t0, t1 = (np.array(v) for v in zip(*specs))
+        for k, quad in zip(at.tolist(), _sub_quad(faces[pi, pf], s0, s1, t0, t1)):
+            polys[k] = quad
+    uvs, pts = canvas.project_polys(np.array(polys))
+    for uv, q, colour, strength in zip(uvs, pts, colours, lamps):
+        canvas.fill_pts(q, colour, ident)
+        if strength is not None and uv is not None:
             centre = uv.mean(axis=0)
             lights.append(LightSource(float(centre[0]), float(centre[1]),
                                       float(max(1.0, np.ptp(uv[:, 0]) / 2)), colour, strength))
-
-    def decorate(part):
-        def on_face(name, face):
-            if part in ("body", "chassis"):
-                if name == "rear":
-                    lamp(face, 0.03, 0.18, 0.55, 0.85, (30, 30, 210), 0.6)
-                    lamp(face, 0.82, 0.97, 0.55, 0.85, (30, 30, 210), 0.6)
-                    canvas.fill_3d(_sub_quad(face, 0.4, 0.6, 0.3, 0.55), (210, 210, 210), ident)
-                elif name == "front":
-                    canvas.fill_3d(_sub_quad(face, 0.3, 0.7, 0.35, 0.7), (40, 40, 40), ident)
-                    lamp(face, 0.04, 0.22, 0.55, 0.8, (200, 240, 255), 1.0)
-                    lamp(face, 0.78, 0.96, 0.55, 0.8, (200, 240, 255), 1.0)
-            if part == "body" and a.cls == "bus" and name != "top":
-                band = (0.05, 0.95, 0.5, 0.88) if name in ("left", "right", "front") else (0.15, 0.85, 0.62, 0.9)
-                canvas.fill_3d(_sub_quad(face, *band), glass, ident)
-                if name == "rear":
-                    lamp(face, 0.04, 0.18, 0.08, 0.2, (30, 30, 210), 0.6)
-                    lamp(face, 0.82, 0.96, 0.08, 0.2, (30, 30, 210), 0.6)
-                elif name == "front":
-                    lamp(face, 0.05, 0.2, 0.05, 0.14, (200, 240, 255), 1.0)
-                    lamp(face, 0.8, 0.95, 0.05, 0.14, (200, 240, 255), 1.0)
-            if part == "cabin" and name != "top":
-                canvas.fill_3d(_sub_quad(face, 0.08, 0.92, 0.12, 0.9), glass, ident)
-            elif part == "cab" and name in ("front", "left", "right"):
-                canvas.fill_3d(_sub_quad(face, 0.08, 0.92, 0.5, 0.9), glass, ident)
-        return on_face
-
-    for part, lx0, lx1, wf, z0, z1 in _vehicle_parts(a.cls, length, width, height):
-        if part == "wheels":
-            wl, ww = (0.62, 0.22) if a.cls == "car" else (1.0, 0.3)
-            for fx in (-0.32, 0.32):
-                for fy in (-1.0, 1.0):
-                    lx, ly = fx * length, fy * (width / 2 - ww / 2)
-                    corners = _box_corners(p.cx + c * lx - s * ly, p.cy + s * lx + c * ly, p.heading,
-                                           wl, ww, z0, z1)
-                    _draw_box(canvas, corners, (25, 25, 25), ident)
-                    all_corners.append(corners)
-            continue
-        mid = (lx0 + lx1) / 2
-        corners = _box_corners(p.cx + c * mid, p.cy + s * mid, p.heading, lx1 - lx0, width * wf, z0, z1)
-        colour = cab_paint if part == "cab" else ((50, 50, 50) if part == "chassis" else paint)
-        _draw_box(canvas, corners, colour, ident, decorate(part))
-        all_corners.append(corners)
-    return np.vstack(all_corners)
 
 
 def _person_box_corners(p: _Placed) -> np.ndarray:
@@ -520,11 +538,8 @@ def _draw_backdrop(canvas: _Canvas, ego: EgoPose, road: Road, backdrop: Backdrop
     cam = canvas.camera
     w, h = cam.size
     horizon = int(np.clip(math.floor(cam.horizon_row), 0, h))
-    if horizon > 0:
-        ramp = np.linspace(0.0, 1.0, horizon, dtype=np.float32)[:, None]
-        top, bottom = np.array(backdrop.sky_top, np.float32), np.array(backdrop.sky_horizon, np.float32)
-        canvas.image[:horizon] = ((1 - ramp) * top + ramp * bottom)[:, None, :].astype(np.uint8)
-    canvas.image[horizon:] = backdrop.verge
+    np.copyto(canvas.image, _sky_and_verge(w, h, horizon, tuple(backdrop.sky_top), tuple(backdrop.sky_horizon),
+                                           tuple(backdrop.verge)))
 
     # Ground strips and lane dashes as (x from, x to, y from, y to) in the world; their ids stay 0.
     x0, x1 = ego.x - 5.0, ego.x + 400.0
@@ -542,10 +557,25 @@ def _draw_backdrop(canvas: _Canvas, ego: EgoPose, road: Road, backdrop: Backdrop
     quads = np.zeros((len(strips), 4, 3))
     quads[..., 0] = rect[:, [0, 1, 1, 0]]
     quads[..., 1] = rect[:, [2, 2, 3, 3]]
-    for pts, strip in zip(canvas.project_polys(ego.to_vehicle(quads)), strips):
+    for pts, strip in zip(canvas.project_polys(ego.to_vehicle(quads))[1], strips):
         if pts is not None:
             cv2.fillPoly(canvas.image, [pts], strip[4], cv2.LINE_AA, _SHIFT)
     return _draw_props(canvas, ego, backdrop, rng, lights, depth_of, max_id, prop_ids)
+
+
+@functools.lru_cache(maxsize=32)
+def _sky_and_verge(width: int, height: int, horizon: int, sky_top: Colour, sky_horizon: Colour,
+                   verge: Colour) -> np.ndarray:
+    """The image before any polygon: the sky's gradient down to the horizon row, the verge below
+    (read-only; the same for every frame of a backdrop and camera)."""
+    image = np.empty((height, width, 3), np.uint8)
+    if horizon > 0:
+        ramp = np.linspace(0.0, 1.0, horizon, dtype=np.float32)[:, None]
+        top, bottom = np.array(sky_top, np.float32), np.array(sky_horizon, np.float32)
+        image[:horizon] = ((1 - ramp) * top + ramp * bottom)[:, None, :].astype(np.uint8)
+    image[horizon:] = verge
+    image.flags.writeable = False
+    return image
 
 
 _PROP_SHADE = np.array([_SHADE[name] for name in _FACE_NAMES])
@@ -556,7 +586,8 @@ _WINDOWS_MAX_M = 90.0      # farther buildings are drawn without windows
 def _draw_props(canvas: _Canvas, ego: EgoPose, backdrop: Backdrop, rng: np.random.Generator,
                 lights: list[LightSource], depth_of: dict[int, float], max_id: int, prop_ids: bool) -> int:
     """Buildings, trees and street lamps, far to near along the road (props beside the road do not
-    overlap much sideways)."""
+    overlap much sideways); a prop's faces in :data:`_FACES` order, each followed by its windows,
+    then a tree's crown or a lamp's head."""
     cam = canvas.camera
     n_b, n_t, n_l = len(backdrop.buildings), len(backdrop.trees), len(backdrop.lamps)
     n = n_b + n_t + n_l
@@ -568,61 +599,80 @@ def _draw_props(canvas: _Canvas, ego: EgoPose, backdrop: Backdrop, rng: np.rando
     world = np.concatenate([buildings[:, :2], trees[:, :2], lamps])
     anchor = ego.to_vehicle(np.column_stack([world, np.zeros(n)]))
     ax, ay = anchor[:, 0], anchor[:, 1]
-    is_building = np.arange(n) < n_b
-    is_tree = (np.arange(n) >= n_b) & (np.arange(n) < n_b + n_t)
+    kind = np.repeat([0, 1, 2], [n_b, n_t, n_l])            # building, tree, lamp
     tree_h = np.zeros(n)
-    tree_h[is_tree] = trees[:, 2]
+    tree_h[kind == 1] = trees[:, 2]
 
     # Each prop's box: a building at its size and the road's heading, a tree's trunk, a lamp's pole.
-    length = np.where(is_building, 0.0, np.where(is_tree, 0.3, 0.15))
+    length = np.where(kind == 1, 0.3, 0.15)
     width = length.copy()
-    top = np.where(is_tree, tree_h * 0.55, 6.5)
-    heading = np.where(is_building, -ego.heading, 0.0)
+    top = np.where(kind == 1, tree_h * 0.55, 6.5)
     length[:n_b], width[:n_b], top[:n_b] = buildings[:, 2], buildings[:, 3], buildings[:, 4]
-    corners = _box_corners(ax, ay, heading, length, width, 0.0, top)
+    corners = _box_corners(ax, ay, np.where(kind == 0, -ego.heading, 0.0), length, width, 0.0, top)
     # A trunk or pole counts as in view where its crown or lamp (leaning over the road) could be.
-    lean = np.where(is_building, 0.0, np.copysign(np.where(is_tree, tree_h * 0.3, 1.0), -ay))
-    probe = corners + np.stack([np.zeros(n), lean, np.zeros(n)], axis=-1)[:, None, :]
-    drawable = (-30.0 < ax) & (ax < 220.0) & _in_view(cam, probe) & (is_building | (ax >= 1.0))
+    lean = np.where(kind == 0, 0.0, np.copysign(np.where(kind == 1, tree_h * 0.3, 1.0), -ay))
+    probe = corners.copy()
+    probe[..., 1] += lean[:, None]
+    drawable = (-30.0 < ax) & (ax < 220.0) & _in_view(cam, probe) & ((kind == 0) | (ax >= 1.0))
+    # The ids left after the props belong to the actors: the farthest props get theirs first.
+    order = np.argsort(-ax, kind="stable")
+    sel = order[drawable[order]][:max(0, max_id - 1)]
+    s = len(sel)
+    if s == 0:
+        return 1
 
-    faces, facing = _box_faces(corners, canvas.cam_pos)
-    face_pts = canvas.project_polys(faces.reshape(-1, 4, 3))
-    rows = np.minimum(_WINDOW_ROWS, np.maximum(1, (buildings[:, 4] / 4.0).astype(int)))
-    t0 = (np.arange(_WINDOW_ROWS)[None, :] + 0.35) / rows[:, None]                        # (B, R)
-    windows = _sub_quad(faces[:n_b, :4, None], 0.1, 0.9, t0[:, None, :], (t0 + 0.3 / rows[:, None])[:, None, :])
-    window_pts = canvas.project_polys(windows.reshape(-1, 4, 3))                           # (B, 4, R) flat
-    glow = np.column_stack([ax, ay - np.copysign(0.8, ay), np.full(n, 6.4)])
-    glow[is_tree] = np.column_stack([ax, ay, tree_h * 0.68])[is_tree]
-    glow_uv, glow_depth = cam.project(glow)
+    faces, facing = _box_faces(corners[sel], canvas.cam_pos)                      # (S, 5, 4, 3), (S, 5)
+    base = np.array([(40, 60, 80), (110, 110, 115)], dtype=np.float64)[np.maximum(kind[sel] - 1, 0)]
+    is_b = kind[sel] == 0
+    if is_b.any():
+        base[is_b] = [backdrop.buildings[k][5] for k in sel[is_b]]
+    shaded = np.clip(base[:, None, :] * _PROP_SHADE[None, :, None], 0, 255).astype(np.int64)
+    # Windows: rows on each side face of a building nearer than _WINDOWS_MAX_M.
+    rows = np.zeros(s, dtype=np.int64)
+    rows[is_b] = np.minimum(_WINDOW_ROWS, np.maximum(1, (buildings[sel[is_b], 4] / 4.0).astype(np.int64)))
+    slot = np.arange(_WINDOW_ROWS)
+    has_window = ((is_b & (ax[sel] <= _WINDOWS_MAX_M))[:, None, None] & facing[:, :4, None]
+                  & (slot[None, None, :] < rows[:, None, None]))                    # (S, 4, R)
+    wp, wf, wr = np.nonzero(has_window)
+    t0 = (wr + 0.35) / rows[wp]
+    windows = _sub_quad(faces[wp, wf], 0.1, 0.9, t0, t0 + 0.3 / rows[wp])
+    fp, ff = np.nonzero(facing)
+    # Draw order: prop, then face, then the face itself before its windows.
+    keys = np.concatenate([(fp * 5 + ff) * (_WINDOW_ROWS + 1), (wp * 5 + wf) * (_WINDOW_ROWS + 1) + 1 + wr])
+    polys = np.concatenate([faces[fp, ff], windows])
+    owner = np.concatenate([fp, wp])
+    colours = np.concatenate([shaded[fp, ff], np.broadcast_to(np.array([90, 80, 70]), (len(wp), 3))]).tolist()
+    ranked = np.argsort(keys, kind="stable")
+    pts = canvas.project_polys(polys[ranked])[1]
+    # A prop's polygons end where the next prop's begin; its crown or lamp head comes after them.
+    ends = np.searchsorted(owner[ranked], np.arange(s), side="right")
 
-    ident = 1
-    for k in np.argsort(-ax, kind="stable"):
-        if not drawable[k]:
-            continue
-        if ident >= max_id:
-            break  # the farthest props go first; the ids left belong to the actors
-        if is_building[k]:
-            colour = backdrop.buildings[k][5]
-        else:
-            colour = (40, 60, 80) if is_tree[k] else (110, 110, 115)
-        with_windows = is_building[k] and ax[k] <= _WINDOWS_MAX_M
-        for f in np.flatnonzero(facing[k]):
-            canvas.fill_pts(face_pts[k * 5 + f], _shade(colour, _PROP_SHADE[f]), ident, prop_ids)
-            if with_windows and f < 4:
-                for r in range(rows[k]):
-                    canvas.fill_pts(window_pts[(k * 4 + f) * _WINDOW_ROWS + r], (90, 80, 70), ident, prop_ids)
-        if is_tree[k]:
-            r = cam.focal * tree_h[k] * 0.28 / max(glow_depth[k], _NEAR)
+    tops = np.column_stack([ax, ay - np.copysign(0.8, ay), np.full(n, 6.4)])[sel]
+    crowns = kind[sel] == 1
+    tops[crowns] = np.column_stack([ax, ay, tree_h * 0.68])[sel][crowns]
+    top_uv, top_depth = cam.project(tops)
+    image, ids = canvas.image, canvas.ids
+    drawn = 0
+    for i, k in enumerate(sel.tolist()):
+        ident = i + 1
+        for j in range(drawn, ends[i]):
+            p = pts[j]
+            if p is not None:
+                cv2.fillPoly(image, [p], colours[ranked[j]], cv2.LINE_AA, _SHIFT)
+                if prop_ids:
+                    cv2.fillPoly(ids, [p], ident, cv2.LINE_8, _SHIFT)
+        drawn = ends[i]
+        if kind[k] == 1:
+            r = cam.focal * tree_h[k] * 0.28 / max(top_depth[i], _NEAR)
             shade = 110 + int(rng.integers(0, 40))
-            canvas.ellipse_px(glow_uv[k], (r, r * 1.1), (40, shade, 50), ident if prop_ids else None)
-        elif not is_building[k]:
-            r = cam.focal * 0.25 / max(glow_depth[k], _NEAR)
-            canvas.ellipse_px(glow_uv[k], (r * 1.5, r * 0.6), (200, 220, 230), ident if prop_ids else None)
-            lights.append(LightSource(float(glow_uv[k, 0]), float(glow_uv[k, 1]), max(1.0, r * 0.8),
+            canvas.ellipse_px(top_uv[i], (r, r * 1.1), (40, shade, 50), ident if prop_ids else None)
+        elif kind[k] == 2:
+            r = cam.focal * 0.25 / max(top_depth[i], _NEAR)
+            canvas.ellipse_px(top_uv[i], (r * 1.5, r * 0.6), (200, 220, 230), ident if prop_ids else None)
+            lights.append(LightSource(float(top_uv[i, 0]), float(top_uv[i, 1]), max(1.0, r * 0.8),
                                       (120, 200, 255), 0.5))
         depth_of[ident] = max(float(ax[k]), 1.0)
-        ident += 1
-    return ident
+    return s + 1
 
 
 def _in_view(camera: Camera, corners: np.ndarray) -> np.ndarray:
