@@ -605,6 +605,8 @@ def _bench_render(bench) -> None:
     p.add_argument("--size", default="320x192", help="WxH (default 320x192, the built-in model's input)")
     p.add_argument("--repeats", type=int, default=50)
     p.add_argument("--trigger", help="NAME[:SEVERITY] applied to every frame")
+    p.add_argument("--baseline", metavar="TREE", help="also time the renderer of this sotif source tree (e.g. the "
+                                                      "main branch's checkout) on the same frames, interleaved")
 
     def run(a):
         from sotif.benchmarks.render import run
@@ -613,7 +615,7 @@ def _bench_render(bench) -> None:
 
         name, severity = parse_trigger(a.trigger) if a.trigger else (None, None)
         return run(*parse_size(a.size), repeats=a.repeats, trigger=name,
-                   severity=0.5 if severity is None else severity)
+                   severity=0.5 if severity is None else severity, baseline=a.baseline)
     p.set_defaults(bench=run)
 
 

@@ -652,25 +652,24 @@ def _draw_props(canvas: _Canvas, ego: EgoPose, backdrop: Backdrop, rng: np.rando
     tops[crowns] = np.column_stack([ax, ay, tree_h * 0.68])[sel][crowns]
     top_uv, top_depth = cam.project(tops)
     image, ids = canvas.image, canvas.ids
+    colours = [colours[j] for j in ranked.tolist()]
     drawn = 0
-    for i, k in enumerate(sel.tolist()):
+    for i, (k, end, uv, depth) in enumerate(zip(sel.tolist(), ends.tolist(), top_uv.tolist(), top_depth.tolist())):
         ident = i + 1
-        for j in range(drawn, ends[i]):
-            p = pts[j]
-            if p is not None:
-                cv2.fillPoly(image, [p], colours[ranked[j]], cv2.LINE_AA, _SHIFT)
+        for j in range(drawn, end):
+            if pts[j] is not None:
+                cv2.fillPoly(image, [pts[j]], colours[j], cv2.LINE_AA, _SHIFT)
                 if prop_ids:
-                    cv2.fillPoly(ids, [p], ident, cv2.LINE_8, _SHIFT)
-        drawn = ends[i]
-        if kind[k] == 1:
-            r = cam.focal * tree_h[k] * 0.28 / max(top_depth[i], _NEAR)
+                    cv2.fillPoly(ids, [pts[j]], ident, cv2.LINE_8, _SHIFT)
+        drawn = end
+        if k >= n_b + n_t:
+            r = cam.focal * 0.25 / max(depth, _NEAR)
+            canvas.ellipse_px(uv, (r * 1.5, r * 0.6), (200, 220, 230), ident if prop_ids else None)
+            lights.append(LightSource(uv[0], uv[1], max(1.0, r * 0.8), (120, 200, 255), 0.5))
+        elif k >= n_b:
+            r = cam.focal * float(tree_h[k]) * 0.28 / max(depth, _NEAR)
             shade = 110 + int(rng.integers(0, 40))
-            canvas.ellipse_px(top_uv[i], (r, r * 1.1), (40, shade, 50), ident if prop_ids else None)
-        elif kind[k] == 2:
-            r = cam.focal * 0.25 / max(top_depth[i], _NEAR)
-            canvas.ellipse_px(top_uv[i], (r * 1.5, r * 0.6), (200, 220, 230), ident if prop_ids else None)
-            lights.append(LightSource(float(top_uv[i, 0]), float(top_uv[i, 1]), max(1.0, r * 0.8),
-                                      (120, 200, 255), 0.5))
+            canvas.ellipse_px(uv, (r, r * 1.1), (40, shade, 50), ident if prop_ids else None)
         depth_of[ident] = max(float(ax[k]), 1.0)
     return s + 1
 
