@@ -312,7 +312,7 @@ _TAIL: Colour = (30, 30, 210)
 _HEAD: Colour = (200, 240, 255)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _decorations(cls: str, part: str, face: str) -> tuple[tuple[float, float, float, float, Colour, float | None], ...]:
     """What is painted on a vehicle part's face, in order: (s0, s1, t0, t1, colour, light strength
     or None) with the fractions of :func:`_sub_quad`; a strength makes it a lamp (a light source)."""
@@ -687,11 +687,10 @@ def _in_view(camera: Camera, corners: np.ndarray) -> np.ndarray:
 
 
 def _place(actors: Sequence[Actor], ego: EgoPose) -> list[_Placed]:
-    placed = []
-    for i, a in enumerate(actors):
-        v = ego.to_vehicle(np.array([[a.x, a.y, 0.0]]))[0]
-        placed.append(_Placed(a, i, float(v[0]), float(v[1]), a.heading - ego.heading))
-    return placed
+    if not actors:
+        return []
+    where = ego.to_vehicle(np.array([[a.x, a.y, 0.0] for a in actors], dtype=np.float64)).tolist()
+    return [_Placed(a, i, v[0], v[1], a.heading - ego.heading) for i, (a, v) in enumerate(zip(actors, where))]
 
 
 def _extent(p: _Placed) -> np.ndarray:
@@ -716,16 +715,15 @@ def _draw_pole(canvas: _Canvas, p: _Placed, top: float, ident: int) -> None:
     _draw_box(canvas, corners, (120, 120, 125), ident)
 
 
-def _draw_actor(canvas: _Canvas, p: _Placed, ident: int, rng: np.random.Generator,
+def _draw_actor(canvas: _Canvas, p: _Placed, box: np.ndarray, ident: int, rng: np.random.Generator,
                 lights: list[LightSource], backdrop: Backdrop) -> None:
+    """The actor ``p`` whose extent projects to ``box`` (xyxy pixels)."""
     a = p.actor
-    cam = canvas.camera
     corners = p.corners
     if a.cls in VEHICLE_SIZE:
         _ground_shadow(canvas, corners, 1.08, 0.55, backdrop.asphalt)
         _draw_vehicle(canvas, p, ident, rng, lights)
         return
-    box = _projected_box(cam, corners)
     if a.cls == "person":
         _ground_shadow(canvas, corners, 1.3, 0.6, backdrop.asphalt)
         _draw_shapes(canvas, box, _PERSON_SHAPES[a.posture], _person_look(a, rng), ident)
@@ -808,7 +806,7 @@ def render_frame(camera: Camera, ego: EgoPose, actors: Sequence[Actor], triggers
         ident = next_id
         next_id += 1
         depth_of[ident] = p.distance
-        _draw_actor(canvas, p, ident, rng, lights, backdrop)
+        _draw_actor(canvas, p, box, ident, rng, lights, backdrop)
         clipped = _clip_box(box, w, h)
         full = _count(canvas.ids, clipped, ident)
         drawn.append((p, ident, box, full))
