@@ -46,3 +46,26 @@ def test_frames_match_the_reference_renderer(name):
     assert difference.max() <= 8
     expected = json.loads((REFERENCE / "labels.json").read_text(encoding="utf-8"))[name]
     assert json.loads(json.dumps([dataclasses.asdict(lab) for lab in labels])) == expected
+
+
+def test_builtin_ensemble_map_on_the_reference_frames_holds():
+    """What the frames look like to the built-in ensemble: its mAP50 on this renderer's frames is
+    within 0.02 of its mAP50 on the reference renderer's."""
+    from sotif.data.datasets import GroundTruthFrame
+    from sotif.evaluation.coco import coco_map
+    from sotif.perception.ensemble import Ensemble
+    from sotif.quantify.types import PESOTIF_CLASSES
+
+    names = [f"loop{k}" for k in range(3)] + [f"dataset{k}" for k in range(3)]
+    expected = json.loads((REFERENCE / "labels.json").read_text(encoding="utf-8"))
+    truth = [GroundTruthFrame(name, CAM.image_width, CAM.image_height,
+                              np.array([lab["box"] for lab in expected[name]], dtype=np.float64).reshape(-1, 4),
+                              np.array([lab["cls"] for lab in expected[name]], dtype=np.int64),
+                              np.array([lab["key"] for lab in expected[name]], dtype=bool), name, "")
+             for name in names]
+    with Ensemble.builtin() as ensemble:
+        now = coco_map(truth, [ensemble(_render(name)[0]) for name in names], PESOTIF_CLASSES)["mAP50"]
+        before = coco_map(truth, [ensemble(cv2.imread(str(REFERENCE / f"{name}.png"))) for name in names],
+                          PESOTIF_CLASSES)["mAP50"]
+    assert before > 0.1    # the ensemble does see these frames
+    assert abs(now - before) <= 0.02
