@@ -27,16 +27,20 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return iou
 
 
-def _x_overlapping_pairs(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """All index pairs (i, j), i != j unordered, whose boxes overlap on the x axis.
+def _candidate_pairs(boxes: np.ndarray, iou_threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (i, j), unordered, that can overlap by more than ``iou_threshold``.
 
-    A sweep over boxes sorted by x1 finds them without an N × N matrix; detections of distinct
-    objects rarely share x-ranges, so this is far smaller than N²/2.
+    A sweep over boxes sorted by x1 finds them without an N × N matrix: IoU > t needs the
+    intersection wider than t times either box, so a box j starting right of box i pairs with it
+    only if x1_j < x2_i − t·w_i. Detections of distinct objects rarely share x-ranges, so this is
+    far smaller than N²/2.
     """
     n = boxes.shape[0]
     order = np.argsort(boxes[:, 0], kind="stable")
     x1 = boxes[order, 0]
-    ends = np.searchsorted(x1, boxes[order, 2], side="left")
+    x2 = boxes[order, 2]
+    reach = x2 - max(iou_threshold, 0.0) * (x2 - x1)
+    ends = np.searchsorted(x1, reach, side="left")
     starts = np.arange(1, n + 1)
     counts = np.maximum(ends - starts, 0)
     total = int(counts.sum())
@@ -46,12 +50,48 @@ def _x_overlapping_pairs(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return order[first], order[second]
 
 
-def _pair_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    iw = np.minimum(a[:, 2], b[:, 2]) - np.maximum(a[:, 0], b[:, 0])
-    ih = np.minimum(a[:, 3], b[:, 3]) - np.maximum(a[:, 1], b[:, 1])
+def _pair_iou(columns: tuple[np.ndarray, ...], area: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    x1, y1, x2, y2 = columns
+    iw = np.minimum(x2[i], x2[j]) - np.maximum(x1[i], x1[j])
+    ih = np.minimum(y2[i], y2[j]) - np.maximum(y1[i], y1[j])
     inter = np.maximum(iw, 0.0) * np.maximum(ih, 0.0)
-    union = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1]) + (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) - inter
-    return inter / np.maximum(union, 1e-12)
+    return inter / np.maximum(area[i] + area[j] - inter, 1e-12)
+
+
+_LAYERS = 8   # array passes of the greedy resolution before the rest goes pair by pair
+
+
+def _greedy_suppressed(n: int, stronger: np.ndarray, weaker: np.ndarray) -> np.ndarray:
+    """Greedy NMS over boxes 0..n-1 ranked by score (0 strongest), given every over-threshold pair
+    as (stronger rank, weaker rank): which boxes are suppressed.
+
+    Resolved in layers: an undecided box none of whose stronger partners is kept or undecided is
+    kept, and a box with a kept stronger partner is suppressed; each pass settles at least the
+    strongest undecided box, and duplicates of one object settle in one or two. What is left after
+    :data:`_LAYERS` passes (long chains of partly overlapping boxes) goes pair by pair in order of
+    the stronger box, where every box that could suppress a box has been decided before its pairs
+    come up: exactly greedy NMS either way.
+    """
+    status = np.zeros(n, dtype=np.int8)          # 0 undecided, 1 kept, -1 suppressed
+    s, w = stronger, weaker
+    for _ in range(_LAYERS):
+        if s.size == 0:
+            break
+        blocked = np.zeros(n, dtype=bool)
+        blocked[w[status[s] >= 0]] = True
+        status[(status == 0) & ~blocked] = 1
+        hit = w[status[s] == 1]
+        status[hit] = -1                          # a kept box is never a weaker partner of a kept one
+        live = (status[w] == 0) & (status[s] >= 0)
+        s, w = s[live], w[live]
+    if s.size:
+        by_stronger = np.argsort(s, kind="stable")
+        suppressed = bytearray((status < 0).astype(np.uint8).tobytes())
+        for a, b in zip(s[by_stronger].tolist(), w[by_stronger].tolist()):
+            if not suppressed[a]:
+                suppressed[b] = 1
+        return np.frombuffer(bytes(suppressed), dtype=np.uint8) == 1
+    return status < 0
 
 
 def nms_indices(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float = 0.45,
@@ -73,19 +113,13 @@ def nms_indices(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float = 0.
         # Shift each label's boxes to its own x-range: the sweep then pairs only same-label boxes.
         span = float(boxes[:, 2].max() - boxes[:, 0].min()) + 1.0
         sweep = boxes + (np.asarray(labels) * span)[:, None] * np.array([1.0, 0.0, 1.0, 0.0])
-    i, j = _x_overlapping_pairs(sweep)
-    over = _pair_iou(boxes[i], boxes[j]) > iou_threshold
+    i, j = _candidate_pairs(sweep, iou_threshold)
+    columns = tuple(np.ascontiguousarray(boxes[:, k]) for k in range(4))
+    area = (columns[2] - columns[0]) * (columns[3] - columns[1])
+    over = _pair_iou(columns, area, i, j) > iou_threshold
     ri, rj = rank[i[over]], rank[j[over]]
-    stronger, weaker = np.minimum(ri, rj), np.maximum(ri, rj)
-    by_stronger = np.argsort(stronger, kind="stable")
-    # Pairs in order of their stronger box: when a box's pairs come up, every box that could
-    # suppress it has already been decided, which is exactly greedy NMS.
-    suppressed = bytearray(n)
-    for s, w in zip(stronger[by_stronger].tolist(), weaker[by_stronger].tolist()):
-        if not suppressed[s]:
-            suppressed[w] = 1
-    kept_ranks = np.flatnonzero(np.frombuffer(bytes(suppressed), dtype=np.uint8) == 0)[:max_det]
-    return order[kept_ranks]
+    suppressed = _greedy_suppressed(n, np.minimum(ri, rj), np.maximum(ri, rj))
+    return order[np.flatnonzero(~suppressed)[:max_det]]
 
 
 def nms(detections: MemberDetections, iou_threshold: float = 0.45, conf_threshold: float = 0.25,

@@ -42,6 +42,15 @@ def test_matches_textbook_greedy_nms(seed, n, thr):
     assert nms_indices(boxes, scores, thr).tolist() == reference_nms(boxes, scores, thr)
 
 
+def test_a_long_chain_of_partly_overlapping_boxes_matches_textbook_greedy_nms():
+    # Each box overlaps the next above the threshold, the one after next below it, and the scores
+    # fall along the chain: every array pass settles two boxes, so most go pair by pair.
+    x = np.arange(80) * 2.0
+    boxes = np.column_stack([x, np.zeros(80), x + 10.0, np.full(80, 10.0)])
+    scores = np.linspace(1.0, 0.1, 80)
+    assert nms_indices(boxes, scores, 0.5).tolist() == reference_nms(boxes, scores, 0.5)
+
+
 @settings(max_examples=60, deadline=None)
 @given(st.integers(0, 2**32 - 1), st.integers(1, 5), st.booleans())
 def test_batched_members_match_one_member_at_a_time(seed, members, agnostic):
