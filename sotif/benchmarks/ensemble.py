@@ -12,6 +12,15 @@ image. The T members are T copies of one exported model in T sessions, as T trai
 would be. The goal is the ensemble's overhead: at most T × one member + 2 ms. For comparison, the
 T members are also fused into one ONNX graph with one shared input, and its inference alone is
 timed against the T separate sessions' inference.
+
+How the members run is compared on the same pre-processed frame, inference only, each way's calls
+interleaved with the others' so that all see the same machine load (:func:`execution_modes`):
+their own sessions all at once (the ensemble's run path: one intra-op thread each, a thread pool),
+one after another, and fused into one graph (:func:`fused_model`, needs the ``onnx`` package and
+one input size for all) with as many intra-op threads as cores. With one model replicated, also
+batched: one session over a batch of T copies of the frame (what T members of one architecture
+cost batched; distinct weights cannot share a batch). ``providers`` records the ONNX Runtime
+provider each session actually got (``--device``).
 """
 
 from __future__ import annotations
@@ -20,7 +29,9 @@ import os
 import shutil
 import statistics
 import tempfile
-from collections.abc import Iterator, Sequence
+import time
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -28,12 +39,13 @@ import numpy as np
 
 from sotif.data.sources import read_image
 from sotif.errors import InputError
-from sotif.perception.backends.onnx import OnnxDetector, member_latency, preprocess
+from sotif.perception.backends.onnx import OnnxDetector, member_latency, preprocess, resolve_providers, session
 from sotif.perception.ensemble import Ensemble
 from sotif.timing import call_times_ms, median_call_ms
 
 OVERHEAD_MS = 2.0
 CORES = 2   # the machine the online loop is sized for
+FLOOR_RATIO_MAX = 1.15   # the perception stage against (sum of member latencies) / cores
 
 
 def bench_frame(image: str | Path | None) -> np.ndarray:
@@ -61,6 +73,63 @@ def _spread(times: Sequence[float]) -> dict:
             "max_ms": round(max(times), 3)}
 
 
+def interleaved(ways: dict[str, Callable[[], object]], repeats: int) -> dict[str, dict]:
+    """Wall time (median, min, max) and process CPU time (median, all threads) of each way, one
+    call of each per round so that every way sees the same machine load; one warm-up round."""
+    for way in ways.values():
+        way()
+    wall: dict[str, list[float]] = {name: [] for name in ways}
+    cpu: dict[str, list[float]] = {name: [] for name in ways}
+    for _ in range(repeats):
+        for name, way in ways.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            way()
+            wall[name].append((time.perf_counter() - t0) * 1e3)
+            cpu[name].append((time.process_time() - c0) * 1e3)
+    return {name: {**_spread(wall[name]), "cpu_median_ms": round(statistics.median(cpu[name]), 3)}
+            for name in ways}
+
+
+def execution_modes(paths: Sequence[Path], tensor: np.ndarray, repeats: int, cores: int,
+                    providers: Sequence[str] = ("CPUExecutionProvider",)) -> dict:
+    """Inference only of the members ``paths`` on one pre-processed ``tensor``, each way (see the
+    module doc), and which was fastest by median; a way that cannot run says why instead."""
+    sessions = [session(Path(p), providers, 1) for p in paths]
+    name = sessions[0].get_inputs()[0].name
+    feed = {name: tensor}
+    ways: dict[str, Callable[[], object]] = {}
+    unavailable: dict[str, str] = {}
+    with ThreadPoolExecutor(max_workers=len(sessions)) as pool:
+        ways["sessions_concurrent"] = lambda: [f.result() for f in [pool.submit(s.run, None, feed) for s in sessions]]
+        ways["sessions_sequential"] = lambda: [s.run(None, feed) for s in sessions]
+        try:
+            fused = session(fused_model(paths).SerializeToString(), providers, cores)
+            ways["fused"] = lambda: fused.run(None, feed)
+        except (ImportError, InputError) as exc:
+            unavailable["fused"] = str(exc).splitlines()[0][:200]
+        if len({Path(p).resolve() for p in paths}) == 1:
+            try:
+                batched = session(batched_model(paths[0]).SerializeToString(), providers, cores)
+                batch = np.repeat(tensor, len(paths), axis=0)
+                batched.run(None, {name: batch})
+                ways["batched"] = lambda: batched.run(None, {name: batch})
+            except (ImportError, InputError) as exc:
+                unavailable["batched"] = str(exc).splitlines()[0][:200]
+            except Exception as exc:  # noqa: BLE001 - ORT's own errors: a graph that fixes its batch size
+                unavailable["batched"] = f"the model does not take a batch ({str(exc).splitlines()[0][:160]})"
+        else:
+            unavailable["batched"] = "the members have distinct weights: they cannot share a batch"
+        timed = interleaved(ways, repeats)
+    fastest = min(timed, key=lambda way: timed[way]["median_ms"])
+    out = {**timed, **{way: {"unavailable": why} for way, why in unavailable.items()}, "fastest": fastest,
+           "threads": {"sessions": 1, "fused": cores, "batched": cores},
+           "providers": sorted({p for s in sessions for p in s.get_providers()[:1]})}
+    if "fused" in timed:
+        out["fused_over_sessions_concurrent"] = round(timed["fused"]["median_ms"]
+                                                      / timed["sessions_concurrent"]["median_ms"], 3)
+    return out
+
+
 def run_configured(resolved, *, image: str | Path | None = None, repeats: int = 20, cores: int = CORES) -> dict:
     """Member and per-frame latency of the ensemble ``resolved`` (a :class:`sotif.config.ResolvedConfig`)
     configures, on ``cores`` cores (see the module doc)."""
@@ -70,6 +139,7 @@ def run_configured(resolved, *, image: str | Path | None = None, repeats: int = 
         raise InputError("the ensemble benchmark needs --repeats >= 1")
     frame = bench_frame(image)
     config = resolved.config
+    e = config.ensemble
     with pinned_cores(cores) as pinned:
         ensemble = open_ensemble(resolved)
         try:
@@ -90,9 +160,13 @@ def run_configured(resolved, *, image: str | Path | None = None, repeats: int = 
                 "merge_and_scores": median_call_ms(lambda: ensemble.merge(detections).scores, repeats),
             }
             classes, size = len(ensemble.class_names), len(ensemble)
+            providers = [m.session.get_providers()[0] for m in ensemble.members]
+            same_input = len(specs) == 1
+            execution = execution_modes([m.path for m in ensemble.members], preprocess(frame, specs[0])[0],
+                                        repeats, len(pinned), resolve_providers(e.device)) if same_input else {
+                "unavailable": "the members take different inputs: each runs in its own session"}
         finally:
             ensemble.close()
-    e = config.ensemble
     member_sum = sum(m["median_ms"] for m in members)
     frame_ms = _spread(per_frame)
     return {
@@ -105,20 +179,30 @@ def run_configured(resolved, *, image: str | Path | None = None, repeats: int = 
         "members_sum_median_ms": round(member_sum, 3),
         "ensemble_frame": frame_ms,
         "frame_over_members_sum": round(frame_ms["median_ms"] / member_sum, 3),
+        # The perception stage against its floor on these cores: every member busy all the time.
+        "frame_over_floor": round(frame_ms["median_ms"] / (member_sum / len(pinned)), 3),
+        "device": e.device, "providers": providers,
+        "execution": execution,
         # "members" is pre-processing, the members' forward passes (concurrent) and their decoding.
         "stages_median_ms": {k: round(v, 3) for k, v in stages.items()},
+        "goal": {"frame_over_floor_max": FLOOR_RATIO_MAX},
     }
 
 
-def fused_model(path: Path, members: int):
-    """One ONNX graph holding ``members`` copies of the model, all reading the one input."""
+def fused_model(paths: Sequence[str | Path]):
+    """One ONNX graph holding the models ``paths`` side by side, all reading the first one's input
+    (the models must take the same input); member t's outputs are prefixed ``m{t}_``."""
     import onnx
     from onnx import compose, helper
 
-    base = onnx.load(str(path))
-    shared = base.graph.input[0]
     nodes, initializers, outputs = [], [], []
-    for t in range(members):
+    first = shared = None
+    for t, path in enumerate(paths):
+        base = onnx.load(str(path))
+        if first is None:
+            first, shared = base, base.graph.input[0]
+        elif base.graph.input[0].type != shared.type:
+            raise InputError("takes another input than the first member: no fused graph", source=str(path))
         graph = compose.add_prefix(base, f"m{t}_").graph
         own_input = graph.input[0].name
         for node in graph.node:
@@ -128,17 +212,31 @@ def fused_model(path: Path, members: int):
         nodes += graph.node
         initializers += graph.initializer
         outputs += graph.output
+    opsets = {}
+    for path in paths[1:]:
+        for imp in onnx.load(str(path), load_external_data=False).opset_import:
+            opsets[imp.domain] = max(opsets.get(imp.domain, 0), imp.version)
+    for imp in first.opset_import:
+        opsets[imp.domain] = max(opsets.get(imp.domain, 0), imp.version)
     fused = helper.make_model(helper.make_graph(nodes, "fused_ensemble", [shared], outputs, initializers),
-                              opset_imports=base.opset_import)
-    fused.ir_version = base.ir_version
+                              opset_imports=[helper.make_opsetid(d, v) for d, v in opsets.items()])
+    fused.ir_version = first.ir_version
     return fused
+
+
+def batched_model(path: str | Path):
+    """The model ``path`` with a free batch size on its input and outputs (ONNX Runtime refuses to
+    run it where the graph itself fixes the batch, e.g. a reshape to 1 × …)."""
+    import onnx
+
+    model = onnx.load(str(path))
+    for value in [*model.graph.input[:1], *model.graph.output]:
+        value.type.tensor_type.shape.dim[0].dim_param = "batch"
+    return model
 
 
 def run(onnx: str | Path, *, members: int = 5, imgsz: int = 640, image: str | Path | None = None,
         repeats: int = 20, threads: int = 1) -> dict:
-    import onnx as onnx_lib
-    import onnxruntime as ort
-
     onnx = Path(onnx)
     if not onnx.is_file():
         raise InputError("model not found", source=str(onnx))
@@ -160,19 +258,12 @@ def run(onnx: str | Path, *, members: int = 5, imgsz: int = 640, image: str | Pa
             ensemble_ms = median_call_ms(lambda: ensemble(frame), repeats)
             objects = len(ensemble(frame))
             tensor, _ = preprocess(frame, one.members[0].spec)
-            single = one.members[0]
-            separate_ms = median_call_ms(lambda: [single.session.run(None, {single.input_name: tensor})
-                                              for _ in range(members)], repeats)
-            fused_path = Path(tmp) / "fused.onnx"
-            onnx_lib.save(fused_model(onnx, members), str(fused_path))
-            options = ort.SessionOptions()
-            options.intra_op_num_threads = threads
-            fused = ort.InferenceSession(str(fused_path), options, providers=["CPUExecutionProvider"])
-            fused_ms = median_call_ms(lambda: fused.run(None, {fused.get_inputs()[0].name: tensor}), repeats)
+            execution = execution_modes([onnx] * members, tensor, repeats, min(CORES, len(os.sched_getaffinity(0))))
         finally:
             one.close()
             ensemble.close()
     budget = members * member_ms + OVERHEAD_MS
+    separate, fused = execution["sessions_sequential"]["median_ms"], execution["fused"].get("median_ms")
     return {
         "benchmark": "ensemble", "model": str(onnx), "members": members, "imgsz": imgsz,
         "image": str(image) if image is not None else "random 1280x720", "repeats": repeats,
@@ -182,8 +273,8 @@ def run(onnx: str | Path, *, members: int = 5, imgsz: int = 640, image: str | Pa
         "ensemble_over_member": round(ensemble_ms / member_ms, 3),
         "budget_ms": round(budget, 3),
         "within_budget": ensemble_ms <= budget,
-        "inference_only": {"separate_sessions_median_ms": round(separate_ms, 3),
-                           "fused_graph_median_ms": round(fused_ms, 3),
-                           "fused_over_separate": round(fused_ms / separate_ms, 3)},
+        "inference_only": {"separate_sessions_median_ms": separate, "fused_graph_median_ms": fused,
+                           "fused_over_separate": None if fused is None else round(fused / separate, 3),
+                           **execution},
         "goal": {"ensemble_ms_max": f"members x member_median_ms + {OVERHEAD_MS} ms"},
     }

@@ -62,7 +62,7 @@ def test_fused_graph_equals_the_separate_members(tiny_ensemble):
     from sotif.benchmarks.ensemble import fused_model
 
     onnx = tiny_ensemble / "member0.onnx"
-    fused = ort.InferenceSession(fused_model(onnx, 3).SerializeToString(), providers=["CPUExecutionProvider"])
+    fused = ort.InferenceSession(fused_model([onnx] * 3).SerializeToString(), providers=["CPUExecutionProvider"])
     single = ort.InferenceSession(str(onnx), providers=["CPUExecutionProvider"])
     x = np.random.default_rng(1).random((1, 3, 64, 64), dtype=np.float32)
     outputs = fused.run(None, {fused.get_inputs()[0].name: x})

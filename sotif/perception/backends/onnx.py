@@ -64,22 +64,29 @@ def _sidecar_names(model_path: Path, num_classes: int) -> list[str] | None:
     return None
 
 
-def _session(path: Path, providers: Sequence[str], threads: int):
+def session(model: Path | bytes, providers: Sequence[str], threads: int):
+    """An ONNX Runtime session of a model file (or a serialised model) with ``threads`` intra-op
+    threads. Idle pool threads do not spin: on the loop's two cores a spinning thread would take
+    its time from rendering and planning."""
     import onnxruntime as ort
 
-    if not path.is_file():
-        raise InputError("model file not found", source=str(path))
-    if path.stat().st_size == 0:
-        raise InputError("model file is empty (0 bytes)", source=str(path))
+    source = "<in-memory model>" if isinstance(model, bytes) else str(model)
+    if not isinstance(model, bytes):
+        if not model.is_file():
+            raise InputError("model file not found", source=source)
+        if model.stat().st_size == 0:
+            raise InputError("model file is empty (0 bytes)", source=source)
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
     options.log_severity_level = 3
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
-        return ort.InferenceSession(str(path), sess_options=options, providers=list(providers))
+        return ort.InferenceSession(model if isinstance(model, bytes) else source, sess_options=options,
+                                    providers=list(providers))
     except Exception as exc:  # noqa: BLE001 - ORT raises its own exception types for every malformed file
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise InputError(f"not a loadable ONNX model ({first[:200]})", source=str(path)) from None
+        raise InputError(f"not a loadable ONNX model ({first[:200]})", source=source) from None
 
 
 def resolve_providers(device: str) -> list[str]:
@@ -111,7 +118,7 @@ class OnnxDetector(Detector):
                  threads: int = 1, name: str | None = None):
         self.path = Path(path)
         self.name = name or str(self.path)
-        self.session = _session(self.path, providers, threads)
+        self.session = session(self.path, providers, threads)
         inputs = self.session.get_inputs()
         if len(inputs) != 1 or len(inputs[0].shape) != 4:
             raise InputError("expected one image input of shape (1, 3, H, W)", source=self.name)
