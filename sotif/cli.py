@@ -571,7 +571,8 @@ def _bench_ensemble(bench) -> None:
         if getattr(a, "ensemble.models") or getattr(a, "ensemble.manifest"):
             raise InputError("--onnx replicates one model; it cannot be combined with --models/--ensemble")
         return run(a.onnx, members=5 if a.members is None else a.members, imgsz=640 if a.imgsz is None else a.imgsz,
-                   image=a.image, repeats=a.repeats, threads=getattr(a, "ensemble.threads") or 1)
+                   image=a.image, repeats=a.repeats, threads=getattr(a, "ensemble.threads") or 1,
+                   device=getattr(a, "ensemble.device") or "cpu")
     p.set_defaults(bench=run)
 
 
@@ -634,13 +635,18 @@ def _bench_loop(bench) -> None:
     p = bench.add_parser("loop", help="the whole online loop: steps per second and per-stage medians")
     add_ensemble_arguments(p)
     p.add_argument("--duration", type=float, default=3.0, help="simulated seconds (default 3)")
-    p.add_argument("--log", metavar="RUN.mcap", help="also write the run log (measures logging too)")
+    p.add_argument("--log", metavar="RUN.mcap", help="also run with the run log written here, alternating with "
+                                                     "runs without it (measures logging)")
+    p.add_argument("--runs", type=int, default=5, help="runs (of each, with --log) for median and min-max (5)")
 
     def run(a):
         from sotif.benchmarks.loop import run
         from sotif.config import open_ensemble
         ensemble = open_ensemble(resolve_config(a, default_ensemble=SYNTHETIC_WORLD))
-        return run(ensemble, duration_s=a.duration, log_path=a.log)
+        try:
+            return run(ensemble, duration_s=a.duration, log_path=a.log, runs=a.runs)
+        finally:
+            ensemble.close()
     p.set_defaults(bench=run)
 
 

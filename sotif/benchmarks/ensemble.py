@@ -145,7 +145,9 @@ def run_configured(resolved, *, image: str | Path | None = None, repeats: int = 
         try:
             if not all(isinstance(m, OnnxDetector) for m in ensemble.members):
                 raise InputError("the ensemble benchmark times ONNX members only")
-            members = [{"member": t, "layout": m.layout, **member_latency(m.path, repeats, threads=1, layout=m.layout)}
+            providers = resolve_providers(e.device)
+            members = [{"member": t, "layout": m.layout,
+                        **member_latency(m.path, repeats, threads=1, layout=m.layout, providers=providers)}
                        for t, m in enumerate(ensemble.members)]
             # The scores are derived when asked for: a frame is done when every one is there.
             per_frame = call_times_ms(lambda: ensemble(frame).scores, repeats)
@@ -160,10 +162,10 @@ def run_configured(resolved, *, image: str | Path | None = None, repeats: int = 
                 "merge_and_scores": median_call_ms(lambda: ensemble.merge(detections).scores, repeats),
             }
             classes, size = len(ensemble.class_names), len(ensemble)
-            providers = [m.session.get_providers()[0] for m in ensemble.members]
+            used = [m.session.get_providers()[0] for m in ensemble.members]
             same_input = len(specs) == 1
             execution = execution_modes([m.path for m in ensemble.members], preprocess(frame, specs[0])[0],
-                                        repeats, len(pinned), resolve_providers(e.device)) if same_input else {
+                                        repeats, len(pinned), providers) if same_input else {
                 "unavailable": "the members take different inputs: each runs in its own session"}
         finally:
             ensemble.close()
@@ -181,7 +183,7 @@ def run_configured(resolved, *, image: str | Path | None = None, repeats: int = 
         "frame_over_members_sum": round(frame_ms["median_ms"] / member_sum, 3),
         # The perception stage against its floor on these cores: every member busy all the time.
         "frame_over_floor": round(frame_ms["median_ms"] / (member_sum / len(pinned)), 3),
-        "device": e.device, "providers": providers,
+        "device": e.device, "providers": used,
         "execution": execution,
         # "members" is pre-processing, the members' forward passes (concurrent) and their decoding.
         "stages_median_ms": {k: round(v, 3) for k, v in stages.items()},
@@ -236,7 +238,7 @@ def batched_model(path: str | Path):
 
 
 def run(onnx: str | Path, *, members: int = 5, imgsz: int = 640, image: str | Path | None = None,
-        repeats: int = 20, threads: int = 1) -> dict:
+        repeats: int = 20, threads: int = 1, device: str = "cpu") -> dict:
     onnx = Path(onnx)
     if not onnx.is_file():
         raise InputError("model not found", source=str(onnx))
@@ -248,8 +250,8 @@ def run(onnx: str | Path, *, members: int = 5, imgsz: int = 640, image: str | Pa
         for t in range(members):
             copies.append(Path(tmp) / f"member{t}.onnx")
             shutil.copyfile(onnx, copies[-1])
-        one = Ensemble.from_paths([onnx], threads=threads)
-        ensemble = Ensemble.from_paths(copies, threads=threads)
+        one = Ensemble.from_paths([onnx], threads=threads, device=device)
+        ensemble = Ensemble.from_paths(copies, threads=threads, device=device)
         try:
             if one.members[0].spec.height != imgsz:
                 raise InputError(f"the model's input is {one.members[0].spec.height} px, not --imgsz {imgsz}",
@@ -258,7 +260,8 @@ def run(onnx: str | Path, *, members: int = 5, imgsz: int = 640, image: str | Pa
             ensemble_ms = median_call_ms(lambda: ensemble(frame), repeats)
             objects = len(ensemble(frame))
             tensor, _ = preprocess(frame, one.members[0].spec)
-            execution = execution_modes([onnx] * members, tensor, repeats, min(CORES, len(os.sched_getaffinity(0))))
+            execution = execution_modes([onnx] * members, tensor, repeats, min(CORES, len(os.sched_getaffinity(0))),
+                                        resolve_providers(device))
         finally:
             one.close()
             ensemble.close()
@@ -267,7 +270,7 @@ def run(onnx: str | Path, *, members: int = 5, imgsz: int = 640, image: str | Pa
     return {
         "benchmark": "ensemble", "model": str(onnx), "members": members, "imgsz": imgsz,
         "image": str(image) if image is not None else "random 1280x720", "repeats": repeats,
-        "threads_per_member": threads, "cpu_count": os.cpu_count(), "objects": objects,
+        "threads_per_member": threads, "cpu_count": os.cpu_count(), "objects": objects, "device": device,
         "member_median_ms": round(member_ms, 3),
         "ensemble_median_ms": round(ensemble_ms, 3),
         "ensemble_over_member": round(ensemble_ms / member_ms, 3),

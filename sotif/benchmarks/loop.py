@@ -1,9 +1,19 @@
 """``sotif bench loop``: the whole online loop (render + ensemble + merge + track + plan + plant).
 
 Runs a scenario (the sanitation worker by default) closed-loop with the given ensemble (the
-built-in one by default) and reports steps per second over the whole run and the median time of
-every stage.
-ONNX Runtime gets one intra-op thread per member; the members run concurrently.
+built-in one by default) ``runs`` times and reports steps per second (median and min–max over the
+runs) and the median time of every stage over all steps. ONNX Runtime gets one intra-op thread per
+member; the members run concurrently.
+
+Each run starts by building its planner's solvers (:func:`~sotif.runtime.session.run_loop` does
+that per run), which is no part of a step: a run's rate is its steps after the first over the time
+from the first step's perception call to the last one's, and its CPU time per step is the
+process's CPU time over the same span.
+
+With ``log_path`` every run is done twice, without the MCAP log and with it (flushed every step,
+as ``sotif run`` writes it), the two alternating so that both see the same machine load; the
+logging's cost per step is the difference of the medians of wall time per step, and, steadier on
+a busy machine, of the process's CPU time per step.
 """
 
 from __future__ import annotations
@@ -11,40 +21,90 @@ from __future__ import annotations
 import os
 import statistics
 import time
+from pathlib import Path
 
+from sotif.errors import InputError
 from sotif.perception.ensemble import Ensemble
 from sotif.runtime.log import RunLog
 from sotif.runtime.session import RunOptions, run_loop
 from sotif.scenario.registry import DEFAULT_SCENARIO, build_scenario
 
 STAGES = ("render", "perception", "tracking", "planning", "plant")
+STEPS_PER_S_MIN = 60.0
+LOGGING_MS_MAX = 0.5
 
 
-def run(ensemble: Ensemble, duration_s: float = 3.0, log_path: str | None = None, warmup_s: float = 0.3,
-        scenario: str = DEFAULT_SCENARIO) -> dict:
-    warmup = build_scenario(scenario, {"duration": warmup_s})
-    run_loop(ensemble, RunOptions(scenario=warmup, progress=False), None)   # builds solvers, warms sessions
+def _clocked(ensemble: Ensemble, stamps: list[tuple[float, float]]) -> Ensemble:
+    """A view of ``ensemble`` that notes (wall, CPU) time whenever the loop asks it for a frame's
+    candidates: once per step, at the same point of every step."""
+    view = ensemble.with_members(ensemble.members)
+    candidates = view.tolerant_member_candidates
+
+    def tolerant_member_candidates(*args, **kwargs):
+        stamps.append((time.perf_counter(), time.process_time()))
+        return candidates(*args, **kwargs)
+    view.tolerant_member_candidates = tolerant_member_candidates
+    return view
+
+
+def _one_run(ensemble: Ensemble, scenario: str, duration_s: float, log_path: str | Path | None) -> dict:
     log = RunLog(log_path) if log_path else None
-    start = time.perf_counter()
+    options = RunOptions(scenario=build_scenario(scenario, {"duration": duration_s}), progress=False)
+    stamps: list[tuple[float, float]] = []
     try:
-        summary = run_loop(ensemble, RunOptions(scenario=build_scenario(scenario, {"duration": duration_s}),
-                                                progress=False), log)
+        summary = run_loop(_clocked(ensemble, stamps), options, log)
     finally:
         if log is not None:
             log.close()
-    wall = time.perf_counter() - start
-    steps = summary.steps
-    per_step = [sum(s.timings_ms.get(k, 0.0) for k in STAGES) for s in steps]
+    steps = len(summary.steps)
+    if len(stamps) != steps:
+        raise RuntimeError(f"the loop asked for candidates {len(stamps)} times in {steps} steps")
+    wall, cpu = stamps[-1][0] - stamps[0][0], stamps[-1][1] - stamps[0][1]
+    return {"steps": steps, "steps_per_second": (steps - 1) / wall, "wall_ms_per_step": wall * 1e3 / (steps - 1),
+            "cpu_ms_per_step": cpu * 1e3 / (steps - 1), "timings": [s.timings_ms for s in summary.steps]}
+
+
+def _summary(runs: list[dict]) -> dict:
+    rates = [r["steps_per_second"] for r in runs]
+    timings = [t for r in runs for t in r["timings"]]
+    per_step = [sum(t.get(k, 0.0) for k in STAGES) for t in timings]
     return {
+        "steps_per_second": {"median": round(statistics.median(rates), 2), "min": round(min(rates), 2),
+                             "max": round(max(rates), 2)},
+        "wall_ms_per_step_median": round(statistics.median(r["wall_ms_per_step"] for r in runs), 3),
+        "cpu_ms_per_step_median": round(statistics.median(r["cpu_ms_per_step"] for r in runs), 3),
+        "step_ms_median": round(statistics.median(per_step), 3),
+        "stage_ms_median": {k: round(statistics.median(t[k] for t in timings), 3) for k in STAGES},
+    }
+
+
+def run(ensemble: Ensemble, duration_s: float = 3.0, log_path: str | Path | None = None, warmup_s: float = 0.3,
+        scenario: str = DEFAULT_SCENARIO, runs: int = 5) -> dict:
+    if runs < 1:
+        raise InputError(f"the loop benchmark needs --runs >= 1, got {runs}")
+    if build_scenario(scenario, {"duration": duration_s}).steps < 2:
+        raise InputError(f"the loop benchmark needs --duration of at least two steps, got {duration_s} s")
+    warmup = build_scenario(scenario, {"duration": warmup_s})
+    run_loop(ensemble, RunOptions(scenario=warmup, progress=False), None)   # builds solvers, warms sessions
+    modes = {"logging_off": None} | ({"logging_on": log_path} if log_path else {})
+    results: dict[str, list[dict]] = {mode: [] for mode in modes}
+    for _ in range(runs):
+        for mode, path in modes.items():
+            results[mode].append(_one_run(ensemble, scenario, duration_s, path))
+    out = {
         "benchmark": "loop",
         "scenario": scenario,
         "members": len(ensemble),
         "input_size": [ensemble.members[0].spec.width, ensemble.members[0].spec.height],
-        "steps": len(steps),
-        "logging": bool(log_path),
+        "steps": results["logging_off"][0]["steps"],
+        "runs": runs,
         "cpu_count": os.cpu_count(),
-        "steps_per_second": round(len(steps) / wall, 2),
-        "step_ms_median": round(statistics.median(per_step), 3),
-        "stage_ms_median": {k: round(statistics.median(s.timings_ms[k] for s in steps), 3) for k in STAGES},
-        "goal": {"steps_per_second_min": 30.0},
+        **{mode: _summary(r) for mode, r in results.items()},
+        "goal": {"steps_per_second_min": STEPS_PER_S_MIN, "logging_ms_per_step_max": LOGGING_MS_MAX},
     }
+    if log_path:
+        on, off = out["logging_on"], out["logging_off"]
+        out["logging_ms_per_step"] = {
+            "wall": round(on["wall_ms_per_step_median"] - off["wall_ms_per_step_median"], 3),
+            "cpu": round(on["cpu_ms_per_step_median"] - off["cpu_ms_per_step_median"], 3)}
+    return out

@@ -21,10 +21,7 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     np.maximum(ih, 0.0, out=ih)
     inter = iw * ih
     union = (ax2 - ax1) * (ay2 - ay1) + ((bx2 - bx1) * (by2 - by1)) - inter
-    with np.errstate(divide="ignore", invalid="ignore"):
-        iou = inter / union
-    iou[~(union > 0)] = 0.0
-    return iou
+    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
 
 
 def _candidate_pairs(boxes: np.ndarray, iou_threshold: float) -> tuple[np.ndarray, np.ndarray]:

@@ -40,6 +40,29 @@ def test_each_member_and_the_whole_frame_are_timed_on_the_pinned_cores(two_membe
     assert set(report["stages_median_ms"]) == {"preprocess", "members", "nms", "merge_and_scores"}
 
 
+def test_members_of_one_input_size_are_also_timed_fused_and_the_providers_recorded(tmp_path, capsys):
+    paths = [str(constant_head_model(tmp_path / f"m{t}.onnx",
+                                     ultralytics_head(np.array([[16.0, 16.0, 5.0, 10.0]]), np.array([[0.9, 0.05]])),
+                                     imgsz=32, metadata={"names": NAMES, "preprocess": "resize"}))
+             for t in range(2)]
+    assert main(["bench", "ensemble", "--models", *paths, "--repeats", "2", "--cores", "1"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    execution = report["execution"]
+    assert report["device"] == "cpu" and report["providers"] == ["CPUExecutionProvider"] * 2
+    assert {m["provider"] for m in report["per_member"]} == {"CPUExecutionProvider"}
+    for way in ("sessions_concurrent", "sessions_sequential", "fused"):
+        assert 0 < execution[way]["min_ms"] <= execution[way]["median_ms"] <= execution[way]["max_ms"]
+    assert "distinct weights" in execution["batched"]["unavailable"]
+    assert execution["fastest"] in ("sessions_concurrent", "sessions_sequential", "fused")
+    assert report["frame_over_floor"] == pytest.approx(
+        report["ensemble_frame"]["median_ms"] / report["members_sum_median_ms"], abs=2e-3)   # one core
+
+
+def test_members_of_different_input_sizes_cannot_be_fused(two_members, capsys):
+    assert main(["bench", "ensemble", "--models", *two_members, "--repeats", "1", "--cores", "1"]) == 0
+    assert "different inputs" in json.loads(capsys.readouterr().out)["execution"]["unavailable"]
+
+
 def test_a_shipped_ensemble_by_name(capsys):
     assert main(["bench", "ensemble", "--ensemble", "builtin", "--repeats", "1"]) == 0
     report = json.loads(capsys.readouterr().out)

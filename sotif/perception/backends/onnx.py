@@ -189,12 +189,15 @@ class OnnxDetector(Detector):
         self.session = None
 
 
-def member_latency(path: str | Path, repeats: int = 100, threads: int = 1, layout: str | None = None) -> dict:
-    """Median (and min, max) ONNX Runtime time of one member's forward pass at its own input size."""
-    det = OnnxDetector(path, threads=threads, layout=layout)
+def member_latency(path: str | Path, repeats: int = 100, threads: int = 1, layout: str | None = None,
+                   providers: Sequence[str] = ("CPUExecutionProvider",)) -> dict:
+    """Median (and min, max) ONNX Runtime time of one member's forward pass at its own input size,
+    and the provider its session actually got."""
+    det = OnnxDetector(path, threads=threads, layout=layout, providers=providers)
     tensor = np.random.default_rng(0).random((1, 3, det.spec.height, det.spec.width), dtype=np.float32)
     times = call_times_ms(lambda: det.session.run(None, {det.input_name: tensor}), repeats)
+    provider = det.session.get_providers()[0]
     det.close()
-    return {"onnx": Path(path).name, "input": [det.spec.height, det.spec.width],
+    return {"onnx": Path(path).name, "input": [det.spec.height, det.spec.width], "provider": provider,
             "size_bytes": Path(path).stat().st_size, "median_ms": round(statistics.median(times), 3),
             "min_ms": round(min(times), 3), "max_ms": round(max(times), 3)}

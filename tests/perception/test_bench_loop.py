@@ -1,0 +1,52 @@
+"""`sotif bench loop`: runs with and without the MCAP log, alternating; the device check script."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+from sotif.cli import main
+
+STAGES = {"render", "perception", "tracking", "planning", "plant"}
+
+
+def test_logging_on_and_off_are_both_run_and_their_difference_reported(tmp_path, capsys):
+    log = tmp_path / "bench.mcap"
+    assert main(["bench", "loop", "--duration", "0.2", "--runs", "2", "--log", str(log)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["runs"] == 2 and report["members"] == 5 and report["steps"] >= 2
+    assert log.stat().st_size > 0
+    for mode in ("logging_off", "logging_on"):
+        rate = report[mode]["steps_per_second"]
+        assert 0 < rate["min"] <= rate["median"] <= rate["max"]
+        assert set(report[mode]["stage_ms_median"]) == STAGES
+    off, on = report["logging_off"], report["logging_on"]
+    assert report["logging_ms_per_step"]["cpu"] == round(on["cpu_ms_per_step_median"] - off["cpu_ms_per_step_median"], 3)
+
+
+def test_a_one_step_run_is_refused(capsys):
+    assert main(["bench", "loop", "--duration", "0.01", "--runs", "1"]) == 2
+    assert "at least two steps" in capsys.readouterr().err
+
+
+def _device_check():
+    path = Path(__file__).parents[2] / "scripts" / "device_check.py"
+    spec = importlib.util.spec_from_file_location("device_check", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_device_check_runs_each_offered_device_and_records_the_others(tmp_path, monkeypatch, capsys):
+    check = _device_check()
+    calls = []
+    monkeypatch.setattr(check, "_bench", lambda args: calls.append(args) or {"benchmark": args[0]})
+    out = tmp_path / "device.json"
+    assert check.main(["--out", str(out), "--onnx", "m.onnx"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert json.loads(out.read_text()) == report
+    assert report["devices"]["cpu"] == {"ensemble": {"benchmark": "ensemble"}, "loop": {"benchmark": "loop"},
+                                        "replicated": {"benchmark": "ensemble"}}
+    assert all(["--device", "cpu"] == args[-2:] for args in calls if "cpu" in args)
+    offered = set(report["providers_available"])
+    for device, provider in check.DEVICES.items():
+        assert ("unavailable" in report["devices"][device]) == (provider not in offered)
