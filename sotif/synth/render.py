@@ -486,20 +486,33 @@ def _to_px(box, u, v):
     return np.column_stack([x0 + np.asarray(u) * (x1 - x0), y0 + np.asarray(v) * (y1 - y0)])
 
 
-def _draw_shapes(canvas: _Canvas, box, shapes, colours: dict[str, Colour | None], ident: int) -> None:
-    x0, y0, x1, y1 = box
-    bw, bh = x1 - x0, y1 - y0
-    for kind, geom, colour_key, stripes in shapes:
-        colour = colours[colour_key]
+_SHAPES = {
+    **{f"person:{posture}": shapes for posture, shapes in _PERSON_SHAPES.items()},
+    "traffic_cone": [("poly", [(0.0, 0.9), (1.0, 0.9), (1.0, 1.0), (0.0, 1.0)], "base", None),
+                     ("poly", _CONE_BODY, "body", (0.26, 0.38, 0.54, 0.66))],
+    "traffic_light": [("poly", [(0, 0), (1, 0), (1, 1), (0, 1)], "housing", None)],
+}
+
+
+@functools.cache
+def _shape_plan(name: str) -> tuple[list[tuple[str, object, str]], np.ndarray, np.ndarray]:
+    """The silhouette ``name`` of :data:`_SHAPES` as draw steps in order: ("poly", its index among
+    the polygons, colour key) or ("ellipse", (u, v, ru, rv), colour key), where a stripe band
+    (colour key "stripe") follows the part it lies on; and every polygon's box-normalised
+    vertices in one array with the offsets that split it."""
+    steps: list[tuple[str, object, str]] = []
+    polygons: list[list[tuple[float, float]]] = []
+
+    def poly(vertices, key):
+        steps.append(("poly", len(polygons), key))
+        polygons.append(list(vertices))
+
+    for kind, geom, colour_key, stripes in _SHAPES[name]:
         if kind == "poly":
-            canvas.fill_px(_to_px(box, *zip(*geom)), colour, ident)
+            poly(geom, colour_key)
         else:
-            u, v, ru, rv = geom
-            canvas.ellipse_px((x0 + u * bw, y0 + v * bh), (ru * bw, rv * bh), colour, ident)
-        stripe = colours.get("stripe")
-        if stripe is None or stripes is None:
-            continue
-        for k in range(0, len(stripes), 2):
+            steps.append(("ellipse", geom, colour_key))
+        for k in range(0, len(stripes or ()), 2):
             v0, v1 = stripes[k], stripes[k + 1]
             if kind == "poly":
                 quad = _band(geom, v0, v1)
@@ -507,7 +520,30 @@ def _draw_shapes(canvas: _Canvas, box, shapes, colours: dict[str, Colour | None]
                 u, v, ru, rv = geom
                 half = ru * math.sqrt(max(0.0, 1.0 - ((v0 + v1) / 2 - v) ** 2 / (rv * rv))) * 0.92
                 quad = [(u - half, v0), (u + half, v0), (u + half, v1), (u - half, v1)]
-            canvas.fill_px(_to_px(box, *zip(*quad)), stripe, ident)
+            poly(quad, "stripe")
+    vertices = np.array([uv for p in polygons for uv in p], dtype=np.float64)
+    splits = np.cumsum([len(p) for p in polygons])[:-1]
+    return steps, vertices, splits
+
+
+def _draw_shapes(canvas: _Canvas, box, name: str, colours: dict[str, Colour | None], ident: int) -> None:
+    """The silhouette ``name`` stretched over ``box``; its stripes only where ``colours`` has one."""
+    x0, y0, x1, y1 = box
+    bw, bh = x1 - x0, y1 - y0
+    steps, vertices, splits = _shape_plan(name)
+    uv = np.empty_like(vertices)
+    uv[:, 0] = x0 + vertices[:, 0] * (x1 - x0)
+    uv[:, 1] = y0 + vertices[:, 1] * (y1 - y0)
+    pts = np.split(canvas._pts(uv), splits)
+    for kind, geom, colour_key in steps:
+        colour = colours.get(colour_key)
+        if colour is None:
+            continue        # no stripes on this look
+        if kind == "poly":
+            canvas.fill_pts(pts[geom], colour, ident)
+        else:
+            u, v, ru, rv = geom
+            canvas.ellipse_px((x0 + u * bw, y0 + v * bh), (ru * bw, rv * bh), colour, ident)
 
 
 def _projected_box(camera: Camera, corners: np.ndarray) -> np.ndarray | None:
@@ -726,21 +762,18 @@ def _draw_actor(canvas: _Canvas, p: _Placed, box: np.ndarray, ident: int, rng: n
         return
     if a.cls == "person":
         _ground_shadow(canvas, corners, 1.3, 0.6, backdrop.asphalt)
-        _draw_shapes(canvas, box, _PERSON_SHAPES[a.posture], _person_look(a, rng), ident)
+        _draw_shapes(canvas, box, f"person:{a.posture}", _person_look(a, rng), ident)
     elif a.cls == "traffic_cone":
         _ground_shadow(canvas, corners, 1.2, 0.6, backdrop.asphalt)
         jitter = rng.integers(-10, 10, 3)
         body = tuple(int(np.clip(c + j, 0, 255)) for c, j in zip(ORANGE, jitter))
-        shapes = [("poly", [(0.0, 0.9), (1.0, 0.9), (1.0, 1.0), (0.0, 1.0)], "base", None),
-                  ("poly", _CONE_BODY, "body", (0.26, 0.38, 0.54, 0.66))]
-        _draw_shapes(canvas, box, shapes, {"base": (35, 35, 40), "body": body, "stripe": CONE_WHITE}, ident)
+        _draw_shapes(canvas, box, "traffic_cone", {"base": (35, 35, 40), "body": body, "stripe": CONE_WHITE}, ident)
     elif a.cls == "traffic_sign":
         _draw_pole(canvas, p, SIGN_BOTTOM, ident)
         _draw_sign(canvas, box, int(rng.integers(0, 4)), ident)
     else:
         _draw_pole(canvas, p, LIGHT_BOTTOM, ident)
-        _draw_shapes(canvas, box, [("poly", [(0, 0), (1, 0), (1, 1), (0, 1)], "housing", None)],
-                     {"housing": (30, 32, 30)}, ident)
+        _draw_shapes(canvas, box, "traffic_light", {"housing": (30, 32, 30)}, ident)
         lit = int(rng.integers(0, 3))
         colours = ((40, 40, 230), (30, 190, 240), (90, 220, 40))
         for k in range(3):

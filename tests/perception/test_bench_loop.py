@@ -20,7 +20,8 @@ def test_logging_on_and_off_are_both_run_and_their_difference_reported(tmp_path,
         assert 0 < rate["min"] <= rate["median"] <= rate["max"]
         assert set(report[mode]["stage_ms_median"]) == STAGES
     off, on = report["logging_off"], report["logging_on"]
-    assert report["logging_ms_per_step"]["cpu"] == round(on["cpu_ms_per_step_median"] - off["cpu_ms_per_step_median"], 3)
+    cost = on["cpu_ms_per_step_median"] - off["cpu_ms_per_step_median"]
+    assert report["logging_ms_per_step"]["cpu"] == round(cost, 3)
 
 
 def test_a_one_step_run_is_refused(capsys):
