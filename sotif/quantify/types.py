@@ -160,13 +160,16 @@ class EnsembleObjects(_ClassVectorRows):
 
     @property
     def risk(self) -> np.ndarray:
-        """The values of the selected score (``score``), the one the levels follow."""
-        values = self.scores.get(self.score)
+        """The values of the selected score (``score``), the one the levels follow (only it is
+        computed: it sets every frame's levels)."""
+        values = self.score_values.get(self.score)
+        if values is None:
+            values = SCORES[self.score].values(self)
         if values is None:
             needs = "a fitted model" if SCORES[self.score].fitted else \
                 "the members' entropies, saved since sotif records scores"
             raise InputError(f"these objects carry no {self.score!r} score (it needs {needs})")
-        return values
+        return np.asarray(values, dtype=np.float64)
 
     @property
     def confidence(self) -> np.ndarray:
