@@ -13,6 +13,7 @@ lower the worker's posture, the more cone-like the silhouette.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -128,7 +129,7 @@ class _Canvas:
     def __init__(self, camera: Camera):
         self.camera = camera
         w, h = camera.size
-        self.image = np.zeros((h, w, 3), np.uint8)
+        self.image = np.empty((h, w, 3), np.uint8)   # the backdrop fills every pixel
         self.ids = np.zeros((h, w), np.uint8)
         self.cam_pos = np.array([0.0, 0.0, camera.mount_height])
         self.offset = self.cam_pos
@@ -139,16 +140,43 @@ class _Canvas:
         # Camera pixels have centres at +0.5; OpenCV's at integers.
         return np.round((uv - 0.5) * (1 << _SHIFT)).astype(np.int32)
 
-    def fill_px(self, uv: np.ndarray, colour: Colour, ident: int) -> None:
-        pts = self._pts(np.asarray(uv, np.float64))
+    def fill_pts(self, pts: np.ndarray | None, colour: Colour, ident: int, with_ids: bool = True) -> None:
+        """A polygon in OpenCV's fixed-point pixels (None: nothing to draw)."""
+        if pts is None:
+            return
         cv2.fillPoly(self.image, [pts], colour, cv2.LINE_AA, _SHIFT)
-        cv2.fillPoly(self.ids, [pts], ident, cv2.LINE_8, _SHIFT)
+        if with_ids:
+            cv2.fillPoly(self.ids, [pts], ident, cv2.LINE_8, _SHIFT)
 
-    def ellipse_px(self, centre, axes, colour: Colour, ident: int) -> None:
-        c = tuple(int(v) for v in np.round((np.asarray(centre) - 0.5) * (1 << _SHIFT)))
-        a = tuple(max(1, int(v)) for v in np.round(np.asarray(axes) * (1 << _SHIFT)))
+    def fill_px(self, uv: np.ndarray, colour: Colour, ident: int) -> None:
+        self.fill_pts(self._pts(np.asarray(uv, np.float64)), colour, ident)
+
+    def ellipse_px(self, centre, axes, colour: Colour, ident: int | None) -> None:
+        """A filled ellipse; with ``ident`` None it is left out of the id buffer."""
+        scale = 1 << _SHIFT
+        c = (int(round((float(centre[0]) - 0.5) * scale)), int(round((float(centre[1]) - 0.5) * scale)))
+        a = (max(1, int(round(float(axes[0]) * scale))), max(1, int(round(float(axes[1]) * scale))))
         cv2.ellipse(self.image, c, a, 0, 0, 360, colour, -1, cv2.LINE_AA, _SHIFT)
-        cv2.ellipse(self.ids, c, a, 0, 0, 360, ident, -1, cv2.LINE_8, _SHIFT)
+        if ident is not None:
+            cv2.ellipse(self.ids, c, a, 0, 0, 360, ident, -1, cv2.LINE_8, _SHIFT)
+
+    def _uv(self, cam: np.ndarray) -> np.ndarray:
+        return cam[..., :2] * (self.camera.focal / cam[..., 2:3]) + self.centre
+
+    def project_polys(self, polys: np.ndarray) -> tuple[list[np.ndarray | None], list[np.ndarray | None]]:
+        """Planar polygons ``(K, n, 3)`` in the vehicle frame, clipped at the near plane: their pixels
+        and the same in OpenCV's fixed-point form (None for one wholly behind it); one array pass
+        for those in front."""
+        cam = (polys - self.offset) @ self.rotation_t
+        behind = cam[..., 2].min(axis=-1) < _NEAR
+        depth = np.where(behind[:, None, None], 1.0, cam[..., 2:3])
+        uv = cam[..., :2] * (self.camera.focal / depth) + self.centre
+        uvs, pts = list(uv), list(self._pts(uv))
+        for k in np.flatnonzero(behind):
+            clipped = _clip_near(cam[k])
+            uvs[k] = None if clipped is None else self._uv(clipped)
+            pts[k] = None if clipped is None else self._pts(uvs[k])
+        return uvs, pts
 
     def fill_3d(self, poly: np.ndarray, colour: Colour, ident: int) -> np.ndarray | None:
         """A planar polygon in the vehicle frame, clipped at the near plane; returns its pixels."""
@@ -157,7 +185,7 @@ class _Canvas:
             cam = _clip_near(cam)
             if cam is None:
                 return None
-        uv = cam[:, :2] * (self.camera.focal / cam[:, 2:3]) + self.centre
+        uv = self._uv(cam)
         self.fill_px(uv, colour, ident)
         return uv
 
@@ -181,16 +209,20 @@ def _clip_near(cam: np.ndarray) -> np.ndarray | None:
 _UNIT_FOOTPRINT = np.array([[-0.5, -0.5], [-0.5, 0.5], [0.5, 0.5], [0.5, -0.5]])
 
 
-def _box_corners(cx: float, cy: float, heading: float, length: float, width: float,
-                 z0: float, z1: float) -> np.ndarray:
-    """8 corners (vehicle frame): bottom rear-right, rear-left, front-left, front-right, then top."""
-    c, s = math.cos(heading), math.sin(heading)
+def _box_corners(cx, cy, heading, length, width, z0, z1) -> np.ndarray:
+    """8 corners (vehicle frame): bottom rear-right, rear-left, front-left, front-right, then top.
+
+    Scalars give one box ``(8, 3)``; arrays (broadcast together) give ``(..., 8, 3)``.
+    """
+    cx, cy, heading, length, width, z0, z1 = (
+        np.asarray(v, dtype=np.float64)[..., None] for v in np.broadcast_arrays(cx, cy, heading, length, width, z0, z1))
+    c, s = np.cos(heading), np.sin(heading)
     lx, ly = _UNIT_FOOTPRINT[:, 0] * length, _UNIT_FOOTPRINT[:, 1] * width
-    out = np.empty((8, 3))
-    out[:4, 0] = out[4:, 0] = cx + c * lx - s * ly
-    out[:4, 1] = out[4:, 1] = cy + s * lx + c * ly
-    out[:4, 2] = z0
-    out[4:, 2] = z1
+    out = np.empty(cx.shape[:-1] + (8, 3))
+    out[..., :4, 0] = out[..., 4:, 0] = cx + c * lx - s * ly
+    out[..., :4, 1] = out[..., 4:, 1] = cy + s * lx + c * ly
+    out[..., :4, 2] = z0
+    out[..., 4:, 2] = z1
     return out
 
 
@@ -206,26 +238,35 @@ def _shade(colour: Colour, factor: float) -> Colour:
     return tuple(int(min(255, max(0, c * factor))) for c in colour)
 
 
-def _sub_quad(face: np.ndarray, s0: float, s1: float, t0: float, t1: float) -> np.ndarray:
-    """The part of a planar face between fractions s (along the bottom edge) and t (upwards)."""
-    p0, p1, p2, p3 = face
+def _sub_quad(face: np.ndarray, s0, s1, t0, t1) -> np.ndarray:
+    """The part of a planar face ``(..., 4, 3)`` between fractions s (along the bottom edge) and t
+    (upwards); the fractions broadcast against the face's leading axes."""
+    p0, p1, p2, p3 = (face[..., i, :] for i in range(4))
+    s0, s1, t0, t1 = (np.asarray(v, dtype=np.float64)[..., None] for v in (s0, s1, t0, t1))
     bottom0, bottom1 = p0 + s0 * (p1 - p0), p0 + s1 * (p1 - p0)
     top0, top1 = p3 + s0 * (p2 - p3), p3 + s1 * (p2 - p3)
-    return np.array([bottom0 + t0 * (top0 - bottom0), bottom1 + t0 * (top1 - bottom1),
-                     bottom1 + t1 * (top1 - bottom1), bottom0 + t1 * (top0 - bottom0)])
+    return np.stack([bottom0 + t0 * (top0 - bottom0), bottom1 + t0 * (top1 - bottom1),
+                     bottom1 + t1 * (top1 - bottom1), bottom0 + t1 * (top0 - bottom0)], axis=-2)
 
 
 _FACE_INDEX = np.array(list(_FACES.values()))
 _FACE_NAMES = tuple(_FACES)
 
 
+def _box_faces(corners: np.ndarray, cam_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Faces ``(..., 5, 4, 3)`` of boxes ``(..., 8, 3)`` in :data:`_FACES` order, and which of them
+    face the camera ``(..., 5)``."""
+    faces = corners[..., _FACE_INDEX, :]
+    mids = faces.mean(axis=-2)
+    normals = mids - corners.mean(axis=-2)[..., None, :]
+    normals[..., 2] = 0.0
+    normals[..., -1, :] = (0.0, 0.0, 1.0)           # the top face
+    facing = np.einsum("...ij,...ij->...i", normals, cam_pos - mids) > 0
+    return faces, facing
+
+
 def _visible_faces(corners: np.ndarray, cam_pos: np.ndarray):
-    faces = corners[_FACE_INDEX]                    # (5, 4, 3)
-    mids = faces.mean(axis=1)
-    normals = mids - corners.mean(axis=0)
-    normals[:, 2] = 0.0
-    normals[-1] = (0.0, 0.0, 1.0)                   # the top face
-    facing = np.einsum("ij,ij->i", normals, cam_pos - mids) > 0
+    faces, facing = _box_faces(corners, cam_pos)
     for k in np.flatnonzero(facing):
         yield _FACE_NAMES[k], faces[k]
 
@@ -251,80 +292,94 @@ class _Placed:
     corners: np.ndarray | None = None   # the 3D extent that bounds the label box
 
 
-def _vehicle_parts(cls: str, length: float, width: float, height: float):
-    """(name, lx0, lx1, width fraction, z0, z1) of each box part, in local metres."""
+def _vehicle_parts(cls: str) -> list[tuple[str, float, float, float, float, float, float]]:
+    """(name, centre ahead, centre left, length, width, z0, z1) of each box part in drawing order,
+    in the vehicle's own metres; the four wheels first."""
+    length, width, height = VEHICLE_SIZE[cls]
+    wl, ww, wh = (0.62, 0.22, 0.62) if cls == "car" else (1.0, 0.3, 1.0)
+    wheels = [("wheels", fx * length, fy * (width / 2 - ww / 2), wl, ww, 0.0, wh)
+              for fx in (-0.32, 0.32) for fy in (-1.0, 1.0)]
     if cls == "car":
-        return [("wheels", None, None, None, 0.0, 0.62), ("body", -length / 2, length / 2, 1.0, 0.25, 0.55 * height),
+        body = [("body", -length / 2, length / 2, 1.0, 0.25, 0.55 * height),
                 ("cabin", -0.32 * length, 0.18 * length, 0.9, 0.55 * height, height)]
-    if cls == "bus":
-        return [("wheels", None, None, None, 0.0, 1.0), ("body", -length / 2, length / 2, 1.0, 0.35, height)]
-    return [("wheels", None, None, None, 0.0, 1.0),
-            ("chassis", -length / 2, length / 2, 0.92, 0.5, 1.05),
-            ("cargo", -length / 2, length / 2 - 2.4, 1.0, 1.0, height),
-            ("cab", length / 2 - 2.2, length / 2, 1.0, 0.75, 0.88 * height)]
+    elif cls == "bus":
+        body = [("body", -length / 2, length / 2, 1.0, 0.35, height)]
+    else:
+        body = [("chassis", -length / 2, length / 2, 0.92, 0.5, 1.05),
+                ("cargo", -length / 2, length / 2 - 2.4, 1.0, 1.0, height),
+                ("cab", length / 2 - 2.2, length / 2, 1.0, 0.75, 0.88 * height)]
+    return wheels + [(name, (lx0 + lx1) / 2, 0.0, lx1 - lx0, width * wf, z0, z1) for name, lx0, lx1, wf, z0, z1 in body]
+
+
+_GLASS: Colour = (70, 55, 45)
+_TAIL: Colour = (30, 30, 210)
+_HEAD: Colour = (200, 240, 255)
+
+
+@functools.cache
+def _decorations(cls: str, part: str, face: str) -> tuple[tuple[float, float, float, float, Colour, float | None], ...]:
+    """What is painted on a vehicle part's face, in order: (s0, s1, t0, t1, colour, light strength
+    or None) with the fractions of :func:`_sub_quad`; a strength makes it a lamp (a light source)."""
+    out = []
+    if part in ("body", "chassis"):
+        if face == "rear":
+            out += [(0.03, 0.18, 0.55, 0.85, _TAIL, 0.6), (0.82, 0.97, 0.55, 0.85, _TAIL, 0.6),
+                    (0.4, 0.6, 0.3, 0.55, (210, 210, 210), None)]
+        elif face == "front":
+            out += [(0.3, 0.7, 0.35, 0.7, (40, 40, 40), None), (0.04, 0.22, 0.55, 0.8, _HEAD, 1.0),
+                    (0.78, 0.96, 0.55, 0.8, _HEAD, 1.0)]
+    if part == "body" and cls == "bus" and face != "top":
+        band = (0.05, 0.95, 0.5, 0.88) if face in ("left", "right", "front") else (0.15, 0.85, 0.62, 0.9)
+        out.append((*band, _GLASS, None))
+        if face == "rear":
+            out += [(0.04, 0.18, 0.08, 0.2, _TAIL, 0.6), (0.82, 0.96, 0.08, 0.2, _TAIL, 0.6)]
+        elif face == "front":
+            out += [(0.05, 0.2, 0.05, 0.14, _HEAD, 1.0), (0.8, 0.95, 0.05, 0.14, _HEAD, 1.0)]
+    if part == "cabin" and face != "top":
+        out.append((0.08, 0.92, 0.12, 0.9, _GLASS, None))
+    elif part == "cab" and face in ("front", "left", "right"):
+        out.append((0.08, 0.92, 0.5, 0.9, _GLASS, None))
+    return tuple(out)
 
 
 def _draw_vehicle(canvas: _Canvas, p: _Placed, ident: int, rng: np.random.Generator,
-                  lights: list[LightSource]) -> np.ndarray:
+                  lights: list[LightSource]) -> None:
+    """The vehicle's parts far face first within each part, every face followed by its decorations;
+    projected in one pass."""
     a = p.actor
-    length, width, height = VEHICLE_SIZE[a.cls]
     palette = BUS_PAINT if a.cls == "bus" else VEHICLE_PAINT
     paint = a.colour or palette[int(rng.integers(0, len(palette)))]
     cab_paint = VEHICLE_PAINT[int(rng.integers(0, 10))]
-    glass = (70, 55, 45)
+    parts = _vehicle_parts(a.cls)
+    names, lx, ly, length, width, z0, z1 = zip(*parts)
+    lx, ly = np.array(lx), np.array(ly)
     c, s = math.cos(p.heading), math.sin(p.heading)
-    all_corners = []
-
-    def lamp(face, s0, s1, t0, t1, colour, strength):
-        uv = canvas.fill_3d(_sub_quad(face, s0, s1, t0, t1), colour, ident)
-        if uv is not None:
+    corners = _box_corners(p.cx + c * lx - s * ly, p.cy + s * lx + c * ly, p.heading, length, width, z0, z1)
+    faces, facing = _box_faces(corners, canvas.cam_pos)
+    polys, colours, lamps, specs = [], [], [], []
+    for i, f in zip(*np.nonzero(facing)):
+        part, face = names[i], _FACE_NAMES[f]
+        colour = (25, 25, 25) if part == "wheels" else cab_paint if part == "cab" else (
+            (50, 50, 50) if part == "chassis" else paint)
+        polys.append(faces[i, f])
+        colours.append(_shade(colour, _SHADE[face]))
+        lamps.append(None)
+        for s0, s1, t0, t1, deco, strength in _decorations(a.cls, part, face):
+            specs.append((len(polys), i, f, s0, s1, t0, t1))
+            polys.append(None)
+            colours.append(deco)
+            lamps.append(strength)
+    if specs:
+        at, pi, pf, s0, s1, t0, t1 = (np.array(v) for v in zip(*specs))
+        for k, quad in zip(at.tolist(), _sub_quad(faces[pi, pf], s0, s1, t0, t1)):
+            polys[k] = quad
+    uvs, pts = canvas.project_polys(np.array(polys))
+    for uv, q, colour, strength in zip(uvs, pts, colours, lamps):
+        canvas.fill_pts(q, colour, ident)
+        if strength is not None and uv is not None:
             centre = uv.mean(axis=0)
             lights.append(LightSource(float(centre[0]), float(centre[1]),
                                       float(max(1.0, np.ptp(uv[:, 0]) / 2)), colour, strength))
-
-    def decorate(part):
-        def on_face(name, face):
-            if part in ("body", "chassis"):
-                if name == "rear":
-                    lamp(face, 0.03, 0.18, 0.55, 0.85, (30, 30, 210), 0.6)
-                    lamp(face, 0.82, 0.97, 0.55, 0.85, (30, 30, 210), 0.6)
-                    canvas.fill_3d(_sub_quad(face, 0.4, 0.6, 0.3, 0.55), (210, 210, 210), ident)
-                elif name == "front":
-                    canvas.fill_3d(_sub_quad(face, 0.3, 0.7, 0.35, 0.7), (40, 40, 40), ident)
-                    lamp(face, 0.04, 0.22, 0.55, 0.8, (200, 240, 255), 1.0)
-                    lamp(face, 0.78, 0.96, 0.55, 0.8, (200, 240, 255), 1.0)
-            if part == "body" and a.cls == "bus" and name != "top":
-                band = (0.05, 0.95, 0.5, 0.88) if name in ("left", "right", "front") else (0.15, 0.85, 0.62, 0.9)
-                canvas.fill_3d(_sub_quad(face, *band), glass, ident)
-                if name == "rear":
-                    lamp(face, 0.04, 0.18, 0.08, 0.2, (30, 30, 210), 0.6)
-                    lamp(face, 0.82, 0.96, 0.08, 0.2, (30, 30, 210), 0.6)
-                elif name == "front":
-                    lamp(face, 0.05, 0.2, 0.05, 0.14, (200, 240, 255), 1.0)
-                    lamp(face, 0.8, 0.95, 0.05, 0.14, (200, 240, 255), 1.0)
-            if part == "cabin" and name != "top":
-                canvas.fill_3d(_sub_quad(face, 0.08, 0.92, 0.12, 0.9), glass, ident)
-            elif part == "cab" and name in ("front", "left", "right"):
-                canvas.fill_3d(_sub_quad(face, 0.08, 0.92, 0.5, 0.9), glass, ident)
-        return on_face
-
-    for part, lx0, lx1, wf, z0, z1 in _vehicle_parts(a.cls, length, width, height):
-        if part == "wheels":
-            wl, ww = (0.62, 0.22) if a.cls == "car" else (1.0, 0.3)
-            for fx in (-0.32, 0.32):
-                for fy in (-1.0, 1.0):
-                    lx, ly = fx * length, fy * (width / 2 - ww / 2)
-                    corners = _box_corners(p.cx + c * lx - s * ly, p.cy + s * lx + c * ly, p.heading,
-                                           wl, ww, z0, z1)
-                    _draw_box(canvas, corners, (25, 25, 25), ident)
-                    all_corners.append(corners)
-            continue
-        mid = (lx0 + lx1) / 2
-        corners = _box_corners(p.cx + c * mid, p.cy + s * mid, p.heading, lx1 - lx0, width * wf, z0, z1)
-        colour = cab_paint if part == "cab" else ((50, 50, 50) if part == "chassis" else paint)
-        _draw_box(canvas, corners, colour, ident, decorate(part))
-        all_corners.append(corners)
-    return np.vstack(all_corners)
 
 
 def _person_box_corners(p: _Placed) -> np.ndarray:
@@ -435,20 +490,33 @@ def _to_px(box, u, v):
     return np.column_stack([x0 + np.asarray(u) * (x1 - x0), y0 + np.asarray(v) * (y1 - y0)])
 
 
-def _draw_shapes(canvas: _Canvas, box, shapes, colours: dict[str, Colour | None], ident: int) -> None:
-    x0, y0, x1, y1 = box
-    bw, bh = x1 - x0, y1 - y0
-    for kind, geom, colour_key, stripes in shapes:
-        colour = colours[colour_key]
+_SHAPES = {
+    **{f"person:{posture}": shapes for posture, shapes in _PERSON_SHAPES.items()},
+    "traffic_cone": [("poly", [(0.0, 0.9), (1.0, 0.9), (1.0, 1.0), (0.0, 1.0)], "base", None),
+                     ("poly", _CONE_BODY, "body", (0.26, 0.38, 0.54, 0.66))],
+    "traffic_light": [("poly", [(0, 0), (1, 0), (1, 1), (0, 1)], "housing", None)],
+}
+
+
+@functools.cache
+def _shape_plan(name: str) -> tuple[list[tuple[str, object, str]], np.ndarray, np.ndarray]:
+    """The silhouette ``name`` of :data:`_SHAPES` as draw steps in order: ("poly", its index among
+    the polygons, colour key) or ("ellipse", (u, v, ru, rv), colour key), where a stripe band
+    (colour key "stripe") follows the part it lies on; and every polygon's box-normalised
+    vertices in one array with the offsets that split it."""
+    steps: list[tuple[str, object, str]] = []
+    polygons: list[list[tuple[float, float]]] = []
+
+    def poly(vertices, key):
+        steps.append(("poly", len(polygons), key))
+        polygons.append(list(vertices))
+
+    for kind, geom, colour_key, stripes in _SHAPES[name]:
         if kind == "poly":
-            canvas.fill_px(_to_px(box, *zip(*geom)), colour, ident)
+            poly(geom, colour_key)
         else:
-            u, v, ru, rv = geom
-            canvas.ellipse_px((x0 + u * bw, y0 + v * bh), (ru * bw, rv * bh), colour, ident)
-        stripe = colours.get("stripe")
-        if stripe is None or stripes is None:
-            continue
-        for k in range(0, len(stripes), 2):
+            steps.append(("ellipse", geom, colour_key))
+        for k in range(0, len(stripes or ()), 2):
             v0, v1 = stripes[k], stripes[k + 1]
             if kind == "poly":
                 quad = _band(geom, v0, v1)
@@ -456,7 +524,30 @@ def _draw_shapes(canvas: _Canvas, box, shapes, colours: dict[str, Colour | None]
                 u, v, ru, rv = geom
                 half = ru * math.sqrt(max(0.0, 1.0 - ((v0 + v1) / 2 - v) ** 2 / (rv * rv))) * 0.92
                 quad = [(u - half, v0), (u + half, v0), (u + half, v1), (u - half, v1)]
-            canvas.fill_px(_to_px(box, *zip(*quad)), stripe, ident)
+            poly(quad, "stripe")
+    vertices = np.array([uv for p in polygons for uv in p], dtype=np.float64)
+    splits = np.cumsum([len(p) for p in polygons])[:-1]
+    return steps, vertices, splits
+
+
+def _draw_shapes(canvas: _Canvas, box, name: str, colours: dict[str, Colour | None], ident: int) -> None:
+    """The silhouette ``name`` stretched over ``box``; its stripes only where ``colours`` has one."""
+    x0, y0, x1, y1 = box
+    bw, bh = x1 - x0, y1 - y0
+    steps, vertices, splits = _shape_plan(name)
+    uv = np.empty_like(vertices)
+    uv[:, 0] = x0 + vertices[:, 0] * (x1 - x0)
+    uv[:, 1] = y0 + vertices[:, 1] * (y1 - y0)
+    pts = np.split(canvas._pts(uv), splits)
+    for kind, geom, colour_key in steps:
+        colour = colours.get(colour_key)
+        if colour is None:
+            continue        # no stripes on this look
+        if kind == "poly":
+            canvas.fill_pts(pts[geom], colour, ident)
+        else:
+            u, v, ru, rv = geom
+            canvas.ellipse_px((x0 + u * bw, y0 + v * bh), (ru * bw, rv * bh), colour, ident)
 
 
 def _projected_box(camera: Camera, corners: np.ndarray) -> np.ndarray | None:
@@ -477,115 +568,169 @@ def _ground_shadow(canvas: _Canvas, corners: np.ndarray, grow: float, darkness: 
 # ------------------------------------------------------------------------------- scene
 def _draw_backdrop(canvas: _Canvas, ego: EgoPose, road: Road, backdrop: Backdrop,
                    rng: np.random.Generator, lights: list[LightSource], depth_of: dict[int, float],
-                   max_id: int) -> int:
-    """Sky, ground, road, markings and roadside props (ids below ``max_id``); returns the next free id."""
+                   max_id: int, prop_ids: bool) -> int:
+    """Sky, ground, road, markings and roadside props (ids below ``max_id``); returns the next free id.
+
+    All of it is projected in a few array operations and drawn in the painter's order of the one
+    prop at a time version. The props' ids feed only the depth map (for the triggers), so without
+    ``prop_ids`` they are not drawn: the actors' visible fractions count the actors' own ids.
+    """
     cam = canvas.camera
     w, h = cam.size
     horizon = int(np.clip(math.floor(cam.horizon_row), 0, h))
-    if horizon > 0:
-        ramp = np.linspace(0.0, 1.0, horizon, dtype=np.float32)[:, None]
-        top, bottom = np.array(backdrop.sky_top, np.float32), np.array(backdrop.sky_horizon, np.float32)
-        canvas.image[:horizon] = ((1 - ramp) * top + ramp * bottom)[:, None, :].astype(np.uint8)
-    canvas.image[horizon:] = backdrop.verge
+    np.copyto(canvas.image, _sky_and_verge(w, h, horizon, tuple(backdrop.sky_top), tuple(backdrop.sky_horizon),
+                                           tuple(backdrop.verge)))
+
+    # Ground strips and lane dashes as (x from, x to, y from, y to) in the world; their ids stay 0.
     x0, x1 = ego.x - 5.0, ego.x + 400.0
-
-    def world_quad(xa, xb, ya, yb, z=0.0):
-        return ego.to_vehicle(np.array([[xa, ya, z], [xb, ya, z], [xb, yb, z], [xa, yb, z]]))
-
     edge = road.half_width
-    canvas.fill_3d(world_quad(x0, x1, edge, edge + road.sidewalk), backdrop.sidewalk, 0)
-    canvas.fill_3d(world_quad(x0, x1, -edge - road.sidewalk, -edge), backdrop.sidewalk, 0)
-    canvas.fill_3d(world_quad(x0, x1, -edge, edge), backdrop.asphalt, 0)
     paint = (215, 215, 215)
-    for y in (-edge + 0.15, edge - 0.15):
-        canvas.fill_3d(world_quad(x0, x1, y - 0.07, y + 0.07), paint, 0)
+    strips = [(x0, x1, edge, edge + road.sidewalk, backdrop.sidewalk),
+              (x0, x1, -edge - road.sidewalk, -edge, backdrop.sidewalk),
+              (x0, x1, -edge, edge, backdrop.asphalt)]
+    strips += [(x0, x1, y - 0.07, y + 0.07, paint) for y in (-edge + 0.15, edge - 0.15)]
     start = math.floor((ego.x - backdrop.dash_phase) / 9.0) * 9.0 + backdrop.dash_phase
     for lane in range(1, road.lanes):
         y = -edge + lane * road.lane_width
-        for xa in np.arange(start, ego.x + 120.0, 9.0):
-            canvas.fill_3d(world_quad(xa, xa + 3.0, y - 0.07, y + 0.07), paint, 0)
-
-    ident = 1
-    props = []
-    for bx, by, bl, bd, bh, colour in backdrop.buildings:
-        props.append((bx, ("building", bx, by, bl, bd, bh, colour)))
-    for tx, ty, th in backdrop.trees:
-        props.append((tx, ("tree", tx, ty, th)))
-    for lx, ly in backdrop.lamps:
-        props.append((lx, ("lamp", lx, ly)))
-    # Far to near along the road (props beside the road do not overlap much sideways).
-    if props:
-        anchors = ego.to_vehicle(np.array([[x, prop[2], 0.0] for x, prop in props]))
-        ranked = [(float(v[0]), prop) for v, (_, prop) in zip(anchors, props) if -30.0 < v[0] < 220.0]
-    else:
-        ranked = []
-    ranked.sort(key=lambda r: -r[0])
-    for dist, prop in ranked:
-        if ident >= max_id:
-            break  # the farthest props go first; the ids left belong to the actors
-        kind = prop[0]
-        if kind == "building":
-            _, bx, by, bl, bd, bh, colour = prop
-            centre = ego.to_vehicle(np.array([[bx, by, 0.0]]))[0]
-            corners = _box_corners(centre[0], centre[1], -ego.heading, bl, bd, 0.0, bh)
-            if not _in_view(cam, corners):
-                continue
-
-            def windows(name, face, bh=bh, dist=dist, ident=ident):  # called at once, in this iteration
-                if name == "top" or dist > 90:
-                    return
-                rows = min(4, max(1, int(bh / 4.0)))
-                for r in range(rows):
-                    t0 = (r + 0.35) / rows
-                    canvas.fill_3d(_sub_quad(face, 0.1, 0.9, t0, t0 + 0.3 / rows), (90, 80, 70), ident)
-            _draw_box(canvas, corners, colour, ident, windows)
-        elif kind == "tree":
-            _, tx, ty, th = prop
-            base = ego.to_vehicle(np.array([[tx, ty, 0.0]]))[0]
-            if base[0] < 1.0:
-                continue
-            trunk = _box_corners(base[0], base[1], 0.0, 0.3, 0.3, 0.0, th * 0.55)
-            if not _in_view(cam, trunk + (0.0, math.copysign(th * 0.3, -base[1]), 0.0)):
-                continue
-            _draw_box(canvas, trunk, (40, 60, 80), ident)
-            uv, d = cam.project(np.array([[base[0], base[1], th * 0.68]]))
-            r = cam.focal * th * 0.28 / max(d[0], _NEAR)
-            canvas.ellipse_px(uv[0], (r, r * 1.1), (40, 110 + int(rng.integers(0, 40)), 50), ident)
-        else:
-            _, lx, ly = prop
-            base = ego.to_vehicle(np.array([[lx, ly, 0.0]]))[0]
-            if base[0] < 1.0:
-                continue
-            pole = _box_corners(base[0], base[1], 0.0, 0.15, 0.15, 0.0, 6.5)
-            if not _in_view(cam, pole + (0.0, math.copysign(1.0, -base[1]), 0.0)):
-                continue
-            _draw_box(canvas, pole, (110, 110, 115), ident)
-            uv, d = cam.project(np.array([[base[0], base[1] - math.copysign(0.8, base[1]), 6.4]]))
-            r = cam.focal * 0.25 / max(d[0], _NEAR)
-            canvas.ellipse_px(uv[0], (r * 1.5, r * 0.6), (200, 220, 230), ident)
-            lights.append(LightSource(float(uv[0, 0]), float(uv[0, 1]), max(1.0, r * 0.8), (120, 200, 255), 0.5))
-        depth_of[ident] = max(dist, 1.0)
-        ident += 1
-    return ident
+        strips += [(xa, xa + 3.0, y - 0.07, y + 0.07, paint) for xa in np.arange(start, ego.x + 120.0, 9.0)]
+    rect = np.array([s[:4] for s in strips], dtype=np.float64)
+    quads = np.zeros((len(strips), 4, 3))
+    quads[..., 0] = rect[:, [0, 1, 1, 0]]
+    quads[..., 1] = rect[:, [2, 2, 3, 3]]
+    for pts, strip in zip(canvas.project_polys(ego.to_vehicle(quads))[1], strips):
+        if pts is not None:
+            cv2.fillPoly(canvas.image, [pts], strip[4], cv2.LINE_AA, _SHIFT)
+    return _draw_props(canvas, ego, backdrop, rng, lights, depth_of, max_id, prop_ids)
 
 
-def _in_view(camera: Camera, corners: np.ndarray) -> bool:
-    """False when the box certainly projects outside the image (a cheap frustum test)."""
+@functools.lru_cache(maxsize=32)
+def _sky_and_verge(width: int, height: int, horizon: int, sky_top: Colour, sky_horizon: Colour,
+                   verge: Colour) -> np.ndarray:
+    """The image before any polygon: the sky's gradient down to the horizon row, the verge below
+    (read-only; the same for every frame of a backdrop and camera)."""
+    image = np.empty((height, width, 3), np.uint8)
+    if horizon > 0:
+        ramp = np.linspace(0.0, 1.0, horizon, dtype=np.float32)[:, None]
+        top, bottom = np.array(sky_top, np.float32), np.array(sky_horizon, np.float32)
+        image[:horizon] = ((1 - ramp) * top + ramp * bottom)[:, None, :].astype(np.uint8)
+    image[horizon:] = verge
+    image.flags.writeable = False
+    return image
+
+
+_PROP_SHADE = np.array([_SHADE[name] for name in _FACE_NAMES])
+_WINDOW_ROWS = 4
+_WINDOWS_MAX_M = 90.0      # farther buildings are drawn without windows
+
+
+def _draw_props(canvas: _Canvas, ego: EgoPose, backdrop: Backdrop, rng: np.random.Generator,
+                lights: list[LightSource], depth_of: dict[int, float], max_id: int, prop_ids: bool) -> int:
+    """Buildings, trees and street lamps, far to near along the road (props beside the road do not
+    overlap much sideways); a prop's faces in :data:`_FACES` order, each followed by its windows,
+    then a tree's crown or a lamp's head."""
+    cam = canvas.camera
+    n_b, n_t, n_l = len(backdrop.buildings), len(backdrop.trees), len(backdrop.lamps)
+    n = n_b + n_t + n_l
+    if n == 0:
+        return 1
+    buildings = np.array([b[:5] for b in backdrop.buildings], dtype=np.float64).reshape(n_b, 5)
+    trees = np.array(backdrop.trees, dtype=np.float64).reshape(n_t, 3)
+    lamps = np.array(backdrop.lamps, dtype=np.float64).reshape(n_l, 2)
+    world = np.concatenate([buildings[:, :2], trees[:, :2], lamps])
+    anchor = ego.to_vehicle(np.column_stack([world, np.zeros(n)]))
+    ax, ay = anchor[:, 0], anchor[:, 1]
+    kind = np.repeat([0, 1, 2], [n_b, n_t, n_l])            # building, tree, lamp
+    tree_h = np.zeros(n)
+    tree_h[kind == 1] = trees[:, 2]
+
+    # Each prop's box: a building at its size and the road's heading, a tree's trunk, a lamp's pole.
+    length = np.where(kind == 1, 0.3, 0.15)
+    width = length.copy()
+    top = np.where(kind == 1, tree_h * 0.55, 6.5)
+    length[:n_b], width[:n_b], top[:n_b] = buildings[:, 2], buildings[:, 3], buildings[:, 4]
+    corners = _box_corners(ax, ay, np.where(kind == 0, -ego.heading, 0.0), length, width, 0.0, top)
+    # A trunk or pole counts as in view where its crown or lamp (leaning over the road) could be.
+    lean = np.where(kind == 0, 0.0, np.copysign(np.where(kind == 1, tree_h * 0.3, 1.0), -ay))
+    probe = corners.copy()
+    probe[..., 1] += lean[:, None]
+    drawable = (-30.0 < ax) & (ax < 220.0) & _in_view(cam, probe) & ((kind == 0) | (ax >= 1.0))
+    # The ids left after the props belong to the actors: the farthest props get theirs first.
+    order = np.argsort(-ax, kind="stable")
+    sel = order[drawable[order]][:max(0, max_id - 1)]
+    s = len(sel)
+    if s == 0:
+        return 1
+
+    faces, facing = _box_faces(corners[sel], canvas.cam_pos)                      # (S, 5, 4, 3), (S, 5)
+    base = np.array([(40, 60, 80), (110, 110, 115)], dtype=np.float64)[np.maximum(kind[sel] - 1, 0)]
+    is_b = kind[sel] == 0
+    if is_b.any():
+        base[is_b] = [backdrop.buildings[k][5] for k in sel[is_b]]
+    shaded = np.clip(base[:, None, :] * _PROP_SHADE[None, :, None], 0, 255).astype(np.int64)
+    # Windows: rows on each side face of a building nearer than _WINDOWS_MAX_M.
+    rows = np.zeros(s, dtype=np.int64)
+    rows[is_b] = np.minimum(_WINDOW_ROWS, np.maximum(1, (buildings[sel[is_b], 4] / 4.0).astype(np.int64)))
+    slot = np.arange(_WINDOW_ROWS)
+    has_window = ((is_b & (ax[sel] <= _WINDOWS_MAX_M))[:, None, None] & facing[:, :4, None]
+                  & (slot[None, None, :] < rows[:, None, None]))                    # (S, 4, R)
+    wp, wf, wr = np.nonzero(has_window)
+    t0 = (wr + 0.35) / rows[wp]
+    windows = _sub_quad(faces[wp, wf], 0.1, 0.9, t0, t0 + 0.3 / rows[wp])
+    fp, ff = np.nonzero(facing)
+    # Draw order: prop, then face, then the face itself before its windows.
+    keys = np.concatenate([(fp * 5 + ff) * (_WINDOW_ROWS + 1), (wp * 5 + wf) * (_WINDOW_ROWS + 1) + 1 + wr])
+    polys = np.concatenate([faces[fp, ff], windows])
+    owner = np.concatenate([fp, wp])
+    colours = np.concatenate([shaded[fp, ff], np.broadcast_to(np.array([90, 80, 70]), (len(wp), 3))]).tolist()
+    ranked = np.argsort(keys, kind="stable")
+    pts = canvas.project_polys(polys[ranked])[1]
+    # A prop's polygons end where the next prop's begin; its crown or lamp head comes after them.
+    ends = np.searchsorted(owner[ranked], np.arange(s), side="right")
+
+    tops = np.column_stack([ax, ay - np.copysign(0.8, ay), np.full(n, 6.4)])[sel]
+    crowns = kind[sel] == 1
+    tops[crowns] = np.column_stack([ax, ay, tree_h * 0.68])[sel][crowns]
+    top_uv, top_depth = cam.project(tops)
+    image, ids = canvas.image, canvas.ids
+    colours = [colours[j] for j in ranked.tolist()]
+    drawn = 0
+    for i, (k, end, uv, depth) in enumerate(zip(sel.tolist(), ends.tolist(), top_uv.tolist(), top_depth.tolist())):
+        ident = i + 1
+        for j in range(drawn, end):
+            if pts[j] is not None:
+                cv2.fillPoly(image, [pts[j]], colours[j], cv2.LINE_AA, _SHIFT)
+                if prop_ids:
+                    cv2.fillPoly(ids, [pts[j]], ident, cv2.LINE_8, _SHIFT)
+        drawn = end
+        if k >= n_b + n_t:
+            r = cam.focal * 0.25 / max(depth, _NEAR)
+            canvas.ellipse_px(uv, (r * 1.5, r * 0.6), (200, 220, 230), ident if prop_ids else None)
+            lights.append(LightSource(uv[0], uv[1], max(1.0, r * 0.8), (120, 200, 255), 0.5))
+        elif k >= n_b:
+            r = cam.focal * float(tree_h[k]) * 0.28 / max(depth, _NEAR)
+            shade = 110 + int(rng.integers(0, 40))
+            canvas.ellipse_px(uv, (r, r * 1.1), (40, shade, 50), ident if prop_ids else None)
+        depth_of[ident] = max(float(ax[k]), 1.0)
+    return s + 1
+
+
+def _in_view(camera: Camera, corners: np.ndarray) -> np.ndarray:
+    """Per box ``(..., 8, 3)``: False when it certainly projects outside the image (a cheap frustum test)."""
     uv, depth = camera.project(corners)
     ahead = depth > _NEAR
-    if not ahead.any():
-        return False
-    u = uv[ahead, 0]
-    same_side = (corners[:, 1] > 0).all() or (corners[:, 1] < 0).all()
-    return not (same_side and (u.max() < 0 or u.min() > camera.image_width))
+    u = uv[..., 0]
+    right_most = np.where(ahead, u, -np.inf).max(axis=-1)
+    left_most = np.where(ahead, u, np.inf).min(axis=-1)
+    same_side = (corners[..., 1] > 0).all(axis=-1) | (corners[..., 1] < 0).all(axis=-1)
+    return ahead.any(axis=-1) & ~(same_side & ((right_most < 0) | (left_most > camera.image_width)))
+
 
 
 def _place(actors: Sequence[Actor], ego: EgoPose) -> list[_Placed]:
-    placed = []
-    for i, a in enumerate(actors):
-        v = ego.to_vehicle(np.array([[a.x, a.y, 0.0]]))[0]
-        placed.append(_Placed(a, i, float(v[0]), float(v[1]), a.heading - ego.heading))
-    return placed
+    if not actors:
+        return []
+    where = ego.to_vehicle(np.array([[a.x, a.y, 0.0] for a in actors], dtype=np.float64)).tolist()
+    return [_Placed(a, i, v[0], v[1], a.heading - ego.heading) for i, (a, v) in enumerate(zip(actors, where))]
 
 
 def _extent(p: _Placed) -> np.ndarray:
@@ -610,33 +755,29 @@ def _draw_pole(canvas: _Canvas, p: _Placed, top: float, ident: int) -> None:
     _draw_box(canvas, corners, (120, 120, 125), ident)
 
 
-def _draw_actor(canvas: _Canvas, p: _Placed, ident: int, rng: np.random.Generator,
+def _draw_actor(canvas: _Canvas, p: _Placed, box: np.ndarray, ident: int, rng: np.random.Generator,
                 lights: list[LightSource], backdrop: Backdrop) -> None:
+    """The actor ``p`` whose extent projects to ``box`` (xyxy pixels)."""
     a = p.actor
-    cam = canvas.camera
     corners = p.corners
     if a.cls in VEHICLE_SIZE:
         _ground_shadow(canvas, corners, 1.08, 0.55, backdrop.asphalt)
         _draw_vehicle(canvas, p, ident, rng, lights)
         return
-    box = _projected_box(cam, corners)
     if a.cls == "person":
         _ground_shadow(canvas, corners, 1.3, 0.6, backdrop.asphalt)
-        _draw_shapes(canvas, box, _PERSON_SHAPES[a.posture], _person_look(a, rng), ident)
+        _draw_shapes(canvas, box, f"person:{a.posture}", _person_look(a, rng), ident)
     elif a.cls == "traffic_cone":
         _ground_shadow(canvas, corners, 1.2, 0.6, backdrop.asphalt)
         jitter = rng.integers(-10, 10, 3)
         body = tuple(int(np.clip(c + j, 0, 255)) for c, j in zip(ORANGE, jitter))
-        shapes = [("poly", [(0.0, 0.9), (1.0, 0.9), (1.0, 1.0), (0.0, 1.0)], "base", None),
-                  ("poly", _CONE_BODY, "body", (0.26, 0.38, 0.54, 0.66))]
-        _draw_shapes(canvas, box, shapes, {"base": (35, 35, 40), "body": body, "stripe": CONE_WHITE}, ident)
+        _draw_shapes(canvas, box, "traffic_cone", {"base": (35, 35, 40), "body": body, "stripe": CONE_WHITE}, ident)
     elif a.cls == "traffic_sign":
         _draw_pole(canvas, p, SIGN_BOTTOM, ident)
         _draw_sign(canvas, box, int(rng.integers(0, 4)), ident)
     else:
         _draw_pole(canvas, p, LIGHT_BOTTOM, ident)
-        _draw_shapes(canvas, box, [("poly", [(0, 0), (1, 0), (1, 1), (0, 1)], "housing", None)],
-                     {"housing": (30, 32, 30)}, ident)
+        _draw_shapes(canvas, box, "traffic_light", {"housing": (30, 32, 30)}, ident)
         lit = int(rng.integers(0, 3))
         colours = ((40, 40, 230), (30, 190, 240), (90, 220, 40))
         for k in range(3):
@@ -685,7 +826,8 @@ def render_frame(camera: Camera, ego: EgoPose, actors: Sequence[Actor], triggers
     depth_of: dict[int, float] = {}
     if len(actors) > _MAX_ACTORS:
         raise InputError(f"at most {_MAX_ACTORS} actors per frame, got {len(actors)}")
-    next_id = _draw_backdrop(canvas, ego, road, backdrop, rng, lights, depth_of, 255 - len(actors))
+    depth_needed = any(t.severity > 0 for t in triggers)
+    next_id = _draw_backdrop(canvas, ego, road, backdrop, rng, lights, depth_of, 255 - len(actors), depth_needed)
 
     placed = [p for p in _place(actors, ego) if p.cx > 0.0]
     for p in placed:
@@ -701,7 +843,7 @@ def render_frame(camera: Camera, ego: EgoPose, actors: Sequence[Actor], triggers
         ident = next_id
         next_id += 1
         depth_of[ident] = p.distance
-        _draw_actor(canvas, p, ident, rng, lights, backdrop)
+        _draw_actor(canvas, p, box, ident, rng, lights, backdrop)
         clipped = _clip_box(box, w, h)
         full = _count(canvas.ids, clipped, ident)
         drawn.append((p, ident, box, full))
@@ -725,7 +867,7 @@ def render_frame(camera: Camera, ego: EgoPose, actors: Sequence[Actor], triggers
         ))
 
     image = canvas.image
-    if any(t.severity > 0 for t in triggers):
+    if depth_needed:
         depth = _depth_map(camera, canvas.ids, depth_of)
         out = apply_triggers(image.astype(np.float32), depth, triggers, lights, camera.horizon_row, rng)
         image = np.clip(out, 0, 255).astype(np.uint8)
