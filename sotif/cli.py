@@ -16,11 +16,28 @@ from pathlib import Path
 from sotif.errors import InputError
 
 EXIT_BAD_INPUT = 2
+# A batch command (over frames or images) that processed some of its input but not all: the
+# results are written, the failures listed. None processed is bad input (exit 2, nothing written).
+EXIT_PARTIAL = 3
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # argparse's own usage errors also exit 2, on one line
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
+
+
+def _at_least(low: int) -> Callable[[str], int]:
+    """An argparse type: an integer >= ``low`` (a count, a seed), refused on one line otherwise."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
+        return value
+    parse.__name__ = f"integer >= {low}"
+    return parse
 
 
 def _print_json(data) -> None:
@@ -45,6 +62,15 @@ def _config_option(p, flag: str, key: str, to_values: Callable | None = None, **
 def add_config_argument(p: argparse.ArgumentParser, text: str = "") -> None:
     p.add_argument("--config", metavar="FILE", help="settings as JSON or TOML (see README: Configuration); "
                                                     "command-line options override it" + text)
+    g = p.add_argument_group("limits (README: Limits; checked before anything is allocated)")
+    _config_option(g, "--max-image-pixels", "limits.max_image_pixels", type=_at_least(1),
+                   help="largest image or video frame, pixels (50000000)")
+    _config_option(g, "--max-input-pixels", "limits.max_input_pixels", type=_at_least(1),
+                   help="largest model input H×W, pixels (16777216)")
+    _config_option(g, "--max-steps", "limits.max_steps", type=_at_least(1),
+                   help="most scenario steps, duration / dt (20000)")
+    _config_option(g, "--max-horizon", "limits.max_horizon", type=_at_least(1),
+                   help="longest MPC prediction horizon, steps (200)")
 
 
 def _config_layers(a: argparse.Namespace) -> list:
@@ -75,10 +101,14 @@ def _real_images_in_pesotif() -> dict:
 
 def resolve_config(a: argparse.Namespace, *, defaults: dict | None = None, use_manifest: bool = True,
                    default_ensemble: dict | None = None):
+    """The command's configuration; its resource limits apply from here on."""
     from sotif.config import resolve
+    from sotif.data.limits import apply_limits
 
-    return resolve(_config_layers(a), defaults=defaults, use_manifest=use_manifest,
-                   default_ensemble=default_ensemble)
+    resolved = resolve(_config_layers(a), defaults=defaults, use_manifest=use_manifest,
+                       default_ensemble=default_ensemble)
+    apply_limits(resolved.config.limits)
+    return resolved
 
 
 def _target_classes(spec: str) -> dict:
@@ -117,6 +147,8 @@ def add_ensemble_arguments(p: argparse.ArgumentParser) -> None:
                    help="an ensemble manifest, or a shipped ensemble: coco-mixed (four COCO detectors, the "
                         "default for real images: detect, evaluate, run --source) or builtin (trained on the "
                         "synthetic world, the default of run and demo)")
+    _config_option(g, "--allow-outside-paths", "ensemble.allow_outside_paths", action="store_true",
+                   help="let the manifest's members lie outside its folder (only for a manifest you trust)")
     _config_option(g, "--classes", "ensemble.classes", _target_classes,
                    help="report in this taxonomy: 'pesotif' or a comma-separated list")
     _config_option(g, "--class-map", "ensemble.class_map", metavar="MAP.json",
@@ -166,12 +198,14 @@ def _add_detect(sub) -> None:
 
         resolved = resolve_config(a, default_ensemble=_real_images_in_pesotif())
         ensemble = open_ensemble(resolved)
-        write_config(resolved, prepare_out_dir(a.out))
-        summary = run_detect(ensemble, a.source, a.out, render=not a.no_render, progress=not a.quiet)
+        out = prepare_out_dir(a.out)
+        summary = run_detect(ensemble, a.source, out, render=not a.no_render, progress=not a.quiet)
+        write_config(resolved, out)
         print(f"{summary['frames']} frames, {summary['objects']} objects, {len(summary['errors'])} "
-              f"skipped -> {Path(a.out) / 'detections.jsonl'}")
+              f"skipped -> {out / 'detections.jsonl'}")
         for err in summary["errors"]:
             print(f"skipped {err['source']}: {err['error']}", file=sys.stderr)
+        return EXIT_PARTIAL if summary["errors"] else 0
     p.set_defaults(func=run)
 
 
@@ -207,7 +241,6 @@ def _score(a):
     resolved = resolve_config(a, default_ensemble=REAL_IMAGES)
     config = resolved.config
     out = prepare_out_dir(a.out)
-    write_config(resolved, out)
     source = resolved.origin("postprocess.thresholds")
     ev = score_dataset(a.dataset, detections=a.detections,
                        # Report in the dataset's taxonomy unless told otherwise, so entropy is over its classes.
@@ -216,6 +249,7 @@ def _score(a):
                        thresholds=config.postprocess.thresholds,
                        thresholds_source="paper default (Table II)" if source == DEFAULT_ORIGIN else source,
                        lenient=a.lenient, progress=not a.quiet, score=config.postprocess.score)
+    write_config(resolved, out)
     e = config.ensemble
     models = None if a.detections else (list(e.models) or e.manifest or "built-in ensemble")
     inputs = {k: v for k, v in (("dataset", a.dataset), ("detections", a.detections), ("models", models))
@@ -859,15 +893,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from sotif.outputs import command_scope
+
     args = build_parser().parse_args(argv)
     try:
-        result = args.func(args)
+        with command_scope():
+            result = args.func(args)
     except InputError as exc:
-        print(f"sotif: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return _refuse(str(exc))
     except BrokenPipeError:  # output piped into `head` and the like
         return 0
+    except OSError as exc:   # a full disk, a read-only or vanished folder: where the user pointed us
+        where = f"{exc.filename}: " if exc.filename is not None else ""
+        return _refuse(f"{where}{exc.strerror or exc}")
     except KeyboardInterrupt:
         print("sotif: interrupted", file=sys.stderr)
         return 130
     return int(result or 0)
+
+
+def _refuse(message: str) -> int:
+    print(f"sotif: error: {' '.join(message.split())}", file=sys.stderr)   # one line, always
+    return EXIT_BAD_INPUT

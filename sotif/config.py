@@ -12,6 +12,7 @@
       world        WorldConfig         the rendered world's seed and trigger conditions
       faults       FaultsConfig        faults to inject, KIND@START[-STOP][:ARG]
       plant        PlantSetup          the vehicle plant: the model in process, or over CAN (bus, channel, DBC, clock)
+      limits       ResourceLimits      image and model-input pixels, scenario steps, MPC horizon (README: Limits)
 
 Every field follows one rule: code defaults (Table II) < the ensemble manifest's recommended
 post-processing < the config file (JSON or TOML) < command-line options. θ_lm/θ_mh live once, in
@@ -33,10 +34,13 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
+from sotif.data.jsonfile import parse_json
+from sotif.data.limits import ResourceLimits, check_threads
 from sotif.data.manifest import EnsembleManifest, load_manifest
 from sotif.errors import InputError
 from sotif.evaluation.calibration import read_thresholds
 from sotif.evaluation.protocol import MatchRule
+from sotif.outputs import write_text_atomic
 from sotif.perception.ensemble import SHIPPED_ENSEMBLES, Ensemble, PostprocessConfig, shipped_manifest_path
 from sotif.planning.mpc import MPCConfig
 from sotif.quantify.entropy import max_entropy
@@ -72,14 +76,14 @@ class EnsembleConfig:
     layout: str | None = None
     device: str = "cpu"
     threads: int = 1
+    allow_outside_paths: bool = False   # a manifest's members may lie outside its folder
 
     def __post_init__(self) -> None:
         if self.models and self.manifest is not None:
             raise InputError("give models or manifest, not both")
         if self.classes is not None and not self.classes:
             raise InputError("classes needs at least one class name")
-        if self.threads < 1:
-            raise InputError(f"threads must be >= 1, got {self.threads}")
+        check_threads(self.threads)
 
 
 @dataclass(frozen=True)
@@ -167,8 +171,10 @@ class RunConfig:
     world: WorldConfig = field(default_factory=WorldConfig)
     faults: FaultsConfig = field(default_factory=FaultsConfig)
     plant: PlantSetup = field(default_factory=PlantSetup)
+    limits: ResourceLimits = field(default_factory=ResourceLimits)
 
     def __post_init__(self) -> None:
+        self.limits.check_run(self.scenario.params.steps, self.mpc.horizon)
         tracker = replace(self.loop.tracker, thresholds=self.postprocess.thresholds)
         object.__setattr__(self, "loop", replace(self.loop, tracker=tracker))
 
@@ -405,7 +411,7 @@ def _read_manifest(settings: Mapping[str, Any]) -> EnsembleManifest | None:
             raise InputError(f"the shipped ensemble {path!r} is not installed; pass --models or --ensemble FILE",
                              source=str(shipped))
         return load_manifest(shipped)
-    return load_manifest(path)
+    return load_manifest(path, allow_outside_paths=settings.get("ensemble.allow_outside_paths") is True)
 
 
 def check_thresholds(resolved: ResolvedConfig, num_classes: int | None = None, members: int | None = None) -> None:
@@ -448,10 +454,7 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
         except tomllib.TOMLDecodeError as exc:
             raise InputError(f"not valid TOML ({exc})", source=str(path)) from None
     else:
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise InputError(f"not valid JSON ({exc.msg})", source=str(path), line=exc.lineno) from None
+        data = parse_json(text, str(path), "config file")
     if not isinstance(data, dict):
         raise InputError("a config file must hold a table of sections", source=str(path))
     sections = {f.name for f in fields(RunConfig)}
@@ -478,9 +481,7 @@ def thresholds_file_layer(path: str | Path, score: str | None) -> Layer:
 
 def write_config(resolved: ResolvedConfig, out: str | Path) -> Path:
     """``out/config.json``: the whole tree, every value pinned, readable back with ``--config``."""
-    path = Path(out) / CONFIG_FILE
-    path.write_text(json.dumps(resolved.to_dict(), indent=2) + "\n", encoding="utf-8")
-    return path
+    return write_text_atomic(Path(out) / CONFIG_FILE, json.dumps(resolved.to_dict(), indent=2) + "\n")
 
 
 # -------------------------------------------------------------------------- building the stages

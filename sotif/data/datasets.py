@@ -18,7 +18,6 @@ always recorded there (it cannot be scored), and an image without a label file h
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
@@ -27,6 +26,7 @@ from typing import Any
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
+from sotif.data.jsonfile import read_json
 from sotif.data.sources import IMAGE_SUFFIXES
 from sotif.errors import InputError
 from sotif.quantify.types import PESOTIF_CLASSES
@@ -259,12 +259,7 @@ def read_coco_dataset(path: str | Path, *, image_root: str | Path | None = None,
     ``image_root`` (default: the json's folder).
     """
     path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError("COCO json not found", source=str(path)) from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"not a readable JSON file ({exc})", source=str(path)) from None
+    data = read_json(path, "COCO json")
     if not isinstance(data, dict):
         raise InputError("a COCO json is an object with images, annotations and categories", source=str(path))
     # Without these the file says nothing to score, so even lenient reading stops here.

@@ -34,6 +34,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sotif.data.jsonfile import read_json
 from sotif.errors import InputError
 
 FORMAT = "sotif-ensemble/1"
@@ -100,16 +101,18 @@ class EnsembleManifest:
         return path
 
 
-def load_manifest(path: str | Path) -> EnsembleManifest:
+def load_manifest(path: str | Path, *, allow_outside_paths: bool = False) -> EnsembleManifest:
+    """The manifest at ``path``, every field checked. A member's files must lie in the manifest's
+    folder (or below it) unless ``allow_outside_paths`` (``--allow-outside-paths``): a manifest
+    from elsewhere could otherwise make sotif open and parse any file on the machine."""
     path = Path(path)
+    source = str(path)
     if not path.is_file():
-        raise InputError("ensemble manifest not found", source=str(path))
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"not a valid JSON manifest ({exc})", source=str(path)) from None
+        raise InputError("ensemble manifest not found", source=source)
+    data = read_json(path, "ensemble manifest")
     if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise InputError(f"not a sotif ensemble manifest (expected format {FORMAT!r})", source=str(path))
+        raise InputError(f"not a sotif ensemble manifest (expected format {FORMAT!r})", source=source)
+    _check_fields(data, source)
     try:
         members = [MemberEntry(**m) for m in data["members"]]
         manifest = EnsembleManifest(
@@ -118,27 +121,66 @@ def load_manifest(path: str | Path) -> EnsembleManifest:
             postprocess=dict(data.get("postprocess", {})), path=path,
         )
     except (KeyError, TypeError) as exc:
-        raise InputError(f"malformed manifest ({exc})", source=str(path)) from None
+        raise InputError(f"malformed manifest ({exc})", source=source) from None
     if not manifest.members:
-        raise InputError("manifest lists no members", source=str(path))
+        raise InputError("manifest lists no members", source=source)
     for index, member in enumerate(manifest.members):
         if member.layout is not None and not isinstance(member.layout, str):
-            raise InputError(f"members[{index}].layout must be a layout name, got {member.layout!r}", source=str(path))
+            raise InputError(f"members[{index}].layout must be a layout name, got {member.layout!r}", source=source)
         if not isinstance(member.preprocess, dict):
             raise InputError(f"members[{index}].preprocess must be an object of pre-processing keys, "
-                             f"got {member.preprocess!r}", source=str(path))
-        validate_calibration(member.calibration, str(path), f"members[{index}].calibration")
+                             f"got {member.preprocess!r}", source=source)
+        validate_calibration(member.calibration, source, f"members[{index}].calibration")
     known = {"conf_threshold", "iou_threshold", "affinity_threshold", "penalty", "thresholds", "max_det"}
     unknown = sorted(set(manifest.postprocess) - known)
     if unknown:
         raise InputError(f"unknown postprocess setting(s) {', '.join(unknown)} (expected {', '.join(sorted(known))})",
-                         source=str(path))
+                         source=source)
     if "thresholds" in manifest.postprocess:
         manifest.postprocess["thresholds"] = tuple(manifest.postprocess["thresholds"])
+    folder = os.path.normpath(path.parent.absolute())
+    for index, member in enumerate(manifest.members):
+        for key in ("onnx", "weights"):
+            named = getattr(member, key)
+            where = os.path.normpath(os.path.join(folder, named)) if named is not None else folder
+            if not allow_outside_paths and os.path.commonpath([folder, where]) != folder:
+                raise InputError(f"members[{index}].{key} {named!r} lies outside the manifest's folder "
+                                 "(pass --allow-outside-paths if you trust this manifest)", source=source)
     for member_path in manifest.member_paths():
         if not member_path.is_file():
-            raise InputError(f"member model {member_path} is missing", source=str(path))
+            raise InputError(f"member model {member_path} is missing", source=source)
     return manifest
+
+
+def _check_fields(data: dict, source: str) -> None:
+    """The types of the manifest's fields, before anything is built from them."""
+    def require(ok: bool, key: str, expected: str, value: Any) -> None:
+        if not ok:
+            raise InputError(f"{key} must be {expected}, got {value!r}"[:300], source=source)
+
+    classes, members = data.get("classes"), data.get("members")
+    require(isinstance(classes, list) and all(isinstance(c, str) for c in classes), "classes",
+            "a list of class names", classes)
+    require(isinstance(members, list), "members", "a list of member objects", members)
+    for index, member in enumerate(members):
+        key = f"members[{index}]"
+        require(isinstance(member, dict), key, "an object", member)
+        require(isinstance(member.get("onnx"), str), f"{key}.onnx", "a path (text)", member.get("onnx"))
+        for name in ("weights",):
+            require(member.get(name) is None or isinstance(member[name], str), f"{key}.{name}", "a path or null",
+                    member.get(name))
+        seed = member.get("seed")
+        require(seed is None or (isinstance(seed, int) and not isinstance(seed, bool)), f"{key}.seed",
+                "an integer or null", seed)
+        require(isinstance(member.get("metrics", {}), dict), f"{key}.metrics", "an object", member.get("metrics"))
+    size = data.get("image_size")
+    require(size is None or (isinstance(size, list) and len(size) == 2 and all(
+        isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)), "image_size",
+        "[H, W] of positive integers or null", size)
+    for name in ("layout", "name"):
+        require(data.get(name) is None or isinstance(data[name], str), name, "text", data.get(name))
+    for name in ("recipe", "postprocess"):
+        require(isinstance(data.get(name, {}), dict), name, "an object", data.get(name))
 
 
 CALIBRATION_KEYS = ("method", "pooled", "classes", "fit", "ece")

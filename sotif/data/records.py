@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from sotif.data.jsonfile import parse_json
 from sotif.errors import InputError
 from sotif.quantify.scores import DEFAULT_SCORE, SCORES
 from sotif.quantify.types import EnsembleObjects
@@ -80,10 +81,7 @@ def read_detections(path: str | Path, *, skip_errors: bool = True) -> Iterator[F
         for number, line in enumerate(f, start=1):
             if not line.strip():
                 continue
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError as exc:
-                raise InputError(f"not valid JSON ({exc.msg})", source=str(path), line=number) from None
+            rec = parse_json(line, str(path), "line", line=number)
             if not isinstance(rec, dict) or "source" not in rec:
                 raise InputError("a frame line needs a 'source' field", source=str(path), line=number)
             if "error" in rec:

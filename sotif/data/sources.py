@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -11,6 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from sotif.data.limits import check_image_size
 from sotif.errors import InputError
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff"}
@@ -27,14 +29,41 @@ class Frame:
 
 
 def read_image(path: str | Path) -> np.ndarray:
+    """The image at ``path`` (BGR); its header's size is checked against the pixel limit before
+    it is decoded, so a tiny file claiming a huge image allocates nothing."""
     path = Path(path)
+    source = display_path(path)
     if not path.is_file():
-        raise InputError("image not found", source=str(path))
-    data = np.fromfile(str(path), dtype=np.uint8)
+        raise InputError("image not found", source=source)
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except OSError as exc:
+        raise InputError(f"cannot read the image ({exc.strerror})", source=source) from None
+    size = _header_size(data)
+    if size is not None:
+        check_image_size(*size, source=source)
     image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
     if image is None:
-        raise InputError("not a readable image (empty or corrupt)", source=str(path))
+        raise InputError("not a readable image (empty or corrupt)", source=source)
     return image
+
+
+def _header_size(data: np.ndarray) -> tuple[int, int] | None:
+    """(width, height) an image file's header states, read without decoding (None: PIL cannot tell)."""
+    from PIL import Image
+
+    try:
+        with Image.open(io.BytesIO(data.tobytes())) as im:
+            return im.size
+    except Image.DecompressionBombError:
+        return (Image.MAX_IMAGE_PIXELS or 0) + 1, 2   # PIL's own bound, far above ours: over the limit
+    except Exception:  # noqa: BLE001 - PIL raises many types on a header it cannot parse; OpenCV decides
+        return None
+
+
+def display_path(path: str | Path) -> str:
+    """A path as messages show it: bytes of the name that are not UTF-8 as ``\\xNN``, never a crash."""
+    return os.fsencode(path).decode("utf-8", "backslashreplace")
 
 
 @contextlib.contextmanager

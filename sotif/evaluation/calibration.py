@@ -23,7 +23,6 @@ every object (or nearly: ≥ 95 %) or none is reported in ``warnings``.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -31,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy.optimize import minimize
 
+from sotif.data.jsonfile import read_json
 from sotif.errors import InputError
 from sotif.evaluation.protocol import CELLS, Results, count_cells, indicator_arrays, indicators, sweep_cells
 from sotif.quantify.scores import DEFAULT_SCORE, LEARNED_FEATURES, LogisticScore, learned_features, risk_score
@@ -287,12 +287,10 @@ def read_thresholds(path: str | Path) -> ThresholdsFile:
     """A thresholds file written by :func:`calibrate` / :func:`calibrate_evaluation`; files from
     before scores were selectable (no ``score``) hold E* thresholds."""
     path = Path(path)
+    data = read_json(path, "thresholds file")
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
         lm, mh = (float(v) for v in data["thresholds"])
-    except FileNotFoundError:
-        raise InputError("thresholds file not found", source=str(path)) from None
-    except (OSError, ValueError, KeyError, TypeError):
+    except (ValueError, KeyError, TypeError):
         raise InputError('expected {"thresholds": [LM, MH]}', source=str(path)) from None
     spec = risk_score(data.get("score", DEFAULT_SCORE))
     try:

@@ -7,12 +7,12 @@ plus the aliases below, so `motorcycle` feeds PeSOTIF's `motor` and `stop sign` 
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 
+from sotif.data.jsonfile import read_json
 from sotif.errors import InputError
 from sotif.quantify.types import PESOTIF_CLASSES
 
@@ -61,13 +61,13 @@ class ClassMap:
     def from_file(cls, path: str | Path, source_names: Sequence[str]) -> ClassMap:
         """A JSON object ``{"target class": ["source class", ...], ...}`` in target order."""
         path = Path(path)
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise InputError(f"cannot read class map ({exc})", source=str(path)) from None
+        data = read_json(path, "class map")
         if not isinstance(data, dict) or not all(
                 isinstance(v, list) and all(isinstance(s, str) for s in v) for v in data.values()):
             raise InputError('class map must be a JSON object {"target": ["source", ...]}', source=str(path))
+        if not data or not all(data.values()):
+            raise InputError('class map needs at least one target class, each with at least one source class',
+                             source=str(path))
         unknown = sorted({s for v in data.values() for s in v} - set(source_names))
         if unknown:
             raise InputError(f"class map names source classes the model lacks: {', '.join(unknown)}",

@@ -7,6 +7,7 @@ evaluate`` and ``sotif ensemble evaluate`` all iterate it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from collections.abc import Iterable, Iterator, Sequence, Sized
@@ -20,7 +21,7 @@ from sotif.data.datasets import GroundTruth
 from sotif.data.records import JsonlWriter, error_record, frame_record
 from sotif.data.sources import Frame, FrameSource, read_image
 from sotif.errors import InputError
-from sotif.outputs import prepare_out_dir
+from sotif.outputs import atomic_output, prepare_out_dir, write_text_atomic
 from sotif.perception.ensemble import Ensemble
 from sotif.perception.render import VideoWriter, draw_objects
 from sotif.quantify.types import EnsembleObjects, MemberDetections
@@ -105,9 +106,18 @@ def detect_frames(ensemble: Ensemble, frames: Iterable[Frame], *, writer: JsonlW
 
 
 def _annotated_path(out: Path, source_root: Path, image_path: str) -> Path:
-    rel = Path(image_path).resolve().relative_to(source_root.resolve()) if source_root.is_dir() \
-        else Path(Path(image_path).name)
+    # Relative to the folder as listed, not resolved: a symlink to a file elsewhere keeps its place.
+    rel = Path(image_path).relative_to(source_root) if source_root.is_dir() else Path(Path(image_path).name)
     return out / "annotated" / rel.with_suffix(".jpg")
+
+
+def _write_jpeg(path: Path, picture) -> None:
+    """Encoded here and written by Python: any file name works, bytes that are not UTF-8 included."""
+    ok, encoded = cv2.imencode(".jpg", picture)
+    if not ok:
+        raise InputError("cannot encode the annotated frame as JPEG", source=str(path))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(encoded.tobytes())
 
 
 def run_detect(ensemble: Ensemble, source: str | Path, out: str | Path, *, render: bool = True,
@@ -117,29 +127,37 @@ def run_detect(ensemble: Ensemble, source: str | Path, out: str | Path, *, rende
     out = prepare_out_dir(out)
     summary = {"source": str(source), "frames": 0, "objects": 0, "errors": [], "members": len(ensemble),
                "class_names": list(ensemble.class_names)}
-    video = (VideoWriter(out / "annotated.mp4", getattr(frames, "fps", 30.0))
-             if render and frames.kind == "video" else None)
     started = time.perf_counter()
-    try:
-        with JsonlWriter(out / "detections.jsonl") as writer:
-            for done in detect_frames(ensemble, frames, writer=writer, progress=progress and len(frames) > 1,
-                                      skip_failures=frames.kind == "folder", record_timing=True):
-                if done.error is not None:
-                    summary["errors"].append({"source": done.source, "frame": done.index, "error": done.error})
-                    continue
-                summary["frames"] += 1
-                summary["objects"] += len(done.objects)
-                if render:
-                    picture = draw_objects(done.frame.image, done.objects)
-                    if video is not None:
-                        video.write(picture)
-                    else:
-                        path = _annotated_path(out, frames.path, done.source)
-                        path.parent.mkdir(parents=True, exist_ok=True)
-                        cv2.imwrite(str(path), picture)
-    finally:
-        if video is not None:
-            video.close()
+    with contextlib.ExitStack() as outputs:   # each file put in place only when the whole job succeeded
+        writer = outputs.enter_context(JsonlWriter(outputs.enter_context(atomic_output(out / "detections.jsonl"))))
+        video = None
+        if render and frames.kind == "video":
+            video = VideoWriter(outputs.enter_context(atomic_output(out / "annotated.mp4")),
+                                getattr(frames, "fps", 30.0))
+            outputs.callback(video.close)
+        for done in detect_frames(ensemble, frames, writer=writer, progress=progress and len(frames) > 1,
+                                  skip_failures=frames.kind == "folder", record_timing=True):
+            if done.error is not None:
+                summary["errors"].append({"source": done.source, "frame": done.index, "error": done.error})
+                continue
+            summary["frames"] += 1
+            summary["objects"] += len(done.objects)
+            if render:
+                picture = draw_objects(done.frame.image, done.objects)
+                if video is not None:
+                    video.write(picture)
+                else:
+                    _write_jpeg(_annotated_path(out, frames.path, done.source), picture)
+        require_some_frame(summary["frames"], summary["errors"], str(source))
     summary["seconds"] = round(time.perf_counter() - started, 3)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def require_some_frame(succeeded: int, errors: Sequence, source: str) -> None:
+    """The batch rule (README "Exit status"): a job in which no frame succeeded produced nothing,
+    which is bad input, not a result; raised before its outputs are put in place."""
+    if succeeded == 0 and errors:
+        first = errors[0]
+        reason = first["error"] if isinstance(first, dict) else str(first)
+        raise InputError(f"no frame could be processed ({len(errors)} failed; the first: {reason})", source=source)

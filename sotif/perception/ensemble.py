@@ -55,8 +55,10 @@ class PostprocessConfig:
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise InputError(f"{name.replace('_', ' ')} must lie in [0, 1], got {value}")
-        if self.penalty < 0:
-            raise InputError(f"penalty factor must be >= 0, got {self.penalty}")
+        if not 0.0 <= self.penalty < float("inf"):
+            raise InputError(f"penalty factor must be a finite number >= 0, got {self.penalty}")
+        if isinstance(self.max_det, bool) or not isinstance(self.max_det, int) or self.max_det < 1:
+            raise InputError(f"max_det must be an integer >= 1, got {self.max_det!r}")
         spec = risk_score(self.score)
         try:
             # An unbounded score's sensible range depends on C and T (E* ≤ C·ln 2·(1 + f_p·(T − 1))),

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sotif.data.limits import check_input_size
 from sotif.errors import InputError
 from sotif.perception.detector import (
     PREPROCESS_KEYS,
@@ -39,16 +40,31 @@ _DEFAULT_IMGSZ = 640
 METADATA_KEYS = {"resize": "preprocess", **{key: f"preprocess.{key}" for key in PREPROCESS_KEYS if key != "resize"}}
 
 
-def _parse_names(text: str) -> list[str] | None:
+def _parse_names(text: str, source: str) -> list[str]:
+    """The metadata's ``names``: a list, or a dict of class index → name."""
     try:
         value = ast.literal_eval(text)  # a literal only: never executes code
-    except (ValueError, SyntaxError):
-        return None
-    if isinstance(value, dict):
+    except (ValueError, SyntaxError, MemoryError, RecursionError):
+        value = None
+    if isinstance(value, dict) and all(isinstance(k, int) and not isinstance(k, bool) for k in value):
         return [str(value[k]) for k in sorted(value)]
     if isinstance(value, (list, tuple)):
         return [str(v) for v in value]
-    return None
+    raise InputError(f"metadata names must be a list of class names or a dict of class index → name, "
+                     f"got {text[:80]!r}", source=source)
+
+
+def _metadata_imgsz(text: str, source: str) -> tuple[int, int]:
+    """The metadata's ``imgsz``: one size (square) or [H, W], each a positive integer."""
+    try:
+        value = ast.literal_eval(text)   # a literal only: never executes code
+    except (ValueError, SyntaxError, MemoryError, RecursionError):
+        value = None
+    sizes = [value, value] if isinstance(value, int) else list(value) if isinstance(value, (list, tuple)) else []
+    if len(sizes) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in sizes):
+        raise InputError(f"metadata imgsz must be a positive integer or [H, W] of them, got {text[:80]!r}",
+                         source=source)
+    return sizes[0], sizes[1]
 
 
 def _sidecar_names(model_path: Path, num_classes: int) -> list[str] | None:
@@ -119,13 +135,13 @@ class OnnxDetector(Detector):
         meta = self.session.get_modelmeta().custom_metadata_map
         height, width = self._input_size(inputs[0].shape, meta, imgsz)
         shapes = self._output_shapes(height, width)
-        known = len(class_names) if class_names is not None else (
-            len(_parse_names(meta["names"]) or []) if "names" in meta else 0)
+        stated_names = _parse_names(meta["names"], self.name) if "names" in meta and class_names is None else None
+        known = len(class_names) if class_names is not None else len(stated_names or [])
         self.head = resolve_layout(shapes, layout or meta.get("layout"), known, source=self.name)
         self.layout = self.head.name
         self.num_classes = self.head.num_classes(self.head.joined_shape(shapes))
         names = list(class_names) if class_names is not None else (
-            _parse_names(meta["names"]) if "names" in meta else None) or _sidecar_names(self.path, self.num_classes)
+            stated_names or _sidecar_names(self.path, self.num_classes))
         if names is None:
             names = [f"class{i}" for i in range(self.num_classes)]
         if len(names) != self.num_classes:
@@ -138,14 +154,15 @@ class OnnxDetector(Detector):
 
     def _input_size(self, shape, meta, imgsz) -> tuple[int, int]:
         if imgsz is not None:
-            return (imgsz, imgsz) if isinstance(imgsz, int) else tuple(imgsz)
-        h, w = shape[2], shape[3]
-        if isinstance(h, int) and isinstance(w, int) and h > 0 and w > 0:
-            return h, w
-        if "imgsz" in meta:
-            value = ast.literal_eval(meta["imgsz"]) if meta["imgsz"].strip()[:1] in "[(" else int(meta["imgsz"])
-            return (value, value) if isinstance(value, int) else (int(value[0]), int(value[1]))
-        return _DEFAULT_IMGSZ, _DEFAULT_IMGSZ
+            size = (imgsz, imgsz) if isinstance(imgsz, int) else tuple(imgsz)
+        elif isinstance(shape[2], int) and isinstance(shape[3], int) and shape[2] > 0 and shape[3] > 0:
+            size = (shape[2], shape[3])
+        elif "imgsz" in meta:
+            size = _metadata_imgsz(meta["imgsz"], self.name)
+        else:
+            size = (_DEFAULT_IMGSZ, _DEFAULT_IMGSZ)
+        check_input_size(*size, source=self.name)
+        return size
 
     def _output_shapes(self, height: int, width: int) -> list[tuple[int, ...]]:
         shapes = [output.shape for output in self.session.get_outputs()]
@@ -157,7 +174,11 @@ class OnnxDetector(Detector):
     def _run(self, tensor: np.ndarray) -> list[np.ndarray]:
         if self.session is None:
             raise RuntimeError(f"{self.name} is closed")
-        return self.session.run(None, {self.input_name: tensor})
+        try:
+            return self.session.run(None, {self.input_name: tensor})
+        except Exception as exc:  # noqa: BLE001 - ORT's own types: the model fails on a valid input
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise InputError(f"ONNX Runtime failed to run the model ({first[:200]})", source=self.name) from None
 
     def candidates(self, tensor: np.ndarray, transform: Transform, member: int = 0,
                    name: str | None = None, min_score: float = 0.0) -> MemberDetections:
