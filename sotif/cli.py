@@ -40,6 +40,12 @@ def _at_least(low: int) -> Callable[[str], int]:
     return parse
 
 
+def _batch_code(failed: int) -> int:
+    """The exit status of a batch command that produced its results: 0, or EXIT_PARTIAL when
+    ``failed`` of its frames (or images) could not be processed."""
+    return EXIT_PARTIAL if failed else 0
+
+
 def _print_json(data) -> None:
     print(json.dumps(data, indent=2, sort_keys=False))
 
@@ -205,7 +211,7 @@ def _add_detect(sub) -> None:
               f"skipped -> {out / 'detections.jsonl'}")
         for err in summary["errors"]:
             print(f"skipped {err['source']}: {err['error']}", file=sys.stderr)
-        return EXIT_PARTIAL if summary["errors"] else 0
+        return _batch_code(len(summary["errors"]))
     p.set_defaults(func=run)
 
 
@@ -231,7 +237,7 @@ def _reject_detections_with_models(a) -> None:
         raise InputError("--detections scores saved results; it cannot be combined with --models/--ensemble")
 
 
-def _score(a):
+def _score(a, *, require_labels: bool = False):
     """The dataset scored as the configuration says (saved detections, or the ensemble run on it)."""
     from sotif.config import DEFAULT_ORIGIN, open_ensemble, write_config
     from sotif.evaluation.pesotif import score_dataset
@@ -248,7 +254,8 @@ def _score(a):
                        detections_out=out / "detections.jsonl", rule=config.evaluation,
                        thresholds=config.postprocess.thresholds,
                        thresholds_source="paper default (Table II)" if source == DEFAULT_ORIGIN else source,
-                       lenient=a.lenient, progress=not a.quiet, score=config.postprocess.score)
+                       lenient=a.lenient, progress=not a.quiet, score=config.postprocess.score,
+                       require_labels=require_labels)
     write_config(resolved, out)
     e = config.ensemble
     models = None if a.detections else (list(e.models) or e.manifest or "built-in ensemble")
@@ -265,7 +272,7 @@ def _add_evaluate(sub) -> None:
     _evaluation_arguments(q)
     _config_option(q, "--warn", "evaluation.warn", choices=["medium", "high"],
                    help="lowest uncertainty level that counts as warned (default: medium, i.e. medium+high)")
-    q.add_argument("--worst", type=int, default=12, help="worst frames drawn in the report")
+    q.add_argument("--worst", type=_at_least(0), default=12, help="worst frames drawn in the report")
 
     def pesotif(a):
         from sotif.evaluation.pesotif import HEADLINE
@@ -277,6 +284,7 @@ def _add_evaluate(sub) -> None:
         print(" ".join(f"{k}={'null' if m[k] is None else format(m[k], '.4f')}" for k in HEADLINE))
         print(f"{m['counts']['frames_scored']} frames scored, {len(m['problems'])} problems -> "
               f"{paths['metrics']}, {paths['html']}")
+        return _batch_code(m["counts"]["frames_skipped"])
     q.set_defaults(func=pesotif)
 
     c = ev.add_parser("calibrate", help="θ_lm/θ_mh that maximise CQS, with a FAR ceiling on high warnings")
@@ -291,16 +299,18 @@ def _add_evaluate(sub) -> None:
         from sotif.evaluation.calibration import calibrate_evaluation
         from sotif.evaluation.report import plot_acr_far
 
-        evaluation, out, _, config = _score(a)
+        evaluation, out, _, config = _score(a, require_labels=True)
         result = calibrate_evaluation(evaluation, config.calibration.far_ceiling, fit=a.fit_score)
         for warning in result.get("warnings", []):
             print(f"sotif: warning: {warning}", file=sys.stderr)
-        path = out / "thresholds.json"
-        path.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+        from sotif.outputs import write_text_atomic
+
+        path = write_text_atomic(out / "thresholds.json", json.dumps(result, indent=2) + "\n")
         lm, mh = result["thresholds"]
         plot_acr_far(result["curve"], {f"θ_lm = {lm:.4g}": result["at_theta_lm"],
                                        f"θ_mh = {mh:.4g}": result["at_theta_mh"]}, out / "acr_far_curve.png")
         print(f"theta_lm={lm:.6g} theta_mh={mh:.6g} -> {path} (sotif detect --thresholds-file {path})")
+        return _batch_code(evaluation.metrics["counts"]["frames_skipped"])
     c.set_defaults(func=calibrate)
 
 
@@ -720,17 +730,20 @@ def _add_ensemble(sub) -> None:
     e = ens.add_parser("export", help="YOLOv5 or ultralytics .pt -> ONNX (dense output, no NMS), verified")
     e.add_argument("checkpoint", help="original YOLOv5 or ultralytics detection checkpoint (.pt)")
     e.add_argument("-o", "--output", help="ONNX file to write (default: the checkpoint's name with .onnx)")
-    e.add_argument("--imgsz", type=int, nargs="+", default=[640], metavar="PX",
+    e.add_argument("--imgsz", type=_at_least(1), nargs="+", default=[640], metavar="PX",
                    help="input size: one value (square) or H W; multiples of the model's stride")
     _add_trust(e)
 
     def export(a):
         from pathlib import Path
 
+        from sotif.data.limits import check_input_size
         from sotif.training.export import export_onnx
+
         if len(a.imgsz) > 2:
             raise InputError("--imgsz takes one value or two (H W)")
         size = a.imgsz[0] if len(a.imgsz) == 1 else a.imgsz
+        check_input_size(a.imgsz[0], a.imgsz[-1], source="--imgsz")
         _print_json(export_onnx(a.checkpoint, a.output or Path(a.checkpoint).with_suffix(".onnx"),
                                 imgsz=size, trusted=a.trust_checkpoint))
     e.set_defaults(func=export)
@@ -740,12 +753,12 @@ def _add_ensemble(sub) -> None:
                    help="checkpoint to fine-tune (.pt) or model config to train from scratch (.yaml)")
     t.add_argument("--data", required=True, help="dataset .yaml in YOLO format (path, train, val, names)")
     t.add_argument("--out", required=True, help="folder for members, ONNX exports and ensemble.json")
-    t.add_argument("--members", type=int, default=5, help="ensemble size T (default 5, as in the paper)")
-    t.add_argument("--seed", type=int, default=0, help="seed of the first member; member i gets seed + i")
-    t.add_argument("--epochs", type=int, default=10)
-    t.add_argument("--imgsz", type=int, default=640, help="training image size")
-    t.add_argument("--batch", type=int, default=16)
-    t.add_argument("--export-imgsz", type=int, help="ONNX input size (default: the training size)")
+    t.add_argument("--members", type=_at_least(1), default=5, help="ensemble size T (default 5, as in the paper)")
+    t.add_argument("--seed", type=_at_least(0), default=0, help="seed of the first member; member i gets seed + i")
+    t.add_argument("--epochs", type=_at_least(1), default=10)
+    t.add_argument("--imgsz", type=_at_least(32), default=640, help="training image size")
+    t.add_argument("--batch", type=_at_least(1), default=16)
+    t.add_argument("--export-imgsz", type=_at_least(32), help="ONNX input size (default: the training size)")
     t.add_argument("--framework", choices=("yolov5", "ultralytics"),
                    help="trainer for a .yaml model (default ultralytics); a .pt names its own")
     _add_trust(t)
@@ -786,6 +799,7 @@ def _add_ensemble(sub) -> None:
         report = evaluate_ensemble(ensemble, ground_truth, rule=config.evaluation, detections_out=a.save_detections,
                                    progress=not a.quiet)
         _print_json(report)
+        return _batch_code(report["frames"] - report["frames_scored"])
     v.set_defaults(func=evaluate)
 
     c = ens.add_parser("calibrate", help="fit each member's score calibration and recommend θ_aff; "
@@ -798,7 +812,7 @@ def _add_ensemble(sub) -> None:
     c.add_argument("--split", choices=("train", "val"), default="val", help="split of a dataset .yaml")
     c.add_argument("--out", metavar="ensemble.json",
                    help="write the calibrated manifest here (default: in place, the original kept as .bak)")
-    c.add_argument("--min-positives", type=int, default=30,
+    c.add_argument("--min-positives", type=_at_least(1), default=30,
                    help="correct (and wrong) detections a class needs for its own map; fewer: the member's "
                         "pooled map (30)")
     c.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
-from sotif.data.jsonfile import parse_json
+from sotif.data.files import parse_json, read_text
 from sotif.data.limits import ResourceLimits, check_threads
 from sotif.data.manifest import EnsembleManifest, load_manifest
 from sotif.errors import InputError
@@ -442,12 +442,7 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if path.suffix.lower() not in (".json", ".toml"):
         raise InputError("expected a .json or .toml config file", source=str(path))
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError("config file not found", source=str(path)) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read the config file ({exc})", source=str(path)) from None
+    text = read_text(path, "config file")
     if path.suffix.lower() == ".toml":
         try:
             data = tomllib.loads(text)

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from sotif.data.jsonfile import read_json
+from sotif.data.files import read_json
 from sotif.data.sources import IMAGE_SUFFIXES
 from sotif.errors import InputError
 from sotif.quantify.types import PESOTIF_CLASSES
@@ -274,6 +274,9 @@ def read_coco_dataset(path: str | Path, *, image_root: str | Path | None = None,
     for i, cat in enumerate(data["categories"]):
         if not isinstance(cat, dict) or "id" not in cat or "name" not in cat:
             raise InputError(f"categories[{i}] needs 'id' and 'name'", source=str(path))
+        if not _coco_id(cat["id"]):
+            raise InputError(f"categories[{i}].id must be an integer or a string, got {cat['id']!r}",
+                             source=str(path))
         category_index[cat["id"]] = len(names)
         names.append(str(cat["name"]))
 
@@ -283,11 +286,18 @@ def read_coco_dataset(path: str | Path, *, image_root: str | Path | None = None,
         if not isinstance(im, dict) or not {"id", "file_name"} <= im.keys():
             problems.report(path, f"images[{i}] needs 'id' and 'file_name'")
             continue
+        if not _coco_id(im["id"]) or not isinstance(im["file_name"], str):
+            problems.report(path, f"images[{i}]: id must be an integer or a string and file_name a path, "
+                                  f"got {im['id']!r} and {im['file_name']!r}")
+            continue
         images[im["id"]] = {"entry": im, "rows": []}
 
     for ann in data["annotations"]:
         row = _parse_coco_annotation(ann, category_index)
         image_id = ann.get("image_id") if isinstance(ann, dict) else None
+        if not _coco_id(image_id):
+            problems.report(path, f"annotation image_id must be an integer or a string, got {image_id!r}")
+            continue
         if isinstance(row, str) or image_id not in images:
             problems.report(path, row if isinstance(row, str) else f"image_id {image_id!r} is not in images")
             bad_images.add(image_id)
@@ -316,6 +326,11 @@ def read_coco_dataset(path: str | Path, *, image_root: str | Path | None = None,
     return GroundTruth(frames, tuple(names), path, problems.items, len(data["images"]) - len(frames))
 
 
+def _coco_id(value: Any) -> bool:
+    """COCO ids are integers (or, in some exports, strings); a list or an object is no id."""
+    return isinstance(value, (int, str)) and not isinstance(value, bool)
+
+
 def _parse_coco_annotation(ann: Any, category_index: dict[Any, int]) -> tuple[float, ...] | str:
     if not isinstance(ann, dict):
         return "annotation is not an object"
@@ -326,7 +341,7 @@ def _parse_coco_annotation(ann: Any, category_index: dict[Any, int]) -> tuple[fl
     x, y, w, h = (float(v) for v in bbox)
     if not np.isfinite([x, y, w, h]).all() or w <= 0 or h <= 0 or x < 0 or y < 0:
         return f"{where}: bbox {bbox} is not a positive box inside the image"
-    if ann.get("category_id") not in category_index:
+    if not _coco_id(ann.get("category_id")) or ann.get("category_id") not in category_index:
         return f"{where}: category_id {ann.get('category_id')!r} is not in categories"
     flag = ann.get("uncertain", ann.get("key"))
     if flag not in (0, 1, True, False):

@@ -34,7 +34,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sotif.data.jsonfile import read_json
+from sotif.data.files import read_json
 from sotif.errors import InputError
 
 FORMAT = "sotif-ensemble/1"

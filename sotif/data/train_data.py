@@ -29,6 +29,7 @@ from pathlib import Path
 import yaml
 
 from sotif.data.datasets import image_size
+from sotif.data.files import read_text
 from sotif.data.sources import IMAGE_SUFFIXES
 from sotif.errors import InputError
 
@@ -133,7 +134,7 @@ def _images(entry: str, root: Path, source: str, line: int | None) -> list[tuple
         return [(p, source, line) for p in found]
     if path.is_file() and path.suffix.lower() == ".txt":
         out = []
-        for number, text in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+        for number, text in enumerate(read_text(path, "image list").splitlines(), start=1):
             if text.strip():
                 image = Path(text.strip())
                 out.append((image if image.is_absolute() else path.parent / image, str(path), number))
@@ -150,7 +151,7 @@ def read_training_data(path: str | Path) -> TrainingData:
     source = str(path)
     if not path.is_file():
         raise InputError("dataset yaml not found", source=source)
-    text = path.read_text(encoding="utf-8")
+    text = read_text(path, "dataset yaml")
     try:
         spec = yaml.safe_load(text)
     except yaml.YAMLError as exc:

@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy.optimize import minimize
 
-from sotif.data.jsonfile import read_json
+from sotif.data.files import read_json
 from sotif.errors import InputError
 from sotif.evaluation.protocol import CELLS, Results, count_cells, indicator_arrays, indicators, sweep_cells
 from sotif.quantify.scores import DEFAULT_SCORE, LEARNED_FEATURES, LogisticScore, learned_features, risk_score

@@ -35,7 +35,7 @@ from scipy.optimize import isotonic_regression
 from sotif.data.datasets import GroundTruth
 from sotif.data.manifest import EnsembleManifest, load_manifest, validate_calibration
 from sotif.errors import InputError
-from sotif.evaluation.pesotif import class_mapping, detect_dataset
+from sotif.evaluation.pesotif import class_mapping, detect_dataset, require_labelled
 from sotif.perception.calibration import ColumnCalibration, MemberCalibration, ScoreMap
 from sotif.perception.ensemble import Ensemble, PostprocessConfig
 from sotif.quantify.merge import DEFAULT_AFFINITY
@@ -251,6 +251,7 @@ def calibrate_manifest(manifest_path: str | Path, ground_truth: GroundTruth, *, 
     else in place after copying the original to ``<manifest>.bak``) and return the report."""
     if min_positives < 1:
         raise InputError(f"min positives must be >= 1, got {min_positives}")
+    require_labelled(ground_truth)
     manifest = load_manifest(manifest_path)
     frames, detections, class_names, deployed = member_detections(manifest, ground_truth, progress=progress)
     samples = member_samples(ground_truth, frames, detections, class_names)

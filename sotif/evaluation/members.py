@@ -17,10 +17,11 @@ from typing import Any
 import numpy as np
 
 from sotif.data.datasets import GroundTruth, GroundTruthFrame, read_dataset
-from sotif.data.records import optional_writer, read_detections
+from sotif.data.records import read_detections
 from sotif.evaluation.coco import map_from_arrays
 from sotif.evaluation.pesotif import Evaluation, class_mapping, detect_dataset, evaluate, pair_detections
 from sotif.evaluation.protocol import CORRECT, GHOST, MISCLASSIFIED, MISS, MatchRule
+from sotif.perception.detect import detections_output, require_some_frame
 from sotif.perception.ensemble import Ensemble, PostprocessConfig
 from sotif.quantify.types import MemberDetections
 
@@ -120,8 +121,10 @@ def evaluate_ensemble(ensemble, ground_truth: GroundTruth, *, rule: MatchRule = 
                       detections_out: str | Path | None = None, progress: bool = False) -> dict[str, Any]:
     """Members' and ensemble's mAP plus :func:`disagreement`, as one JSON-ready dict, headed by
     the post-processing the ensemble actually ran with (``conf``, ``iou`` and all of ``postprocess``)."""
-    with optional_writer(detections_out) as writer:
+    with detections_output(detections_out) as writer:
         members, objects, problems = detect_dataset(ensemble, ground_truth, writer, progress=progress)
+        require_some_frame(sum(o is not None for o in objects), [f"{p.source}: {p.message}" for p in problems],
+                           str(ground_truth.root))
     config = ensemble.config
     ev = evaluate(ground_truth, objects, rule=rule, thresholds=config.thresholds, problems=problems,
                   score=config.score)

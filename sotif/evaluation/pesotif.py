@@ -18,7 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sotif.data.datasets import DatasetProblem, GroundTruth, GroundTruthFrame, read_dataset
-from sotif.data.records import FrameDetections, JsonlWriter, optional_writer, read_detections
+from sotif.data.records import FrameDetections, JsonlWriter, read_detections
 from sotif.errors import InputError
 from sotif.evaluation.calibration import DEFAULT_FOLDS, sweep
 from sotif.evaluation.coco import map_from_arrays
@@ -36,7 +36,7 @@ from sotif.evaluation.protocol import (
 )
 from sotif.evaluation.risk import PAPER_FAR, compare_scores, score_report, score_table_markdown
 from sotif.perception.classmap import ClassMap
-from sotif.perception.detect import DatasetFrames, DetectedFrame, detect_frames
+from sotif.perception.detect import DatasetFrames, DetectedFrame, detect_frames, detections_output, require_some_frame
 from sotif.perception.ensemble import Ensemble
 from sotif.quantify.entropy import DEFAULT_THRESHOLDS
 from sotif.quantify.scores import DEFAULT_SCORE, SCORE_NAMES, SCORES, risk_score
@@ -448,8 +448,10 @@ def score_dataset(dataset: str | Path, *, detections: str | Path | None = None,
                   ensemble: Callable[[GroundTruth], Ensemble] | None = None,
                   detections_out: str | Path | None = None, rule: MatchRule = MatchRule(),
                   thresholds: tuple[float, float], thresholds_source: str = "", lenient: bool = False,
-                  progress: bool = False, score: str = DEFAULT_SCORE) -> Evaluation:
+                  progress: bool = False, score: str = DEFAULT_SCORE, require_labels: bool = False) -> Evaluation:
     """Read the dataset, get one prediction set per frame and score them with a :class:`PesotifScorer`.
+    ``require_labels``: a dataset without a labelled object is refused before any model runs
+    (:func:`require_labelled`; what calibration needs).
 
     Predictions come from the saved ``detections`` file, or else from ``ensemble(ground_truth)``
     (a factory, so the models are loaded only after the dataset proved readable) run on every
@@ -457,20 +459,43 @@ def score_dataset(dataset: str | Path, *, detections: str | Path | None = None,
     are warned by the risk score ``score`` from ``thresholds``; every score is in ``risk_scores``.
     """
     ground_truth = read_dataset(dataset, lenient=lenient)
+    if require_labels:
+        require_labelled(ground_truth)
     if detections is not None:
         predictions, problems = pair_detections(ground_truth, read_detections(detections),
                                                 detections=str(detections), lenient=lenient)
-        return evaluate(ground_truth, predictions, rule=rule, thresholds=thresholds,
-                        thresholds_source=thresholds_source, problems=problems, progress=progress, score=score)
+        evaluation = evaluate(ground_truth, predictions, rule=rule, thresholds=thresholds,
+                              thresholds_source=thresholds_source, problems=problems, progress=progress, score=score)
+        require_scored(evaluation)
+        return evaluation
     if ensemble is None:
         raise ValueError("score_dataset needs saved detections or an ensemble")
     scorer = PesotifScorer(ScoringSetup.for_dataset(ground_truth, thresholds=thresholds, rule=rule,
                                                     thresholds_source=thresholds_source, score=score))
     runner = ensemble(ground_truth)
-    with optional_writer(detections_out) as writer:
+    with detections_output(detections_out) as writer:
         score_detected(scorer, ground_truth,
                        detect_frames(runner, DatasetFrames(ground_truth), writer=writer, progress=progress))
-    return scorer.evaluation()
+        evaluation = scorer.evaluation()
+        require_scored(evaluation)
+    return evaluation
+
+
+def require_labelled(ground_truth: GroundTruth) -> None:
+    """Calibration data needs ground truth: without a labelled object every result is a ghost, and
+    thresholds or maps fitted to ghosts alone say nothing about the errors on real objects."""
+    if not any(len(frame.boxes) for frame in ground_truth.frames):
+        raise InputError("no labelled object in the dataset: calibration needs ground truth (labels/ beside "
+                         "images/, or COCO annotations)", source=str(ground_truth.root))
+
+
+def require_scored(evaluation: Evaluation) -> None:
+    """The batch rule: an evaluation in which no frame could be scored (every image unreadable, the
+    models failing on each) is no evaluation: refused before it replaces a previous one."""
+    problems = evaluation.metrics["problems"]
+    require_some_frame(evaluation.metrics["counts"]["frames_scored"],
+                       [f"{p['source']}: {p['message']}" for p in problems]
+                       or ["no frame of the dataset has predictions"], str(evaluation.ground_truth.root))
 
 
 def measure_scores(dataset: str | Path, *, ensemble: Callable[[GroundTruth], Ensemble] | None = None,

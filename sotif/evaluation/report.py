@@ -25,7 +25,7 @@ from sotif.errors import InputError
 from sotif.evaluation.pesotif import HEADLINE, Evaluation
 from sotif.evaluation.protocol import CELLS, CORRECT, GHOST, INDICATORS, MISS, OUTCOME_NAMES
 from sotif.evaluation.risk import score_table
-from sotif.outputs import document as doc, prepare_out_dir
+from sotif.outputs import document as doc, prepare_out_dir, write_text_atomic
 from sotif.perception.render import dashed_rectangle, draw_objects
 from sotif.quantify.scores import DEFAULT_SCORE
 
@@ -39,7 +39,7 @@ def write_report(ev: Evaluation, out: str | Path, *, title: str = "PeSOTIF evalu
     out = prepare_out_dir(out)
     metrics = {**ev.metrics, "inputs": inputs or {}}
     paths = {"metrics": out / "metrics.json"}
-    paths["metrics"].write_text(json.dumps(metrics, indent=2, ensure_ascii=False) + "\n", encoding="utf-8")
+    write_text_atomic(paths["metrics"], json.dumps(metrics, indent=2, ensure_ascii=False) + "\n")
     paths["acr_far"] = plot_acr_far(metrics["acr_far_curve"], operating_points(metrics), out / "acr_far_curve.png",
                                     score=_symbol(metrics))
     paths["entropy"] = _plot_entropy(ev, out / "entropy_histogram.png")

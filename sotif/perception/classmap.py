@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sotif.data.jsonfile import read_json
+from sotif.data.files import read_json
 from sotif.errors import InputError
 from sotif.quantify.types import PESOTIF_CLASSES
 

@@ -105,6 +105,32 @@ def detect_frames(ensemble: Ensemble, frames: Iterable[Frame], *, writer: JsonlW
         yield DetectedFrame(frame, members, objects)
 
 
+@contextlib.contextmanager
+def detections_output(path: str | Path | None) -> Iterator[JsonlWriter | None]:
+    """The writer of a job's ``detections.jsonl`` (None: no file), put in place only when the job
+    ends without an error (:func:`~sotif.outputs.atomic_output`): a failed job leaves the
+    previous file as it was."""
+    if path is None:
+        yield None
+        return
+    path = Path(path)
+    if path.is_dir():
+        raise InputError("is a folder; name the detections file to write", source=str(path))
+    if not path.parent.is_dir():
+        raise InputError(f"the folder {path.parent} does not exist", source=str(path))
+    with atomic_output(path) as partial, JsonlWriter(partial) as writer:
+        yield writer
+
+
+def require_some_frame(succeeded: int, errors: Sequence, source: str) -> None:
+    """The batch rule (README "Exit status"): a job in which no frame succeeded produced nothing,
+    which is bad input, not a result; raised before its outputs are put in place."""
+    if succeeded == 0 and errors:
+        first = errors[0]
+        reason = first["error"] if isinstance(first, dict) else str(first)
+        raise InputError(f"no frame could be processed ({len(errors)} failed; the first: {reason})", source=source)
+
+
 def _annotated_path(out: Path, source_root: Path, image_path: str) -> Path:
     # Relative to the folder as listed, not resolved: a symlink to a file elsewhere keeps its place.
     rel = Path(image_path).relative_to(source_root) if source_root.is_dir() else Path(Path(image_path).name)
@@ -129,7 +155,7 @@ def run_detect(ensemble: Ensemble, source: str | Path, out: str | Path, *, rende
                "class_names": list(ensemble.class_names)}
     started = time.perf_counter()
     with contextlib.ExitStack() as outputs:   # each file put in place only when the whole job succeeded
-        writer = outputs.enter_context(JsonlWriter(outputs.enter_context(atomic_output(out / "detections.jsonl"))))
+        writer = outputs.enter_context(detections_output(out / "detections.jsonl"))
         video = None
         if render and frames.kind == "video":
             video = VideoWriter(outputs.enter_context(atomic_output(out / "annotated.mp4")),
@@ -153,11 +179,3 @@ def run_detect(ensemble: Ensemble, source: str | Path, out: str | Path, *, rende
     write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
 
-
-def require_some_frame(succeeded: int, errors: Sequence, source: str) -> None:
-    """The batch rule (README "Exit status"): a job in which no frame succeeded produced nothing,
-    which is bad input, not a result; raised before its outputs are put in place."""
-    if succeeded == 0 and errors:
-        first = errors[0]
-        reason = first["error"] if isinstance(first, dict) else str(first)
-        raise InputError(f"no frame could be processed ({len(errors)} failed; the first: {reason})", source=source)

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sotif.data.files import read_text
 from sotif.data.manifest import EnsembleManifest, load_manifest
 from sotif.errors import InputError
 from sotif.perception.backends.onnx import OnnxDetector, resolve_providers
@@ -161,10 +162,9 @@ class Ensemble:
         providers = resolve_providers(device)
         names = None
         if names_file is not None:
-            p = Path(names_file)
-            if not p.is_file():
-                raise InputError("class names file not found", source=str(p))
-            names = [ln.strip() for ln in p.read_text(encoding="utf-8").splitlines() if ln.strip()]
+            names = [ln.strip() for ln in read_text(names_file, "class names file").splitlines() if ln.strip()]
+            if not names:
+                raise InputError("class names file is empty", source=str(names_file))
         loaded: dict[tuple, OnnxDetector] = {}
         detectors = []
         for path, layout, stated in members:

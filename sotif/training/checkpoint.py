@@ -11,6 +11,7 @@ flag (:func:`require_trust`). This module never imports torch.
 
 from __future__ import annotations
 
+import _compat_pickle
 import pickletools
 import zipfile
 from dataclasses import dataclass
@@ -87,13 +88,23 @@ def inspect_checkpoint(path: str | Path) -> CheckpointInfo:
     return CheckpointInfo(path, framework, found)
 
 
+def _imported_name(found: str) -> str:
+    """``module qualname`` as unpickling in Python 3 would import it (``__builtin__`` is ``builtins``)."""
+    module, name = found.split(" ", 1)
+    module, name = _compat_pickle.NAME_MAPPING.get((module, name), (module, name))
+    return f"{_compat_pickle.IMPORT_MAPPING.get(module, module)}.{name}"
+
+
 def require_trust(info: CheckpointInfo, trusted: bool) -> None:
-    """Refuse to unpickle ``info`` unless the caller explicitly trusts it."""
+    """Refuse to unpickle ``info`` unless the caller explicitly trusts it. The message lists every
+    global the pickle would import, ``builtins.*`` and ``torch.*`` included: a payload hides behind
+    the network class (``builtins.exec`` beside ``models.yolo.Model``), and the user deciding to
+    trust the file must see all of it."""
     if trusted:
         return
-    shown = ", ".join(info.classes[:3]) + (", ..." if len(info.classes) > 3 else "")
+    names = sorted(_imported_name(g) for g in info.globals)
     raise InputError(
-        f"refusing to load this {info.framework} checkpoint: it is a pickle, and loading it would run code "
-        f"named inside it ({shown}). Pass {TRUST_FLAG} only if you trust where the file came from",
-        source=str(info.path),
+        f"refusing to load this {info.framework} checkpoint: it is a pickle, and loading it would call "
+        f"the {len(names)} globals it names ({', '.join(names)}). Pass {TRUST_FLAG} only if you trust "
+        "where the file came from", source=str(info.path),
     )

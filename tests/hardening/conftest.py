@@ -65,7 +65,10 @@ def refuses(capsys, argv: Sequence[str], naming: str, *, out: Path | None = None
     every file already in ``out`` as it was. Returns that line."""
     before = snapshot(out)
     capsys.readouterr()
-    rc = main([str(a) for a in argv])
+    try:
+        rc = main([str(a) for a in argv])
+    except SystemExit as exc:   # argparse's usage errors: what the process would exit with
+        rc = exc.code
     err = capsys.readouterr().err
     lines = [line for line in err.splitlines() if line.strip()]
     assert "Traceback" not in err

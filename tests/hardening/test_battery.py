@@ -305,7 +305,7 @@ def test_evaluate_calibrate_refuses(case, corpus, previous, tmp_path, capsys):
 
 
 # ----------------------------------------------------------------------------------- ensemble
-def _payload_checkpoint(path: Path) -> Path:
+def _payload_checkpoint(path: Path, protocol: int = 2) -> Path:
     """A .pt whose pickle would call builtins.exec before it built a models.yolo.Model."""
     import pickle
 
@@ -324,7 +324,7 @@ def _payload_checkpoint(path: Path) -> Path:
     sys.modules.setdefault("models", types.ModuleType("models"))
     sys.modules["models.yolo"] = module
     try:
-        data = pickle.dumps({"payload": Exec(), "model": Model()}, protocol=2)
+        data = pickle.dumps({"payload": Exec(), "model": Model()}, protocol=protocol)
     finally:
         del sys.modules["models.yolo"]
     with zipfile.ZipFile(path, "w") as archive:
@@ -339,6 +339,8 @@ def _yaml(t: Path, data: bytes | str) -> Path:
 CASES_ENSEMBLE = {
     "export payload lists builtins.exec": lambda c, t: (
         ["ensemble", "export", _payload_checkpoint(t / "evil.pt")], "builtins.exec"),
+    "export payload lists builtins.exec, protocol 4": lambda c, t: (
+        ["ensemble", "export", _payload_checkpoint(t / "evil.pt", protocol=4)], "builtins.exec"),
     "export truncated checkpoint": lambda c, t: (
         ["ensemble", "export", _write(t / "cut.pt", b"PK\x03\x04trunc")], "cut.pt"),
     "export imgsz 0": lambda c, t: (["ensemble", "export", _payload_checkpoint(t / "m.pt"), "--imgsz", "0"],

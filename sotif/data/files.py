@@ -1,4 +1,4 @@
-"""Reading the JSON files a user hands sotif: one reader, so that every way a file can be bad
+"""Reading the text and JSON files a user hands sotif: one reader, so that every way a file can be bad
 (missing, unreadable, not UTF-8, not JSON, nested deeper than the parser's stack) is an
 :class:`InputError` naming the file (and line), never a traceback."""
 
@@ -11,11 +11,11 @@ from typing import Any
 from sotif.errors import InputError
 
 
-def read_json(path: str | Path, what: str = "JSON file") -> Any:
-    """The JSON value in ``path``; ``what`` names the file's role in messages (``class map``)."""
+def read_text(path: str | Path, what: str = "file") -> str:
+    """The UTF-8 text in ``path``; ``what`` names the file's role in messages (``dataset yaml``)."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise InputError(f"{what} not found", source=str(path)) from None
     except IsADirectoryError:
@@ -24,7 +24,11 @@ def read_json(path: str | Path, what: str = "JSON file") -> Any:
         raise InputError(f"{what} is not UTF-8 text (byte {exc.start})", source=str(path)) from None
     except OSError as exc:
         raise InputError(f"cannot read the {what} ({exc.strerror})", source=str(path)) from None
-    return parse_json(text, str(path), what)
+
+
+def read_json(path: str | Path, what: str = "JSON file") -> Any:
+    """The JSON value in ``path``; ``what`` names the file's role in messages (``class map``)."""
+    return parse_json(read_text(path, what), str(path), what)
 
 
 def parse_json(text: str, source: str, what: str = "JSON", line: int | None = None) -> Any:
