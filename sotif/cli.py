@@ -321,8 +321,8 @@ def _add_synth(sub) -> None:
 
     g = synth.add_parser("generate", help="render a PeSOTIF-style labelled dataset")
     g.add_argument("--out", required=True, help="output folder (new or empty)")
-    g.add_argument("--n", type=int, required=True, help="number of frames")
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--n", type=_at_least(1), required=True, help="number of frames")
+    g.add_argument("--seed", type=_at_least(0), default=0)
     g.add_argument("--triggers", nargs="+", metavar="NAME[:SEVERITY]",
                    help="every frame gets these triggers (severity in [0, 1]; drawn per frame when "
                         "omitted); default: the profile's mixture, some frames clear")
@@ -356,9 +356,10 @@ def _add_synth(sub) -> None:
     w = synth.add_parser("sweep", help="the sanitation worker ahead in each posture before an ensemble (default "
                                        "builtin): the mean of every risk score, the share labelled traffic_cone, "
                                        "the share warned, as JSON")
-    w.add_argument("--frames", type=int, default=40, help="frames per posture, differing in the surroundings (40)")
+    w.add_argument("--frames", type=_at_least(1), default=40,
+                   help="frames per posture, differing in the surroundings (40)")
     w.add_argument("--distance", type=float, default=20.0, help="the worker's distance ahead, m (20)")
-    w.add_argument("--seed", type=int, default=7)
+    w.add_argument("--seed", type=_at_least(0), default=7)
     w.add_argument("--postures", nargs="+", metavar="POSTURE",
                    help="facing, sideways, back, bending, squatting, sitting (default: all)")
     add_ensemble_arguments(w)
@@ -386,20 +387,28 @@ def _add_synth(sub) -> None:
     t.add_argument("--out", help="where the members, ensemble.json and README.md go "
                                  "(default: the package's assets/builtin)")
     t.add_argument("--work", default="out/train-builtin", help="cache folder (training set, members, test split)")
-    t.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    t.add_argument("--frames", type=int, help="training frames")
-    t.add_argument("--epochs", type=int)
-    t.add_argument("--batch", type=int)
-    t.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    t.add_argument("--test-frames", type=int, default=300, help="test split size for the model card (0: skip)")
-    t.add_argument("--test-seed", type=int, default=2024)
-    t.add_argument("--sweep-frames", type=int, default=40, help="frames per posture in the worker sweep")
+    t.add_argument("--seeds", type=_at_least(0), nargs="+", default=[0, 1, 2, 3, 4])
+    t.add_argument("--frames", type=_at_least(1), help="training frames")
+    t.add_argument("--epochs", type=_at_least(1))
+    t.add_argument("--batch", type=_at_least(1))
+    t.add_argument("--threads", type=_at_least(1), default=1, help="torch threads (default 1)")
+    t.add_argument("--test-frames", type=_at_least(0), default=300,
+                   help="test split size for the model card (0: skip)")
+    t.add_argument("--test-seed", type=_at_least(0), default=2024)
+    t.add_argument("--sweep-frames", type=_at_least(0), default=40, help="frames per posture in the worker sweep")
 
     def train(a):
         from dataclasses import replace
-
+        from sotif.data.limits import check_threads
         from sotif.training.builtin import DEFAULT_OUT, train_builtin
         from sotif.training.builtin_recipe import Recipe
+
+        check_threads(a.threads, "--threads")
+        try:   # before the training set is generated, not after
+            import torch  # noqa: F401
+        except ImportError:
+            raise InputError("synth train-builtin trains with PyTorch, which is not installed: "
+                             "install sotif[torch]") from None
 
         overrides = {k: getattr(a, k) for k in ("frames", "epochs", "batch") if getattr(a, k) is not None}
         manifest = train_builtin(Path(a.out) if a.out else DEFAULT_OUT, Path(a.work), replace(Recipe(), **overrides),
@@ -523,7 +532,7 @@ def _add_plant(sub) -> None:
     add_config_argument(p)
     _config_option(p, "--scenario", "scenario.name",
                    help=f"whose start and time step the plant takes ({', '.join(scenario_names())})")
-    p.add_argument("--periods", type=int,
+    p.add_argument("--periods", type=_at_least(1),
                    help="stop after this many periods of motion (default: until interrupted)")
     _add_bus_arguments(p.add_argument_group("vehicle interface (default bus: vcan0 or can0 if the machine has one, "
                                             "else sotif-loopback sil0)"))
@@ -578,10 +587,10 @@ def _add_replay(sub) -> None:
 # Each benchmark adds its own parser under `sotif bench`; its func returns a JSON-ready dict.
 def _bench_postprocess(bench) -> None:
     p = bench.add_parser("postprocess", help="NMS + BSAS-excl + entropy vs weighted boxes fusion")
-    p.add_argument("--members", type=int, default=5)
-    p.add_argument("--boxes", type=int, default=100, help="candidate boxes per member")
-    p.add_argument("--classes", type=int, default=11)
-    p.add_argument("--repeats", type=int, default=200)
+    p.add_argument("--members", type=_at_least(1), default=5)
+    p.add_argument("--boxes", type=_at_least(1), default=100, help="candidate boxes per member")
+    p.add_argument("--classes", type=_at_least(1), default=11)
+    p.add_argument("--repeats", type=_at_least(1), default=200)
 
     def run(a):
         from sotif.benchmarks.postprocess import run
@@ -596,11 +605,11 @@ def _bench_ensemble(bench) -> None:
                                           "coco-mixed); with --onnx, T copies of one model vs one, and a fused graph")
     p.add_argument("--onnx", help="instead of an ensemble: an exported member replicated --members times (e.g. "
                                   "from `sotif ensemble export ../shared/models/yolov5n.pt`)")
-    p.add_argument("--members", type=int, help="with --onnx: the copies (default 5)")
-    p.add_argument("--imgsz", type=int, help="with --onnx: the model's input size, checked (default 640)")
+    p.add_argument("--members", type=_at_least(1), help="with --onnx: the copies (default 5)")
+    p.add_argument("--imgsz", type=_at_least(1), help="with --onnx: the model's input size, checked (default 640)")
     p.add_argument("--image", help="frame to run on (default: random 1280x720 pixels)")
-    p.add_argument("--repeats", type=int, default=20)
-    p.add_argument("--cores", type=int, default=CORES,
+    p.add_argument("--repeats", type=_at_least(1), default=20)
+    p.add_argument("--cores", type=_at_least(1), default=CORES,
                    help=f"the CPUs the ensemble's timings are pinned to (default {CORES})")
     add_ensemble_arguments(p)
 
@@ -621,8 +630,8 @@ def _bench_ensemble(bench) -> None:
 
 def _bench_evaluate(bench) -> None:
     p = bench.add_parser("evaluate", help="PeSOTIF scoring of synthetic frames from saved detections")
-    p.add_argument("--frames", type=int, default=1000)
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--frames", type=_at_least(1), default=1000)
+    p.add_argument("--repeats", type=_at_least(1), default=3)
     p.add_argument("--no-report", action="store_true", help="time the scoring only")
 
     def run(a):
@@ -633,13 +642,19 @@ def _bench_evaluate(bench) -> None:
 
 def _bench_mpc(bench) -> None:
     p = bench.add_parser("mpc", help="MPC solve time per step: real-time (OSQP) vs reference (IPOPT) solver")
-    p.add_argument("--horizon", type=int, default=30, help="prediction horizon N_p (steps)")
-    p.add_argument("--control-horizon", type=int, default=10, help="control horizon N_c (steps)")
+    p.add_argument("--horizon", type=_at_least(1), default=30, help="prediction horizon N_p (steps)")
+    p.add_argument("--control-horizon", type=_at_least(1), default=10, help="control horizon N_c (steps)")
     p.add_argument("--cases", type=int, nargs="+", choices=[1, 2, 3, 4], default=[1, 2, 3, 4],
                    help="sanitation-worker cases to run")
 
     def run(a):
         from sotif.benchmarks.mpc import run
+        from sotif.data.limits import active_limits
+
+        active_limits().check_run(0, a.horizon)
+        if a.control_horizon > a.horizon:
+            raise InputError(f"--control-horizon N_c must lie in [1, --horizon N_p = {a.horizon}], "
+                             f"got {a.control_horizon}")
         return run(horizon=a.horizon, control_horizon=a.control_horizon, cases=a.cases)
     p.set_defaults(bench=run)
 
@@ -647,7 +662,7 @@ def _bench_mpc(bench) -> None:
 def _bench_render(bench) -> None:
     p = bench.add_parser("render", help="synthetic-world frame rendering time (closed-loop scene)")
     p.add_argument("--size", default="320x192", help="WxH (default 320x192, the built-in model's input)")
-    p.add_argument("--repeats", type=int, default=50)
+    p.add_argument("--repeats", type=_at_least(1), default=50)
     p.add_argument("--trigger", help="NAME[:SEVERITY] applied to every frame")
 
     def run(a):
@@ -664,7 +679,7 @@ def _bench_render(bench) -> None:
 def _bench_builtin(bench) -> None:
     p = bench.add_parser("builtin", help="built-in members: size and 1-thread latency; whole ensemble per frame")
     p.add_argument("--ensemble", metavar="ensemble.json", help="another manifest (default: the built-in)")
-    p.add_argument("--repeats", type=int, default=100)
+    p.add_argument("--repeats", type=_at_least(1), default=100)
 
     def run(a):
         from sotif.benchmarks.builtin import run
@@ -681,7 +696,12 @@ def _bench_loop(bench) -> None:
     def run(a):
         from sotif.benchmarks.loop import run
         from sotif.config import open_ensemble
-        ensemble = open_ensemble(resolve_config(a, default_ensemble=SYNTHETIC_WORLD))
+        from sotif.scenario.registry import build_scenario
+
+        resolved = resolve_config(a, default_ensemble=SYNTHETIC_WORLD)
+        timed = build_scenario(resolved.config.scenario.name, {"duration": a.duration}, source="--duration")
+        resolved.config.limits.check_run(timed.steps, 0)
+        ensemble = open_ensemble(resolved)
         return run(ensemble, duration_s=a.duration, log_path=a.log)
     p.set_defaults(bench=run)
 
@@ -689,7 +709,7 @@ def _bench_loop(bench) -> None:
 def _bench_can(bench) -> None:
     p = bench.add_parser("can", help="vehicle interface over the cross-process CAN bus: round trip median, p99, "
                                      "share within 33 ms")
-    p.add_argument("--periods", type=int, default=1000)
+    p.add_argument("--periods", type=_at_least(1), default=1000)
     p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep", help="the plant's clock")
     p.add_argument("--bus", help="python-can interface (default: a private sotif-loopback channel)")
     p.add_argument("--channel", help="its channel")

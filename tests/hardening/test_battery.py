@@ -7,6 +7,7 @@ the good ``corpus`` and returns (argv, what the message must name, the output fo
 from __future__ import annotations
 
 import json
+import sys
 import zipfile
 from pathlib import Path
 
@@ -316,7 +317,6 @@ def _payload_checkpoint(path: Path, protocol: int = 2) -> Path:
     class Model:
         pass
     Model.__module__, Model.__qualname__ = "models.yolo", "Model"
-    import sys
     import types
 
     module = types.ModuleType("models.yolo")
@@ -388,22 +388,20 @@ CASES_OTHER = {
                                              "size"),
     "synth generate size huge": lambda c, t: (
         ["synth", "generate", "--out", t / "g", "--n", "1", "--size", "100000x100000"], "size"),
-    "synth train-builtin without torch": lambda c, t: (["synth", "train-builtin", "--out", t / "b", "--work", t / "w"],
-                                                        "torch"),
     "synth train-builtin threads 500": lambda c, t: (
         ["synth", "train-builtin", "--out", t / "b", "--work", t / "w", "--threads", "500"], "threads"),
     "synth sweep frames 0": lambda c, t: (["synth", "sweep", "--frames", "0"], "--frames"),
-    "simulate duration 1e9": lambda c, t: (["simulate", "sanitation_worker", "--case", "1", "--out", t / "s",
+    "simulate duration 1e9": lambda c, t: (["simulate", "sanitation-worker", "--case", "1", "--out", t / "s",
                                             "--duration", "1e9"], "duration"),
-    "simulate dt 0": lambda c, t: (["simulate", "sanitation_worker", "--case", "1", "--out", t / "s",
+    "simulate dt 0": lambda c, t: (["simulate", "sanitation-worker", "--case", "1", "--out", t / "s",
                                     "--dt", "0"], "dt"),
-    "simulate dt 1e-9": lambda c, t: (["simulate", "sanitation_worker", "--case", "1", "--out", t / "s",
+    "simulate dt 1e-9": lambda c, t: (["simulate", "sanitation-worker", "--case", "1", "--out", t / "s",
                                        "--dt", "1e-9"], "dt"),
     "simulate horizon huge": lambda c, t: (
-        ["simulate", "sanitation_worker", "--case", "1", "--out", t / "s", "--config",
+        ["simulate", "sanitation-worker", "--case", "1", "--out", t / "s", "--config",
          _config(t, '{"mpc": {"horizon": 100000, "control_horizon": 10}}')], "horizon"),
     "simulate control horizon above horizon": lambda c, t: (
-        ["simulate", "sanitation_worker", "--case", "1", "--out", t / "s", "--config",
+        ["simulate", "sanitation-worker", "--case", "1", "--out", t / "s", "--config",
          _config(t, '{"mpc": {"horizon": 10, "control_horizon": 30}}')], "control"),
     "run duration 1e9": lambda c, t: (["run", "--out", t / "r", "--duration", "1e9", "--quiet"], "duration"),
     "run seed -1": lambda c, t: (["run", "--out", t / "r", "--seed", "-1", "--quiet"], "seed"),
@@ -430,3 +428,9 @@ CASES_OTHER = {
 def test_other_commands_refuse(case, corpus, tmp_path, capsys):
     argv, naming = CASES_OTHER[case](corpus, tmp_path)
     refuses(capsys, argv, naming)
+
+
+def test_train_builtin_without_torch_refuses_before_generating(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "torch", None)   # what `import torch` meets where it is not installed
+    refuses(capsys, ["synth", "train-builtin", "--out", tmp_path / "b", "--work", tmp_path / "w"], "PyTorch")
+    assert not (tmp_path / "w").exists()
