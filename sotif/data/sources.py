@@ -99,6 +99,9 @@ class FrameSource:
             self.length: int | None = len(self.images)
         elif self.path.suffix.lower() in VIDEO_SUFFIXES:
             self.kind = "video"
+            if display_path(self.path) != str(self.path):   # OpenCV crashes on such a name: refuse it
+                raise InputError("OpenCV cannot open a video whose name is not UTF-8; rename the file",
+                                 source=display_path(self.path))
             with _quiet_native_stderr():
                 cap = cv2.VideoCapture(str(self.path))
                 ok = cap.isOpened() and cap.read()[0]

@@ -71,10 +71,14 @@ def lock_out_dir(out: Path, what: str = "output") -> None:
         handle.close()
         raise InputError(f"another sotif command (pid {holder}) is writing into this {what} folder; wait for it "
                          "or choose another", source=str(out)) from None
-    handle.seek(0)
-    handle.truncate()
-    handle.write(f"{os.getpid()}\n")
-    handle.flush()
+    try:
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"{os.getpid()}\n")
+        handle.flush()
+    except OSError as exc:
+        handle.close()
+        raise InputError(f"cannot write into the {what} folder ({exc.strerror})", source=str(out)) from None
     _held[key] = handle
 
 
@@ -95,16 +99,16 @@ def atomic_output(path: str | Path) -> Iterator[Path]:
     partial = partial_path(path)
     try:
         yield partial
-    except Exception:
-        partial.unlink(missing_ok=True)
-        raise
-    if not partial.exists():
-        return   # the block wrote nothing (e.g. a video of no frame): the previous file stays
-    try:
+        if not partial.exists():
+            return   # the block wrote nothing (e.g. a video of no frame): the previous file stays
         with open(partial, "rb+") as written:
             os.fsync(written.fileno())
         os.replace(partial, path)
-    except OSError:
+    except OSError as exc:   # a full disk, a folder turned read-only: the place the user chose
+        partial.unlink(missing_ok=True)
+        raise InputError(f"cannot write the file ({exc.strerror or exc})",
+                         source=str(exc.filename or path)) from None
+    except Exception:
         partial.unlink(missing_ok=True)
         raise
 

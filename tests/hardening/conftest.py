@@ -37,7 +37,9 @@ def model(path: Path, *, metadata: dict | None = None, head: np.ndarray = HEAD, 
 def image(path: Path, width: int = 96, height: int = 64, seed: int = 0) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     pixels = np.random.default_rng(seed).integers(0, 255, (height, width, 3), dtype=np.uint8)
-    assert cv2.imwrite(str(path), pixels)
+    ok, encoded = cv2.imencode(path.suffix, pixels)   # not cv2.imwrite: a name that is not UTF-8 crashes it
+    assert ok
+    path.write_bytes(encoded.tobytes())
     return path
 
 
