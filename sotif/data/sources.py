@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,8 +54,10 @@ def _header_size(data: np.ndarray) -> tuple[int, int] | None:
     from PIL import Image
 
     try:
-        with Image.open(io.BytesIO(data.tobytes())) as im:
-            return im.size
+        with warnings.catch_warnings():   # PIL's own bomb warning: the limit here is ours
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(io.BytesIO(data.tobytes())) as im:
+                return im.size
     except Image.DecompressionBombError:
         return (Image.MAX_IMAGE_PIXELS or 0) + 1, 2   # PIL's own bound, far above ours: over the limit
     except Exception:  # noqa: BLE001 - PIL raises many types on a header it cannot parse; OpenCV decides
