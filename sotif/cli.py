@@ -399,6 +399,7 @@ def _add_synth(sub) -> None:
 
     def train(a):
         from dataclasses import replace
+
         from sotif.data.limits import check_threads
         from sotif.training.builtin import DEFAULT_OUT, train_builtin
         from sotif.training.builtin_recipe import Recipe

@@ -3,13 +3,13 @@ InputError naming the file; no other exception escapes (each would be a tracebac
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 from sotif.config import read_config_file
 from sotif.data.datasets import read_coco_dataset
@@ -95,7 +95,7 @@ def test_any_coco_json(tmp_path_factory, images, annotations, categories):
     path = tmp_path_factory.mktemp("coco") / "c.json"
     path.write_text(json.dumps({"images": images, "annotations": annotations, "categories": categories}))
     for lenient in (False, True):
-        _only_input_errors(lambda p: read_coco_dataset(p, lenient=lenient), path)
+        _only_input_errors(functools.partial(read_coco_dataset, lenient=lenient), path)
 
 
 @SETTINGS
