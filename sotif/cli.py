@@ -351,6 +351,7 @@ def _add_synth(sub) -> None:
         print(f"{summary['frames']} frames, {summary['objects']} objects ({summary['key_objects']} key) -> {a.out}")
         for fail in summary["failed"]:
             print(f"frame {fail['frame']} failed: {fail['error']}", file=sys.stderr)
+        return _batch_code(len(summary["failed"]))
     g.set_defaults(func=generate)
 
     w = synth.add_parser("sweep", help="the sanitation worker ahead in each posture before an ensemble (default "

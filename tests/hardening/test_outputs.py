@@ -146,3 +146,31 @@ def test_tiny_inputs_claiming_huge_sizes_stay_small(case, corpus, tmp_path):
     rc, peak_mb, err = _peak(*TINY_BUT_HUGE[case](corpus, tmp_path))
     assert rc == 2 and len(err.strip().splitlines()) == 1, err
     assert peak_mb < PEAK_BOUND_MB, f"{case}: peak {peak_mb} MB"
+
+
+def test_sigkill_leaves_the_previous_output_and_a_readable_partial(corpus, previous, tmp_path):
+    import signal
+    import time
+
+    out = previous("detect_out")
+    before = snapshot(out)
+    source = tmp_path / "many"
+    for k in range(400):
+        image(source / f"{k:04d}.png", seed=k)
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    process = subprocess.Popen([sys.executable, "-m", "sotif", "detect", "--models", str(corpus["model"]),
+                                "--source", str(source), "--out", str(out), "--quiet"], env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    partial = out / "detections.partial.jsonl"
+    deadline = time.monotonic() + 120
+    while process.poll() is None and time.monotonic() < deadline:
+        if partial.is_file() and partial.read_bytes().count(b"\n") >= 5:
+            break
+        time.sleep(0.005)
+    assert process.poll() is None, "the run ended before it could be killed"
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    after = snapshot(out)
+    assert after["detections.jsonl"] == before["detections.jsonl"]
+    complete = partial.read_bytes().split(b"\n")[:-1]   # the line being written at the kill may be cut
+    assert len(complete) >= 5 and all(json.loads(line)["source"] for line in complete)
