@@ -321,7 +321,7 @@ def _add_synth(sub) -> None:
 
     g = synth.add_parser("generate", help="render a PeSOTIF-style labelled dataset")
     g.add_argument("--out", required=True, help="output folder (new or empty)")
-    g.add_argument("--n", type=_at_least(1), required=True, help="number of frames")
+    g.add_argument("--n", type=int, required=True, help="number of frames")
     g.add_argument("--seed", type=_at_least(0), default=0)
     g.add_argument("--triggers", nargs="+", metavar="NAME[:SEVERITY]",
                    help="every frame gets these triggers (severity in [0, 1]; drawn per frame when "
@@ -357,8 +357,7 @@ def _add_synth(sub) -> None:
     w = synth.add_parser("sweep", help="the sanitation worker ahead in each posture before an ensemble (default "
                                        "builtin): the mean of every risk score, the share labelled traffic_cone, "
                                        "the share warned, as JSON")
-    w.add_argument("--frames", type=_at_least(1), default=40,
-                   help="frames per posture, differing in the surroundings (40)")
+    w.add_argument("--frames", type=int, default=40, help="frames per posture, differing in the surroundings (40)")
     w.add_argument("--distance", type=float, default=20.0, help="the worker's distance ahead, m (20)")
     w.add_argument("--seed", type=_at_least(0), default=7)
     w.add_argument("--postures", nargs="+", metavar="POSTURE",
@@ -389,7 +388,7 @@ def _add_synth(sub) -> None:
                                  "(default: the package's assets/builtin)")
     t.add_argument("--work", default="out/train-builtin", help="cache folder (training set, members, test split)")
     t.add_argument("--seeds", type=_at_least(0), nargs="+", default=[0, 1, 2, 3, 4])
-    t.add_argument("--frames", type=_at_least(1), help="training frames")
+    t.add_argument("--frames", type=int, help="training frames")
     t.add_argument("--epochs", type=_at_least(1))
     t.add_argument("--batch", type=_at_least(1))
     t.add_argument("--threads", type=_at_least(1), default=1, help="torch threads (default 1)")
@@ -534,7 +533,7 @@ def _add_plant(sub) -> None:
     add_config_argument(p)
     _config_option(p, "--scenario", "scenario.name",
                    help=f"whose start and time step the plant takes ({', '.join(scenario_names())})")
-    p.add_argument("--periods", type=_at_least(1),
+    p.add_argument("--periods", type=int,
                    help="stop after this many periods of motion (default: until interrupted)")
     _add_bus_arguments(p.add_argument_group("vehicle interface (default bus: vcan0 or can0 if the machine has one, "
                                             "else sotif-loopback sil0)"))
@@ -611,7 +610,7 @@ def _bench_ensemble(bench) -> None:
     p.add_argument("--imgsz", type=_at_least(1), help="with --onnx: the model's input size, checked (default 640)")
     p.add_argument("--image", help="frame to run on (default: random 1280x720 pixels)")
     p.add_argument("--repeats", type=_at_least(1), default=20)
-    p.add_argument("--cores", type=_at_least(1), default=CORES,
+    p.add_argument("--cores", type=int, default=CORES,
                    help=f"the CPUs the ensemble's timings are pinned to (default {CORES})")
     add_ensemble_arguments(p)
 

@@ -61,9 +61,11 @@ def max_threads() -> int:
 
 def check_threads(threads: int, key: str = "threads") -> None:
     """``threads`` in [1, cores × THREADS_PER_CORE]."""
-    if isinstance(threads, bool) or not isinstance(threads, int) or not 1 <= threads <= max_threads():
-        raise InputError(f"{key} must be an integer in [1, {max_threads()}] ({os.cpu_count()} cores × "
-                         f"{THREADS_PER_CORE}), got {threads!r}")
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise InputError(f"{key} must be >= 1, got {threads!r}")
+    if threads > max_threads():
+        raise InputError(f"{key} must be <= {max_threads()} ({os.cpu_count()} cores × {THREADS_PER_CORE}), "
+                         f"got {threads}")
 
 
 def check_image_size(width: int, height: int, source: str) -> None:

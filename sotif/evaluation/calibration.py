@@ -23,6 +23,7 @@ every object (or nearly: ≥ 95 %) or none is reported in ``warnings``.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -30,7 +31,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy.optimize import minimize
 
-from sotif.data.files import read_json
+from sotif.data.files import read_text
 from sotif.errors import InputError
 from sotif.evaluation.protocol import CELLS, Results, count_cells, indicator_arrays, indicators, sweep_cells
 from sotif.quantify.scores import DEFAULT_SCORE, LEARNED_FEATURES, LogisticScore, learned_features, risk_score
@@ -287,10 +288,11 @@ def read_thresholds(path: str | Path) -> ThresholdsFile:
     """A thresholds file written by :func:`calibrate` / :func:`calibrate_evaluation`; files from
     before scores were selectable (no ``score``) hold E* thresholds."""
     path = Path(path)
-    data = read_json(path, "thresholds file")
+    text = read_text(path, "thresholds file")
     try:
+        data = json.loads(text)
         lm, mh = (float(v) for v in data["thresholds"])
-    except (ValueError, KeyError, TypeError):
+    except (ValueError, KeyError, TypeError, RecursionError):
         raise InputError('expected {"thresholds": [LM, MH]}', source=str(path)) from None
     spec = risk_score(data.get("score", DEFAULT_SCORE))
     try:

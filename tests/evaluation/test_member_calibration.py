@@ -148,7 +148,7 @@ def test_calibrate_writes_a_manifest_that_detect_runs(calibration_setup, tmp_pat
     for member in report["members"]:
         assert member["detections"] == 27 and member["correct"] == 9 + 5 and member["classes_with_own_map"] == []
         assert member["ece"]["after"] < member["ece"]["before"]
-    written = load_manifest(out)
+    written = load_manifest(out, allow_outside_paths=True)   # saved elsewhere: its members lie in ../
     for entry in written.members:
         pooled = entry.calibration["pooled"]
         assert pooled["score"] == [0.0, 0.3, 0.5, 0.9, 1.0]
@@ -160,8 +160,8 @@ def test_calibrate_writes_a_manifest_that_detect_runs(calibration_setup, tmp_pat
     assert written.member_paths() == load_manifest(manifest).member_paths()
 
     detected = tmp_path / "det"
-    assert main(["detect", "--ensemble", str(out), "--source", str(data / "images"), "--out", str(detected),
-                 "--quiet", "--no-render"]) == 0
+    assert main(["detect", "--ensemble", str(out), "--allow-outside-paths", "--source", str(data / "images"),
+                 "--out", str(detected), "--quiet", "--no-render"]) == 0
     frame = json.loads((detected / "detections.jsonl").read_text().splitlines()[0])
     by_confidence = sorted(frame["objects"], key=lambda o: -o["confidence"])
     # C (raw 0.3) maps to 0 and is gone; A and B merge at θ_aff 0.77 with their calibrated scores.

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from eval_builders import ensemble_objects, write_detections
 
-from sotif.cli import main
+from sotif.cli import EXIT_PARTIAL, main
 from sotif.data.datasets import read_dataset
 from sotif.data.records import read_detections
 from sotif.errors import InputError
@@ -151,7 +151,7 @@ def test_cli_bad_label_exit_2_or_lenient(hand_dataset, tmp_path, capsys, line):
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"sotif: error: {label}:1: ")
-    assert main(args + ["--lenient"]) == 0
+    assert main(args + ["--lenient"]) == EXIT_PARTIAL   # some frames skipped: exit 3 (README: Exit status)
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["counts"]["frames_skipped"] == 1 and metrics["counts"]["frames_scored"] == 1
     assert [(p["source"], p["line"]) for p in metrics["problems"]][0] == (str(label), 1)
@@ -165,7 +165,7 @@ def test_cli_unreadable_image_and_coco_without_annotations(hand_dataset, tmp_pat
     args = ["evaluate", "pesotif", "--dataset", str(dataset), "--detections", str(detections),
             "--out", str(tmp_path / "o"), "--quiet"]
     assert main(args) == 2 and f"{image}: unreadable image" in capsys.readouterr().err
-    assert main(args + ["--lenient"]) == 0
+    assert main(args + ["--lenient"]) == EXIT_PARTIAL   # some frames skipped: exit 3 (README: Exit status)
     coco = tmp_path / "gt.json"
     coco.write_text(json.dumps({"images": [], "categories": []}))
     assert main(["evaluate", "pesotif", "--dataset", str(coco), "--detections", str(detections),

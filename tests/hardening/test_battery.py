@@ -383,14 +383,14 @@ def test_ensemble_refuses(case, corpus, tmp_path, capsys):
 CASES_OTHER = {
     "synth generate seed -1": lambda c, t: (["synth", "generate", "--out", t / "g", "--n", "1", "--seed", "-1"],
                                             "--seed"),
-    "synth generate n 0": lambda c, t: (["synth", "generate", "--out", t / "g", "--n", "0"], "--n"),
+    "synth generate n 0": lambda c, t: (["synth", "generate", "--out", t / "g", "--n", "0"], "frames"),
     "synth generate size 0x0": lambda c, t: (["synth", "generate", "--out", t / "g", "--n", "1", "--size", "0x0"],
                                              "size"),
     "synth generate size huge": lambda c, t: (
         ["synth", "generate", "--out", t / "g", "--n", "1", "--size", "100000x100000"], "size"),
     "synth train-builtin threads 500": lambda c, t: (
         ["synth", "train-builtin", "--out", t / "b", "--work", t / "w", "--threads", "500"], "threads"),
-    "synth sweep frames 0": lambda c, t: (["synth", "sweep", "--frames", "0"], "--frames"),
+    "synth sweep frames 0": lambda c, t: (["synth", "sweep", "--frames", "0"], "frame"),
     "simulate duration 1e9": lambda c, t: (["simulate", "sanitation-worker", "--case", "1", "--out", t / "s",
                                             "--duration", "1e9"], "duration"),
     "simulate dt 0": lambda c, t: (["simulate", "sanitation-worker", "--case", "1", "--out", t / "s",

@@ -91,7 +91,7 @@ def test_a_calibrated_manifest_round_trips(tmp_path, model):
 def test_a_manifest_saved_elsewhere_still_finds_its_members(tmp_path, model):
     path = write_manifest(tmp_path, model, {"pooled": IDENTITY})
     (tmp_path / "elsewhere").mkdir()
-    moved = load_manifest(load_manifest(path).save(tmp_path / "elsewhere" / "ensemble.json"))
+    moved = load_manifest(load_manifest(path).save(tmp_path / "elsewhere" / "ensemble.json"), allow_outside_paths=True)
     assert moved.member_paths() == [model.resolve()] and moved.members[0].onnx == "../m.onnx"
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from onnx_models import constant_head_model, ultralytics_head
 
-from sotif.cli import main
+from sotif.cli import EXIT_PARTIAL, main
 
 
 @pytest.fixture
@@ -33,7 +33,7 @@ def test_detect_folder_skips_and_records_a_corrupt_frame(tmp_path, model, images
     out = tmp_path / "out"
     rc = main(["detect", "--models", str(model), str(model), str(model), "--source", str(images),
                "--out", str(out), "--quiet"])
-    assert rc == 0
+    assert rc == EXIT_PARTIAL   # one frame of the folder failed: exit 3 (README: Exit status)
     lines = [json.loads(line) for line in (out / "detections.jsonl").read_text().splitlines()]
     assert len(lines) == 3
     broken = [line for line in lines if "error" in line]

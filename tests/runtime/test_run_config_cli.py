@@ -81,8 +81,8 @@ def test_demo_reads_the_manifest_once_and_logs_the_config_with_both_runs(person_
     path = tmp_path / "demo.toml"
     path.write_text(f"[loop.budgets]\n{RELAXED}\n")
     out = tmp_path / "demo"
-    assert main(["demo", "--ensemble", str(manifest), "--config", str(path), "--duration", "0.2", "--out", str(out),
-                 "--quiet"]) == 0
+    assert main(["demo", "--ensemble", str(manifest), "--allow-outside-paths", "--config", str(path),
+                 "--duration", "0.2", "--out", str(out), "--quiet"]) == 0
     assert len(reads) == 1
     written = json.loads((out / "config.json").read_text())
     assert written["planning"]["planner"] == "both" and written["postprocess"]["thresholds"] == [2.5, 3.0]
