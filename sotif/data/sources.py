@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import io
 import os
-import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,15 +52,15 @@ def _header_size(data: np.ndarray) -> tuple[int, int] | None:
     """(width, height) an image file's header states, read without decoding (None: PIL cannot tell)."""
     from PIL import Image
 
+    own_bound = Image.MAX_IMAGE_PIXELS
+    Image.MAX_IMAGE_PIXELS = None   # only the header is read here, and the limit is ours (check_image_size)
     try:
-        with warnings.catch_warnings():   # PIL's own bomb warning: the limit here is ours
-            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-            with Image.open(io.BytesIO(data.tobytes())) as im:
-                return im.size
-    except Image.DecompressionBombError:
-        return (Image.MAX_IMAGE_PIXELS or 0) + 1, 2   # PIL's own bound, far above ours: over the limit
+        with Image.open(io.BytesIO(data.tobytes())) as im:
+            return im.size
     except Exception:  # noqa: BLE001 - PIL raises many types on a header it cannot parse; OpenCV decides
         return None
+    finally:
+        Image.MAX_IMAGE_PIXELS = own_bound
 
 
 def display_path(path: str | Path) -> str:

@@ -174,3 +174,11 @@ def test_sigkill_leaves_the_previous_output_and_a_readable_partial(corpus, previ
     assert after["detections.jsonl"] == before["detections.jsonl"]
     complete = partial.read_bytes().split(b"\n")[:-1]   # the line being written at the kill may be cut
     assert len(complete) >= 5 and all(json.loads(line)["source"] for line in complete)
+
+
+def test_the_limit_flags_move_the_limits(corpus, tmp_path, capsys):
+    lone = corpus["images"] / "a.png"   # 96 x 64 = 6144 pixels
+    argv = ["detect", "--models", corpus["model"], "--source", lone, "--out", tmp_path / "o", "--quiet"]
+    refuses(capsys, [*argv, "--max-image-pixels", "6143"], "--max-image-pixels")
+    assert main([str(a) for a in (*argv, "--max-image-pixels", "6144")]) == 0
+    refuses(capsys, [*argv, "--max-input-pixels", "4095"], "--max-input-pixels")   # the model's 64 x 64
