@@ -338,15 +338,18 @@ def _add_synth(sub) -> None:
         if triggers and len({name for name, _ in triggers}) != len(triggers):
             raise InputError("each trigger may be given once")
         size = parse_size(a.size)
-        bar = None
-        if not a.quiet:
-            from tqdm import tqdm
-            bar = tqdm(total=a.n, desc="generate", unit="frame")
+        bars = []   # opened with the first frame: a refused run prints its one line, no bar
+
+        def progress(done: int, total: int) -> None:
+            if not bars:
+                from tqdm import tqdm
+                bars.append(tqdm(total=total, desc="generate", unit="frame"))
+            bars[0].update(1)
         try:
             summary = generate_dataset(a.out, a.n, a.seed, profile=a.profile, triggers=triggers, size=size,
-                                       progress=(lambda done, total: bar.update(1)) if bar else None)
+                                       progress=None if a.quiet else progress)
         finally:
-            if bar is not None:
+            for bar in bars:
                 bar.close()
         print(f"{summary['frames']} frames, {summary['objects']} objects ({summary['key_objects']} key) -> {a.out}")
         for fail in summary["failed"]:
@@ -928,12 +931,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from sotif.data.limits import ResourceLimits, apply_limits
     from sotif.outputs import command_scope
 
     args = build_parser().parse_args(argv)
     try:
         with command_scope():
-            result = args.func(args)
+            try:
+                result = args.func(args)
+            finally:
+                apply_limits(ResourceLimits())   # a command's limits end with it (main may run again in-process)
     except InputError as exc:
         return _refuse(str(exc))
     except BrokenPipeError:  # output piped into `head` and the like

@@ -109,13 +109,15 @@ def test_names_with_spaces_unicode_bytes_and_symlinks_render(corpus, tmp_path):
 
 # ------------------------------------------------------------------------------ peak memory
 # Peak RSS of a refused command, in its own process: the interpreter with numpy, OpenCV and ONNX
-# Runtime imported takes about 200 MB; decoding what the tiny inputs claim would take 1.2-4.8 GB.
+# Runtime imported takes about 180 MB; decoding what the tiny inputs claim would take 1.2-4.8 GB.
+# Linux carries a process's peak over fork and exec into its child's getrusage, so the command runs
+# as the child of a small launcher and its RUSAGE_CHILDREN peak is read there, not this test's.
 PEAK_BOUND_MB = 600
 _MEASURE = """
-import resource, sys
-from sotif.cli import main
-rc = main(sys.argv[1:])
-print(rc, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)
+import resource, subprocess, sys
+done = subprocess.run([sys.executable, "-m", "sotif", *sys.argv[1:]], capture_output=True, text=True)
+sys.stderr.write(done.stderr)
+print(done.returncode, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss // 1024)
 """
 
 
