@@ -16,11 +16,34 @@ from pathlib import Path
 from sotif.errors import InputError
 
 EXIT_BAD_INPUT = 2
+# A batch command (over frames or images) that processed some of its input but not all: the
+# results are written, the failures listed. None processed is bad input (exit 2, nothing written).
+EXIT_PARTIAL = 3
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # argparse's own usage errors also exit 2, on one line
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
+
+
+def _at_least(low: int) -> Callable[[str], int]:
+    """An argparse type: an integer >= ``low`` (a count, a seed), refused on one line otherwise."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
+        return value
+    parse.__name__ = f"integer >= {low}"
+    return parse
+
+
+def _batch_code(failed: int) -> int:
+    """The exit status of a batch command that produced its results: 0, or EXIT_PARTIAL when
+    ``failed`` of its frames (or images) could not be processed."""
+    return EXIT_PARTIAL if failed else 0
 
 
 def _print_json(data) -> None:
@@ -45,6 +68,15 @@ def _config_option(p, flag: str, key: str, to_values: Callable | None = None, **
 def add_config_argument(p: argparse.ArgumentParser, text: str = "") -> None:
     p.add_argument("--config", metavar="FILE", help="settings as JSON or TOML (see README: Configuration); "
                                                     "command-line options override it" + text)
+    g = p.add_argument_group("limits (README: Limits; checked before anything is allocated)")
+    _config_option(g, "--max-image-pixels", "limits.max_image_pixels", type=_at_least(1),
+                   help="largest image or video frame, pixels (50000000)")
+    _config_option(g, "--max-input-pixels", "limits.max_input_pixels", type=_at_least(1),
+                   help="largest model input H×W, pixels (16777216)")
+    _config_option(g, "--max-steps", "limits.max_steps", type=_at_least(1),
+                   help="most scenario steps, duration / dt (20000)")
+    _config_option(g, "--max-horizon", "limits.max_horizon", type=_at_least(1),
+                   help="longest MPC prediction horizon, steps (200)")
 
 
 def _config_layers(a: argparse.Namespace) -> list:
@@ -75,10 +107,14 @@ def _real_images_in_pesotif() -> dict:
 
 def resolve_config(a: argparse.Namespace, *, defaults: dict | None = None, use_manifest: bool = True,
                    default_ensemble: dict | None = None):
+    """The command's configuration; its resource limits apply from here on."""
     from sotif.config import resolve
+    from sotif.data.limits import apply_limits
 
-    return resolve(_config_layers(a), defaults=defaults, use_manifest=use_manifest,
-                   default_ensemble=default_ensemble)
+    resolved = resolve(_config_layers(a), defaults=defaults, use_manifest=use_manifest,
+                       default_ensemble=default_ensemble)
+    apply_limits(resolved.config.limits)
+    return resolved
 
 
 def _target_classes(spec: str) -> dict:
@@ -117,6 +153,8 @@ def add_ensemble_arguments(p: argparse.ArgumentParser) -> None:
                    help="an ensemble manifest, or a shipped ensemble: coco-mixed (four COCO detectors, the "
                         "default for real images: detect, evaluate, run --source) or builtin (trained on the "
                         "synthetic world, the default of run and demo)")
+    _config_option(g, "--allow-outside-paths", "ensemble.allow_outside_paths", action="store_true",
+                   help="let the manifest's members lie outside its folder (only for a manifest you trust)")
     _config_option(g, "--classes", "ensemble.classes", _target_classes,
                    help="report in this taxonomy: 'pesotif' or a comma-separated list")
     _config_option(g, "--class-map", "ensemble.class_map", metavar="MAP.json",
@@ -166,12 +204,14 @@ def _add_detect(sub) -> None:
 
         resolved = resolve_config(a, default_ensemble=_real_images_in_pesotif())
         ensemble = open_ensemble(resolved)
-        write_config(resolved, prepare_out_dir(a.out))
-        summary = run_detect(ensemble, a.source, a.out, render=not a.no_render, progress=not a.quiet)
+        out = prepare_out_dir(a.out)
+        summary = run_detect(ensemble, a.source, out, render=not a.no_render, progress=not a.quiet)
+        write_config(resolved, out)
         print(f"{summary['frames']} frames, {summary['objects']} objects, {len(summary['errors'])} "
-              f"skipped -> {Path(a.out) / 'detections.jsonl'}")
+              f"skipped -> {out / 'detections.jsonl'}")
         for err in summary["errors"]:
             print(f"skipped {err['source']}: {err['error']}", file=sys.stderr)
+        return _batch_code(len(summary["errors"]))
     p.set_defaults(func=run)
 
 
@@ -197,7 +237,7 @@ def _reject_detections_with_models(a) -> None:
         raise InputError("--detections scores saved results; it cannot be combined with --models/--ensemble")
 
 
-def _score(a):
+def _score(a, *, require_labels: bool = False):
     """The dataset scored as the configuration says (saved detections, or the ensemble run on it)."""
     from sotif.config import DEFAULT_ORIGIN, open_ensemble, write_config
     from sotif.evaluation.pesotif import score_dataset
@@ -207,7 +247,6 @@ def _score(a):
     resolved = resolve_config(a, default_ensemble=REAL_IMAGES)
     config = resolved.config
     out = prepare_out_dir(a.out)
-    write_config(resolved, out)
     source = resolved.origin("postprocess.thresholds")
     ev = score_dataset(a.dataset, detections=a.detections,
                        # Report in the dataset's taxonomy unless told otherwise, so entropy is over its classes.
@@ -215,7 +254,9 @@ def _score(a):
                        detections_out=out / "detections.jsonl", rule=config.evaluation,
                        thresholds=config.postprocess.thresholds,
                        thresholds_source="paper default (Table II)" if source == DEFAULT_ORIGIN else source,
-                       lenient=a.lenient, progress=not a.quiet, score=config.postprocess.score)
+                       lenient=a.lenient, progress=not a.quiet, score=config.postprocess.score,
+                       require_labels=require_labels)
+    write_config(resolved, out)
     e = config.ensemble
     models = None if a.detections else (list(e.models) or e.manifest or "built-in ensemble")
     inputs = {k: v for k, v in (("dataset", a.dataset), ("detections", a.detections), ("models", models))
@@ -231,7 +272,7 @@ def _add_evaluate(sub) -> None:
     _evaluation_arguments(q)
     _config_option(q, "--warn", "evaluation.warn", choices=["medium", "high"],
                    help="lowest uncertainty level that counts as warned (default: medium, i.e. medium+high)")
-    q.add_argument("--worst", type=int, default=12, help="worst frames drawn in the report")
+    q.add_argument("--worst", type=_at_least(0), default=12, help="worst frames drawn in the report")
 
     def pesotif(a):
         from sotif.evaluation.pesotif import HEADLINE
@@ -243,6 +284,7 @@ def _add_evaluate(sub) -> None:
         print(" ".join(f"{k}={'null' if m[k] is None else format(m[k], '.4f')}" for k in HEADLINE))
         print(f"{m['counts']['frames_scored']} frames scored, {len(m['problems'])} problems -> "
               f"{paths['metrics']}, {paths['html']}")
+        return _batch_code(m["counts"]["frames_skipped"])
     q.set_defaults(func=pesotif)
 
     c = ev.add_parser("calibrate", help="θ_lm/θ_mh that maximise CQS, with a FAR ceiling on high warnings")
@@ -257,16 +299,18 @@ def _add_evaluate(sub) -> None:
         from sotif.evaluation.calibration import calibrate_evaluation
         from sotif.evaluation.report import plot_acr_far
 
-        evaluation, out, _, config = _score(a)
+        evaluation, out, _, config = _score(a, require_labels=True)
         result = calibrate_evaluation(evaluation, config.calibration.far_ceiling, fit=a.fit_score)
         for warning in result.get("warnings", []):
             print(f"sotif: warning: {warning}", file=sys.stderr)
-        path = out / "thresholds.json"
-        path.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+        from sotif.outputs import write_text_atomic
+
+        path = write_text_atomic(out / "thresholds.json", json.dumps(result, indent=2) + "\n")
         lm, mh = result["thresholds"]
         plot_acr_far(result["curve"], {f"θ_lm = {lm:.4g}": result["at_theta_lm"],
                                        f"θ_mh = {mh:.4g}": result["at_theta_mh"]}, out / "acr_far_curve.png")
         print(f"theta_lm={lm:.6g} theta_mh={mh:.6g} -> {path} (sotif detect --thresholds-file {path})")
+        return _batch_code(evaluation.metrics["counts"]["frames_skipped"])
     c.set_defaults(func=calibrate)
 
     v = ev.add_parser("video", help="warning accuracy (Fig. 5) on your own labelled frame sequence")
@@ -284,15 +328,15 @@ def _add_evaluate(sub) -> None:
     def video(a):
         from sotif.config import open_ensemble, write_config
         from sotif.evaluation.video import evaluate_video
-        from sotif.outputs import prepare_out_dir
+        from sotif.outputs import prepare_out_dir, write_text_atomic
 
         resolved = resolve_config(a, default_ensemble=_real_images_in_pesotif())
         rule = resolved.config.evaluation
         out = prepare_out_dir(a.out)
-        write_config(resolved, out)
         with open_ensemble(resolved) as ensemble:
             result = evaluate_video(ensemble, a.source, a.labels, warn=rule.warn, iou_threshold=rule.iou_threshold)
-        (out / "warning_accuracy.json").write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+        write_text_atomic(out / "warning_accuracy.json", json.dumps(result, indent=2) + "\n")
+        write_config(resolved, out)
         w = result["warning_accuracy"]
         print(f"warning_accuracy={w['accuracy']:.4f} over {w['frames']} frames (TP {w['true_positive']}, "
               f"FP {w['false_positive']}, FN {w['false_negative']}, TN {w['true_negative']}) -> "
@@ -308,7 +352,7 @@ def _add_synth(sub) -> None:
     g = synth.add_parser("generate", help="render a PeSOTIF-style labelled dataset")
     g.add_argument("--out", required=True, help="output folder (new or empty)")
     g.add_argument("--n", type=int, required=True, help="number of frames")
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--seed", type=_at_least(0), default=0)
     g.add_argument("--triggers", nargs="+", metavar="NAME[:SEVERITY]",
                    help="every frame gets these triggers (severity in [0, 1]; drawn per frame when "
                         "omitted); default: the profile's mixture, some frames clear")
@@ -324,19 +368,23 @@ def _add_synth(sub) -> None:
         if triggers and len({name for name, _ in triggers}) != len(triggers):
             raise InputError("each trigger may be given once")
         size = parse_size(a.size)
-        bar = None
-        if not a.quiet:
-            from tqdm import tqdm
-            bar = tqdm(total=a.n, desc="generate", unit="frame")
+        bars = []   # opened with the first frame: a refused run prints its one line, no bar
+
+        def progress(done: int, total: int) -> None:
+            if not bars:
+                from tqdm import tqdm
+                bars.append(tqdm(total=total, desc="generate", unit="frame"))
+            bars[0].update(1)
         try:
             summary = generate_dataset(a.out, a.n, a.seed, profile=a.profile, triggers=triggers, size=size,
-                                       progress=(lambda done, total: bar.update(1)) if bar else None)
+                                       progress=None if a.quiet else progress)
         finally:
-            if bar is not None:
+            for bar in bars:
                 bar.close()
         print(f"{summary['frames']} frames, {summary['objects']} objects ({summary['key_objects']} key) -> {a.out}")
         for fail in summary["failed"]:
             print(f"frame {fail['frame']} failed: {fail['error']}", file=sys.stderr)
+        return _batch_code(len(summary["failed"]))
     g.set_defaults(func=generate)
 
     w = synth.add_parser("sweep", help="the sanitation worker ahead in each posture before an ensemble (default "
@@ -344,7 +392,7 @@ def _add_synth(sub) -> None:
                                        "the share warned, as JSON")
     w.add_argument("--frames", type=int, default=40, help="frames per posture, differing in the surroundings (40)")
     w.add_argument("--distance", type=float, default=20.0, help="the worker's distance ahead, m (20)")
-    w.add_argument("--seed", type=int, default=7)
+    w.add_argument("--seed", type=_at_least(0), default=7)
     w.add_argument("--postures", nargs="+", metavar="POSTURE",
                    help="facing, sideways, back, bending, squatting, sitting (default: all)")
     add_ensemble_arguments(w)
@@ -372,20 +420,29 @@ def _add_synth(sub) -> None:
     t.add_argument("--out", help="where the members, ensemble.json and README.md go "
                                  "(default: the package's assets/builtin)")
     t.add_argument("--work", default="out/train-builtin", help="cache folder (training set, members, test split)")
-    t.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    t.add_argument("--seeds", type=_at_least(0), nargs="+", default=[0, 1, 2, 3, 4])
     t.add_argument("--frames", type=int, help="training frames")
-    t.add_argument("--epochs", type=int)
-    t.add_argument("--batch", type=int)
-    t.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    t.add_argument("--test-frames", type=int, default=300, help="test split size for the model card (0: skip)")
-    t.add_argument("--test-seed", type=int, default=2024)
-    t.add_argument("--sweep-frames", type=int, default=40, help="frames per posture in the worker sweep")
+    t.add_argument("--epochs", type=_at_least(1))
+    t.add_argument("--batch", type=_at_least(1))
+    t.add_argument("--threads", type=_at_least(1), default=1, help="torch threads (default 1)")
+    t.add_argument("--test-frames", type=_at_least(0), default=300,
+                   help="test split size for the model card (0: skip)")
+    t.add_argument("--test-seed", type=_at_least(0), default=2024)
+    t.add_argument("--sweep-frames", type=_at_least(0), default=40, help="frames per posture in the worker sweep")
 
     def train(a):
         from dataclasses import replace
 
+        from sotif.data.limits import check_threads
         from sotif.training.builtin import DEFAULT_OUT, train_builtin
         from sotif.training.builtin_recipe import Recipe
+
+        check_threads(a.threads, "--threads")
+        try:   # before the training set is generated, not after
+            import torch  # noqa: F401
+        except ImportError:
+            raise InputError("synth train-builtin trains with PyTorch, which is not installed: "
+                             "install sotif[torch]") from None
 
         overrides = {k: getattr(a, k) for k in ("frames", "epochs", "batch") if getattr(a, k) is not None}
         manifest = train_builtin(Path(a.out) if a.out else DEFAULT_OUT, Path(a.work), replace(Recipe(), **overrides),
@@ -572,10 +629,10 @@ def _add_replay(sub) -> None:
 # Each benchmark adds its own parser under `sotif bench`; its func returns a JSON-ready dict.
 def _bench_postprocess(bench) -> None:
     p = bench.add_parser("postprocess", help="NMS + BSAS-excl + entropy vs weighted boxes fusion")
-    p.add_argument("--members", type=int, default=5)
-    p.add_argument("--boxes", type=int, default=100, help="candidate boxes per member")
-    p.add_argument("--classes", type=int, default=11)
-    p.add_argument("--repeats", type=int, default=200)
+    p.add_argument("--members", type=_at_least(1), default=5)
+    p.add_argument("--boxes", type=_at_least(1), default=100, help="candidate boxes per member")
+    p.add_argument("--classes", type=_at_least(1), default=11)
+    p.add_argument("--repeats", type=_at_least(1), default=200)
 
     def run(a):
         from sotif.benchmarks.postprocess import run
@@ -590,10 +647,10 @@ def _bench_ensemble(bench) -> None:
                                           "coco-mixed); with --onnx, T copies of one model vs one, and a fused graph")
     p.add_argument("--onnx", help="instead of an ensemble: an exported member replicated --members times (e.g. "
                                   "from `sotif ensemble export ../shared/models/yolov5n.pt`)")
-    p.add_argument("--members", type=int, help="with --onnx: the copies (default 5)")
-    p.add_argument("--imgsz", type=int, help="with --onnx: the model's input size, checked (default 640)")
+    p.add_argument("--members", type=_at_least(1), help="with --onnx: the copies (default 5)")
+    p.add_argument("--imgsz", type=_at_least(1), help="with --onnx: the model's input size, checked (default 640)")
     p.add_argument("--image", help="frame to run on (default: random 1280x720 pixels)")
-    p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--repeats", type=_at_least(1), default=20)
     p.add_argument("--cores", type=int, default=CORES,
                    help=f"the CPUs the ensemble's timings are pinned to (default {CORES})")
     add_ensemble_arguments(p)
@@ -616,8 +673,8 @@ def _bench_ensemble(bench) -> None:
 
 def _bench_evaluate(bench) -> None:
     p = bench.add_parser("evaluate", help="PeSOTIF scoring of synthetic frames from saved detections")
-    p.add_argument("--frames", type=int, default=1000)
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--frames", type=_at_least(1), default=1000)
+    p.add_argument("--repeats", type=_at_least(1), default=3)
     p.add_argument("--no-report", action="store_true", help="time the scoring only")
 
     def run(a):
@@ -628,13 +685,19 @@ def _bench_evaluate(bench) -> None:
 
 def _bench_mpc(bench) -> None:
     p = bench.add_parser("mpc", help="MPC solve time per step: real-time (OSQP) vs reference (IPOPT) solver")
-    p.add_argument("--horizon", type=int, default=30, help="prediction horizon N_p (steps)")
-    p.add_argument("--control-horizon", type=int, default=10, help="control horizon N_c (steps)")
+    p.add_argument("--horizon", type=_at_least(1), default=30, help="prediction horizon N_p (steps)")
+    p.add_argument("--control-horizon", type=_at_least(1), default=10, help="control horizon N_c (steps)")
     p.add_argument("--cases", type=int, nargs="+", choices=[1, 2, 3, 4], default=[1, 2, 3, 4],
                    help="sanitation-worker cases to run")
 
     def run(a):
         from sotif.benchmarks.mpc import run
+        from sotif.data.limits import active_limits
+
+        active_limits().check_run(0, a.horizon)
+        if a.control_horizon > a.horizon:
+            raise InputError(f"--control-horizon N_c must lie in [1, --horizon N_p = {a.horizon}], "
+                             f"got {a.control_horizon}")
         return run(horizon=a.horizon, control_horizon=a.control_horizon, cases=a.cases)
     p.set_defaults(bench=run)
 
@@ -642,7 +705,7 @@ def _bench_mpc(bench) -> None:
 def _bench_render(bench) -> None:
     p = bench.add_parser("render", help="synthetic-world frame rendering time (closed-loop scene)")
     p.add_argument("--size", default="320x192", help="WxH (default 320x192, the built-in model's input)")
-    p.add_argument("--repeats", type=int, default=50)
+    p.add_argument("--repeats", type=_at_least(1), default=50)
     p.add_argument("--trigger", help="NAME[:SEVERITY] applied to every frame")
     p.add_argument("--baseline", metavar="TREE", help="also time the renderer of this sotif source tree (e.g. the "
                                                       "main branch's checkout) on the same frames, interleaved")
@@ -661,7 +724,7 @@ def _bench_render(bench) -> None:
 def _bench_builtin(bench) -> None:
     p = bench.add_parser("builtin", help="built-in members: size and 1-thread latency; whole ensemble per frame")
     p.add_argument("--ensemble", metavar="ensemble.json", help="another manifest (default: the built-in)")
-    p.add_argument("--repeats", type=int, default=100)
+    p.add_argument("--repeats", type=_at_least(1), default=100)
 
     def run(a):
         from sotif.benchmarks.builtin import run
@@ -680,7 +743,12 @@ def _bench_loop(bench) -> None:
     def run(a):
         from sotif.benchmarks.loop import run
         from sotif.config import open_ensemble
-        ensemble = open_ensemble(resolve_config(a, default_ensemble=SYNTHETIC_WORLD))
+        from sotif.scenario.registry import build_scenario
+
+        resolved = resolve_config(a, default_ensemble=SYNTHETIC_WORLD)
+        timed = build_scenario(resolved.config.scenario.name, {"duration": a.duration}, source="--duration")
+        resolved.config.limits.check_run(timed.steps, 0)
+        ensemble = open_ensemble(resolved)
         try:
             return run(ensemble, duration_s=a.duration, log_path=a.log, runs=a.runs)
         finally:
@@ -691,7 +759,7 @@ def _bench_loop(bench) -> None:
 def _bench_can(bench) -> None:
     p = bench.add_parser("can", help="vehicle interface over the cross-process CAN bus: round trip median, p99, "
                                      "share within 33 ms")
-    p.add_argument("--periods", type=int, default=1000)
+    p.add_argument("--periods", type=_at_least(1), default=1000)
     p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep", help="the plant's clock")
     p.add_argument("--bus", help="python-can interface (default: a private sotif-loopback channel)")
     p.add_argument("--channel", help="its channel")
@@ -746,17 +814,20 @@ def _add_ensemble(sub) -> None:
     e = ens.add_parser("export", help="YOLOv5 or ultralytics .pt -> ONNX (dense output, no NMS), verified")
     e.add_argument("checkpoint", help="original YOLOv5 or ultralytics detection checkpoint (.pt)")
     e.add_argument("-o", "--output", help="ONNX file to write (default: the checkpoint's name with .onnx)")
-    e.add_argument("--imgsz", type=int, nargs="+", default=[640], metavar="PX",
+    e.add_argument("--imgsz", type=_at_least(1), nargs="+", default=[640], metavar="PX",
                    help="input size: one value (square) or H W; multiples of the model's stride")
     _add_trust(e)
 
     def export(a):
         from pathlib import Path
 
+        from sotif.data.limits import check_input_size
         from sotif.training.export import export_onnx
+
         if len(a.imgsz) > 2:
             raise InputError("--imgsz takes one value or two (H W)")
         size = a.imgsz[0] if len(a.imgsz) == 1 else a.imgsz
+        check_input_size(a.imgsz[0], a.imgsz[-1], source="--imgsz")
         _print_json(export_onnx(a.checkpoint, a.output or Path(a.checkpoint).with_suffix(".onnx"),
                                 imgsz=size, trusted=a.trust_checkpoint))
     e.set_defaults(func=export)
@@ -766,12 +837,12 @@ def _add_ensemble(sub) -> None:
                    help="checkpoint to fine-tune (.pt) or model config to train from scratch (.yaml)")
     t.add_argument("--data", required=True, help="dataset .yaml in YOLO format (path, train, val, names)")
     t.add_argument("--out", required=True, help="folder for members, ONNX exports and ensemble.json")
-    t.add_argument("--members", type=int, default=5, help="ensemble size T (default 5, as in the paper)")
-    t.add_argument("--seed", type=int, default=0, help="seed of the first member; member i gets seed + i")
-    t.add_argument("--epochs", type=int, default=10)
-    t.add_argument("--imgsz", type=int, default=640, help="training image size")
-    t.add_argument("--batch", type=int, default=16)
-    t.add_argument("--export-imgsz", type=int, help="ONNX input size (default: the training size)")
+    t.add_argument("--members", type=_at_least(1), default=5, help="ensemble size T (default 5, as in the paper)")
+    t.add_argument("--seed", type=_at_least(0), default=0, help="seed of the first member; member i gets seed + i")
+    t.add_argument("--epochs", type=_at_least(1), default=10)
+    t.add_argument("--imgsz", type=_at_least(32), default=640, help="training image size")
+    t.add_argument("--batch", type=_at_least(1), default=16)
+    t.add_argument("--export-imgsz", type=_at_least(32), help="ONNX input size (default: the training size)")
     t.add_argument("--framework", choices=("yolov5", "ultralytics"),
                    help="trainer for a .yaml model (default ultralytics); a .pt names its own")
     _add_trust(t)
@@ -812,6 +883,7 @@ def _add_ensemble(sub) -> None:
         report = evaluate_ensemble(ensemble, ground_truth, rule=config.evaluation, detections_out=a.save_detections,
                                    progress=not a.quiet)
         _print_json(report)
+        return _batch_code(report["frames"] - report["frames_scored"])
     v.set_defaults(func=evaluate)
 
     c = ens.add_parser("calibrate", help="fit each member's score calibration and recommend θ_aff; "
@@ -824,7 +896,7 @@ def _add_ensemble(sub) -> None:
     c.add_argument("--split", choices=("train", "val"), default="val", help="split of a dataset .yaml")
     c.add_argument("--out", metavar="ensemble.json",
                    help="write the calibrated manifest here (default: in place, the original kept as .bak)")
-    c.add_argument("--min-positives", type=int, default=30,
+    c.add_argument("--min-positives", type=_at_least(1), default=30,
                    help="correct (and wrong) detections a class needs for its own map; fewer: the member's "
                         "pooled map (30)")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -997,15 +1069,29 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from sotif.data.limits import ResourceLimits, apply_limits
+    from sotif.outputs import command_scope
+
     args = build_parser().parse_args(argv)
     try:
-        result = args.func(args)
+        with command_scope():
+            try:
+                result = args.func(args)
+            finally:
+                apply_limits(ResourceLimits())   # a command's limits end with it (main may run again in-process)
     except InputError as exc:
-        print(f"sotif: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return _refuse(str(exc))
     except BrokenPipeError:  # output piped into `head` and the like
         return 0
+    except OSError as exc:   # a full disk, a read-only or vanished folder: where the user pointed us
+        where = f"{exc.filename}: " if exc.filename is not None else ""
+        return _refuse(f"{where}{exc.strerror or exc}")
     except KeyboardInterrupt:
         print("sotif: interrupted", file=sys.stderr)
         return 130
     return int(result or 0)
+
+
+def _refuse(message: str) -> int:
+    print(f"sotif: error: {' '.join(message.split())}", file=sys.stderr)   # one line, always
+    return EXIT_BAD_INPUT

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sotif.data.files import read_text
 from sotif.data.manifest import EnsembleManifest, load_manifest
 from sotif.errors import InputError
 from sotif.perception.backends.onnx import OnnxDetector, resolve_providers
@@ -55,8 +56,10 @@ class PostprocessConfig:
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise InputError(f"{name.replace('_', ' ')} must lie in [0, 1], got {value}")
-        if self.penalty < 0:
-            raise InputError(f"penalty factor must be >= 0, got {self.penalty}")
+        if not 0.0 <= self.penalty < float("inf"):
+            raise InputError(f"penalty factor must be a finite number >= 0, got {self.penalty}")
+        if isinstance(self.max_det, bool) or not isinstance(self.max_det, int) or self.max_det < 1:
+            raise InputError(f"max_det must be an integer >= 1, got {self.max_det!r}")
         spec = risk_score(self.score)
         try:
             # An unbounded score's sensible range depends on C and T (E* ≤ C·ln 2·(1 + f_p·(T − 1))),
@@ -159,10 +162,9 @@ class Ensemble:
         providers = resolve_providers(device)
         names = None
         if names_file is not None:
-            p = Path(names_file)
-            if not p.is_file():
-                raise InputError("class names file not found", source=str(p))
-            names = [ln.strip() for ln in p.read_text(encoding="utf-8").splitlines() if ln.strip()]
+            names = [ln.strip() for ln in read_text(names_file, "class names file").splitlines() if ln.strip()]
+            if not names:
+                raise InputError("class names file is empty", source=str(names_file))
         loaded: dict[tuple, OnnxDetector] = {}
         detectors = []
         for path, layout, stated in members:
