@@ -8,7 +8,10 @@ parse to :class:`sotif.sil.InterfaceFault`: they act on the CAN frames, so they 
 CAN (``--plant can``), and the plant's controller applies them, not this module.
 Each is produced through the real failure path: an exception from the member's inference, a NaN
 head output that validation rejects, a late future, an undecodable frame, a planner whose time
-budget is exceeded, a stage that sleeps past its budget. Faults reach the ensemble and the planner
+budget is exceeded, a stage that stalls past its budget. On simulated time (the default) the
+lateness is simulated too, so a faulty run reproduces whatever the load: a slow member's future
+fails with the timeout a late one gets, and a stalled stage is charged ``overrun_s`` of simulated
+time; with ``realtime`` they really sleep and the wall clock judges them. Faults reach the ensemble and the planner
 through wrappers made for one run (:meth:`FaultInjector.ensemble`, :meth:`FaultInjector.planner`):
 the ensemble and planner themselves are never changed, so one ensemble serves several runs.
 """
@@ -79,6 +82,8 @@ class _FaultyMember(Detector):
         if "member_raise" in kinds:
             raise RuntimeError("injected fault: inference raised")
         if "member_slow" in kinds:
+            if not self._injector.realtime:
+                raise TimeoutError(f"simulated: answers {self._injector.slow_s * 1e3:.0f} ms late, past its deadline")
             time.sleep(self._injector.slow_s)
         dets = self._member.candidates(tensor, transform, member, name, min_score)
         if "member_nan" in kinds:
@@ -107,8 +112,10 @@ class _FaultyPlanner:
 class FaultInjector:
     """The faults of one run; the loop tells it the step (:meth:`set_step`) before each step's stages."""
 
-    def __init__(self, faults: Sequence[Fault] = (), slow_s: float = 0.25, overrun_s: float = 0.12):
+    def __init__(self, faults: Sequence[Fault] = (), slow_s: float = 0.25, overrun_s: float = 0.12,
+                 realtime: bool = False):
         self.faults = list(faults)
+        self.realtime = realtime
         self.slow_s = slow_s
         self.overrun_s = overrun_s
         self._step = -1
@@ -147,6 +154,10 @@ class FaultInjector:
             return cv2.imdecode(broken, cv2.IMREAD_COLOR)
         return image
 
-    def stall(self, stage: str, step: int) -> None:
-        if self._active("stage_overrun", step, stage):
+    def stall(self, stage: str, step: int) -> float:
+        """The stage's injected stall on this step, s (0 without one); slept through only in realtime."""
+        if not self._active("stage_overrun", step, stage):
+            return 0.0
+        if self.realtime:
             time.sleep(self.overrun_s)
+        return self.overrun_s

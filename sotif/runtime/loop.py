@@ -18,6 +18,17 @@ the run log; no fault ends the loop:
     plant gone or in its safe stop → the minimal-risk manoeuvre at once (the vehicle no longer
                                    follows the loop's commands)
     repeated faults              → the supervisor's minimal-risk manoeuvre
+
+Time is simulated by default (``LoopConfig.realtime`` False): a step takes Δt whatever the machine
+needs for it, so member deadlines, stage budgets and the planner's time budget do not act; only an
+injected fault makes a member late or a stage overrun (on simulated time too, see
+:mod:`sotif.runtime.faults`). Same inputs, config and seed then give the same run to the bit,
+whatever the load. With ``realtime`` every budget is judged on the wall clock, as on a vehicle.
+Either way the wall-clock measurements are logged, only in timing fields (:data:`TIMING_FIELDS`).
+
+In the minimal-risk states the commands come from :class:`~sotif.runtime.manoeuvre.MinimalRiskManoeuvre`,
+not the planner; in the degraded state the planner gets every object one level more uncertain
+(:meth:`~sotif.runtime.risk.Supervisor.planned_level`) and a lower target speed.
 """
 
 from __future__ import annotations
@@ -37,14 +48,26 @@ from sotif.errors import InputError
 from sotif.perception.ensemble import Ensemble
 from sotif.planning.field import FieldConfig, field_size, object_field_exponent
 from sotif.planning.objects import PlanningObject
-from sotif.planning.planner import Planner, PlanResult
+from sotif.planning.planner import STATUS_FALLBACK, Planner, PlanResult
 from sotif.planning.vehicle import IPHI, IU, IX, IY, VehiclePlant
 from sotif.quantify.scores import risk_score
 from sotif.quantify.types import PESOTIF_CLASSES, EnsembleObjects
 from sotif.runtime.faults import FaultInjector
 from sotif.runtime.log import RunLog
+from sotif.runtime.manoeuvre import ManoeuvreConfig, MinimalRiskManoeuvre
 from sotif.runtime.ranging import RangedTrack, Ranger, RangingConfig
-from sotif.runtime.risk import RiskConfig, RiskTerms, Supervisor, Transition, perception_risk, ttc_risk
+from sotif.runtime.risk import (
+    MANOEUVRING,
+    MINIMAL_RISK,
+    PlanClearance,
+    PredictedObject,
+    RiskConfig,
+    RiskTerms,
+    Supervisor,
+    Transition,
+    perception_risk,
+    plan_clearance_risk,
+)
 from sotif.runtime.tracking import Tracker, TrackerConfig
 from sotif.scenario.geometry import ego_pose, to_ego
 from sotif.scenario.record import (
@@ -80,10 +103,31 @@ class FrameProvider(Protocol):
     def __call__(self, step: int, t: float, ego_state: np.ndarray) -> np.ndarray | None: ...
 
 
+# Where the wall clock is logged (everything else in a run's log and summary reproduces to the bit):
+# every key ending in "_ms" or holding "_ms_" (the /timings message's stages_ms, the plan's
+# solve_ms / solve_cpu_ms / step_ms, the summary's solve_ms_median, stage_ms_median, ...) and the
+# CAN frames' "timestamp".
+TIMING_FIELDS = ("*_ms", "*_ms_*", "timestamp")
+
+
+def is_timing_field(name: str) -> bool:
+    return name.endswith("_ms") or "_ms_" in name or name == "timestamp"
+
+
+def without_timing(value):
+    """``value`` (a logged message or a summary, as JSON data) with its timing fields left out."""
+    if isinstance(value, dict):
+        return {k: without_timing(v) for k, v in value.items() if not is_timing_field(k)}
+    if isinstance(value, list):
+        return [without_timing(v) for v in value]
+    return value
+
+
 @dataclass(frozen=True)
 class Budgets:
-    """Per-stage time budgets (ms). A simulation step is not real time, so these are generous by
-    default; on a vehicle they follow from the frame period (33 ms at 30 Hz)."""
+    """Per-stage time budgets (ms), judged on the wall clock only with ``LoopConfig.realtime`` (else
+    only an injected stall or slow member can break one). A simulation step is not real time, so
+    these are generous by default; on a vehicle they follow from the frame period (33 ms at 30 Hz)."""
 
     render_ms: float = 60.0
     perception_ms: float = 80.0
@@ -109,6 +153,8 @@ class LoopConfig:
     relevant_ahead_m: float = 60.0     # tracks farther ahead do not matter within the horizon
     relevant_margin_m: float = 2.0     # ... nor tracks farther than this off the road's edges
     jpeg_quality: int = 80             # of the logged camera frames
+    manoeuvre: ManoeuvreConfig = ManoeuvreConfig()
+    realtime: bool = False             # budgets on the wall clock (else simulated time: reproducible)
 
     def __post_init__(self) -> None:
         if not (self.relevant_ahead_m > 0 and self.relevant_margin_m >= 0):
@@ -134,6 +180,7 @@ class StepRecord:
     timings_ms: dict[str, float]
     faults: list[Event]
     transition: Transition | None
+    clearance: PlanClearance = field(default_factory=PlanClearance)
     planning_objects: list[PlanningObject] = field(default_factory=list)
     truth: list[ActorState] | None = None
     image: np.ndarray | None = None   # kept only until the step is logged
@@ -176,6 +223,7 @@ class OnlineLoop:
         self.tracker = Tracker(replace(config.tracker, thresholds=ensemble.config.thresholds))
         self.ranger = Ranger(camera, config.ranging)
         self.supervisor = Supervisor(nominal_speed, config.risk)
+        self.manoeuvre = MinimalRiskManoeuvre(planner.road, planner.problem, config.manoeuvre)
         self.budgets = config.budgets
         self.faults = faults or FaultInjector()
         self.log = log
@@ -193,8 +241,8 @@ class OnlineLoop:
                                          "frame lost or corrupt: tracks coast with growing uncertainty"))
             return None
         try:
-            dets, member_faults = self.ensemble.tolerant_member_candidates(
-                image, deadline_s=self.budgets.member_deadline_ms / 1e3)
+            deadline_s = self.budgets.member_deadline_ms / 1e3 if self.config.realtime else None
+            dets, member_faults = self.ensemble.tolerant_member_candidates(image, deadline_s=deadline_s)
             faults += [Event.of_fault(MEMBER_FAULT, "perception", f"member {f.member} {f.kind}: {f.message}",
                                       member=f.member, detail=f.kind) for f in member_faults]
             return self.ensemble.merge(self.ensemble.suppress(dets))
@@ -221,41 +269,56 @@ class OnlineLoop:
         return out
 
     def _risk(self, state: np.ndarray, ranged: Sequence[RangedTrack], objects: Sequence[PlanningObject],
-              plan: PlanResult | None) -> RiskTerms:
-        ego_speed = float(state[IU])
-        rel = []
-        for obj in objects:
-            ahead, left = (float(v) for v in to_ego(obj.x, obj.y, *ego_pose(state)))
-            rel.append((ahead - self._rear, left, obj.speed * math.cos(obj.heading)))
-        ttc, _ = ttc_risk(ego_speed, rel, self.supervisor.config)
+              plan: PlanResult | None) -> tuple[RiskTerms, PlanClearance]:
+        covariance = {r.track.id: r.covariance for r in ranged}
+        predicted = [PredictedObject(o, covariance.get(o.track_id)) for o in objects]
+        params = self.plant.params
+        clearance = plan_clearance_risk(self._plan_ahead(state, plan), self.dt, predicted, params.length / 2,
+                                        params.width / 2, self.supervisor.config)
         # A fallback is a planning failure; bounds the plan leans on are a milder sign of strain.
-        planning = 0.0 if plan is None else (1.0 if not plan.ok else 0.5 * min(1.0, plan.constraint_activity))
+        planning = 0.0
+        if plan is not None:
+            planning = 1.0 if plan.status == STATUS_FALLBACK else 0.5 * min(1.0, plan.constraint_activity)
         field_term = self.supervisor.config.field_weight * _external_field(state[IX], state[IY], objects,
                                                                             self.config.field)
         relevant = {o.track_id for o in objects}
         scores = [r.track.entropy for r in ranged if r.track.id in relevant]
-        return RiskTerms(perception=perception_risk(scores, self.score_maximum),
-                         planning=planning, ttc=ttc, field=field_term)
+        terms = RiskTerms(perception=perception_risk(scores, self.score_maximum), planning=planning,
+                          clearance=clearance.risk, field=field_term)
+        return terms, clearance
+
+    def _plan_ahead(self, state: np.ndarray, plan: PlanResult | None) -> np.ndarray:
+        """The ego's predicted states from now: the last plan (made a step ago, so from its second
+        state on), or before the first plan the present motion held."""
+        if plan is not None and np.isfinite(plan.predicted_states).all():
+            return plan.predicted_states[1:]
+        steps = self.planner.problem.config.horizon
+        ahead = np.repeat(state[None], steps, axis=0)
+        t = np.arange(steps) * self.dt
+        ahead[:, IX] += float(state[IU]) * math.cos(state[IPHI]) * t
+        ahead[:, IY] += float(state[IU]) * math.sin(state[IPHI]) * t
+        return ahead
 
     # ---------------------------------------------------------------------------------- step
     def step(self, step: int, state: np.ndarray, previous_plan: PlanResult | None) -> StepRecord:
         t = step * self.dt
         faults: list[Event] = []
         timings: dict[str, float] = {}
+        stalls: dict[str, float] = {}   # injected, s: a stage's time on the simulated clock
         self.faults.set_step(step)
 
         t0 = time.perf_counter()
-        self.faults.stall("render", step)
+        stalls["render"] = self.faults.stall("render", step)
         image = self.faults.corrupt_frame(step, self.frames(step, t, state))
         timings["render"] = (time.perf_counter() - t0) * 1e3
 
         t0 = time.perf_counter()
-        self.faults.stall("perception", step)
+        stalls["perception"] = self.faults.stall("perception", step)
         objects = self._perceive(step, image, faults)
         timings["perception"] = (time.perf_counter() - t0) * 1e3
 
         t0 = time.perf_counter()
-        self.faults.stall("tracking", step)
+        stalls["tracking"] = self.faults.stall("tracking", step)
         # Snapshots: the tracker mutates its tracks, the step record must keep this step's values.
         tracks = [copy.copy(tr) for tr in self.tracker.update(objects, t) if tr.confirmed]
         ranged = self.ranger.update([tr for tr in tracks if tr.misses == 0], t, float(state[IX]),
@@ -264,27 +327,35 @@ class OnlineLoop:
         planning_objects = self._planning_objects(ranged, state)
         timings["tracking"] = (time.perf_counter() - t0) * 1e3
 
-        terms = self._risk(state, ranged, planning_objects, previous_plan)
+        terms, clearance = self._risk(state, ranged, planning_objects, previous_plan)
         interface, self._interface_faults = self._interface_faults, []
         urgent = [f.message for f in interface if f.detail in LOSS_OF_CONTROL]
-        transition = self.supervisor.step(t, terms, [f.message for f in faults + interface], urgent)
+        transition = self.supervisor.step(t, terms, [f.message for f in faults + interface], urgent,
+                                          speed=float(state[IU]))
         target_speed = self.supervisor.target_speed()
 
         t0 = time.perf_counter()
-        self.faults.stall("planning", step)
-        plan = self.planner.step(state, planning_objects, target_speed)
+        stalls["planning"] = self.faults.stall("planning", step)
+        if self.supervisor.state in MANOEUVRING:
+            if transition is not None and transition.target == MINIMAL_RISK:
+                self.manoeuvre.start(previous_plan.command if previous_plan is not None else (0.0, 0.0))
+            plan = self.manoeuvre.step(state, planning_objects)
+        else:
+            planned = [replace(o, level=self.supervisor.planned_level(o.level)) for o in planning_objects]
+            plan = self.planner.step(state, planned, target_speed)
         timings["planning"] = (time.perf_counter() - t0) * 1e3
-        if not plan.ok:
+        if plan.status == STATUS_FALLBACK:
             faults.append(Event.of_fault(PLANNER_FALLBACK, "planning", f"planner fallback: {plan.fallback_reason}"))
 
         for stage, limit in (("render", self.budgets.render_ms), ("perception", self.budgets.perception_ms),
                              ("tracking", self.budgets.tracking_ms), ("planning", self.budgets.planning_ms)):
-            if timings[stage] > limit:
+            spent = timings[stage] if self.config.realtime else stalls[stage] * 1e3
+            if spent > limit:
                 faults.append(Event.of_fault(OVER_BUDGET, stage,
-                                             f"stage {stage} over budget ({timings[stage]:.1f} ms > {limit:.0f} ms)"))
+                                             f"stage {stage} over budget ({spent:.1f} ms > {limit:.0f} ms)"))
         return StepRecord(step, t, state.copy(), objects, ranged, terms, self.supervisor.state, target_speed,
-                          plan, timings, faults, transition, planning_objects, self.truth(t) if self.truth else None,
-                          image)
+                          plan, timings, faults, transition, clearance, planning_objects,
+                          self.truth(t) if self.truth else None, image)
 
     def run(self, steps: int, x0, progress: bool = True, desc: str = "loop") -> RunSummary:
         if steps < 1:
@@ -329,7 +400,7 @@ class OnlineLoop:
             perception=Perception(r.objects.records() if r.objects is not None else [],
                                   list(self.ensemble.class_names), len(self.ensemble), r.objects is None),
             tracks=Tracks([from_json(TrackState, {**x.track.record(), **x.record()}) for x in r.ranged]),
-            risk=from_json(Risk, r.risk.record()),
+            risk=from_json(Risk, {**r.risk.record(), **r.clearance.record()}),
             state=SupervisorState(r.state_name, float(r.target_speed), transition),
             plan=Plan.of(r.plan), vehicle=VehicleState.of(r.t, r.state),
             timings=Timings({k: round(v, 3) for k, v in r.timings_ms.items()},

@@ -58,6 +58,7 @@ class RangedTrack:
     vy: float
     range_m: float    # ahead of the camera (m)
     lateral_m: float  # left of the camera axis (m)
+    covariance: np.ndarray | None = None   # of (x, y, vx, vy), the filter's
 
     @property
     def speed(self) -> float:
@@ -155,4 +156,4 @@ class Ranger:
             vx, vy = vx * limit / speed, vy * limit / speed
         if speed < c.still_below_mps:
             vx = vy = 0.0
-        return RangedTrack(track, x, y, vx, vy, range_m, lateral_m)
+        return RangedTrack(track, x, y, vx, vy, range_m, lateral_m, kf.cov.copy())

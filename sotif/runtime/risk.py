@@ -3,55 +3,87 @@
 Inherent risk R_i combines the algorithms' own uncertainty: perception E_pe (the tracks' filtered
 risk score, E* by default, normalised by the score's maximum: C·ln 2 for E*), prediction E_pr and
 planning E_pl (each in [0, 1]; the planner reports E_pl from solver failure, fallback and
-constraint activity). External risk R_e is the collision
-risk of the scene: time to collision with objects in the ego corridor, and the potential-field value
-at the ego position. The overall risk is the noisy-or of the two, R = 1 − (1 − R_i)(1 − R_e):
-either alone can make it high.
+constraint activity). External risk R_e is the collision risk of the scene along the vehicle's own
+plan (:func:`plan_clearance_risk`): the MPC's predicted trajectory against every tracked object's
+constant-velocity prediction grown by its 3σ position spread, the smallest predicted clearance
+compared with that object's required clearance d_req, weighted by how soon it comes; and the
+potential-field value at the ego position. A plan that evades with d_req carries no external risk,
+however fast the object is approached. Aggregation:
 
-Policy (states and the reasons for every transition are logged):
-    nominal   R < elevated           adapt: PUADM at the route's target speed
-    degraded  elevated ≤ R < too_high  lower the target speed
-    minimal_risk  R ≥ too_high, repeated faults, or the vehicle no longer under command (its
-                  interface lost): stop in lane (latched for the rest of the run)
-A state is left downwards only after ``calm_steps`` consecutive steps below its entry threshold,
-so the vehicle does not oscillate between speeds.
+    R_i = 1 − (1 − E_pe)(1 − E_pr)(1 − E_pl)          noisy-or: any one source can make it high
+    R_e = max(R_clearance, w_f · PF_rel)               the worst of the two views of the scene
+    R   = 1 − (1 − R_i)(1 − R_e)
+
+Policy (states and the reason of every transition are logged):
+    nominal       R < elevated             PUADM at the route's target speed
+    degraded      elevated ≤ R < too_high  a lower reference speed (× ``degraded_speed_factor``) and
+                                           larger fields: every object is planned one eq-5 level
+                                           higher (``degraded_level_raise``), so PUADM sizes its
+                                           field (eqs 8-11) as for a more uncertain object
+    minimal_risk  R ≥ too_high, repeated faults, or the vehicle no longer under command: the
+                  minimal-risk manoeuvre (:mod:`sotif.runtime.manoeuvre`), a controlled stop
+                  inside the ego lane
+    minimal_risk_condition  the manoeuvre's end: standstill (speed ≤ ``standstill_mps``), brake held
+
+Hysteresis: degraded returns to nominal only after ``calm_steps`` consecutive steps (30 steps =
+0.99 s at Table II's Δt) with R below ``elevated − recover_margin``. The minimal-risk manoeuvre and
+condition are never left within a run: the supervisor entered them because it could no longer
+vouch for the chain's output (or the vehicle left its command), and nothing inside the run can
+re-establish that trust; re-engaging is the operator's act, which a new run models (it starts
+nominal).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from sotif.planning.clearance import ClearanceConfig, required_clearance
+from sotif.planning.objects import PlanningObject
+from sotif.planning.vehicle import IPHI, IX, IY
+
 NOMINAL, DEGRADED, MINIMAL_RISK = "nominal", "degraded", "minimal_risk"
+MINIMAL_RISK_CONDITION = "minimal_risk_condition"
+MANOEUVRING = (MINIMAL_RISK, MINIMAL_RISK_CONDITION)   # the states whose commands the manoeuvre gives
 
 
 @dataclass(frozen=True)
 class RiskConfig:
     elevated: float = 0.55
     too_high: float = 0.85
-    calm_steps: int = 30
+    recover_margin: float = 0.1           # degraded → nominal needs R < elevated − this ...
+    calm_steps: int = 30                  # ... for this many consecutive steps
     degraded_speed_factor: float = 0.6
-    ttc_warn_s: float = 2.0               # R_e from TTC starts above 0 below this time to collision
-    ttc_critical_s: float = 0.7           # ... and reaches 1 at this one
-    corridor_half_width_m: float = 1.4    # objects laterally closer than this are "in the path"
+    degraded_level_raise: int = 1         # degraded plans every object this many eq-5 levels higher
+    plan_warn_s: float = 1.5              # a clearance shortfall this far along the plan weighs 0 ...
+    plan_critical_s: float = 0.5          # ... and fully from here on
+    extent_sigmas: float = 3.0            # an object's extent: this many σ of its predicted position
     field_weight: float = 0.5             # inside an object's zone is a warning sign, not a collision
     fault_window_steps: int = 30
     faults_for_minimal_risk: int = 10
+    standstill_mps: float = 0.05          # the manoeuvre has reached the minimal-risk condition
 
     def __post_init__(self) -> None:
         if not 0.0 < self.elevated < self.too_high <= 1.0:
             raise ValueError("risk thresholds need 0 < elevated < too_high <= 1")
-        if not 0.0 <= self.ttc_critical_s < self.ttc_warn_s:
-            raise ValueError("TTC thresholds need 0 <= critical < warn")
+        if not 0.0 <= self.recover_margin < self.elevated:
+            raise ValueError(f"recover_margin must lie in [0, elevated), got {self.recover_margin}")
+        if not 0.0 <= self.plan_critical_s < self.plan_warn_s:
+            raise ValueError("plan horizon weights need 0 <= plan_critical_s < plan_warn_s")
         if self.calm_steps < 1 or self.fault_window_steps < 1 or self.faults_for_minimal_risk < 1:
             raise ValueError("step counts must be >= 1")
-        # Degraded must mean slower, and a zero corridor or field weight would blind R_e.
+        # Degraded must mean slower and not smaller fields; no extent or field weight would blind R_e.
         if not 0.0 <= self.degraded_speed_factor < 1.0:
             raise ValueError(f"degraded_speed_factor must lie in [0, 1), got {self.degraded_speed_factor}")
-        if not (self.corridor_half_width_m > 0 and self.field_weight > 0):
-            raise ValueError("corridor_half_width_m and field_weight must be > 0")
+        if self.degraded_level_raise not in (0, 1, 2):
+            raise ValueError(f"degraded_level_raise must be 0, 1 or 2, got {self.degraded_level_raise}")
+        if not (self.extent_sigmas > 0 and self.field_weight > 0):
+            raise ValueError("extent_sigmas and field_weight must be > 0")
+        if not self.standstill_mps > 0:
+            raise ValueError(f"standstill_mps must be > 0, got {self.standstill_mps}")
 
 
 @dataclass
@@ -59,7 +91,7 @@ class RiskTerms:
     perception: float = 0.0   # E_pe, normalised
     prediction: float = 0.0   # E_pr
     planning: float = 0.0     # E_pl
-    ttc: float = 0.0          # R_e from time to collision
+    clearance: float = 0.0    # R_e from the plan's predicted clearance against d_req
     field: float = 0.0        # R_e from the potential field at the ego position
 
     @property
@@ -68,7 +100,7 @@ class RiskTerms:
 
     @property
     def external(self) -> float:
-        return max(self.ttc, self.field)
+        return max(self.clearance, self.field)
 
     @property
     def overall(self) -> float:
@@ -78,7 +110,7 @@ class RiskTerms:
         return {"inherent": round(self.inherent, 4), "external": round(self.external, 4),
                 "overall": round(self.overall, 4),
                 "terms": {k: round(getattr(self, k), 4)
-                          for k in ("perception", "prediction", "planning", "ttc", "field")}}
+                          for k in ("perception", "prediction", "planning", "clearance", "field")}}
 
 
 def _noisy_or(values: Sequence[float]) -> float:
@@ -93,21 +125,81 @@ def perception_risk(scores: Sequence[float], maximum: float) -> float:
     return float(min(max(scores) / maximum, 1.0))
 
 
-def ttc_risk(ego_speed: float, objects_xy_speed: Sequence[tuple[float, float, float]],
-             config: RiskConfig) -> tuple[float, float]:
-    """(R_e from TTC, the smallest TTC in s) over objects in the ego corridor ahead.
+@dataclass(frozen=True)
+class PredictedObject:
+    """A tracked object as the risk sees it: the planner's object and the covariance of its road-frame
+    state (x, y, vx, vy) from ranging; ``None`` for an object without one (its extent is then 0)."""
 
-    Each object is (longitudinal gap m, lateral offset m, its forward speed m/s) relative to ego.
+    object: PlanningObject
+    covariance: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class PlanClearance:
+    """The smallest predicted clearance along a plan and what it means (the logged ``/risk`` fields)."""
+
+    risk: float = 0.0
+    clearance_m: float | None = None      # ego body to the object's 3σ extent, m (negative: overlap)
+    required_m: float | None = None       # that object's d_req
+    time_s: float | None = None           # how far along the plan
+    track_id: int | None = None
+
+    def record(self) -> dict:
+        def rounded(v):
+            return None if v is None else round(v, 4)
+        return {"min_clearance_m": rounded(self.clearance_m), "required_clearance_m": rounded(self.required_m),
+                "clearance_time_s": rounded(self.time_s), "clearance_track": self.track_id}
+
+
+def plan_clearance_risk(plan: np.ndarray, dt: float, objects: Sequence[PredictedObject], half_length: float,
+                        half_width: float, config: RiskConfig = RiskConfig(),
+                        clearance: ClearanceConfig | None = None) -> PlanClearance:
+    """R_e along the plan. ``plan`` is the ego's predicted states (K, 6) from now, ``dt`` apart.
+
+    Each object moves at constant velocity; its extent along and across the ego's axes is
+    ``extent_sigmas`` times the σ of its predicted position, Σ(t) = P_pp + t(P_pv + P_vp) + t²P_vv.
+    Per plan step the clearance is the gap between the ego's body rectangle and that extent (the
+    lateral gap while they overlap along the ego's axis, as ``min_lateral_clearance_m`` measures a
+    run; negative when they overlap). Its shortfall against d_req
+    (:func:`sotif.planning.clearance.required_clearance` of the object's class and level; the σ term
+    is left out since the extent already holds the spread), ``(d_req − c)/d_req`` clipped to [0, 1],
+    is weighted by urgency, 1 up to ``plan_critical_s`` and falling linearly to 0 at ``plan_warn_s``.
+    The risk is the largest weighted shortfall over objects and steps; the result names the object
+    and step of the smallest clearance.
     """
-    best = float("inf")
-    for gap, lateral, speed in objects_xy_speed:
-        closing = ego_speed - speed
-        if gap > 0 and abs(lateral) < config.corridor_half_width_m and closing > 1e-6:
-            best = min(best, gap / closing)
-    if not np.isfinite(best):
-        return 0.0, best
-    span = config.ttc_warn_s - config.ttc_critical_s
-    return float(np.clip((config.ttc_warn_s - best) / span, 0.0, 1.0)), best
+    if not objects or not len(plan):
+        return PlanClearance()
+    clearance = clearance or ClearanceConfig()
+    t = np.arange(len(plan)) * dt
+    X, Y, phi = plan[:, IX], plan[:, IY], plan[:, IPHI]
+    c, s = np.cos(phi), np.sin(phi)
+    urgency = np.clip((config.plan_warn_s - t) / (config.plan_warn_s - config.plan_critical_s), 0.0, 1.0)
+    best = PlanClearance()
+    for item in objects:
+        obj = item.object
+        ox = obj.x + obj.speed * math.cos(obj.heading) * t
+        oy = obj.y + obj.speed * math.sin(obj.heading) * t
+        dx, dy = ox - X, oy - Y
+        along, across = dx * c + dy * s, -dx * s + dy * c
+        if item.covariance is None:
+            sigma_along = sigma_across = np.zeros(len(t))
+        else:
+            p = np.asarray(item.covariance, dtype=float)
+            cov = (p[:2, :2][None] + t[:, None, None] * (p[:2, 2:] + p[2:, :2])[None]
+                   + (t ** 2)[:, None, None] * p[2:, 2:][None])
+            sigma_along = np.sqrt(np.maximum(c * c * cov[:, 0, 0] + 2 * c * s * cov[:, 0, 1] + s * s * cov[:, 1, 1], 0))
+            sigma_across = np.sqrt(np.maximum(s * s * cov[:, 0, 0] - 2 * c * s * cov[:, 0, 1] + c * c * cov[:, 1, 1], 0))
+        gap_along = np.abs(along) - half_length - config.extent_sigmas * sigma_along
+        gap_across = np.abs(across) - half_width - config.extent_sigmas * sigma_across
+        apart = (gap_along > 0) | (gap_across > 0)
+        gaps = np.where(apart, np.hypot(np.maximum(gap_along, 0), np.maximum(gap_across, 0)),
+                        np.maximum(gap_along, gap_across))
+        d_req = required_clearance(obj.class_name, obj.level, config=clearance)
+        risk = float((np.clip((d_req - gaps) / d_req, 0.0, 1.0) * urgency).max()) if d_req > 0 else 0.0
+        k = int(np.argmin(gaps))
+        if best.clearance_m is None or risk > best.risk or (risk == best.risk and gaps[k] < best.clearance_m):
+            best = PlanClearance(risk, float(gaps[k]), float(d_req), float(t[k]), obj.track_id)
+    return best
 
 
 @dataclass
@@ -123,7 +215,7 @@ class Transition:
 
 @dataclass
 class Supervisor:
-    """The degradation state machine; ``step`` returns the state and the target speed to plan for."""
+    """The degradation state machine; :meth:`step` decides, :meth:`target_speed` is the speed to plan for."""
 
     nominal_speed: float
     config: RiskConfig = RiskConfig()
@@ -134,23 +226,32 @@ class Supervisor:
     _step: int = 0
 
     def target_speed(self) -> float:
-        if self.state == MINIMAL_RISK:
+        if self.state in MANOEUVRING:
             return 0.0
         if self.state == DEGRADED:
             return self.nominal_speed * self.config.degraded_speed_factor
         return self.nominal_speed
 
-    def step(self, t: float, terms: RiskTerms, faults: Sequence[str] = (),
-             urgent: Sequence[str] = ()) -> Transition | None:
+    def planned_level(self, level: int) -> int:
+        """The eq-5 level the planner sizes an object's field from in the current state."""
+        return min(level + self.config.degraded_level_raise, 2) if self.state == DEGRADED else level
+
+    def step(self, t: float, terms: RiskTerms, faults: Sequence[str] = (), urgent: Sequence[str] = (),
+             speed: float | None = None) -> Transition | None:
         """One decision. ``faults`` make this a faulty step; ``urgent`` ones (among them) call for the
-        minimal-risk manoeuvre at once: the vehicle no longer follows the loop's commands."""
+        minimal-risk manoeuvre at once: the vehicle no longer follows the loop's commands. ``speed``
+        (m/s, the vehicle's) ends the manoeuvre in the minimal-risk condition at standstill."""
         c = self.config
         self._step += 1
         if faults:
             self._fault_steps.append(self._step)
         self._fault_steps = [s for s in self._fault_steps if s > self._step - c.fault_window_steps]
         risk = terms.overall
+        if self.state == MINIMAL_RISK_CONDITION:
+            return None
         if self.state == MINIMAL_RISK:
+            if speed is not None and speed <= c.standstill_mps:
+                return self._go(t, MINIMAL_RISK_CONDITION, f"standstill reached ({speed:.2f} m/s), brake held")
             return None
         if urgent:
             return self._go(t, MINIMAL_RISK, f"vehicle not under command ({', '.join(urgent)})")
@@ -165,9 +266,10 @@ class Supervisor:
                 return self._go(t, DEGRADED, f"overall risk {risk:.2f} ≥ {c.elevated} ({_dominant(terms)})")
             return None
         if self.state == DEGRADED:
-            self._calm += 1
+            self._calm = self._calm + 1 if risk < c.elevated - c.recover_margin else 0
             if self._calm >= c.calm_steps:
-                return self._go(t, NOMINAL, f"overall risk below {c.elevated} for {c.calm_steps} steps")
+                return self._go(t, NOMINAL, f"overall risk below {c.elevated - c.recover_margin:.2f} for "
+                                            f"{c.calm_steps} steps")
         return None
 
     def _go(self, t: float, target: str, reason: str) -> Transition:
@@ -180,6 +282,6 @@ class Supervisor:
 
 def _dominant(terms: RiskTerms) -> str:
     named = {"perception E_pe": terms.perception, "prediction E_pr": terms.prediction,
-             "planning E_pl": terms.planning, "time to collision": terms.ttc, "potential field": terms.field}
+             "planning E_pl": terms.planning, "predicted clearance": terms.clearance, "potential field": terms.field}
     name = max(named, key=named.get)
     return f"mostly {name} {named[name]:.2f}"

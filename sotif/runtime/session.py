@@ -57,8 +57,10 @@ def run_loop(ensemble: Ensemble, options: RunOptions, log: RunLog | None, topic_
         raise InputError(f"unknown planner {options.planner!r} (expected one of {', '.join(PLANNERS)})")
     scenario = options.scenario
     problem = make_problem(scenario, options.mpc)
+    # On simulated time a step takes Δt however long the solver needs: no budget to miss.
+    budget_s = options.loop.budgets.planning_ms / 1e3 if options.loop.realtime else None
     planner = make_planner(options.planner, options.solver, road=scenario.road, problem=problem,
-                           target_speed=scenario.ego_speed, time_budget_s=options.loop.budgets.planning_ms / 1e3)
+                           target_speed=scenario.ego_speed, time_budget_s=budget_s)
     planner.prepare(range(options.mpc.max_objects + 1))
     synthetic = options.source is None
     if synthetic:
@@ -74,7 +76,7 @@ def run_loop(ensemble: Ensemble, options: RunOptions, log: RunLog | None, topic_
         h, w = first.shape[:2] if first is not None else (192, 320)
         camera = camera_for_fov(w, h, options.camera_hfov_deg, mount_height=options.camera_height_m)
         truth = None
-    faults = FaultInjector([f for f in options.faults if isinstance(f, Fault)])
+    faults = FaultInjector([f for f in options.faults if isinstance(f, Fault)], realtime=options.loop.realtime)
     with open_plant(options.plant, scenario, options.faults) as plant:
         loop = OnlineLoop(ensemble=faults.ensemble(ensemble), planner=faults.planner(planner), plant=plant,
                           frames=frames, camera=camera,

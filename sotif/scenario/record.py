@@ -283,6 +283,12 @@ class Risk:
     external: float
     overall: float
     terms: dict[str, float]
+    # The plan's smallest predicted clearance to an object's 3σ extent, that object's d_req, how
+    # far along the plan (s) and which track (sotif.runtime.risk.plan_clearance_risk); null: none.
+    min_clearance_m: float | None = None
+    required_clearance_m: float | None = None
+    clearance_time_s: float | None = None
+    clearance_track: int | None = None
 
 
 @dataclass
@@ -514,7 +520,7 @@ class RunRecord:
 
     @property
     def fallback_steps(self) -> int:
-        return sum(s.plan.status != "ok" for s in self.steps)
+        return sum(s.plan.status == "fallback" for s in self.steps)   # not the minimal-risk manoeuvre's
 
     @property
     def has_perception(self) -> bool:

@@ -1,0 +1,150 @@
+"""The minimal-risk manoeuvre: a controlled stop inside the ego lane, then standstill with the brake held.
+
+What the supervisor hands the vehicle to once it can no longer vouch for the chain (Section III's
+minimal-risk state; ISO 21448's minimal-risk condition is its end). It is a plain control law, not
+the MPC, so it does not lean on the part of the chain that may have failed:
+
+- Where to stop laterally: the current lateral position pulled inside the ego lane, the body
+  ``lane_margin_m`` inside both of its lines (never straddling one), or the shoulder's centre where
+  the road has a shoulder the body fits on with that margin. A steering law with gains scheduled
+  on speed (``δ = −k_y(u)·(Y − Y_stop) − k_φ(u)·φ``, a second-order response of ``lateral_rate``
+  rad/s at damping ``lateral_damping`` whatever the speed) brings it there, at the MPC's steering
+  bounds and rates. While the body is not yet inside, the vehicle keeps rolling at
+  ``min_steering_speed`` so that it can still steer, unless an object ahead calls for the stop.
+- How hard to brake: ``comfortable_decel`` unless that would not stop the body ``stop_gap_m``
+  before an object ahead that the ego vehicle could not pass with its d_req from the stopping
+  position; then the deceleration that stops there, up to what the actuator gives
+  (``-force_min / mass``). The force moves at the MPC's force rate.
+- At standstill the brake stays applied (``hold_decel``) and the wheels straight: no creeping.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from sotif.errors import InputError
+from sotif.planning.clearance import ClearanceConfig, required_clearance
+from sotif.planning.field import Road
+from sotif.planning.mpc import MPCProblem
+from sotif.planning.objects import PlanningObject
+from sotif.planning.planner import PlanResult
+from sotif.planning.vehicle import IPHI, IU, IX, IY, NX
+
+STATUS_MANOEUVRE = "minimal_risk"   # a plan the manoeuvre made (``Plan.status``)
+
+
+@dataclass(frozen=True)
+class ManoeuvreConfig:
+    comfortable_decel: float = 3.0      # m/s², a firm but ordinary stop
+    hold_decel: float = 2.0             # brake held at standstill, as a deceleration, m/s²
+    stop_gap_m: float = 2.0             # body to an object in the way, at standstill
+    lane_margin_m: float = 0.15         # body inside the lane lines by at least this
+    lateral_rate: float = 1.2           # rad/s, of the lateral response
+    lateral_damping: float = 0.9
+    min_steering_speed: float = 2.0     # m/s kept while the body is still outside the lane
+
+    def __post_init__(self) -> None:
+        for name in ("comfortable_decel", "hold_decel", "lateral_rate", "lateral_damping", "min_steering_speed"):
+            if not getattr(self, name) > 0:
+                raise InputError(f"manoeuvre parameter {name} must be > 0, got {getattr(self, name)}")
+        for name in ("stop_gap_m", "lane_margin_m"):
+            if not getattr(self, name) >= 0:
+                raise InputError(f"manoeuvre parameter {name} must be >= 0, got {getattr(self, name)}")
+
+
+class MinimalRiskManoeuvre:
+    """The manoeuvre's control law; :meth:`start` with the command in force, then :meth:`step` each Δt."""
+
+    def __init__(self, road: Road, problem: MPCProblem, config: ManoeuvreConfig = ManoeuvreConfig(),
+                 clearance: ClearanceConfig | None = None):
+        self.road = road
+        self.problem = problem
+        self.config = config
+        self.clearance = clearance or ClearanceConfig()
+        params = problem.model.params
+        self.half_length, self.half_width = params.length / 2, params.width / 2
+        self.wheelbase = params.lf + params.lr
+        self.max_decel = -problem.config.force_min / params.mass
+        self._u_prev = np.zeros(2)
+
+    def start(self, command) -> None:
+        self._u_prev = np.asarray(command, dtype=float).copy()
+
+    def stop_band(self) -> tuple[float, float]:
+        """(lowest, highest) Y of the CG that keeps the body inside the ego lane, margins included."""
+        c, road = self.config, self.road
+        inner = self.half_width + c.lane_margin_m
+        low, high = road.lane_line(0) + inner, road.lane_line(1) - inner
+        if road.shoulder >= 2 * inner:
+            centre = road.right_edge + road.shoulder / 2
+            return centre, centre
+        if low > high:
+            raise InputError(f"the vehicle ({2 * self.half_width:.2f} m) does not fit in a {road.lane_width} m lane "
+                             f"with {c.lane_margin_m} m margins")
+        return low, high
+
+    def inside(self, state) -> bool:
+        """Whether every corner of the body lies within the stop band's lines (the lane or the shoulder)."""
+        low, high = self.stop_band()
+        slack = self.config.lane_margin_m
+        c, s = math.cos(state[IPHI]), math.sin(state[IPHI])
+        ys = [state[IY] + a * s + b * c for a in (-self.half_length, self.half_length)
+              for b in (-self.half_width, self.half_width)]
+        return min(ys) >= low - self.half_width - slack - 1e-9 and max(ys) <= high + self.half_width + slack + 1e-9
+
+    def _decel(self, state, objects: Sequence[PlanningObject], y_stop: float) -> float:
+        """The deceleration to apply: comfortable, or what stops before the nearest object in the way."""
+        speed = float(state[IU])
+        needed = 0.0
+        for obj in objects:
+            ahead = obj.x - state[IX]
+            gap = ahead - self.half_length - self.config.stop_gap_m
+            lateral = abs(obj.y - y_stop) - self.half_width
+            if ahead <= 0 or lateral >= required_clearance(obj.class_name, obj.level, config=self.clearance):
+                continue   # behind, or passable with its d_req from where the vehicle will stop
+            needed = max(needed, self.max_decel if gap <= 0 else speed * speed / (2 * gap))
+        return min(max(needed, self.config.comfortable_decel), self.max_decel)
+
+    def step(self, state, objects: Sequence[PlanningObject] = ()) -> PlanResult:
+        c, mpc = self.config, self.problem.config
+        params = self.problem.model.params
+        state = np.asarray(state, dtype=float)
+        speed = float(state[IU])
+        low, high = self.stop_band()
+        y_stop = float(np.clip(state[IY], low, high))
+        inside = self.inside(state)
+        decel = self._decel(state, objects, y_stop)
+        if speed <= 1e-3:
+            target = np.array([-params.mass * c.hold_decel, 0.0])
+        else:
+            force = -params.mass * decel
+            if not inside and decel <= c.comfortable_decel and speed <= c.min_steering_speed:
+                force = 0.0   # keep rolling until the body is back inside the lines
+            u = max(speed, c.min_steering_speed)
+            w, zeta = c.lateral_rate, c.lateral_damping
+            k_y, k_phi = self.wheelbase * w * w / (u * u), 2 * zeta * w * self.wheelbase / u
+            steer = -k_y * (state[IY] - y_stop) - k_phi * state[IPHI]
+            target = np.array([force, float(np.clip(steer, -mpc.steer_max, mpc.steer_max))])
+        rate = np.array([mpc.force_rate, mpc.steer_rate])
+        command = self._u_prev + np.clip(target - self._u_prev, -rate, rate)
+        command[0] = float(np.clip(command[0], mpc.force_min, mpc.force_max))
+        self._u_prev = command
+        return self._result(state, command)
+
+    def _result(self, state: np.ndarray, command: np.ndarray) -> PlanResult:
+        """The command, with the trajectory it leads to if held (what the next step's risk looks along)."""
+        mpc, model = self.problem.config, self.problem.model
+        states = np.empty((mpc.horizon + 1, NX))
+        states[0] = state
+        for k in range(mpc.horizon):
+            nxt = np.asarray(model.discrete(states[k], command)).ravel()
+            nxt[IU] = max(nxt[IU], 0.0)   # braking holds a vehicle at standstill, as the plant does
+            states[k + 1] = nxt
+        return PlanResult(F_xT=float(command[0]), delta_f=float(command[1]), status=STATUS_MANOEUVRE,
+                          fallback_reason=None, predicted_states=states,
+                          predicted_inputs=np.tile(command, (mpc.horizon, 1)), solve_ms=0.0, step_ms=0.0,
+                          solver="minimal-risk manoeuvre", iterations=0, cost=math.nan)
