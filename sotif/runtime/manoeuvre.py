@@ -6,15 +6,18 @@ the MPC, so it does not lean on the part of the chain that may have failed:
 
 - Where to stop laterally: the current lateral position pulled inside the ego lane, the body
   ``lane_margin_m`` inside both of its lines (never straddling one), or the shoulder's centre where
-  the road has a shoulder the body fits on with that margin. A steering law with gains scheduled
+  the road has a shoulder the body fits on with that margin. With an object in the way (ahead, and
+  not passable with its d_req), the position inside that band farthest from it, so that a stop the
+  brakes cannot make in time still passes it as wide as the lane allows. A steering law with gains scheduled
   on speed (``δ = −k_y(u)·(Y − Y_stop) − k_φ(u)·φ``, a second-order response of ``lateral_rate``
   rad/s at damping ``lateral_damping`` whatever the speed) brings it there, at the MPC's steering
   bounds and rates. While the body is not yet inside, the vehicle keeps rolling at
   ``min_steering_speed`` so that it can still steer, unless an object ahead calls for the stop.
 - How hard to brake: ``comfortable_decel`` unless that would not stop the body ``stop_gap_m``
-  before an object ahead that the ego vehicle could not pass with its d_req from the stopping
-  position; then the deceleration that stops there, up to what the actuator gives
-  (``-force_min / mass``). The force moves at the MPC's force rate.
+  before an object in the way; then the deceleration that stops there, up to what the actuator
+  gives (``-force_min / mass``). The force moves at the MPC's force rate. Objects in the way are
+  remembered, at their last position, until the vehicle is past them: a worker close beside the
+  vehicle leaves the camera's view before it has stopped.
 - At standstill the brake stays applied (``hold_decel``) and the wheels straight: no creeping.
 """
 
@@ -70,9 +73,11 @@ class MinimalRiskManoeuvre:
         self.wheelbase = params.lf + params.lr
         self.max_decel = -problem.config.force_min / params.mass
         self._u_prev = np.zeros(2)
+        self._seen: dict[int | None, PlanningObject] = {}
 
     def start(self, command) -> None:
         self._u_prev = np.asarray(command, dtype=float).copy()
+        self._seen = {}
 
     def stop_band(self) -> tuple[float, float]:
         """(lowest, highest) Y of the CG that keeps the body inside the ego lane, margins included."""
@@ -96,16 +101,26 @@ class MinimalRiskManoeuvre:
               for b in (-self.half_width, self.half_width)]
         return min(ys) >= low - self.half_width - slack - 1e-9 and max(ys) <= high + self.half_width + slack + 1e-9
 
+    def _in_the_way(self, state, objects: Sequence[PlanningObject], y: float) -> list[PlanningObject]:
+        """Objects ahead of the body's rear that the vehicle could not pass at ``y`` with their d_req."""
+        return [o for o in objects if o.x - state[IX] > -self.half_length
+                and abs(o.y - y) - self.half_width < required_clearance(o.class_name, o.level, config=self.clearance)]
+
+    def _stop_position(self, state, objects: Sequence[PlanningObject], low: float, high: float) -> float:
+        y = float(np.clip(state[IY], low, high))
+        if not self._in_the_way(state, objects, y) or low == high:
+            return y
+        band = np.linspace(low, high, 15)
+        room = [min(abs(o.y - b) for o in self._in_the_way(state, objects, float(b))) if
+                self._in_the_way(state, objects, float(b)) else np.inf for b in band]
+        return float(band[int(np.argmax(room))])
+
     def _decel(self, state, objects: Sequence[PlanningObject], y_stop: float) -> float:
         """The deceleration to apply: comfortable, or what stops before the nearest object in the way."""
         speed = float(state[IU])
         needed = 0.0
-        for obj in objects:
-            ahead = obj.x - state[IX]
-            gap = ahead - self.half_length - self.config.stop_gap_m
-            lateral = abs(obj.y - y_stop) - self.half_width
-            if ahead <= 0 or lateral >= required_clearance(obj.class_name, obj.level, config=self.clearance):
-                continue   # behind, or passable with its d_req from where the vehicle will stop
+        for obj in self._in_the_way(state, objects, y_stop):
+            gap = obj.x - state[IX] - self.half_length - self.config.stop_gap_m
             needed = max(needed, self.max_decel if gap <= 0 else speed * speed / (2 * gap))
         return min(max(needed, self.config.comfortable_decel), self.max_decel)
 
@@ -114,10 +129,13 @@ class MinimalRiskManoeuvre:
         params = self.problem.model.params
         state = np.asarray(state, dtype=float)
         speed = float(state[IU])
+        self._seen.update({o.track_id: o for o in objects})
+        self._seen = {k: o for k, o in self._seen.items() if o.x - state[IX] > -self.half_length}
+        remembered = list(self._seen.values())
         low, high = self.stop_band()
-        y_stop = float(np.clip(state[IY], low, high))
+        y_stop = self._stop_position(state, remembered, low, high)
         inside = self.inside(state)
-        decel = self._decel(state, objects, y_stop)
+        decel = self._decel(state, remembered, y_stop)
         if speed <= 1e-3:
             target = np.array([-params.mass * c.hold_decel, 0.0])
         else:

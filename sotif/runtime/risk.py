@@ -20,9 +20,14 @@ Policy (states and the reason of every transition are logged):
                                            larger fields: every object is planned one eq-5 level
                                            higher (``degraded_level_raise``), so PUADM sizes its
                                            field (eqs 8-11) as for a more uncertain object
-    minimal_risk  R ≥ too_high, repeated faults, or the vehicle no longer under command: the
-                  minimal-risk manoeuvre (:mod:`sotif.runtime.manoeuvre`), a controlled stop
-                  inside the ego lane
+    minimal_risk  R ≥ too_high with R_e ≥ elevated, repeated faults, or the vehicle no longer under
+                  command: the minimal-risk manoeuvre (:mod:`sotif.runtime.manoeuvre`), a
+                  controlled stop inside the ego lane
+
+The chain's own uncertainty (R_i: an uncertain object, one failed solve) is what the degraded
+state is for: PUADM's uncertainty-aware fields and a lower speed are the paper's answer to it, so
+R_i alone never calls for the manoeuvre; the scene must be dangerous along the plan too (R_e), or
+faults must repeat (a planner fallback is a fault, so repeated failed solves do).
     minimal_risk_condition  the manoeuvre's end: standstill (speed ≤ ``standstill_mps``), brake held
 
 Hysteresis: degraded returns to nominal only after ``calm_steps`` consecutive steps (30 steps =
@@ -156,8 +161,10 @@ def plan_clearance_risk(plan: np.ndarray, dt: float, objects: Sequence[Predicted
                         clearance: ClearanceConfig | None = None) -> PlanClearance:
     """R_e along the plan. ``plan`` is the ego's predicted states (K, 6) from now, ``dt`` apart.
 
-    Each object moves at constant velocity; its extent along and across the ego's axes is
-    ``extent_sigmas`` times the σ of its predicted position, Σ(t) = P_pp + t(P_pv + P_vp) + t²P_vv.
+    Each object moves at constant velocity (its filtered mean, as the planner predicts it); its
+    extent along and across the ego's axes is ``extent_sigmas`` times the σ of its present position
+    (P_pp). The velocity's spread is not grown into it: a young track's velocity prior (3 m/s) would
+    make the extent cover the whole road for its first second (docs/fidelity.md, Supervisor).
     Per plan step the clearance is the gap between the ego's body rectangle and that extent (the
     lateral gap while they overlap along the ego's axis, as ``min_lateral_clearance_m`` measures a
     run; negative when they overlap). Its shortfall against d_req
@@ -184,11 +191,9 @@ def plan_clearance_risk(plan: np.ndarray, dt: float, objects: Sequence[Predicted
         if item.covariance is None:
             sigma_along = sigma_across = np.zeros(len(t))
         else:
-            p = np.asarray(item.covariance, dtype=float)
-            cov = (p[:2, :2][None] + t[:, None, None] * (p[:2, 2:] + p[2:, :2])[None]
-                   + (t ** 2)[:, None, None] * p[2:, 2:][None])
-            sigma_along = np.sqrt(np.maximum(c * c * cov[:, 0, 0] + 2 * c * s * cov[:, 0, 1] + s * s * cov[:, 1, 1], 0))
-            sigma_across = np.sqrt(np.maximum(s * s * cov[:, 0, 0] - 2 * c * s * cov[:, 0, 1] + c * c * cov[:, 1, 1], 0))
+            p = np.asarray(item.covariance, dtype=float)[:2, :2]
+            sigma_along = np.sqrt(np.maximum(c * c * p[0, 0] + 2 * c * s * p[0, 1] + s * s * p[1, 1], 0.0))
+            sigma_across = np.sqrt(np.maximum(s * s * p[0, 0] - 2 * c * s * p[0, 1] + c * c * p[1, 1], 0.0))
         gap_along = np.abs(along) - half_length - config.extent_sigmas * sigma_along
         gap_across = np.abs(across) - half_width - config.extent_sigmas * sigma_across
         apart = (gap_along > 0) | (gap_across > 0)
@@ -258,8 +263,9 @@ class Supervisor:
         if len(self._fault_steps) >= c.faults_for_minimal_risk:
             return self._go(t, MINIMAL_RISK, f"{len(self._fault_steps)} faulty steps in the last "
                                              f"{c.fault_window_steps} ({', '.join(faults) or 'recent faults'})")
-        if risk >= c.too_high:
-            return self._go(t, MINIMAL_RISK, f"overall risk {risk:.2f} ≥ {c.too_high} ({_dominant(terms)})")
+        if risk >= c.too_high and terms.external >= c.elevated:
+            return self._go(t, MINIMAL_RISK, f"overall risk {risk:.2f} ≥ {c.too_high} with external risk "
+                                             f"{terms.external:.2f} ≥ {c.elevated} ({_dominant(terms)})")
         if risk >= c.elevated:
             self._calm = 0
             if self.state == NOMINAL:
