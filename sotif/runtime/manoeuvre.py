@@ -18,7 +18,10 @@ the MPC, so it does not lean on the part of the chain that may have failed:
   gives (``-force_min / mass``). The force moves at the MPC's force rate. Objects in the way are
   remembered, at their last position, until the vehicle is past them: a worker close beside the
   vehicle leaves the camera's view before it has stopped.
-- At standstill the brake stays applied (``hold_decel``) and the wheels straight: no creeping.
+- At standstill the vehicle is held: the wheels straight and the net longitudinal force zero at
+  once. A held brake is reactive: on the model's level road, with no creep torque, the force it
+  must hold against is zero, and a negative F_xT would push the model backwards within an
+  integration step (the plant clips only the speed). So nothing can creep, forwards or back.
 """
 
 from __future__ import annotations
@@ -43,7 +46,6 @@ STATUS_MANOEUVRE = "minimal_risk"   # a plan the manoeuvre made (``Plan.status``
 @dataclass(frozen=True)
 class ManoeuvreConfig:
     comfortable_decel: float = 3.0      # m/s², a firm but ordinary stop
-    hold_decel: float = 2.0             # brake held at standstill, as a deceleration, m/s²
     stop_gap_m: float = 2.0             # body to an object in the way, at standstill
     lane_margin_m: float = 0.15         # body inside the lane lines by at least this
     lateral_rate: float = 1.2           # rad/s, of the lateral response
@@ -51,7 +53,7 @@ class ManoeuvreConfig:
     min_steering_speed: float = 2.0     # m/s kept while the body is still outside the lane
 
     def __post_init__(self) -> None:
-        for name in ("comfortable_decel", "hold_decel", "lateral_rate", "lateral_damping", "min_steering_speed"):
+        for name in ("comfortable_decel", "lateral_rate", "lateral_damping", "min_steering_speed"):
             if not getattr(self, name) > 0:
                 raise InputError(f"manoeuvre parameter {name} must be > 0, got {getattr(self, name)}")
         for name in ("stop_gap_m", "lane_margin_m"):
@@ -137,7 +139,8 @@ class MinimalRiskManoeuvre:
         inside = self.inside(state)
         decel = self._decel(state, remembered, y_stop)
         if speed <= 1e-3:
-            target = np.array([-params.mass * c.hold_decel, 0.0])
+            target = np.array([0.0, 0.0])
+            self._u_prev[0] = 0.0   # the brake holds at once: no force to ramp down from at standstill
         else:
             force = -params.mass * decel
             if not inside and decel <= c.comfortable_decel and speed <= c.min_steering_speed:
