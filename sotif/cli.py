@@ -393,6 +393,9 @@ def _add_loop_arguments(p: argparse.ArgumentParser) -> None:
                    help="trigger conditions over the whole run, e.g. rain:0.5")
     _config_option(g, "--seed", "world.seed", type=int, help="the world's random seed (backdrop, noise; 0)")
     _config_option(g, "--duration", "scenario.duration", type=float, help="simulated time, s (default 5)")
+    _config_option(g, "--realtime", "loop.realtime", action="store_const", const=True,
+                   help="judge member deadlines, stage budgets and the planner's time budget on the wall clock, "
+                        "as on a vehicle (default: simulated time, so a run reproduces whatever the machine load)")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
     v = p.add_argument_group("vehicle plant")
     _config_option(v, "--plant", "plant.kind", choices=["model", "can"],
@@ -441,8 +444,8 @@ def _add_run(sub) -> None:
 
 
 def _add_demo(sub) -> None:
-    p = sub.add_parser("demo", help="what `make demo` runs: the closed-loop scenario for both planners, "
-                                    "the four scripted cases, and the report")
+    p = sub.add_parser("demo", help="what `make demo` runs: the demo's closed-loop runs (PUADM and the baseline "
+                                    "on Table II's scenario), the four scripted cases, and the report")
     p.add_argument("--out", required=True, help="output folder")
     add_ensemble_arguments(p)
     _add_loop_arguments(p)
@@ -450,23 +453,22 @@ def _add_demo(sub) -> None:
     def run(a):
         from sotif.config import open_ensemble, require_choice, run_options, write_config
         from sotif.outputs import prepare_out_dir
-        from sotif.runtime.demo import run_demo
+        from sotif.runtime.demo import DEMO_RUNS, run_demo
 
         resolved = resolve_config(a, defaults={"planning.planner": "both"}, default_ensemble=SYNTHETIC_WORLD)
         planner = require_choice(resolved, "planning.planner", ("both", "puadm", "baseline"), "demo")
-        planners = ("puadm", "baseline") if planner == "both" else (planner,)
-        if resolved.config.plant.external and len(planners) > 1:
-            raise InputError("demo runs both planners from the start, but a plant on a named bus serves one run: "
+        runs = [r for r in DEMO_RUNS if planner in ("both", r.planner)]
+        if resolved.config.plant.external and len(runs) > 1:
+            raise InputError("demo makes several runs from the start, but a plant on a named bus serves one run: "
                              "leave out --bus and --channel (each run then starts its own plant process)")
         require_choice(resolved, "planning.solver", _ONE_SOLVER, "demo")
-        options = run_options(resolved, planners[0], progress=not a.quiet)
+        options = run_options(resolved, runs[0].planner, progress=not a.quiet)
         out = prepare_out_dir(a.out)
         write_config(resolved, out)
         with open_ensemble(resolved) as ensemble:
-            summary = run_demo(out, ensemble, options=options, planners=planners, progress=not a.quiet)
+            summary = run_demo(out, ensemble, options=options, runs=runs, progress=not a.quiet)
         for name, s in summary["runs"].items():
-            print(f"{name:9s} max offset {s['max_lateral_offset_m']:.2f} m, min lateral clearance "
-                  f"{s['min_lateral_clearance_m']} m, collision {s['collision']}, final state {s['final_state']}")
+            print(f"{name:9s} {s['verdict']}")
         print(f"report: {out / 'report.html'}  video: {out / 'annotated.mp4'}  log: {out / 'run.mcap'}")
     p.set_defaults(func=run)
 

@@ -176,7 +176,7 @@ def test_the_readme_example_is_a_valid_config():
     ("[postprocess]\nrepresentative = \"median\"\n", r"run\.toml: postprocess\.representative: expected one of"),
     ("[loop.budgets]\nplanning_ms = -1.0\n", r"run\.toml: loop\.budgets: budget planning_ms must be > 0"),
     ("[loop.risk]\ndegraded_speed_factor = 1.5\n", r"run\.toml: loop\.risk: degraded_speed_factor"),
-    ("[loop.risk]\ncorridor_half_width_m = 0.0\n", r"run\.toml: loop\.risk: corridor_half_width_m"),
+    ("[loop.risk]\nextent_sigmas = 0.0\n", r"run\.toml: loop\.risk: extent_sigmas"),
     ("[loop.ranging]\npixel_sigma = 0.0\n", r"run\.toml: loop\.ranging: pixel_sigma must be > 0"),
     ("[loop]\njpeg_quality = 0\n", r"run\.toml: loop: jpeg_quality must lie in \[1, 100\]"),
     ("[loop.field]\nshape = 0.5\n", r"run\.toml: loop\.field: field shape factor b_c must be >= 1"),

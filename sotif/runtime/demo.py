@@ -1,16 +1,26 @@
 """``sotif demo`` / ``make demo``: the whole system on the embedded default, in one folder.
 
-The scenario (the sanitation worker unless told otherwise) closed-loop with the built-in ensemble
-in the loop, once with PUADM and once with the MPC-YOLO baseline (same world, same perception),
-plus the scenario's scripted cases; then the report, built from the run log exactly as
-``sotif replay`` would.
+A list of named closed-loop runs (:data:`DEMO_RUNS`), each a scenario point (the configured
+scenario with the run's overrides), a planner and its options, with the built-in ensemble in the
+loop and the same world and perception for all; then the scenario's scripted cases, and the
+report, built from the run log exactly as ``sotif replay`` would. Today:
+
+    puadm     Table II's sanitation worker, PUADM
+    baseline  the same, the MPC-YOLO baseline
+
+A scenario point with an oncoming vehicle in the adjacent lane (PUADM cannot evade with d_req, so
+it should stop in lane before the worker) is one more entry, ``DemoRun("puadm-oncoming", "puadm",
+{"adjacent": "oncoming"})``, once the scenario has that parameter.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
+from sotif.errors import InputError
 from sotif.outputs import prepare_out_dir
 from sotif.perception.ensemble import Ensemble
 from sotif.runtime.log import RunLog, load_runs
@@ -19,15 +29,45 @@ from sotif.runtime.session import RunOptions, run_loop
 from sotif.scenario.experiment import run_experiment
 
 
+@dataclass(frozen=True)
+class DemoRun:
+    """One run of the demo: its name (the log's topic prefix), planner, scenario overrides (parameter
+    → value, on top of the configured scenario) and :class:`RunOptions` overrides (field → value)."""
+
+    name: str
+    planner: str
+    scenario: Mapping[str, Any] = field(default_factory=dict)
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+    def run_options(self, base: RunOptions, progress: bool) -> RunOptions:
+        scenario = base.scenario
+        if self.scenario:
+            scenario = type(scenario).from_mapping({**scenario.params(), **self.scenario},
+                                                   source=f"demo run {self.name}")
+        try:
+            return replace(base, **{**self.options, "planner": self.planner, "scenario": scenario,
+                                    "progress": progress})
+        except TypeError as exc:
+            raise InputError(f"demo run {self.name}: {exc}") from None
+
+
+DEMO_RUNS: tuple[DemoRun, ...] = (
+    DemoRun("puadm", "puadm"),
+    DemoRun("baseline", "baseline"),
+)
+
+
 def run_demo(out: str | Path, ensemble: Ensemble, *, options: RunOptions | None = None,
-             planners=("puadm", "baseline"), cases: Sequence[int] | None = None, progress: bool = True) -> dict:
+             runs: Sequence[DemoRun] = DEMO_RUNS, cases: Sequence[int] | None = None, progress: bool = True) -> dict:
     out = prepare_out_dir(out)
     options = options or RunOptions()
     scenario = options.scenario
+    names = [r.name for r in runs]
+    if len(set(names)) != len(names) or not names:
+        raise InputError(f"demo runs need distinct names, got {names}")
     with RunLog(out / "run.mcap") as log:
-        for planner in planners:
-            run_loop(ensemble, RunOptions(**{**options.__dict__, "planner": planner, "progress": progress}),
-                     log, topic_prefix=f"/{planner}")
+        for demo_run in runs:
+            run_loop(ensemble, demo_run.run_options(options, progress), log, topic_prefix=f"/{demo_run.name}")
     case_summaries, case_figures = {}, {}
     for number in scenario.case_numbers if cases is None else cases:
         summary = run_experiment(scenario, number, ("baseline", "puadm"), out / "cases" / f"case{number}",

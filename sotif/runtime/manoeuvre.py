@@ -14,7 +14,8 @@ the MPC, so it does not lean on the part of the chain that may have failed:
   bounds and rates. While the body is not yet inside, the vehicle keeps rolling at
   ``min_steering_speed`` so that it can still steer, unless an object ahead calls for the stop.
 - How hard to brake: ``comfortable_decel`` unless that would not stop the body ``stop_gap_m``
-  before an object in the way; then the deceleration that stops there, up to what the actuator
+  before an object in the way (where the vehicle is, or where it steers to); then the
+  deceleration that stops there, up to what the actuator
   gives (``-force_min / mass``). The force moves at the MPC's force rate. Objects in the way are
   remembered, at their last position, until the vehicle is past them: a worker close beside the
   vehicle leaves the camera's view before it has stopped.
@@ -118,10 +119,13 @@ class MinimalRiskManoeuvre:
         return float(band[int(np.argmax(room))])
 
     def _decel(self, state, objects: Sequence[PlanningObject], y_stop: float) -> float:
-        """The deceleration to apply: comfortable, or what stops before the nearest object in the way."""
+        """The deceleration to apply: comfortable, or what stops before the nearest object in the way
+        where the vehicle is or where it steers to (it may not get there before the object)."""
         speed = float(state[IU])
         needed = 0.0
-        for obj in self._in_the_way(state, objects, y_stop):
+        here = self._in_the_way(state, objects, float(state[IY]))
+        there = self._in_the_way(state, objects, y_stop)
+        for obj in {id(o): o for o in here + there}.values():
             gap = obj.x - state[IX] - self.half_length - self.config.stop_gap_m
             needed = max(needed, self.max_decel if gap <= 0 else speed * speed / (2 * gap))
         return min(max(needed, self.config.comfortable_decel), self.max_decel)

@@ -25,13 +25,15 @@ from sotif.outputs import document as doc, jsonable, prepare_out_dir
 from sotif.perception.render import VideoWriter, draw_objects
 from sotif.quantify.scores import DEFAULT_SCORE
 from sotif.quantify.types import EnsembleObjects
+from sotif.runtime.verdict import run_outcome, verdict
 from sotif.scenario.base import ReportTable, Scenario
 from sotif.scenario.plots import plot_fig9
 from sotif.scenario.record import RunRecord, to_json
 from sotif.scenario.registry import build_scenario
 from sotif.scenario.summary import posture_of, track_on
 
-STATE_COLOURS = {"nominal": "#2ca02c", "degraded": "#ff7f0e", "minimal_risk": "#d62728"}
+STATE_COLOURS = {"nominal": "#2ca02c", "degraded": "#ff7f0e", "minimal_risk": "#d62728",
+                 "minimal_risk_condition": "#7f0000"}
 STAGES = ("render", "perception", "tracking", "planning", "plant")
 
 
@@ -46,7 +48,7 @@ def run_summary(run: RunRecord) -> dict:
     scenario = scenario_of(run)
     has_truth = any(s.truth is not None for s in run.steps)
     if scenario is not None and has_truth:
-        summary: dict[str, Any] = scenario.summarise(run)
+        summary: dict[str, Any] = {**run_outcome(run, scenario), **scenario.summarise(run)}
     else:
         summary = {"steps": len(run), "fallback_steps": run.fallback_steps}
     events = [e for s in run.steps for e in s.events]
@@ -59,6 +61,7 @@ def run_summary(run: RunRecord) -> dict:
         if values:
             stages[stage] = round(float(np.median(values)), 3)
     summary["stage_ms_median"] = stages
+    summary["verdict"] = verdict(summary)
     return summary
 
 
@@ -231,7 +234,9 @@ def write_outputs(runs: Mapping[str, RunRecord], out: Path, *, title: str, cases
 def _html(title: str, summary: dict, figures, strips, runs: Mapping[str, RunRecord], case_figures,
           tables: Sequence[ReportTable] = ()) -> str:
     run_rows = [[name] + [s.get(k) for k in SUMMARY_KEYS] for name, s in summary["runs"].items()]
-    blocks = [doc.Heading(title, 1), doc.Heading("Summary"), _table(run_rows, ["run"] + list(SUMMARY_KEYS))]
+    blocks = [doc.Heading(title, 1), doc.Heading("Verdicts"),
+              *(doc.Paragraph(f"{name}: {s['verdict']}") for name, s in summary["runs"].items()),
+              doc.Heading("Summary"), _table(run_rows, ["run"] + list(SUMMARY_KEYS))]
     for table in tables:
         blocks += [doc.Heading(table.caption), _table(table.rows, table.header)]
     for caption, png in figures:

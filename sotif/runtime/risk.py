@@ -48,7 +48,7 @@ import numpy as np
 
 from sotif.planning.clearance import ClearanceConfig, required_clearance
 from sotif.planning.objects import PlanningObject
-from sotif.planning.vehicle import IPHI, IX, IY
+from sotif.planning.vehicle import IPHI, IU, IX, IY
 
 NOMINAL, DEGRADED, MINIMAL_RISK = "nominal", "degraded", "minimal_risk"
 MINIMAL_RISK_CONDITION = "minimal_risk_condition"
@@ -63,8 +63,9 @@ class RiskConfig:
     calm_steps: int = 30                  # ... for this many consecutive steps
     degraded_speed_factor: float = 0.6
     degraded_level_raise: int = 1         # degraded plans every object this many eq-5 levels higher
-    plan_warn_s: float = 1.5              # a clearance shortfall this far along the plan weighs 0 ...
-    plan_critical_s: float = 0.5          # ... and fully from here on
+    lookahead_s: float = 2.0              # the plan (its end held beyond the MPC's horizon), this far
+    plan_warn_s: float = 2.0              # a clearance shortfall this far ahead weighs 0 ...
+    plan_critical_s: float = 0.8          # ... and fully from here on
     extent_sigmas: float = 3.0            # an object's extent: this many σ of its predicted position
     field_weight: float = 0.5             # inside an object's zone is a warning sign, not a collision
     fault_window_steps: int = 30
@@ -78,6 +79,8 @@ class RiskConfig:
             raise ValueError(f"recover_margin must lie in [0, elevated), got {self.recover_margin}")
         if not 0.0 <= self.plan_critical_s < self.plan_warn_s:
             raise ValueError("plan horizon weights need 0 <= plan_critical_s < plan_warn_s")
+        if not self.lookahead_s > 0:
+            raise ValueError(f"lookahead_s must be > 0, got {self.lookahead_s}")
         if self.calm_steps < 1 or self.fault_window_steps < 1 or self.faults_for_minimal_risk < 1:
             raise ValueError("step counts must be >= 1")
         # Degraded must mean slower and not smaller fields; no extent or field weight would blind R_e.
@@ -173,10 +176,15 @@ def plan_clearance_risk(plan: np.ndarray, dt: float, objects: Sequence[Predicted
     is weighted by urgency, 1 up to ``plan_critical_s`` and falling linearly to 0 at ``plan_warn_s``.
     The risk is the largest weighted shortfall over objects and steps; the result names the object
     and step of the smallest clearance.
+
+    The MPC's horizon (30 steps, 0.99 s) is shorter than a stop from speed takes, so the plan is
+    looked along ``lookahead_s``: beyond its end the vehicle holds the plan's last lateral position
+    and speed, along the road.
     """
     if not objects or not len(plan):
         return PlanClearance()
     clearance = clearance or ClearanceConfig()
+    plan = extend_plan(plan, dt, config.lookahead_s)
     t = np.arange(len(plan)) * dt
     X, Y, phi = plan[:, IX], plan[:, IY], plan[:, IPHI]
     c, s = np.cos(phi), np.sin(phi)
@@ -205,6 +213,19 @@ def plan_clearance_risk(plan: np.ndarray, dt: float, objects: Sequence[Predicted
         if best.clearance_m is None or risk > best.risk or (risk == best.risk and gaps[k] < best.clearance_m):
             best = PlanClearance(risk, float(gaps[k]), float(d_req), float(t[k]), obj.track_id)
     return best
+
+
+def extend_plan(plan: np.ndarray, dt: float, seconds: float) -> np.ndarray:
+    """``plan`` (K, 6) continued to ``seconds``: its last state moved along the road at its speed,
+    lateral position held, heading straightened."""
+    steps = math.ceil(seconds / dt - 1e-9)
+    if len(plan) >= steps:
+        return plan
+    last = plan[-1]
+    tail = np.repeat(last[None], steps - len(plan), axis=0)
+    tail[:, IPHI] = 0.0
+    tail[:, IX] = last[IX] + last[IU] * dt * np.arange(1, len(tail) + 1)
+    return np.concatenate([plan, tail])
 
 
 @dataclass

@@ -38,12 +38,11 @@ def test_a_plan_that_keeps_d_req_carries_no_external_risk_however_fast_it_closes
     evading = plan_clearance_risk(straight_plan(1.5), DT, [PredictedObject(person)], HALF_L, HALF_W)
     assert evading.risk == 0.0 and evading.clearance_m == pytest.approx(2.5 - HALF_W)
     assert evading.required_m == pytest.approx(1.5)
-    # the same closing speed, 0.6 m less to the side: short of d_req, most at the plan's end
+    # the same closing speed, 0.6 m less to the side: short of d_req, alongside within plan_critical_s
     close = plan_clearance_risk(straight_plan(0.9), DT, [PredictedObject(person)], HALF_L, HALF_W)
     assert close.clearance_m == pytest.approx(1.9 - HALF_W)
-    shortfall = (1.5 - close.clearance_m) / 1.5
-    assert 0 < close.risk < shortfall
-    assert close.time_s > 0.5                                       # alongside about 0.5 s ahead
+    assert close.risk == pytest.approx((1.5 - close.clearance_m) / 1.5)
+    assert 0.3 < close.time_s < RiskConfig().plan_critical_s                # alongside about 0.5 s ahead
 
 
 def test_the_extent_is_three_sigma_of_the_position_and_moving_objects_are_predicted():

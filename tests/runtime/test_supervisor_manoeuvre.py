@@ -7,15 +7,15 @@ from sotif.planning.field import Road
 from sotif.planning.mpc import MPCProblem
 from sotif.planning.objects import PlanningObject
 from sotif.planning.vehicle import IU, IX, IY, VehicleModel, VehiclePlant
-from sotif.runtime.manoeuvre import ManoeuvreConfig, MinimalRiskManoeuvre
+from sotif.runtime.manoeuvre import MinimalRiskManoeuvre
 
 DT = 0.033
 PROBLEM = MPCProblem(VehicleModel(dt=DT))
 STILL = 1e-5   # m/s: standstill, up to the integrator's rounding
 
 
-def drive(road, x0, seconds, objects=lambda k, x: (), config=ManoeuvreConfig()):
-    manoeuvre = MinimalRiskManoeuvre(road, PROBLEM, config)
+def drive(road, x0, seconds, objects=lambda k, x: ()):
+    manoeuvre = MinimalRiskManoeuvre(road, PROBLEM)
     manoeuvre.start((0.0, 0.0))
     plant = VehiclePlant(PROBLEM.model.params, DT)
     x = np.asarray(x0, dtype=float)
@@ -48,7 +48,9 @@ def test_from_straddling_the_line_it_returns_inside_the_lane_stops_comfortably_a
 def test_a_person_in_the_way_is_stopped_for_harder_even_after_it_leaves_the_view():
     road = Road()
     person = PlanningObject("person", 30.0, -0.5, level=2, track_id=1)
-    seen = lambda k, x: (person,) if person.x - x[IX] > 8.0 else ()           # lost from view 8 m before
+    def seen(k, x):   # lost from view 8 m before
+        return (person,) if person.x - x[IX] > 8.0 else ()
+
     states, inside, _ = drive(road, [15.0, 0, 0, 0, 0, 0.0], 8.0, seen)
     decel = -np.diff(states[:, IU]) / DT
     assert decel.max() > 3.5                                                   # comfortable would not stop in time
