@@ -30,6 +30,10 @@ R_i alone never calls for the manoeuvre; the scene must be dangerous along the p
 faults must repeat (a planner fallback is a fault, so repeated failed solves do).
     minimal_risk_condition  the manoeuvre's end: standstill (speed ≤ ``standstill_mps``), brake held
 
+The target speed follows a state's change at ``speed_ramp_mps2``, not in a step: a step would drive
+the MPC onto its force bounds, and E_pl (from the bounds a plan leans on) would then hold the
+state it was meant to leave, or call back the one just left.
+
 Hysteresis: degraded returns to nominal only after ``calm_steps`` consecutive steps (30 steps =
 0.99 s at Table II's Δt) with R below ``elevated − recover_margin``. The minimal-risk manoeuvre and
 condition are never left within a run: the supervisor entered them because it could no longer
@@ -62,11 +66,13 @@ class RiskConfig:
     recover_margin: float = 0.1           # degraded → nominal needs R < elevated − this ...
     calm_steps: int = 30                  # ... for this many consecutive steps
     degraded_speed_factor: float = 0.6
+    speed_ramp_mps2: float = 1.5          # the target speed moves to a new state's at this rate
     degraded_level_raise: int = 1         # degraded plans every object this many eq-5 levels higher
     lookahead_s: float = 2.0              # the plan (its end held beyond the MPC's horizon), this far
     plan_warn_s: float = 2.0              # a clearance shortfall this far ahead weighs 0 ...
     plan_critical_s: float = 0.8          # ... and fully from here on
     extent_sigmas: float = 3.0            # an object's extent: this many σ of its predicted position
+    velocity_sigmas: float = 2.0          # an object moves in the prediction only this far above its σ_v
     field_weight: float = 0.5             # inside an object's zone is a warning sign, not a collision
     fault_window_steps: int = 30
     faults_for_minimal_risk: int = 10
@@ -90,6 +96,10 @@ class RiskConfig:
             raise ValueError(f"degraded_level_raise must be 0, 1 or 2, got {self.degraded_level_raise}")
         if not (self.extent_sigmas > 0 and self.field_weight > 0):
             raise ValueError("extent_sigmas and field_weight must be > 0")
+        if not self.velocity_sigmas >= 0:
+            raise ValueError(f"velocity_sigmas must be >= 0, got {self.velocity_sigmas}")
+        if not self.speed_ramp_mps2 > 0:
+            raise ValueError(f"speed_ramp_mps2 must be > 0, got {self.speed_ramp_mps2}")
         if not self.standstill_mps > 0:
             raise ValueError(f"standstill_mps must be > 0, got {self.standstill_mps}")
 
@@ -164,7 +174,9 @@ def plan_clearance_risk(plan: np.ndarray, dt: float, objects: Sequence[Predicted
                         clearance: ClearanceConfig | None = None) -> PlanClearance:
     """R_e along the plan. ``plan`` is the ego's predicted states (K, 6) from now, ``dt`` apart.
 
-    Each object moves at constant velocity (its filtered mean, as the planner predicts it); its
+    Each object moves at constant velocity (its filtered mean, as the planner predicts it, unless
+    its speed is below ``velocity_sigmas`` σ of the filter's velocity along it: range noise makes a
+    young or distant track "move" at metres per second, which is no evidence of motion); its
     extent along and across the ego's axes is ``extent_sigmas`` times the σ of its present position
     (P_pp). The velocity's spread is not grown into it: a young track's velocity prior (3 m/s) would
     make the extent cover the whole road for its first second (docs/fidelity.md, Supervisor).
@@ -192,8 +204,14 @@ def plan_clearance_risk(plan: np.ndarray, dt: float, objects: Sequence[Predicted
     best = PlanClearance()
     for item in objects:
         obj = item.object
-        ox = obj.x + obj.speed * math.cos(obj.heading) * t
-        oy = obj.y + obj.speed * math.sin(obj.heading) * t
+        speed = obj.speed
+        if item.covariance is not None:
+            direction = np.array([math.cos(obj.heading), math.sin(obj.heading)])
+            sigma_v = math.sqrt(max(float(direction @ np.asarray(item.covariance)[2:, 2:] @ direction), 0.0))
+            if speed < config.velocity_sigmas * sigma_v:
+                speed = 0.0   # a velocity the filter cannot tell from noise: the object stands
+        ox = obj.x + speed * math.cos(obj.heading) * t
+        oy = obj.y + speed * math.sin(obj.heading) * t
         dx, dy = ox - X, oy - Y
         along, across = dx * c + dy * s, -dx * s + dy * c
         if item.covariance is None:
@@ -250,13 +268,30 @@ class Supervisor:
     _calm: int = 0
     _fault_steps: list[int] = field(default_factory=list)
     _step: int = 0
+    _target: float | None = None
+    _t: float | None = None
 
-    def target_speed(self) -> float:
+    def _goal(self) -> float:
         if self.state in MANOEUVRING:
             return 0.0
         if self.state == DEGRADED:
             return self.nominal_speed * self.config.degraded_speed_factor
         return self.nominal_speed
+
+    def target_speed(self) -> float:
+        """The speed to plan for now: the state's, reached at ``speed_ramp_mps2`` (0 in the manoeuvre)."""
+        if self.state in MANOEUVRING or self._target is None:
+            return self._goal()
+        return self._target
+
+    def _ramp(self, t: float) -> None:
+        goal = self._goal()
+        if self._target is None or self._t is None:
+            self._target = goal
+        else:
+            reach = self.config.speed_ramp_mps2 * max(t - self._t, 0.0)
+            self._target = float(min(max(goal, self._target - reach), self._target + reach))
+        self._t = t
 
     def planned_level(self, level: int) -> int:
         """The eq-5 level the planner sizes an object's field from in the current state."""
@@ -264,6 +299,13 @@ class Supervisor:
 
     def step(self, t: float, terms: RiskTerms, faults: Sequence[str] = (), urgent: Sequence[str] = (),
              speed: float | None = None) -> Transition | None:
+        """One decision, and the target speed moved on towards the state's."""
+        transition = self._decide(t, terms, faults, urgent, speed)
+        self._ramp(t)
+        return transition
+
+    def _decide(self, t: float, terms: RiskTerms, faults: Sequence[str], urgent: Sequence[str],
+                speed: float | None) -> Transition | None:
         """One decision. ``faults`` make this a faulty step; ``urgent`` ones (among them) call for the
         minimal-risk manoeuvre at once: the vehicle no longer follows the loop's commands. ``speed``
         (m/s, the vehicle's) ends the manoeuvre in the minimal-risk condition at standstill."""

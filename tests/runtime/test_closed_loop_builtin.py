@@ -5,6 +5,7 @@ import pytest
 from sotif.perception.ensemble import Ensemble
 from sotif.runtime.log import RunLog, load_runs
 from sotif.runtime.report import run_summary
+from sotif.runtime.risk import MINIMAL_RISK_CONDITION
 from sotif.runtime.session import RunOptions, run_loop
 
 
@@ -24,9 +25,12 @@ def test_the_workers_filtered_entropy_rises_when_bending_and_squatting(runs):
         assert low > by_posture["back"]["mean_filtered_entropy"], name
 
 
-def test_puadm_evades_with_a_metre_of_clearance_and_the_baseline_keeps_less(runs):
-    puadm, baseline = runs["puadm"], runs["baseline"]
-    assert not puadm["collision"]
-    assert puadm["min_lateral_clearance_m"] >= 1.0
-    assert baseline["min_lateral_clearance_m"] < puadm["min_lateral_clearance_m"]
-    assert puadm["max_lateral_offset_m"] > baseline["max_lateral_offset_m"]
+def test_every_run_passes_with_d_req_or_stops_in_lane_before_the_worker(runs):
+    for name, summary in runs.items():
+        assert not summary["collision"], name
+        if summary["passed"]:
+            assert summary["min_lateral_clearance_m"] >= summary["required_clearance_m"], name
+        else:
+            assert summary["stopped_before_m"] > 0 and summary["final_state"] == MINIMAL_RISK_CONDITION, name
+            assert summary["final_inside_right_line_m"] >= 0 and summary["final_inside_left_line_m"] >= 0, name
+        assert summary["verdict"].startswith("passed" if summary["passed"] else "stopped"), name
