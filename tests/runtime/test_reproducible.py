@@ -7,8 +7,8 @@ import sys
 import pytest
 
 from sotif.perception.ensemble import Ensemble
-from sotif.runtime.loop import is_timing_field, without_timing
 from sotif.runtime.log import RunLog, load_runs, read_log
+from sotif.runtime.loop import is_timing_field, without_timing
 from sotif.runtime.report import run_summary
 from sotif.runtime.session import RunOptions, run_loop
 from sotif.scenario.sanitation import SanitationScenario
