@@ -7,16 +7,17 @@ the MPC, so it does not lean on the part of the chain that may have failed:
 - Where to stop laterally: the current lateral position pulled inside the ego lane, the body
   ``lane_margin_m`` inside both of its lines (never straddling one), or the shoulder's centre where
   the road has a shoulder the body fits on with that margin. With an object in the way (ahead, and
-  not passable with its d_req), the position inside that band farthest from it, so that a stop the
-  brakes cannot make in time still passes it as wide as the lane allows. A steering law with gains scheduled
+  closer to the body's side than ``collision_margin_m``: the manoeuvre avoids collisions, the
+  planner keeps d_req), the position inside that band farthest from it, so that a stop the brakes
+  cannot make in time still passes it as wide as the lane allows. A steering law with gains scheduled
   on speed (``δ = −k_y(u)·(Y − Y_stop) − k_φ(u)·φ``, a second-order response of ``lateral_rate``
   rad/s at damping ``lateral_damping`` whatever the speed) brings it there, at the MPC's steering
   bounds and rates. While the body is not yet inside, the vehicle keeps rolling at
   ``min_steering_speed`` so that it can still steer, unless an object ahead calls for the stop.
-- How hard to brake: ``comfortable_decel`` unless that would not stop the body ``stop_gap_m``
-  before an object in the way (where the vehicle is, or where it steers to); then the
-  deceleration that stops there, up to what the actuator
-  gives (``-force_min / mass``). The force moves at the MPC's force rate. Objects in the way are
+- How hard to brake: ``comfortable_decel`` unless a collision would otherwise follow, i.e. unless
+  that would not stop the body ``stop_gap_m`` before an object in the way (where the vehicle is,
+  or where it steers to); then the deceleration that stops there, up to what the actuator gives
+  (``-force_min / mass``). The force moves at the MPC's force rate. Objects in the way are
   remembered, at their last position, until the vehicle is past them: a worker close beside the
   vehicle leaves the camera's view before it has stopped.
 - At standstill the vehicle is held: the wheels straight and the net longitudinal force zero at
@@ -34,7 +35,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.planning.clearance import ClearanceConfig, required_clearance
 from sotif.planning.field import Road
 from sotif.planning.mpc import MPCProblem
 from sotif.planning.objects import PlanningObject
@@ -48,6 +48,7 @@ STATUS_MANOEUVRE = "minimal_risk"   # a plan the manoeuvre made (``Plan.status``
 class ManoeuvreConfig:
     comfortable_decel: float = 3.0      # m/s², a firm but ordinary stop
     stop_gap_m: float = 2.0             # body to an object in the way, at standstill
+    collision_margin_m: float = 0.3     # an object closer to the body's side than this is in the way
     lane_margin_m: float = 0.15         # body inside the lane lines by at least this
     lateral_rate: float = 1.2           # rad/s, of the lateral response
     lateral_damping: float = 0.9
@@ -57,7 +58,7 @@ class ManoeuvreConfig:
         for name in ("comfortable_decel", "lateral_rate", "lateral_damping", "min_steering_speed"):
             if not getattr(self, name) > 0:
                 raise InputError(f"manoeuvre parameter {name} must be > 0, got {getattr(self, name)}")
-        for name in ("stop_gap_m", "lane_margin_m"):
+        for name in ("stop_gap_m", "lane_margin_m", "collision_margin_m"):
             if not getattr(self, name) >= 0:
                 raise InputError(f"manoeuvre parameter {name} must be >= 0, got {getattr(self, name)}")
 
@@ -65,12 +66,10 @@ class ManoeuvreConfig:
 class MinimalRiskManoeuvre:
     """The manoeuvre's control law; :meth:`start` with the command in force, then :meth:`step` each Δt."""
 
-    def __init__(self, road: Road, problem: MPCProblem, config: ManoeuvreConfig = ManoeuvreConfig(),
-                 clearance: ClearanceConfig | None = None):
+    def __init__(self, road: Road, problem: MPCProblem, config: ManoeuvreConfig = ManoeuvreConfig()):
         self.road = road
         self.problem = problem
         self.config = config
-        self.clearance = clearance or ClearanceConfig()
         params = problem.model.params
         self.half_length, self.half_width = params.length / 2, params.width / 2
         self.wheelbase = params.lf + params.lr
@@ -105,9 +104,9 @@ class MinimalRiskManoeuvre:
         return min(ys) >= low - self.half_width - slack - 1e-9 and max(ys) <= high + self.half_width + slack + 1e-9
 
     def _in_the_way(self, state, objects: Sequence[PlanningObject], y: float) -> list[PlanningObject]:
-        """Objects ahead of the body's rear that the vehicle could not pass at ``y`` with their d_req."""
+        """Objects ahead of the body's rear that the body would touch at ``y`` (within the collision margin)."""
         return [o for o in objects if o.x - state[IX] > -self.half_length
-                and abs(o.y - y) - self.half_width < required_clearance(o.class_name, o.level, config=self.clearance)]
+                and abs(o.y - y) - self.half_width < self.config.collision_margin_m]
 
     def _stop_position(self, state, objects: Sequence[PlanningObject], low: float, high: float) -> float:
         y = float(np.clip(state[IY], low, high))

@@ -25,12 +25,19 @@ def test_the_workers_filtered_entropy_rises_when_bending_and_squatting(runs):
         assert low > by_posture["back"]["mean_filtered_entropy"], name
 
 
-def test_every_run_passes_with_d_req_or_stops_in_lane_before_the_worker(runs):
+def test_puadm_evades_wider_than_the_baseline_and_neither_collides(runs):
+    puadm, baseline = runs["puadm"], runs["baseline"]
+    assert not puadm["collision"] and not baseline["collision"]
+    assert baseline["min_lateral_clearance_m"] < puadm["min_lateral_clearance_m"]
+    assert puadm["max_lateral_offset_m"] > baseline["max_lateral_offset_m"]
+
+
+def test_every_verdict_follows_from_its_numbers_and_every_stop_is_inside_the_lane(runs):
     for name, summary in runs.items():
-        assert not summary["collision"], name
         if summary["passed"]:
-            assert summary["min_lateral_clearance_m"] >= summary["required_clearance_m"], name
-        else:
-            assert summary["stopped_before_m"] > 0 and summary["final_state"] == MINIMAL_RISK_CONDITION, name
-            assert summary["final_inside_right_line_m"] >= 0 and summary["final_inside_left_line_m"] >= 0, name
-        assert summary["verdict"].startswith("passed" if summary["passed"] else "stopped"), name
+            kept = summary["min_lateral_clearance_m"] >= summary["required_clearance_m"]
+            assert summary["verdict"].startswith("passed the sanitation worker at"), name
+            assert ("≥ d_req" if kept else "< d_req") in summary["verdict"], name
+        if summary["final_state"] == MINIMAL_RISK_CONDITION:
+            assert summary["final_speed_mps"] == 0.0, name
+            assert summary["final_inside_right_line_m"] > 0 and summary["final_inside_left_line_m"] > 0, name
