@@ -20,10 +20,11 @@ the MPC, so it does not lean on the part of the chain that may have failed:
   (``-force_min / mass``). The force moves at the MPC's force rate. Objects in the way are
   remembered, at their last position, until the vehicle is past them: a worker close beside the
   vehicle leaves the camera's view before it has stopped.
-- At standstill the vehicle is held: the wheels straight and the net longitudinal force zero at
-  once. A held brake is reactive: on the model's level road, with no creep torque, the force it
-  must hold against is zero, and a negative F_xT would push the model backwards within an
-  integration step (the plant clips only the speed). So nothing can creep, forwards or back.
+- At standstill the vehicle is held: the wheels straight and the brake's reaction at once, the
+  force that keeps the speed at zero over the next step and no more. A held brake is reactive: on
+  the model's level road, with no creep torque, that force is (nearly) zero, while a fixed
+  negative F_xT would push the model backwards within an integration step (the plant clips only
+  the speed). So nothing creeps, forwards or back.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ from sotif.planning.field import Road
 from sotif.planning.mpc import MPCProblem
 from sotif.planning.objects import PlanningObject
 from sotif.planning.planner import PlanResult
-from sotif.planning.vehicle import IPHI, IU, IX, IY, NX
+from sotif.planning.vehicle import IPHI, IR, IU, IV, IX, IY, NX
 
 STATUS_MANOEUVRE = "minimal_risk"   # a plan the manoeuvre made (``Plan.status``)
 
@@ -142,8 +143,11 @@ class MinimalRiskManoeuvre:
         inside = self.inside(state)
         decel = self._decel(state, remembered, y_stop)
         if speed <= 1e-3:
-            target = np.array([0.0, 0.0])
-            self._u_prev[0] = 0.0   # the brake holds at once: no force to ramp down from at standstill
+            # The brake's reaction: exactly what keeps the speed at 0 over the next step (eq 14's
+            # u̇ = v·r + F/m), never a push; applied at once, a held brake has nothing to ramp.
+            hold = -params.mass * (speed / self.problem.model.dt + state[IV] * state[IR])
+            target = np.array([float(np.clip(hold, mpc.force_min, 0.0)), 0.0])
+            self._u_prev[0] = target[0]
         else:
             force = -params.mass * decel
             if not inside and decel <= c.comfortable_decel and speed <= c.min_steering_speed:

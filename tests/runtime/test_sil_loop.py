@@ -123,7 +123,7 @@ FAULTS = {
 def test_an_interface_fault_is_detected_in_its_period_logged_and_ends_braked_to_standstill(person_model, tmp_path,
                                                                                            spec):
     expected, mrm, reason, risk = FAULTS[spec]
-    summary, path = run(person_model, tmp_path, faults=[spec], duration=4.5, risk=risk)
+    summary, path = run(person_model, tmp_path, faults=[spec], duration=6.0, risk=risk)   # a 3 m/s² stop
     assert interface_faults(summary) == expected
     assert minimal_risk_from(summary) == mrm and reason in summary.steps[mrm].transition.reason
     dt = summary.steps[1].t

@@ -40,7 +40,7 @@ def test_from_straddling_the_line_it_returns_inside_the_lane_stops_comfortably_a
     stopped = int(np.argmax(states[:, IU] < STILL))
     assert stopped > first_inside and states[stopped:, IU].max() < STILL       # standstill, no creeping
     assert np.ptp(states[stopped:, IX]) < 1e-4 and np.ptp(states[stopped:, IY]) < 1e-3   # over 6 s
-    assert (commands[stopped:, 0] == 0).all()                                  # held: no net force either way
+    assert (commands[stopped:, 0] <= 0).all()                                  # held: never a push
     half_w = PROBLEM.model.params.width / 2
     assert road.lane_line(0) < states[-1, IY] - half_w and states[-1, IY] + half_w < road.lane_line(1)
 
