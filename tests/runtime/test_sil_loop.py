@@ -15,7 +15,7 @@ from sotif.runtime.faults import Fault
 from sotif.runtime.log import RunLog, load_runs, read_log
 from sotif.runtime.loop import Budgets, LoopConfig
 from sotif.runtime.plant import PlantSetup
-from sotif.runtime.risk import MINIMAL_RISK, RiskConfig, RiskTerms, Supervisor
+from sotif.runtime.risk import MANOEUVRING, MINIMAL_RISK, RiskConfig, RiskTerms, Supervisor
 from sotif.runtime.session import RunOptions, run_loop
 from sotif.scenario.record import CanFrame
 from sotif.scenario.sanitation import SanitationScenario
@@ -96,7 +96,7 @@ def interface_faults(summary) -> dict[int, set[str]]:
 
 def minimal_risk_from(summary) -> int:
     (k,) = [k for k, s in enumerate(summary.steps) if s.transition is not None and s.transition.target == MINIMAL_RISK]
-    assert all(s.state_name == MINIMAL_RISK for s in summary.steps[k:])
+    assert all(s.state_name in MANOEUVRING for s in summary.steps[k:])   # the manoeuvre, then its end state
     return k
 
 
