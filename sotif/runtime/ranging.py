@@ -58,8 +58,19 @@ class RangedTrack:
     vy: float
     range_m: float    # ahead of the camera (m)
     lateral_m: float  # left of the camera axis (m)
-    sigma_x: float = 0.0   # standard deviation of x and y, the filter's (m)
-    sigma_y: float = 0.0
+    covariance: np.ndarray | None = None   # of (x, y, vx, vy), the filter's
+
+    @property
+    def sigma_x(self) -> float:
+        """Standard deviation of x, the filter's (m); 0 without a covariance."""
+        return self._sigma(0)
+
+    @property
+    def sigma_y(self) -> float:
+        return self._sigma(1)
+
+    def _sigma(self, index: int) -> float:
+        return 0.0 if self.covariance is None else math.sqrt(max(float(self.covariance[index, index]), 0.0))
 
     @property
     def speed(self) -> float:
@@ -158,5 +169,4 @@ class Ranger:
             vx, vy = vx * limit / speed, vy * limit / speed
         if speed < c.still_below_mps:
             vx = vy = 0.0
-        return RangedTrack(track, x, y, vx, vy, range_m, lateral_m,
-                           math.sqrt(max(kf.cov[0, 0], 0.0)), math.sqrt(max(kf.cov[1, 1], 0.0)))
+        return RangedTrack(track, x, y, vx, vy, range_m, lateral_m, kf.cov.copy())

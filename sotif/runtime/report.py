@@ -24,6 +24,7 @@ from matplotlib.figure import Figure
 from sotif.outputs import document as doc, jsonable, prepare_out_dir
 from sotif.perception.render import VideoWriter
 from sotif.quantify.scores import DEFAULT_SCORE
+from sotif.runtime.verdict import run_outcome, verdict
 from sotif.runtime.video import annotated_frames
 from sotif.runtime.warning import warning_accuracy
 from sotif.scenario.base import ReportTable, Scenario
@@ -32,7 +33,8 @@ from sotif.scenario.record import RunRecord, to_json
 from sotif.scenario.registry import build_scenario
 from sotif.scenario.summary import posture_of, track_on
 
-STATE_COLOURS = {"nominal": "#2ca02c", "degraded": "#ff7f0e", "minimal_risk": "#d62728"}
+STATE_COLOURS = {"nominal": "#2ca02c", "degraded": "#ff7f0e", "minimal_risk": "#d62728",
+                 "minimal_risk_condition": "#7f0000"}
 STAGES = ("render", "perception", "tracking", "planning", "plant")
 STRIP_FRAMES = 6   # annotated frames shown in the report per run
 
@@ -48,7 +50,7 @@ def run_summary(run: RunRecord) -> dict:
     scenario = scenario_of(run)
     has_truth = any(s.truth is not None for s in run.steps)
     if scenario is not None and has_truth:
-        summary: dict[str, Any] = scenario.summarise(run)
+        summary: dict[str, Any] = {**run_outcome(run, scenario), **scenario.summarise(run)}
     else:
         summary = {"steps": len(run), "fallback_steps": run.fallback_steps}
     events = [e for s in run.steps for e in s.events]
@@ -64,6 +66,7 @@ def run_summary(run: RunRecord) -> dict:
     accuracy = warning_accuracy(run)
     if accuracy is not None:
         summary["warning_accuracy"] = accuracy
+    summary["verdict"] = verdict(summary)
     return summary
 
 
@@ -223,7 +226,9 @@ def write_outputs(runs: Mapping[str, RunRecord], out: Path, *, title: str, cases
 def _html(title: str, summary: dict, figures, strips, runs: Mapping[str, RunRecord], case_figures,
           tables: Sequence[ReportTable] = ()) -> str:
     run_rows = [[name] + [s.get(k) for k in SUMMARY_KEYS] for name, s in summary["runs"].items()]
-    blocks = [doc.Heading(title, 1), doc.Heading("Summary"), _table(run_rows, ["run"] + list(SUMMARY_KEYS))]
+    blocks = [doc.Heading(title, 1), doc.Heading("Verdicts"),
+              *(doc.Paragraph(f"{name}: {s['verdict']}") for name, s in summary["runs"].items()),
+              doc.Heading("Summary"), _table(run_rows, ["run"] + list(SUMMARY_KEYS))]
     warnings = [[name] + [s["warning_accuracy"][k] for k in WARNING_KEYS] + [", ".join(s["warning_accuracy"]
                                                                                     ["confused_postures"]) or "none"]
                 for name, s in summary["runs"].items() if "warning_accuracy" in s]
