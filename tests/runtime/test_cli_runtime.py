@@ -87,9 +87,10 @@ def test_report_renders_in_headless_chromium(person_model, tmp_path):
     dom = subprocess.run([browser, *flags, "--dump-dom", page], capture_output=True, text=True, timeout=120)
     assert "Risk and supervisor state" in dom.stdout and "State transitions" in dom.stdout
     shot = tmp_path / "page.png"
-    subprocess.run([browser, *flags, f"--screenshot={shot}", "--window-size=1200,2400", page],
+    subprocess.run([browser, *flags, f"--screenshot={shot}", "--window-size=1200,4000", page],
                    capture_output=True, timeout=120)
     pixels = cv2.imread(str(shot))
-    assert pixels is not None and pixels.shape[:2] == (2400, 1200)
-    # The embedded figures were decoded and drawn: a text-only page would be almost all white.
+    assert pixels is not None and pixels.shape[:2] == (4000, 1200)
+    # The embedded figures were decoded and drawn: a text-only page would be almost all white. The
+    # window is tall enough to reach past the verdict and summary tables into the figures.
     assert (pixels.min(axis=2) < 200).mean() > 0.05
