@@ -23,12 +23,24 @@ from __future__ import annotations
 
 import math
 import numbers
+from collections.abc import Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 
 from sotif.errors import InputError
 from sotif.planning.objects import parse_level
+from sotif.quantify.types import PESOTIF_CLASSES
 
 VULNERABLE_CLASSES = ("person", "rider", "bike", "motor")
+
+# Half length (along its heading) and half width of each class's body, m: what d_req is measured
+# from. A person is the scenario's worker disc (radius 0.3 m); the others are typical footprints.
+BODY_HALF_SIZE: Mapping[str, tuple[float, float]] = MappingProxyType({
+    "person": (0.3, 0.3), "rider": (0.9, 0.4), "bike": (0.9, 0.4), "motor": (1.1, 0.45),
+    "car": (2.3, 0.9), "bus": (6.0, 1.3), "truck": (5.0, 1.25), "train": (10.0, 1.5),
+    "traffic_sign": (0.2, 0.2), "traffic_light": (0.2, 0.2), "traffic_cone": (0.2, 0.2),
+})
+assert set(BODY_HALF_SIZE) == set(PESOTIF_CLASSES)
 
 
 @dataclass(frozen=True)

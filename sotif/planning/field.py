@@ -157,14 +157,14 @@ class Road:
 def potential_field(X, Y, objects: Sequence[PlanningObject], road: Road, uncertainty_aware: bool = True,
                     config: FieldConfig | None = None, t: float = 0.0) -> np.ndarray:
     """Eq 13, ``PF = PF_U + PF_R``, at ego positions ``(X, Y)`` (arrays broadcast), with each
-    object moved ``t`` seconds along its heading at its speed (the MPC's constant-velocity
+    object moved ``t`` seconds along its course at its speed (the MPC's constant-velocity
     prediction)."""
     config = config or FieldConfig()
     X, Y = np.broadcast_arrays(np.asarray(X, dtype=float), np.asarray(Y, dtype=float))
     total = np.zeros(X.shape)
     for obj in objects:
         length, width = field_size(obj.class_name, obj.level, uncertainty_aware, config)
-        ox, oy = predicted_position(obj.x, obj.y, obj.heading, obj.speed, t)
+        ox, oy = predicted_position(obj.x, obj.y, obj.motion_heading, obj.speed, t)
         root = object_field_root(X - ox, Y - oy, obj.heading, length, width, config.shape,
                                  math.sqrt(field_amplitude(width, config)))
         total += root ** 2

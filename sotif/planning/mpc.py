@@ -7,6 +7,18 @@ shooting): the only unknowns are the N_c inputs, held after N_c, and the states 
 controller's model, one Heun step per Δt (:class:`sotif.planning.vehicle.VehicleModel`; the
 simulated plant integrates with RK4). Bounds on u and Δu are linear in the unknowns.
 
+Alongside eq 20, PUADM's plan is held by soft inequality constraints ``h(z) ≥ 0`` (see
+:meth:`MPCProblem.constraint_slices`): per object and stage either the lateral clearance d_req
+(body to body, while the ego overlaps the object along the road: pass it on the left) or a stop
+point (the ego front, plus its braking distance, stays a gap behind the object), and per stage the
+corridor (the ego body between the road's right edge and the left edge, or the ego lane's left
+line when the adjacent lane is occupied). Each row is softened by its own slack ``s_j ≥ 0``,
+``h_j + s_j ≥ 0``, at the cost ``w·s_j²``; the optimal slack is ``max(0, -h_j)``, so the slacks
+are eliminated and each row enters the least-squares cost as the residual ``√w·min(h_j, 0)``: the
+same problem, always feasible, and in the form both solvers already take (docs/fidelity.md,
+Planning). A row switched off (the baseline, an object not overlapping at that stage) is the
+constant 1.
+
 - :class:`ReferenceSolver` hands the problem to IPOPT (exact Hessian) and solves it to convergence.
 - :class:`RealtimeSolver` takes one Gauss-Newton step per call (real-time iteration): the residual
   Jacobian, from CasADi's automatic differentiation through the rollout, turns the problem into a
@@ -41,9 +53,28 @@ from sotif.planning.field import (
 from sotif.planning.objects import PlanningObject
 from sotif.planning.vehicle import IPHI, IU, IX, IY, NU, NX, VehicleModel
 
-# Per-object parameter row: position, heading, speed, field size, √amplitude.
-OBJECT_ROW = ("x", "y", "heading", "speed", "length", "width", "sqrt_amplitude")
+# Per-object parameter row: position, heading (eq 7), speed, field size, √amplitude, course (the
+# direction of motion), then the constraint: lateral clearance from the object's centre to the ego
+# body's side (its half width + d_req), whether to pass it (1) or stop before it (1), the stop point
+# behind its centre, and then one overlap flag per stage.
+OBJECT_ROW = ("x", "y", "heading", "speed", "length", "width", "sqrt_amplitude", "course",
+              "clearance", "passing", "stopping", "stop_offset")
+_HEADER = ("y_ref", "u_ref", "right_edge", "left_edge", "corridor_right", "corridor_left")
 _INPUT_SCALE = np.array([1000.0, 0.01])  # N, rad per unit of the scaled unknowns
+_FREE = 1e3                               # a corridor bound that never binds, m
+_HEADING_EPS = 0.005                      # rad: |sin φ| ≈ √(sin²φ + ε²) keeps the corner smooth
+
+
+@dataclass(frozen=True)
+class ObjectConstraint:
+    """What PUADM holds about one object: pass it on the left at ``clearance`` m (from its centre
+    to the ego body's side) at the stages ``overlap`` marks, or stop ``stop_offset`` m behind its
+    centre (``stop``)."""
+
+    clearance: float
+    overlap: tuple[bool, ...] = ()
+    stop: bool = False
+    stop_offset: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -65,6 +96,13 @@ class MPCConfig:
     force_rate: float = 600.0         # |ΔF_xT| per step, N
     steer_rate: float = 0.012         # |Δδ_f| per step, rad
     max_objects: int = 8              # objects beyond this many (the farthest) are dropped
+    clearance_weight: float = 1e5     # w on each soft constraint's squared slack, 1/m²
+    stop_decel: float = 4.0           # the braking distance u²/2a of the stop constraint, m/s²
+    stop_gap: float = 1.0             # ego front to the object's body at the stop point, m
+    overlap_pad: float = 1.0          # added to each end of the overlap along the road, m
+    occupancy_horizon_s: float = 5.0  # an object in the adjacent lane this close in time occupies it, s
+    occupancy_margin_m: float = 5.0   # ... and this close along the road (beyond both bodies), m
+    release_margin_m: float = 0.3     # an object PUADM stops for is passed again only with this room, m
 
     def __post_init__(self) -> None:
         if not (isinstance(self.horizon, int) and self.horizon >= 1):
@@ -82,6 +120,13 @@ class MPCConfig:
                 raise InputError(f"MPC bound {name} must be > 0")
         if not (isinstance(self.max_objects, int) and self.max_objects >= 0):
             raise InputError(f"max_objects must be a non-negative integer, got {self.max_objects!r}")
+        # A zero weight or deceleration would switch the clearance and the stop off.
+        for name in ("clearance_weight", "stop_decel"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise InputError(f"MPC parameter {name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("stop_gap", "overlap_pad", "occupancy_horizon_s", "occupancy_margin_m", "release_margin_m"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise InputError(f"MPC parameter {name} must be >= 0, got {getattr(self, name)!r}")
 
 
 class _Evaluator:
@@ -147,24 +192,43 @@ class MPCProblem:
         self._cache: dict[int, _Functions] = {}
 
     # ----------------------------------------------------------------------------- parameters
+    @property
+    def row_size(self) -> int:
+        return len(OBJECT_ROW) + self.config.horizon
+
+    def nearest(self, objects: Sequence[PlanningObject], ego_x: float = 0.0,
+                ego_y: float = 0.0) -> tuple[list[PlanningObject], int]:
+        """The ``max_objects`` objects nearest the ego vehicle, nearest first, and how many were dropped."""
+        ordered = sorted(objects, key=lambda o: math.hypot(o.x - ego_x, o.y - ego_y))
+        return ordered[: self.config.max_objects], max(len(ordered) - self.config.max_objects, 0)
+
     def object_rows(self, objects: Sequence[PlanningObject], uncertainty_aware: bool,
-                    ego_x: float = 0.0, ego_y: float = 0.0) -> tuple[np.ndarray, int]:
-        """Eqs 8-11 for each object as parameter rows; keeps the ``max_objects`` nearest.
+                    ego_x: float = 0.0, ego_y: float = 0.0,
+                    constraints: Sequence[ObjectConstraint | None] | None = None) -> tuple[np.ndarray, int]:
+        """Eqs 8-11 for each of the :meth:`nearest` objects as parameter rows, with the constraint
+        on it (``constraints``, aligned with the nearest objects; ``None``: none).
 
         Returns the rows and how many objects were dropped.
         """
-        ordered = sorted(objects, key=lambda o: math.hypot(o.x - ego_x, o.y - ego_y))
-        kept = ordered[: self.config.max_objects]
-        rows = np.zeros((len(kept), len(OBJECT_ROW)))
+        kept, dropped = self.nearest(objects, ego_x, ego_y)
+        rows = np.zeros((len(kept), self.row_size))
         for i, obj in enumerate(kept):
             length, width = field_size(obj.class_name, obj.level, uncertainty_aware, self.field_config)
-            rows[i] = (obj.x, obj.y, obj.heading, obj.speed, length, width,
-                       math.sqrt(field_amplitude(width, self.field_config)))
-        return rows, len(ordered) - len(kept)
+            rows[i, :8] = (obj.x, obj.y, obj.heading, obj.speed, length, width,
+                           math.sqrt(field_amplitude(width, self.field_config)), obj.motion_heading)
+            held = None if constraints is None else constraints[i]
+            if held is not None:
+                rows[i, 8:12] = (held.clearance, float(not held.stop), float(held.stop), held.stop_offset)
+                if not held.stop:
+                    rows[i, 12:] = np.asarray(held.overlap, dtype=float)
+        return rows, dropped
 
-    def parameters(self, x0, u_prev, y_ref: float, u_ref: float, road: Road, rows: np.ndarray) -> np.ndarray:
+    def parameters(self, x0, u_prev, y_ref: float, u_ref: float, road: Road, rows: np.ndarray,
+                   corridor: tuple[float, float] | None = None) -> np.ndarray:
+        """The parameter vector; ``corridor`` bounds the ego body's Y (right, left), m (``None``: free)."""
+        corridor = (-_FREE, _FREE) if corridor is None else corridor
         return np.concatenate([np.asarray(x0, float), np.asarray(u_prev, float),
-                               [y_ref, u_ref, road.right_edge, road.left_edge], rows.ravel()])
+                               [y_ref, u_ref, road.right_edge, road.left_edge, *corridor], rows.ravel()])
 
     def bounds(self, u_prev) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Bounds on ``z`` and on ``D z`` (the rate rows of :attr:`constraint_matrix`)."""
@@ -183,11 +247,20 @@ class MPCProblem:
         """Where each cost term of eq 20 sits in the residual vector."""
         c = self.config
         sizes = [("tracking", 2 * c.horizon), ("field", n_objects * c.horizon), ("road", 2 * c.horizon),
-                 ("heading", c.horizon if c.q_heading > 0 else 0), ("input", self.nz), ("rate", self.nz)]
+                 ("heading", c.horizon if c.q_heading > 0 else 0), ("input", self.nz), ("rate", self.nz),
+                 ("clearance", (n_objects + 2) * c.horizon)]
         out, start = {}, 0
         for name, size in sizes:
             out[name] = slice(start, start + size)
             start += size
+        return out
+
+    def constraint_slices(self, n_objects: int) -> dict[str, slice]:
+        """Where each soft constraint sits in ``h``: per object its N_p stages, then the corridor
+        (left and right bound per stage)."""
+        n_p = self.config.horizon
+        out = {f"object{i}": slice(i * n_p, (i + 1) * n_p) for i in range(n_objects)}
+        out["corridor"] = slice(n_objects * n_p, (n_objects + 2) * n_p)
         return out
 
     # ------------------------------------------------------------------------------- symbolic
@@ -199,7 +272,7 @@ class MPCProblem:
     def _build(self, n_objects: int) -> _Functions:
         c = self.config
         z = ca.SX.sym("z", self.nz)
-        p = ca.SX.sym("p", NX + NU + 4 + n_objects * len(OBJECT_ROW))
+        p = ca.SX.sym("p", NX + NU + len(_HEADER) + n_objects * self.row_size)
         u = ca.reshape(z * ca.DM(self.scale), NU, c.control_horizon)
         stage_inputs = [u[:, min(k, c.control_horizon - 1)] for k in range(c.horizon)]
 
@@ -225,19 +298,53 @@ class MPCProblem:
             nlp=nlp,
         )
 
+    def _rows(self, p, n_objects: int) -> list:
+        start = NX + NU + len(_HEADER)
+        return [p[start + i * self.row_size: start + (i + 1) * self.row_size] for i in range(n_objects)]
+
+    def _constraints(self, states: list, p, n_objects: int):
+        """The soft constraints ``h ≥ 0`` (layout: :meth:`constraint_slices`), in metres.
+
+        Clearance: the lateral gap from the object's predicted centre to the ego body's right side,
+        in the ego's frame (as the summaries measure it), less the row's clearance. Stop: the gap
+        from the ego front plus its braking distance ``u²/2a`` to the stop point behind the object's
+        predicted centre. Corridor: the body's outermost corners within the bounds.
+        """
+        c = self.config
+        vehicle = self.model.params
+        half_l, half_w = vehicle.length / 2, vehicle.width / 2
+        header = NX + NU
+        corridor_right, corridor_left = p[header + 4], p[header + 5]
+        rows = self._rows(p, n_objects)
+        per_object: list[list] = [[] for _ in rows]
+        left, right = [], []
+        for k, x in enumerate(states[1:], start=1):
+            t = k * self.model.dt
+            cos_phi, sin_phi = ca.cos(x[IPHI]), ca.sin(x[IPHI])
+            for i, row in enumerate(rows):
+                ox, oy = predicted_position(row[0], row[1], row[7], row[3], t, m=ca)
+                lateral = (ox - x[IX]) * sin_phi + (x[IY] - oy) * cos_phi - half_w - row[8]
+                stop = ox - row[11] - x[IX] - half_l - x[IU] ** 2 / (2 * c.stop_decel)
+                gate = row[9] * row[11 + k]
+                per_object[i].append(gate * lateral + row[10] * stop + (1 - gate - row[10]))
+            extent = half_w * cos_phi + half_l * ca.sqrt(sin_phi ** 2 + _HEADING_EPS ** 2)
+            left.append(corridor_left - x[IY] - extent)
+            right.append(x[IY] - extent - corridor_right)
+        corridor = [v for pair in zip(left, right) for v in pair]
+        return ca.vertcat(*(v for rows_i in per_object for v in rows_i), *corridor)
+
     def _residuals(self, states: list, u, p, n_objects: int):
         """Eq 20's cost as one residual vector (layout: :meth:`residual_slices`)."""
         c, fc = self.config, self.field_config
         u_prev = p[NX:NX + NU]
         y_ref, u_ref, right_edge, left_edge = (p[NX + NU + i] for i in range(4))
-        rows = [p[NX + NU + 4 + i * len(OBJECT_ROW): NX + NU + 4 + (i + 1) * len(OBJECT_ROW)]
-                for i in range(n_objects)]
+        rows = self._rows(p, n_objects)
         tracking, fields, road, heading = [], [], [], []
         for k, x in enumerate(states[1:], start=1):
             t = k * self.model.dt
             tracking += [math.sqrt(c.q_lateral) * (x[IY] - y_ref), math.sqrt(c.q_speed) * (x[IU] - u_ref)]
             for row in rows:
-                ox, oy = predicted_position(row[0], row[1], row[2], row[3], t, m=ca)
+                ox, oy = predicted_position(row[0], row[1], row[7], row[3], t, m=ca)
                 fields.append(object_field_root(x[IX] - ox, x[IY] - oy, row[2], row[4], row[5], fc.shape,
                                                 row[6], m=ca))
             road += list(road_field_roots(x[IY], right_edge, left_edge, fc, m=ca))
@@ -247,7 +354,8 @@ class MPCProblem:
         weights_s = ca.DM(np.tile([math.sqrt(c.s_force), math.sqrt(c.s_steer)], c.control_horizon))
         u_flat = ca.vec(u)
         du = u_flat - ca.vertcat(u_prev, u_flat[:-NU])
-        return ca.vertcat(*tracking, *fields, *road, *heading, weights_r * u_flat, weights_s * du)
+        soft = math.sqrt(c.clearance_weight) * ca.fmin(self._constraints(states, p, n_objects), 0.0)
+        return ca.vertcat(*tracking, *fields, *road, *heading, weights_r * u_flat, weights_s * du, soft)
 
 
 # ------------------------------------------------------------------------------------ solvers

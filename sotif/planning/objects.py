@@ -30,9 +30,13 @@ def parse_level(level) -> int:
 class PlanningObject:
     """One object for the planner: class, position (m), heading (rad), speed (m/s), level.
 
-    Position and heading are in the road frame (X along the road, Y to the left); the object is
-    predicted to move at ``speed`` along ``heading`` over the horizon. ``level`` is eq 5's
-    uncertainty level (0 low, 1 medium, 2 high; names accepted).
+    Position and heading are in the road frame (X along the road, Y to the left). ``heading``
+    orients the object's field (eq 7); the object is predicted to move at ``speed`` along
+    ``course`` (rad, the direction of its velocity; ``None``: along ``heading``) over the horizon,
+    so that a person stepping into the lane is predicted to step in while the field stays along
+    the lane. ``level`` is eq 5's uncertainty level (0 low, 1 medium, 2 high; names accepted);
+    ``sigma_y`` (m) is the standard deviation of the lateral position, which widens d_req
+    (:func:`sotif.planning.clearance.required_clearance`).
     """
 
     class_name: str
@@ -42,18 +46,29 @@ class PlanningObject:
     speed: float = 0.0
     level: int = 0
     track_id: int | None = None
+    sigma_y: float = 0.0
+    course: float | None = None
 
     def __post_init__(self) -> None:
         if self.class_name not in PESOTIF_CLASSES:
             raise InputError(
                 f"unknown object class {self.class_name!r} (expected one of {', '.join(PESOTIF_CLASSES)})"
             )
-        for name in ("x", "y", "heading", "speed"):
+        for name in ("x", "y", "heading", "speed", "sigma_y", "course"):
             value = getattr(self, name)
+            if name == "course" and value is None:
+                continue
             if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
                 raise InputError(f"object {self.class_name}: {name} must be a finite number, got {value!r}")
             object.__setattr__(self, name, float(value))
         if self.speed < 0:
             raise InputError(f"object {self.class_name}: speed must be >= 0 (heading gives the direction), "
                              f"got {self.speed}")
+        if self.sigma_y < 0:
+            raise InputError(f"object {self.class_name}: lateral σ must be >= 0 m, got {self.sigma_y}")
         object.__setattr__(self, "level", parse_level(self.level))
+
+    @property
+    def motion_heading(self) -> float:
+        """The direction the object is predicted to move in (``course``, else ``heading``)."""
+        return self.heading if self.course is None else self.course

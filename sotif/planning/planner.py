@@ -1,7 +1,12 @@
 """The planners: MPC-YOLO (the baseline, field from the class) and PUADM (class and uncertainty level).
 
-Both are one :class:`Planner` on the same eq-20 problem; they differ only in how an object's field
-is sized (eqs 8-11 with or without the level). ``Planner.step`` is the loop's API: it never raises.
+Both are one :class:`Planner` on the same eq-20 problem. They differ in how an object's field is
+sized (eqs 8-11 with or without the level) and in what PUADM holds besides (docs/fidelity.md,
+Planning, "d_req in the MPC"): each object in or right of the ego lane is passed on the left with
+its d_req kept while the two overlap along the road, the ego body stays on the road and inside
+its lane while the adjacent lane is occupied, and an object that cannot be passed that way is
+stopped before, inside the lane. The baseline stays the paper's: its field alone.
+``Planner.step`` is the loop's API: it never raises.
 Whatever goes wrong (bad input at run time, solver failure, the time budget exceeded) yields the
 documented fallback, *brake in lane*, with the reason in the result:
 
@@ -20,14 +25,17 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.planning.field import Road
-from sotif.planning.mpc import MPCProblem, make_solver
+from sotif.planning.clearance import BODY_HALF_SIZE, ClearanceConfig, required_clearance
+from sotif.planning.field import Road, predicted_position
+from sotif.planning.mpc import MPCProblem, ObjectConstraint, make_solver
 from sotif.planning.objects import PlanningObject
-from sotif.planning.vehicle import IPHI, IX, IY, NU, NX, EgoState, VehicleModel
+from sotif.planning.vehicle import IPHI, IU, IX, IY, NU, NX, EgoState, VehicleModel
 
 PLANNERS = ("baseline", "puadm")
 STATUS_OK = "ok"
 STATUS_FALLBACK = "fallback"
+CLEARANCE_TOLERANCE_M = 0.01    # a plan within this of every d_req keeps it (the slack is ~0)
+HEADING_ALLOWANCE_M = 0.1       # room for the ego body's yaw when it passes at its corridor's edge
 
 
 @dataclass(frozen=True)
@@ -68,6 +76,9 @@ class PlanResult:
     constraint_activity: float = 0.0
     dropped_objects: int = 0
     solve_cpu_ms: float = 0.0          # the solver call, CPU time of this thread (no preemption)
+    clearance_ok: bool = True          # the plan keeps every evaded object's d_req (slack ≈ 0)
+    stopping: bool = False             # PUADM stops before an object whose d_req it cannot keep
+    required_clearance_m: float | None = None   # the largest d_req among the objects it evades
 
     @property
     def command(self) -> np.ndarray:
@@ -89,7 +100,8 @@ class Planner:
 
     def __init__(self, uncertainty_aware: bool, solver: str = "realtime", road: Road | None = None,
                  problem: MPCProblem | None = None, target_speed: float = 15.0, lane: int = 0,
-                 time_budget_s: float | None = 0.033, fallback: FallbackConfig | None = None):
+                 time_budget_s: float | None = 0.033, fallback: FallbackConfig | None = None,
+                 clearance: ClearanceConfig | None = None):
         self.uncertainty_aware = bool(uncertainty_aware)
         self.name = "puadm" if self.uncertainty_aware else "baseline"
         self.road = road or Road()
@@ -105,12 +117,15 @@ class Planner:
             raise InputError(f"time budget must be > 0 s, got {time_budget_s!r}")
         self.time_budget_s = time_budget_s
         self.fallback = fallback or FallbackConfig()
+        self.clearance = clearance or ClearanceConfig()
         self.reset()
 
     def reset(self, u_prev=(0.0, 0.0)) -> None:
         """Start over: no warm start, ``u_prev`` as the input applied before the first step."""
         self._u_prev = np.asarray(u_prev, dtype=float).copy()
         self._z: np.ndarray | None = None
+        self._plan_x: np.ndarray | None = None     # the last plan's predicted X, for the overlap
+        self._stopping_for: set = set()              # keys of the objects PUADM stops before
         self.solver.reset()
 
     def prepare(self, object_counts: Sequence[int] = (0, 1)) -> None:
@@ -134,10 +149,13 @@ class Planner:
             return self._fallback(None, f"invalid input: {exc}", start, 0.0)
         problem = self.problem
         try:
-            rows, dropped = problem.object_rows(objects, self.uncertainty_aware, x0[IX], x0[IY])
+            kept, _ = problem.nearest(objects, x0[IX], x0[IY])
+            held = self._hold(x0, kept, speed)
+            rows, dropped = problem.object_rows(objects, self.uncertainty_aware, x0[IX], x0[IY], held.constraints)
             self.solver.prepare(len(rows))  # compile outside the timed region (once per count)
             start = time.perf_counter()
-            p = problem.parameters(x0, self._u_prev, self.road.lane_centre(self.lane), speed, self.road, rows)
+            p = problem.parameters(x0, self._u_prev, self.road.lane_centre(self.lane), held.speed, self.road,
+                                   rows, held.corridor)
             guess = self._guess()
             solve_start, solve_cpu = time.perf_counter(), time.thread_time()
             out = self.solver.solve(len(rows), p, guess, self._u_prev)
@@ -160,6 +178,7 @@ class Planner:
         active = self._active_constraints(out.z)
         self._z = out.z
         self._u_prev = inputs[0].copy()
+        self._plan_x = states[:, IX].copy()
         terms = {name: float(residuals[sl] @ residuals[sl])
                  for name, sl in problem.residual_slices(len(rows)).items()}
         return PlanResult(
@@ -168,8 +187,104 @@ class Planner:
             step_ms=(time.perf_counter() - start) * 1e3, solver=self.solver.name, iterations=out.iterations,
             cost=float(residuals @ residuals), cost_terms=terms, active_constraints=active,
             constraint_activity=active / problem.constraint_matrix.shape[0], dropped_objects=dropped,
-            solve_cpu_ms=solve_cpu_ms,
+            solve_cpu_ms=solve_cpu_ms, clearance_ok=self._keeps_clearance(states, held.evaded),
+            stopping=held.stopping, required_clearance_m=held.required_clearance,
         )
+
+    # ------------------------------------------------------------------------------ d_req
+    def _hold(self, x0: np.ndarray, objects: Sequence[PlanningObject], speed: float) -> _Held:
+        """What PUADM holds this step about ``objects`` (the problem's nearest, in its order).
+
+        Objects in or right of the ego lane are *evaded*: passed on the left with d_req, or, when
+        the corridor leaves no room for that, stopped before (with a release margin once stopping,
+        so that the choice does not flicker). Objects in the adjacent lane occupy it (see
+        :meth:`_occupies`). The baseline holds nothing, but its d_req is reported all the same.
+        """
+        road, config = self.road, self.problem.config
+        vehicle = self.problem.model.params
+        half_l, half_w = vehicle.length / 2, vehicle.width / 2
+        ego_x, ego_u = float(x0[IX]), float(x0[IU])
+        lane_left = road.lane_line(self.lane + 1)
+        evaded = [(i, o) for i, o in enumerate(objects) if o.y < lane_left]
+        d_req = {i: required_clearance(o.class_name, o.level, o.sigma_y, self.clearance) for i, o in evaded}
+        largest = max(d_req.values()) if d_req else None
+        if not self.uncertainty_aware:
+            return _Held(None, None, speed, False, largest,
+                         [(o, d_req[i]) for i, o in evaded])
+        occupied = any(self._occupies(o, ego_x, ego_u) for o in objects if lane_left <= o.y <= road.left_edge)
+        corridor = (road.right_edge, lane_left if occupied else road.left_edge)
+        times = np.arange(1, config.horizon + 1) * self.problem.model.dt
+        plan_x = self._predicted_x(ego_x, ego_u, times)
+        constraints: list[ObjectConstraint | None] = [None] * len(objects)
+        stopping, reference = set(), speed
+        stop_reach = ego_u ** 2 / (2 * -config.force_min / vehicle.mass)
+        for i, obj in evaded:
+            half_len, half_wid = BODY_HALF_SIZE["person" if obj.level > 0 else obj.class_name]
+            clearance = half_wid + d_req[i]
+            key = (obj.track_id, obj.class_name) if obj.track_id is not None else None
+            room = corridor[1] - (self._widest_y(obj, ego_x, ego_u, half_len) + clearance + 2 * half_w
+                                  + HEADING_ALLOWANCE_M)
+            offset = half_len + config.stop_gap
+            gap = obj.x - offset - ego_x - half_l
+            latched = key in self._stopping_for
+            # A new stop only where the ego can still stop short of the object; too late, it passes
+            # as best it can (the plan then reports clearance_ok False).
+            if room < (config.release_margin_m if latched else 0.0) and (latched or gap >= stop_reach):
+                constraints[i] = ObjectConstraint(clearance, stop=True, stop_offset=offset)
+                stopping.add(key)
+                reference = min(reference, math.sqrt(2 * config.stop_decel * max(gap, 0.0)))
+            else:
+                ox, _ = predicted_position(obj.x, obj.y, obj.motion_heading, obj.speed, times)
+                overlap = np.abs(plan_x - ox) <= half_l + half_len + config.overlap_pad
+                constraints[i] = ObjectConstraint(clearance, tuple(bool(v) for v in overlap))
+        self._stopping_for = stopping - {None}
+        return _Held(constraints, corridor, reference, bool(stopping), largest, [(o, d_req[i]) for i, o in evaded])
+
+    def _predicted_x(self, ego_x: float, ego_u: float, times: np.ndarray) -> np.ndarray:
+        """The ego's X at each stage: the last plan shifted by a step, else at constant speed."""
+        if self._plan_x is None:
+            return ego_x + ego_u * times
+        shifted = np.append(self._plan_x[2:], 2 * self._plan_x[-1] - self._plan_x[-2])
+        return shifted + (ego_x - self._plan_x[1])
+
+    def _occupies(self, obj: PlanningObject, ego_x: float, ego_u: float) -> bool:
+        """Whether an object in the adjacent lane comes within reach of the ego vehicle (both at
+        constant velocity) within the occupancy horizon: then PUADM keeps to its own lane."""
+        config = self.problem.config
+        reach = self.problem.model.params.length / 2 + BODY_HALF_SIZE[obj.class_name][0] + config.occupancy_margin_m
+        gap0 = obj.x - ego_x
+        gap1 = gap0 + (obj.speed * math.cos(obj.motion_heading) - ego_u) * config.occupancy_horizon_s
+        return (gap0 > 0) != (gap1 > 0) or min(abs(gap0), abs(gap1)) <= reach
+
+    def _widest_y(self, obj: PlanningObject, ego_x: float, ego_u: float, half_len: float) -> float:
+        """The object's leftmost predicted Y while the ego (at its current speed) overlaps it along
+        the road, within the occupancy horizon (its current Y if the ego does not reach it)."""
+        config = self.problem.config
+        reach = self.problem.model.params.length / 2 + half_len
+        closing = ego_u - obj.speed * math.cos(obj.motion_heading)
+        if closing <= 0:
+            return obj.y
+        t_in, t_out = (np.clip((obj.x - ego_x + sign * reach) / closing, 0.0, config.occupancy_horizon_s)
+                       for sign in (-1, 1))
+        lateral = obj.speed * math.sin(obj.motion_heading)
+        return obj.y + max(lateral * t_in, lateral * t_out)
+
+    def _keeps_clearance(self, states: np.ndarray, evaded: Sequence[tuple[PlanningObject, float]]) -> bool:
+        """Whether the predicted plan keeps every evaded object's d_req while it overlaps it along
+        the road: the lateral gap between the bodies, in the ego's frame (as the summaries measure)."""
+        vehicle = self.problem.model.params
+        half_l, half_w = vehicle.length / 2, vehicle.width / 2
+        times = np.arange(states.shape[0]) * self.problem.model.dt
+        for obj, d_req in evaded:
+            half_len, half_wid = BODY_HALF_SIZE["person" if obj.level > 0 else obj.class_name]
+            ox, oy = predicted_position(obj.x, obj.y, obj.motion_heading, obj.speed, times)
+            c, s = np.cos(states[:, IPHI]), np.sin(states[:, IPHI])
+            dx, dy = ox - states[:, IX], oy - states[:, IY]
+            along, across = dx * c + dy * s, -dx * s + dy * c
+            overlapping = np.abs(along) <= half_l + half_len
+            if np.any(np.abs(across[overlapping]) - half_w - half_wid < d_req - CLEARANCE_TOLERANCE_M):
+                return False
+        return True
 
     # ------------------------------------------------------------------------------- helpers
     def _checked(self, ego_state, objects, target_speed):
@@ -213,6 +328,7 @@ class Planner:
         command = self._u_prev + np.clip(target - self._u_prev, -rate, rate)
         self._u_prev = command
         self._z = None
+        self._plan_x = None
         self.solver.reset()
         states = np.full((mpc.horizon + 1, NX), np.nan)
         if x0 is not None:
@@ -223,8 +339,22 @@ class Planner:
             F_xT=float(command[0]), delta_f=float(command[1]), status=STATUS_FALLBACK, fallback_reason=reason,
             predicted_states=states, predicted_inputs=np.tile(command, (mpc.horizon, 1)), solve_ms=solve_ms,
             step_ms=(time.perf_counter() - start) * 1e3, solver=self.solver.name, iterations=iterations,
-            cost=math.nan,
+            cost=math.nan, clearance_ok=False,
         )
+
+
+@dataclass(frozen=True)
+class _Held:
+    """One step's constraints (aligned with the problem's nearest objects; ``None`` for the
+    baseline), the corridor for the ego body's Y (right, left), the reference speed, whether PUADM
+    stops, the largest d_req, and each evaded object with its d_req."""
+
+    constraints: list | None
+    corridor: tuple[float, float] | None
+    speed: float
+    stopping: bool
+    required_clearance: float | None
+    evaded: list
 
 
 def make_planner(kind: str, solver: str = "realtime", **kwargs) -> Planner:
