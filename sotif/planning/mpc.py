@@ -59,7 +59,8 @@ from sotif.planning.vehicle import IPHI, IU, IX, IY, NU, NX, VehicleModel
 # behind its centre, and then one overlap flag per stage.
 OBJECT_ROW = ("x", "y", "heading", "speed", "length", "width", "sqrt_amplitude", "course",
               "clearance", "passing", "stopping", "stop_offset")
-_HEADER = ("y_ref", "u_ref", "right_edge", "left_edge", "corridor_right", "corridor_left")
+# After x0 and u_prev: these, then the reference speed at each stage, then the object rows.
+_HEADER = ("y_ref", "right_edge", "left_edge", "corridor_right", "corridor_left")
 _INPUT_SCALE = np.array([1000.0, 0.01])  # N, rad per unit of the scaled unknowns
 _FREE = 1e3                               # a corridor bound that never binds, m
 _HEADING_EPS = 0.005                      # rad: |sin φ| ≈ √(sin²φ + ε²) keeps the corner smooth
@@ -97,7 +98,7 @@ class MPCConfig:
     steer_rate: float = 0.012         # |Δδ_f| per step, rad
     max_objects: int = 8              # objects beyond this many (the farthest) are dropped
     clearance_weight: float = 1e5     # w on each soft constraint's squared slack, 1/m²
-    stop_decel: float = 4.0           # the braking distance u²/2a of the stop constraint, m/s²
+    stop_decel: float = 4.0           # the reference speed's deceleration to a stop point, m/s²
     stop_gap: float = 1.0             # ego front to the object's body at the stop point, m
     overlap_pad: float = 1.0          # added to each end of the overlap along the road, m
     occupancy_horizon_s: float = 5.0  # an object in the adjacent lane this close in time occupies it, s
@@ -223,12 +224,14 @@ class MPCProblem:
                     rows[i, 12:] = np.asarray(held.overlap, dtype=float)
         return rows, dropped
 
-    def parameters(self, x0, u_prev, y_ref: float, u_ref: float, road: Road, rows: np.ndarray,
+    def parameters(self, x0, u_prev, y_ref: float, u_ref, road: Road, rows: np.ndarray,
                    corridor: tuple[float, float] | None = None) -> np.ndarray:
-        """The parameter vector; ``corridor`` bounds the ego body's Y (right, left), m (``None``: free)."""
+        """The parameter vector. ``u_ref`` is the reference speed, one for the horizon or one per
+        stage (m/s); ``corridor`` bounds the ego body's Y (right, left), m (``None``: free)."""
         corridor = (-_FREE, _FREE) if corridor is None else corridor
+        speeds = np.broadcast_to(np.asarray(u_ref, float), (self.config.horizon,))
         return np.concatenate([np.asarray(x0, float), np.asarray(u_prev, float),
-                               [y_ref, u_ref, road.right_edge, road.left_edge, *corridor], rows.ravel()])
+                               [y_ref, road.right_edge, road.left_edge, *corridor], speeds, rows.ravel()])
 
     def bounds(self, u_prev) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Bounds on ``z`` and on ``D z`` (the rate rows of :attr:`constraint_matrix`)."""
@@ -272,7 +275,7 @@ class MPCProblem:
     def _build(self, n_objects: int) -> _Functions:
         c = self.config
         z = ca.SX.sym("z", self.nz)
-        p = ca.SX.sym("p", NX + NU + len(_HEADER) + n_objects * self.row_size)
+        p = ca.SX.sym("p", NX + NU + len(_HEADER) + c.horizon + n_objects * self.row_size)
         u = ca.reshape(z * ca.DM(self.scale), NU, c.control_horizon)
         stage_inputs = [u[:, min(k, c.control_horizon - 1)] for k in range(c.horizon)]
 
@@ -299,22 +302,23 @@ class MPCProblem:
         )
 
     def _rows(self, p, n_objects: int) -> list:
-        start = NX + NU + len(_HEADER)
+        start = NX + NU + len(_HEADER) + self.config.horizon
         return [p[start + i * self.row_size: start + (i + 1) * self.row_size] for i in range(n_objects)]
 
     def _constraints(self, states: list, p, n_objects: int):
         """The soft constraints ``h ≥ 0`` (layout: :meth:`constraint_slices`), in metres.
 
         Clearance: the lateral gap from the object's predicted centre to the ego body's right side,
-        in the ego's frame (as the summaries measure it), less the row's clearance. Stop: the gap
-        from the ego front plus its braking distance ``u²/2a`` to the stop point behind the object's
-        predicted centre. Corridor: the body's outermost corners within the bounds.
+        in the ego's frame (as the summaries measure it), less the row's clearance. Stop (at the
+        last stage): the gap from the ego front plus its braking distance ``u²/2a_max`` to the stop
+        point behind the object's predicted centre. Corridor: the body's outermost corners within
+        the bounds.
         """
         c = self.config
         vehicle = self.model.params
         half_l, half_w = vehicle.length / 2, vehicle.width / 2
-        header = NX + NU
-        corridor_right, corridor_left = p[header + 4], p[header + 5]
+        max_decel = -c.force_min / vehicle.mass
+        corridor_right, corridor_left = p[NX + NU + 3], p[NX + NU + 4]
         rows = self._rows(p, n_objects)
         per_object: list[list] = [[] for _ in rows]
         left, right = [], []
@@ -324,8 +328,13 @@ class MPCProblem:
             for i, row in enumerate(rows):
                 ox, oy = predicted_position(row[0], row[1], row[7], row[3], t, m=ca)
                 lateral = (ox - x[IX]) * sin_phi + (x[IY] - oy) * cos_phi - half_w - row[8]
-                stop = ox - row[11] - x[IX] - half_l - x[IU] ** 2 / (2 * c.stop_decel)
                 gate = row[9] * row[11 + k]
+                if k < c.horizon:
+                    per_object[i].append(gate * lateral + (1 - gate))
+                    continue
+                # At the horizon's end: room to stop (braking at the most the vehicle can) before
+                # the stop point, which holds the earlier stages too while the ego drives forward.
+                stop = ox - row[11] - x[IX] - half_l - x[IU] ** 2 / (2 * max_decel)
                 per_object[i].append(gate * lateral + row[10] * stop + (1 - gate - row[10]))
             extent = half_w * cos_phi + half_l * ca.sqrt(sin_phi ** 2 + _HEADING_EPS ** 2)
             left.append(corridor_left - x[IY] - extent)
@@ -337,12 +346,13 @@ class MPCProblem:
         """Eq 20's cost as one residual vector (layout: :meth:`residual_slices`)."""
         c, fc = self.config, self.field_config
         u_prev = p[NX:NX + NU]
-        y_ref, u_ref, right_edge, left_edge = (p[NX + NU + i] for i in range(4))
+        y_ref, right_edge, left_edge = (p[NX + NU + i] for i in range(3))
+        u_ref = p[NX + NU + len(_HEADER): NX + NU + len(_HEADER) + c.horizon]
         rows = self._rows(p, n_objects)
         tracking, fields, road, heading = [], [], [], []
         for k, x in enumerate(states[1:], start=1):
             t = k * self.model.dt
-            tracking += [math.sqrt(c.q_lateral) * (x[IY] - y_ref), math.sqrt(c.q_speed) * (x[IU] - u_ref)]
+            tracking += [math.sqrt(c.q_lateral) * (x[IY] - y_ref), math.sqrt(c.q_speed) * (x[IU] - u_ref[k - 1])]
             for row in rows:
                 ox, oy = predicted_position(row[0], row[1], row[7], row[3], t, m=ca)
                 fields.append(object_field_root(x[IX] - ox, x[IY] - oy, row[2], row[4], row[5], fc.shape,

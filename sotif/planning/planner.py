@@ -216,7 +216,7 @@ class Planner:
         times = np.arange(1, config.horizon + 1) * self.problem.model.dt
         plan_x = self._predicted_x(ego_x, ego_u, times)
         constraints: list[ObjectConstraint | None] = [None] * len(objects)
-        stopping, reference = set(), speed
+        stopping, reference = set(), np.full(config.horizon, speed)
         stop_reach = ego_u ** 2 / (2 * -config.force_min / vehicle.mass)
         for i, obj in evaded:
             half_len, half_wid = BODY_HALF_SIZE["person" if obj.level > 0 else obj.class_name]
@@ -232,7 +232,9 @@ class Planner:
             if room < (config.release_margin_m if latched else 0.0) and (latched or gap >= stop_reach):
                 constraints[i] = ObjectConstraint(clearance, stop=True, stop_offset=offset)
                 stopping.add(key)
-                reference = min(reference, math.sqrt(2 * config.stop_decel * max(gap, 0.0)))
+                # The speed of a stop at stop_decel that ends at the stop point (it moves with the object).
+                arrival = math.sqrt(2 * config.stop_decel * max(gap, 0.0))
+                reference = np.minimum(reference, np.maximum(arrival - config.stop_decel * times, 0.0))
             else:
                 ox, _ = predicted_position(obj.x, obj.y, obj.motion_heading, obj.speed, times)
                 overlap = np.abs(plan_x - ox) <= half_l + half_len + config.overlap_pad
@@ -346,12 +348,12 @@ class Planner:
 @dataclass(frozen=True)
 class _Held:
     """One step's constraints (aligned with the problem's nearest objects; ``None`` for the
-    baseline), the corridor for the ego body's Y (right, left), the reference speed, whether PUADM
-    stops, the largest d_req, and each evaded object with its d_req."""
+    baseline), the corridor for the ego body's Y (right, left), the reference speed (per stage or
+    one), whether PUADM stops, the largest d_req, and each evaded object with its d_req."""
 
     constraints: list | None
     corridor: tuple[float, float] | None
-    speed: float
+    speed: float | np.ndarray
     stopping: bool
     required_clearance: float | None
     evaded: list
