@@ -20,10 +20,11 @@ Planning). A row switched off (the baseline, an object not overlapping at that s
 constant 1.
 
 - :class:`ReferenceSolver` hands the problem to IPOPT (exact Hessian) and solves it to convergence.
-- :class:`RealtimeSolver` takes one Gauss-Newton step per call (real-time iteration): the residual
-  Jacobian, from CasADi's automatic differentiation through the rollout, turns the problem into a
-  convex QP in the input correction, solved by OSQP. Since every term is a squared residual the
-  Gauss-Newton Hessian ``JᵀJ`` is positive definite and the QP is exact up to the linearisation.
+- :class:`RealtimeSolver` takes a Gauss-Newton step per call (real-time iteration; a few where the
+  plan changes fast): the residual Jacobian, from CasADi's automatic differentiation through the
+  rollout, turns the problem into a convex QP in the input correction, solved by DAQP. Since every
+  term is a squared residual the Gauss-Newton Hessian ``JᵀJ`` is positive definite and the QP is
+  exact up to the linearisation.
 
 Unknowns are scaled (kN, centiradians) so that both solvers see a well-conditioned problem.
 """
@@ -37,8 +38,6 @@ from typing import Protocol
 
 import casadi as ca
 import numpy as np
-import osqp
-from scipy import sparse
 
 from sotif.errors import InputError
 from sotif.planning.field import (
@@ -98,6 +97,7 @@ class MPCConfig:
     steer_rate: float = 0.012         # |Δδ_f| per step, rad
     max_objects: int = 8              # objects beyond this many (the farthest) are dropped
     clearance_weight: float = 1e5     # w on each soft constraint's squared slack, 1/m²
+    clearance_smoothing: float = 0.02 # τ, the width over which the slack's max(·, 0) is smoothed, m
     stop_decel: float = 4.0           # the reference speed's deceleration to a stop point, m/s²
     stop_gap: float = 1.0             # ego front to the object's body at the stop point, m
     overlap_pad: float = 1.0          # added to each end of the overlap along the road, m
@@ -122,12 +122,19 @@ class MPCConfig:
         if not (isinstance(self.max_objects, int) and self.max_objects >= 0):
             raise InputError(f"max_objects must be a non-negative integer, got {self.max_objects!r}")
         # A zero weight or deceleration would switch the clearance and the stop off.
-        for name in ("clearance_weight", "stop_decel"):
+        for name in ("clearance_weight", "clearance_smoothing", "stop_decel"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise InputError(f"MPC parameter {name} must be > 0, got {getattr(self, name)!r}")
         for name in ("stop_gap", "overlap_pad", "occupancy_horizon_s", "occupancy_margin_m", "release_margin_m"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise InputError(f"MPC parameter {name} must be >= 0, got {getattr(self, name)!r}")
+
+
+def softplus(x, width: float):
+    """``width·ln(1 + e^(x/width))``: max(x, 0) smoothed over ``width`` (at most width·ln 2 above
+    it, at x = 0), written so that it cannot overflow. Works on CasADi symbols."""
+    scaled = x / width
+    return width * (ca.fmax(scaled, 0) + ca.log1p(ca.exp(-ca.fabs(scaled))))
 
 
 class _Evaluator:
@@ -151,9 +158,13 @@ class _Evaluator:
 
     def __call__(self, *args) -> tuple[np.ndarray, ...]:
         for buf, value in zip(self._args, args):
-            buf[:] = value
+            buf[:] = np.ravel(value, order="F")
         self._eval()
         return tuple(res.reshape(shape, order="F").copy() for res, shape in zip(self._results, self._shapes))
+
+    def stats(self) -> dict:
+        """The last evaluation's statistics (a solver's return status)."""
+        return self._buffer.stats()
 
 
 @dataclass
@@ -364,7 +375,8 @@ class MPCProblem:
         weights_s = ca.DM(np.tile([math.sqrt(c.s_force), math.sqrt(c.s_steer)], c.control_horizon))
         u_flat = ca.vec(u)
         du = u_flat - ca.vertcat(u_prev, u_flat[:-NU])
-        soft = math.sqrt(c.clearance_weight) * ca.fmin(self._constraints(states, p, n_objects), 0.0)
+        slack = softplus(-self._constraints(states, p, n_objects), c.clearance_smoothing)
+        soft = -math.sqrt(c.clearance_weight) * slack
         return ca.vertcat(*tracking, *fields, *road, *heading, weights_r * u_flat, weights_s * du, soft)
 
 
@@ -392,56 +404,60 @@ class MPCSolver(Protocol):
 
 
 class RealtimeSolver:
-    """One Gauss-Newton step of eq 20 per call, as a QP in the input correction, with OSQP."""
+    """Gauss-Newton steps of eq 20, each a dense QP in the input correction solved by DAQP (a dual
+    active-set solver, through CasADi): one per call (real-time iteration), and up to
+    ``max_steps`` while a step moves an input by more than ``relinearise_above`` (scaled units:
+    1 kN, 0.01 rad). A large step means the shifted guess was far from this step's optimum (a
+    manoeuvre starting or ending, an object or a constraint coming in or going), where one
+    linearisation lags the converged solution by more than the 5 cm the two solvers may differ.
+
+    An active-set solver because the clearance rows make the Gauss-Newton Hessian ill-conditioned
+    (their weight against the input costs): an ADMM solver (OSQP) then needs thousands of
+    iterations, an active-set one the same few pivots as without them.
+    """
 
     name = "realtime"
 
-    def __init__(self, problem: MPCProblem, eps: float = 1e-6, max_iter: int = 4000):
+    def __init__(self, problem: MPCProblem, relinearise_above: float = 0.1, max_steps: int = 4):
         self.problem = problem
+        self.relinearise_above = relinearise_above
+        self.max_steps = max_steps
         nz = problem.nz
-        upper = sparse.triu(np.ones((nz, nz)), format="csc")
-        # Px must list the upper triangle in CSC order; these indices read it off a dense matrix.
-        coo = upper.tocoo()
-        order = np.lexsort((coo.row, coo.col))
-        self._p_rows, self._p_cols = coo.row[order], coo.col[order]
-        self._a = sparse.csc_matrix(problem.constraint_matrix)
-        self._settings = dict(eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=False, verbose=False,
-                              warm_starting=True)
-        self._qp: osqp.OSQP | None = None
-        self._upper_pattern = upper
+        self._rate = problem.constraint_matrix[nz:]
+        qp = ca.conic("mpc_qp", "daqp", {"h": ca.Sparsity.dense(nz, nz), "a": ca.Sparsity.dense(nz, nz)},
+                      {"error_on_fail": False})
+        self._qp = _Evaluator(qp)
 
     def reset(self) -> None:
-        self._qp = None
+        """Nothing to forget: each QP starts from the guess it is given."""
 
     def prepare(self, n_objects: int) -> None:
         self.problem.functions(n_objects)
 
     def solve(self, n_objects: int, p: np.ndarray, z_guess: np.ndarray, u_prev) -> SolverOutput:
+        out = self._gauss_newton_step(n_objects, p, z_guess, u_prev)
+        steps = 1
+        while out.ok and steps < self.max_steps and np.max(np.abs(out.z - z_guess)) > self.relinearise_above:
+            z_guess = out.z
+            out = self._gauss_newton_step(n_objects, p, z_guess, u_prev)
+            steps += 1
+        return SolverOutput(out.z, out.ok, out.message, steps)
+
+    def _gauss_newton_step(self, n_objects: int, p: np.ndarray, z_guess: np.ndarray, u_prev) -> SolverOutput:
         problem = self.problem
         r, jac = problem.functions(n_objects).residuals_jacobian(z_guess, p)
         r = r.ravel()
         if not (np.isfinite(r).all() and np.isfinite(jac).all()):
             return SolverOutput(z_guess, False, "non-finite residuals or derivatives", 0)
-        hessian = 2.0 * jac.T @ jac
-        gradient = 2.0 * jac.T @ r
         lz, uz, lr, ur = problem.bounds(u_prev)
-        a = problem.constraint_matrix
-        base = a @ z_guess
-        lower = np.concatenate([lz, lr]) - base
-        upper = np.concatenate([uz, ur]) - base
-        px = hessian[self._p_rows, self._p_cols]
-        if self._qp is None:
-            self._qp = osqp.OSQP()
-            self._qp.setup(sparse.csc_matrix((px, self._upper_pattern.indices, self._upper_pattern.indptr),
-                                             shape=self._upper_pattern.shape),
-                           gradient, self._a, lower, upper, **self._settings)
-        else:
-            self._qp.update(Px=px, q=gradient, l=lower, u=upper)
-        res = self._qp.solve(raise_error=False)
-        if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED:
-            self._qp = None  # a failed solve leaves a warm start worth nothing
-            return SolverOutput(z_guess, False, f"QP {res.info.status}", int(res.info.iter))
-        return SolverOutput(z_guess + np.asarray(res.x), True, "ok", int(res.info.iter))
+        base = self._rate @ z_guess
+        # Inputs: h, g, a, lba, uba, lbx, ubx (dense, column-major); the rest stay zero.
+        (step, *_) = self._qp(2.0 * jac.T @ jac, 2.0 * jac.T @ r, self._rate, lr - base, ur - base,
+                             lz - z_guess, uz - z_guess)
+        stats = self._qp.stats()
+        if not stats.get("success", False):
+            return SolverOutput(z_guess, False, f"QP {stats.get('return_status', 'failed')}", 1)
+        return SolverOutput(z_guess + step.ravel(), True, "ok", 1)
 
 
 class ReferenceSolver:

@@ -1,0 +1,162 @@
+"""PUADM's d_req in the MPC (issue #11 item 2): pass with the clearance, keep to the lane when the
+adjacent lane is occupied, or stop before the object; the baseline keeps the paper's behaviour.
+
+The scenarios are built here from PlanningObjects (a worker 30 m ahead, walking along the road at
+1 m/s, and optionally stepping towards the lane centre), so that the planner is tested on what it
+is given rather than on a scenario's script."""
+
+import math
+
+import numpy as np
+import pytest
+
+from sotif.errors import InputError
+from sotif.planning.clearance import required_clearance
+from sotif.planning.mpc import MPCConfig, MPCProblem
+from sotif.planning.objects import PlanningObject
+from sotif.planning.planner import make_planner
+from sotif.planning.vehicle import IPHI, IU, IX, IY, VehicleModel, VehicleParams, VehiclePlant
+
+DT = 0.033
+STEPS = 152                 # 5 s
+BODY = VehicleParams()
+HALF_L, HALF_W = BODY.length / 2, BODY.width / 2
+WORKER_RADIUS = 0.3
+LANE_LINE = 1.75            # the ego lane's left line (Road(): 3.5 m lanes)
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return MPCProblem(VehicleModel(dt=DT))
+
+
+def worker(t, y0=1.0, lateral_speed=0.0, stop_y=0.0, speed=1.0, level=2):
+    """A worker ``y0`` m right of the lane centre, walking along the road at ``speed`` and
+    stepping towards the lane centre at ``lateral_speed`` until ``stop_y`` m right of it. Its
+    field stays along the lane (heading 0); it is predicted along its course."""
+    step_time = (y0 - stop_y) / lateral_speed if lateral_speed > 0 else 0.0
+    stepping = t < step_time
+    y = -y0 + lateral_speed * min(t, step_time)
+    vy = lateral_speed if stepping else 0.0
+    return PlanningObject("person", 30.0 + speed * t, y, 0.0, math.hypot(speed, vy), level, track_id=1,
+                          course=math.atan2(vy, speed))
+
+
+def oncoming_car(t):
+    return PlanningObject("car", 120.0 - 15.0 * t, 3.5, math.pi, 15.0, 0, track_id=2)
+
+
+def drive(kind, source, problem, solver="realtime"):
+    """Closed loop: the planner against the plant; each step's (t, state, result)."""
+    planner = make_planner(kind, solver, problem=problem, time_budget_s=None)
+    plant = VehiclePlant(dt=DT)
+    x = np.array([15.0, 0, 0, 0, 0, 0])
+    trace = []
+    for k in range(STEPS):
+        t = k * DT
+        objects = [o for o in source(t) if o.x + WORKER_RADIUS >= x[IX] - HALF_L]   # until behind
+        result = planner.step(x, objects)
+        trace.append((t, x.copy(), result))
+        x = plant.step(x, result.command)
+    return trace
+
+
+def outcome(trace, source):
+    """Body-to-body lateral clearance to the worker while overlapping along the road (as the
+    summaries measure it), the gap ahead at standstill, and the body's leftmost Y."""
+    gaps, stopped_gap, leftmost = [], None, -math.inf
+    for t, x, _ in trace:
+        w = source(t)[0]
+        c, s = math.cos(x[IPHI]), math.sin(x[IPHI])
+        dx, dy = w.x - x[IX], w.y - x[IY]
+        along, across = dx * c + dy * s, -dx * s + dy * c
+        if abs(along) <= HALF_L + WORKER_RADIUS:
+            gaps.append(abs(across) - HALF_W - WORKER_RADIUS)
+        if x[IU] < 0.1 and along > 0:
+            stopped_gap = along - HALF_L - WORKER_RADIUS
+        leftmost = max(leftmost, x[IY] + HALF_W * c + HALF_L * abs(s))
+    return (min(gaps) if gaps else None), stopped_gap, leftmost
+
+
+@pytest.mark.parametrize("level", [0, 2])
+def test_worker_stepping_in_puadm_passes_with_d_req_the_baseline_hits(problem, level):
+    """From 1 m right of the lane centre to the centre at 0.5 m/s, ego 15 m/s, adjacent lane free."""
+    def source(t):
+        return [worker(t, lateral_speed=0.5, level=level)]
+    d_req = required_clearance("person", level)
+    gap, stopped, _ = outcome(drive("puadm", source, problem), source)
+    assert (gap is not None and gap >= d_req - 0.01) or (gap is None and stopped is not None and stopped >= 0)
+    assert gap is None or gap >= d_req - 0.01            # never passes closer than d_req
+    base_gap, _, _ = outcome(drive("baseline", source, problem), source)
+    assert base_gap < 0                                  # the paper's MPC-YOLO hits the worker
+
+
+@pytest.mark.parametrize("level", [0, 2])
+def test_worker_close_to_the_path_puadm_passes_with_d_req(problem, level):
+    """y0 0.4, no lateral motion, free adjacent lane (issue #11: case 4 used to collide here)."""
+    def source(t):
+        return [worker(t, y0=0.4, level=level)]
+    d_req = required_clearance("person", level)
+    trace = drive("puadm", source, problem)
+    gap, _, _ = outcome(trace, source)
+    assert gap >= d_req - 0.01
+    assert all(r.ok and r.clearance_ok and not r.stopping for *_, r in trace)
+    assert trace[0][2].required_clearance_m == pytest.approx(d_req)
+    # The baseline holds no d_req (the paper's MPC-YOLO), but its plans report that they break it.
+    base = drive("baseline", source, problem)
+    base_gap, _, _ = outcome(base, source)
+    assert base_gap < d_req and not all(r.clearance_ok for *_, r in base)
+    assert all(r.cost_terms["clearance"] < 1e-20 for *_, r in base)
+
+
+@pytest.mark.parametrize("walking", [0.0, 1.0])
+def test_oncoming_car_puadm_keeps_its_lane_and_stops_before_the_worker(problem, walking):
+    """An uncertain worker at Table II's 1 m needs 1.5 m: with a car coming in the adjacent lane
+    there is no room in the ego lane, so PUADM stops behind the worker (or follows a walking one)."""
+    def source(t):
+        return [worker(t, speed=walking, level=2), oncoming_car(t)]
+    trace = drive("puadm", source, problem)
+    gap, stopped, leftmost = outcome(trace, source)
+    assert leftmost <= LANE_LINE + 0.01                  # never enters the occupied lane
+    assert gap is None                                   # never draws alongside the worker
+    assert all(r.stopping for *_, r in trace[1:] if r.ok)
+    final = trace[-1][1]
+    ahead = source(trace[-1][0])[0].x - final[IX] - HALF_L - WORKER_RADIUS
+    assert ahead >= 0.0
+    if walking == 0.0:
+        assert stopped is not None and stopped >= 0.0 and final[IU] < 0.1
+    else:
+        assert final[IU] == pytest.approx(walking, abs=0.2)   # follows behind
+
+
+def test_free_adjacent_lane_again_lets_puadm_pass_the_same_worker(problem):
+    """The stop is for want of room: without the oncoming car PUADM passes with 1.5 m."""
+    def source(t):
+        return [worker(t, speed=0.0, level=2)]
+    trace = drive("puadm", source, problem)
+    gap, _, _ = outcome(trace, source)
+    assert gap >= 1.5 - 0.01 and not any(r.stopping for *_, r in trace)
+
+
+def test_realtime_solver_within_5cm_of_the_reference_on_the_step_in_case(problem):
+    def source(t):
+        return [worker(t, lateral_speed=0.5, level=2)]
+    for kind in ("baseline", "puadm"):
+        rt = np.array([x[IY] for _, x, _ in drive(kind, source, problem, "realtime")])
+        ref_trace = drive(kind, source, problem, "reference")
+        assert all(r.ok for *_, r in ref_trace)
+        ref = np.array([x[IY] for _, x, _ in ref_trace])
+        assert np.abs(rt - ref).max() < 0.05
+
+
+@pytest.mark.parametrize("kwargs", [dict(clearance_weight=0.0), dict(stop_decel=0.0), dict(stop_gap=-1.0),
+                                    dict(occupancy_horizon_s=math.nan)])
+def test_settings_that_would_switch_the_clearance_off_are_input_errors(kwargs):
+    with pytest.raises(InputError):
+        MPCConfig(**kwargs)
+
+
+@pytest.mark.parametrize("kwargs", [dict(sigma_y=-0.1), dict(sigma_y=math.inf), dict(course=math.nan)])
+def test_planning_object_rejects_a_bad_sigma_or_course(kwargs):
+    with pytest.raises(InputError):
+        PlanningObject("person", 10.0, 0.0, **kwargs)
