@@ -217,7 +217,10 @@ class OnlineLoop:
             # A class the planner has no field for (a user's own taxonomy) is planned as a person,
             # the largest field: the conservative reading of "unknown".
             name = r.track.class_name if r.track.class_name in PESOTIF_CLASSES else "person"
-            out.append(PlanningObject(name, r.x, r.y, r.heading, r.speed, r.track.level, track_id=r.track.id))
+            heading, course, speed = self.tracker.planning_motion(r.track.id, r.vx, r.vy)
+            out.append(PlanningObject(name, r.x, r.y, heading, speed, r.track.level, track_id=r.track.id,
+                                      sigma_y=r.track.lateral_sigma_m(r.range_m, self.ranger.camera.focal),
+                                      course=course))
         return out
 
     def _risk(self, state: np.ndarray, ranged: Sequence[RangedTrack], objects: Sequence[PlanningObject],
@@ -226,7 +229,7 @@ class OnlineLoop:
         rel = []
         for obj in objects:
             ahead, left = (float(v) for v in to_ego(obj.x, obj.y, *ego_pose(state)))
-            rel.append((ahead - self._rear, left, obj.speed * math.cos(obj.heading)))
+            rel.append((ahead - self._rear, left, obj.speed * math.cos(obj.motion_heading)))
         ttc, _ = ttc_risk(ego_speed, rel, self.supervisor.config)
         # A fallback is a planning failure; bounds the plan leans on are a milder sign of strain.
         planning = 0.0 if plan is None else (1.0 if not plan.ok else 0.5 * min(1.0, plan.constraint_activity))

@@ -13,6 +13,14 @@ the score's maximum (:meth:`~sotif.quantify.scores.RiskScore.maximum`), and is d
 ``max_misses`` frames. A track is *confirmed* after ``min_hits``
 matches; a tentative one is dropped at its first miss, so one member's one-frame ghost never
 becomes an object the planner avoids.
+
+Heading for eq 7 (:meth:`Tracker.planning_motion`, docs/fidelity.md, Planning): a field turned
+by a noisy velocity swings across the lane, so an object's velocity direction orients its field
+only when the object moves faster than ``heading_speed_gate_mps`` *and* that direction has been
+consistent (the mean resultant length of its recent unit vectors, an exponential average, at
+least ``heading_consistency``); otherwise the field lies along the lane. The same consistency
+decides what the planner predicts: the full velocity when consistent, else only its component
+along the lane.
 """
 
 from __future__ import annotations
@@ -41,11 +49,21 @@ class TrackerConfig:
     max_misses: int = 12
     min_hits: int = 3                  # a track is confirmed (planned around) after this many matches
     thresholds: tuple[float, float] = DEFAULT_THRESHOLDS
+    # Above this speed a consistent velocity turns an object's field (eq 7): faster than a person
+    # runs, so that pedestrians' fields always lie along the lane. m/s.
+    heading_speed_gate_mps: float = 3.0
+    heading_consistency: float = 0.9   # mean resultant length of the recent velocity directions
+    heading_alpha: float = 0.2         # EMA weight of a new direction (≈ 11 steps to reach 0.9)
 
     def __post_init__(self) -> None:
-        for name in ("iou_threshold", "class_alpha", "entropy_rise_alpha", "entropy_fall_alpha", "velocity_alpha"):
+        for name in ("iou_threshold", "class_alpha", "entropy_rise_alpha", "entropy_fall_alpha", "velocity_alpha",
+                     "heading_consistency"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must lie in [0, 1]")
+        if not 0.0 < self.heading_alpha <= 1.0:
+            raise ValueError("heading_alpha must lie in (0, 1]")
+        if not self.heading_speed_gate_mps >= 0.0:
+            raise ValueError("heading_speed_gate_mps must be >= 0")
         if self.max_misses < 0 or self.miss_entropy_growth < 0 or self.min_hits < 1:
             raise ValueError("max_misses and miss_entropy_growth must be >= 0, min_hits >= 1")
 
@@ -68,6 +86,13 @@ class Track:
     thresholds: tuple[float, float] = DEFAULT_THRESHOLDS   # on the scale of ``score``
     confirmed: bool = False
     score: str = DEFAULT_SCORE    # the risk score ``entropy`` and the level are of
+    box_std: np.ndarray = field(default_factory=lambda: np.zeros(4))   # the members' spread, px
+
+    def lateral_sigma_m(self, range_m: float, focal: float) -> float:
+        """σ of the object's lateral position (m) from the members' spread of its box centre
+        column at ``range_m`` (pinhole, ``focal`` in px): the σ_y of d_req."""
+        centre_px = float(np.hypot(self.box_std[0], self.box_std[2])) / 2
+        return centre_px * max(float(range_m), 0.0) / focal
 
     @property
     def label(self) -> int:
@@ -101,6 +126,7 @@ class Tracker:
         self.config = config
         self.tracks: list[Track] = []
         self._next_id = 1
+        self._directions: dict[int, np.ndarray] = {}   # track id -> EMA of its velocity's unit vector
 
     def update(self, objects: EnsembleObjects | None, t: float) -> list[Track]:
         """One frame's objects (``None``: the frame was lost) → the live tracks."""
@@ -127,13 +153,32 @@ class Tracker:
         self.tracks = [tr for tr in self.tracks if tr.misses <= (c.max_misses if tr.confirmed else 0)]
         for oi in unmatched_objects:
             self.tracks.append(self._birth(objects, risk, oi, t))
+        live = {tr.id for tr in self.tracks}
+        self._directions = {k: v for k, v in self._directions.items() if k in live}
         return list(self.tracks)
+
+    def planning_motion(self, track_id: int, vx: float, vy: float, lane_heading: float = 0.0):
+        """``(heading, course, speed)`` for the planner from a track's road-frame velocity (m/s),
+        updating the consistency of its direction (call once per step and track; see the module
+        docstring). ``heading`` orients eq 7's field; ``course`` and ``speed`` predict it."""
+        c = self.config
+        speed = float(np.hypot(vx, vy))
+        unit = np.array([vx, vy]) / speed if speed > 0 else np.zeros(2)
+        mean = (1 - c.heading_alpha) * self._directions.get(track_id, np.zeros(2)) + c.heading_alpha * unit
+        self._directions[track_id] = mean
+        consistent = speed > 0 and float(np.hypot(*mean)) >= c.heading_consistency
+        if not consistent:
+            along = float(vx * np.cos(lane_heading) + vy * np.sin(lane_heading))
+            return lane_heading, lane_heading if along >= 0 else lane_heading + np.pi, abs(along)
+        direction = float(np.arctan2(mean[1], mean[0]))
+        heading = direction if speed >= c.heading_speed_gate_mps else lane_heading
+        return heading, float(np.arctan2(vy, vx)), speed
 
     def _birth(self, objects: EnsembleObjects, risk: np.ndarray, i: int, t: float) -> Track:
         track = Track(self._next_id, objects.boxes[i].copy(), np.zeros(4), objects.probs[i].copy(),
                       float(risk[i]), float(risk[i]), int(objects.detected[i]), int(objects.members), t, t,
                       class_names=objects.class_names, thresholds=self.config.thresholds,
-                      confirmed=self.config.min_hits <= 1, score=objects.score)
+                      confirmed=self.config.min_hits <= 1, score=objects.score, box_std=objects.box_std[i].copy())
         self._next_id += 1
         return track
 
@@ -144,6 +189,7 @@ class Tracker:
         if dt > 0:
             track.velocity = (1 - c.velocity_alpha) * track.velocity + c.velocity_alpha * (box - track.box) / dt
         track.box = box.copy()
+        track.box_std = objects.box_std[i].copy()
         track.probs = (1 - c.class_alpha) * track.probs + c.class_alpha * objects.probs[i]
         new = float(risk[i])
         alpha = c.entropy_rise_alpha if new > track.entropy else c.entropy_fall_alpha

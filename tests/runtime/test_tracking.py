@@ -113,3 +113,53 @@ def test_ranging_caps_implausible_speeds_by_class():
     kf = _Filter(np.array([20.0, 0.0, -9.0, 0.0]), np.eye(4), 0.0)
     ranged = Ranger(camera=None)._ranged(track, kf, 20.0, 0.0)
     assert ranged.speed == pytest.approx(3.0) and ranged.vx < 0     # a pedestrian: at most 3 m/s
+
+
+def test_slow_object_with_noisy_velocity_gets_a_lane_aligned_field():
+    """A worker standing or walking (≤ 1.5 m/s) whose ranged velocity swings in every direction:
+    its field lies along the lane, and only the along-lane part of its velocity is predicted."""
+    tracker = Tracker()
+    rng = np.random.default_rng(3)
+    for _ in range(60):
+        vx, vy = 1.0 + rng.normal(0, 0.8), rng.normal(0, 0.8)
+        heading, course, speed = tracker.planning_motion(7, vx, vy)
+        assert heading == 0.0
+        assert speed == pytest.approx(abs(vx)) and course in (0.0, np.pi)
+
+
+def test_a_person_stepping_in_steadily_keeps_a_lane_field_but_is_predicted_to_step_in():
+    tracker = Tracker()
+    for _ in range(20):
+        heading, course, speed = tracker.planning_motion(1, 1.0, 0.5)
+    assert heading == 0.0                                   # 1.1 m/s: below the speed gate
+    assert course == pytest.approx(np.arctan2(0.5, 1.0)) and speed == pytest.approx(np.hypot(1.0, 0.5))
+
+
+def test_fast_object_turns_its_field_only_once_its_direction_is_consistent():
+    tracker = Tracker(TrackerConfig(heading_speed_gate_mps=3.0, heading_consistency=0.9, heading_alpha=0.2))
+    headings = [tracker.planning_motion(2, -15.0, 0.0)[0] for _ in range(15)]
+    assert headings[0] == 0.0                               # one frame is not a direction yet
+    assert headings[-1] == pytest.approx(np.pi)             # an oncoming car, after ~11 frames
+    first = next(i for i, h in enumerate(headings) if h != 0.0)
+    assert 1 - 0.8 ** (first + 1) >= 0.9 > 1 - 0.8 ** first
+    # A fast object whose direction jumps about (identity switches, range noise) stays along the lane.
+    rng = np.random.default_rng(5)
+    jumpy = [tracker.planning_motion(3, *(8.0 * np.array([np.cos(a), np.sin(a)])))[0]
+             for a in rng.uniform(-np.pi, np.pi, 40)]
+    assert all(h == 0.0 for h in jumpy)
+
+
+def test_the_direction_memory_is_dropped_with_the_track():
+    tracker = Tracker(TrackerConfig(min_hits=1, max_misses=0))
+    tracks = tracker.update(objects([[0, 0, 10, 10]], [[0.9, 0.1]], [0.3]), 0.0)
+    tracker.planning_motion(tracks[0].id, 10.0, 0.0)
+    assert tracker.update(None, 0.1) == []
+    assert tracker.planning_motion(tracks[0].id, 10.0, 0.0)[0] == 0.0   # starts afresh
+
+
+def test_lateral_sigma_follows_the_members_box_spread_and_range():
+    tracker = Tracker(TrackerConfig(min_hits=1))
+    obj = objects([[100, 100, 120, 160]], [[0.9, 0.1]], [0.3])
+    obj.box_std[:] = [4.0, 1.0, 3.0, 1.0]
+    (track,) = tracker.update(obj, 0.0)
+    assert track.lateral_sigma_m(30.0, 600.0) == pytest.approx(np.hypot(4.0, 3.0) / 2 * 30.0 / 600.0)
