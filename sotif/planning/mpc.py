@@ -319,8 +319,10 @@ class MPCProblem:
     def _constraints(self, states: list, p, n_objects: int):
         """The soft constraints ``h ≥ 0`` (layout: :meth:`constraint_slices`), in metres.
 
-        Clearance: the lateral gap from the object's predicted centre to the ego body's right side,
-        in the ego's frame (as the summaries measure it), less the row's clearance. Stop (at the
+        Clearance: the lateral gap, in the road frame, from the object's predicted centre to the
+        ego body's right side (CG less half the width), less the row's clearance. While the ego
+        yaws away from the object (left before it, back after it) this is less than the gap the
+        summaries measure in the ego's frame, and the plan cannot widen it by yawing or braking. Stop (at the
         last stage): the gap from the ego front plus its braking distance ``u²/2a_max`` to the stop
         point behind the object's predicted centre. Corridor: the body's outermost corners within
         the bounds.
@@ -335,10 +337,9 @@ class MPCProblem:
         left, right = [], []
         for k, x in enumerate(states[1:], start=1):
             t = k * self.model.dt
-            cos_phi, sin_phi = ca.cos(x[IPHI]), ca.sin(x[IPHI])
             for i, row in enumerate(rows):
                 ox, oy = predicted_position(row[0], row[1], row[7], row[3], t, m=ca)
-                lateral = (ox - x[IX]) * sin_phi + (x[IY] - oy) * cos_phi - half_w - row[8]
+                lateral = x[IY] - half_w - oy - row[8]
                 gate = row[9] * row[11 + k]
                 if k < c.horizon:
                     per_object[i].append(gate * lateral + (1 - gate))
@@ -347,6 +348,7 @@ class MPCProblem:
                 # the stop point, which holds the earlier stages too while the ego drives forward.
                 stop = ox - row[11] - x[IX] - half_l - x[IU] ** 2 / (2 * max_decel)
                 per_object[i].append(gate * lateral + row[10] * stop + (1 - gate - row[10]))
+            cos_phi, sin_phi = ca.cos(x[IPHI]), ca.sin(x[IPHI])
             extent = half_w * cos_phi + half_l * ca.sqrt(sin_phi ** 2 + _HEADING_EPS ** 2)
             left.append(corridor_left - x[IY] - extent)
             right.append(x[IY] - extent - corridor_right)

@@ -260,14 +260,14 @@ class Planner:
 
     def _widest_y(self, obj: PlanningObject, ego_x: float, ego_u: float, half_len: float) -> float:
         """The object's leftmost predicted Y while the ego (at its current speed) overlaps it along
-        the road, within the occupancy horizon (its current Y if the ego does not reach it)."""
-        config = self.problem.config
+        the road, predicted no further than the MPC's horizon (its lateral velocity is too noisy a
+        guide beyond it; the decision is taken again at every step)."""
         reach = self.problem.model.params.length / 2 + half_len
         closing = ego_u - obj.speed * math.cos(obj.motion_heading)
         if closing <= 0:
             return obj.y
-        t_in, t_out = (np.clip((obj.x - ego_x + sign * reach) / closing, 0.0, config.occupancy_horizon_s)
-                       for sign in (-1, 1))
+        horizon_s = self.problem.config.horizon * self.problem.model.dt
+        t_in, t_out = (np.clip((obj.x - ego_x + sign * reach) / closing, 0.0, horizon_s) for sign in (-1, 1))
         lateral = obj.speed * math.sin(obj.motion_heading)
         return obj.y + max(lateral * t_in, lateral * t_out)
 
