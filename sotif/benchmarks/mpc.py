@@ -2,7 +2,10 @@
 
 Both solvers run a scenario's scripted cases (the sanitation worker's by default) closed loop, for
 every case and both planners, at the same horizon; every planning step's solver call is timed. No
-time budget applies, so a slow step is measured rather than replaced by the fallback.
+time budget applies, so a slow step is measured rather than replaced by the fallback. PUADM's
+solves include its d_req, stop and corridor constraints (the baseline has none), so the real-time
+solver's numbers are also given per planner, against the targets (issue #11: median ≤ 0.5 ms,
+p99 ≤ 2 ms on a quiet machine; goal 0.25 ms median).
 """
 
 from __future__ import annotations
@@ -27,12 +30,17 @@ def run(horizon: int = 30, control_horizon: int = 10, cases: Sequence[int] | Non
     problem = make_problem(world, config)
     times: dict[str, list[np.ndarray]] = {"realtime": [], "reference": []}
     cpu: dict[str, list[np.ndarray]] = {"realtime": [], "reference": []}
+    by_planner: dict[str, list[np.ndarray]] = {name: [] for name in PLANNERS}
+    by_planner_cpu: dict[str, list[np.ndarray]] = {name: [] for name in PLANNERS}
     deviation = 0.0
     for number in cases:
         runs = {solver: run_case(world, number, PLANNERS, solver, None, problem) for solver in times}
         for solver, records in runs.items():
             times[solver] += [r.plan_values("solve_ms") for r in records.values()]
             cpu[solver] += [r.plan_values("solve_cpu_ms") for r in records.values()]
+        for name, record in runs["realtime"].items():
+            by_planner[name].append(record.plan_values("solve_ms"))
+            by_planner_cpu[name].append(record.plan_values("solve_cpu_ms"))
         for name in PLANNERS:
             deviation = max(deviation, max_lateral_deviation(runs["realtime"][name], runs["reference"][name]))
     rt, ref = (np.concatenate(times[s]) for s in ("realtime", "reference"))
@@ -57,6 +65,12 @@ def run(horizon: int = 30, control_horizon: int = 10, cases: Sequence[int] | Non
         "cases": list(cases),
         "planners": list(PLANNERS),
         "realtime_vs_reference_max_lateral_m": round(deviation, 5),
+        "realtime_by_planner": {name: {"median_ms": _ms(np.concatenate(by_planner[name]), 50),
+                                       "p99_ms": _ms(np.concatenate(by_planner[name]), 99),
+                                       "cpu_median_ms": _ms(np.concatenate(by_planner_cpu[name]), 50),
+                                       "cpu_p99_ms": _ms(np.concatenate(by_planner_cpu[name]), 99)}
+                                for name in PLANNERS},
+        "realtime_targets_ms": {"median": 0.5, "p99": 2.0, "goal_median": 0.25},
         "budget_ms": round(world.dt * 1e3, 1),
     }
 
