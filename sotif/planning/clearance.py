@@ -60,6 +60,17 @@ class ClearanceConfig:
                 raise InputError(f"clearance parameter {name} must be a number >= 0, got {value!r}")
 
 
+def seen_as(class_name: str, level) -> str:
+    """The class d_req is kept from: the perceived one at low level, a person at medium or high
+    (an uncertain object may be the person it was mistaken for)."""
+    return "person" if parse_level(level) > 0 else class_name
+
+
+def body_half_size(class_name: str, level) -> tuple[float, float]:
+    """(half length, half width) in metres of the body d_req is measured from (:func:`seen_as`)."""
+    return BODY_HALF_SIZE[seen_as(class_name, level)]
+
+
 def required_clearance(class_name: str, level, sigma_y: float = 0.0, config: ClearanceConfig | None = None) -> float:
     """d_req in metres for an object of ``class_name`` at eq 5's ``level`` whose lateral position
     has standard deviation ``sigma_y`` (m)."""
@@ -68,7 +79,6 @@ def required_clearance(class_name: str, level, sigma_y: float = 0.0, config: Cle
     if isinstance(sigma_y, bool) or not isinstance(sigma_y, numbers.Real) or not (math.isfinite(sigma_y)
                                                                                    and sigma_y >= 0):
         raise InputError(f"lateral σ of {class_name} must be a number >= 0 m, got {sigma_y!r}")
-    seen_as = "person" if level > 0 else class_name
-    base = config.vulnerable_base if seen_as in VULNERABLE_CLASSES else config.other_base
+    base = config.vulnerable_base if seen_as(class_name, level) in VULNERABLE_CLASSES else config.other_base
     margin = (0.0, config.margin_y / 2, config.margin_y)[level]
     return base + margin + config.sigma_factor * float(sigma_y)

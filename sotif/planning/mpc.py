@@ -55,7 +55,7 @@ from sotif.planning.vehicle import IPHI, IU, IX, IY, NU, NX, VehicleModel
 # Per-object parameter row: position, heading (eq 7), speed, field size, √amplitude, course (the
 # direction of motion), then the constraint: lateral clearance from the object's centre to the ego
 # body's side (its half width + d_req), whether to pass it (1) or stop before it (1), the stop point
-# behind its centre, and then one overlap flag per stage.
+# behind its centre, and then one overlap weight per stage.
 OBJECT_ROW = ("x", "y", "heading", "speed", "length", "width", "sqrt_amplitude", "course",
               "clearance", "passing", "stopping", "stop_offset")
 # After x0 and u_prev: these, then the reference speed at each stage, then the object rows.
@@ -68,11 +68,11 @@ _HEADING_EPS = 0.005                      # rad: |sin φ| ≈ √(sin²φ + ε²
 @dataclass(frozen=True)
 class ObjectConstraint:
     """What PUADM holds about one object: pass it on the left at ``clearance`` m (from its centre
-    to the ego body's side) at the stages ``overlap`` marks, or stop ``stop_offset`` m behind its
-    centre (``stop``)."""
+    to the ego body's side), weighting each stage's row by ``overlap`` (1 while the bodies overlap
+    along the road, fading to 0 beyond), or stop ``stop_offset`` m behind its centre (``stop``)."""
 
     clearance: float
-    overlap: tuple[bool, ...] = ()
+    overlap: tuple[float, ...] = ()
     stop: bool = False
     stop_offset: float = 0.0
 
@@ -100,7 +100,7 @@ class MPCConfig:
     clearance_smoothing: float = 0.02 # τ, the width over which the slack's max(·, 0) is smoothed, m
     stop_decel: float = 4.0           # the reference speed's deceleration to a stop point, m/s²
     stop_gap: float = 1.0             # ego front to the object's body at the stop point, m
-    overlap_pad: float = 1.0          # added to each end of the overlap along the road, m
+    overlap_pad: float = 1.0          # beyond the overlap along the road, the rows fade out over this, m
     occupancy_horizon_s: float = 5.0  # an object in the adjacent lane this close in time occupies it, s
     occupancy_margin_m: float = 5.0   # ... and this close along the road (beyond both bodies), m
     release_margin_m: float = 0.3     # an object PUADM stops for is passed again only with this room, m
@@ -122,10 +122,10 @@ class MPCConfig:
         if not (isinstance(self.max_objects, int) and self.max_objects >= 0):
             raise InputError(f"max_objects must be a non-negative integer, got {self.max_objects!r}")
         # A zero weight or deceleration would switch the clearance and the stop off.
-        for name in ("clearance_weight", "clearance_smoothing", "stop_decel"):
+        for name in ("clearance_weight", "clearance_smoothing", "stop_decel", "overlap_pad"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise InputError(f"MPC parameter {name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("stop_gap", "overlap_pad", "occupancy_horizon_s", "occupancy_margin_m", "release_margin_m"):
+        for name in ("stop_gap", "occupancy_horizon_s", "occupancy_margin_m", "release_margin_m"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise InputError(f"MPC parameter {name} must be >= 0, got {getattr(self, name)!r}")
 

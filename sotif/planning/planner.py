@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.planning.clearance import BODY_HALF_SIZE, ClearanceConfig, required_clearance
+from sotif.planning.clearance import ClearanceConfig, body_half_size, required_clearance
 from sotif.planning.field import Road, predicted_position
 from sotif.planning.mpc import MPCProblem, ObjectConstraint, make_solver
 from sotif.planning.objects import PlanningObject
@@ -150,10 +150,10 @@ class Planner:
         problem = self.problem
         try:
             kept, _ = problem.nearest(objects, x0[IX], x0[IY])
+            self.solver.prepare(len(kept))  # compile outside the timed region (once per count)
+            start = time.perf_counter()
             held = self._hold(x0, kept, speed)
             rows, dropped = problem.object_rows(objects, self.uncertainty_aware, x0[IX], x0[IY], held.constraints)
-            self.solver.prepare(len(rows))  # compile outside the timed region (once per count)
-            start = time.perf_counter()
             p = problem.parameters(x0, self._u_prev, self.road.lane_centre(self.lane), held.speed, self.road,
                                    rows, held.corridor)
             guess = self._guess()
@@ -218,8 +218,9 @@ class Planner:
         constraints: list[ObjectConstraint | None] = [None] * len(objects)
         stopping, reference = set(), np.full(config.horizon, speed)
         stop_reach = ego_u ** 2 / (2 * -config.force_min / vehicle.mass)
+        brake_from = ego_u ** 2 / (2 * config.stop_decel)
         for i, obj in evaded:
-            half_len, half_wid = BODY_HALF_SIZE["person" if obj.level > 0 else obj.class_name]
+            half_len, half_wid = body_half_size(obj.class_name, obj.level)
             clearance = half_wid + d_req[i]
             key = (obj.track_id, obj.class_name) if obj.track_id is not None else None
             room = corridor[1] - (self._widest_y(obj, ego_x, ego_u, half_len) + clearance + 2 * half_w
@@ -227,18 +228,22 @@ class Planner:
             offset = half_len + config.stop_gap
             gap = obj.x - offset - ego_x - half_l
             latched = key in self._stopping_for
-            # A new stop only where the ego can still stop short of the object; too late, it passes
-            # as best it can (the plan then reports clearance_ok False).
-            if room < (config.release_margin_m if latched else 0.0) and (latched or gap >= stop_reach):
+            # A new stop when the stop profile begins to brake (not earlier: the object may still
+            # make room) and while the ego can still stop short of it; too late, it passes as best
+            # it can (the plan then reports clearance_ok False).
+            if room < (config.release_margin_m if latched else 0.0) and (latched or stop_reach <= gap <= brake_from):
                 constraints[i] = ObjectConstraint(clearance, stop=True, stop_offset=offset)
                 stopping.add(key)
                 # The speed of a stop at stop_decel that ends at the stop point (it moves with the object).
                 arrival = math.sqrt(2 * config.stop_decel * max(gap, 0.0))
                 reference = np.minimum(reference, np.maximum(arrival - config.stop_decel * times, 0.0))
             else:
+                # 1 while the bodies overlap along the road, ramping to 0 over the pad beyond: a
+                # row fading in as the ego nears, rather than switching on between two steps.
                 ox, _ = predicted_position(obj.x, obj.y, obj.motion_heading, obj.speed, times)
-                overlap = np.abs(plan_x - ox) <= half_l + half_len + config.overlap_pad
-                constraints[i] = ObjectConstraint(clearance, tuple(bool(v) for v in overlap))
+                beyond = np.abs(plan_x - ox) - (half_l + half_len)
+                overlap = np.clip(1.0 - beyond / config.overlap_pad, 0.0, 1.0)
+                constraints[i] = ObjectConstraint(clearance, tuple(float(v) for v in overlap))
         self._stopping_for = stopping - {None}
         return _Held(constraints, corridor, reference, bool(stopping), largest, [(o, d_req[i]) for i, o in evaded])
 
@@ -253,7 +258,8 @@ class Planner:
         """Whether an object in the adjacent lane comes within reach of the ego vehicle (both at
         constant velocity) within the occupancy horizon: then PUADM keeps to its own lane."""
         config = self.problem.config
-        reach = self.problem.model.params.length / 2 + BODY_HALF_SIZE[obj.class_name][0] + config.occupancy_margin_m
+        reach = (self.problem.model.params.length / 2 + body_half_size(obj.class_name, obj.level)[0]
+                 + config.occupancy_margin_m)
         gap0 = obj.x - ego_x
         gap1 = gap0 + (obj.speed * math.cos(obj.motion_heading) - ego_u) * config.occupancy_horizon_s
         return (gap0 > 0) != (gap1 > 0) or min(abs(gap0), abs(gap1)) <= reach
@@ -278,7 +284,7 @@ class Planner:
         half_l, half_w = vehicle.length / 2, vehicle.width / 2
         times = np.arange(states.shape[0]) * self.problem.model.dt
         for obj, d_req in evaded:
-            half_len, half_wid = BODY_HALF_SIZE["person" if obj.level > 0 else obj.class_name]
+            half_len, half_wid = body_half_size(obj.class_name, obj.level)
             ox, oy = predicted_position(obj.x, obj.y, obj.motion_heading, obj.speed, times)
             c, s = np.cos(states[:, IPHI]), np.sin(states[:, IPHI])
             dx, dy = ox - states[:, IX], oy - states[:, IY]

@@ -51,7 +51,7 @@ class TrackerConfig:
     thresholds: tuple[float, float] = DEFAULT_THRESHOLDS
     # Above this speed a consistent velocity turns an object's field (eq 7): faster than a person
     # runs, so that pedestrians' fields always lie along the lane. m/s.
-    heading_speed_gate_mps: float = 3.0
+    heading_speed_gate_mps: float = 4.0
     heading_consistency: float = 0.9   # mean resultant length of the recent velocity directions
     heading_alpha: float = 0.2         # EMA weight of a new direction (≈ 11 steps to reach 0.9)
 
@@ -171,7 +171,7 @@ class Tracker:
             along = float(vx * np.cos(lane_heading) + vy * np.sin(lane_heading))
             return lane_heading, lane_heading if along >= 0 else lane_heading + np.pi, abs(along)
         direction = float(np.arctan2(mean[1], mean[0]))
-        heading = direction if speed >= c.heading_speed_gate_mps else lane_heading
+        heading = direction if speed > c.heading_speed_gate_mps else lane_heading
         return heading, float(np.arctan2(vy, vx)), speed
 
     def _birth(self, objects: EnsembleObjects, risk: np.ndarray, i: int, t: float) -> Track:

@@ -47,3 +47,12 @@ def test_a_shoulder_moves_the_right_edge_but_not_the_lane_lines():
     assert Road().right_edge == pytest.approx(-1.75)
     with pytest.raises(InputError):
         Road(shoulder=-0.5)
+
+
+def test_an_uncertain_object_is_kept_clear_of_as_a_person_body_and_all():
+    from sotif.planning.clearance import body_half_size
+
+    assert body_half_size("traffic_cone", 0) == (0.2, 0.2)
+    assert body_half_size("traffic_cone", 1) == body_half_size("person", 0) == (0.3, 0.3)
+    assert body_half_size("car", "high") == (0.3, 0.3)
+    assert body_half_size("car", 0)[1] > body_half_size("person", 0)[1]

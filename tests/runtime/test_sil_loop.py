@@ -47,7 +47,9 @@ def test_the_closed_loop_over_the_bus_stays_within_quantisation_of_the_in_proces
     over_can, _ = run(person_model, tmp_path)
     a = np.array([s.state for s in in_process.steps])
     b = np.array([s.state for s in over_can.steps])
-    assert len(a) == len(b) == 76 and np.abs(a[:, IY]).max() > 0.3        # it did swerve
+    # It did swerve (0.23 m; 0.34 m before issue #11, when the noisy heading of the ranged box turned
+    # the person's field across the lane).
+    assert len(a) == len(b) == 76 and np.abs(a[:, IY]).max() > 0.1
     for index, tolerance in TOLERANCE.items():
         assert np.abs(a[:, index] - b[:, index]).max() <= tolerance, index
     assert [s.state_name for s in in_process.steps] == [s.state_name for s in over_can.steps]

@@ -24,6 +24,9 @@ DT = 0.033
 # Quantisation's share of the difference, per state entry (u, v, r, φ, X, Y): the DBC's half-step
 # plus the drift the commands' quantisation adds over the run.
 TOLERANCE = np.array([0.01, 0.002, 0.002, 0.0005, 0.01, 0.01])
+# PUADM holding its d_req (issue #11) answers the quantised state more sharply: v, r and φ differ by
+# up to 3.6e-3 m/s, 3.5e-3 rad/s and 8.4e-4 rad over case 1 (positions and speed as above).
+CLOSED_LOOP_TOLERANCE = np.array([0.01, 0.005, 0.005, 0.0015, 0.01, 0.01])
 
 
 def lane_change(steps: int = 150) -> np.ndarray:
@@ -74,7 +77,7 @@ def test_puadm_closed_loop_over_the_bus_matches_the_in_process_plant(spawn):
     over_bus = run(plant)
     assert plant.take_events() == []
     deviation = np.abs(over_bus.states - reference.states).max(axis=0)
-    assert (deviation <= TOLERANCE).all(), deviation
+    assert (deviation <= CLOSED_LOOP_TOLERANCE).all(), deviation
     assert np.abs(reference.states[:, IY]).max() > 1.0          # PUADM evaded the worker
     assert over_bus.fallback_steps == reference.fallback_steps
 
