@@ -420,7 +420,7 @@ class RealtimeSolver:
 
     name = "realtime"
 
-    def __init__(self, problem: MPCProblem, relinearise_above: float = 0.3, max_steps: int = 4):
+    def __init__(self, problem: MPCProblem, relinearise_above: float = 0.1, max_steps: int = 4):
         self.problem = problem
         self.relinearise_above = relinearise_above
         self.max_steps = max_steps
