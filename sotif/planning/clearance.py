@@ -23,12 +23,24 @@ from __future__ import annotations
 
 import math
 import numbers
+from collections.abc import Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 
 from sotif.errors import InputError
 from sotif.planning.objects import parse_level
+from sotif.quantify.types import PESOTIF_CLASSES
 
 VULNERABLE_CLASSES = ("person", "rider", "bike", "motor")
+
+# Half length (along its heading) and half width of each class's body, m: what d_req is measured
+# from. A person is the scenario's worker disc (radius 0.3 m); the others are typical footprints.
+BODY_HALF_SIZE: Mapping[str, tuple[float, float]] = MappingProxyType({
+    "person": (0.3, 0.3), "rider": (0.9, 0.4), "bike": (0.9, 0.4), "motor": (1.1, 0.45),
+    "car": (2.3, 0.9), "bus": (6.0, 1.3), "truck": (5.0, 1.25), "train": (10.0, 1.5),
+    "traffic_sign": (0.2, 0.2), "traffic_light": (0.2, 0.2), "traffic_cone": (0.2, 0.2),
+})
+assert set(BODY_HALF_SIZE) == set(PESOTIF_CLASSES)
 
 
 @dataclass(frozen=True)
@@ -48,6 +60,17 @@ class ClearanceConfig:
                 raise InputError(f"clearance parameter {name} must be a number >= 0, got {value!r}")
 
 
+def seen_as(class_name: str, level) -> str:
+    """The class d_req is kept from: the perceived one at low level, a person at medium or high
+    (an uncertain object may be the person it was mistaken for)."""
+    return "person" if parse_level(level) > 0 else class_name
+
+
+def body_half_size(class_name: str, level) -> tuple[float, float]:
+    """(half length, half width) in metres of the body d_req is measured from (:func:`seen_as`)."""
+    return BODY_HALF_SIZE[seen_as(class_name, level)]
+
+
 def required_clearance(class_name: str, level, sigma_y: float = 0.0, config: ClearanceConfig | None = None) -> float:
     """d_req in metres for an object of ``class_name`` at eq 5's ``level`` whose lateral position
     has standard deviation ``sigma_y`` (m)."""
@@ -56,7 +79,6 @@ def required_clearance(class_name: str, level, sigma_y: float = 0.0, config: Cle
     if isinstance(sigma_y, bool) or not isinstance(sigma_y, numbers.Real) or not (math.isfinite(sigma_y)
                                                                                    and sigma_y >= 0):
         raise InputError(f"lateral σ of {class_name} must be a number >= 0 m, got {sigma_y!r}")
-    seen_as = "person" if level > 0 else class_name
-    base = config.vulnerable_base if seen_as in VULNERABLE_CLASSES else config.other_base
+    base = config.vulnerable_base if seen_as(class_name, level) in VULNERABLE_CLASSES else config.other_base
     margin = (0.0, config.margin_y / 2, config.margin_y)[level]
     return base + margin + config.sigma_factor * float(sigma_y)

@@ -7,11 +7,24 @@ shooting): the only unknowns are the N_c inputs, held after N_c, and the states 
 controller's model, one Heun step per Δt (:class:`sotif.planning.vehicle.VehicleModel`; the
 simulated plant integrates with RK4). Bounds on u and Δu are linear in the unknowns.
 
+Alongside eq 20, PUADM's plan is held by soft inequality constraints ``h(z) ≥ 0`` (see
+:meth:`MPCProblem.constraint_slices`): per object and stage either the lateral clearance d_req
+(body to body, while the ego overlaps the object along the road: pass it on the left) or a stop
+point (the ego front, plus its braking distance, stays a gap behind the object), and per stage the
+corridor (the ego body between the road's right edge and the left edge, or the ego lane's left
+line when the adjacent lane is occupied). Each row is softened by its own slack ``s_j ≥ 0``,
+``h_j + s_j ≥ 0``, at the cost ``w·s_j²``; the optimal slack is ``max(0, -h_j)``, so the slacks
+are eliminated and each row enters the least-squares cost as the residual ``√w·min(h_j, 0)``: the
+same problem, always feasible, and in the form both solvers already take (docs/fidelity.md,
+Planning). A row switched off (the baseline, an object not overlapping at that stage) is the
+constant 1.
+
 - :class:`ReferenceSolver` hands the problem to IPOPT (exact Hessian) and solves it to convergence.
-- :class:`RealtimeSolver` takes one Gauss-Newton step per call (real-time iteration): the residual
-  Jacobian, from CasADi's automatic differentiation through the rollout, turns the problem into a
-  convex QP in the input correction, solved by OSQP. Since every term is a squared residual the
-  Gauss-Newton Hessian ``JᵀJ`` is positive definite and the QP is exact up to the linearisation.
+- :class:`RealtimeSolver` takes a Gauss-Newton step per call (real-time iteration; a few where the
+  plan changes fast): the residual Jacobian, from CasADi's automatic differentiation through the
+  rollout, turns the problem into a convex QP in the input correction, solved by DAQP. Since every
+  term is a squared residual the Gauss-Newton Hessian ``JᵀJ`` is positive definite and the QP is
+  exact up to the linearisation.
 
 Unknowns are scaled (kN, centiradians) so that both solvers see a well-conditioned problem.
 """
@@ -25,8 +38,6 @@ from typing import Protocol
 
 import casadi as ca
 import numpy as np
-import osqp
-from scipy import sparse
 
 from sotif.errors import InputError
 from sotif.planning.field import (
@@ -41,9 +52,29 @@ from sotif.planning.field import (
 from sotif.planning.objects import PlanningObject
 from sotif.planning.vehicle import IPHI, IU, IX, IY, NU, NX, VehicleModel
 
-# Per-object parameter row: position, heading, speed, field size, √amplitude.
-OBJECT_ROW = ("x", "y", "heading", "speed", "length", "width", "sqrt_amplitude")
+# Per-object parameter row: position, heading (eq 7), speed, field size, √amplitude, course (the
+# direction of motion), then the constraint: lateral clearance from the object's centre to the ego
+# body's side (its half width + d_req), whether to pass it (1) or stop before it (1), the stop point
+# behind its centre, and then one overlap weight per stage.
+OBJECT_ROW = ("x", "y", "heading", "speed", "length", "width", "sqrt_amplitude", "course",
+              "clearance", "passing", "stopping", "stop_offset")
+# After x0 and u_prev: these, then the reference speed at each stage, then the object rows.
+_HEADER = ("y_ref", "right_edge", "left_edge", "corridor_right", "corridor_left")
 _INPUT_SCALE = np.array([1000.0, 0.01])  # N, rad per unit of the scaled unknowns
+_FREE = 1e3                               # a corridor bound that never binds, m
+_HEADING_EPS = 0.005                      # rad: |sin φ| ≈ √(sin²φ + ε²) keeps the corner smooth
+
+
+@dataclass(frozen=True)
+class ObjectConstraint:
+    """What PUADM holds about one object: pass it on the left at ``clearance`` m (from its centre
+    to the ego body's side), weighting each stage's row by ``overlap`` (1 while the bodies overlap
+    along the road, fading to 0 beyond), or stop ``stop_offset`` m behind its centre (``stop``)."""
+
+    clearance: float
+    overlap: tuple[float, ...] = ()
+    stop: bool = False
+    stop_offset: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -65,6 +96,14 @@ class MPCConfig:
     force_rate: float = 600.0         # |ΔF_xT| per step, N
     steer_rate: float = 0.012         # |Δδ_f| per step, rad
     max_objects: int = 8              # objects beyond this many (the farthest) are dropped
+    clearance_weight: float = 1e5     # w on each soft constraint's squared slack, 1/m²
+    clearance_smoothing: float = 0.02 # τ, the width over which the slack's max(·, 0) is smoothed, m
+    stop_decel: float = 4.0           # the reference speed's deceleration to a stop point, m/s²
+    stop_gap: float = 1.0             # ego front to the object's body at the stop point, m
+    overlap_pad: float = 1.0          # beyond the overlap along the road, the rows fade out over this, m
+    occupancy_horizon_s: float = 5.0  # an object in the adjacent lane this close in time occupies it, s
+    occupancy_margin_m: float = 5.0   # ... and this close along the road (beyond both bodies), m
+    release_margin_m: float = 0.3     # an object PUADM stops for is passed again only with this room, m
 
     def __post_init__(self) -> None:
         if not (isinstance(self.horizon, int) and self.horizon >= 1):
@@ -82,6 +121,20 @@ class MPCConfig:
                 raise InputError(f"MPC bound {name} must be > 0")
         if not (isinstance(self.max_objects, int) and self.max_objects >= 0):
             raise InputError(f"max_objects must be a non-negative integer, got {self.max_objects!r}")
+        # A zero weight or deceleration would switch the clearance and the stop off.
+        for name in ("clearance_weight", "clearance_smoothing", "stop_decel", "overlap_pad"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise InputError(f"MPC parameter {name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("stop_gap", "occupancy_horizon_s", "occupancy_margin_m", "release_margin_m"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise InputError(f"MPC parameter {name} must be >= 0, got {getattr(self, name)!r}")
+
+
+def softplus(x, width: float):
+    """``width·ln(1 + e^(x/width))``: max(x, 0) smoothed over ``width`` (at most width·ln 2 above
+    it, at x = 0), written so that it cannot overflow. Works on CasADi symbols."""
+    scaled = x / width
+    return width * (ca.fmax(scaled, 0) + ca.log1p(ca.exp(-ca.fabs(scaled))))
 
 
 class _Evaluator:
@@ -105,9 +158,13 @@ class _Evaluator:
 
     def __call__(self, *args) -> tuple[np.ndarray, ...]:
         for buf, value in zip(self._args, args):
-            buf[:] = value
+            buf[:] = np.ravel(value, order="F")
         self._eval()
         return tuple(res.reshape(shape, order="F").copy() for res, shape in zip(self._results, self._shapes))
+
+    def stats(self) -> dict:
+        """The last evaluation's statistics (a solver's return status)."""
+        return self._buffer.stats()
 
 
 @dataclass
@@ -147,24 +204,45 @@ class MPCProblem:
         self._cache: dict[int, _Functions] = {}
 
     # ----------------------------------------------------------------------------- parameters
+    @property
+    def row_size(self) -> int:
+        return len(OBJECT_ROW) + self.config.horizon
+
+    def nearest(self, objects: Sequence[PlanningObject], ego_x: float = 0.0,
+                ego_y: float = 0.0) -> tuple[list[PlanningObject], int]:
+        """The ``max_objects`` objects nearest the ego vehicle, nearest first, and how many were dropped."""
+        ordered = sorted(objects, key=lambda o: math.hypot(o.x - ego_x, o.y - ego_y))
+        return ordered[: self.config.max_objects], max(len(ordered) - self.config.max_objects, 0)
+
     def object_rows(self, objects: Sequence[PlanningObject], uncertainty_aware: bool,
-                    ego_x: float = 0.0, ego_y: float = 0.0) -> tuple[np.ndarray, int]:
-        """Eqs 8-11 for each object as parameter rows; keeps the ``max_objects`` nearest.
+                    ego_x: float = 0.0, ego_y: float = 0.0,
+                    constraints: Sequence[ObjectConstraint | None] | None = None) -> tuple[np.ndarray, int]:
+        """Eqs 8-11 for each of the :meth:`nearest` objects as parameter rows, with the constraint
+        on it (``constraints``, aligned with the nearest objects; ``None``: none).
 
         Returns the rows and how many objects were dropped.
         """
-        ordered = sorted(objects, key=lambda o: math.hypot(o.x - ego_x, o.y - ego_y))
-        kept = ordered[: self.config.max_objects]
-        rows = np.zeros((len(kept), len(OBJECT_ROW)))
+        kept, dropped = self.nearest(objects, ego_x, ego_y)
+        rows = np.zeros((len(kept), self.row_size))
         for i, obj in enumerate(kept):
             length, width = field_size(obj.class_name, obj.level, uncertainty_aware, self.field_config)
-            rows[i] = (obj.x, obj.y, obj.heading, obj.speed, length, width,
-                       math.sqrt(field_amplitude(width, self.field_config)))
-        return rows, len(ordered) - len(kept)
+            rows[i, :8] = (obj.x, obj.y, obj.heading, obj.speed, length, width,
+                           math.sqrt(field_amplitude(width, self.field_config)), obj.motion_heading)
+            held = None if constraints is None else constraints[i]
+            if held is not None:
+                rows[i, 8:12] = (held.clearance, float(not held.stop), float(held.stop), held.stop_offset)
+                if not held.stop:
+                    rows[i, 12:] = np.asarray(held.overlap, dtype=float)
+        return rows, dropped
 
-    def parameters(self, x0, u_prev, y_ref: float, u_ref: float, road: Road, rows: np.ndarray) -> np.ndarray:
+    def parameters(self, x0, u_prev, y_ref: float, u_ref, road: Road, rows: np.ndarray,
+                   corridor: tuple[float, float] | None = None) -> np.ndarray:
+        """The parameter vector. ``u_ref`` is the reference speed, one for the horizon or one per
+        stage (m/s); ``corridor`` bounds the ego body's Y (right, left), m (``None``: free)."""
+        corridor = (-_FREE, _FREE) if corridor is None else corridor
+        speeds = np.broadcast_to(np.asarray(u_ref, float), (self.config.horizon,))
         return np.concatenate([np.asarray(x0, float), np.asarray(u_prev, float),
-                               [y_ref, u_ref, road.right_edge, road.left_edge], rows.ravel()])
+                               [y_ref, road.right_edge, road.left_edge, *corridor], speeds, rows.ravel()])
 
     def bounds(self, u_prev) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Bounds on ``z`` and on ``D z`` (the rate rows of :attr:`constraint_matrix`)."""
@@ -183,11 +261,20 @@ class MPCProblem:
         """Where each cost term of eq 20 sits in the residual vector."""
         c = self.config
         sizes = [("tracking", 2 * c.horizon), ("field", n_objects * c.horizon), ("road", 2 * c.horizon),
-                 ("heading", c.horizon if c.q_heading > 0 else 0), ("input", self.nz), ("rate", self.nz)]
+                 ("heading", c.horizon if c.q_heading > 0 else 0), ("input", self.nz), ("rate", self.nz),
+                 ("clearance", (n_objects + 2) * c.horizon)]
         out, start = {}, 0
         for name, size in sizes:
             out[name] = slice(start, start + size)
             start += size
+        return out
+
+    def constraint_slices(self, n_objects: int) -> dict[str, slice]:
+        """Where each soft constraint sits in ``h``: per object its N_p stages, then the corridor
+        (left and right bound per stage)."""
+        n_p = self.config.horizon
+        out = {f"object{i}": slice(i * n_p, (i + 1) * n_p) for i in range(n_objects)}
+        out["corridor"] = slice(n_objects * n_p, (n_objects + 2) * n_p)
         return out
 
     # ------------------------------------------------------------------------------- symbolic
@@ -199,7 +286,7 @@ class MPCProblem:
     def _build(self, n_objects: int) -> _Functions:
         c = self.config
         z = ca.SX.sym("z", self.nz)
-        p = ca.SX.sym("p", NX + NU + 4 + n_objects * len(OBJECT_ROW))
+        p = ca.SX.sym("p", NX + NU + len(_HEADER) + c.horizon + n_objects * self.row_size)
         u = ca.reshape(z * ca.DM(self.scale), NU, c.control_horizon)
         stage_inputs = [u[:, min(k, c.control_horizon - 1)] for k in range(c.horizon)]
 
@@ -225,19 +312,62 @@ class MPCProblem:
             nlp=nlp,
         )
 
+    def _rows(self, p, n_objects: int) -> list:
+        start = NX + NU + len(_HEADER) + self.config.horizon
+        return [p[start + i * self.row_size: start + (i + 1) * self.row_size] for i in range(n_objects)]
+
+    def _constraints(self, states: list, p, n_objects: int):
+        """The soft constraints ``h ≥ 0`` (layout: :meth:`constraint_slices`), in metres.
+
+        Clearance: the lateral gap, in the road frame, from the object's predicted centre to the
+        ego body's right side (CG less half the width), less the row's clearance. While the ego
+        yaws away from the object (left before it, back after it) this is less than the gap the
+        summaries measure in the ego's frame, and the plan cannot widen it by yawing or braking. Stop (at the
+        last stage): the gap from the ego front plus its braking distance ``u²/2a_max`` to the stop
+        point behind the object's predicted centre. Corridor: the body's outermost corners within
+        the bounds.
+        """
+        c = self.config
+        vehicle = self.model.params
+        half_l, half_w = vehicle.length / 2, vehicle.width / 2
+        max_decel = -c.force_min / vehicle.mass
+        corridor_right, corridor_left = p[NX + NU + 3], p[NX + NU + 4]
+        rows = self._rows(p, n_objects)
+        per_object: list[list] = [[] for _ in rows]
+        left, right = [], []
+        for k, x in enumerate(states[1:], start=1):
+            t = k * self.model.dt
+            for i, row in enumerate(rows):
+                ox, oy = predicted_position(row[0], row[1], row[7], row[3], t, m=ca)
+                lateral = x[IY] - half_w - oy - row[8]
+                gate = row[9] * row[11 + k]
+                if k < c.horizon:
+                    per_object[i].append(gate * lateral + (1 - gate))
+                    continue
+                # At the horizon's end: room to stop (braking at the most the vehicle can) before
+                # the stop point, which holds the earlier stages too while the ego drives forward.
+                stop = ox - row[11] - x[IX] - half_l - x[IU] ** 2 / (2 * max_decel)
+                per_object[i].append(gate * lateral + row[10] * stop + (1 - gate - row[10]))
+            cos_phi, sin_phi = ca.cos(x[IPHI]), ca.sin(x[IPHI])
+            extent = half_w * cos_phi + half_l * ca.sqrt(sin_phi ** 2 + _HEADING_EPS ** 2)
+            left.append(corridor_left - x[IY] - extent)
+            right.append(x[IY] - extent - corridor_right)
+        corridor = [v for pair in zip(left, right) for v in pair]
+        return ca.vertcat(*(v for rows_i in per_object for v in rows_i), *corridor)
+
     def _residuals(self, states: list, u, p, n_objects: int):
         """Eq 20's cost as one residual vector (layout: :meth:`residual_slices`)."""
         c, fc = self.config, self.field_config
         u_prev = p[NX:NX + NU]
-        y_ref, u_ref, right_edge, left_edge = (p[NX + NU + i] for i in range(4))
-        rows = [p[NX + NU + 4 + i * len(OBJECT_ROW): NX + NU + 4 + (i + 1) * len(OBJECT_ROW)]
-                for i in range(n_objects)]
+        y_ref, right_edge, left_edge = (p[NX + NU + i] for i in range(3))
+        u_ref = p[NX + NU + len(_HEADER): NX + NU + len(_HEADER) + c.horizon]
+        rows = self._rows(p, n_objects)
         tracking, fields, road, heading = [], [], [], []
         for k, x in enumerate(states[1:], start=1):
             t = k * self.model.dt
-            tracking += [math.sqrt(c.q_lateral) * (x[IY] - y_ref), math.sqrt(c.q_speed) * (x[IU] - u_ref)]
+            tracking += [math.sqrt(c.q_lateral) * (x[IY] - y_ref), math.sqrt(c.q_speed) * (x[IU] - u_ref[k - 1])]
             for row in rows:
-                ox, oy = predicted_position(row[0], row[1], row[2], row[3], t, m=ca)
+                ox, oy = predicted_position(row[0], row[1], row[7], row[3], t, m=ca)
                 fields.append(object_field_root(x[IX] - ox, x[IY] - oy, row[2], row[4], row[5], fc.shape,
                                                 row[6], m=ca))
             road += list(road_field_roots(x[IY], right_edge, left_edge, fc, m=ca))
@@ -247,7 +377,9 @@ class MPCProblem:
         weights_s = ca.DM(np.tile([math.sqrt(c.s_force), math.sqrt(c.s_steer)], c.control_horizon))
         u_flat = ca.vec(u)
         du = u_flat - ca.vertcat(u_prev, u_flat[:-NU])
-        return ca.vertcat(*tracking, *fields, *road, *heading, weights_r * u_flat, weights_s * du)
+        slack = softplus(-self._constraints(states, p, n_objects), c.clearance_smoothing)
+        soft = -math.sqrt(c.clearance_weight) * slack
+        return ca.vertcat(*tracking, *fields, *road, *heading, weights_r * u_flat, weights_s * du, soft)
 
 
 # ------------------------------------------------------------------------------------ solvers
@@ -274,56 +406,60 @@ class MPCSolver(Protocol):
 
 
 class RealtimeSolver:
-    """One Gauss-Newton step of eq 20 per call, as a QP in the input correction, with OSQP."""
+    """Gauss-Newton steps of eq 20, each a dense QP in the input correction solved by DAQP (a dual
+    active-set solver, through CasADi): one per call (real-time iteration), and up to
+    ``max_steps`` while a step moves an input by more than ``relinearise_above`` (scaled units:
+    1 kN, 0.01 rad). A large step means the shifted guess was far from this step's optimum (a
+    manoeuvre starting or ending, an object or a constraint coming in or going), where one
+    linearisation lags the converged solution by more than the 5 cm the two solvers may differ.
+
+    An active-set solver because the clearance rows make the Gauss-Newton Hessian ill-conditioned
+    (their weight against the input costs): an ADMM solver (OSQP) then needs thousands of
+    iterations, an active-set one the same few pivots as without them.
+    """
 
     name = "realtime"
 
-    def __init__(self, problem: MPCProblem, eps: float = 1e-6, max_iter: int = 4000):
+    def __init__(self, problem: MPCProblem, relinearise_above: float = 0.1, max_steps: int = 4):
         self.problem = problem
+        self.relinearise_above = relinearise_above
+        self.max_steps = max_steps
         nz = problem.nz
-        upper = sparse.triu(np.ones((nz, nz)), format="csc")
-        # Px must list the upper triangle in CSC order; these indices read it off a dense matrix.
-        coo = upper.tocoo()
-        order = np.lexsort((coo.row, coo.col))
-        self._p_rows, self._p_cols = coo.row[order], coo.col[order]
-        self._a = sparse.csc_matrix(problem.constraint_matrix)
-        self._settings = dict(eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=False, verbose=False,
-                              warm_starting=True)
-        self._qp: osqp.OSQP | None = None
-        self._upper_pattern = upper
+        self._rate = problem.constraint_matrix[nz:]
+        qp = ca.conic("mpc_qp", "daqp", {"h": ca.Sparsity.dense(nz, nz), "a": ca.Sparsity.dense(nz, nz)},
+                      {"error_on_fail": False})
+        self._qp = _Evaluator(qp)
 
     def reset(self) -> None:
-        self._qp = None
+        """Nothing to forget: each QP starts from the guess it is given."""
 
     def prepare(self, n_objects: int) -> None:
         self.problem.functions(n_objects)
 
     def solve(self, n_objects: int, p: np.ndarray, z_guess: np.ndarray, u_prev) -> SolverOutput:
+        out = self._gauss_newton_step(n_objects, p, z_guess, u_prev)
+        steps = 1
+        while out.ok and steps < self.max_steps and np.max(np.abs(out.z - z_guess)) > self.relinearise_above:
+            z_guess = out.z
+            out = self._gauss_newton_step(n_objects, p, z_guess, u_prev)
+            steps += 1
+        return SolverOutput(out.z, out.ok, out.message, steps)
+
+    def _gauss_newton_step(self, n_objects: int, p: np.ndarray, z_guess: np.ndarray, u_prev) -> SolverOutput:
         problem = self.problem
         r, jac = problem.functions(n_objects).residuals_jacobian(z_guess, p)
         r = r.ravel()
         if not (np.isfinite(r).all() and np.isfinite(jac).all()):
             return SolverOutput(z_guess, False, "non-finite residuals or derivatives", 0)
-        hessian = 2.0 * jac.T @ jac
-        gradient = 2.0 * jac.T @ r
         lz, uz, lr, ur = problem.bounds(u_prev)
-        a = problem.constraint_matrix
-        base = a @ z_guess
-        lower = np.concatenate([lz, lr]) - base
-        upper = np.concatenate([uz, ur]) - base
-        px = hessian[self._p_rows, self._p_cols]
-        if self._qp is None:
-            self._qp = osqp.OSQP()
-            self._qp.setup(sparse.csc_matrix((px, self._upper_pattern.indices, self._upper_pattern.indptr),
-                                             shape=self._upper_pattern.shape),
-                           gradient, self._a, lower, upper, **self._settings)
-        else:
-            self._qp.update(Px=px, q=gradient, l=lower, u=upper)
-        res = self._qp.solve(raise_error=False)
-        if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED:
-            self._qp = None  # a failed solve leaves a warm start worth nothing
-            return SolverOutput(z_guess, False, f"QP {res.info.status}", int(res.info.iter))
-        return SolverOutput(z_guess + np.asarray(res.x), True, "ok", int(res.info.iter))
+        base = self._rate @ z_guess
+        # Inputs: h, g, a, lba, uba, lbx, ubx (dense, column-major); the rest stay zero.
+        (step, *_) = self._qp(2.0 * jac.T @ jac, 2.0 * jac.T @ r, self._rate, lr - base, ur - base,
+                             lz - z_guess, uz - z_guess)
+        stats = self._qp.stats()
+        if not stats.get("success", False):
+            return SolverOutput(z_guess, False, f"QP {stats.get('return_status', 'failed')}", 1)
+        return SolverOutput(z_guess + step.ravel(), True, "ok", 1)
 
 
 class ReferenceSolver:

@@ -265,7 +265,10 @@ class OnlineLoop:
             # A class the planner has no field for (a user's own taxonomy) is planned as a person,
             # the largest field: the conservative reading of "unknown".
             name = r.track.class_name if r.track.class_name in PESOTIF_CLASSES else "person"
-            out.append(PlanningObject(name, r.x, r.y, r.heading, r.speed, r.track.level, track_id=r.track.id))
+            heading, course, speed = self.tracker.planning_motion(r.track.id, r.vx, r.vy)
+            out.append(PlanningObject(name, r.x, r.y, heading, speed, r.track.level, track_id=r.track.id,
+                                      sigma_y=r.track.lateral_sigma_m(r.range_m, self.ranger.camera.focal),
+                                      course=course))
         return out
 
     def _risk(self, state: np.ndarray, ranged: Sequence[RangedTrack], objects: Sequence[PlanningObject],

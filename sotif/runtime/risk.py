@@ -206,12 +206,12 @@ def plan_clearance_risk(plan: np.ndarray, dt: float, objects: Sequence[Predicted
         obj = item.object
         speed = obj.speed
         if item.covariance is not None:
-            direction = np.array([math.cos(obj.heading), math.sin(obj.heading)])
+            direction = np.array([math.cos(obj.motion_heading), math.sin(obj.motion_heading)])
             sigma_v = math.sqrt(max(float(direction @ np.asarray(item.covariance)[2:, 2:] @ direction), 0.0))
             if speed < config.velocity_sigmas * sigma_v:
                 speed = 0.0   # a velocity the filter cannot tell from noise: the object stands
-        ox = obj.x + speed * math.cos(obj.heading) * t
-        oy = obj.y + speed * math.sin(obj.heading) * t
+        ox = obj.x + speed * math.cos(obj.motion_heading) * t
+        oy = obj.y + speed * math.sin(obj.motion_heading) * t
         dx, dy = ox - X, oy - Y
         along, across = dx * c + dy * s, -dx * s + dy * c
         if item.covariance is None:

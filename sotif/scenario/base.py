@@ -22,7 +22,7 @@ import numpy as np
 
 from sotif.errors import InputError
 from sotif.planning.field import Road
-from sotif.planning.objects import PlanningObject
+from sotif.planning.objects import PlanningObject, field_heading
 from sotif.planning.vehicle import IX, VehicleParams
 from sotif.scenario.record import ActorState, RunRecord
 from sotif.scenario.summary import clearance_summary
@@ -150,7 +150,10 @@ class ScriptedPerception:
             if actor.x + actor.radius < ego_state[IX] - self._rear or not (actor.key or on_road(actor, road)):
                 continue
             cls, level = self.label(t, actor) if actor.key else (actor.cls, 0)
-            out.append(PlanningObject(cls, actor.x, actor.y, actor.heading, actor.speed, level, track_id=actor.ident))
+            # Scripted perception knows the true motion, consistent by construction; the field's
+            # heading still follows the planner's gate (a person stepping in keeps a lane-aligned field).
+            out.append(PlanningObject(cls, actor.x, actor.y, field_heading(actor.heading, actor.speed), actor.speed,
+                                      level, track_id=actor.ident, course=actor.heading))
         return out
 
 
