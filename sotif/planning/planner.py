@@ -152,7 +152,7 @@ class Planner:
             kept, _ = problem.nearest(objects, x0[IX], x0[IY])
             self.solver.prepare(len(kept))  # compile outside the timed region (once per count)
             start = time.perf_counter()
-            held = self._hold(x0, kept, speed)
+            held = self._hold(x0, kept, speed, objects)
             rows, dropped = problem.object_rows(objects, self.uncertainty_aware, x0[IX], x0[IY], held.constraints)
             p = problem.parameters(x0, self._u_prev, self.road.lane_centre(self.lane), held.speed, self.road,
                                    rows, held.corridor)
@@ -192,8 +192,13 @@ class Planner:
         )
 
     # ------------------------------------------------------------------------------ d_req
-    def _hold(self, x0: np.ndarray, objects: Sequence[PlanningObject], speed: float) -> _Held:
+    def _hold(self, x0: np.ndarray, objects: Sequence[PlanningObject], speed: float,
+              everything: Sequence[PlanningObject]) -> _Held:
         """What PUADM holds this step about ``objects`` (the problem's nearest, in its order).
+
+        Lane occupancy is judged on ``everything`` the planner was given: a corridor bound costs no
+        object row, and an oncoming car is often the farthest object when it matters most (it was
+        dropped among the nearest ``max_objects`` in the closed loop, and PUADM evaded into it).
 
         Objects in or right of the ego lane are *evaded*: passed on the left with d_req, or, when
         the corridor leaves no room for that, stopped before (with a release margin once stopping,
@@ -211,7 +216,7 @@ class Planner:
         if not self.uncertainty_aware:
             return _Held(None, None, speed, False, largest,
                          [(o, d_req[i]) for i, o in evaded])
-        occupied = any(self._occupies(o, ego_x, ego_u) for o in objects if lane_left <= o.y <= road.left_edge)
+        occupied = any(self._occupies(o, ego_x, ego_u) for o in everything if lane_left <= o.y <= road.left_edge)
         corridor = (road.right_edge, lane_left if occupied else road.left_edge)
         times = np.arange(1, config.horizon + 1) * self.problem.model.dt
         plan_x = self._predicted_x(ego_x, ego_u, times)

@@ -5,12 +5,10 @@ scenario with the run's overrides), a planner and its options, with the built-in
 loop and the same world and perception for all; then the scenario's scripted cases, and the
 report, built from the run log exactly as ``sotif replay`` would. Today:
 
-    puadm     Table II's sanitation worker, PUADM
-    baseline  the same, the MPC-YOLO baseline
-
-A scenario point with an oncoming vehicle in the adjacent lane (PUADM cannot evade with d_req, so
-it should stop in lane before the worker) is one more entry, ``DemoRun("puadm-oncoming", "puadm",
-{"adjacent": "oncoming"})``, once the scenario has that parameter.
+    puadm           Table II's sanitation worker, PUADM: evades and passes keeping d_req
+    baseline        the same, the MPC-YOLO baseline: less clearance
+    puadm-oncoming  PUADM with an oncoming car in the adjacent lane: it cannot evade with d_req,
+                    so it stops in its lane before the worker
 """
 
 from __future__ import annotations
@@ -54,6 +52,7 @@ class DemoRun:
 DEMO_RUNS: tuple[DemoRun, ...] = (
     DemoRun("puadm", "puadm"),
     DemoRun("baseline", "baseline"),
+    DemoRun("puadm-oncoming", "puadm", {"adjacent": "oncoming"}),
 )
 
 

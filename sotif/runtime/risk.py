@@ -68,9 +68,12 @@ class RiskConfig:
     degraded_speed_factor: float = 0.6
     speed_ramp_mps2: float = 1.5          # the target speed moves to a new state's at this rate
     degraded_level_raise: int = 1         # degraded plans every object this many eq-5 levels higher
-    lookahead_s: float = 2.0              # the plan (its end held beyond the MPC's horizon), this far
-    plan_warn_s: float = 2.0              # a clearance shortfall this far ahead weighs 0 ...
-    plan_critical_s: float = 0.8          # ... and fully from here on
+    # The plan is a commitment only over the MPC's horizon (N_p·Δt = 0.99 s by default): beyond it
+    # the planner keeps re-planning, d_req included, and a held plan end would read as a shortfall
+    # every time the evasion has not finished inside the horizon (docs/fidelity.md, Supervisor).
+    lookahead_s: float = 1.0              # the plan (its end held beyond the MPC's horizon), this far
+    plan_warn_s: float = 1.0              # a clearance shortfall this far ahead weighs 0 ...
+    plan_critical_s: float = 0.4          # ... and fully from here on
     extent_sigmas: float = 3.0            # an object's extent: this many σ of its predicted position
     velocity_sigmas: float = 2.0          # an object moves in the prediction only this far above its σ_v
     field_weight: float = 0.5             # inside an object's zone is a warning sign, not a collision

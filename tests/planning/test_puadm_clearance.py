@@ -129,6 +129,19 @@ def test_oncoming_car_puadm_keeps_its_lane_and_stops_before_the_worker(problem, 
         assert final[IU] == pytest.approx(walking, abs=0.2)   # follows behind
 
 
+def test_an_oncoming_car_beyond_the_nearest_objects_still_occupies_the_lane(problem):
+    """The closed loop hands the planner more objects than it has rows for (ghost tracks, cones);
+    the oncoming car is then the farthest, and dropping it freed the lane PUADM then swerved into."""
+    def source(t):
+        cones = [PlanningObject("traffic_cone", 35.0 + 2.5 * i, -2.3, 0.0, 0.0, 0, track_id=10 + i)
+                 for i in range(problem.config.max_objects)]   # beyond the worker, nearer than the car
+        return [worker(t, level=2), *cones, oncoming_car(t)]
+    trace = drive("puadm", source, problem)
+    _, _, leftmost = outcome(trace, source)
+    assert leftmost <= LANE_LINE + 0.01
+    assert trace[0][2].dropped_objects > 0
+
+
 def test_free_adjacent_lane_again_lets_puadm_pass_the_same_worker(problem):
     """The stop is for want of room: without the oncoming car PUADM passes with 1.5 m."""
     def source(t):
