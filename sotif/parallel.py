@@ -1,16 +1,21 @@
-"""The one executor seam: independent work items run in-process or over a pool of processes, and
-come back as each finishes, tagged with their index so the caller can put them back in order.
+"""The one executor seam: independent work items run in-process, over a pool of processes or on a
+Ray cluster, and come back as each finishes, tagged with their index so the caller can put them
+back in order.
 
     executor = make_executor("processes", workers=4)
     for index, outcome in executor.map(run_one, items):
         ...   # outcome is run_one(items[index]), or a TaskError if it raised
+    for index, outcome in executor.map(detect_shard, shards, shared=ensemble):
+        ...   # detect_shard(ensemble, shards[index]); the ensemble reaches each worker once
 
 ``backend="local"`` runs every item in this process (no pickling, the debugger works);
-``"processes"`` a pool of worker processes on this machine. A backend that spreads the items over
-a cluster plugs in as one more :class:`Executor`. Whatever the backend, ``fn`` and the items must be
-picklable (a module-level function and plain data), and a caller that needs results independent of
-the backend and the worker count orders them by index before it combines them: items finish in any
-order.
+``"processes"`` a pool of worker processes on this machine; ``"ray"`` tasks on a Ray cluster (a
+private one of ``workers`` CPUs on 127.0.0.1, or the one at ``ray_address``). Whatever the backend,
+``fn``, ``shared`` and the items must be picklable (a module-level function and plain data; an
+ensemble pickles with its model bytes), and a caller that needs results independent of the
+backend and the worker count orders them by index before it combines them: items finish in any
+order. On Ray a task whose worker process dies is run again (:data:`RAY_TASK_RETRIES` times), so
+an item's result arrives exactly once or, when every try died, as a :class:`TaskError`.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import concurrent.futures as cf
 import multiprocessing
 import os
 import signal
+import socket
 import traceback
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -26,7 +32,12 @@ from typing import Any, Protocol
 
 from sotif.errors import InputError
 
-BACKENDS = ("local", "processes")
+BACKENDS = ("local", "processes", "ray")
+RAY_INSTALL_HINT = "pip install 'sotif[ray]'"
+# How long an unreachable --ray-address may take to fail: the head's port must accept a TCP
+# connection within this, and ray.init must then connect (it has its own, longer, timeouts).
+RAY_CONNECT_TIMEOUT_S = 5.0
+RAY_TASK_RETRIES = 3
 # Items queued per worker beyond the one it runs: enough that no worker waits for the driver, few
 # enough that an interrupted run has little queued work to throw away.
 QUEUED_PER_WORKER = 2
@@ -48,8 +59,9 @@ class Executor(Protocol):
     backend: str
     workers: int
 
-    def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[tuple[int, Any]]:
-        """``(index, fn(item) or TaskError)`` for every item, in the order they finish."""
+    def map(self, fn: Callable[..., Any], items: Iterable[Any], shared: Any = None) -> Iterator[tuple[int, Any]]:
+        """``(index, fn(item) or TaskError)`` for every item, in the order they finish; with
+        ``shared``, ``fn(shared, item)``, ``shared`` sent to each worker once, not with every item."""
 
 
 def available_cores() -> int:
@@ -57,23 +69,29 @@ def available_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-def make_executor(backend: str = "local", workers: int | None = None) -> Executor:
+def make_executor(backend: str = "local", workers: int | None = None, ray_address: str | None = None) -> Executor:
     """An executor of ``backend``; ``workers`` is the pool size of ``processes`` (default: every
-    available core) and must be 1 or left out for ``local``."""
+    available core) and must be 1 or left out for ``local``. On ``ray`` it is the CPUs of the private
+    cluster started on this machine, or, with ``ray_address`` (``auto`` or ``HOST:PORT``), how many
+    tasks run at once on that cluster (default: its CPUs)."""
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
         raise InputError(f"workers must be a whole number >= 1, got {workers!r}")
     if backend == "local":
         if workers not in (None, 1):
             raise InputError(f"the local backend runs in this process: workers must be 1, got {workers}")
         return LocalExecutor()
+    if ray_address is not None and backend != "ray":
+        raise InputError(f"a Ray address is for the ray backend, not {backend!r}")
     if backend == "processes":
         return ProcessExecutor(workers or available_cores())
+    if backend == "ray":
+        return RayExecutor(workers, ray_address)
     raise InputError(f"unknown backend {backend!r} (expected one of {', '.join(BACKENDS)})")
 
 
-def _call(fn: Callable[[Any], Any], index: int, item: Any) -> tuple[int, Any]:
+def _call(fn: Callable[..., Any], index: int, item: Any, shared: Any = None) -> tuple[int, Any]:
     try:
-        return index, fn(item)
+        return index, (fn(item) if shared is None else fn(shared, item))
     except Exception as exc:  # noqa: BLE001 - an item's failure is its result; the other items go on
         return index, TaskError(type(exc).__name__, str(exc), traceback.format_exc())
 
@@ -82,15 +100,25 @@ class LocalExecutor:
     backend = "local"
     workers = 1
 
-    def map(self, fn, items):
+    def map(self, fn, items, shared=None):
         for index, item in enumerate(items):
-            yield _call(fn, index, item)
+            yield _call(fn, index, item, shared)
 
 
-def _ignore_interrupt() -> None:
+# What the driver shares with every item of one map, in a worker process (set once per worker).
+_worker_shared: Any = None
+
+
+def _start_worker(shared: Any) -> None:
+    global _worker_shared
+    _worker_shared = shared
     # Ctrl-C reaches the whole process group; the driver alone handles it (it stops the pool), so
     # the workers do not each print a traceback.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _call_in_worker(fn: Callable[..., Any], index: int, item: Any) -> tuple[int, Any]:
+    return _call(fn, index, item, _worker_shared)
 
 
 class ProcessExecutor:
@@ -104,19 +132,20 @@ class ProcessExecutor:
     def __init__(self, workers: int):
         self.workers = workers
 
-    def map(self, fn, items):
+    def map(self, fn, items, shared=None):
         context = multiprocessing.get_context("forkserver")
         context.set_forkserver_preload([fn.__module__])   # takes effect when the server starts
         pending: dict[cf.Future, int] = {}
         todo = iter(enumerate(items))
-        pool = cf.ProcessPoolExecutor(self.workers, mp_context=context, initializer=_ignore_interrupt)
+        pool = cf.ProcessPoolExecutor(self.workers, mp_context=context, initializer=_start_worker,
+                                      initargs=(shared,))
         try:
             while True:
                 while len(pending) < self.workers * (1 + QUEUED_PER_WORKER):
                     nxt = next(todo, None)
                     if nxt is None:
                         break
-                    pending[pool.submit(_call, fn, *nxt)] = nxt[0]
+                    pending[pool.submit(_call_in_worker, fn, *nxt)] = nxt[0]
                 if not pending:
                     break
                 done, _ = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
@@ -125,3 +154,110 @@ class ProcessExecutor:
                     yield future.result()
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
+
+
+def import_ray():
+    """The ``ray`` module, its usage statistics off; bad input naming the extra where it is missing."""
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    try:
+        import ray
+    except ImportError:
+        raise InputError(f"the ray backend needs Ray: {RAY_INSTALL_HINT}") from None
+    return ray
+
+
+def _check_reachable(address: str) -> None:
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit():
+        raise InputError(f"--ray-address: expected auto or HOST:PORT, got {address!r}")
+    try:
+        socket.create_connection((host, int(port)), timeout=RAY_CONNECT_TIMEOUT_S).close()
+    except OSError as exc:
+        raise InputError(f"no Ray cluster answers at {address} within {RAY_CONNECT_TIMEOUT_S:.0f} s "
+                         f"({exc.strerror or type(exc).__name__}); start one with `ray start --head`") from None
+
+
+# The shared object of the latest map a Ray worker process took part in, by its object's id: a
+# worker process runs many items of one map and must deserialise the ensemble once, not per item.
+_ray_shared: dict[str, Any] = {}
+
+
+def _ray_call(fn: Callable[..., Any], index: int, item: Any, shared_ref: list | None) -> tuple[int, Any]:
+    if shared_ref is None:
+        return _call(fn, index, item)
+    key = shared_ref[0].hex()
+    if key not in _ray_shared:
+        import ray
+
+        _ray_shared.clear()
+        _ray_shared[key] = ray.get(shared_ref[0])
+    return _call(fn, index, item, _ray_shared[key])
+
+
+class RayExecutor:
+    """Each item a Ray task of one CPU. Without an address it starts (and at the end stops) a
+    private cluster of ``workers`` CPUs on 127.0.0.1, without the dashboard; with one it joins that
+    cluster as a driver. ``shared`` goes into the object store once (a worker on any node gets the
+    model bytes from there, not from the driver's disk). A task whose worker process died is rerun
+    by Ray; the item's result is whatever the last try returned."""
+
+    backend = "ray"
+
+    def __init__(self, workers: int | None, address: str | None):
+        self.ray = import_ray()
+        if address is not None and address != "auto":
+            _check_reachable(address)
+        self.address = address
+        self.workers = workers or (available_cores() if address is None else 0)
+
+    def _connect(self) -> bool:
+        """Join or start the cluster; True when this executor started the connection (and ends it)."""
+        ray = self.ray
+        if ray.is_initialized():
+            return False
+        quiet = dict(include_dashboard=False, log_to_driver=False, configure_logging=True, logging_level="ERROR")
+        try:
+            if self.address is None:
+                ray.init(num_cpus=self.workers, _node_ip_address="127.0.0.1", **quiet)
+            else:
+                ray.init(address=self.address, **quiet)
+        except (ConnectionError, RuntimeError) as exc:
+            raise InputError(f"cannot join the Ray cluster at {self.address}: {str(exc).splitlines()[0]}") from None
+        return True
+
+    def map(self, fn, items, shared=None):
+        ray = self.ray
+        started = self._connect()
+        try:
+            if not self.workers:
+                self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
+            task = ray.remote(num_cpus=1, max_retries=RAY_TASK_RETRIES)(_ray_call)
+            shared_ref = None if shared is None else [ray.put(shared)]
+            yield from self._run(task, fn, items, shared_ref)
+        finally:
+            if started:
+                ray.shutdown()
+
+    def _run(self, task, fn, items, shared_ref):
+        ray = self.ray
+        pending: dict[Any, int] = {}
+        todo = iter(enumerate(items))
+        try:
+            while True:
+                while len(pending) < self.workers * (1 + QUEUED_PER_WORKER):
+                    nxt = next(todo, None)
+                    if nxt is None:
+                        break
+                    pending[task.remote(fn, nxt[0], nxt[1], shared_ref)] = nxt[0]
+                if not pending:
+                    break
+                done, _ = ray.wait(list(pending), num_returns=1)
+                for ref in sorted(done, key=pending.__getitem__):
+                    index = pending.pop(ref)
+                    try:
+                        yield ray.get(ref)
+                    except ray.exceptions.RayError as exc:   # every try's worker died
+                        yield index, TaskError(type(exc).__name__, str(exc).splitlines()[0] if str(exc) else "")
+        finally:
+            for ref in pending:
+                ray.cancel(ref, force=True)

@@ -142,9 +142,25 @@ class Ensemble:
                                      source=m.name)
             self.class_maps = [None] * len(self.members)
         # Twice the members: a member stuck past its deadline must not starve the next frame.
-        self._pool = ThreadPoolExecutor(max_workers=workers or 2 * len(self.members))
+        self._pool_size = workers or 2 * len(self.members)
+        self._start_pool()
+
+    def _start_pool(self) -> None:
+        self._pool = ThreadPoolExecutor(max_workers=self._pool_size)
         self._resources = ExitStack()
         self._resources.callback(self._pool.shutdown, wait=False)
+
+    def __getstate__(self) -> dict:
+        """Everything but the thread pool: an ensemble pickles (its ONNX members with their model
+        bytes) to be rebuilt in a worker process or on another machine."""
+        return {k: v for k, v in self.__dict__.items() if k not in ("_pool", "_resources")}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._start_pool()
+        for member in {id(m): m for m in self.members}.values():   # the copy owns its unpickled members
+            if hasattr(member, "close"):
+                self._resources.callback(member.close)
 
     @classmethod
     def from_paths(cls, paths: Sequence[str | Path], *, layout=None, names_file: str | Path | None = None,

@@ -64,19 +64,22 @@ def _sidecar_names(model_path: Path, num_classes: int) -> list[str] | None:
     return None
 
 
-def _session(path: Path, providers: Sequence[str], threads: int):
+def _session(path: Path, providers: Sequence[str], threads: int, model: bytes | None = None):
+    """An ONNX Runtime session of the model at ``path``, or of its bytes ``model`` (a copy sent to
+    another machine, where ``path`` only names it)."""
     import onnxruntime as ort
 
-    if not path.is_file():
+    if model is None and not path.is_file():
         raise InputError("model file not found", source=str(path))
-    if path.stat().st_size == 0:
+    if model is None and path.stat().st_size == 0:
         raise InputError("model file is empty (0 bytes)", source=str(path))
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
     options.log_severity_level = 3
     try:
-        return ort.InferenceSession(str(path), sess_options=options, providers=list(providers))
+        return ort.InferenceSession(str(path) if model is None else model, sess_options=options,
+                                    providers=list(providers))
     except Exception as exc:  # noqa: BLE001 - ORT raises its own exception types for every malformed file
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise InputError(f"not a loadable ONNX model ({first[:200]})", source=str(path)) from None
@@ -111,6 +114,7 @@ class OnnxDetector(Detector):
                  threads: int = 1, name: str | None = None):
         self.path = Path(path)
         self.name = name or str(self.path)
+        self.providers, self.threads = list(providers), threads
         self.session = _session(self.path, providers, threads)
         inputs = self.session.get_inputs()
         if len(inputs) != 1 or len(inputs[0].shape) != 4:
@@ -176,6 +180,19 @@ class OnnxDetector(Detector):
             boxes, probs = boxes[keep], probs[keep]
         return MemberDetections.validated(transform.to_original(boxes.astype(np.float64)), probs, member,
                                           name or self.name)
+
+    def __getstate__(self) -> dict:
+        """The detector with its model's bytes in place of the session: it unpickles on a machine
+        that does not have ``path`` (a worker of a cluster)."""
+        state = dict(self.__dict__)
+        state["session"] = None
+        state["model"] = self.path.read_bytes()
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        model = state.pop("model")
+        self.__dict__.update(state)
+        self.session = _session(self.path, self.providers, self.threads, model)
 
     def close(self) -> None:
         """Release the ONNX Runtime session (a run still in flight keeps it until it returns)."""
