@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -150,6 +151,21 @@ def add_ensemble_arguments(p: argparse.ArgumentParser) -> None:
                    help='thresholds written by `sotif evaluate calibrate` ({"thresholds": [LM, MH]})')
 
 
+def add_parallel_arguments(p: argparse.ArgumentParser, section: str, unit: str) -> None:
+    """``--backend``, ``--workers`` and ``--ray-address``: where the command's ``unit``s run."""
+    from sotif.parallel import BACKENDS, RAY_CONNECT_TIMEOUT_S
+
+    g = p.add_argument_group("parallel")
+    _config_option(g, "--backend", f"{section}.backend", choices=list(BACKENDS),
+                   help=f"run the {unit} here (local), in a process pool (processes) or on Ray (ray: a private "
+                        f"cluster on 127.0.0.1, or the one at --ray-address; needs pip install 'sotif[ray]')")
+    _config_option(g, "--workers", f"{section}.workers", type=int,
+                   help="the pool's size (default: every available core; with --ray-address, the cluster's CPUs)")
+    _config_option(g, "--ray-address", f"{section}.ray_address", metavar="auto|HOST:PORT",
+                   help=f"an existing Ray cluster (`ray start --head`); unreachable: exit 2 within "
+                        f"{RAY_CONNECT_TIMEOUT_S:.0f} s")
+
+
 # ------------------------------------------------------------------------------------- detect
 def _add_detect(sub) -> None:
     p = sub.add_parser("detect", help="run the Deep Ensemble on an image, folder or video")
@@ -190,6 +206,7 @@ def _evaluation_arguments(p: argparse.ArgumentParser) -> None:
                    help="skip bad frames (label lines, images, annotations) and list them in the report")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_ensemble_arguments(p)
+    add_parallel_arguments(p, "parallel", "frames")
 
 
 def _reject_detections_with_models(a) -> None:
@@ -202,20 +219,27 @@ def _score(a):
     from sotif.config import DEFAULT_ORIGIN, open_ensemble, write_config
     from sotif.evaluation.pesotif import score_dataset
     from sotif.outputs import prepare_out_dir
+    from sotif.parallel import Throughput
 
     _reject_detections_with_models(a)
     resolved = resolve_config(a, default_ensemble=REAL_IMAGES)
     config = resolved.config
+    executor = None if a.detections else config.parallel.executor()
     out = prepare_out_dir(a.out)
     write_config(resolved, out)
     source = resolved.origin("postprocess.thresholds")
+    throughput, started = Throughput(), time.perf_counter()
     ev = score_dataset(a.dataset, detections=a.detections,
                        # Report in the dataset's taxonomy unless told otherwise, so entropy is over its classes.
                        ensemble=lambda ground_truth: open_ensemble(resolved, ground_truth.class_names),
                        detections_out=out / "detections.jsonl", rule=config.evaluation,
                        thresholds=config.postprocess.thresholds,
                        thresholds_source="paper default (Table II)" if source == DEFAULT_ORIGIN else source,
-                       lenient=a.lenient, progress=not a.quiet, score=config.postprocess.score)
+                       lenient=a.lenient, progress=not a.quiet, score=config.postprocess.score,
+                       executor=executor, throughput=throughput)
+    throughput.wall_s = time.perf_counter() - started
+    if throughput.by_worker:
+        print(f"detection ({config.parallel.backend}): {throughput.summary('frames')}", file=sys.stderr)
     e = config.ensemble
     models = None if a.detections else (list(e.models) or e.manifest or "built-in ensemble")
     inputs = {k: v for k, v in (("dataset", a.dataset), ("detections", a.detections), ("models", models))
@@ -787,10 +811,12 @@ def _add_ensemble(sub) -> None:
                    help="IoU for an object to match a label (0.5)")
     v.add_argument("--quiet", action="store_true", help="no progress bar")
     add_ensemble_arguments(v)
+    add_parallel_arguments(v, "parallel", "frames")
 
     def evaluate(a):
         from sotif.config import open_ensemble
         from sotif.evaluation.members import evaluate_ensemble, evaluate_saved, load_ground_truth
+        from sotif.parallel import Throughput
 
         resolved = resolve_config(a, default_ensemble=REAL_IMAGES)
         config = resolved.config
@@ -800,9 +826,13 @@ def _add_ensemble(sub) -> None:
             _print_json(evaluate_saved(a.detections, ground_truth, thresholds=config.postprocess.thresholds,
                                        rule=config.evaluation))
             return
+        executor = config.parallel.executor()
         ensemble = open_ensemble(resolved, ground_truth.class_names)   # score in the dataset's taxonomy
+        throughput, started = Throughput(), time.perf_counter()
         report = evaluate_ensemble(ensemble, ground_truth, rule=config.evaluation, detections_out=a.save_detections,
-                                   progress=not a.quiet)
+                                   progress=not a.quiet, executor=executor, throughput=throughput)
+        throughput.wall_s = time.perf_counter() - started
+        print(f"detection ({config.parallel.backend}): {throughput.summary('frames')}", file=sys.stderr)
         _print_json(report)
     v.set_defaults(func=evaluate)
 
@@ -930,8 +960,7 @@ def _add_sweep(sub) -> None:
         _config_option(s, "--axes", "sweep.axes", _sweep_axes, metavar="X,Y",
                        help="the heat maps' two grid variables, every other one worst-case (default: the first "
                             "two swept ones other than case)")
-        _config_option(s, "--workers", "sweep.workers", type=int,
-                       help="worker processes (default: every available core; 1 runs in this process)")
+        add_parallel_arguments(s, "sweep", "runs (default: processes; 1 worker process runs in this one)")
         _config_option(s, "--planner", "planning.planner", choices=["baseline", "puadm", "both"], help="default: both")
         s.add_argument("--out", required=True, help="output folder; a rerun into it skips the runs it holds")
         s.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -940,9 +969,8 @@ def _add_sweep(sub) -> None:
 
 
 def _sweep(a) -> None:
-    import time
-
     from sotif.config import require_choice, write_config
+    from sotif.parallel import Throughput
     from sotif.planning.planner import PLANNERS
     from sotif.scenario.sweep import REPORT_FILE, RUNS_FILE, SWEEP_FILE, format_tally, run_sweep
 
@@ -958,17 +986,21 @@ def _sweep(a) -> None:
         from tqdm import tqdm
         return tqdm(finished, total=total, desc=f"sweep {a.scenario}", unit="run", disable=a.quiet)
 
-    start = time.perf_counter()
-    result = run_sweep(a.scenario, config.scenario.params.params(), config.sweep.grid, a.out, planners=planners,
-                       workers=config.sweep.workers, axes=config.sweep.axes, mpc=config.mpc, solver=solver,
-                       time_budget_s=budget, progress=progress)
-    wall = time.perf_counter() - start
+    start, throughput = time.perf_counter(), Throughput()
+    sweep = config.sweep
+    result = run_sweep(a.scenario, config.scenario.params.params(), sweep.grid, a.out, planners=planners,
+                       workers=sweep.workers, axes=sweep.axes, mpc=config.mpc, solver=solver,
+                       time_budget_s=budget, progress=progress, backend=sweep.backend,
+                       ray_address=sweep.ray_address, throughput=throughput)
+    wall = throughput.wall_s = time.perf_counter() - start
     out = result.out
     write_config(resolved, out)   # after the sweep: a folder of other settings is refused, not overwritten
     s = result.summary
     print(f"{s['runs']} parameter sets ({result.ran} run now, {result.resumed} already in {out / RUNS_FILE}, "
           f"{len(s['errors'])} raised) in {wall:.1f} s on {result.workers} worker(s), "
           f"{result.ran / wall:.2f} runs/s -> {out / SWEEP_FILE}, {out / REPORT_FILE}")
+    if throughput.by_worker:
+        print(f"{result.workers} {sweep.backend} worker(s): {throughput.summary('runs')}")
     for planner, by in s["by_planner"].items():
         stats = by["all"]
         print(f"{planner:9s} " + ", ".join(f"{label} {format_tally(stats[key])}" for label, key in (

@@ -9,7 +9,8 @@
       mpc          MPCConfig           eq 20's horizons, weights and actuator bounds
       planning     PlanningConfig      planner(s), solver(s), the scripted cases' time budget
       scenario     ScenarioConfig      {"name": ..., <that scenario's parameters>}
-      sweep        SweepConfig         `sotif sweep`: the grid, the heat maps' axes, the workers
+      sweep        SweepConfig         `sotif sweep`: the grid, the heat maps' axes, the backend and workers
+      parallel     ParallelConfig      where detect/evaluate/ensemble evaluate run frames: local, processes, ray
       world        WorldConfig         the rendered world's seed and trigger conditions
       faults       FaultsConfig        faults to inject, KIND@START[-STOP][:ARG]
       plant        PlantSetup          the vehicle plant: the model in process, or over CAN (bus, channel, DBC, clock)
@@ -38,6 +39,7 @@ from sotif.data.manifest import EnsembleManifest, load_manifest
 from sotif.errors import InputError
 from sotif.evaluation.calibration import read_thresholds
 from sotif.evaluation.protocol import MatchRule
+from sotif.parallel import ParallelConfig
 from sotif.perception.ensemble import SHIPPED_ENSEMBLES, Ensemble, PostprocessConfig, shipped_manifest_path
 from sotif.planning.mpc import MPCConfig
 from sotif.quantify.entropy import max_entropy
@@ -167,6 +169,7 @@ class RunConfig:
     planning: PlanningConfig = field(default_factory=PlanningConfig)
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
     sweep: SweepConfig = field(default_factory=SweepConfig)
+    parallel: ParallelConfig = field(default_factory=ParallelConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
     faults: FaultsConfig = field(default_factory=FaultsConfig)
     plant: PlantSetup = field(default_factory=PlantSetup)

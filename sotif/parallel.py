@@ -27,11 +27,12 @@ import signal
 import socket
 import traceback
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass
-from typing import Any, Protocol
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol
 
 from sotif.errors import InputError
 
+Backend = Literal["local", "processes", "ray"]
 BACKENDS = ("local", "processes", "ray")
 RAY_INSTALL_HINT = "pip install 'sotif[ray]'"
 # How long an unreachable --ray-address may take to fail: the head's port must accept a TCP
@@ -64,6 +65,67 @@ class Executor(Protocol):
         ``shared``, ``fn(shared, item)``, ``shared`` sent to each worker once, not with every item."""
 
 
+@dataclass(frozen=True)
+class ParallelConfig:
+    """Where a frame command (detect, evaluate, ensemble evaluate) runs its frames: ``backend``
+    local (this process, the default), processes or ray; ``workers`` as :func:`make_executor`
+    takes it; ``ray_address`` an existing Ray cluster (``auto`` or ``HOST:PORT``)."""
+
+    backend: Backend = "local"
+    workers: int | None = None
+    ray_address: str | None = None
+
+    def __post_init__(self) -> None:
+        check_settings(self.backend, self.workers, self.ray_address)
+
+    def executor(self) -> Executor | None:
+        """None for the local backend: the frame loop runs in this process, frame by frame."""
+        return None if self.backend == "local" else make_executor(self.backend, self.workers, self.ray_address)
+
+
+def check_settings(backend: str, workers: int | None, ray_address: str | None) -> None:
+    """Bad input where ``backend``, ``workers`` and ``ray_address`` do not go together."""
+    if backend not in BACKENDS:
+        raise InputError(f"unknown backend {backend!r} (expected one of {', '.join(BACKENDS)})")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise InputError(f"workers must be a whole number >= 1, got {workers!r}")
+    if backend == "local" and workers not in (None, 1):
+        raise InputError(f"the local backend runs in this process: workers must be 1, got {workers}")
+    if ray_address is not None and backend != "ray":
+        raise InputError(f"a Ray address is for the ray backend, not {backend!r}")
+
+
+def worker_name() -> str:
+    """This process as a throughput report names a worker: host and process id."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+@dataclass
+class Throughput:
+    """Items done and seconds busy per worker, and the driver's wall time: the rates a command's
+    summary prints (what ran where is no part of any result file)."""
+
+    wall_s: float = 0.0
+    by_worker: dict[str, list[float]] = field(default_factory=dict)   # worker -> [items, busy seconds]
+
+    def record(self, worker: str, items: int, seconds: float) -> None:
+        done = self.by_worker.setdefault(worker, [0, 0.0])
+        done[0] += items
+        done[1] += seconds
+
+    @property
+    def items(self) -> int:
+        return int(sum(items for items, _ in self.by_worker.values()))
+
+    def summary(self, unit: str) -> str:
+        """``N unit/s overall on W worker(s) (worker: rate, ...)``."""
+        overall = self.items / self.wall_s if self.wall_s > 0 else float("nan")
+        each = ", ".join(f"{worker} {items / busy:.2f}" if busy > 0 else f"{worker} -"
+                         for worker, (items, busy) in sorted(self.by_worker.items()))
+        return (f"{overall:.2f} {unit}/s overall on {len(self.by_worker)} worker(s); {unit}/s per worker "
+                f"while busy: {each}")
+
+
 def available_cores() -> int:
     """The CPUs this process may run on (its affinity, not the machine's count)."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
@@ -74,19 +136,12 @@ def make_executor(backend: str = "local", workers: int | None = None, ray_addres
     available core) and must be 1 or left out for ``local``. On ``ray`` it is the CPUs of the private
     cluster started on this machine, or, with ``ray_address`` (``auto`` or ``HOST:PORT``), how many
     tasks run at once on that cluster (default: its CPUs)."""
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise InputError(f"workers must be a whole number >= 1, got {workers!r}")
+    check_settings(backend, workers, ray_address)
     if backend == "local":
-        if workers not in (None, 1):
-            raise InputError(f"the local backend runs in this process: workers must be 1, got {workers}")
         return LocalExecutor()
-    if ray_address is not None and backend != "ray":
-        raise InputError(f"a Ray address is for the ray backend, not {backend!r}")
     if backend == "processes":
         return ProcessExecutor(workers or available_cores())
-    if backend == "ray":
-        return RayExecutor(workers, ray_address)
-    raise InputError(f"unknown backend {backend!r} (expected one of {', '.join(BACKENDS)})")
+    return RayExecutor(workers, ray_address)
 
 
 def _call(fn: Callable[..., Any], index: int, item: Any, shared: Any = None) -> tuple[int, Any]:

@@ -21,6 +21,7 @@ from sotif.data.records import optional_writer, read_detections
 from sotif.evaluation.coco import map_from_arrays
 from sotif.evaluation.pesotif import Evaluation, class_mapping, detect_dataset, evaluate, pair_detections
 from sotif.evaluation.protocol import CORRECT, GHOST, MISCLASSIFIED, MISS, MatchRule
+from sotif.parallel import Executor, Throughput
 from sotif.perception.ensemble import Ensemble, PostprocessConfig
 from sotif.quantify.types import MemberDetections
 
@@ -117,11 +118,14 @@ def postprocess_json(config: PostprocessConfig) -> dict[str, Any]:
 
 
 def evaluate_ensemble(ensemble, ground_truth: GroundTruth, *, rule: MatchRule = MatchRule(),
-                      detections_out: str | Path | None = None, progress: bool = False) -> dict[str, Any]:
+                      detections_out: str | Path | None = None, progress: bool = False,
+                      executor: Executor | None = None, throughput: Throughput | None = None) -> dict[str, Any]:
     """Members' and ensemble's mAP plus :func:`disagreement`, as one JSON-ready dict, headed by
-    the post-processing the ensemble actually ran with (``conf``, ``iou`` and all of ``postprocess``)."""
+    the post-processing the ensemble actually ran with (``conf``, ``iou`` and all of ``postprocess``).
+    The frames run on ``executor``'s workers (else here); the result does not depend on where."""
     with optional_writer(detections_out) as writer:
-        members, objects, problems = detect_dataset(ensemble, ground_truth, writer, progress=progress)
+        members, objects, problems = detect_dataset(ensemble, ground_truth, writer, progress=progress,
+                                                    executor=executor, throughput=throughput)
     config = ensemble.config
     ev = evaluate(ground_truth, objects, rule=rule, thresholds=config.thresholds, problems=problems,
                   score=config.score)

@@ -35,8 +35,9 @@ from sotif.evaluation.protocol import (
     set_sizes,
 )
 from sotif.evaluation.risk import PAPER_FAR, compare_scores, score_report, score_table_markdown
+from sotif.parallel import Executor, Throughput
 from sotif.perception.classmap import ClassMap
-from sotif.perception.detect import DatasetFrames, DetectedFrame, detect_frames
+from sotif.perception.detect import DetectedFrame, detect_dataset_frames
 from sotif.perception.ensemble import Ensemble
 from sotif.quantify.entropy import DEFAULT_THRESHOLDS
 from sotif.quantify.scores import DEFAULT_SCORE, SCORE_NAMES, SCORES, risk_score
@@ -118,14 +119,16 @@ def detection_problem(done: DetectedFrame) -> DatasetProblem:
 
 
 def detect_dataset(ensemble: Ensemble, ground_truth: GroundTruth, writer: JsonlWriter | None = None, *,
-                   progress: bool = False) -> tuple[list[list[MemberDetections] | None],
-                                                    list[EnsembleObjects | None], list[DatasetProblem]]:
-    """:func:`~sotif.perception.detect.detect_frames` over the dataset's images: each frame's member
-    detections and objects (``None`` for a frame that failed, which gets a problem)."""
+                   progress: bool = False, executor: Executor | None = None, throughput: Throughput | None = None
+                   ) -> tuple[list[list[MemberDetections] | None], list[EnsembleObjects | None], list[DatasetProblem]]:
+    """:func:`~sotif.perception.detect.detect_dataset_frames` over the dataset's images (on
+    ``executor``'s workers, else here): each frame's member detections and objects (``None`` for a
+    frame that failed, which gets a problem)."""
     members: list[list[MemberDetections] | None] = []
     objects: list[EnsembleObjects | None] = []
     problems: list[DatasetProblem] = []
-    for done in detect_frames(ensemble, DatasetFrames(ground_truth), writer=writer, progress=progress):
+    for done in detect_dataset_frames(ensemble, ground_truth, executor=executor, writer=writer, progress=progress,
+                                      throughput=throughput):
         members.append(done.members)
         objects.append(done.objects)
         if done.error is not None:
@@ -448,12 +451,14 @@ def score_dataset(dataset: str | Path, *, detections: str | Path | None = None,
                   ensemble: Callable[[GroundTruth], Ensemble] | None = None,
                   detections_out: str | Path | None = None, rule: MatchRule = MatchRule(),
                   thresholds: tuple[float, float], thresholds_source: str = "", lenient: bool = False,
-                  progress: bool = False, score: str = DEFAULT_SCORE) -> Evaluation:
+                  progress: bool = False, score: str = DEFAULT_SCORE, executor: Executor | None = None,
+                  throughput: Throughput | None = None) -> Evaluation:
     """Read the dataset, get one prediction set per frame and score them with a :class:`PesotifScorer`.
 
     Predictions come from the saved ``detections`` file, or else from ``ensemble(ground_truth)``
     (a factory, so the models are loaded only after the dataset proved readable) run on every
-    image, its lines written to ``detections_out`` and each frame scored as it completes. Results
+    image (on ``executor``'s workers in shards, else here), its lines written to ``detections_out``
+    in frame order and each frame scored, in frame order, as it completes. Results
     are warned by the risk score ``score`` from ``thresholds``; every score is in ``risk_scores``.
     """
     ground_truth = read_dataset(dataset, lenient=lenient)
@@ -469,7 +474,8 @@ def score_dataset(dataset: str | Path, *, detections: str | Path | None = None,
     runner = ensemble(ground_truth)
     with optional_writer(detections_out) as writer:
         score_detected(scorer, ground_truth,
-                       detect_frames(runner, DatasetFrames(ground_truth), writer=writer, progress=progress))
+                       detect_dataset_frames(runner, ground_truth, executor=executor, writer=writer,
+                                             progress=progress, throughput=throughput))
     return scorer.evaluation()
 
 

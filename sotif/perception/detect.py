@@ -2,7 +2,9 @@
 
 :func:`detect_frames` is the one place that runs the ensemble over a sequence of frames, records a
 frame that failed and writes ``detections.jsonl``; ``sotif detect`` (:func:`run_detect`), ``sotif
-evaluate`` and ``sotif ensemble evaluate`` all iterate it.
+evaluate`` and ``sotif ensemble evaluate`` all iterate it. :func:`detect_dataset_frames` runs it
+over a labelled dataset in shards on any backend of :mod:`sotif.parallel` and gives the frames
+back in the dataset's order, so what a command writes does not depend on where they ran.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from sotif.data.records import JsonlWriter, error_record, frame_record
 from sotif.data.sources import Frame, FrameSource, read_image
 from sotif.errors import InputError
 from sotif.outputs import prepare_out_dir
+from sotif.parallel import Executor, TaskError, Throughput, worker_name
 from sotif.perception.ensemble import Ensemble
 from sotif.perception.render import VideoWriter, draw_objects
 from sotif.quantify.types import EnsembleObjects, MemberDetections
@@ -54,8 +57,9 @@ class DatasetFrames:
     its index in the dataset and the size its labels were read with."""
 
     def __init__(self, ground_truth: GroundTruth, indices: Sequence[int] | None = None):
-        self.frames = ground_truth.frames
-        self.indices = range(len(self.frames)) if indices is None else sorted(indices)
+        self.indices = range(len(ground_truth.frames)) if indices is None else sorted(indices)
+        # Only the frames of the shard: it is pickled to the worker that runs it.
+        self.frames = {index: ground_truth.frames[index] for index in self.indices}
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -102,6 +106,81 @@ def detect_frames(ensemble: Ensemble, frames: Iterable[Frame], *, writer: JsonlW
         if writer is not None:
             writer.write(frame_record(frame.source, frame.index, width, height, objects, **timing))
         yield DetectedFrame(frame, members, objects)
+
+
+# Frames per unit of work on a pool or cluster: each shard costs one round trip (tens of ms on
+# Ray) and an interrupted run loses at most the shards in flight.
+SHARD_FRAMES = 8
+
+
+class _Lines:
+    """A writer that keeps a shard's detection lines, for the driver to write in frame order."""
+
+    def __init__(self):
+        self.records: list[dict] = []
+
+    def write(self, record: dict) -> None:
+        self.records.append(record)
+
+
+@dataclass(frozen=True)
+class DetectedShard:
+    """A shard's frames through the ensemble (their pixels left behind), their lines, and where and
+    how long it ran."""
+
+    detected: list[DetectedFrame]
+    lines: list[dict]
+    worker: str
+    seconds: float
+
+
+def detect_shard(ensemble: Ensemble, frames: DatasetFrames) -> DetectedShard:
+    """:func:`detect_frames` over one shard, on whichever worker runs it."""
+    started = time.perf_counter()
+    lines = _Lines()
+    detected = [replace(done, frame=replace(done.frame, image=None))
+                for done in detect_frames(ensemble, frames, writer=lines)]
+    return DetectedShard(detected, lines.records, worker_name(), time.perf_counter() - started)
+
+
+def detect_dataset_frames(ensemble: Ensemble, ground_truth: GroundTruth, *, executor: Executor | None = None,
+                          writer: JsonlWriter | None = None, progress: bool = False,
+                          throughput: Throughput | None = None) -> Iterator[DetectedFrame]:
+    """Every frame of the dataset through the ensemble, in the dataset's order, each line written
+    to ``writer`` in that order: in this process (no ``executor``), or in shards of
+    :data:`SHARD_FRAMES` on ``executor``'s workers, which get the ensemble (its model bytes) once.
+    A shard that finishes early waits for those before it, so ``detections.jsonl`` and every
+    result built from the frames are the in-process ones. ``throughput`` gets each shard's frames
+    and seconds by worker. One progress bar counts frames over all shards."""
+    if executor is None:
+        started, count = time.perf_counter(), 0
+        for done in detect_frames(ensemble, DatasetFrames(ground_truth), writer=writer, progress=progress):
+            count += 1
+            yield done
+        if throughput is not None:
+            throughput.record(worker_name(), count, time.perf_counter() - started)
+        return
+    total = len(ground_truth.frames)
+    shards = [DatasetFrames(ground_truth, range(start, min(start + SHARD_FRAMES, total)))
+              for start in range(0, total, SHARD_FRAMES)]
+    waiting: dict[int, DetectedShard] = {}
+    next_shard = 0
+    with tqdm(total=total, desc=f"detect ({executor.backend})", unit="frame", disable=not progress) as bar:
+        for index, outcome in executor.map(detect_shard, shards, shared=ensemble):
+            if isinstance(outcome, TaskError):
+                raise RuntimeError(f"frames {shards[index].indices[0]}-{shards[index].indices[-1]}: {outcome}\n"
+                                   f"{outcome.traceback}")
+            bar.update(len(outcome.detected))
+            if throughput is not None:
+                throughput.record(outcome.worker, len(outcome.detected), outcome.seconds)
+            waiting[index] = outcome
+            while next_shard in waiting:
+                shard = waiting.pop(next_shard)
+                next_shard += 1
+                for line in shard.lines:
+                    if writer is not None:
+                        writer.write(line)
+                yield from shard.detected
 
 
 def _annotated_path(out: Path, source_root: Path, image_path: str) -> Path:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import time
 import typing
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
@@ -30,7 +31,7 @@ import numpy as np
 
 from sotif.errors import InputError
 from sotif.outputs import document as doc, prepare_out_dir
-from sotif.parallel import TaskError, available_cores, make_executor
+from sotif.parallel import Backend, TaskError, Throughput, available_cores, check_settings, make_executor, worker_name
 from sotif.planning.mpc import MPCConfig
 from sotif.scenario.closed_loop import make_problem, run_case
 from sotif.scenario.registry import build_scenario, get_scenario
@@ -56,17 +57,22 @@ SEVERITY = {name: rank for rank, name in enumerate(OUTCOMES)}
 class SweepConfig:
     """``grid``: entries ``name=a:b:step`` or ``name=v1,v2,...``; ``axes``: the two grid variables
     the heat maps are drawn over (default: the first two swept ones other than ``case``);
-    ``workers``: processes (default: every available core; 1 runs in this process)."""
+    ``backend``: where the runs go (:mod:`sotif.parallel`; default: a process pool); ``workers``: its
+    size (default: every available core, or a Ray cluster's CPUs; 1 process runs in this one);
+    ``ray_address``: an existing Ray cluster (``auto`` or ``HOST:PORT``)."""
 
     grid: tuple[str, ...] = ()
     axes: tuple[str, ...] = ()
     workers: int | None = None
+    backend: Backend = "processes"
+    ray_address: str | None = None
 
     def __post_init__(self) -> None:
         if self.axes and len(self.axes) != 2:
             raise InputError(f"axes takes two grid variables, got {len(self.axes)}: {', '.join(self.axes)}")
         if self.workers is not None and self.workers < 1:
             raise InputError(f"workers must be >= 1, got {self.workers}")
+        check_settings(self.backend, self.workers, self.ray_address)
 
 
 # ------------------------------------------------------------------------------------------ grid
@@ -221,6 +227,13 @@ def run_task(task: Task) -> dict[str, dict]:
     return {name: scenario.summarise(record, problem.model.params) for name, record in records.items()}
 
 
+def timed_run(task: Task) -> tuple[dict[str, dict], str, float]:
+    """:func:`run_task`, with the worker that ran it and its seconds (for the throughput summary)."""
+    started = time.perf_counter()
+    summaries = run_task(task)
+    return summaries, worker_name(), time.perf_counter() - started
+
+
 def _key(params: Mapping[str, Any], case: int) -> str:
     return json.dumps({"params": params, "case": case}, sort_keys=True)
 
@@ -274,11 +287,13 @@ class SweepResult:
 def run_sweep(scenario_name: str, base: Mapping[str, Any], entries: Sequence[str], out: str | Path, *,
               planners: Sequence[str], workers: int | None = None, axes: Sequence[str] = (),
               mpc: MPCConfig | None = None, solver: str = "realtime", time_budget_s: float | None = None,
-              progress: Callable[[Iterator, int], Iterable] | None = None) -> SweepResult:
+              progress: Callable[[Iterator, int], Iterable] | None = None, backend: str = "processes",
+              ray_address: str | None = None, throughput: Throughput | None = None) -> SweepResult:
     """Run the grid of ``entries`` over the scenario parameters ``base`` into ``out`` and write
     ``sweep.json``, the heat maps and ``report.html``. ``progress(finished, total)`` wraps the
-    stream of finished runs (a progress bar). One worker runs in this process; more, in a process
-    pool. Without ``time_budget_s`` (the default) the results do not depend on machine load."""
+    stream of finished runs (a progress bar). The runs go to ``backend``'s workers (one process
+    worker runs in this process); ``throughput`` gets each run's worker and seconds. Without
+    ``time_budget_s`` (the default) the results do not depend on machine load or on the backend."""
     grid = parse_grid(scenario_name, entries)
     axes = _heat_map_axes(grid, axes)
     planners = tuple(planners)
@@ -301,10 +316,16 @@ def run_sweep(scenario_name: str, base: Mapping[str, Any], entries: Sequence[str
     keys = [_key(t.params, t.case) for t in tasks]
     todo = [i for i, key in enumerate(keys) if key not in recorded]
     resumed = len(points) - len(todo)
-    workers = workers or available_cores()
-    executor = make_executor("local", 1) if workers == 1 else make_executor("processes", workers)
+    if backend == "processes":
+        workers = workers or available_cores()
+        backend = "local" if workers == 1 else backend
+    executor = make_executor(backend, workers, ray_address)
     with runs_path.open("a", encoding="utf-8") as log:
         def record(index: int, outcome: Any) -> None:
+            if not isinstance(outcome, TaskError):
+                outcome, worker, seconds = outcome
+                if throughput is not None:
+                    throughput.record(worker, 1, seconds)
             line = {"point": points[index], "params": tasks[index].params, "case": tasks[index].case}
             line.update({"error": str(outcome)} if isinstance(outcome, TaskError) else {"summaries": outcome})
             log.write(json.dumps(line) + "\n")
@@ -315,7 +336,7 @@ def run_sweep(scenario_name: str, base: Mapping[str, Any], entries: Sequence[str
             if index in invalid:
                 record(index, TaskError("InputError", invalid[index]))
         runnable = [i for i in todo if i not in invalid]
-        finished: Iterator = ((runnable[i], o) for i, o in executor.map(run_task, [tasks[i] for i in runnable]))
+        finished: Iterator = ((runnable[i], o) for i, o in executor.map(timed_run, [tasks[i] for i in runnable]))
         if progress is not None:
             finished = progress(finished, len(runnable))
         for index, outcome in finished:

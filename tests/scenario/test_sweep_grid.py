@@ -143,7 +143,7 @@ def test_the_executor_seam_tags_results_and_errors_by_index_and_refuses_bad_sett
     results = dict(make_executor("local").map(math.sqrt, [4.0, -1.0, 9.0]))
     assert results[0] == 2.0 and results[2] == 3.0
     assert isinstance(results[1], TaskError) and str(results[1]) == "ValueError: math domain error"
-    for backend, workers, message in (("ray", None, "unknown backend"), ("local", 2, "workers must be 1"),
+    for backend, workers, message in (("dask", None, "unknown backend"), ("local", 2, "workers must be 1"),
                                       ("processes", 0, "workers must be a whole number")):
         with pytest.raises(InputError, match=message):
             make_executor(backend, workers)
