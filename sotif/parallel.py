@@ -259,6 +259,11 @@ class RayExecutor:
     backend = "ray"
 
     def __init__(self, workers: int | None, address: str | None):
+        if address is None:
+            # Ray's switch for a one-machine cluster (named for Windows and macOS, read on import): the
+            # node's address is the loopback one and every server binds to it, so the private cluster
+            # is not reachable from the network. A driver that joins a cluster keeps its real address.
+            os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
         self.ray = import_ray()
         if address is not None and address != "auto":
             _check_reachable(address)
@@ -273,7 +278,7 @@ class RayExecutor:
         quiet = dict(include_dashboard=False, log_to_driver=False, configure_logging=True, logging_level="ERROR")
         try:
             if self.address is None:
-                ray.init(num_cpus=self.workers, _node_ip_address="127.0.0.1", **quiet)
+                ray.init(num_cpus=self.workers, **quiet)
             else:
                 ray.init(address=self.address, **quiet)
         except (ConnectionError, RuntimeError) as exc:

@@ -2,6 +2,7 @@
 writes is the local backend's, byte for byte, even when a worker process is killed mid-shard."""
 
 import json
+import math
 import os
 import signal
 import threading
@@ -25,9 +26,11 @@ GRID = ["y0=0.6,1.0", "ego_speed=12,15", "case=3,4"]
 def cluster():
     """One cluster for the module: the executors join it (and leave it running) instead of each
     starting their own."""
-    os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
-    ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False,
-             logging_level="ERROR")
+    if os.environ.get("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER") != "0":
+        pytest.skip("set RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 before Ray is imported (tests/conftest.py does): "
+                    "the test cluster must listen on 127.0.0.1 only")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+    assert [node["NodeManagerAddress"] for node in ray.nodes()] == ["127.0.0.1"]
     yield
     ray.shutdown()
 
@@ -105,10 +108,6 @@ def test_a_sweep_on_ray_writes_the_local_sweep(cluster, tmp_path):
 def test_a_shared_object_reaches_every_task_and_an_error_is_its_items_result(cluster):
     outcomes = dict(make_executor("ray", 2).map(divmod, [7, 0, 9], shared=3))
     assert outcomes[0] == (0, 3) and outcomes[2] == (0, 3)
-    outcomes = dict(make_executor("ray", 2).map(_divide, [(1, 2), (1, 0)], shared=None))
-    assert outcomes[0] == 0.5
-    assert isinstance(outcomes[1], TaskError) and outcomes[1].type == "ZeroDivisionError"
-
-
-def _divide(pair):
-    return pair[0] / pair[1]
+    outcomes = dict(make_executor("ray", 2).map(math.sqrt, [4.0, -1.0]))
+    assert outcomes[0] == 2.0
+    assert isinstance(outcomes[1], TaskError) and str(outcomes[1]) == "ValueError: math domain error"
