@@ -16,7 +16,7 @@ $(VENV)/.core-installed: pyproject.toml | $(BIN)/python
 	touch $@
 
 $(VENV)/.test-installed: pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install -q -e '.[test,ultralytics]'
+	$(BIN)/python -m pip install -q -e '.[test,ultralytics,ray]'
 	touch $@ $(VENV)/.core-installed
 
 demo: $(VENV)/.core-installed
