@@ -67,7 +67,7 @@ class Executor(Protocol):
 
 @dataclass(frozen=True)
 class ParallelConfig:
-    """Where a frame command (detect, evaluate, ensemble evaluate) runs its frames: ``backend``
+    """Where a frame command (evaluate pesotif/calibrate, ensemble evaluate) runs its frames: ``backend``
     local (this process, the default), processes or ray; ``workers`` as :func:`make_executor`
     takes it; ``ray_address`` an existing Ray cluster (``auto`` or ``HOST:PORT``)."""
 
@@ -118,7 +118,7 @@ class Throughput:
         return int(sum(items for items, _ in self.by_worker.values()))
 
     def summary(self, unit: str) -> str:
-        """``N unit/s overall on W worker(s) (worker: rate, ...)``."""
+        """``N unit/s overall on W worker(s); unit/s per worker while busy: WORKER RATE, ...``."""
         overall = self.items / self.wall_s if self.wall_s > 0 else float("nan")
         each = ", ".join(f"{worker} {items / busy:.2f}" if busy > 0 else f"{worker} -"
                          for worker, (items, busy) in sorted(self.by_worker.items()))

@@ -1,0 +1,34 @@
+"""Frames in shards over a process pool: the ensemble reaches each worker as model bytes, and
+what the command writes is the in-process run's."""
+
+import json
+
+from sotif.cli import main
+from sotif.data.datasets import read_dataset
+from sotif.parallel import Throughput, make_executor
+from sotif.perception.detect import SHARD_FRAMES, detect_dataset_frames
+from sotif.perception.ensemble import Ensemble
+
+
+def test_ensemble_evaluate_over_processes_is_the_in_process_report_and_counts_every_frame_once(shared_dir, capsys):
+    dataset = str(shared_dir / "data" / "pesotif-samples")
+    reports = []
+    for backend in (("--backend", "local"), ("--backend", "processes", "--workers", "2")):
+        assert main(["ensemble", "evaluate", "--dataset", dataset, "--ensemble", "builtin", "--quiet", *backend]) == 0
+        out, err = capsys.readouterr()
+        reports.append(json.loads(out))
+        assert "frames/s overall" in err
+    assert reports[0] == reports[1]
+
+
+def test_shards_come_back_in_frame_order_with_each_workers_frames_counted(shared_dir):
+    ground_truth = read_dataset(shared_dir / "data" / "pesotif-samples")
+    lines: list[dict] = []
+    throughput = Throughput()
+    with Ensemble.builtin() as ensemble:
+        done = list(detect_dataset_frames(ensemble, ground_truth, executor=make_executor("processes", 2),
+                                          writer=type("Lines", (), {"write": staticmethod(lines.append)})(),
+                                          throughput=throughput))
+    assert [d.index for d in done] == [line["frame"] for line in lines] == list(range(len(ground_truth.frames)))
+    assert len(ground_truth.frames) > 2 * SHARD_FRAMES and throughput.items == len(ground_truth.frames)
+    assert all(d.frame.image is None for d in done)   # pixels stay on the worker
