@@ -999,13 +999,13 @@ def _sweep(a) -> None:
     print(f"{s['runs']} parameter sets ({result.ran} run now, {result.resumed} already in {out / RUNS_FILE}, "
           f"{len(s['errors'])} raised) in {wall:.1f} s on {result.workers} worker(s), "
           f"{result.ran / wall:.2f} runs/s -> {out / SWEEP_FILE}, {out / REPORT_FILE}")
-    if throughput.by_worker:
-        print(f"{result.workers} {sweep.backend} worker(s): {throughput.summary('runs')}")
     for planner, by in s["by_planner"].items():
         stats = by["all"]
         print(f"{planner:9s} " + ", ".join(f"{label} {format_tally(stats[key])}" for label, key in (
             ("collisions", "collisions"), ("clearance met", "clearance_met"), ("passed", "passes"),
             ("stopped", "stops"), ("entered occupied lane", "entered_occupied_lane"))))
+    if throughput.by_worker:
+        print(f"{sweep.backend}: {throughput.summary('runs')}")
 
 
 SUBCOMMANDS: list[Callable] = [_add_detect, _add_synth, _add_evaluate, _add_simulate, _add_sweep, _add_run, _add_demo,
