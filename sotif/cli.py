@@ -174,18 +174,27 @@ def _add_detect(sub) -> None:
     p.add_argument("--out", required=True, help="output folder (detections.jsonl, annotated frames, config.json)")
     p.add_argument("--no-render", action="store_true", help="skip the annotated images/video")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_parallel_arguments(p, "parallel", "images of a folder")
 
     def run(a):
         from sotif.config import open_ensemble, write_config
         from sotif.outputs import prepare_out_dir
+        from sotif.parallel import Throughput
         from sotif.perception.detect import run_detect
 
         resolved = resolve_config(a, default_ensemble=_real_images_in_pesotif())
+        parallel = resolved.config.parallel
+        executor = parallel.executor()
         ensemble = open_ensemble(resolved)
         write_config(resolved, prepare_out_dir(a.out))
-        summary = run_detect(ensemble, a.source, a.out, render=not a.no_render, progress=not a.quiet)
+        throughput, started = Throughput(), time.perf_counter()
+        summary = run_detect(ensemble, a.source, a.out, render=not a.no_render, progress=not a.quiet,
+                             executor=executor, throughput=throughput)
+        throughput.wall_s = time.perf_counter() - started
         print(f"{summary['frames']} frames, {summary['objects']} objects, {len(summary['errors'])} "
               f"skipped -> {Path(a.out) / 'detections.jsonl'}")
+        if throughput.by_worker:
+            print(f"detection ({parallel.backend}): {throughput.summary('frames')}", file=sys.stderr)
         for err in summary["errors"]:
             print(f"skipped {err['source']}: {err['error']}", file=sys.stderr)
     p.set_defaults(func=run)

@@ -67,7 +67,7 @@ class Executor(Protocol):
 
 @dataclass(frozen=True)
 class ParallelConfig:
-    """Where a frame command (evaluate pesotif/calibrate, ensemble evaluate) runs its frames: ``backend``
+    """Where a frame command (detect, evaluate pesotif/calibrate, ensemble evaluate) runs its frames: ``backend``
     local (this process, the default), processes or ray; ``workers`` as :func:`make_executor`
     takes it; ``ray_address`` an existing Ray cluster (``auto`` or ``HOST:PORT``)."""
 

@@ -134,42 +134,52 @@ class DetectedShard:
     seconds: float
 
 
-def detect_shard(ensemble: Ensemble, frames: DatasetFrames) -> DetectedShard:
-    """:func:`detect_frames` over one shard, on whichever worker runs it."""
+class ImageFiles:
+    """Image files as a frame source, the first being frame ``first``: a shard of a folder. An
+    unreadable image is a frame with ``error`` set."""
+
+    def __init__(self, paths: Sequence[str | Path], first: int = 0):
+        self.paths = [str(path) for path in paths]
+        self.first = first
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __iter__(self) -> Iterator[Frame]:
+        for index, path in enumerate(self.paths, self.first):
+            try:
+                yield Frame(path, index, read_image(path))
+            except InputError as exc:
+                yield Frame(path, index, None, str(exc))
+
+
+def detect_shard(ensemble: Ensemble, shard: tuple[Iterable[Frame], bool]) -> DetectedShard:
+    """:func:`detect_frames` over one shard (its frames, and whether lines record the ensemble's
+    time), on whichever worker runs it."""
+    frames, record_timing = shard
     started = time.perf_counter()
     lines = _Lines()
     detected = [replace(done, frame=replace(done.frame, image=None))
-                for done in detect_frames(ensemble, frames, writer=lines)]
+                for done in detect_frames(ensemble, frames, writer=lines, record_timing=record_timing)]
     return DetectedShard(detected, lines.records, worker_name(), time.perf_counter() - started)
 
 
-def detect_dataset_frames(ensemble: Ensemble, ground_truth: GroundTruth, *, executor: Executor | None = None,
-                          writer: JsonlWriter | None = None, progress: bool = False,
-                          throughput: Throughput | None = None) -> Iterator[DetectedFrame]:
-    """Every frame of the dataset through the ensemble, in the dataset's order, each line written
-    to ``writer`` in that order: in this process (no ``executor``), or in shards of
-    :data:`SHARD_FRAMES` on ``executor``'s workers, which get the ensemble (its model bytes) once.
-    A shard that finishes early waits for those before it, so ``detections.jsonl`` and every
-    result built from the frames are the in-process ones. ``throughput`` gets each shard's frames
-    and seconds by worker. One progress bar counts frames over all shards."""
-    if executor is None:
-        started, count = time.perf_counter(), 0
-        for done in detect_frames(ensemble, DatasetFrames(ground_truth), writer=writer, progress=progress):
-            count += 1
-            yield done
-        if throughput is not None:
-            throughput.record(worker_name(), count, time.perf_counter() - started)
-        return
-    total = len(ground_truth.frames)
-    shards = [DatasetFrames(ground_truth, range(start, min(start + SHARD_FRAMES, total)))
-              for start in range(0, total, SHARD_FRAMES)]
+def detect_shards(ensemble: Ensemble, shards: Sequence[Iterable[Frame] | Sized], executor: Executor, *,
+                  writer: JsonlWriter | None = None, progress: bool = False, throughput: Throughput | None = None,
+                  record_timing: bool = False) -> Iterator[DetectedFrame]:
+    """The frames of every shard through the ensemble on ``executor``'s workers, which get the
+    ensemble (its model bytes) once, given back (without their pixels) and their lines written in
+    shard order: a shard that finishes early waits for those before it, so ``detections.jsonl`` and
+    every result built from the frames are the in-process ones. ``throughput`` gets each shard's
+    frames and seconds by worker. One progress bar counts frames over all shards."""
     waiting: dict[int, DetectedShard] = {}
     next_shard = 0
-    with tqdm(total=total, desc=f"detect ({executor.backend})", unit="frame", disable=not progress) as bar:
-        for index, outcome in executor.map(detect_shard, shards, shared=ensemble):
+    items = [(shard, record_timing) for shard in shards]
+    with tqdm(total=sum(map(len, shards)), desc=f"detect ({executor.backend})", unit="frame",
+              disable=not progress) as bar:
+        for index, outcome in executor.map(detect_shard, items, shared=ensemble):
             if isinstance(outcome, TaskError):
-                raise RuntimeError(f"frames {shards[index].indices[0]}-{shards[index].indices[-1]}: {outcome}\n"
-                                   f"{outcome.traceback}")
+                raise RuntimeError(f"shard {index} of {len(shards)}: {outcome}\n{outcome.traceback}")
             bar.update(len(outcome.detected))
             if throughput is not None:
                 throughput.record(outcome.worker, len(outcome.detected), outcome.seconds)
@@ -183,6 +193,26 @@ def detect_dataset_frames(ensemble: Ensemble, ground_truth: GroundTruth, *, exec
                 yield from shard.detected
 
 
+def detect_dataset_frames(ensemble: Ensemble, ground_truth: GroundTruth, *, executor: Executor | None = None,
+                          writer: JsonlWriter | None = None, progress: bool = False,
+                          throughput: Throughput | None = None) -> Iterator[DetectedFrame]:
+    """Every frame of the dataset through the ensemble, in the dataset's order, each line written
+    to ``writer`` in that order: in this process (no ``executor``), or in shards of
+    :data:`SHARD_FRAMES` on ``executor``'s workers (:func:`detect_shards`)."""
+    if executor is None:
+        started, count = time.perf_counter(), 0
+        for done in detect_frames(ensemble, DatasetFrames(ground_truth), writer=writer, progress=progress):
+            count += 1
+            yield done
+        if throughput is not None:
+            throughput.record(worker_name(), count, time.perf_counter() - started)
+        return
+    total = len(ground_truth.frames)
+    yield from detect_shards(ensemble, [DatasetFrames(ground_truth, range(start, min(start + SHARD_FRAMES, total)))
+                                        for start in range(0, total, SHARD_FRAMES)],
+                             executor, writer=writer, progress=progress, throughput=throughput)
+
+
 def _annotated_path(out: Path, source_root: Path, image_path: str) -> Path:
     rel = Path(image_path).resolve().relative_to(source_root.resolve()) if source_root.is_dir() \
         else Path(Path(image_path).name)
@@ -190,9 +220,15 @@ def _annotated_path(out: Path, source_root: Path, image_path: str) -> Path:
 
 
 def run_detect(ensemble: Ensemble, source: str | Path, out: str | Path, *, render: bool = True,
-               progress: bool = True) -> dict:
-    """Process every frame; in a folder a frame that fails is recorded in the JSONL and skipped."""
+               progress: bool = True, executor: Executor | None = None,
+               throughput: Throughput | None = None) -> dict:
+    """Process every frame; in a folder a frame that fails is recorded in the JSONL and skipped.
+    With ``executor`` a folder's images go in shards to its workers (:func:`detect_shards`) and
+    the annotated images are drawn here; a video or a lone image is one stream, run here."""
     frames = FrameSource(source)
+    if executor is not None and frames.kind != "folder":
+        raise InputError(f"--backend {executor.backend} spreads a folder's images over workers; "
+                         f"a {frames.kind} runs in this process (--backend local)", source=str(source))
     out = prepare_out_dir(out)
     summary = {"source": str(source), "frames": 0, "objects": 0, "errors": [], "members": len(ensemble),
                "class_names": list(ensemble.class_names)}
@@ -201,15 +237,23 @@ def run_detect(ensemble: Ensemble, source: str | Path, out: str | Path, *, rende
     started = time.perf_counter()
     try:
         with JsonlWriter(out / "detections.jsonl") as writer:
-            for done in detect_frames(ensemble, frames, writer=writer, progress=progress and len(frames) > 1,
-                                      skip_failures=frames.kind == "folder", record_timing=True):
+            if executor is None:
+                stream = detect_frames(ensemble, frames, writer=writer, progress=progress and len(frames) > 1,
+                                       skip_failures=frames.kind == "folder", record_timing=True)
+            else:
+                stream = detect_shards(ensemble, [ImageFiles(frames.images[start:start + SHARD_FRAMES], start)
+                                                  for start in range(0, len(frames), SHARD_FRAMES)],
+                                       executor, writer=writer, progress=progress, throughput=throughput,
+                                       record_timing=True)
+            for done in stream:
                 if done.error is not None:
                     summary["errors"].append({"source": done.source, "frame": done.index, "error": done.error})
                     continue
                 summary["frames"] += 1
                 summary["objects"] += len(done.objects)
                 if render:
-                    picture = draw_objects(done.frame.image, done.objects)
+                    image = done.frame.image if done.frame.image is not None else read_image(done.source)
+                    picture = draw_objects(image, done.objects)
                     if video is not None:
                         video.write(picture)
                     else:

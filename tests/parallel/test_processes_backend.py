@@ -32,3 +32,16 @@ def test_shards_come_back_in_frame_order_with_each_workers_frames_counted(shared
     assert [d.index for d in done] == [line["frame"] for line in lines] == list(range(len(ground_truth.frames)))
     assert len(ground_truth.frames) > 2 * SHARD_FRAMES and throughput.items == len(ground_truth.frames)
     assert all(d.frame.image is None for d in done)   # pixels stay on the worker
+
+
+def test_detect_of_a_folder_over_processes_writes_the_in_process_lines_in_frame_order(shared_dir, tmp_path, capsys):
+    images = shared_dir / "data" / "pesotif-samples" / "images"
+    lines = []
+    for name, backend in (("local", ()), ("pool", ("--backend", "processes", "--workers", "2"))):
+        out = tmp_path / name
+        assert main(["detect", "--source", str(images), "--ensemble", "builtin", "--out", str(out), "--quiet",
+                     "--no-render", *backend]) == 0
+        records = [json.loads(line) for line in (out / "detections.jsonl").read_text().splitlines()]
+        lines.append([{k: v for k, v in r.items() if k != "ensemble_ms"} for r in records])   # a wall time
+    assert lines[0] == lines[1] and [r["frame"] for r in lines[1]] == list(range(len(lines[1])))
+    assert "frames/s overall on 2 worker(s)" in capsys.readouterr().err
