@@ -1,16 +1,21 @@
-"""The one executor seam: independent work items run in-process or over a pool of processes, and
-come back as each finishes, tagged with their index so the caller can put them back in order.
+"""The one executor seam: independent work items run in-process, over a pool of processes or on a
+Ray cluster, and come back as each finishes, tagged with their index so the caller can put them
+back in order.
 
     executor = make_executor("processes", workers=4)
     for index, outcome in executor.map(run_one, items):
         ...   # outcome is run_one(items[index]), or a TaskError if it raised
+    for index, outcome in executor.map(detect_shard, shards, shared=ensemble):
+        ...   # detect_shard(ensemble, shards[index]); the ensemble reaches each worker once
 
 ``backend="local"`` runs every item in this process (no pickling, the debugger works);
-``"processes"`` a pool of worker processes on this machine. A backend that spreads the items over
-a cluster plugs in as one more :class:`Executor`. Whatever the backend, ``fn`` and the items must be
-picklable (a module-level function and plain data), and a caller that needs results independent of
-the backend and the worker count orders them by index before it combines them: items finish in any
-order.
+``"processes"`` a pool of worker processes on this machine; ``"ray"`` tasks on a Ray cluster (a
+private one of ``workers`` CPUs on 127.0.0.1, or the one at ``ray_address``). Whatever the backend,
+``fn``, ``shared`` and the items must be picklable (a module-level function and plain data; an
+ensemble pickles with its model bytes), and a caller that needs results independent of the
+backend and the worker count orders them by index before it combines them: items finish in any
+order. On Ray a task whose worker process dies is run again (:data:`RAY_TASK_RETRIES` times), so
+an item's result arrives exactly once or, when every try died, as a :class:`TaskError`.
 """
 
 from __future__ import annotations
@@ -19,14 +24,21 @@ import concurrent.futures as cf
 import multiprocessing
 import os
 import signal
+import socket
 import traceback
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass
-from typing import Any, Protocol
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol
 
 from sotif.errors import InputError
 
-BACKENDS = ("local", "processes")
+Backend = Literal["local", "processes", "ray"]
+BACKENDS = ("local", "processes", "ray")
+RAY_INSTALL_HINT = "pip install 'sotif[ray]'"
+# How long an unreachable --ray-address may take to fail: the head's port must accept a TCP
+# connection within this, and ray.init must then connect (it has its own, longer, timeouts).
+RAY_CONNECT_TIMEOUT_S = 5.0
+RAY_TASK_RETRIES = 3
 # Items queued per worker beyond the one it runs: enough that no worker waits for the driver, few
 # enough that an interrupted run has little queued work to throw away.
 QUEUED_PER_WORKER = 2
@@ -48,8 +60,70 @@ class Executor(Protocol):
     backend: str
     workers: int
 
-    def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[tuple[int, Any]]:
-        """``(index, fn(item) or TaskError)`` for every item, in the order they finish."""
+    def map(self, fn: Callable[..., Any], items: Iterable[Any], shared: Any = None) -> Iterator[tuple[int, Any]]:
+        """``(index, fn(item) or TaskError)`` for every item, in the order they finish; with
+        ``shared``, ``fn(shared, item)``, ``shared`` sent to each worker once, not with every item."""
+
+
+@dataclass(frozen=True)
+class ParallelConfig:
+    """Where a frame command (detect, evaluate pesotif/calibrate, ensemble evaluate) runs its frames: ``backend``
+    local (this process, the default), processes or ray; ``workers`` as :func:`make_executor`
+    takes it; ``ray_address`` an existing Ray cluster (``auto`` or ``HOST:PORT``)."""
+
+    backend: Backend = "local"
+    workers: int | None = None
+    ray_address: str | None = None
+
+    def __post_init__(self) -> None:
+        check_settings(self.backend, self.workers, self.ray_address)
+
+    def executor(self) -> Executor | None:
+        """None for the local backend: the frame loop runs in this process, frame by frame."""
+        return None if self.backend == "local" else make_executor(self.backend, self.workers, self.ray_address)
+
+
+def check_settings(backend: str, workers: int | None, ray_address: str | None) -> None:
+    """Bad input where ``backend``, ``workers`` and ``ray_address`` do not go together."""
+    if backend not in BACKENDS:
+        raise InputError(f"unknown backend {backend!r} (expected one of {', '.join(BACKENDS)})")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise InputError(f"workers must be a whole number >= 1, got {workers!r}")
+    if backend == "local" and workers not in (None, 1):
+        raise InputError(f"the local backend runs in this process: workers must be 1, got {workers}")
+    if ray_address is not None and backend != "ray":
+        raise InputError(f"a Ray address is for the ray backend, not {backend!r}")
+
+
+def worker_name() -> str:
+    """This process as a throughput report names a worker: host and process id."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+@dataclass
+class Throughput:
+    """Items done and seconds busy per worker, and the driver's wall time: the rates a command's
+    summary prints (what ran where is no part of any result file)."""
+
+    wall_s: float = 0.0
+    by_worker: dict[str, list[float]] = field(default_factory=dict)   # worker -> [items, busy seconds]
+
+    def record(self, worker: str, items: int, seconds: float) -> None:
+        done = self.by_worker.setdefault(worker, [0, 0.0])
+        done[0] += items
+        done[1] += seconds
+
+    @property
+    def items(self) -> int:
+        return int(sum(items for items, _ in self.by_worker.values()))
+
+    def summary(self, unit: str) -> str:
+        """``N unit/s overall on W worker(s); unit/s per worker while busy: WORKER RATE, ...``."""
+        overall = self.items / self.wall_s if self.wall_s > 0 else float("nan")
+        each = ", ".join(f"{worker} {items / busy:.2f}" if busy > 0 else f"{worker} -"
+                         for worker, (items, busy) in sorted(self.by_worker.items()))
+        return (f"{overall:.2f} {unit}/s overall on {len(self.by_worker)} worker(s); {unit}/s per worker "
+                f"while busy: {each}")
 
 
 def available_cores() -> int:
@@ -57,23 +131,22 @@ def available_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-def make_executor(backend: str = "local", workers: int | None = None) -> Executor:
+def make_executor(backend: str = "local", workers: int | None = None, ray_address: str | None = None) -> Executor:
     """An executor of ``backend``; ``workers`` is the pool size of ``processes`` (default: every
-    available core) and must be 1 or left out for ``local``."""
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise InputError(f"workers must be a whole number >= 1, got {workers!r}")
+    available core) and must be 1 or left out for ``local``. On ``ray`` it is the CPUs of the private
+    cluster started on this machine, or, with ``ray_address`` (``auto`` or ``HOST:PORT``), how many
+    tasks run at once on that cluster (default: its CPUs)."""
+    check_settings(backend, workers, ray_address)
     if backend == "local":
-        if workers not in (None, 1):
-            raise InputError(f"the local backend runs in this process: workers must be 1, got {workers}")
         return LocalExecutor()
     if backend == "processes":
         return ProcessExecutor(workers or available_cores())
-    raise InputError(f"unknown backend {backend!r} (expected one of {', '.join(BACKENDS)})")
+    return RayExecutor(workers, ray_address)
 
 
-def _call(fn: Callable[[Any], Any], index: int, item: Any) -> tuple[int, Any]:
+def _call(fn: Callable[..., Any], index: int, item: Any, shared: Any = None) -> tuple[int, Any]:
     try:
-        return index, fn(item)
+        return index, (fn(item) if shared is None else fn(shared, item))
     except Exception as exc:  # noqa: BLE001 - an item's failure is its result; the other items go on
         return index, TaskError(type(exc).__name__, str(exc), traceback.format_exc())
 
@@ -82,15 +155,25 @@ class LocalExecutor:
     backend = "local"
     workers = 1
 
-    def map(self, fn, items):
+    def map(self, fn, items, shared=None):
         for index, item in enumerate(items):
-            yield _call(fn, index, item)
+            yield _call(fn, index, item, shared)
 
 
-def _ignore_interrupt() -> None:
+# What the driver shares with every item of one map, in a worker process (set once per worker).
+_worker_shared: Any = None
+
+
+def _start_worker(shared: Any) -> None:
+    global _worker_shared
+    _worker_shared = shared
     # Ctrl-C reaches the whole process group; the driver alone handles it (it stops the pool), so
     # the workers do not each print a traceback.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _call_in_worker(fn: Callable[..., Any], index: int, item: Any) -> tuple[int, Any]:
+    return _call(fn, index, item, _worker_shared)
 
 
 class ProcessExecutor:
@@ -104,19 +187,20 @@ class ProcessExecutor:
     def __init__(self, workers: int):
         self.workers = workers
 
-    def map(self, fn, items):
+    def map(self, fn, items, shared=None):
         context = multiprocessing.get_context("forkserver")
         context.set_forkserver_preload([fn.__module__])   # takes effect when the server starts
         pending: dict[cf.Future, int] = {}
         todo = iter(enumerate(items))
-        pool = cf.ProcessPoolExecutor(self.workers, mp_context=context, initializer=_ignore_interrupt)
+        pool = cf.ProcessPoolExecutor(self.workers, mp_context=context, initializer=_start_worker,
+                                      initargs=(shared,))
         try:
             while True:
                 while len(pending) < self.workers * (1 + QUEUED_PER_WORKER):
                     nxt = next(todo, None)
                     if nxt is None:
                         break
-                    pending[pool.submit(_call, fn, *nxt)] = nxt[0]
+                    pending[pool.submit(_call_in_worker, fn, *nxt)] = nxt[0]
                 if not pending:
                     break
                 done, _ = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
@@ -125,3 +209,115 @@ class ProcessExecutor:
                     yield future.result()
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
+
+
+def import_ray():
+    """The ``ray`` module, its usage statistics off; bad input naming the extra where it is missing."""
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    try:
+        import ray
+    except ImportError:
+        raise InputError(f"the ray backend needs Ray: {RAY_INSTALL_HINT}") from None
+    return ray
+
+
+def _check_reachable(address: str) -> None:
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit():
+        raise InputError(f"--ray-address: expected auto or HOST:PORT, got {address!r}")
+    try:
+        socket.create_connection((host, int(port)), timeout=RAY_CONNECT_TIMEOUT_S).close()
+    except OSError as exc:
+        raise InputError(f"no Ray cluster answers at {address} within {RAY_CONNECT_TIMEOUT_S:.0f} s "
+                         f"({exc.strerror or type(exc).__name__}); start one with `ray start --head`") from None
+
+
+# The shared object of the latest map a Ray worker process took part in, by its object's id: a
+# worker process runs many items of one map and must deserialise the ensemble once, not per item.
+_ray_shared: dict[str, Any] = {}
+
+
+def _ray_call(fn: Callable[..., Any], index: int, item: Any, shared_ref: list | None) -> tuple[int, Any]:
+    if shared_ref is None:
+        return _call(fn, index, item)
+    key = shared_ref[0].hex()
+    if key not in _ray_shared:
+        import ray
+
+        _ray_shared.clear()
+        _ray_shared[key] = ray.get(shared_ref[0])
+    return _call(fn, index, item, _ray_shared[key])
+
+
+class RayExecutor:
+    """Each item a Ray task of one CPU. Without an address it starts (and at the end stops) a
+    private cluster of ``workers`` CPUs on 127.0.0.1, without the dashboard; with one it joins that
+    cluster as a driver. ``shared`` goes into the object store once (a worker on any node gets the
+    model bytes from there, not from the driver's disk). A task whose worker process died is rerun
+    by Ray; the item's result is whatever the last try returned."""
+
+    backend = "ray"
+
+    def __init__(self, workers: int | None, address: str | None):
+        if address is None:
+            # Ray's switch for a one-machine cluster (named for Windows and macOS, read on import): the
+            # node's address is the loopback one and every server binds to it, so the private cluster
+            # is not reachable from the network. A driver that joins a cluster keeps its real address.
+            os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+        self.ray = import_ray()
+        if address is not None and address != "auto":
+            _check_reachable(address)
+        self.address = address
+        self.workers = workers or (available_cores() if address is None else 0)
+
+    def _connect(self) -> bool:
+        """Join or start the cluster; True when this executor started the connection (and ends it)."""
+        ray = self.ray
+        if ray.is_initialized():
+            return False
+        quiet = dict(include_dashboard=False, log_to_driver=False, configure_logging=True, logging_level="ERROR")
+        try:
+            if self.address is None:
+                ray.init(num_cpus=self.workers, **quiet)
+            else:
+                ray.init(address=self.address, **quiet)
+        except (ConnectionError, RuntimeError) as exc:
+            raise InputError(f"cannot join the Ray cluster at {self.address}: {str(exc).splitlines()[0]}") from None
+        return True
+
+    def map(self, fn, items, shared=None):
+        ray = self.ray
+        started = self._connect()
+        try:
+            if not self.workers:
+                self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
+            task = ray.remote(num_cpus=1, max_retries=RAY_TASK_RETRIES)(_ray_call)
+            shared_ref = None if shared is None else [ray.put(shared)]
+            yield from self._run(task, fn, items, shared_ref)
+        finally:
+            if started:
+                ray.shutdown()
+
+    def _run(self, task, fn, items, shared_ref):
+        ray = self.ray
+        pending: dict[Any, int] = {}
+        todo = iter(enumerate(items))
+        try:
+            while True:
+                while len(pending) < self.workers * (1 + QUEUED_PER_WORKER):
+                    nxt = next(todo, None)
+                    if nxt is None:
+                        break
+                    pending[task.remote(fn, nxt[0], nxt[1], shared_ref)] = nxt[0]
+                if not pending:
+                    break
+                done, _ = ray.wait(list(pending), num_returns=1)
+                for ref in sorted(done, key=pending.__getitem__):
+                    index = pending.pop(ref)
+                    try:
+                        yield ray.get(ref)
+                    except ray.exceptions.RayError as exc:   # every try's worker died
+                        yield index, TaskError(type(exc).__name__, str(exc).splitlines()[0] if str(exc) else "")
+        finally:
+            for ref in pending:
+                ray.cancel(ref, force=True)

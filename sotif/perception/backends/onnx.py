@@ -134,6 +134,7 @@ class OnnxDetector(Detector):
                  threads: int = 1, name: str | None = None):
         self.path = Path(path)
         self.name = name or str(self.path)
+        self.providers, self.threads = list(providers), threads
         self.session = session(self.path, providers, threads)
         inputs = self.session.get_inputs()
         if len(inputs) != 1 or len(inputs[0].shape) != 4:
@@ -204,6 +205,19 @@ class OnnxDetector(Detector):
             boxes, probs = boxes[keep], probs[keep]
         return MemberDetections.validated(transform.to_original(boxes.astype(np.float64)), probs, member,
                                           name or self.name)
+
+    def __getstate__(self) -> dict:
+        """The detector with its model's bytes in place of the session: it unpickles on a machine
+        that does not have ``path`` (a worker of a cluster)."""
+        state = dict(self.__dict__)
+        state["session"] = None
+        state["model"] = self.path.read_bytes()
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        model = state.pop("model")
+        self.__dict__.update(state)
+        self.session = session(model, self.providers, self.threads)
 
     def close(self) -> None:
         """Release the ONNX Runtime session (a run still in flight keeps it until it returns)."""
