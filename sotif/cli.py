@@ -78,6 +78,8 @@ def add_config_argument(p: argparse.ArgumentParser, text: str = "") -> None:
                    help="most scenario steps, duration / dt (20000)")
     _config_option(g, "--max-horizon", "limits.max_horizon", type=_at_least(1),
                    help="longest MPC prediction horizon, steps (200)")
+    _config_option(g, "--max-pickle-bytes", "limits.max_pickle_bytes", type=_at_least(1),
+                   help="largest checkpoint pickle (data.pkl), decompressed bytes (67108864)")
 
 
 def _config_layers(a: argparse.Namespace) -> list:

@@ -3,7 +3,7 @@
 A few hundred bytes can claim a 20000 × 20000 image or a 40000² model input; decoding or feeding
 them would take gigabytes. Every limit here is documented (README "Limits") and raised with the
 flag of the same name (``--max-image-pixels``, ``--max-input-pixels``, ``--max-steps``,
-``--max-horizon``), or the ``limits`` section
+``--max-horizon``, ``--max-pickle-bytes``), or the ``limits`` section
 of a config file. The active limits are process-wide: the CLI applies the resolved ones once,
 before a command reads any input.
 """
@@ -22,9 +22,10 @@ class ResourceLimits:
     max_input_pixels: int = 16_777_216   # H × W of a model's input tensor (4096²)
     max_steps: int = 20_000              # a scenario's duration / dt (10 min at 30 Hz)
     max_horizon: int = 200               # the MPC's prediction horizon N_p, steps
+    max_pickle_bytes: int = 64 * 2 ** 20  # a checkpoint's data.pkl, decompressed (YOLOv5/v8: < 1 MB)
 
     def __post_init__(self) -> None:
-        for name in ("max_image_pixels", "max_input_pixels", "max_steps", "max_horizon"):
+        for name in ("max_image_pixels", "max_input_pixels", "max_steps", "max_horizon", "max_pickle_bytes"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise InputError(f"{name} must be a positive integer, got {value!r}")
@@ -76,6 +77,15 @@ def check_image_size(width: int, height: int, source: str) -> None:
     if width * height > limit:
         raise InputError(f"image of {width}x{height} = {width * height:,} pixels exceeds the limit of "
                          f"{limit:,} (raise it with --max-image-pixels)", source=source)
+
+
+def check_pickle_size(size: int, source: str) -> None:
+    """A checkpoint's pickle of ``size`` bytes (its archive's declared size, which bounds what is
+    decompressed), before it is read: a few MB of zip can inflate to gigabytes."""
+    limit = _active.max_pickle_bytes
+    if size > limit:
+        raise InputError(f"checkpoint pickle of {size:,} bytes exceeds the limit of {limit:,} "
+                         "(raise it with --max-pickle-bytes)", source=source)
 
 
 def check_input_size(height: int, width: int, source: str) -> None:

@@ -1,12 +1,9 @@
 """What a closed-loop run came to, in numbers and in one sentence (``summary.json``'s ``verdict``).
 
-The numbers are about the scenario's first key actor (the worker): whether the ego vehicle's CG got
-past it (``passed``), its speed then, the required clearance d_req the perceived object called for
-(:func:`sotif.planning.clearance.required_clearance` of the class and level of the track on the
-actor, the largest before the pass), whether the body-to-body clearance kept it, the gap at
-standstill when the vehicle stopped before the actor, and where the body came to rest relative to
-the ego lane's lines (positive: inside). A scenario's own summary may already hold the same keys
-(:meth:`~sotif.scenario.base.Scenario.summarise`); its values win.
+The outcome numbers (``passed``, its speed, d_req, ``clearance_met``, the stop gap, collisions and
+what was hit) are the scenario's summary's (:func:`sotif.scenario.summary.clearance_summary`);
+this module adds where the body came to rest relative to the ego lane's lines (positive: inside)
+and turns the numbers into one sentence.
 """
 
 from __future__ import annotations
@@ -14,14 +11,9 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import numpy as np
-
-from sotif.planning.clearance import required_clearance
-from sotif.planning.vehicle import IPHI, IU, IX, IY, VehicleParams
-from sotif.quantify.types import PESOTIF_CLASSES
+from sotif.planning.vehicle import IPHI, IU, IY, VehicleParams
 from sotif.scenario.base import Scenario
 from sotif.scenario.record import RunRecord
-from sotif.scenario.summary import track_on
 
 STANDSTILL_MPS = 0.1
 
@@ -31,10 +23,11 @@ def _round(value, ndigits: int = 3):
 
 
 def run_outcome(run: RunRecord, scenario: Scenario, vehicle: VehicleParams | None = None) -> dict[str, Any]:
+    """Where the run ended (speed, the body inside the ego lane's lines) and the key actor's name;
+    passing, d_req and the stop gap are the scenario's summary's (``clearance_summary``)."""
     vehicle = vehicle or VehicleParams()
     half_l, half_w = vehicle.length / 2, vehicle.width / 2
-    states, t = run.states, run.t
-    final = states[-1]
+    final = run.states[-1]
     corners = [final[IY] + a * math.sin(final[IPHI]) + b * math.cos(final[IPHI])
                for a in (-half_l, half_l) for b in (-half_w, half_w)]
     road = scenario.road
@@ -42,22 +35,8 @@ def run_outcome(run: RunRecord, scenario: Scenario, vehicle: VehicleParams | Non
                            "final_inside_right_line_m": _round(min(corners) - road.lane_line(0)),
                            "final_inside_left_line_m": _round(road.lane_line(1) - max(corners))}
     keys = [a for a in sorted(scenario.actors(0.0), key=lambda a: a.ident) if a.key]
-    if not keys:
-        return out
-    actor = keys[0]
-    track = [(a.x, a.radius) for a in (next(x for x in scenario.actors(tk) if x.ident == actor.ident) for tk in t)]
-    ax = np.array([x for x, _ in track])
-    passed = np.flatnonzero(states[:, IX] >= ax)
-    before = len(t) if not passed.size else int(passed[0])
-    levels = [(tr.class_name, tr.level) for tr in (track_on(s, actor.ident) for s in run.steps[:before]) if tr]
-    # A class the planner has no field for is planned as a person (as the loop does).
-    d_req = max((required_clearance(c if c in PESOTIF_CLASSES else "person", lv) for c, lv in levels),
-                default=required_clearance(actor.cls, 0))
-    out.update(actor=actor.name or actor.cls, passed=bool(passed.size), required_clearance_m=_round(d_req),
-               speed_at_pass_mps=_round(states[passed[0], IU]) if passed.size else None,
-               stopped_before_m=None)
-    if not passed.size and final[IU] <= STANDSTILL_MPS:
-        out["stopped_before_m"] = _round(ax[-1] - track[-1][1] - (final[IX] + half_l))
+    if keys:
+        out["actor"] = keys[0].name or keys[0].cls
     return out
 
 
@@ -71,7 +50,8 @@ def verdict(summary: dict[str, Any]) -> str:
     clearance, d_req = summary.get("min_lateral_clearance_m"), summary.get("required_clearance_m")
     lines = (summary.get("final_inside_right_line_m"), summary.get("final_inside_left_line_m"))
     if summary.get("collision"):
-        return f"collided with the {who} (clearance {clearance} m against d_req {d_req} m){ending}"
+        hit = " and the ".join(summary.get("collided_with") or [who])
+        return f"collided with the {hit} (clearance to the {who} {clearance} m against d_req {d_req} m){ending}"
     if summary["passed"]:
         kept = clearance is not None and d_req is not None and clearance >= d_req
         return (f"passed the {who} at {summary['speed_at_pass_mps']:.1f} m/s with {clearance:.2f} m clearance "

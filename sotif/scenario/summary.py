@@ -75,14 +75,16 @@ def _rectangles_overlap(a, b) -> np.ndarray:
     return overlap
 
 
-def _contact(everyone: list[list[ActorState]], X, Y, phi, half_l: float, half_w: float) -> bool:
-    """Whether the ego body at the poses touches any actor's at the same step: a vehicle is its
-    rectangle, anything else its disc."""
+def _contact(everyone: list[list[ActorState]], X, Y, phi, half_l: float, half_w: float) -> list[str]:
+    """The actors (by name, else class) the ego body at the poses touches at the same step, in
+    ident order: a vehicle is its rectangle, anything else its disc."""
     trails: dict[int, list[tuple[int, ActorState]]] = {}
     for k, row in enumerate(everyone):
         for actor in row:
             trails.setdefault(actor.ident, []).append((k, actor))
-    for trail in trails.values():
+    touched = []
+    for ident in sorted(trails):
+        trail = trails[ident]
         k = np.array([step for step, _ in trail])
         x, y, heading, radius = (np.array([getattr(a, name) for _, a in trail])
                                  for name in ("x", "y", "heading", "radius"))
@@ -95,8 +97,8 @@ def _contact(everyone: list[list[ActorState]], X, Y, phi, half_l: float, half_w:
             touching = np.hypot(np.maximum(np.abs(along) - half_l, 0.0),
                                 np.maximum(np.abs(across) - half_w, 0.0)) < radius
         if touching.any():
-            return True
-    return False
+            touched.append(trail[0][1].name or cls)
+    return touched
 
 
 def clearance_summary(record: RunRecord, scenario, vehicle: VehicleParams | None = None) -> dict[str, Any]:
@@ -138,7 +140,8 @@ def clearance_summary(record: RunRecord, scenario, vehicle: VehicleParams | None
         if all(r is not None for r in reports):
             required = max(required_clearance(cls, lvl) for cls, lvl in reports)
 
-    collision = _contact(everyone, X, Y, phi, half_l, half_w)
+    collided_with = _contact(everyone, X, Y, phi, half_l, half_w)
+    collision = bool(collided_with)
     clearance_met = None if required is None else bool(
         not collision and (min_gap is None or min_gap >= required - CLEARANCE_TOLERANCE_M))
 
@@ -169,6 +172,7 @@ def clearance_summary(record: RunRecord, scenario, vehicle: VehicleParams | None
         "lane_departure_m": round(departure, 4),
         "entered_occupied_lane": entered,
         "collision": collision,
+        "collided_with": collided_with,
         "min_distance_m": _round(max((outside - radius).min(), 0.0)) if outside.size else None,
         "max_lateral_offset_m": round(float(np.abs(offset).max()), 4),
         "evasion_onset_s": _round(t[evading[0]]) if evading.size else None,

@@ -17,6 +17,7 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from sotif.data.limits import check_pickle_size
 from sotif.errors import InputError
 
 FRAMEWORKS = ("yolov5", "ultralytics")
@@ -64,6 +65,8 @@ def inspect_checkpoint(path: str | Path) -> CheckpointInfo:
             pickles = [n for n in archive.namelist() if n.endswith("/data.pkl") or n == "data.pkl"]
             if not pickles:
                 raise InputError("not a PyTorch checkpoint: the archive holds no data.pkl", source=source)
+            # Checked before anything is decompressed: the declared size bounds what zipfile inflates.
+            check_pickle_size(archive.getinfo(pickles[0]).file_size, source)
             bad = archive.testzip()  # CRC of every member: catches a damaged or half-copied file
             if bad is not None:
                 raise InputError(f"corrupt checkpoint: archive member {bad} fails its checksum", source=source)

@@ -129,7 +129,22 @@ def _peak(*argv) -> tuple[int, int, str]:
     return rc, peak_mb, done.stderr
 
 
+def _inflating_checkpoint(path, size: int = 512 * 2 ** 20):
+    """A ~0.5 MB .pt whose data.pkl inflates to ``size`` bytes (a zip bomb in a checkpoint's shape)."""
+    import zipfile
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as archive, \
+            archive.open("archive/data.pkl", "w", force_zip64=True) as member:
+        block = b"\0" * 2 ** 20
+        for _ in range(size // len(block)):
+            member.write(block)
+    return path
+
+
 TINY_BUT_HUGE = {
+    "checkpoint pickle inflating to 512 MB": lambda c, t: ["ensemble", "export", _inflating_checkpoint(t / "bomb.pt"),
+                                                           "-o", t / "o.onnx"],
     "jpeg header of 20000x20000": lambda c, t: ["detect", "--models", c["model"], "--source",
                                                 _huge_header_jpeg(t / "huge.jpg", 20000, 20000), "--out", t / "o"],
     "jpeg header of 30000x30000 in a folder": lambda c, t: [
