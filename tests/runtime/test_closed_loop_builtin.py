@@ -18,11 +18,14 @@ def runs(tmp_path_factory):
     return {name: run_summary(run) for name, run in load_runs(path).items()}
 
 
-def test_the_workers_filtered_entropy_rises_when_bending_and_squatting(runs):
+def test_the_workers_entropy_rises_when_bending_and_squatting(runs):
+    """Per frame, as Fig. 5 plots it: the filtered value lags by the tracker's smoothing and starts
+    from a young track's, so over PUADM's few frames before the worker leaves the camera's view
+    (it evades early now) the filtered means measure the filter's start, not the posture."""
     for name, summary in runs.items():
         by_posture = summary["worker_entropy_by_posture"]
-        low = max(by_posture[p]["mean_filtered_entropy"] for p in ("bending", "squatting") if p in by_posture)
-        assert low > by_posture["back"]["mean_filtered_entropy"], name
+        low = max(by_posture[p]["mean_raw_entropy"] for p in ("bending", "squatting") if p in by_posture)
+        assert low > by_posture["back"]["mean_raw_entropy"], name
 
 
 def test_puadm_evades_wider_than_the_baseline_and_neither_collides(runs):

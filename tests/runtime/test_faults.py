@@ -81,10 +81,10 @@ def test_one_ensemble_serves_runs_with_different_faults(ensemble, tmp_path):
     assert all(s.objects.detected.tolist() == [3] for s in clean.steps)
 
 
-def test_the_demo_runs_both_planners_on_one_ensemble(ensemble, tmp_path):
+def test_the_demo_runs_every_demo_run_on_one_ensemble(ensemble, tmp_path):
     options = RunOptions(scenario=SHORT, loop=RELAXED, faults=(Fault.parse("member_nan@3-5:2"),))
     summary = run_demo(tmp_path / "demo", ensemble, options=options, cases=(), progress=False)
-    assert set(summary["runs"]) == {"puadm", "baseline"}
-    for planner in ("puadm", "baseline"):
+    assert set(summary["runs"]) == {"puadm", "baseline", "puadm-oncoming"}
+    for planner in ("puadm", "baseline", "puadm-oncoming"):
         events = [m for topic, _, m in read_log(tmp_path / "demo" / "run.mcap") if topic == f"/{planner}/events"]
         assert sum("member 2 invalid_output" in e["message"] for e in events) == 3, planner

@@ -35,14 +35,15 @@ def test_noisy_or_aggregation_by_hand():
 
 def test_a_plan_that_keeps_d_req_carries_no_external_risk_however_fast_it_closes():
     person = PlanningObject("person", 10.0, -1.0, level=2)          # d_req 1.5 m (high level)
-    evading = plan_clearance_risk(straight_plan(1.5), DT, [PredictedObject(person)], HALF_L, HALF_W)
+    config = RiskConfig(lookahead_s=2.0, plan_warn_s=2.0, plan_critical_s=0.8)   # the shortfall weighs fully
+    evading = plan_clearance_risk(straight_plan(1.5), DT, [PredictedObject(person)], HALF_L, HALF_W, config)
     assert evading.risk == 0.0 and evading.clearance_m == pytest.approx(2.5 - HALF_W)
     assert evading.required_m == pytest.approx(1.5)
     # the same closing speed, 0.6 m less to the side: short of d_req, alongside within plan_critical_s
-    close = plan_clearance_risk(straight_plan(0.9), DT, [PredictedObject(person)], HALF_L, HALF_W)
+    close = plan_clearance_risk(straight_plan(0.9), DT, [PredictedObject(person)], HALF_L, HALF_W, config)
     assert close.clearance_m == pytest.approx(1.9 - HALF_W)
     assert close.risk == pytest.approx((1.5 - close.clearance_m) / 1.5)
-    assert 0.3 < close.time_s < RiskConfig().plan_critical_s                # alongside about 0.5 s ahead
+    assert 0.3 < close.time_s < config.plan_critical_s                # alongside about 0.5 s ahead
 
 
 def test_the_extent_is_three_sigma_of_the_position_and_moving_objects_are_predicted():

@@ -87,6 +87,6 @@ def test_demo_reads_the_manifest_once_and_logs_the_config_with_both_runs(person_
     written = json.loads((out / "config.json").read_text())
     assert written["planning"]["planner"] == "both" and written["postprocess"]["thresholds"] == [2.5, 3.0]
     infos = {topic: m for topic, _, m in read_log(out / "run.mcap") if topic.endswith("/run")}
-    assert set(infos) == {"/puadm/run", "/baseline/run"}
+    assert set(infos) == {"/puadm/run", "/baseline/run", "/puadm-oncoming/run"}
     assert all(info["config"] == written for info in infos.values())
     capsys.readouterr()
