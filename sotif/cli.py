@@ -646,14 +646,18 @@ def _add_replay(sub) -> None:
 
     def run(a):
         from sotif.outputs import prepare_out_dir
-        from sotif.runtime.log import load_runs, log_title, repair_log
+        from sotif.runtime.demo import scripted_cases
+        from sotif.runtime.log import load_runs, log_scripted_cases, log_title, repair_log
         from sotif.runtime.report import write_outputs
 
         runs = load_runs(a.log)
+        recorded = log_scripted_cases(a.log)
         out = prepare_out_dir(a.out)
         if a.repair:
             repair_log(a.log, out / "run.mcap")
-        summary = write_outputs(runs, out, title=log_title(a.log) or f"sotif replay: {Path(a.log).name}")
+        cases, figures = scripted_cases(recorded, out) if recorded is not None else (None, None)
+        summary = write_outputs(runs, out, title=log_title(a.log) or f"sotif replay: {Path(a.log).name}",
+                                cases=cases, case_figures=figures)
         logged = next((run.info.config for run in runs.values() if run.info.config), None)
         if logged is not None:   # the run reproduces from the replayed folder as from the original
             (out / "config.json").write_text(json.dumps(logged, indent=2) + "\n", encoding="utf-8")

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -73,9 +73,11 @@ class RunLog:
     :func:`partial_path` and renamed to ``path`` by :meth:`close`; a run that ends in an exception
     leaves its log under the partial name (finished, so readable) and ``path`` untouched. Beside the
     log, :meth:`close` writes a Foxglove layout for its runs (``foxglove_layout.json``). ``title``
-    is what the log's report is called (``sotif replay`` gives it the same title)."""
+    is what the log's report is called (``sotif replay`` gives it the same title);
+    ``scripted_cases`` what :func:`log_scripted_cases` gives back (the demo's scripted cases, which
+    replay runs again: they are deterministic and carry no perception to log)."""
 
-    def __init__(self, path: str | Path, title: str | None = None):
+    def __init__(self, path: str | Path, title: str | None = None, scripted_cases: Mapping[str, Any] | None = None):
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
@@ -91,8 +93,11 @@ class RunLog:
                               use_statistics=True, use_summary_offsets=True, enable_crcs=True,
                               enable_data_crcs=True)
         self._writer.start(profile="", library="sotif")
-        if title is not None:
-            self._writer.add_metadata(_METADATA, {"title": title})
+        metadata = {} if title is None else {"title": title}
+        if scripted_cases is not None:
+            metadata["scripted_cases"] = json.dumps(scripted_cases, sort_keys=True)
+        if metadata:
+            self._writer.add_metadata(_METADATA, metadata)
         self._file.flush()   # from here on the partial log reads as an MCAP file, if an empty one
         self._channels: dict[str, int] = {}
         self._runs: list[str] = []                  # in the order their info was written
@@ -251,14 +256,32 @@ def read_log(path: str | Path) -> Iterator[tuple[str, float, dict[str, Any]]]:
             yield topic, t, message
 
 
-def log_title(path: str | Path) -> str | None:
-    """What a log's report is called, where its writer said so (:class:`RunLog` ``title``)."""
+def _metadata(path: str | Path) -> dict[str, str]:
     from mcap.records import Metadata
 
     for record in _records(Path(path)):
         if isinstance(record, Metadata) and record.name == _METADATA:
-            return record.metadata.get("title")
-    return None
+            return dict(record.metadata)
+    return {}
+
+
+def log_title(path: str | Path) -> str | None:
+    """What a log's report is called, where its writer said so (:class:`RunLog` ``title``)."""
+    return _metadata(path).get("title")
+
+
+def log_scripted_cases(path: str | Path) -> dict[str, Any] | None:
+    """The scripted cases a log's report shows beside its runs (:class:`RunLog` ``scripted_cases``)."""
+    text = _metadata(path).get("scripted_cases")
+    if text is None:
+        return None
+    try:
+        cases = json.loads(text)
+    except json.JSONDecodeError:
+        raise InputError("the log's scripted-case metadata is not JSON", source=str(path)) from None
+    if not isinstance(cases, dict):
+        raise InputError("the log's scripted-case metadata is not an object", source=str(path))
+    return cases
 
 
 def repair_log(source: str | Path, target: str | Path) -> Path:
@@ -268,8 +291,7 @@ def repair_log(source: str | Path, target: str | Path) -> Path:
     if source.resolve() in {target.resolve(), partial_path(target).resolve()}:
         raise InputError(f"a repaired copy cannot replace the log it is made from: write it elsewhere than {target}",
                          source=str(source))
-    title = log_title(source)
-    with RunLog(target, title=title) as log:
+    with RunLog(target, title=log_title(source), scripted_cases=log_scripted_cases(source)) as log:
         for topic, t, message in read_log(source):
             log.write(topic, t, message)
     return log.path

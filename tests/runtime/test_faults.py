@@ -1,12 +1,15 @@
 """Fault injection wraps the ensemble's members and the planner for one run; it never changes them,
 so one ensemble serves several runs (``sotif demo``'s two planners) with their own faults."""
 
+import html
+import json
+
 import numpy as np
 import pytest
 
 from sotif.errors import InputError
 from sotif.perception.ensemble import Ensemble
-from sotif.runtime.demo import run_demo
+from sotif.runtime.demo import DEMO_RUNS, run_demo
 from sotif.runtime.faults import Fault, FaultInjector
 from sotif.runtime.log import RunLog, read_log
 from sotif.runtime.loop import Budgets, LoopConfig
@@ -88,3 +91,22 @@ def test_the_demo_runs_every_demo_run_on_one_ensemble(ensemble, tmp_path):
     for planner in ("puadm", "baseline", "puadm-oncoming"):
         events = [m for topic, _, m in read_log(tmp_path / "demo" / "run.mcap") if topic == f"/{planner}/events"]
         assert sum("member 2 invalid_output" in e["message"] for e in events) == 3, planner
+
+
+def test_replay_of_a_demo_log_rebuilds_its_scripted_cases(ensemble, tmp_path):
+    """The scripted cases carry no perception to log: the demo logs which ones it ran (scenario,
+    solver, MPC settings) and replay runs them again, so its report has the same case section."""
+    from sotif.cli import main
+    from sotif.runtime.log import log_scripted_cases
+
+    options = RunOptions(scenario=SHORT, loop=RELAXED)
+    run_demo(tmp_path / "demo", ensemble, options=options, runs=DEMO_RUNS[:1], cases=(1,), progress=False)
+    assert log_scripted_cases(tmp_path / "demo" / "run.mcap")["numbers"] == [1]
+    assert main(["replay", str(tmp_path / "demo" / "run.mcap"), "--out", str(tmp_path / "replayed")]) == 0
+    original, replayed = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("demo", "replayed"))
+    assert set(replayed["cases"]) == {"1"}
+    for planner in ("baseline", "puadm"):
+        kept = {k: v for k, v in original["cases"]["1"][planner].items() if "_ms" not in k}
+        assert {k: replayed["cases"]["1"][planner][k] for k in kept} == kept
+    assert (tmp_path / "replayed" / "cases" / "case1").is_dir()
+    assert html.escape("The scenario's scripted cases") in (tmp_path / "replayed" / "report.html").read_text()
