@@ -190,25 +190,36 @@ class ProcessExecutor:
     def map(self, fn, items, shared=None):
         context = multiprocessing.get_context("forkserver")
         context.set_forkserver_preload([fn.__module__])   # takes effect when the server starts
-        pending: dict[cf.Future, int] = {}
-        todo = iter(enumerate(items))
         pool = cf.ProcessPoolExecutor(self.workers, mp_context=context, initializer=_start_worker,
                                       initargs=(shared,))
         try:
-            while True:
-                while len(pending) < self.workers * (1 + QUEUED_PER_WORKER):
-                    nxt = next(todo, None)
-                    if nxt is None:
-                        break
-                    pending[pool.submit(_call_in_worker, fn, *nxt)] = nxt[0]
-                if not pending:
-                    break
-                done, _ = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
-                for future in sorted(done, key=pending.__getitem__):
-                    del pending[future]
-                    yield future.result()
+            for future, _ in as_finished(items, self.workers * (1 + QUEUED_PER_WORKER),
+                                         lambda index, item: pool.submit(_call_in_worker, fn, index, item),
+                                         lambda futures: cf.wait(futures, return_when=cf.FIRST_COMPLETED)[0]):
+                yield future.result()
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
+
+
+def as_finished(items: Iterable, capacity: int, submit: Callable[[int, Any], Any],
+                wait: Callable[[list], Iterable], cancel: Callable[[list], None] = lambda handles: None,
+                ) -> Iterator[tuple[Any, int]]:
+    """Submit ``items`` (``submit(index, item)`` → a handle) keeping at most ``capacity`` pending, and
+    yield ``(handle, index)`` as they finish (``wait`` returns the finished among the pending),
+    lowest index first among those finished together; ``cancel`` gets the handles still pending
+    when the consumer stops early (an error, Ctrl-C)."""
+    pending: dict[Any, int] = {}
+    todo = iter(enumerate(items))
+    try:
+        while True:
+            while len(pending) < capacity and (nxt := next(todo, None)) is not None:
+                pending[submit(*nxt)] = nxt[0]
+            if not pending:
+                return
+            for handle in sorted(wait(list(pending)), key=pending.__getitem__):
+                yield handle, pending.pop(handle)
+    finally:
+        cancel(list(pending))
 
 
 def import_ray():
@@ -300,24 +311,15 @@ class RayExecutor:
 
     def _run(self, task, fn, items, shared_ref):
         ray = self.ray
-        pending: dict[Any, int] = {}
-        todo = iter(enumerate(items))
-        try:
-            while True:
-                while len(pending) < self.workers * (1 + QUEUED_PER_WORKER):
-                    nxt = next(todo, None)
-                    if nxt is None:
-                        break
-                    pending[task.remote(fn, nxt[0], nxt[1], shared_ref)] = nxt[0]
-                if not pending:
-                    break
-                done, _ = ray.wait(list(pending), num_returns=1)
-                for ref in sorted(done, key=pending.__getitem__):
-                    index = pending.pop(ref)
-                    try:
-                        yield ray.get(ref)
-                    except ray.exceptions.RayError as exc:   # every try's worker died
-                        yield index, TaskError(type(exc).__name__, str(exc).splitlines()[0] if str(exc) else "")
-        finally:
-            for ref in pending:
+
+        def cancel(refs):
+            for ref in refs:
                 ray.cancel(ref, force=True)
+
+        for ref, index in as_finished(items, self.workers * (1 + QUEUED_PER_WORKER),
+                                      lambda index, item: task.remote(fn, index, item, shared_ref),
+                                      lambda refs: ray.wait(refs, num_returns=1)[0], cancel):
+            try:
+                yield ray.get(ref)
+            except ray.exceptions.RayError as exc:   # every try's worker died
+                yield index, TaskError(type(exc).__name__, str(exc).splitlines()[0] if str(exc) else "")
