@@ -54,8 +54,9 @@ def verdict(summary: dict[str, Any]) -> str:
         return f"collided with the {hit} (clearance to the {who} {clearance} m against d_req {d_req} m){ending}"
     if summary["passed"]:
         kept = clearance is not None and d_req is not None and clearance >= d_req
+        occupied = ", entering the occupied adjacent lane" if summary.get("entered_occupied_lane") else ""
         return (f"passed the {who} at {summary['speed_at_pass_mps']:.1f} m/s with {clearance:.2f} m clearance "
-                f"{'≥' if kept else '<'} d_req {d_req:.2f} m{ending}")
+                f"{'≥' if kept else '<'} d_req {d_req:.2f} m{occupied}{ending}")
     where = ("inside the lane" if None not in lines and min(lines) >= 0 else
              "straddling a lane line" if None not in lines else "")
     if summary.get("stopped_before_m") is not None:
