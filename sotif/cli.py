@@ -724,7 +724,7 @@ def _bench_evaluate(bench) -> None:
 
 
 def _bench_mpc(bench) -> None:
-    p = bench.add_parser("mpc", help="MPC solve time per step: real-time (OSQP) vs reference (IPOPT) solver")
+    p = bench.add_parser("mpc", help="MPC solve time per step: real-time (DAQP) vs reference (IPOPT) solver")
     p.add_argument("--horizon", type=_at_least(1), default=30, help="prediction horizon N_p (steps)")
     p.add_argument("--control-horizon", type=_at_least(1), default=10, help="control horizon N_c (steps)")
     p.add_argument("--cases", type=int, nargs="+", choices=[1, 2, 3, 4], default=[1, 2, 3, 4],

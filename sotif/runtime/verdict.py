@@ -15,8 +15,6 @@ from sotif.planning.vehicle import IPHI, IU, IY, VehicleParams
 from sotif.scenario.base import Scenario
 from sotif.scenario.record import RunRecord
 
-STANDSTILL_MPS = 0.1
-
 
 def _round(value, ndigits: int = 3):
     return None if value is None else round(float(value), ndigits)

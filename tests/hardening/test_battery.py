@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 import pytest
-from conftest import CLASSES, HEAD, model, refuses
+from hardening_helpers import CLASSES, HEAD, model, refuses
 from onnx import TensorProto, helper
 
 
@@ -265,10 +265,14 @@ CASES_EVALUATE = {
 }
 
 
-def _label_dataset(c, t: Path, text: bytes | str) -> Path:
+def _dataset_copy(c, t: Path) -> Path:
     import shutil
 
-    root = Path(shutil.copytree(c["dataset"], t / "ds"))
+    return Path(shutil.copytree(c["dataset"], t / "ds"))
+
+
+def _label_dataset(c, t: Path, text: bytes | str) -> Path:
+    root = _dataset_copy(c, t)
     _write(root / "labels" / "Env" / "Rain" / "Natural" / "0.txt", text)
     return root
 
@@ -293,7 +297,7 @@ CASES_CALIBRATE = {
 def _unlabelled(c, t: Path) -> Path:
     import shutil
 
-    root = Path(shutil.copytree(c["dataset"], t / "ds"))
+    root = _dataset_copy(c, t)
     shutil.rmtree(root / "labels")
     return root
 

@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import image, model, refuses, snapshot
+from hardening_helpers import image, model, refuses, snapshot
 from test_battery import _deep_json, _huge_header_jpeg
 
 from sotif.cli import EXIT_PARTIAL, main
