@@ -219,5 +219,24 @@ def test_the_shipped_calibration_is_what_coco128_gives(shared_dir, tmp_path):
     yaml = Path(__file__).resolve().parents[2] / "examples" / "coco128.yaml"
     calibrate_manifest(copy, load_ground_truth(yaml), out=copy, dataset_label="examples/coco128.yaml")
     again = load_manifest(copy)
-    assert [e.calibration for e in again.members] == [e.calibration for e in shipped.members]
+    for rebuilt, committed in zip(again.members, shipped.members, strict=True):
+        _assert_same_maps(rebuilt.calibration, committed.calibration, rebuilt.onnx)
     assert again.postprocess == shipped.postprocess
+
+
+def _assert_same_maps(rebuilt, committed, where: str) -> None:
+    """The maps are stored rounded to 6 decimals; another ONNX Runtime or OpenCV build moves a
+    member's scores in the last float bits, which can flip that rounding by one unit (1e-6), so
+    numbers compare within 1e-5 and everything else exactly."""
+    if isinstance(committed, dict):
+        assert isinstance(rebuilt, dict) and set(rebuilt) == set(committed), where
+        for key in committed:
+            _assert_same_maps(rebuilt[key], committed[key], f"{where}/{key}")
+    elif isinstance(committed, list):
+        assert isinstance(rebuilt, list) and len(rebuilt) == len(committed), where
+        for i, (r, c) in enumerate(zip(rebuilt, committed)):
+            _assert_same_maps(r, c, f"{where}[{i}]")
+    elif isinstance(committed, float) and not isinstance(committed, bool):
+        assert rebuilt == pytest.approx(committed, abs=1e-5), where
+    else:
+        assert rebuilt == committed, where
