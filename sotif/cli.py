@@ -829,8 +829,27 @@ def _bench_sweep(bench) -> None:
     p.set_defaults(bench=run)
 
 
+def _bench_scale(bench) -> None:
+    from sotif.parallel import BACKENDS
+
+    p = bench.add_parser("scale", help="evaluate's frames/s and sweep's points/s in-process, over a process pool and "
+                                       "on a private Ray cluster; speedup and efficiency against local")
+    p.add_argument("--frames", type=_at_least(1), default=200, help="synthetic frames evaluated (default 200)")
+    p.add_argument("--points", type=_at_least(1), default=8, help="sweep points (default 8)")
+    p.add_argument("--repeats", type=_at_least(1), default=3, help="runs of each way; medians and min-max (3)")
+    p.add_argument("--workers", type=_at_least(2), default=2, help="processes and Ray CPUs (default 2)")
+    p.add_argument("--backends", nargs="+", choices=list(BACKENDS), default=list(BACKENDS),
+                   help="the ways to time (local always; default: all three)")
+
+    def run(a):
+        from sotif.benchmarks.scale import run
+        return run(frames=a.frames, points=a.points, repeats=a.repeats, workers=a.workers,
+                   backends=tuple(dict.fromkeys(["local", *a.backends])))
+    p.set_defaults(bench=run)
+
+
 BENCHMARKS: list[Callable] = [_bench_postprocess, _bench_evaluate, _bench_mpc, _bench_render, _bench_builtin,
-                              _bench_loop, _bench_ensemble, _bench_can, _bench_sweep]
+                              _bench_loop, _bench_ensemble, _bench_can, _bench_sweep, _bench_scale]
 
 
 def _add_bench(sub) -> None:

@@ -21,6 +21,7 @@ an item's result arrives exactly once or, when every try died, as a :class:`Task
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import multiprocessing
 import os
 import signal
@@ -59,6 +60,9 @@ class TaskError:
 class Executor(Protocol):
     backend: str
     workers: int
+    # The cores one item may keep busy without the workers oversubscribing the machine: a worker
+    # that runs several threads per item (an ensemble's members) runs at most this many at once.
+    cores_per_worker: int
 
     def map(self, fn: Callable[..., Any], items: Iterable[Any], shared: Any = None) -> Iterator[tuple[int, Any]]:
         """``(index, fn(item) or TaskError)`` for every item, in the order they finish; with
@@ -155,6 +159,10 @@ class LocalExecutor:
     backend = "local"
     workers = 1
 
+    @property
+    def cores_per_worker(self) -> int:
+        return available_cores()
+
     def map(self, fn, items, shared=None):
         for index, item in enumerate(items):
             yield _call(fn, index, item, shared)
@@ -186,6 +194,10 @@ class ProcessExecutor:
 
     def __init__(self, workers: int):
         self.workers = workers
+
+    @property
+    def cores_per_worker(self) -> int:
+        return max(1, available_cores() // self.workers)
 
     def map(self, fn, items, shared=None):
         context = multiprocessing.get_context("forkserver")
@@ -268,6 +280,7 @@ class RayExecutor:
     by Ray; the item's result is whatever the last try returned."""
 
     backend = "ray"
+    cores_per_worker = 1   # each task reserves one CPU of its node (num_cpus=1)
 
     def __init__(self, workers: int | None, address: str | None):
         if address is None:
@@ -295,6 +308,17 @@ class RayExecutor:
         except (ConnectionError, RuntimeError) as exc:
             raise InputError(f"cannot join the Ray cluster at {self.address}: {str(exc).splitlines()[0]}") from None
         return True
+
+    @contextlib.contextmanager
+    def connected(self) -> Iterator[RayExecutor]:
+        """The cluster joined (the private one started) once for several maps, left (stopped) at
+        the end; a map inside keeps the connection instead of making its own."""
+        started = self._connect()
+        try:
+            yield self
+        finally:
+            if started:
+                self.ray.shutdown()
 
     def map(self, fn, items, shared=None):
         ray = self.ray

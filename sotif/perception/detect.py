@@ -197,14 +197,15 @@ def detect_shards(ensemble: Ensemble, shards: Sequence[Iterable[Frame] | Sized],
     """The frames of every shard through the ensemble on ``executor``'s workers, which get the
     ensemble (its model bytes) once, given back (without their pixels) and their lines written in
     shard order: a shard that finishes early waits for those before it, so ``detections.jsonl`` and
-    every result built from the frames are the in-process ones. ``throughput`` gets each shard's
+    every result built from the frames are the in-process ones. Each worker runs as many members
+    at once as it has cores (``executor.cores_per_worker``). ``throughput`` gets each shard's
     frames and seconds by worker. One progress bar counts frames over all shards."""
     waiting: dict[int, DetectedShard] = {}
     next_shard = 0
     items = [(shard, record_timing) for shard in shards]
     with tqdm(total=sum(map(len, shards)), desc=f"detect ({executor.backend})", unit="frame",
-              disable=not progress) as bar:
-        for index, outcome in executor.map(detect_shard, items, shared=ensemble):
+              disable=not progress) as bar, ensemble.with_pool(executor.cores_per_worker) as shared:
+        for index, outcome in executor.map(detect_shard, items, shared=shared):
             if isinstance(outcome, TaskError):
                 raise RuntimeError(f"shard {index} of {len(shards)}: {outcome}\n{outcome.traceback}")
             bar.update(len(outcome.detected))

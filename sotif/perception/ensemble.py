@@ -246,6 +246,15 @@ class Ensemble:
         view._resources = ExitStack()
         return view
 
+    def with_pool(self, size: int) -> Ensemble:
+        """This ensemble running at most ``size`` members at once, in a pool of its own (a copy
+        pickled to a worker keeps the size): a worker given its share of the cores does not
+        oversubscribe them with a thread per member. Closing the result shuts that pool only."""
+        view = copy.copy(self)
+        view._pool_size = size
+        view._start_pool()
+        return view
+
     def __len__(self) -> int:
         return len(self.members)
 
