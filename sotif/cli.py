@@ -8,10 +8,13 @@ and exit status 2.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import signal
 import sys
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 from sotif.errors import InputError
@@ -1141,7 +1144,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     try:
-        with command_scope():
+        with command_scope(), _terminate_as_interrupt():
             try:
                 result = args.func(args)
             finally:
@@ -1153,10 +1156,34 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:   # a full disk, a read-only or vanished folder: where the user pointed us
         where = f"{exc.filename}: " if exc.filename is not None else ""
         return _refuse(f"{where}{exc.strerror or exc}")
+    except Terminated:
+        print("sotif: terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
     except KeyboardInterrupt:
         print("sotif: interrupted", file=sys.stderr)
         return 130
     return int(result or 0)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the command is, as Ctrl-C is: ``finally`` blocks run, so a pool's
+    workers are stopped, partial outputs removed and the finished shards or runs stay on disk."""
+
+
+@contextlib.contextmanager
+def _terminate_as_interrupt() -> Iterator[None]:
+    if threading.current_thread() is not threading.main_thread():
+        yield   # signals reach the main thread only; a command run from another has its caller's handling
+        return
+
+    def terminate(signum, frame):
+        raise Terminated()
+
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _refuse(message: str) -> int:

@@ -24,8 +24,10 @@ import concurrent.futures as cf
 import contextlib
 import multiprocessing
 import os
+import select
 import signal
 import socket
+import threading
 import traceback
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -82,9 +84,10 @@ class ParallelConfig:
     def __post_init__(self) -> None:
         check_settings(self.backend, self.workers, self.ray_address)
 
-    def executor(self) -> Executor | None:
-        """None for the local backend: the frame loop runs in this process, frame by frame."""
-        return None if self.backend == "local" else make_executor(self.backend, self.workers, self.ray_address)
+    def executor(self) -> Executor:
+        """The backend's executor; the local one runs the shards in this process, one after
+        another, as the others do on their workers (and resumes an interrupted run the same way)."""
+        return make_executor(self.backend, self.workers, self.ray_address)
 
 
 def check_settings(backend: str, workers: int | None, ray_address: str | None) -> None:
@@ -122,12 +125,13 @@ class Throughput:
         return int(sum(items for items, _ in self.by_worker.values()))
 
     def summary(self, unit: str) -> str:
-        """``N unit/s overall on W worker(s); unit/s per worker while busy: WORKER RATE, ...``."""
+        """``I unit run now in S s: R unit/s overall on W worker(s); unit/s per worker while busy:
+        WORKER RATE, ...`` (what a resumed run took from its journal is not counted)."""
         overall = self.items / self.wall_s if self.wall_s > 0 else float("nan")
         each = ", ".join(f"{worker} {items / busy:.2f}" if busy > 0 else f"{worker} -"
                          for worker, (items, busy) in sorted(self.by_worker.items()))
-        return (f"{overall:.2f} {unit}/s overall on {len(self.by_worker)} worker(s); {unit}/s per worker "
-                f"while busy: {each}")
+        return (f"{self.items} {unit} run now in {self.wall_s:.1f} s: {overall:.2f} {unit}/s overall on "
+                f"{len(self.by_worker)} worker(s); {unit}/s per worker while busy: {each}")
 
 
 def available_cores() -> int:
@@ -172,12 +176,39 @@ class LocalExecutor:
 _worker_shared: Any = None
 
 
-def _start_worker(shared: Any) -> None:
+def _start_worker(shared: Any, driver: int) -> None:
     global _worker_shared
     _worker_shared = shared
     # Ctrl-C reaches the whole process group; the driver alone handles it (it stops the pool), so
     # the workers do not each print a traceback.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # tqdm's default lock is a multiprocessing one, a named semaphore the resource tracker must see
+    # released: a worker stopped mid-item never releases it, and the tracker warns of a leak at
+    # exit. A worker draws no bar, so a thread lock does.
+    from tqdm import tqdm
+
+    tqdm.set_lock(threading.RLock())
+    _exit_with(driver)
+
+
+def _exit_with(driver: int) -> None:
+    """End this worker as soon as the process ``driver`` has ended, however it ended (SIGKILL
+    included), so that no worker outlives the command computing for nobody. A pool worker is the
+    fork server's child, not the driver's, and the fork server stays while any worker does, so
+    neither a parent-death signal nor the pool's own shutdown reaches it: it watches the driver's
+    pidfd (Linux), which becomes readable when the driver exits."""
+    try:
+        watched = os.pidfd_open(driver)
+    except ProcessLookupError:   # gone already
+        os._exit(1)
+    except (AttributeError, OSError):   # not Linux (>= 5.3): the pool's shutdown is all there is
+        return
+
+    def watch() -> None:
+        select.select([watched], [], [])
+        os._exit(1)
+
+    threading.Thread(target=watch, name="sotif-driver-watch", daemon=True).start()
 
 
 def _call_in_worker(fn: Callable[..., Any], index: int, item: Any) -> tuple[int, Any]:
@@ -203,13 +234,21 @@ class ProcessExecutor:
         context = multiprocessing.get_context("forkserver")
         context.set_forkserver_preload([fn.__module__])   # takes effect when the server starts
         pool = cf.ProcessPoolExecutor(self.workers, mp_context=context, initializer=_start_worker,
-                                      initargs=(shared,))
+                                      initargs=(shared, os.getpid()))
+        completed = False
         try:
             for future, _ in as_finished(items, self.workers * (1 + QUEUED_PER_WORKER),
                                          lambda index, item: pool.submit(_call_in_worker, fn, index, item),
                                          lambda futures: cf.wait(futures, return_when=cf.FIRST_COMPLETED)[0]):
                 yield future.result()
+            completed = True
         finally:
+            if not completed:
+                # Interrupted (Ctrl-C, SIGTERM) or stopped by an error: the items running are
+                # thrown away, not waited for (a sweep point runs for seconds). The pool keeps its
+                # processes in a private attribute; there is no public way before Python 3.14.
+                for process in list((getattr(pool, "_processes", None) or {}).values()):
+                    process.terminate()
             pool.shutdown(wait=True, cancel_futures=True)
 
 

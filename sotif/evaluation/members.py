@@ -22,7 +22,7 @@ from sotif.evaluation.coco import map_from_arrays
 from sotif.evaluation.pesotif import Evaluation, class_mapping, detect_dataset, evaluate, pair_detections
 from sotif.evaluation.protocol import CORRECT, GHOST, MISCLASSIFIED, MISS, MatchRule
 from sotif.parallel import Executor, Throughput
-from sotif.perception.detect import detections_output, require_some_frame
+from sotif.perception.detect import dataset_frame_keys, require_some_frame, resumable_detections
 from sotif.perception.ensemble import Ensemble, PostprocessConfig
 from sotif.quantify.types import MemberDetections
 
@@ -123,10 +123,11 @@ def evaluate_ensemble(ensemble, ground_truth: GroundTruth, *, rule: MatchRule = 
                       executor: Executor | None = None, throughput: Throughput | None = None) -> dict[str, Any]:
     """Members' and ensemble's mAP plus :func:`disagreement`, as one JSON-ready dict, headed by
     the post-processing the ensemble actually ran with (``conf``, ``iou`` and all of ``postprocess``).
-    The frames run on ``executor``'s workers (else here); the result does not depend on where."""
-    with detections_output(detections_out) as writer:
+    The frames run on ``executor``'s workers (else here); the result does not depend on where.
+    With ``detections_out`` an interrupted run's finished shards are kept beside it for a rerun."""
+    with resumable_detections(detections_out, ensemble, dataset_frame_keys(ground_truth)) as (writer, journal):
         members, objects, problems = detect_dataset(ensemble, ground_truth, writer, progress=progress,
-                                                    executor=executor, throughput=throughput)
+                                                    executor=executor, throughput=throughput, journal=journal)
         require_some_frame(sum(o is not None for o in objects), [f"{p.source}: {p.message}" for p in problems],
                            str(ground_truth.root))
     config = ensemble.config

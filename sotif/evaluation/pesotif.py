@@ -37,7 +37,14 @@ from sotif.evaluation.protocol import (
 from sotif.evaluation.risk import PAPER_FAR, compare_scores, score_report, score_table_markdown
 from sotif.parallel import Executor, Throughput
 from sotif.perception.classmap import ClassMap
-from sotif.perception.detect import DetectedFrame, detect_dataset_frames, detections_output, require_some_frame
+from sotif.perception.detect import (
+    DetectedFrame,
+    ShardJournal,
+    dataset_frame_keys,
+    detect_dataset_frames,
+    require_some_frame,
+    resumable_detections,
+)
 from sotif.perception.ensemble import Ensemble
 from sotif.quantify.entropy import DEFAULT_THRESHOLDS
 from sotif.quantify.scores import DEFAULT_SCORE, SCORE_NAMES, SCORES, risk_score
@@ -119,16 +126,17 @@ def detection_problem(done: DetectedFrame) -> DatasetProblem:
 
 
 def detect_dataset(ensemble: Ensemble, ground_truth: GroundTruth, writer: JsonlWriter | None = None, *,
-                   progress: bool = False, executor: Executor | None = None, throughput: Throughput | None = None
+                   progress: bool = False, executor: Executor | None = None, throughput: Throughput | None = None,
+                   journal: ShardJournal | None = None
                    ) -> tuple[list[list[MemberDetections] | None], list[EnsembleObjects | None], list[DatasetProblem]]:
     """:func:`~sotif.perception.detect.detect_dataset_frames` over the dataset's images (on
-    ``executor``'s workers, else here): each frame's member detections and objects (``None`` for a
-    frame that failed, which gets a problem)."""
+    ``executor``'s workers, resuming from ``journal``, else here): each frame's member detections
+    and objects (``None`` for a frame that failed, which gets a problem)."""
     members: list[list[MemberDetections] | None] = []
     objects: list[EnsembleObjects | None] = []
     problems: list[DatasetProblem] = []
     for done in detect_dataset_frames(ensemble, ground_truth, executor=executor, writer=writer, progress=progress,
-                                      throughput=throughput):
+                                      throughput=throughput, journal=journal):
         members.append(done.members)
         objects.append(done.objects)
         if done.error is not None:
@@ -460,7 +468,8 @@ def score_dataset(dataset: str | Path, *, detections: str | Path | None = None,
     Predictions come from the saved ``detections`` file, or else from ``ensemble(ground_truth)``
     (a factory, so the models are loaded only after the dataset proved readable) run on every
     image (on ``executor``'s workers in shards, else here), its lines written to ``detections_out``
-    in frame order and each frame scored, in frame order, as it completes. Results
+    in frame order and each frame scored, in frame order, as it completes; the shards an
+    interrupted run finished are kept beside ``detections_out`` and a rerun takes them. Results
     are warned by the risk score ``score`` from ``thresholds``; every score is in ``risk_scores``.
     """
     ground_truth = read_dataset(dataset, lenient=lenient)
@@ -478,10 +487,10 @@ def score_dataset(dataset: str | Path, *, detections: str | Path | None = None,
     scorer = PesotifScorer(ScoringSetup.for_dataset(ground_truth, thresholds=thresholds, rule=rule,
                                                     thresholds_source=thresholds_source, score=score))
     runner = ensemble(ground_truth)
-    with detections_output(detections_out) as writer:
+    with resumable_detections(detections_out, runner, dataset_frame_keys(ground_truth)) as (writer, journal):
         score_detected(scorer, ground_truth,
                        detect_dataset_frames(runner, ground_truth, executor=executor, writer=writer,
-                                             progress=progress, throughput=throughput))
+                                             progress=progress, throughput=throughput, journal=journal))
         evaluation = scorer.evaluation()
         require_scored(evaluation)
     return evaluation

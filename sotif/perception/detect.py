@@ -10,7 +10,10 @@ back in the dataset's order, so what a command writes does not depend on where t
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
+import pickle
+import shutil
 import time
 from collections.abc import Iterable, Iterator, Sequence, Sized
 from dataclasses import dataclass, replace
@@ -180,6 +183,105 @@ class ImageFiles:
                 yield Frame(path, index, None, str(exc))
 
 
+JOURNAL_FORMAT = "sotif-shards/1"
+JOURNAL_SETTINGS = "settings.json"
+
+
+class _ShardUnpickler(pickle.Unpickler):
+    """Unpickles a journal's shard, refusing any global but the frame types and numpy's array
+    rebuilding: a shard file cannot make the loader call anything else."""
+
+    ALLOWED = {("sotif.perception.detect", "DetectedShard"), ("sotif.perception.detect", "DetectedFrame"),
+               ("sotif.data.sources", "Frame"), ("sotif.quantify.types", "MemberDetections"),
+               ("sotif.quantify.types", "EnsembleObjects"), ("numpy", "ndarray"), ("numpy", "dtype"),
+               ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
+               ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
+               ("numpy._core.numeric", "_frombuffer"), ("numpy.core.numeric", "_frombuffer")}
+
+    def find_class(self, module: str, name: str):
+        if (module, name) not in self.ALLOWED:
+            raise pickle.UnpicklingError(f"{module}.{name} is not part of a shard")
+        return super().find_class(module, name)
+
+
+class ShardJournal:
+    """The finished shards of one run, in the folder ``<output>.shards`` beside its output: each
+    shard's frames and lines in a file of their own, written atomically as the shard comes back,
+    so an interrupted run (Ctrl-C, SIGTERM, a killed driver) keeps every finished shard and a rerun
+    with the same settings takes them instead of running them again. ``settings`` are what decide
+    the shards' contents (the ensemble's fingerprint, the frames, the shard size); a folder holding
+    shards of other settings is refused. :meth:`remove` once the output is in place."""
+
+    def __init__(self, output: str | Path, settings: dict):
+        output = Path(output)
+        self.folder = output.with_name(output.name + ".shards")
+        self.settings = {"format": JOURNAL_FORMAT, "shard_frames": SHARD_FRAMES, **settings}
+        stored_path = self.folder / JOURNAL_SETTINGS
+        if stored_path.exists():
+            try:
+                stored = json.loads(stored_path.read_text(encoding="utf-8"))
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                raise InputError("not a shard journal's settings; delete its folder", source=str(stored_path)) from None
+            if stored != self.settings and self._files():
+                changed = sorted(k for k in stored.keys() | self.settings.keys()
+                                 if stored.get(k) != self.settings.get(k))
+                raise InputError(f"holds {len(self._files())} finished shard(s) of an interrupted run with other "
+                                 f"{', '.join(changed)}; rerun with those settings to resume it, or delete the "
+                                 "folder to start afresh", source=str(self.folder))
+            if stored == self.settings:
+                return
+        self.folder.mkdir(exist_ok=True)
+        write_text_atomic(stored_path, json.dumps(self.settings, indent=2) + "\n")
+
+    def _files(self) -> list[Path]:
+        return sorted(self.folder.glob("shard-" + "[0-9]" * 6 + ".pkl"))
+
+    def _path(self, index: int) -> Path:
+        return self.folder / f"shard-{index:06d}.pkl"
+
+    def finished(self, shards: int) -> dict[int, DetectedShard]:
+        """The shards of ``0..shards-1`` the journal holds. A file that does not load (cut short
+        by a crash of the machine) is run again."""
+        out = {}
+        for index in range(shards):
+            path = self._path(index)
+            if not path.exists():
+                continue
+            try:
+                with open(path, "rb") as f:
+                    shard = _ShardUnpickler(f).load()
+            except (pickle.UnpicklingError, EOFError, AttributeError, ValueError, TypeError):
+                continue
+            if isinstance(shard, DetectedShard):
+                out[index] = shard
+        return out
+
+    def record(self, index: int, shard: DetectedShard) -> None:
+        with atomic_output(self._path(index)) as partial:
+            partial.write_bytes(pickle.dumps(shard, protocol=5))
+
+    def remove(self) -> None:
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def resumable_detections(path: str | Path | None, ensemble: Ensemble, frames: Sequence[object], *,
+                         record_timing: bool = False) -> Iterator[tuple[JsonlWriter | None, ShardJournal | None]]:
+    """The writer of ``detections.jsonl`` at ``path`` (:func:`detections_output`) and the
+    :class:`ShardJournal` beside it of a run of ``ensemble`` over ``frames`` (what identifies each
+    frame: its path, or its path and size); no file, no journal. The journal is removed once the
+    file is in place, and kept when the block raises (an interruption included)."""
+    if path is None:
+        yield None, None
+        return
+    digest = hashlib.sha256(json.dumps(list(frames)).encode()).hexdigest()
+    journal = ShardJournal(path, {"ensemble": ensemble.fingerprint(), "frames": digest,
+                                  "record_timing": record_timing})
+    with detections_output(path) as writer:
+        yield writer, journal
+    journal.remove()
+
+
 def detect_shard(ensemble: Ensemble, shard: tuple[Iterable[Frame], bool]) -> DetectedShard:
     """:func:`detect_frames` over one shard (its frames, and whether lines record the ensemble's
     time), on whichever worker runs it."""
@@ -193,40 +295,59 @@ def detect_shard(ensemble: Ensemble, shard: tuple[Iterable[Frame], bool]) -> Det
 
 def detect_shards(ensemble: Ensemble, shards: Sequence[Iterable[Frame] | Sized], executor: Executor, *,
                   writer: JsonlWriter | None = None, progress: bool = False, throughput: Throughput | None = None,
-                  record_timing: bool = False) -> Iterator[DetectedFrame]:
+                  record_timing: bool = False, journal: ShardJournal | None = None) -> Iterator[DetectedFrame]:
     """The frames of every shard through the ensemble on ``executor``'s workers, which get the
     ensemble (its model bytes) once, given back (without their pixels) and their lines written in
     shard order: a shard that finishes early waits for those before it, so ``detections.jsonl`` and
     every result built from the frames are the in-process ones. Each worker runs as many members
     at once as it has cores (``executor.cores_per_worker``). ``throughput`` gets each shard's
-    frames and seconds by worker. One progress bar counts frames over all shards."""
-    waiting: dict[int, DetectedShard] = {}
+    frames and seconds by worker. One progress bar counts frames over all shards. ``journal``
+    gets each shard as it comes back, and the shards it already holds are not run again."""
+    waiting = {} if journal is None else journal.finished(len(shards))
+    todo = [index for index in range(len(shards)) if index not in waiting]
     next_shard = 0
-    items = [(shard, record_timing) for shard in shards]
-    with tqdm(total=sum(map(len, shards)), desc=f"detect ({executor.backend})", unit="frame",
-              disable=not progress) as bar, ensemble.with_pool(executor.cores_per_worker) as shared:
-        for index, outcome in executor.map(detect_shard, items, shared=shared):
+
+    def in_order() -> Iterator[DetectedFrame]:
+        nonlocal next_shard
+        while next_shard in waiting:
+            shard = waiting.pop(next_shard)
+            next_shard += 1
+            for line in shard.lines:
+                if writer is not None:
+                    writer.write(line)
+            yield from shard.detected
+
+    with tqdm(total=sum(map(len, shards)), initial=sum(len(s.detected) for s in waiting.values()),
+              desc=f"detect ({executor.backend})", unit="frame", disable=not progress) as bar, \
+            ensemble.with_pool(executor.cores_per_worker) as shared:
+        yield from in_order()
+        for item, outcome in executor.map(detect_shard, [(shards[index], record_timing) for index in todo],
+                                          shared=shared):
+            index = todo[item]
             if isinstance(outcome, TaskError):
                 raise RuntimeError(f"shard {index} of {len(shards)}: {outcome}\n{outcome.traceback}")
             bar.update(len(outcome.detected))
             if throughput is not None:
                 throughput.record(outcome.worker, len(outcome.detected), outcome.seconds)
+            if journal is not None:
+                journal.record(index, outcome)
             waiting[index] = outcome
-            while next_shard in waiting:
-                shard = waiting.pop(next_shard)
-                next_shard += 1
-                for line in shard.lines:
-                    if writer is not None:
-                        writer.write(line)
-                yield from shard.detected
+            yield from in_order()
+
+
+def dataset_frame_keys(ground_truth: GroundTruth) -> list[tuple[str, int, int]]:
+    """What identifies each frame of a dataset to a :class:`ShardJournal`: its image and size."""
+    return [(frame.source, frame.width, frame.height) for frame in ground_truth.frames]
 
 
 def detect_dataset_frames(ensemble: Ensemble, ground_truth: GroundTruth, *, executor: Executor | None = None,
                           writer: JsonlWriter | None = None, progress: bool = False,
-                          throughput: Throughput | None = None) -> Iterator[DetectedFrame]:
+                          throughput: Throughput | None = None,
+                          journal: ShardJournal | None = None) -> Iterator[DetectedFrame]:
     """Every frame of the dataset through the ensemble, in the dataset's order, each line written
-    to ``writer`` in that order: in this process (no ``executor``), or in shards of
-    :data:`SHARD_FRAMES` on ``executor``'s workers (:func:`detect_shards`)."""
+    to ``writer`` in that order: in this process, frame by frame (no ``executor``), or in shards
+    of :data:`SHARD_FRAMES` on ``executor``'s workers (:func:`detect_shards`, which resumes from
+    ``journal``)."""
     if executor is None:
         started, count = time.perf_counter(), 0
         for done in detect_frames(ensemble, DatasetFrames(ground_truth), writer=writer, progress=progress):
@@ -238,7 +359,7 @@ def detect_dataset_frames(ensemble: Ensemble, ground_truth: GroundTruth, *, exec
     total = len(ground_truth.frames)
     yield from detect_shards(ensemble, [DatasetFrames(ground_truth, range(start, min(start + SHARD_FRAMES, total)))
                                         for start in range(0, total, SHARD_FRAMES)],
-                             executor, writer=writer, progress=progress, throughput=throughput)
+                             executor, writer=writer, progress=progress, throughput=throughput, journal=journal)
 
 
 def _annotated_path(out: Path, source_root: Path, image_path: str) -> Path:
@@ -260,31 +381,37 @@ def run_detect(ensemble: Ensemble, source: str | Path, out: str | Path, *, rende
                progress: bool = True, executor: Executor | None = None,
                throughput: Throughput | None = None) -> dict:
     """Process every frame; in a folder a frame that fails is recorded in the JSONL and skipped.
-    With ``executor`` a folder's images go in shards to its workers (:func:`detect_shards`) and
-    the annotated images are drawn here; a video or a lone image is one stream, run here."""
+    With ``executor`` a folder's images go in shards to its workers (:func:`detect_shards`; an
+    interrupted run's finished shards, kept beside ``detections.jsonl``, are taken as they are)
+    and the annotated images are drawn here; a video or a lone image is one stream, run here."""
     frames = FrameSource(source)
-    if executor is not None and frames.kind != "folder":
+    if executor is not None and executor.backend != "local" and frames.kind != "folder":
         raise InputError(f"--backend {executor.backend} spreads a folder's images over workers; "
                          f"a {frames.kind} runs in this process (--backend local)", source=str(source))
     out = prepare_out_dir(out)
     summary = {"source": str(source), "frames": 0, "objects": 0, "errors": [], "members": len(ensemble),
                "class_names": list(ensemble.class_names)}
     started = time.perf_counter()
+    sharded = executor is not None and frames.kind == "folder"
     with contextlib.ExitStack() as outputs:   # each file put in place only when the whole job succeeded
-        writer = outputs.enter_context(detections_output(out / "detections.jsonl"))
+        if sharded:
+            writer, journal = outputs.enter_context(resumable_detections(
+                out / "detections.jsonl", ensemble, [str(p) for p in frames.images], record_timing=True))
+        else:
+            writer = outputs.enter_context(detections_output(out / "detections.jsonl"))
         video = None
         if render and frames.kind == "video":
             video = VideoWriter(outputs.enter_context(atomic_output(out / "annotated.mp4")),
                                 getattr(frames, "fps", 30.0))
             outputs.callback(video.close)
-        if executor is None:
+        if not sharded:
             stream = detect_frames(ensemble, frames, writer=writer, progress=progress and len(frames) > 1,
                                    skip_failures=frames.kind == "folder", record_timing=True)
         else:
             stream = detect_shards(ensemble, [ImageFiles(frames.images[start:start + SHARD_FRAMES], start)
                                               for start in range(0, len(frames), SHARD_FRAMES)],
                                    executor, writer=writer, progress=progress, throughput=throughput,
-                                   record_timing=True)
+                                   record_timing=True, journal=journal)
         for done in stream:
             if done.error is not None:
                 summary["errors"].append({"source": done.source, "frame": done.index, "error": done.error})

@@ -10,6 +10,8 @@ closes its thread pool and the sessions it opened.
 from __future__ import annotations
 
 import copy
+import hashlib
+import pickle
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor, TimeoutError as FutureTimeout
@@ -245,6 +247,14 @@ class Ensemble:
         view.members = list(members)
         view._resources = ExitStack()
         return view
+
+    def fingerprint(self) -> str:
+        """A digest of what decides the objects (the members' models, taxonomy, class maps,
+        calibrations, post-processing), not of how many members run at once: two runs whose
+        ensembles have the same fingerprint give the same detections."""
+        state = self.__getstate__()
+        state.pop("_pool_size")
+        return hashlib.sha256(pickle.dumps(state, protocol=5)).hexdigest()
 
     def with_pool(self, size: int) -> Ensemble:
         """This ensemble running at most ``size`` members at once, in a pool of its own (a copy
