@@ -13,6 +13,7 @@ import pytest
 
 from sotif.cli import main
 from sotif.perception.detect import SHARD_FRAMES
+from sotif.synth.dataset import generate_dataset
 
 REPO = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process trees from /proc")
@@ -54,7 +55,7 @@ def start(args: list[str]) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def wait_for(condition, driver: subprocess.Popen, what: str, timeout_s: float = 120.0) -> None:
+def wait_for(condition, driver: subprocess.Popen, what: str, timeout_s: float = 120.0, poll_s: float = 0.1) -> None:
     deadline = time.monotonic() + timeout_s
     while not condition():
         if driver.poll() is not None:
@@ -62,7 +63,7 @@ def wait_for(condition, driver: subprocess.Popen, what: str, timeout_s: float = 
         if time.monotonic() > deadline:
             driver.kill()
             raise AssertionError(f"no {what} within {timeout_s:.0f} s")
-        time.sleep(0.1)
+        time.sleep(poll_s)
 
 
 def pool_args(kind: str, shared_dir: Path, out: Path) -> list[str]:
@@ -101,22 +102,31 @@ def shard_files(journal: Path) -> list[Path]:
     return sorted(journal.glob("shard-" + "[0-9]" * 6 + ".pkl"))
 
 
-def evaluate_args(shared_dir: Path, out: Path, *extra: str) -> list[str]:
-    return ["evaluate", "pesotif", "--dataset", str(shared_dir / "data" / "pesotif-samples"), "--ensemble", "builtin",
-            "--out", str(out), "--quiet", *extra]
+@pytest.fixture(scope="module")
+def synthetic_set(tmp_path_factory) -> Path:
+    """Eight shards of small frames (the built-in members' size): quick to run, long enough to stop."""
+    root = tmp_path_factory.mktemp("synthetic") / "set"
+    generate_dataset(root, 8 * SHARD_FRAMES, 0, size=(320, 192))
+    return root
 
 
-def test_an_interrupted_evaluation_resumes_from_its_shards_to_the_uninterrupted_outputs(shared_dir, tmp_path,
+def evaluate_args(dataset: Path, out: Path, *extra: str) -> list[str]:
+    return ["evaluate", "pesotif", "--dataset", str(dataset), "--ensemble", "builtin", "--out", str(out), "--quiet",
+            *extra]
+
+
+@pytest.mark.slow   # three evaluations with their reports, one in a fresh interpreter
+def test_an_interrupted_evaluation_resumes_from_its_shards_to_the_uninterrupted_outputs(synthetic_set, tmp_path,
                                                                                       capsys):
     reference = tmp_path / "reference"
-    assert main(evaluate_args(shared_dir, reference)) == 0
+    assert main(evaluate_args(synthetic_set, reference)) == 0
     frames = len((reference / "detections.jsonl").read_text().splitlines())
     assert frames > 4 * SHARD_FRAMES
 
     out = tmp_path / "out"
     journal = out / "detections.jsonl.shards"
-    driver = start(evaluate_args(shared_dir, out))
-    wait_for(lambda: len(shard_files(journal)) >= 2, driver, "two finished shards")
+    driver = start(evaluate_args(synthetic_set, out))
+    wait_for(lambda: len(shard_files(journal)) >= 2, driver, "two finished shards", poll_s=0.02)
     driver.send_signal(signal.SIGINT)
     driver.wait(timeout=30)
     assert driver.returncode == 130
@@ -126,12 +136,12 @@ def test_an_interrupted_evaluation_resumes_from_its_shards_to_the_uninterrupted_
 
     # Other settings would mix two runs' shards: refused in one line, the journal left as it was.
     capsys.readouterr()
-    assert main(evaluate_args(shared_dir, out, "--conf", "0.4")) == 2
+    assert main(evaluate_args(synthetic_set, out, "--conf", "0.4")) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "finished shard(s) of an interrupted run with other ensemble" in err, err
     assert shard_files(journal) == kept
 
-    assert main(evaluate_args(shared_dir, out)) == 0
+    assert main(evaluate_args(synthetic_set, out)) == 0
     err = capsys.readouterr().err
     ran_now = int(err.split("detection (local): ")[1].split()[0])
     assert ran_now == frames - len(kept) * SHARD_FRAMES   # the journal's shards were not run again
@@ -143,8 +153,9 @@ def test_an_interrupted_evaluation_resumes_from_its_shards_to_the_uninterrupted_
     assert not journal.exists()   # the outputs are in place: nothing left to resume
 
 
-def test_an_interrupted_detect_over_a_pool_resumes_to_the_uninterrupted_lines(shared_dir, tmp_path):
-    images = shared_dir / "data" / "pesotif-samples" / "images"
+@pytest.mark.slow   # three detections, two pools started
+def test_an_interrupted_detect_over_a_pool_resumes_to_the_uninterrupted_lines(synthetic_set, tmp_path):
+    images = synthetic_set / "images"
 
     def lines(out: Path) -> list[dict]:
         records = [json.loads(line) for line in (out / "detections.jsonl").read_text().splitlines()]
@@ -154,7 +165,8 @@ def test_an_interrupted_detect_over_a_pool_resumes_to_the_uninterrupted_lines(sh
     assert main([*args, "--out", str(tmp_path / "reference")]) == 0
     out = tmp_path / "out"
     driver = start([*args, "--out", str(out), "--backend", "processes", "--workers", "2"])
-    wait_for(lambda: len(shard_files(out / "detections.jsonl.shards")) >= 2, driver, "two finished shards")
+    wait_for(lambda: len(shard_files(out / "detections.jsonl.shards")) >= 2, driver, "two finished shards",
+             poll_s=0.02)
     driver.send_signal(signal.SIGTERM)
     driver.wait(timeout=30)
     assert driver.returncode == 128 + signal.SIGTERM and shard_files(out / "detections.jsonl.shards")
