@@ -270,15 +270,20 @@ def resumable_detections(path: str | Path | None, ensemble: Ensemble, frames: Se
     """The writer of ``detections.jsonl`` at ``path`` (:func:`detections_output`) and the
     :class:`ShardJournal` beside it of a run of ``ensemble`` over ``frames`` (what identifies each
     frame: its path, or its path and size); no file, no journal. The journal is removed once the
-    file is in place, and kept when the block raises (an interruption included)."""
+    file is in place or the run is refused as bad input, and kept when the block is interrupted
+    (Ctrl-C, SIGTERM) or fails otherwise."""
     if path is None:
         yield None, None
         return
     digest = hashlib.sha256(json.dumps(list(frames)).encode()).hexdigest()
     journal = ShardJournal(path, {"ensemble": ensemble.fingerprint(), "frames": digest,
                                   "record_timing": record_timing})
-    with detections_output(path) as writer:
-        yield writer, journal
+    try:
+        with detections_output(path) as writer:
+            yield writer, journal
+    except InputError:
+        journal.remove()   # the run went through and its result was refused: nothing to resume
+        raise
     journal.remove()
 
 
@@ -404,13 +409,14 @@ def run_detect(ensemble: Ensemble, source: str | Path, out: str | Path, *, rende
             video = VideoWriter(outputs.enter_context(atomic_output(out / "annotated.mp4")),
                                 getattr(frames, "fps", 30.0))
             outputs.callback(video.close)
+        bar = progress and len(frames) > 1
         if not sharded:
-            stream = detect_frames(ensemble, frames, writer=writer, progress=progress and len(frames) > 1,
+            stream = detect_frames(ensemble, frames, writer=writer, progress=bar,
                                    skip_failures=frames.kind == "folder", record_timing=True)
         else:
             stream = detect_shards(ensemble, [ImageFiles(frames.images[start:start + SHARD_FRAMES], start)
                                               for start in range(0, len(frames), SHARD_FRAMES)],
-                                   executor, writer=writer, progress=progress, throughput=throughput,
+                                   executor, writer=writer, progress=bar, throughput=throughput,
                                    record_timing=True, journal=journal)
         for done in stream:
             if done.error is not None:
