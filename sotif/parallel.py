@@ -38,8 +38,9 @@ from sotif.errors import InputError
 Backend = Literal["local", "processes", "ray"]
 BACKENDS = ("local", "processes", "ray")
 RAY_INSTALL_HINT = "pip install 'sotif[ray]'"
-# How long an unreachable --ray-address may take to fail: the head's port must accept a TCP
-# connection within this, and ray.init must then connect (it has its own, longer, timeouts).
+# How long an unreachable cluster address may take to fail, twice: the head's port must accept a
+# TCP connection within this, then speak gRPC (a Ray head's GCS does) within this again. Ray's own
+# join retries for minutes where something else answers at the address.
 RAY_CONNECT_TIMEOUT_S = 5.0
 RAY_TASK_RETRIES = 3
 # Items queued per worker beyond the one it runs: enough that no worker waits for the driver, few
@@ -283,15 +284,35 @@ def import_ray():
     return ray
 
 
-def _check_reachable(address: str) -> None:
+def ray_address(given: str | None) -> tuple[str | None, str]:
+    """The cluster to join and where that came from: ``given`` (``--ray-address``), else the
+    environment's ``RAY_ADDRESS``, as Ray itself reads it (``ray job submit`` and KubeRay set it
+    for a job's driver), else None: a private cluster."""
+    if given is not None:
+        return given, "--ray-address"
+    return os.environ.get("RAY_ADDRESS") or None, "RAY_ADDRESS"
+
+
+def _check_reachable(address: str, source: str) -> None:
     host, sep, port = address.rpartition(":")
     if not sep or not port.isdigit():
-        raise InputError(f"--ray-address: expected auto or HOST:PORT, got {address!r}")
+        raise InputError(f"{source}: expected auto or HOST:PORT, got {address!r}")
     try:
         socket.create_connection((host, int(port)), timeout=RAY_CONNECT_TIMEOUT_S).close()
     except OSError as exc:
-        raise InputError(f"no Ray cluster answers at {address} within {RAY_CONNECT_TIMEOUT_S:.0f} s "
+        raise InputError(f"no Ray cluster answers at {address} ({source}) within {RAY_CONNECT_TIMEOUT_S:.0f} s "
                          f"({exc.strerror or type(exc).__name__}); start one with `ray start --head`") from None
+    import grpc  # a dependency of Ray's
+
+    channel = grpc.insecure_channel(f"{host}:{port}")
+    try:
+        grpc.channel_ready_future(channel).result(timeout=RAY_CONNECT_TIMEOUT_S)
+    except grpc.FutureTimeoutError:
+        raise InputError(f"{address} ({source}) accepts connections but does not speak gRPC within "
+                         f"{RAY_CONNECT_TIMEOUT_S:.0f} s: not a Ray head (`ray start --head` prints its address)"
+                         ) from None
+    finally:
+        channel.close()
 
 
 # The shared object of the latest map a Ray worker process took part in, by its object's id: a
@@ -312,16 +333,18 @@ def _ray_call(fn: Callable[..., Any], index: int, item: Any, shared_ref: list | 
 
 
 class RayExecutor:
-    """Each item a Ray task of one CPU. Without an address it starts (and at the end stops) a
-    private cluster of ``workers`` CPUs on 127.0.0.1, without the dashboard; with one it joins that
-    cluster as a driver. ``shared`` goes into the object store once (a worker on any node gets the
-    model bytes from there, not from the driver's disk). A task whose worker process died is rerun
-    by Ray; the item's result is whatever the last try returned."""
+    """Each item a Ray task of one CPU. Without an address (``address``, else ``RAY_ADDRESS``:
+    :func:`ray_address`) it starts (and at the end stops) a private cluster of ``workers`` CPUs on
+    127.0.0.1, without the dashboard; with one it joins that cluster as a driver. ``shared`` goes
+    into the object store once (a worker on any node gets the model bytes from there, not from the
+    driver's disk). A task whose worker process died is rerun by Ray; the item's result is
+    whatever the last try returned."""
 
     backend = "ray"
     cores_per_worker = 1   # each task reserves one CPU of its node (num_cpus=1)
 
     def __init__(self, workers: int | None, address: str | None):
+        address, self.source = ray_address(address)
         if address is None:
             # Ray's switch for a one-machine cluster (named for Windows and macOS, read on import): the
             # node's address is the loopback one and every server binds to it, so the private cluster
@@ -329,7 +352,7 @@ class RayExecutor:
             os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
         self.ray = import_ray()
         if address is not None and address != "auto":
-            _check_reachable(address)
+            _check_reachable(address, self.source)
         self.address = address
         self.workers = workers or (available_cores() if address is None else 0)
 
@@ -344,8 +367,10 @@ class RayExecutor:
                 ray.init(num_cpus=self.workers, **quiet)
             else:
                 ray.init(address=self.address, **quiet)
-        except (ConnectionError, RuntimeError) as exc:
-            raise InputError(f"cannot join the Ray cluster at {self.address}: {str(exc).splitlines()[0]}") from None
+        except (OSError, RuntimeError, ValueError) as exc:   # ConnectionError, TimeoutError, a bad address
+            ray.shutdown()   # whatever the failed start or join left half made
+            where = "" if self.address is None else f" at {self.address} ({self.source})"
+            raise InputError(f"cannot start or join the Ray cluster{where}: {str(exc).splitlines()[0]}") from None
         return True
 
     @contextlib.contextmanager

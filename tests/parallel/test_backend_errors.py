@@ -61,3 +61,24 @@ def test_evaluate_takes_the_backend_from_a_config_file(tmp_path, capsys):
 def test_a_processes_pool_gets_the_shared_object_once_per_worker():
     outcomes = dict(make_executor("processes", 2).map(divmod, [7, 9], shared=5))
     assert outcomes == {0: (0, 5), 1: (0, 5)}
+
+
+@pytest.mark.skipif(not HAS_RAY, reason="the ray backend needs Ray: pip install 'sotif[ray]'")
+def test_an_unreachable_ray_address_from_the_environment_is_bad_input_naming_it(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("RAY_ADDRESS", f"127.0.0.1:{free_port()}")
+    assert main(sweep_args(tmp_path, "--backend", "ray")) == 2
+    err = capsys.readouterr().err
+    assert "no Ray cluster answers at 127.0.0.1:" in err and "(RAY_ADDRESS)" in err and err.count("\n") == 1, err
+
+
+@pytest.mark.skipif(not HAS_RAY, reason="the ray backend needs Ray: pip install 'sotif[ray]'")
+def test_an_address_where_something_else_listens_is_bad_input_within_twice_the_connect_timeout(tmp_path, capsys):
+    with socket.socket() as listener:   # accepts connections, never speaks gRPC
+        listener.bind(("127.0.0.1", 0))
+        listener.listen()
+        address = f"127.0.0.1:{listener.getsockname()[1]}"
+        started = time.monotonic()
+        assert main(sweep_args(tmp_path, "--backend", "ray", "--ray-address", address)) == 2
+        assert time.monotonic() - started < 2 * RAY_CONNECT_TIMEOUT_S + 30   # the import of Ray included
+    err = capsys.readouterr().err
+    assert "does not speak gRPC" in err and err.count("\n") == 1, err

@@ -111,3 +111,16 @@ def test_a_shared_object_reaches_every_task_and_an_error_is_its_items_result(clu
     outcomes = dict(make_executor("ray", 2).map(math.sqrt, [4.0, -1.0]))
     assert outcomes[0] == 2.0
     assert isinstance(outcomes[1], TaskError) and str(outcomes[1]) == "ValueError: math domain error"
+
+
+def test_a_cluster_at_ray_address_is_joined_as_at_ray_address_the_option(cluster, monkeypatch):
+    """RAY_ADDRESS is honoured as Ray honours it (a job's driver gets it from `ray job submit` or
+    KubeRay); --ray-address wins over it. The head's port passes the reachability check (TCP, then
+    gRPC) of a real cluster."""
+    gcs = ray.get_runtime_context().gcs_address
+    monkeypatch.setenv("RAY_ADDRESS", gcs)
+    from_env = make_executor("ray", 2)
+    assert (from_env.address, from_env.source) == (gcs, "RAY_ADDRESS")
+    assert dict(from_env.map(divmod, [7, 9], shared=5)) == {0: (0, 5), 1: (0, 5)}
+    given = make_executor("ray", 2, "auto")
+    assert (given.address, given.source) == ("auto", "--ray-address")
