@@ -8,10 +8,13 @@ and exit status 2.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import signal
 import sys
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 from sotif.errors import InputError
@@ -829,8 +832,27 @@ def _bench_sweep(bench) -> None:
     p.set_defaults(bench=run)
 
 
+def _bench_scale(bench) -> None:
+    from sotif.parallel import BACKENDS
+
+    p = bench.add_parser("scale", help="evaluate's frames/s and sweep's points/s in-process, over a process pool and "
+                                       "on a private Ray cluster; speedup and efficiency against local")
+    p.add_argument("--frames", type=_at_least(1), default=200, help="synthetic frames evaluated (default 200)")
+    p.add_argument("--points", type=_at_least(1), default=8, help="sweep points (default 8)")
+    p.add_argument("--repeats", type=_at_least(1), default=3, help="runs of each way; medians and min-max (3)")
+    p.add_argument("--workers", type=_at_least(2), default=2, help="processes and Ray CPUs (default 2)")
+    p.add_argument("--backends", nargs="+", choices=list(BACKENDS), default=list(BACKENDS),
+                   help="the ways to time (local always; default: all three)")
+
+    def run(a):
+        from sotif.benchmarks.scale import run
+        return run(frames=a.frames, points=a.points, repeats=a.repeats, workers=a.workers,
+                   backends=tuple(dict.fromkeys(["local", *a.backends])))
+    p.set_defaults(bench=run)
+
+
 BENCHMARKS: list[Callable] = [_bench_postprocess, _bench_evaluate, _bench_mpc, _bench_render, _bench_builtin,
-                              _bench_loop, _bench_ensemble, _bench_can, _bench_sweep]
+                              _bench_loop, _bench_ensemble, _bench_can, _bench_sweep, _bench_scale]
 
 
 def _add_bench(sub) -> None:
@@ -1122,7 +1144,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     try:
-        with command_scope():
+        with command_scope(), _terminate_as_interrupt():
             try:
                 result = args.func(args)
             finally:
@@ -1134,10 +1156,34 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:   # a full disk, a read-only or vanished folder: where the user pointed us
         where = f"{exc.filename}: " if exc.filename is not None else ""
         return _refuse(f"{where}{exc.strerror or exc}")
+    except Terminated:
+        print("sotif: terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
     except KeyboardInterrupt:
         print("sotif: interrupted", file=sys.stderr)
         return 130
     return int(result or 0)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the command is, as Ctrl-C is: ``finally`` blocks run, so a pool's
+    workers are stopped, partial outputs removed and the finished shards or runs stay on disk."""
+
+
+@contextlib.contextmanager
+def _terminate_as_interrupt() -> Iterator[None]:
+    if threading.current_thread() is not threading.main_thread():
+        yield   # signals reach the main thread only; a command run from another has its caller's handling
+        return
+
+    def terminate(signum, frame):
+        raise Terminated()
+
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _refuse(message: str) -> int:

@@ -21,10 +21,13 @@ an item's result arrives exactly once or, when every try died, as a :class:`Task
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import multiprocessing
 import os
+import select
 import signal
 import socket
+import threading
 import traceback
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -35,8 +38,9 @@ from sotif.errors import InputError
 Backend = Literal["local", "processes", "ray"]
 BACKENDS = ("local", "processes", "ray")
 RAY_INSTALL_HINT = "pip install 'sotif[ray]'"
-# How long an unreachable --ray-address may take to fail: the head's port must accept a TCP
-# connection within this, and ray.init must then connect (it has its own, longer, timeouts).
+# How long an unreachable cluster address may take to fail, twice: the head's port must accept a
+# TCP connection within this, then speak gRPC (a Ray head's GCS does) within this again. Ray's own
+# join retries for minutes where something else answers at the address.
 RAY_CONNECT_TIMEOUT_S = 5.0
 RAY_TASK_RETRIES = 3
 # Items queued per worker beyond the one it runs: enough that no worker waits for the driver, few
@@ -59,6 +63,9 @@ class TaskError:
 class Executor(Protocol):
     backend: str
     workers: int
+    # The cores one item may keep busy without the workers oversubscribing the machine: a worker
+    # that runs several threads per item (an ensemble's members) runs at most this many at once.
+    cores_per_worker: int
 
     def map(self, fn: Callable[..., Any], items: Iterable[Any], shared: Any = None) -> Iterator[tuple[int, Any]]:
         """``(index, fn(item) or TaskError)`` for every item, in the order they finish; with
@@ -78,9 +85,10 @@ class ParallelConfig:
     def __post_init__(self) -> None:
         check_settings(self.backend, self.workers, self.ray_address)
 
-    def executor(self) -> Executor | None:
-        """None for the local backend: the frame loop runs in this process, frame by frame."""
-        return None if self.backend == "local" else make_executor(self.backend, self.workers, self.ray_address)
+    def executor(self) -> Executor:
+        """The backend's executor; the local one runs the shards in this process, one after
+        another, as the others do on their workers (and resumes an interrupted run the same way)."""
+        return make_executor(self.backend, self.workers, self.ray_address)
 
 
 def check_settings(backend: str, workers: int | None, ray_address: str | None) -> None:
@@ -118,12 +126,13 @@ class Throughput:
         return int(sum(items for items, _ in self.by_worker.values()))
 
     def summary(self, unit: str) -> str:
-        """``N unit/s overall on W worker(s); unit/s per worker while busy: WORKER RATE, ...``."""
+        """``I unit run now in S s: R unit/s overall on W worker(s); unit/s per worker while busy:
+        WORKER RATE, ...`` (what a resumed run took from its journal is not counted)."""
         overall = self.items / self.wall_s if self.wall_s > 0 else float("nan")
         each = ", ".join(f"{worker} {items / busy:.2f}" if busy > 0 else f"{worker} -"
                          for worker, (items, busy) in sorted(self.by_worker.items()))
-        return (f"{overall:.2f} {unit}/s overall on {len(self.by_worker)} worker(s); {unit}/s per worker "
-                f"while busy: {each}")
+        return (f"{self.items} {unit} run now in {self.wall_s:.1f} s: {overall:.2f} {unit}/s overall on "
+                f"{len(self.by_worker)} worker(s); {unit}/s per worker while busy: {each}")
 
 
 def available_cores() -> int:
@@ -155,6 +164,10 @@ class LocalExecutor:
     backend = "local"
     workers = 1
 
+    @property
+    def cores_per_worker(self) -> int:
+        return available_cores()
+
     def map(self, fn, items, shared=None):
         for index, item in enumerate(items):
             yield _call(fn, index, item, shared)
@@ -164,12 +177,39 @@ class LocalExecutor:
 _worker_shared: Any = None
 
 
-def _start_worker(shared: Any) -> None:
+def _start_worker(shared: Any, driver: int) -> None:
     global _worker_shared
     _worker_shared = shared
     # Ctrl-C reaches the whole process group; the driver alone handles it (it stops the pool), so
     # the workers do not each print a traceback.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # tqdm's default lock is a multiprocessing one, a named semaphore the resource tracker must see
+    # released: a worker stopped mid-item never releases it, and the tracker warns of a leak at
+    # exit. A worker draws no bar, so a thread lock does.
+    from tqdm import tqdm
+
+    tqdm.set_lock(threading.RLock())
+    _exit_with(driver)
+
+
+def _exit_with(driver: int) -> None:
+    """End this worker as soon as the process ``driver`` has ended, however it ended (SIGKILL
+    included), so that no worker outlives the command computing for nobody. A pool worker is the
+    fork server's child, not the driver's, and the fork server stays while any worker does, so
+    neither a parent-death signal nor the pool's own shutdown reaches it: it watches the driver's
+    pidfd (Linux), which becomes readable when the driver exits."""
+    try:
+        watched = os.pidfd_open(driver)
+    except ProcessLookupError:   # gone already
+        os._exit(1)
+    except (AttributeError, OSError):   # not Linux (>= 5.3): the pool's shutdown is all there is
+        return
+
+    def watch() -> None:
+        select.select([watched], [], [])
+        os._exit(1)
+
+    threading.Thread(target=watch, name="sotif-driver-watch", daemon=True).start()
 
 
 def _call_in_worker(fn: Callable[..., Any], index: int, item: Any) -> tuple[int, Any]:
@@ -187,17 +227,29 @@ class ProcessExecutor:
     def __init__(self, workers: int):
         self.workers = workers
 
+    @property
+    def cores_per_worker(self) -> int:
+        return max(1, available_cores() // self.workers)
+
     def map(self, fn, items, shared=None):
         context = multiprocessing.get_context("forkserver")
         context.set_forkserver_preload([fn.__module__])   # takes effect when the server starts
         pool = cf.ProcessPoolExecutor(self.workers, mp_context=context, initializer=_start_worker,
-                                      initargs=(shared,))
+                                      initargs=(shared, os.getpid()))
+        completed = False
         try:
             for future, _ in as_finished(items, self.workers * (1 + QUEUED_PER_WORKER),
                                          lambda index, item: pool.submit(_call_in_worker, fn, index, item),
                                          lambda futures: cf.wait(futures, return_when=cf.FIRST_COMPLETED)[0]):
                 yield future.result()
+            completed = True
         finally:
+            if not completed:
+                # Interrupted (Ctrl-C, SIGTERM) or stopped by an error: the items running are
+                # thrown away, not waited for (a sweep point runs for seconds). The pool keeps its
+                # processes in a private attribute; there is no public way before Python 3.14.
+                for process in list((getattr(pool, "_processes", None) or {}).values()):
+                    process.terminate()
             pool.shutdown(wait=True, cancel_futures=True)
 
 
@@ -232,15 +284,35 @@ def import_ray():
     return ray
 
 
-def _check_reachable(address: str) -> None:
+def ray_address(given: str | None) -> tuple[str | None, str]:
+    """The cluster to join and where that came from: ``given`` (``--ray-address``), else the
+    environment's ``RAY_ADDRESS``, as Ray itself reads it (``ray job submit`` and KubeRay set it
+    for a job's driver), else None: a private cluster."""
+    if given is not None:
+        return given, "--ray-address"
+    return os.environ.get("RAY_ADDRESS") or None, "RAY_ADDRESS"
+
+
+def _check_reachable(address: str, source: str) -> None:
     host, sep, port = address.rpartition(":")
     if not sep or not port.isdigit():
-        raise InputError(f"--ray-address: expected auto or HOST:PORT, got {address!r}")
+        raise InputError(f"{source}: expected auto or HOST:PORT, got {address!r}")
     try:
         socket.create_connection((host, int(port)), timeout=RAY_CONNECT_TIMEOUT_S).close()
     except OSError as exc:
-        raise InputError(f"no Ray cluster answers at {address} within {RAY_CONNECT_TIMEOUT_S:.0f} s "
+        raise InputError(f"no Ray cluster answers at {address} ({source}) within {RAY_CONNECT_TIMEOUT_S:.0f} s "
                          f"({exc.strerror or type(exc).__name__}); start one with `ray start --head`") from None
+    import grpc  # a dependency of Ray's
+
+    channel = grpc.insecure_channel(f"{host}:{port}")
+    try:
+        grpc.channel_ready_future(channel).result(timeout=RAY_CONNECT_TIMEOUT_S)
+    except grpc.FutureTimeoutError:
+        raise InputError(f"{address} ({source}) accepts connections but does not speak gRPC within "
+                         f"{RAY_CONNECT_TIMEOUT_S:.0f} s: not a Ray head (`ray start --head` prints its address)"
+                         ) from None
+    finally:
+        channel.close()
 
 
 # The shared object of the latest map a Ray worker process took part in, by its object's id: a
@@ -261,15 +333,18 @@ def _ray_call(fn: Callable[..., Any], index: int, item: Any, shared_ref: list | 
 
 
 class RayExecutor:
-    """Each item a Ray task of one CPU. Without an address it starts (and at the end stops) a
-    private cluster of ``workers`` CPUs on 127.0.0.1, without the dashboard; with one it joins that
-    cluster as a driver. ``shared`` goes into the object store once (a worker on any node gets the
-    model bytes from there, not from the driver's disk). A task whose worker process died is rerun
-    by Ray; the item's result is whatever the last try returned."""
+    """Each item a Ray task of one CPU. Without an address (``address``, else ``RAY_ADDRESS``:
+    :func:`ray_address`) it starts (and at the end stops) a private cluster of ``workers`` CPUs on
+    127.0.0.1, without the dashboard; with one it joins that cluster as a driver. ``shared`` goes
+    into the object store once (a worker on any node gets the model bytes from there, not from the
+    driver's disk). A task whose worker process died is rerun by Ray; the item's result is
+    whatever the last try returned."""
 
     backend = "ray"
+    cores_per_worker = 1   # each task reserves one CPU of its node (num_cpus=1)
 
     def __init__(self, workers: int | None, address: str | None):
+        address, self.source = ray_address(address)
         if address is None:
             # Ray's switch for a one-machine cluster (named for Windows and macOS, read on import): the
             # node's address is the loopback one and every server binds to it, so the private cluster
@@ -277,7 +352,7 @@ class RayExecutor:
             os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
         self.ray = import_ray()
         if address is not None and address != "auto":
-            _check_reachable(address)
+            _check_reachable(address, self.source)
         self.address = address
         self.workers = workers or (available_cores() if address is None else 0)
 
@@ -292,9 +367,22 @@ class RayExecutor:
                 ray.init(num_cpus=self.workers, **quiet)
             else:
                 ray.init(address=self.address, **quiet)
-        except (ConnectionError, RuntimeError) as exc:
-            raise InputError(f"cannot join the Ray cluster at {self.address}: {str(exc).splitlines()[0]}") from None
+        except (OSError, RuntimeError, ValueError) as exc:   # ConnectionError, TimeoutError, a bad address
+            ray.shutdown()   # whatever the failed start or join left half made
+            where = "" if self.address is None else f" at {self.address} ({self.source})"
+            raise InputError(f"cannot start or join the Ray cluster{where}: {str(exc).splitlines()[0]}") from None
         return True
+
+    @contextlib.contextmanager
+    def connected(self) -> Iterator[RayExecutor]:
+        """The cluster joined (the private one started) once for several maps, left (stopped) at
+        the end; a map inside keeps the connection instead of making its own."""
+        started = self._connect()
+        try:
+            yield self
+        finally:
+            if started:
+                self.ray.shutdown()
 
     def map(self, fn, items, shared=None):
         ray = self.ray

@@ -10,6 +10,8 @@ closes its thread pool and the sessions it opened.
 from __future__ import annotations
 
 import copy
+import hashlib
+import pickle
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor, TimeoutError as FutureTimeout
@@ -244,6 +246,23 @@ class Ensemble:
         view = copy.copy(self)
         view.members = list(members)
         view._resources = ExitStack()
+        return view
+
+    def fingerprint(self) -> str:
+        """A digest of what decides the objects (the members' models, taxonomy, class maps,
+        calibrations, post-processing), not of how many members run at once: two runs whose
+        ensembles have the same fingerprint give the same detections."""
+        state = self.__getstate__()
+        state.pop("_pool_size")
+        return hashlib.sha256(pickle.dumps(state, protocol=5)).hexdigest()
+
+    def with_pool(self, size: int) -> Ensemble:
+        """This ensemble running at most ``size`` members at once, in a pool of its own (a copy
+        pickled to a worker keeps the size): a worker given its share of the cores does not
+        oversubscribe them with a thread per member. Closing the result shuts that pool only."""
+        view = copy.copy(self)
+        view._pool_size = size
+        view._start_pool()
         return view
 
     def __len__(self) -> int:
