@@ -27,14 +27,15 @@ naming the file, the topic and the time (never a silently shortened report).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 from sotif.errors import InputError
-from sotif.outputs import jsonable
 from sotif.runtime.foxglove import LAYOUT_NAME, VIEW_TYPES, SceneSetup, layout, view_messages
 from sotif.scenario.record import (
     INTERFACE_TYPES,
@@ -45,8 +46,8 @@ from sotif.scenario.record import (
     RunRecord,
     Step,
     from_json,
+    json_default,
     json_schema,
-    to_json,
 )
 
 SCHEMAS: dict[str, dict[str, Any]] = {tp.TOPIC: json_schema(tp) for tp in MESSAGE_TYPES}
@@ -103,6 +104,14 @@ class RunLog:
         self._runs: list[str] = []                  # in the order their info was written
         self._scenes: dict[str, SceneSetup] = {}    # by prefix
         self._closed = False
+        self._writer_thread: ThreadPoolExecutor | None = None   # write_step_later's, started on first use
+        self._pending: Future | None = None                     # the step it is writing
+
+    def wait(self) -> None:
+        """Until the step handed to the writer thread is on disk; what it raised is raised here."""
+        if self._pending is not None:
+            pending, self._pending = self._pending, None
+            pending.result()
 
     def _channel(self, topic: str) -> int:
         if topic not in self._channels:
@@ -117,40 +126,74 @@ class RunLog:
 
     def write(self, topic: str, t: float, message: dict[str, Any]) -> None:
         """One JSON message; a known topic (after the run prefix) gets its message type's schema."""
+        self.wait()
+        self._write(topic, t, message)
+
+    def _write(self, topic: str, t: float, message: Any) -> None:
         run, key = split_topic(topic)
         if key == RunInfo.TOPIC and run not in self._runs:
             self._runs.append(run)
         stamp = int(round(t * 1e9))
         self._writer.add_message(self._channel(topic), log_time=stamp, publish_time=stamp,
-                                 data=json.dumps(message, separators=(",", ":"), default=jsonable).encode())
+                                 data=json.dumps(message, separators=(",", ":"), default=json_default).encode())
 
     def write_info(self, prefix: str, info: RunInfo) -> None:
+        self.wait()
         prefix = prefix.rstrip("/")
-        self.write(prefix + RunInfo.TOPIC, 0.0, to_json(info))
+        self._write(prefix + RunInfo.TOPIC, 0.0, info)
         self._scenes[prefix] = SceneSetup.of(split_topic(prefix + RunInfo.TOPIC)[0], info)
 
     def write_step(self, prefix: str, step: Step) -> None:
         """Every message of ``step`` on the run's topics and its Foxglove views, then :meth:`end_step`."""
+        self.wait()
+        self._write_step(prefix, step)
+
+    def write_step_later(self, prefix: str, make_step: Callable[[], Step], frames: Sequence[CanFrame] = ()) -> None:
+        """:meth:`write_frames` of ``frames`` and :meth:`write_step` of ``make_step()`` on the log's
+        writer thread, so that building, encoding, compressing and writing a step overlap the loop's
+        next one. The step handed over before is on disk first (this waits for it; what its writing
+        raised is raised here), so a killed run loses at most this step, and a run holds at most one
+        step in memory beyond its own. ``make_step`` runs on the writer thread: it must read only
+        what the loop no longer changes."""
+        self.wait()
+        if self._writer_thread is None:
+            self._writer_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sotif-log")
+        self._pending = self._writer_thread.submit(self._write_made_step, prefix, make_step, list(frames))
+
+    def _write_made_step(self, prefix: str, make_step: Callable[[], Step], frames: list[CanFrame]) -> None:
+        step = make_step()
+        self._write_frames(prefix, step.t, frames)
+        self._write_step(prefix, step)
+
+    def _write_step(self, prefix: str, step: Step) -> None:
         prefix = prefix.rstrip("/")
         for name, (tp, many) in STEP_MESSAGES.items():
             value = getattr(step, name)
             for message in (value if many else [] if value is None else [value]):
-                self.write(prefix + tp.TOPIC, step.t, to_json(message))
+                self._write(prefix + tp.TOPIC, step.t, message)
         scene = self._scenes.get(prefix) or SceneSetup(split_topic(prefix + RunInfo.TOPIC)[0])
         for topic, message in view_messages(scene, step):
-            self.write(prefix + topic, step.t, to_json(message))
-        self.end_step()
+            self._write(prefix + topic, step.t, message)
+        self._writer.flush()
 
     def write_frames(self, prefix: str, t: float, frames: Sequence[CanFrame]) -> None:
         """The vehicle interface's frames of the step at ``t`` (before :meth:`write_step` flushes it)."""
+        self.wait()
+        self._write_frames(prefix, t, frames)
+
+    def _write_frames(self, prefix: str, t: float, frames: Sequence[CanFrame]) -> None:
         for frame in frames:
-            self.write(prefix.rstrip("/") + CanFrame.TOPIC, t, to_json(frame))
+            self._write(prefix.rstrip("/") + CanFrame.TOPIC, t, frame)
 
     def end_step(self) -> None:
         """Close the step's chunk and push it to the OS: after this a SIGKILL cannot lose it."""
+        self.wait()
         self._writer.flush()
 
     def _finish(self) -> None:
+        if self._writer_thread is not None:
+            self._writer_thread.shutdown(wait=True)
+            self._writer_thread = None
         self._writer.finish()
         self._file.close()
         self._closed = True
@@ -158,6 +201,11 @@ class RunLog:
     def close(self) -> None:
         """Finish the log, rename it into place and write its Foxglove layout beside it."""
         if not self._closed:
+            try:
+                self.wait()
+            except BaseException:
+                self._finish()   # a step that could not be written: the log stays under its partial name
+                raise
             self._finish()
             os.replace(self.partial, self.path)
             if self._runs:
@@ -172,6 +220,9 @@ class RunLog:
         if exc_type is None:
             self.close()
         elif not self._closed:
+            # The step the writer thread had when the run failed: the run's error is the one to see.
+            with contextlib.suppress(Exception):
+                self.wait()
             self._finish()   # a failed run's log stays under its partial name; the last good one stays too
 
 

@@ -34,6 +34,7 @@ not the planner; in the degraded state the planner gets every object one level m
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -375,11 +376,18 @@ class OnlineLoop:
             record.timings_ms["plant"] = (time.perf_counter() - t0) * 1e3
             if isinstance(self.plant, CanPlant):
                 self._take_interface(record)
-            if self.log is not None:
-                self.log.write_frames(self.prefix, record.t, record.can_frames)
-                self.log.write_step(self.prefix, self.message(record))
-            record.image = None
+            if self.log is None:
+                record.image = None
+            else:   # the step's record is final: the log's thread builds its message and writes it
+                self.log.write_step_later(self.prefix, functools.partial(self._logged, record), record.can_frames)
+        if self.log is not None:
+            self.log.wait()   # every step on disk before the caller reads or changes the records
         return summary
+
+    def _logged(self, record: StepRecord) -> Step:
+        step = self.message(record)
+        record.image = None
+        return step
 
     def _take_interface(self, record: StepRecord) -> None:
         """What the step's period brought at the vehicle interface: its faults join the step's, its

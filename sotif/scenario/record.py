@@ -27,6 +27,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from sotif.errors import InputError
+from sotif.outputs import jsonable
 from sotif.planning.planner import PlanResult
 from sotif.planning.vehicle import IX, IY, NX
 from sotif.quantify.scores import DEFAULT_SCORE
@@ -105,6 +106,28 @@ def to_json(message) -> JSON:
             continue
         out[json_name] = _encode(value)
     return out
+
+
+def json_default(value) -> Any:
+    """``json.dumps``'s ``default`` that writes a message as :func:`to_json` would:
+    ``json.dumps(message, default=json_default)`` is ``json.dumps(to_json(message), default=jsonable)``
+    to the byte, but json's C encoder walks the lists, numbers and strings, and Python runs only
+    once per message object (a run log writes several hundred of them per step)."""
+    fields_of = _json_fields_of(type(value))
+    if fields_of is None:
+        return jsonable(value)
+    out = {}
+    for name, json_name, optional in fields_of:
+        item = getattr(value, name)
+        if item is None and optional:
+            continue
+        out[json_name] = item
+    return out
+
+
+@functools.cache
+def _json_fields_of(cls) -> tuple[tuple[str, str, bool], ...] | None:
+    return _json_fields(cls) if hasattr(cls, "__dataclass_fields__") else None
 
 
 _PLAIN = (float, int, str, bool, type(None))
