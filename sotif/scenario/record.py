@@ -21,6 +21,7 @@ import functools
 import numbers
 import types
 import typing
+from collections.abc import Callable
 from dataclasses import MISSING, dataclass, field, fields, is_dataclass
 from typing import Any, ClassVar
 
@@ -158,43 +159,71 @@ def from_json(cls, data: Any, source: str = "message"):
 
 
 def _decode(tp, value):
+    return _decoder(tp)(value)
+
+
+@functools.cache
+def _decoder(tp) -> Callable[[Any], Any]:
+    """The function that decodes a JSON value into ``tp``, built once per type: a run log decodes
+    every step's messages, and the loop builds them from its stages' records the same way."""
     inner = _optional_inner(tp)
     if inner is not None:
-        return None if value is None else _decode(inner, value)
+        return lambda value: None if value is None else _decoder(inner)(value)
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin is list:
-        if not isinstance(value, list):
-            raise TypeError(f"expected a list, got {type(value).__name__}")
-        return [_decode(args[0], v) for v in value]
+        def decode_list(value):
+            if not isinstance(value, list):
+                raise TypeError(f"expected a list, got {type(value).__name__}")
+            item = _decoder(args[0])
+            return [item(v) for v in value]
+        return decode_list
     if origin is dict:
-        if not isinstance(value, dict):
-            raise TypeError(f"expected an object, got {type(value).__name__}")
-        return {k: _decode(args[1], v) for k, v in value.items()}
+        def decode_dict(value):
+            if not isinstance(value, dict):
+                raise TypeError(f"expected an object, got {type(value).__name__}")
+            item = _decoder(args[1])
+            return {k: item(v) for k, v in value.items()}
+        return decode_dict
     if is_dataclass(tp):
-        if not isinstance(value, dict):
-            raise TypeError(f"expected an object, got {type(value).__name__}")
-        hints, kwargs = _hints(tp), {}
-        for f in fields(tp):
-            name = _json_name(f)
-            if name in value:
-                kwargs[f.name] = _decode(hints[f.name], value[name])
-            elif _required(f):
-                raise KeyError(name)
-        return tp(**kwargs)
+        hints = _hints(tp)
+        plan = tuple((f.name, _json_name(f), hints[f.name], _required(f)) for f in fields(tp))
+
+        def decode_object(value):
+            if not isinstance(value, dict):
+                raise TypeError(f"expected an object, got {type(value).__name__}")
+            kwargs = {}
+            for attr, name, field_type, required in plan:
+                if name in value:
+                    kwargs[attr] = _decoder(field_type)(value[name])
+                elif required:
+                    raise KeyError(name)
+            return tp(**kwargs)
+        return decode_object
     if tp is bool:
-        if not isinstance(value, (bool, np.bool_)):
-            raise TypeError(f"expected true or false, got {value!r}")
-        return bool(value)
+        def decode_bool(value):
+            if not isinstance(value, (bool, np.bool_)):
+                raise TypeError(f"expected true or false, got {value!r}")
+            return bool(value)
+        return decode_bool
     if isinstance(tp, type) and issubclass(tp, enum.IntEnum):
-        return tp(_decode(int, value))
+        return lambda value: tp(_decoder(int)(value))
     if tp in (int, float):
         kind = numbers.Integral if tp is int else numbers.Real
-        if isinstance(value, (bool, np.bool_)) or not isinstance(value, kind):
-            raise TypeError(f"expected {'an integer' if tp is int else 'a number'}, got {value!r}")
-        return tp(value)
-    if tp is str and not isinstance(value, str):
-        raise TypeError(f"expected a string, got {value!r}")
-    return value
+
+        def decode_number(value):
+            if type(value) is tp:
+                return value
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, kind):
+                raise TypeError(f"expected {'an integer' if tp is int else 'a number'}, got {value!r}")
+            return tp(value)
+        return decode_number
+    if tp is str:
+        def decode_str(value):
+            if not isinstance(value, str):
+                raise TypeError(f"expected a string, got {value!r}")
+            return value
+        return decode_str
+    return lambda value: value
 
 
 # --------------------------------------------------------------------------------- messages
