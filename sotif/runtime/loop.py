@@ -234,6 +234,7 @@ class OnlineLoop:
         self.score_maximum = risk_score(ensemble.config.score).maximum(len(ensemble.class_names))
         self._rear = plant.params.length / 2
         self._interface_faults: list[Event] = []   # of the last plant step, for the next decision
+        self._unlogged: StepRecord | None = None   # the last whole step, until the log's thread has it
 
     # -------------------------------------------------------------------------------- stages
     def _perceive(self, step: int, image: np.ndarray | None, faults: list[Event]) -> EnsembleObjects | None:
@@ -316,6 +317,9 @@ class OnlineLoop:
         image = self.faults.corrupt_frame(step, self.frames(step, t, state))
         timings["render"] = (time.perf_counter() - t0) * 1e3
 
+        # The log's thread works on the step before while this one waits for its members: Python
+        # work next to rendering or planning would hold up this thread's every return from a C call.
+        self._hand_to_log()
         t0 = time.perf_counter()
         stalls["perception"] = self.faults.stall("perception", step)
         objects = self._perceive(step, image, faults)
@@ -378,11 +382,19 @@ class OnlineLoop:
                 self._take_interface(record)
             if self.log is None:
                 record.image = None
-            else:   # the step's record is final: the log's thread builds its message and writes it
-                self.log.write_step_later(self.prefix, functools.partial(self._logged, record), record.can_frames)
+            else:
+                self._unlogged = record
         if self.log is not None:
+            self._hand_to_log()
             self.log.wait()   # every step on disk before the caller reads or changes the records
         return summary
+
+    def _hand_to_log(self) -> None:
+        """The last whole step to the log's thread, which builds its message and writes it (the
+        record is final: no stage changes it any more)."""
+        record, self._unlogged = self._unlogged, None
+        if record is not None:
+            self.log.write_step_later(self.prefix, functools.partial(self._logged, record), record.can_frames)
 
     def _logged(self, record: StepRecord) -> Step:
         step = self.message(record)

@@ -19,6 +19,7 @@ import binascii
 import enum
 import functools
 import numbers
+import operator
 import types
 import typing
 from collections.abc import Callable
@@ -114,21 +115,29 @@ def json_default(value) -> Any:
     ``json.dumps(message, default=json_default)`` is ``json.dumps(to_json(message), default=jsonable)``
     to the byte, but json's C encoder walks the lists, numbers and strings, and Python runs only
     once per message object (a run log writes several hundred of them per step)."""
-    fields_of = _json_fields_of(type(value))
-    if fields_of is None:
-        return jsonable(value)
-    out = {}
-    for name, json_name, optional in fields_of:
-        item = getattr(value, name)
-        if item is None and optional:
-            continue
-        out[json_name] = item
-    return out
+    encode = _shallow_encoder(type(value))
+    return jsonable(value) if encode is None else encode(value)
 
 
 @functools.cache
-def _json_fields_of(cls) -> tuple[tuple[str, str, bool], ...] | None:
-    return _json_fields(cls) if hasattr(cls, "__dataclass_fields__") else None
+def _shallow_encoder(cls) -> Callable[[Any], JSON] | None:
+    """A message type's fields as a dict in :func:`to_json`'s order, leaving out a None that
+    defaults to None, their values as they are; built once per type, since the run log calls it
+    for every point of every drawn line (attrgetter and zip do the per-field work in C)."""
+    if not hasattr(cls, "__dataclass_fields__"):
+        return None
+    specs = _json_fields(cls)
+    names, keys = [name for name, _, _ in specs], tuple(key for _, key, _ in specs)
+    omissible = tuple(key for _, key, optional in specs if optional)
+    values = operator.attrgetter(*names) if len(names) > 1 else lambda m: (getattr(m, names[0]),) if names else ()
+
+    def encode(message) -> JSON:
+        out = dict(zip(keys, values(message)))
+        for key in omissible:
+            if out[key] is None:
+                del out[key]
+        return out
+    return encode
 
 
 _PLAIN = (float, int, str, bool, type(None))
