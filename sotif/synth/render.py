@@ -257,8 +257,9 @@ def _box_faces(corners: np.ndarray, cam_pos: np.ndarray) -> tuple[np.ndarray, np
     """Faces ``(..., 5, 4, 3)`` of boxes ``(..., 8, 3)`` in :data:`_FACES` order, and which of them
     face the camera ``(..., 5)``."""
     faces = corners[..., _FACE_INDEX, :]
-    mids = faces.mean(axis=-2)
-    normals = mids - corners.mean(axis=-2)[..., None, :]
+    # sum / n is numpy's mean to the bit, without its per-call overhead (a few polygons per call)
+    mids = faces.sum(axis=-2) / 4
+    normals = mids - (corners.sum(axis=-2) / 8)[..., None, :]
     normals[..., 2] = 0.0
     normals[..., -1, :] = (0.0, 0.0, 1.0)           # the top face
     facing = np.einsum("...ij,...ij->...i", normals, cam_pos - mids) > 0
@@ -377,9 +378,9 @@ def _draw_vehicle(canvas: _Canvas, p: _Placed, ident: int, rng: np.random.Genera
     for uv, q, colour, strength in zip(uvs, pts, colours, lamps):
         canvas.fill_pts(q, colour, ident)
         if strength is not None and uv is not None:
-            centre = uv.mean(axis=0)
+            centre = uv.sum(axis=0) / len(uv)
             lights.append(LightSource(float(centre[0]), float(centre[1]),
-                                      float(max(1.0, np.ptp(uv[:, 0]) / 2)), colour, strength))
+                                      float(max(1.0, (uv[:, 0].max() - uv[:, 0].min()) / 2)), colour, strength))
 
 
 def _person_box_corners(p: _Placed) -> np.ndarray:
@@ -395,7 +396,7 @@ def _person_look(a: Actor, rng: np.random.Generator) -> dict[str, Colour]:
     skin = SKIN[int(rng.integers(0, len(SKIN)))]
     if a.look == "sanitation":
         jitter = rng.integers(-12, 12, 3)
-        orange = tuple(int(np.clip(c + j, 0, 255)) for c, j in zip(ORANGE, jitter))
+        orange = tuple(min(255, max(0, c + j)) for c, j in zip(ORANGE, jitter.tolist()))
         # A cap (orange or yellow) on some workers, bare hair on the others: a dark head on an orange
         # body is the one cue that tells a low worker from a cone.
         pick = rng.random()
@@ -559,7 +560,7 @@ def _projected_box(camera: Camera, corners: np.ndarray) -> np.ndarray | None:
 
 def _ground_shadow(canvas: _Canvas, corners: np.ndarray, grow: float, darkness: float, base: Colour) -> None:
     bottom = corners[:4].copy()
-    centre = bottom.mean(axis=0)
+    centre = bottom.sum(axis=0) / 4
     bottom[:, :2] = centre[:2] + (bottom[:, :2] - centre[:2]) * grow
     bottom[:, 2] = 0.0
     canvas.fill_3d(bottom, _shade(base, darkness), 0)
@@ -770,7 +771,7 @@ def _draw_actor(canvas: _Canvas, p: _Placed, box: np.ndarray, ident: int, rng: n
     elif a.cls == "traffic_cone":
         _ground_shadow(canvas, corners, 1.2, 0.6, backdrop.asphalt)
         jitter = rng.integers(-10, 10, 3)
-        body = tuple(int(np.clip(c + j, 0, 255)) for c, j in zip(ORANGE, jitter))
+        body = tuple(min(255, max(0, c + j)) for c, j in zip(ORANGE, jitter.tolist()))
         _draw_shapes(canvas, box, "traffic_cone", {"base": (35, 35, 40), "body": body, "stripe": CONE_WHITE}, ident)
     elif a.cls == "traffic_sign":
         _draw_pole(canvas, p, SIGN_BOTTOM, ident)
