@@ -81,8 +81,9 @@ class Camera:
         cam = self.to_camera(points)
         depth = cam[..., 2]
         safe = np.where(depth > 1e-6, depth, 1e-6)
-        uv = np.stack([self.cx + self.focal * cam[..., 0] / safe,
-                       self.cy + self.focal * cam[..., 1] / safe], axis=-1)
+        uv = np.empty(cam.shape[:-1] + (2,))
+        uv[..., 0] = self.cx + self.focal * cam[..., 0] / safe
+        uv[..., 1] = self.cy + self.focal * cam[..., 1] / safe
         return uv, depth
 
     @property

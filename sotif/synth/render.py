@@ -214,8 +214,12 @@ def _box_corners(cx, cy, heading, length, width, z0, z1) -> np.ndarray:
 
     Scalars give one box ``(8, 3)``; arrays (broadcast together) give ``(..., 8, 3)``.
     """
-    cx, cy, heading, length, width, z0, z1 = (
-        np.asarray(v, dtype=np.float64)[..., None] for v in np.broadcast_arrays(cx, cy, heading, length, width, z0, z1))
+    args = (cx, cy, heading, length, width, z0, z1)
+    if all(isinstance(v, (float, int)) for v in args):   # one box (most calls): one array, the same values
+        cx, cy, heading, length, width, z0, z1 = np.array(args, dtype=np.float64)[:, None]
+    else:
+        cx, cy, heading, length, width, z0, z1 = (np.asarray(v, dtype=np.float64)[..., None]
+                                                  for v in np.broadcast_arrays(*args))
     c, s = np.cos(heading), np.sin(heading)
     lx, ly = _UNIT_FOOTPRINT[:, 0] * length, _UNIT_FOOTPRINT[:, 1] * width
     out = np.empty(cx.shape[:-1] + (8, 3))
@@ -235,6 +239,11 @@ _SHADE = {"rear": 1.0, "front": 1.0, "left": 0.82, "right": 0.82, "top": 1.12}
 
 
 def _shade(colour: Colour, factor: float) -> Colour:
+    return _shaded(tuple(colour), factor)
+
+
+@functools.lru_cache(maxsize=1024)
+def _shaded(colour: Colour, factor: float) -> Colour:
     return tuple(int(min(255, max(0, c * factor))) for c in colour)
 
 
@@ -634,21 +643,9 @@ def _draw_props(canvas: _Canvas, ego: EgoPose, backdrop: Backdrop, rng: np.rando
     n = n_b + n_t + n_l
     if n == 0:
         return 1
-    buildings = np.array([b[:5] for b in backdrop.buildings], dtype=np.float64).reshape(n_b, 5)
-    trees = np.array(backdrop.trees, dtype=np.float64).reshape(n_t, 3)
-    lamps = np.array(backdrop.lamps, dtype=np.float64).reshape(n_l, 2)
-    world = np.concatenate([buildings[:, :2], trees[:, :2], lamps])
-    anchor = ego.to_vehicle(np.column_stack([world, np.zeros(n)]))
+    buildings, world, kind, tree_h, length, width, top = _prop_table(backdrop)
+    anchor = ego.to_vehicle(world)
     ax, ay = anchor[:, 0], anchor[:, 1]
-    kind = np.repeat([0, 1, 2], [n_b, n_t, n_l])            # building, tree, lamp
-    tree_h = np.zeros(n)
-    tree_h[kind == 1] = trees[:, 2]
-
-    # Each prop's box: a building at its size and the road's heading, a tree's trunk, a lamp's pole.
-    length = np.where(kind == 1, 0.3, 0.15)
-    width = length.copy()
-    top = np.where(kind == 1, tree_h * 0.55, 6.5)
-    length[:n_b], width[:n_b], top[:n_b] = buildings[:, 2], buildings[:, 3], buildings[:, 4]
     corners = _box_corners(ax, ay, np.where(kind == 0, -ego.heading, 0.0), length, width, 0.0, top)
     # A trunk or pole counts as in view where its crown or lamp (leaning over the road) could be.
     lean = np.where(kind == 0, 0.0, np.copysign(np.where(kind == 1, tree_h * 0.3, 1.0), -ay))
@@ -713,6 +710,36 @@ def _draw_props(canvas: _Canvas, ego: EgoPose, backdrop: Backdrop, rng: np.rando
             canvas.ellipse_px(uv, (r, r * 1.1), (40, shade, 50), ident if prop_ids else None)
         depth_of[ident] = max(float(ax[k]), 1.0)
     return s + 1
+
+
+def _prop_table(backdrop: Backdrop) -> tuple[np.ndarray, ...]:
+    """The backdrop's props as arrays: buildings ``(B, 5)``, every prop's ground point ``(N, 3)``,
+    its kind (building, tree, lamp), tree height, and its box's length, width and top. A closed
+    loop draws one backdrop every frame, so they are kept with it, for as long as its lists are
+    the same objects of the same lengths (a backdrop is not meant to change once drawn)."""
+    key = tuple((id(v), len(v)) for v in (backdrop.buildings, backdrop.trees, backdrop.lamps))
+    cached = backdrop.__dict__.get("_prop_table")
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    n_b, n_t, n_l = len(backdrop.buildings), len(backdrop.trees), len(backdrop.lamps)
+    n = n_b + n_t + n_l
+    buildings = np.array([b[:5] for b in backdrop.buildings], dtype=np.float64).reshape(n_b, 5)
+    trees = np.array(backdrop.trees, dtype=np.float64).reshape(n_t, 3)
+    lamps = np.array(backdrop.lamps, dtype=np.float64).reshape(n_l, 2)
+    world = np.column_stack([np.concatenate([buildings[:, :2], trees[:, :2], lamps]), np.zeros(n)])
+    kind = np.repeat([0, 1, 2], [n_b, n_t, n_l])            # building, tree, lamp
+    tree_h = np.zeros(n)
+    tree_h[kind == 1] = trees[:, 2]
+    # Each prop's box: a building at its size and the road's heading, a tree's trunk, a lamp's pole.
+    length = np.where(kind == 1, 0.3, 0.15)
+    width = length.copy()
+    top = np.where(kind == 1, tree_h * 0.55, 6.5)
+    length[:n_b], width[:n_b], top[:n_b] = buildings[:, 2], buildings[:, 3], buildings[:, 4]
+    table = (buildings, world, kind, tree_h, length, width, top)
+    for array in table:
+        array.flags.writeable = False
+    backdrop.__dict__["_prop_table"] = (key, table)
+    return table
 
 
 def _in_view(camera: Camera, corners: np.ndarray) -> np.ndarray:
@@ -861,7 +888,7 @@ def render_frame(camera: Camera, ego: EgoPose, actors: Sequence[Actor], triggers
         degraded = degradation(triggers, p.distance)
         key = a.is_low_posture or degraded >= KEY_DEGRADATION or visible < KEY_VISIBLE
         labels.append(ObjectLabel(
-            cls=a.class_index, box=tuple(float(round(v, 3)) for v in clipped), key=bool(key),
+            cls=a.class_index, box=tuple(np.round(clipped, 3).tolist()), key=bool(key),
             ident=a.ident if a.ident >= 0 else p.index, distance=round(p.distance, 3), lateral=round(p.cy, 3),
             posture=a.posture if a.cls == "person" else None, look=a.look if a.cls == "person" else None,
             visible=round(float(visible), 3), degradation=round(float(degraded), 3),
