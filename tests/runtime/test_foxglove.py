@@ -353,3 +353,30 @@ def test_a_killed_logs_cut_tail_is_dropped_not_an_error(tmp_path):
     assert list(read_log(cut)) == []
     with pytest.raises(InputError, match="no complete loop step"):
         load_runs(cut)
+
+
+def test_messages_are_written_as_to_json_writes_them():
+    """The log serialises messages with json's C encoder and a per-type hook (json_default): the
+    bytes are those of to_json + json.dumps, for the views and the typed messages alike (numpy
+    values, enums, a None left out where it defaults to None, one written where it does not)."""
+    import numpy as np
+
+    from sotif.outputs import jsonable
+    from sotif.runtime.foxglove import view_messages
+    from sotif.scenario.record import STEP_MESSAGES, CompressedImage, json_default
+
+    step = _step(_track(1, sigma_y=0.2), _track(2), events=[
+        Event.of_transition(StateChange(0.5, "nominal", "degraded", "risk")),
+        Event.of_fault("frame_lost", "render", "frame lost")])
+    step.image, step.perception = CompressedImage.from_jpeg(b"\xff\xd8jpeg", 0.5), _objects()
+    step.plan.cost_terms = {"tracking": np.float64(3.25), "effort": np.float32(0.5)}
+    messages = [m for name, (_, many) in STEP_MESSAGES.items()
+                for m in (getattr(step, name) if many else [getattr(step, name)]) if m is not None]
+    messages += [m for _, m in view_messages(SceneSetup("puadm"), step)]
+    assert {type(m).__name__ for m in messages} >= {"Plan", "Tracks", "Event", "Perception", "CompressedImage",
+                                                     "ImageAnnotations", "SceneUpdate", "FrameTransform", "Log"}
+    for m in messages:
+        assert json.dumps(m, separators=(",", ":"), default=json_default) == \
+            json.dumps(to_json(m), separators=(",", ":"), default=jsonable)
+    assert "from" not in json.loads(json.dumps(step.events[1], default=json_default))   # None by default: left out
+    assert json.loads(json.dumps(step.plan, default=json_default))["fallback_reason"] is None   # no default: kept

@@ -107,3 +107,60 @@ def test_a_log_without_complete_steps_is_an_input_error(tmp_path):
         log.write("/puadm/vehicle", 0.0, {"t": 0.0, "X": 0.0})
     with pytest.raises(InputError, match="/puadm/vehicle: malformed sotif.VehicleState message"):
         load_runs(path)
+
+
+# ------------------------------------------------------------------ the log's writer thread
+def test_a_step_handed_to_the_writer_is_on_disk_when_the_next_is_handed_over(tmp_path):
+    """write_step_later builds and writes on the log's thread, but never more than one step behind:
+    once step k+1 is handed over, step k reads back from the partial log (what a kill leaves)."""
+    import threading
+
+    from sotif.scenario.record import CanFrame
+
+    threads = []
+
+    def make(k):
+        def build():
+            threads.append(threading.current_thread().name)
+            return _step(t=k * 0.1)
+        return build
+
+    with RunLog(tmp_path / "run.mcap") as log:
+        for k in range(5):
+            frames = [CanFrame(k, "tx", 1.0e9, 0x100, False, 2, "00ff")] if k == 2 else []
+            log.write_step_later("/puadm", make(k), frames)
+            times = sorted({round(t, 3) for _, t, _ in read_log(log.partial)})
+            # Every step before this one is whole on disk; this one may be too already.
+            assert times[:k] == [round(j * 0.1, 3) for j in range(k)] and len(times) <= k + 1
+        log.write("/puadm/note", 9.0, {"after": "the steps"})           # waits for the last step first
+    messages = list(read_log(tmp_path / "run.mcap"))
+    assert set(threads) != {threading.current_thread().name} and len(threads) == 5
+    assert messages[-1][0] == "/puadm/note"
+    frames = [m for topic, t, m in messages if topic == "/puadm/can/frames"]
+    assert len(frames) == 1 and frames[0]["data"] == "00ff"
+    assert [t for topic, t, _ in messages if topic == "/puadm/vehicle"] == pytest.approx([k * 0.1 for k in range(5)])
+
+
+def test_what_the_writer_raises_is_raised_in_the_loop(tmp_path):
+    def broken():
+        raise OSError(28, "No space left on device")
+
+    log = RunLog(tmp_path / "run.mcap")
+    log.write_step_later("", lambda: _step(t=0.0))
+    log.write_step_later("", broken)
+    with pytest.raises(OSError, match="No space left"):
+        log.write_step_later("", lambda: _step(t=0.2))
+    log.close()
+    assert [t for topic, t, _ in read_log(tmp_path / "run.mcap") if topic == "/vehicle"] == [0.0]
+
+
+def test_a_run_whose_log_cannot_be_written_exits_2(tmp_path, capsys, monkeypatch):
+    from sotif.cli import main
+
+    def full(self, prefix, step):
+        raise OSError(28, "No space left on device", str(self.partial))
+    monkeypatch.setattr(RunLog, "_write_step", full)
+    assert main(["run", "--out", str(tmp_path / "o"), "--quiet", "--duration", "0.2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "No space left on device" in err and "run.partial.mcap" in err
+    assert not (tmp_path / "o" / "run.mcap").exists()
