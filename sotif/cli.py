@@ -778,7 +778,8 @@ def _bench_loop(bench) -> None:
     p.add_argument("--duration", type=float, default=3.0, help="simulated seconds (default 3)")
     p.add_argument("--log", metavar="RUN.mcap", help="also run with the run log written here, alternating with "
                                                      "runs without it (measures logging)")
-    p.add_argument("--runs", type=int, default=5, help="runs (of each, with --log) for median and min-max (5)")
+    p.add_argument("--runs", "--repeats", dest="runs", type=int, default=5,
+                   help="runs (of each, with --log) for median and min-max (5)")
 
     def run(a):
         from sotif.benchmarks.loop import run
