@@ -30,6 +30,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
@@ -106,6 +107,7 @@ class RunLog:
         self._closed = False
         self._writer_thread: ThreadPoolExecutor | None = None   # write_step_later's, started on first use
         self._pending: Future | None = None                     # the step it is writing
+        self.writer_cpu_s = 0.0   # the writer thread's CPU time so far (what `sotif bench loop` reports)
 
     def wait(self) -> None:
         """Until the step handed to the writer thread is on disk; what it raised is raised here."""
@@ -161,9 +163,13 @@ class RunLog:
         self._pending = self._writer_thread.submit(self._write_made_step, prefix, make_step, list(frames))
 
     def _write_made_step(self, prefix: str, make_step: Callable[[], Step], frames: list[CanFrame]) -> None:
-        step = make_step()
-        self._write_frames(prefix, step.t, frames)
-        self._write_step(prefix, step)
+        start = time.thread_time()
+        try:
+            step = make_step()
+            self._write_frames(prefix, step.t, frames)
+            self._write_step(prefix, step)
+        finally:
+            self.writer_cpu_s += time.thread_time() - start
 
     def _write_step(self, prefix: str, step: Step) -> None:
         prefix = prefix.rstrip("/")
