@@ -24,6 +24,7 @@ install for about a hundred lines of plain data definitions.
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -443,8 +444,12 @@ def _line(kind: LineType, xy: Sequence[tuple[float, float]], colour: Color, thic
 
 
 def _ellipse(x: float, y: float, half_length: float, half_width: float, n: int = 16) -> list[tuple[float, float]]:
-    angles = [2 * math.pi * k / n for k in range(n)]
-    return [(x + half_length * math.cos(a), y + half_width * math.sin(a)) for a in angles]
+    return [(x + half_length * c, y + half_width * s) for c, s in _unit_circle(n)]
+
+
+@functools.cache
+def _unit_circle(n: int) -> tuple[tuple[float, float], ...]:
+    return tuple((math.cos(a), math.sin(a)) for a in (2 * math.pi * k / n for k in range(n)))
 
 
 def _rectangle(x: float, y: float, half_length: float, half_width: float) -> list[tuple[float, float]]:
