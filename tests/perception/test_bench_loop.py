@@ -22,6 +22,13 @@ def test_logging_on_and_off_are_both_run_and_their_difference_reported(tmp_path,
     off, on = report["logging_off"], report["logging_on"]
     cost = on["cpu_ms_per_step_median"] - off["cpu_ms_per_step_median"]
     assert report["logging_ms_per_step"]["cpu"] == round(cost, 3)
+    # The log is built and written on its own thread, whose CPU time is reported beside the loop's.
+    assert on["log_thread_cpu_ms_per_step_median"] > 0 and "log_thread_cpu_ms_per_step_median" not in off
+
+
+def test_repeats_is_the_loop_benchmarks_runs(tmp_path, capsys):
+    assert main(["bench", "loop", "--duration", "0.1", "--repeats", "1"]) == 0
+    assert json.loads(capsys.readouterr().out)["runs"] == 1
 
 
 def test_a_one_step_run_is_refused(capsys):
