@@ -275,17 +275,13 @@ def _box_faces(corners: np.ndarray, cam_pos: np.ndarray) -> tuple[np.ndarray, np
     return faces, facing
 
 
-def _visible_faces(corners: np.ndarray, cam_pos: np.ndarray):
-    faces, facing = _box_faces(corners, cam_pos)
-    for k in np.flatnonzero(facing):
-        yield _FACE_NAMES[k], faces[k]
-
-
-def _draw_box(canvas: _Canvas, corners: np.ndarray, colour: Colour, ident: int, decorate=None) -> None:
-    for name, face in _visible_faces(corners, canvas.cam_pos):
-        canvas.fill_3d(face, _shade(colour, _SHADE[name]), ident)
-        if decorate is not None:
-            decorate(name, face)
+def _draw_box(canvas: _Canvas, corners: np.ndarray, colour: Colour, ident: int) -> None:
+    """The box's faces that face the camera, shaded, projected in one pass."""
+    faces, facing = _box_faces(corners, canvas.cam_pos)
+    visible = np.flatnonzero(facing)
+    if len(visible):
+        for k, pts in zip(visible.tolist(), canvas.project_polys(faces[visible])[1]):
+            canvas.fill_pts(pts, _shade(colour, _SHADE[_FACE_NAMES[k]]), ident)
 
 
 # ------------------------------------------------------------------------------- actors
