@@ -19,14 +19,17 @@ import binascii
 import enum
 import functools
 import numbers
+import operator
 import types
 import typing
+from collections.abc import Callable
 from dataclasses import MISSING, dataclass, field, fields, is_dataclass
 from typing import Any, ClassVar
 
 import numpy as np
 
 from sotif.errors import InputError
+from sotif.outputs import jsonable
 from sotif.planning.planner import PlanResult
 from sotif.planning.vehicle import IX, IY, NX
 from sotif.quantify.scores import DEFAULT_SCORE
@@ -107,6 +110,36 @@ def to_json(message) -> JSON:
     return out
 
 
+def json_default(value) -> Any:
+    """``json.dumps``'s ``default`` that writes a message as :func:`to_json` would:
+    ``json.dumps(message, default=json_default)`` is ``json.dumps(to_json(message), default=jsonable)``
+    to the byte, but json's C encoder walks the lists, numbers and strings, and Python runs only
+    once per message object (a run log writes several hundred of them per step)."""
+    encode = _shallow_encoder(type(value))
+    return jsonable(value) if encode is None else encode(value)
+
+
+@functools.cache
+def _shallow_encoder(cls) -> Callable[[Any], JSON] | None:
+    """A message type's fields as a dict in :func:`to_json`'s order, leaving out a None that
+    defaults to None, their values as they are; built once per type, since the run log calls it
+    for every point of every drawn line (attrgetter and zip do the per-field work in C)."""
+    if not hasattr(cls, "__dataclass_fields__"):
+        return None
+    specs = _json_fields(cls)
+    names, keys = [name for name, _, _ in specs], tuple(key for _, key, _ in specs)
+    omissible = tuple(key for _, key, optional in specs if optional)
+    values = operator.attrgetter(*names) if len(names) > 1 else lambda m: (getattr(m, names[0]),) if names else ()
+
+    def encode(message) -> JSON:
+        out = dict(zip(keys, values(message)))
+        for key in omissible:
+            if out[key] is None:
+                del out[key]
+        return out
+    return encode
+
+
 _PLAIN = (float, int, str, bool, type(None))
 
 
@@ -135,43 +168,71 @@ def from_json(cls, data: Any, source: str = "message"):
 
 
 def _decode(tp, value):
+    return _decoder(tp)(value)
+
+
+@functools.cache
+def _decoder(tp) -> Callable[[Any], Any]:
+    """The function that decodes a JSON value into ``tp``, built once per type: a run log decodes
+    every step's messages, and the loop builds them from its stages' records the same way."""
     inner = _optional_inner(tp)
     if inner is not None:
-        return None if value is None else _decode(inner, value)
+        return lambda value: None if value is None else _decoder(inner)(value)
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin is list:
-        if not isinstance(value, list):
-            raise TypeError(f"expected a list, got {type(value).__name__}")
-        return [_decode(args[0], v) for v in value]
+        def decode_list(value):
+            if not isinstance(value, list):
+                raise TypeError(f"expected a list, got {type(value).__name__}")
+            item = _decoder(args[0])
+            return [item(v) for v in value]
+        return decode_list
     if origin is dict:
-        if not isinstance(value, dict):
-            raise TypeError(f"expected an object, got {type(value).__name__}")
-        return {k: _decode(args[1], v) for k, v in value.items()}
+        def decode_dict(value):
+            if not isinstance(value, dict):
+                raise TypeError(f"expected an object, got {type(value).__name__}")
+            item = _decoder(args[1])
+            return {k: item(v) for k, v in value.items()}
+        return decode_dict
     if is_dataclass(tp):
-        if not isinstance(value, dict):
-            raise TypeError(f"expected an object, got {type(value).__name__}")
-        hints, kwargs = _hints(tp), {}
-        for f in fields(tp):
-            name = _json_name(f)
-            if name in value:
-                kwargs[f.name] = _decode(hints[f.name], value[name])
-            elif _required(f):
-                raise KeyError(name)
-        return tp(**kwargs)
+        hints = _hints(tp)
+        plan = tuple((f.name, _json_name(f), hints[f.name], _required(f)) for f in fields(tp))
+
+        def decode_object(value):
+            if not isinstance(value, dict):
+                raise TypeError(f"expected an object, got {type(value).__name__}")
+            kwargs = {}
+            for attr, name, field_type, required in plan:
+                if name in value:
+                    kwargs[attr] = _decoder(field_type)(value[name])
+                elif required:
+                    raise KeyError(name)
+            return tp(**kwargs)
+        return decode_object
     if tp is bool:
-        if not isinstance(value, (bool, np.bool_)):
-            raise TypeError(f"expected true or false, got {value!r}")
-        return bool(value)
+        def decode_bool(value):
+            if not isinstance(value, (bool, np.bool_)):
+                raise TypeError(f"expected true or false, got {value!r}")
+            return bool(value)
+        return decode_bool
     if isinstance(tp, type) and issubclass(tp, enum.IntEnum):
-        return tp(_decode(int, value))
+        return lambda value: tp(_decoder(int)(value))
     if tp in (int, float):
         kind = numbers.Integral if tp is int else numbers.Real
-        if isinstance(value, (bool, np.bool_)) or not isinstance(value, kind):
-            raise TypeError(f"expected {'an integer' if tp is int else 'a number'}, got {value!r}")
-        return tp(value)
-    if tp is str and not isinstance(value, str):
-        raise TypeError(f"expected a string, got {value!r}")
-    return value
+
+        def decode_number(value):
+            if type(value) is tp:
+                return value
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, kind):
+                raise TypeError(f"expected {'an integer' if tp is int else 'a number'}, got {value!r}")
+            return tp(value)
+        return decode_number
+    if tp is str:
+        def decode_str(value):
+            if not isinstance(value, str):
+                raise TypeError(f"expected a string, got {value!r}")
+            return value
+        return decode_str
+    return lambda value: value
 
 
 # --------------------------------------------------------------------------------- messages

@@ -214,8 +214,12 @@ def _box_corners(cx, cy, heading, length, width, z0, z1) -> np.ndarray:
 
     Scalars give one box ``(8, 3)``; arrays (broadcast together) give ``(..., 8, 3)``.
     """
-    cx, cy, heading, length, width, z0, z1 = (
-        np.asarray(v, dtype=np.float64)[..., None] for v in np.broadcast_arrays(cx, cy, heading, length, width, z0, z1))
+    args = (cx, cy, heading, length, width, z0, z1)
+    if all(isinstance(v, (float, int)) for v in args):   # one box (most calls): one array, the same values
+        cx, cy, heading, length, width, z0, z1 = np.array(args, dtype=np.float64)[:, None]
+    else:
+        cx, cy, heading, length, width, z0, z1 = (np.asarray(v, dtype=np.float64)[..., None]
+                                                  for v in np.broadcast_arrays(*args))
     c, s = np.cos(heading), np.sin(heading)
     lx, ly = _UNIT_FOOTPRINT[:, 0] * length, _UNIT_FOOTPRINT[:, 1] * width
     out = np.empty(cx.shape[:-1] + (8, 3))
@@ -235,6 +239,11 @@ _SHADE = {"rear": 1.0, "front": 1.0, "left": 0.82, "right": 0.82, "top": 1.12}
 
 
 def _shade(colour: Colour, factor: float) -> Colour:
+    return _shaded(tuple(colour), factor)
+
+
+@functools.lru_cache(maxsize=1024)
+def _shaded(colour: Colour, factor: float) -> Colour:
     return tuple(int(min(255, max(0, c * factor))) for c in colour)
 
 
@@ -257,25 +266,22 @@ def _box_faces(corners: np.ndarray, cam_pos: np.ndarray) -> tuple[np.ndarray, np
     """Faces ``(..., 5, 4, 3)`` of boxes ``(..., 8, 3)`` in :data:`_FACES` order, and which of them
     face the camera ``(..., 5)``."""
     faces = corners[..., _FACE_INDEX, :]
-    mids = faces.mean(axis=-2)
-    normals = mids - corners.mean(axis=-2)[..., None, :]
+    # sum / n is numpy's mean to the bit, without its per-call overhead (a few polygons per call)
+    mids = faces.sum(axis=-2) / 4
+    normals = mids - (corners.sum(axis=-2) / 8)[..., None, :]
     normals[..., 2] = 0.0
     normals[..., -1, :] = (0.0, 0.0, 1.0)           # the top face
     facing = np.einsum("...ij,...ij->...i", normals, cam_pos - mids) > 0
     return faces, facing
 
 
-def _visible_faces(corners: np.ndarray, cam_pos: np.ndarray):
-    faces, facing = _box_faces(corners, cam_pos)
-    for k in np.flatnonzero(facing):
-        yield _FACE_NAMES[k], faces[k]
-
-
-def _draw_box(canvas: _Canvas, corners: np.ndarray, colour: Colour, ident: int, decorate=None) -> None:
-    for name, face in _visible_faces(corners, canvas.cam_pos):
-        canvas.fill_3d(face, _shade(colour, _SHADE[name]), ident)
-        if decorate is not None:
-            decorate(name, face)
+def _draw_box(canvas: _Canvas, corners: np.ndarray, colour: Colour, ident: int) -> None:
+    """The box's faces that face the camera, shaded, projected in one pass."""
+    faces, facing = _box_faces(corners, canvas.cam_pos)
+    visible = np.flatnonzero(facing)
+    if len(visible):
+        for k, pts in zip(visible.tolist(), canvas.project_polys(faces[visible])[1]):
+            canvas.fill_pts(pts, _shade(colour, _SHADE[_FACE_NAMES[k]]), ident)
 
 
 # ------------------------------------------------------------------------------- actors
@@ -377,9 +383,9 @@ def _draw_vehicle(canvas: _Canvas, p: _Placed, ident: int, rng: np.random.Genera
     for uv, q, colour, strength in zip(uvs, pts, colours, lamps):
         canvas.fill_pts(q, colour, ident)
         if strength is not None and uv is not None:
-            centre = uv.mean(axis=0)
+            centre = uv.sum(axis=0) / len(uv)
             lights.append(LightSource(float(centre[0]), float(centre[1]),
-                                      float(max(1.0, np.ptp(uv[:, 0]) / 2)), colour, strength))
+                                      float(max(1.0, (uv[:, 0].max() - uv[:, 0].min()) / 2)), colour, strength))
 
 
 def _person_box_corners(p: _Placed) -> np.ndarray:
@@ -395,7 +401,7 @@ def _person_look(a: Actor, rng: np.random.Generator) -> dict[str, Colour]:
     skin = SKIN[int(rng.integers(0, len(SKIN)))]
     if a.look == "sanitation":
         jitter = rng.integers(-12, 12, 3)
-        orange = tuple(int(np.clip(c + j, 0, 255)) for c, j in zip(ORANGE, jitter))
+        orange = tuple(min(255, max(0, c + j)) for c, j in zip(ORANGE, jitter.tolist()))
         # A cap (orange or yellow) on some workers, bare hair on the others: a dark head on an orange
         # body is the one cue that tells a low worker from a cone.
         pick = rng.random()
@@ -559,7 +565,7 @@ def _projected_box(camera: Camera, corners: np.ndarray) -> np.ndarray | None:
 
 def _ground_shadow(canvas: _Canvas, corners: np.ndarray, grow: float, darkness: float, base: Colour) -> None:
     bottom = corners[:4].copy()
-    centre = bottom.mean(axis=0)
+    centre = bottom.sum(axis=0) / 4
     bottom[:, :2] = centre[:2] + (bottom[:, :2] - centre[:2]) * grow
     bottom[:, 2] = 0.0
     canvas.fill_3d(bottom, _shade(base, darkness), 0)
@@ -633,21 +639,9 @@ def _draw_props(canvas: _Canvas, ego: EgoPose, backdrop: Backdrop, rng: np.rando
     n = n_b + n_t + n_l
     if n == 0:
         return 1
-    buildings = np.array([b[:5] for b in backdrop.buildings], dtype=np.float64).reshape(n_b, 5)
-    trees = np.array(backdrop.trees, dtype=np.float64).reshape(n_t, 3)
-    lamps = np.array(backdrop.lamps, dtype=np.float64).reshape(n_l, 2)
-    world = np.concatenate([buildings[:, :2], trees[:, :2], lamps])
-    anchor = ego.to_vehicle(np.column_stack([world, np.zeros(n)]))
+    buildings, world, kind, tree_h, length, width, top = _prop_table(backdrop)
+    anchor = ego.to_vehicle(world)
     ax, ay = anchor[:, 0], anchor[:, 1]
-    kind = np.repeat([0, 1, 2], [n_b, n_t, n_l])            # building, tree, lamp
-    tree_h = np.zeros(n)
-    tree_h[kind == 1] = trees[:, 2]
-
-    # Each prop's box: a building at its size and the road's heading, a tree's trunk, a lamp's pole.
-    length = np.where(kind == 1, 0.3, 0.15)
-    width = length.copy()
-    top = np.where(kind == 1, tree_h * 0.55, 6.5)
-    length[:n_b], width[:n_b], top[:n_b] = buildings[:, 2], buildings[:, 3], buildings[:, 4]
     corners = _box_corners(ax, ay, np.where(kind == 0, -ego.heading, 0.0), length, width, 0.0, top)
     # A trunk or pole counts as in view where its crown or lamp (leaning over the road) could be.
     lean = np.where(kind == 0, 0.0, np.copysign(np.where(kind == 1, tree_h * 0.3, 1.0), -ay))
@@ -714,6 +708,36 @@ def _draw_props(canvas: _Canvas, ego: EgoPose, backdrop: Backdrop, rng: np.rando
     return s + 1
 
 
+def _prop_table(backdrop: Backdrop) -> tuple[np.ndarray, ...]:
+    """The backdrop's props as arrays: buildings ``(B, 5)``, every prop's ground point ``(N, 3)``,
+    its kind (building, tree, lamp), tree height, and its box's length, width and top. A closed
+    loop draws one backdrop every frame, so they are kept with it, for as long as its lists are
+    the same objects of the same lengths (a backdrop is not meant to change once drawn)."""
+    key = tuple((id(v), len(v)) for v in (backdrop.buildings, backdrop.trees, backdrop.lamps))
+    cached = backdrop.__dict__.get("_prop_table")
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    n_b, n_t, n_l = len(backdrop.buildings), len(backdrop.trees), len(backdrop.lamps)
+    n = n_b + n_t + n_l
+    buildings = np.array([b[:5] for b in backdrop.buildings], dtype=np.float64).reshape(n_b, 5)
+    trees = np.array(backdrop.trees, dtype=np.float64).reshape(n_t, 3)
+    lamps = np.array(backdrop.lamps, dtype=np.float64).reshape(n_l, 2)
+    world = np.column_stack([np.concatenate([buildings[:, :2], trees[:, :2], lamps]), np.zeros(n)])
+    kind = np.repeat([0, 1, 2], [n_b, n_t, n_l])            # building, tree, lamp
+    tree_h = np.zeros(n)
+    tree_h[kind == 1] = trees[:, 2]
+    # Each prop's box: a building at its size and the road's heading, a tree's trunk, a lamp's pole.
+    length = np.where(kind == 1, 0.3, 0.15)
+    width = length.copy()
+    top = np.where(kind == 1, tree_h * 0.55, 6.5)
+    length[:n_b], width[:n_b], top[:n_b] = buildings[:, 2], buildings[:, 3], buildings[:, 4]
+    table = (buildings, world, kind, tree_h, length, width, top)
+    for array in table:
+        array.flags.writeable = False
+    backdrop.__dict__["_prop_table"] = (key, table)
+    return table
+
+
 def _in_view(camera: Camera, corners: np.ndarray) -> np.ndarray:
     """Per box ``(..., 8, 3)``: False when it certainly projects outside the image (a cheap frustum test)."""
     uv, depth = camera.project(corners)
@@ -770,7 +794,7 @@ def _draw_actor(canvas: _Canvas, p: _Placed, box: np.ndarray, ident: int, rng: n
     elif a.cls == "traffic_cone":
         _ground_shadow(canvas, corners, 1.2, 0.6, backdrop.asphalt)
         jitter = rng.integers(-10, 10, 3)
-        body = tuple(int(np.clip(c + j, 0, 255)) for c, j in zip(ORANGE, jitter))
+        body = tuple(min(255, max(0, c + j)) for c, j in zip(ORANGE, jitter.tolist()))
         _draw_shapes(canvas, box, "traffic_cone", {"base": (35, 35, 40), "body": body, "stripe": CONE_WHITE}, ident)
     elif a.cls == "traffic_sign":
         _draw_pole(canvas, p, SIGN_BOTTOM, ident)
@@ -860,7 +884,7 @@ def render_frame(camera: Camera, ego: EgoPose, actors: Sequence[Actor], triggers
         degraded = degradation(triggers, p.distance)
         key = a.is_low_posture or degraded >= KEY_DEGRADATION or visible < KEY_VISIBLE
         labels.append(ObjectLabel(
-            cls=a.class_index, box=tuple(float(round(v, 3)) for v in clipped), key=bool(key),
+            cls=a.class_index, box=tuple(np.round(clipped, 3).tolist()), key=bool(key),
             ident=a.ident if a.ident >= 0 else p.index, distance=round(p.distance, 3), lateral=round(p.cy, 3),
             posture=a.posture if a.cls == "person" else None, look=a.look if a.cls == "person" else None,
             visible=round(float(visible), 3), degradation=round(float(degraded), 3),
