@@ -55,11 +55,12 @@ from sotif.planning.vehicle import IPHI, IU, IX, IY, NU, NX, VehicleModel
 # Per-object parameter row: position, heading (eq 7), speed, field size, √amplitude, course (the
 # direction of motion), then the constraint: lateral clearance from the object's centre to the ego
 # body's side (its half width + d_req), whether to pass it (1) or stop before it (1), the stop point
-# behind its centre, and then one overlap weight per stage.
+# (the X the ego front must stay behind), and then one overlap weight per stage.
 OBJECT_ROW = ("x", "y", "heading", "speed", "length", "width", "sqrt_amplitude", "course",
-              "clearance", "passing", "stopping", "stop_offset")
-# After x0 and u_prev: these, then the reference speed at each stage, then the object rows.
-_HEADER = ("y_ref", "right_edge", "left_edge", "corridor_right", "corridor_left")
+              "clearance", "passing", "stopping", "stop_x")
+# After x0 and u_prev: these, then the reference speed at each stage, then the object rows. The
+# stop rows' braking distance u²/2a uses ``brake_decel`` (m/s²): the service or the emergency brake.
+_HEADER = ("y_ref", "right_edge", "left_edge", "corridor_right", "corridor_left", "brake_decel")
 _INPUT_SCALE = np.array([1000.0, 0.01])  # N, rad per unit of the scaled unknowns
 _FREE = 1e3                               # a corridor bound that never binds, m
 _HEADING_EPS = 0.005                      # rad: |sin φ| ≈ √(sin²φ + ε²) keeps the corner smooth
@@ -69,12 +70,12 @@ _HEADING_EPS = 0.005                      # rad: |sin φ| ≈ √(sin²φ + ε²
 class ObjectConstraint:
     """What PUADM holds about one object: pass it on the left at ``clearance`` m (from its centre
     to the ego body's side), weighting each stage's row by ``overlap`` (1 while the bodies overlap
-    along the road, fading to 0 beyond), or stop ``stop_offset`` m behind its centre (``stop``)."""
+    along the road, fading to 0 beyond), or stop with the ego front behind ``stop_x`` (``stop``)."""
 
     clearance: float
     overlap: tuple[float, ...] = ()
     stop: bool = False
-    stop_offset: float = 0.0
+    stop_x: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -94,6 +95,10 @@ class MPCConfig:
     force_max: float = 4000.0         # N
     steer_max: float = 0.3            # |δ_f|, rad
     force_rate: float = 600.0         # |ΔF_xT| per step, N
+    # The emergency brake (PUADM only, for a stop the service brake above can no longer make):
+    # 8 m/s² (μ ≥ 0.82, dry asphalt), built up at this rate (full force in 0.25 s). docs/fidelity.md.
+    emergency_force_min: float = -14880.0   # N
+    emergency_force_rate: float = 2000.0    # |ΔF_xT| per step while braking harder, N
     steer_rate: float = 0.012         # |Δδ_f| per step, rad
     max_objects: int = 8              # objects beyond this many (the farthest) are dropped
     clearance_weight: float = 1e5     # w on each soft constraint's squared slack, 1/m²
@@ -101,8 +106,8 @@ class MPCConfig:
     stop_decel: float = 4.0           # the reference speed's deceleration to a stop point, m/s²
     stop_gap: float = 1.0             # ego front to the object's body at the stop point, m
     overlap_pad: float = 1.0          # beyond the overlap along the road, the rows fade out over this, m
-    occupancy_horizon_s: float = 5.0  # an object in the adjacent lane this close in time occupies it, s
-    occupancy_margin_m: float = 5.0   # ... and this close along the road (beyond both bodies), m
+    clearance_lead_s: float = 1.5     # the rows hold d_req from this far ahead (at the ego's speed) of the overlap, s
+    occupancy_horizon_s: float = 5.0  # the adjacent lane is occupied if it is at any time this far ahead, s
     release_margin_m: float = 0.3     # an object PUADM stops for is passed again only with this room, m
 
     def __post_init__(self) -> None:
@@ -116,6 +121,12 @@ class MPCConfig:
                 raise InputError(f"MPC weight {name} must be >= 0, got {value!r}")
         if not (self.force_min < 0 < self.force_max):
             raise InputError("force bounds must satisfy force_min < 0 < force_max")
+        if not (math.isfinite(self.emergency_force_min) and self.emergency_force_min <= self.force_min):
+            raise InputError(f"emergency_force_min must be <= force_min ({self.force_min} N), "
+                             f"got {self.emergency_force_min!r}")
+        if not (math.isfinite(self.emergency_force_rate) and self.emergency_force_rate >= self.force_rate):
+            raise InputError(f"emergency_force_rate must be >= force_rate ({self.force_rate} N), "
+                             f"got {self.emergency_force_rate!r}")
         for name in ("steer_max", "force_rate", "steer_rate"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise InputError(f"MPC bound {name} must be > 0")
@@ -125,7 +136,7 @@ class MPCConfig:
         for name in ("clearance_weight", "clearance_smoothing", "stop_decel", "overlap_pad"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise InputError(f"MPC parameter {name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("stop_gap", "occupancy_horizon_s", "occupancy_margin_m", "release_margin_m"):
+        for name in ("stop_gap", "clearance_lead_s", "occupancy_horizon_s", "release_margin_m"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise InputError(f"MPC parameter {name} must be >= 0, got {getattr(self, name)!r}")
 
@@ -230,25 +241,40 @@ class MPCProblem:
                            math.sqrt(field_amplitude(width, self.field_config)), obj.motion_heading)
             held = None if constraints is None else constraints[i]
             if held is not None:
-                rows[i, 8:12] = (held.clearance, float(not held.stop), float(held.stop), held.stop_offset)
+                rows[i, 8:12] = (held.clearance, float(not held.stop), float(held.stop), held.stop_x)
                 if not held.stop:
                     rows[i, 12:] = np.asarray(held.overlap, dtype=float)
         return rows, dropped
 
     def parameters(self, x0, u_prev, y_ref: float, u_ref, road: Road, rows: np.ndarray,
-                   corridor: tuple[float, float] | None = None) -> np.ndarray:
+                   corridor: tuple[float, float] | None = None, emergency: bool = False) -> np.ndarray:
         """The parameter vector. ``u_ref`` is the reference speed, one for the horizon or one per
-        stage (m/s); ``corridor`` bounds the ego body's Y (right, left), m (``None``: free)."""
+        stage (m/s); ``corridor`` bounds the ego body's Y (right, left), m (``None``: free);
+        ``emergency``: the stop rows brake at the emergency brake's deceleration."""
         corridor = (-_FREE, _FREE) if corridor is None else corridor
         speeds = np.broadcast_to(np.asarray(u_ref, float), (self.config.horizon,))
         return np.concatenate([np.asarray(x0, float), np.asarray(u_prev, float),
-                               [y_ref, road.right_edge, road.left_edge, *corridor], speeds, rows.ravel()])
+                               [y_ref, road.right_edge, road.left_edge, *corridor, self.brake_decel(emergency)],
+                               speeds, rows.ravel()])
 
-    def bounds(self, u_prev) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Bounds on ``z`` and on ``D z`` (the rate rows of :attr:`constraint_matrix`)."""
+    def brake_decel(self, emergency: bool = False) -> float:
+        """The most the vehicle brakes, m/s²: the service brake's, or the emergency brake's."""
+        force = self.config.emergency_force_min if emergency else self.config.force_min
+        return -force / self.model.params.mass
+
+    def bounds(self, u_prev, emergency: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Bounds on ``z`` and on ``D z`` (the rate rows of :attr:`constraint_matrix`). With
+        ``emergency`` the force may fall to the emergency brake's, at its faster rate; without, a
+        force below the service brake's (left by an emergency stop) may be held and eased off."""
+        c = self.config
         prev = np.zeros(self.nz)
         prev[:NU] = np.asarray(u_prev, float) / _INPUT_SCALE
-        return self._z_lower, self._z_upper, prev - self._rate, prev + self._rate
+        lower, below = self._z_lower.copy(), self._rate.copy()
+        floor = c.emergency_force_min if emergency else min(c.force_min, float(u_prev[0]))
+        lower[0::NU] = floor / _INPUT_SCALE[0]
+        if emergency:
+            below[0::NU] = c.emergency_force_rate / _INPUT_SCALE[0]
+        return lower, self._z_upper, prev - below, prev + self._rate
 
     def inputs(self, z: np.ndarray) -> np.ndarray:
         """Scaled unknowns as SI inputs, one row per control step."""
@@ -330,8 +356,7 @@ class MPCProblem:
         c = self.config
         vehicle = self.model.params
         half_l, half_w = vehicle.length / 2, vehicle.width / 2
-        max_decel = -c.force_min / vehicle.mass
-        corridor_right, corridor_left = p[NX + NU + 3], p[NX + NU + 4]
+        corridor_right, corridor_left, brake_decel = p[NX + NU + 3], p[NX + NU + 4], p[NX + NU + 5]
         rows = self._rows(p, n_objects)
         per_object: list[list] = [[] for _ in rows]
         left, right = [], []
@@ -346,7 +371,7 @@ class MPCProblem:
                     continue
                 # At the horizon's end: room to stop (braking at the most the vehicle can) before
                 # the stop point, which holds the earlier stages too while the ego drives forward.
-                stop = ox - row[11] - x[IX] - half_l - x[IU] ** 2 / (2 * max_decel)
+                stop = row[11] - x[IX] - half_l - x[IU] ** 2 / (2 * brake_decel)
                 per_object[i].append(gate * lateral + row[10] * stop + (1 - gate - row[10]))
             cos_phi, sin_phi = ca.cos(x[IPHI]), ca.sin(x[IPHI])
             extent = half_w * cos_phi + half_l * ca.sqrt(sin_phi ** 2 + _HEADING_EPS ** 2)
@@ -399,7 +424,9 @@ class MPCSolver(Protocol):
     def prepare(self, n_objects: int) -> None:
         """Build whatever solving with ``n_objects`` objects needs (slow once, then cached)."""
 
-    def solve(self, n_objects: int, p: np.ndarray, z_guess: np.ndarray, u_prev) -> SolverOutput: ...
+    def solve(self, n_objects: int, p: np.ndarray, z_guess: np.ndarray, u_prev,
+              emergency: bool = False) -> SolverOutput:
+        """Eq 20 at ``p`` from ``z_guess``, within :meth:`MPCProblem.bounds` ``(u_prev, emergency)``."""
 
     def reset(self) -> None:
         """Forget warm-start information (after a fallback or a jump in the scene)."""
@@ -436,22 +463,24 @@ class RealtimeSolver:
     def prepare(self, n_objects: int) -> None:
         self.problem.functions(n_objects)
 
-    def solve(self, n_objects: int, p: np.ndarray, z_guess: np.ndarray, u_prev) -> SolverOutput:
-        out = self._gauss_newton_step(n_objects, p, z_guess, u_prev)
+    def solve(self, n_objects: int, p: np.ndarray, z_guess: np.ndarray, u_prev,
+              emergency: bool = False) -> SolverOutput:
+        bounds = self.problem.bounds(u_prev, emergency)
+        out = self._gauss_newton_step(n_objects, p, z_guess, bounds)
         steps = 1
         while out.ok and steps < self.max_steps and np.max(np.abs(out.z - z_guess)) > self.relinearise_above:
             z_guess = out.z
-            out = self._gauss_newton_step(n_objects, p, z_guess, u_prev)
+            out = self._gauss_newton_step(n_objects, p, z_guess, bounds)
             steps += 1
         return SolverOutput(out.z, out.ok, out.message, steps)
 
-    def _gauss_newton_step(self, n_objects: int, p: np.ndarray, z_guess: np.ndarray, u_prev) -> SolverOutput:
+    def _gauss_newton_step(self, n_objects: int, p: np.ndarray, z_guess: np.ndarray, bounds) -> SolverOutput:
         problem = self.problem
         r, jac = problem.functions(n_objects).residuals_jacobian(z_guess, p)
         r = r.ravel()
         if not (np.isfinite(r).all() and np.isfinite(jac).all()):
             return SolverOutput(z_guess, False, "non-finite residuals or derivatives", 0)
-        lz, uz, lr, ur = problem.bounds(u_prev)
+        lz, uz, lr, ur = bounds
         base = self._rate @ z_guess
         # Inputs: h, g, a, lba, uba, lbx, ubx (dense, column-major); the rest stay zero.
         (step, *_) = self._qp(2.0 * jac.T @ jac, 2.0 * jac.T @ r, self._rate, lr - base, ur - base,
@@ -489,10 +518,11 @@ class ReferenceSolver:
     def prepare(self, n_objects: int) -> None:
         self._solver(n_objects)
 
-    def solve(self, n_objects: int, p: np.ndarray, z_guess: np.ndarray, u_prev) -> SolverOutput:
+    def solve(self, n_objects: int, p: np.ndarray, z_guess: np.ndarray, u_prev,
+              emergency: bool = False) -> SolverOutput:
         solver = self._solver(n_objects)
         problem = self.problem
-        lz, uz, lr, ur = problem.bounds(u_prev)
+        lz, uz, lr, ur = problem.bounds(u_prev, emergency)
         states, _ = problem.functions(n_objects).rollout(z_guess, p)
         n_defects = NX * problem.config.horizon
         free = np.full(n_defects, np.inf)

@@ -29,6 +29,7 @@ from sotif.planning.clearance import ClearanceConfig, body_half_size, required_c
 from sotif.planning.field import Road, predicted_position
 from sotif.planning.mpc import MPCProblem, ObjectConstraint, make_solver
 from sotif.planning.objects import PlanningObject
+from sotif.planning.occupancy import occupies_within
 from sotif.planning.vehicle import IPHI, IU, IX, IY, NU, NX, EgoState, VehicleModel
 
 PLANNERS = ("baseline", "puadm")
@@ -79,6 +80,7 @@ class PlanResult:
     clearance_ok: bool = True          # the plan keeps every evaded object's d_req (slack ≈ 0)
     stopping: bool = False             # PUADM stops before an object whose d_req it cannot keep
     required_clearance_m: float | None = None   # the largest d_req among the objects it evades
+    emergency: bool = False            # the stop needs the emergency brake (MPCConfig.emergency_force_min)
 
     @property
     def command(self) -> np.ndarray:
@@ -125,7 +127,7 @@ class Planner:
         self._u_prev = np.asarray(u_prev, dtype=float).copy()
         self._z: np.ndarray | None = None
         self._plan_x: np.ndarray | None = None     # the last plan's predicted X, for the overlap
-        self._stopping_for: set = set()              # keys of the objects PUADM stops before
+        self._stopping_for: dict = {}                # object key -> (stop point X, emergency)
         self.solver.reset()
 
     def prepare(self, object_counts: Sequence[int] = (0, 1)) -> None:
@@ -155,10 +157,10 @@ class Planner:
             held = self._hold(x0, kept, speed, objects)
             rows, dropped = problem.object_rows(objects, self.uncertainty_aware, x0[IX], x0[IY], held.constraints)
             p = problem.parameters(x0, self._u_prev, self.road.lane_centre(self.lane), held.speed, self.road,
-                                   rows, held.corridor)
+                                   rows, held.corridor, held.emergency)
             guess = self._guess()
             solve_start, solve_cpu = time.perf_counter(), time.thread_time()
-            out = self.solver.solve(len(rows), p, guess, self._u_prev)
+            out = self.solver.solve(len(rows), p, guess, self._u_prev, held.emergency)
             solve_ms = (time.perf_counter() - solve_start) * 1e3
             solve_cpu_ms = (time.thread_time() - solve_cpu) * 1e3
             if not out.ok:
@@ -175,7 +177,7 @@ class Planner:
             return self._fallback(x0, f"time budget exceeded ({step_ms:.2f} ms > {budget_s * 1e3:.2f} ms)",
                                   start, solve_ms, out.iterations)
         inputs = problem.inputs(out.z)
-        active = self._active_constraints(out.z)
+        active = self._active_constraints(out.z, held.emergency)
         self._z = out.z
         self._u_prev = inputs[0].copy()
         self._plan_x = states[:, IX].copy()
@@ -188,7 +190,7 @@ class Planner:
             cost=float(residuals @ residuals), cost_terms=terms, active_constraints=active,
             constraint_activity=active / problem.constraint_matrix.shape[0], dropped_objects=dropped,
             solve_cpu_ms=solve_cpu_ms, clearance_ok=self._keeps_clearance(states, held.evaded),
-            stopping=held.stopping, required_clearance_m=held.required_clearance,
+            stopping=held.stopping, required_clearance_m=held.required_clearance, emergency=held.emergency,
         )
 
     # ------------------------------------------------------------------------------ d_req
@@ -201,56 +203,79 @@ class Planner:
         dropped among the nearest ``max_objects`` in the closed loop, and PUADM evaded into it).
 
         Objects in or right of the ego lane are *evaded*: passed on the left with d_req, or, when
-        the corridor leaves no room for that, stopped before (with a release margin once stopping,
-        so that the choice does not flicker). Objects in the adjacent lane occupy it (see
-        :meth:`_occupies`). The baseline holds nothing, but its d_req is reported all the same.
+        the corridor leaves no room for that, stopped before and held behind (with a release margin
+        once stopping, so that the choice does not flicker) until there is room. A stop the service
+        brake can no longer make takes the emergency brake. Objects in the adjacent lane occupy it
+        (:func:`sotif.planning.occupancy.occupies_within`). The baseline holds nothing, but its
+        d_req is reported all the same.
         """
         road, config = self.road, self.problem.config
         vehicle = self.problem.model.params
         half_l, half_w = vehicle.length / 2, vehicle.width / 2
         ego_x, ego_u = float(x0[IX]), float(x0[IU])
+        ego_vx = ego_u * math.cos(float(x0[IPHI]))
         lane_left = road.lane_line(self.lane + 1)
         evaded = [(i, o) for i, o in enumerate(objects) if o.y < lane_left]
         d_req = {i: required_clearance(o.class_name, o.level, o.sigma_y, self.clearance) for i, o in evaded}
         largest = max(d_req.values()) if d_req else None
         if not self.uncertainty_aware:
-            return _Held(None, None, speed, False, largest,
-                         [(o, d_req[i]) for i, o in evaded])
-        occupied = any(self._occupies(o, ego_x, ego_u) for o in everything if lane_left <= o.y <= road.left_edge)
+            return _Held(None, None, speed, False, largest, [(o, d_req[i]) for i, o in evaded])
+        occupied = any(occupies_within(o.x - ego_x, o.speed * math.cos(o.motion_heading), ego_vx,
+                                       config.occupancy_horizon_s)
+                       for o in everything if lane_left <= o.y <= road.lane_line(self.lane + 2))
         corridor = (road.right_edge, lane_left if occupied else road.left_edge)
         times = np.arange(1, config.horizon + 1) * self.problem.model.dt
         plan_x = self._predicted_x(ego_x, ego_u, times)
+        lead = config.clearance_lead_s * ego_u
         constraints: list[ObjectConstraint | None] = [None] * len(objects)
-        stopping, reference = set(), np.full(config.horizon, speed)
-        stop_reach = ego_u ** 2 / (2 * -config.force_min / vehicle.mass)
-        brake_from = ego_u ** 2 / (2 * config.stop_decel)
+        stops: dict = {}
+        reference = np.full(config.horizon, speed)
+        emergency = False
+        service, strongest = self.problem.brake_decel(False), self.problem.brake_decel(True)
         for i, obj in evaded:
             half_len, half_wid = body_half_size(obj.class_name, obj.level)
             clearance = half_wid + d_req[i]
             key = (obj.track_id, obj.class_name) if obj.track_id is not None else None
             room = corridor[1] - (self._widest_y(obj, ego_x, ego_u, half_len) + clearance + 2 * half_w
                                   + HEADING_ALLOWANCE_M)
-            offset = half_len + config.stop_gap
-            gap = obj.x - offset - ego_x - half_l
-            latched = key in self._stopping_for
-            # A new stop when the stop profile begins to brake (not earlier: the object may still
-            # make room) and while the ego can still stop short of it; too late, it passes as best
-            # it can (the plan then reports clearance_ok False).
-            if room < (config.release_margin_m if latched else 0.0) and (latched or stop_reach <= gap <= brake_from):
-                constraints[i] = ObjectConstraint(clearance, stop=True, stop_offset=offset)
-                stopping.add(key)
-                # The speed of a stop at stop_decel that ends at the stop point (it moves with the object).
-                arrival = math.sqrt(2 * config.stop_decel * max(gap, 0.0))
-                reference = np.minimum(reference, np.maximum(arrival - config.stop_decel * times, 0.0))
+            latched = self._stopping_for.get(key)
+            if room < (config.release_margin_m if latched is not None else 0.0):
+                # Stop and hold: the ego front a stop gap behind where the object will be when the
+                # ego stands (its motion credited for the shortest stop, the emergency brake's), a
+                # point that never moves on once chosen (a walking object is not followed).
+                along = obj.speed * math.cos(obj.motion_heading)
+                point = obj.x + along * (ego_u / strongest if along > 0 else ego_u / config.stop_decel) \
+                    - half_len - config.stop_gap
+                stop_x, urgent = (point, False) if latched is None else (min(point, latched[0]), latched[1])
+                gap = stop_x - ego_x - half_l
+                urgent = urgent or self._stopping_distance(ego_u, service, config.force_rate) > gap
+                stops[key] = (stop_x, urgent)
+                emergency = emergency or urgent
+                constraints[i] = ObjectConstraint(clearance, stop=True, stop_x=stop_x)
+                # The speed of a stop that ends at the stop point, at stop_decel (or, in an
+                # emergency, the emergency brake's deceleration).
+                decel = strongest if urgent else config.stop_decel
+                arrival = math.sqrt(2 * decel * max(gap, 0.0))
+                reference = np.minimum(reference, np.maximum(arrival - decel * times, 0.0))
             else:
-                # 1 while the bodies overlap along the road, ramping to 0 over the pad beyond: a
-                # row fading in as the ego nears, rather than switching on between two steps.
+                # 1 while the bodies overlap along the road, fading to 0 over the pad behind the
+                # object and over the lead ahead of it: a row that comes in as the ego nears, so
+                # that it is over before it draws level (gate g asks for d_req less (1 - g)/g m).
                 ox, _ = predicted_position(obj.x, obj.y, obj.motion_heading, obj.speed, times)
-                beyond = np.abs(plan_x - ox) - (half_l + half_len)
-                overlap = np.clip(1.0 - beyond / config.overlap_pad, 0.0, 1.0)
+                ahead = ox - plan_x
+                fade = np.where(ahead > 0, max(lead, config.overlap_pad), config.overlap_pad)
+                overlap = np.clip(1.0 - (np.abs(ahead) - (half_l + half_len)) / fade, 0.0, 1.0)
                 constraints[i] = ObjectConstraint(clearance, tuple(float(v) for v in overlap))
-        self._stopping_for = stopping - {None}
-        return _Held(constraints, corridor, reference, bool(stopping), largest, [(o, d_req[i]) for i, o in evaded])
+        self._stopping_for = {k: v for k, v in stops.items() if k is not None}
+        return _Held(constraints, corridor, reference, bool(stops), largest, [(o, d_req[i]) for i, o in evaded],
+                     emergency)
+
+    def _stopping_distance(self, u: float, decel: float, rate: float) -> float:
+        """How far the ego travels from ``u`` to a standstill braking at ``decel`` (m/s²), the force
+        built up from the last command at ``rate`` (N per step): u²/2a plus u·t_r/2 for the build-up."""
+        mass, dt = self.problem.model.params.mass, self.problem.model.dt
+        build_up = max(mass * decel + float(self._u_prev[0]), 0.0) / rate * dt
+        return u ** 2 / (2 * decel) + u * build_up / 2
 
     def _predicted_x(self, ego_x: float, ego_u: float, times: np.ndarray) -> np.ndarray:
         """The ego's X at each stage: the last plan shifted by a step, else at constant speed."""
@@ -258,16 +283,6 @@ class Planner:
             return ego_x + ego_u * times
         shifted = np.append(self._plan_x[2:], 2 * self._plan_x[-1] - self._plan_x[-2])
         return shifted + (ego_x - self._plan_x[1])
-
-    def _occupies(self, obj: PlanningObject, ego_x: float, ego_u: float) -> bool:
-        """Whether an object in the adjacent lane comes within reach of the ego vehicle (both at
-        constant velocity) within the occupancy horizon: then PUADM keeps to its own lane."""
-        config = self.problem.config
-        reach = (self.problem.model.params.length / 2 + body_half_size(obj.class_name, obj.level)[0]
-                 + config.occupancy_margin_m)
-        gap0 = obj.x - ego_x
-        gap1 = gap0 + (obj.speed * math.cos(obj.motion_heading) - ego_u) * config.occupancy_horizon_s
-        return (gap0 > 0) != (gap1 > 0) or min(abs(gap0), abs(gap1)) <= reach
 
     def _widest_y(self, obj: PlanningObject, ego_x: float, ego_u: float, half_len: float) -> float:
         """The object's leftmost predicted Y while the ego (at its current speed) overlaps it along
@@ -323,9 +338,9 @@ class Planner:
         n_p, n_c = self.problem.config.horizon, self.problem.config.control_horizon
         return inputs[np.minimum(np.arange(n_p), n_c - 1)]
 
-    def _active_constraints(self, z: np.ndarray, tol: float = 1e-5) -> int:
+    def _active_constraints(self, z: np.ndarray, emergency: bool, tol: float = 1e-5) -> int:
         """How many u and Δu bounds (relative to the input applied before this plan) ``z`` touches."""
-        lz, uz, lr, ur = self.problem.bounds(self._u_prev)
+        lz, uz, lr, ur = self.problem.bounds(self._u_prev, emergency)
         value = self.problem.constraint_matrix @ z
         lower = np.concatenate([lz, lr])
         upper = np.concatenate([uz, ur])
@@ -360,7 +375,8 @@ class Planner:
 class _Held:
     """One step's constraints (aligned with the problem's nearest objects; ``None`` for the
     baseline), the corridor for the ego body's Y (right, left), the reference speed (per stage or
-    one), whether PUADM stops, the largest d_req, and each evaded object with its d_req."""
+    one), whether PUADM stops, the largest d_req, each evaded object with its d_req, and whether
+    the stop takes the emergency brake."""
 
     constraints: list | None
     corridor: tuple[float, float] | None
@@ -368,6 +384,7 @@ class _Held:
     stopping: bool
     required_clearance: float | None
     evaded: list
+    emergency: bool = False
 
 
 def make_planner(kind: str, solver: str = "realtime", **kwargs) -> Planner:

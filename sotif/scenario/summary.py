@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from sotif.planning.clearance import required_clearance
+from sotif.planning.occupancy import occupies
 from sotif.planning.vehicle import IU, VehicleParams
 from sotif.quantify.nms import box_iou
 from sotif.scenario.geometry import ego_pose, to_ego
@@ -22,10 +23,6 @@ STANDSTILL_MPS = 0.1         # the ego vehicle stands when slower than this
 # The MPC keeps d_req through a heavily weighted slack, not exactly, and the plant is not the
 # model it plans on: a gap short of d_req by less than this still meets it.
 CLEARANCE_TOLERANCE_M = 0.005
-# A vehicle in the adjacent lane occupies it for the ego vehicle while their centres are closer
-# along the road than this, or than the distance they close in OCCUPIED_TIME_GAP_S.
-OCCUPIED_DISTANCE_M = 10.0
-OCCUPIED_TIME_GAP_S = 3.0
 
 # What perception reported about a key actor at step k: (class name, eq 5 level), None if nothing.
 Reading = Callable[[int, ActorState], "tuple[str, int] | None"]
@@ -189,13 +186,12 @@ def clearance_summary(record: RunRecord, scenario, vehicle: VehicleParams | None
 
 
 def _occupies(actor: ActorState, road, ego_x: float, ego_vx: float) -> bool:
-    """Whether ``actor`` (not a key actor) is traffic in the lane left of the ego lane, within the
-    occupied window of the ego vehicle at ``ego_x`` moving at ``ego_vx`` along X."""
-    if actor.key or road.lanes < 2 or not road.lane_line(1) < actor.y < road.lane_line(2):
+    """Whether ``actor`` (not a key actor) is traffic in the lane left of the ego lane that
+    occupies it for the ego vehicle at ``ego_x`` moving at ``ego_vx`` along X (the planner's
+    definition, :func:`sotif.planning.occupancy.occupies`)."""
+    if actor.key or road.lanes < 2 or not road.lane_line(1) <= actor.y <= road.lane_line(2):
         return False
-    dx = actor.x - ego_x
-    closing = max(-np.sign(dx) * (actor.speed * np.cos(actor.heading) - ego_vx), 0.0)
-    return abs(dx) <= max(OCCUPIED_DISTANCE_M, OCCUPIED_TIME_GAP_S * closing)
+    return bool(occupies(actor.x - ego_x, actor.speed * np.cos(actor.heading), ego_vx))
 
 
 def track_on(step: Step, ident: int) -> TrackState | None:
