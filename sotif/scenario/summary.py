@@ -142,10 +142,12 @@ def clearance_summary(record: RunRecord, scenario, vehicle: VehicleParams | None
     clearance_met = None if required is None else bool(
         not collision and (min_gap is None or min_gap >= required - CLEARANCE_TOLERANCE_M))
 
+    # A stop and hold before the worker counts whenever it happened: a planner that waits for the
+    # adjacent lane to clear and then sets off to pass may still be short of the worker when the
+    # run ends (docs/fidelity.md, the scenario space).
     stopped_before = None
-    if not passed and ax.shape[1] and speed[-1] < STANDSTILL_MPS:
-        moving = np.flatnonzero(speed >= STANDSTILL_MPS)
-        standing = slice(int(moving[-1]) + 1 if moving.size else 0, None)
+    standing = (speed < STANDSTILL_MPS) & (along[:, ~got_past] > 0).all(axis=1) if ax.shape[1] else None
+    if not passed and standing is not None and standing.any():
         stopped_before = float((along - half_l - radius)[standing][:, ~got_past].min())
 
     reach = half_l * np.abs(np.sin(phi)) + half_w * np.abs(np.cos(phi))   # the body's half extent across the road
