@@ -239,7 +239,8 @@ class Planner:
             room = corridor[1] - (self._widest_y(obj, ego_x, ego_u, half_len) + clearance + 2 * half_w
                                   + HEADING_ALLOWANCE_M)
             latched = self._stopping_for.get(key)
-            if room < (config.release_margin_m if latched is not None else 0.0):
+            if room < (config.release_margin_m if latched is not None else 0.0) or (
+                    latched is not None and not self._can_swerve(x0, obj, half_len, clearance)):
                 # Stop and hold: the ego front a stop gap behind where the object will be when the
                 # ego stands (its motion credited for the shortest stop, the emergency brake's), a
                 # point that never moves on once chosen (a walking object is not followed).
@@ -249,6 +250,11 @@ class Planner:
                 stop_x, urgent = (point, False) if latched is None else (min(point, latched[0]), latched[1])
                 gap = stop_x - ego_x - half_l
                 urgent = urgent or self._stopping_distance(ego_u, service, config.force_rate) > gap
+                # Too late even for the emergency brake: stop where it can. A stop row violated by
+                # metres would have the plan yaw (cos φ shortens the way along the road) out of
+                # the corridor; braking in lane is all that is left.
+                reach = self._stopping_distance(ego_u, strongest, config.emergency_force_rate)
+                stop_x, gap = max(stop_x, ego_x + half_l + reach), max(gap, reach)
                 stops[key] = (stop_x, urgent)
                 emergency = emergency or urgent
                 constraints[i] = ObjectConstraint(clearance, stop=True, stop_x=stop_x)
@@ -269,6 +275,17 @@ class Planner:
         self._stopping_for = {k: v for k, v in stops.items() if k is not None}
         return _Held(constraints, corridor, reference, bool(stops), largest, [(o, d_req[i]) for i, o in evaded],
                      emergency)
+
+    def _can_swerve(self, x0: np.ndarray, obj: PlanningObject, half_len: float, clearance: float) -> bool:
+        """Whether the ego, standing or slow behind ``obj``, has the way along the road to move over
+        to its pass offset before it draws level: an S of two arcs at full lock (radius wheelbase /
+        δ_max) needs 2·√(R·Δy − Δy²/4) for a shift Δy. Released closer, the rows would be met only
+        in part: it crept past a worker with 0.86 m of 1.5 m."""
+        params, config = self.problem.model.params, self.problem.config
+        radius = (params.lf + params.lr) / config.steer_max
+        shift = min(max(obj.y + clearance + params.width / 2 - float(x0[IY]), 0.0), radius)
+        travel = 2 * math.sqrt(radius * shift - shift ** 2 / 4)
+        return obj.x - half_len - float(x0[IX]) - params.length / 2 >= travel
 
     def _stopping_distance(self, u: float, decel: float, rate: float) -> float:
         """How far the ego travels from ``u`` to a standstill braking at ``decel`` (m/s²), the force

@@ -23,6 +23,7 @@ import numpy as np
 from sotif.errors import InputError
 from sotif.planning.field import Road
 from sotif.planning.objects import PlanningObject, field_heading
+from sotif.planning.occupancy import OCCUPIED_DISTANCE_M
 from sotif.planning.vehicle import IX, VehicleParams
 from sotif.scenario.record import ActorState, RunRecord
 from sotif.scenario.summary import clearance_summary
@@ -135,8 +136,9 @@ class ScriptedPerception:
     with the class and level ``label`` gives, and every other actor on the road (traffic, such as
     a car in the adjacent lane) as what it is, with certainty (level 0); each until it is behind
     the ego vehicle's rear end (a forward sensor with a tracker that holds the object while it is
-    alongside). Actors off the road (the shoulder cones beyond its edge) are left out, as the
-    paper's scripted cases have only the worker."""
+    alongside; traffic until it is too far behind to occupy the adjacent lane). Actors off the
+    road (the shoulder cones beyond its edge) are left out, as the paper's scripted cases have
+    only the worker."""
 
     def __init__(self, scenario: Scenario, label: Label, vehicle: VehicleParams | None = None):
         self.scenario = scenario
@@ -147,7 +149,11 @@ class ScriptedPerception:
         out = []
         road = self.scenario.road
         for actor in self.scenario.actors(t):
-            if actor.x + actor.radius < ego_state[IX] - self._rear or not (actor.key or on_road(actor, road)):
+            # Traffic stays reported while it may still occupy the adjacent lane (a side or rear
+            # radar's reach): dropped at the rear bumper, a car just gone by freed the lane for
+            # PUADM while the outcome measure still counted it as occupying it.
+            behind = OCCUPIED_DISTANCE_M if not actor.key else self._rear + actor.radius
+            if actor.x < ego_state[IX] - behind or not (actor.key or on_road(actor, road)):
                 continue
             cls, level = self.label(t, actor) if actor.key else (actor.cls, 0)
             # Scripted perception knows the true motion, consistent by construction; the field's

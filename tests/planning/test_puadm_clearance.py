@@ -14,6 +14,7 @@ from sotif.errors import InputError
 from sotif.planning.clearance import required_clearance
 from sotif.planning.mpc import MPCConfig, MPCProblem
 from sotif.planning.objects import PlanningObject
+from sotif.planning.occupancy import OCCUPIED_DISTANCE_M, occupies
 from sotif.planning.planner import make_planner
 from sotif.planning.vehicle import IPHI, IU, IX, IY, VehicleModel, VehicleParams, VehiclePlant
 
@@ -42,19 +43,21 @@ def worker(t, y0=1.0, lateral_speed=0.0, stop_y=0.0, speed=1.0, level=2):
                           course=math.atan2(vy, speed))
 
 
-def oncoming_car(t):
-    return PlanningObject("car", 120.0 - 15.0 * t, 3.5, math.pi, 15.0, 0, track_id=2)
+def oncoming_car(t, x=120.0):
+    return PlanningObject("car", x - 15.0 * t, 3.5, math.pi, 15.0, 0, track_id=2)
 
 
-def drive(kind, source, problem, solver="realtime"):
+def drive(kind, source, problem, solver="realtime", speed=15.0):
     """Closed loop: the planner against the plant; each step's (t, state, result)."""
-    planner = make_planner(kind, solver, problem=problem, time_budget_s=None)
+    planner = make_planner(kind, solver, problem=problem, time_budget_s=None, target_speed=speed)
     plant = VehiclePlant(dt=DT)
-    x = np.array([15.0, 0, 0, 0, 0, 0])
+    x = np.array([speed, 0, 0, 0, 0, 0])
     trace = []
     for k in range(STEPS):
         t = k * DT
-        objects = [o for o in source(t) if o.x + WORKER_RADIUS >= x[IX] - HALF_L]   # until behind
+        # The worker until behind, traffic while it may occupy the lane (as ScriptedPerception).
+        objects = [o for o in source(t) if o.x + WORKER_RADIUS >= x[IX] - HALF_L
+                   or (o.class_name == "car" and o.x >= x[IX] - OCCUPIED_DISTANCE_M)]
         result = planner.step(x, objects)
         trace.append((t, x.copy(), result))
         x = plant.step(x, result.command)
@@ -112,7 +115,8 @@ def test_worker_close_to_the_path_puadm_passes_with_d_req(problem, level):
 @pytest.mark.parametrize("walking", [0.0, 1.0])
 def test_oncoming_car_puadm_keeps_its_lane_and_stops_before_the_worker(problem, walking):
     """An uncertain worker at Table II's 1 m needs 1.5 m: with a car coming in the adjacent lane
-    there is no room in the ego lane, so PUADM stops behind the worker (or follows a walking one)."""
+    there is no room in the ego lane, so PUADM stops behind the worker and holds there (a walking
+    one is not followed: the stop point does not move on)."""
     def source(t):
         return [worker(t, speed=walking, level=2), oncoming_car(t)]
     trace = drive("puadm", source, problem)
@@ -123,10 +127,50 @@ def test_oncoming_car_puadm_keeps_its_lane_and_stops_before_the_worker(problem, 
     final = trace[-1][1]
     ahead = source(trace[-1][0])[0].x - final[IX] - HALF_L - WORKER_RADIUS
     assert ahead >= 0.0
-    if walking == 0.0:
-        assert stopped is not None and stopped >= 0.0 and final[IU] < 0.1
-    else:
-        assert final[IU] == pytest.approx(walking, abs=0.2)   # follows behind
+    assert stopped is not None and stopped >= 0.0 and final[IU] < 0.1
+
+
+@pytest.mark.parametrize("lateral_speed", [0.0, 0.5])
+def test_at_20_mps_only_the_emergency_brake_stops_before_the_worker(problem, lateral_speed):
+    """Ego 20 m/s, the worker 30 m ahead (26.35 m from the ego front to the stop point), no room
+    beside it (an oncoming car): the service brake (4.84 m/s², built up over 0.5 s) needs
+    20²/(2·4.84) + 20·0.5/2 = 46 m, the emergency brake (8 m/s², 0.25 s) 27.5 m against the 26.35 m
+    plus the 2.5 m the worker walks meanwhile. PUADM takes it, keeps its lane and stops before the
+    worker, standing or stepping in; with the emergency brake switched off it cannot."""
+    def source(t):
+        return [worker(t, lateral_speed=lateral_speed, level=2), oncoming_car(t, x=60.0)]
+
+    def over_the_line_while_occupied(trace):
+        return any(x[IY] + HALF_W * math.cos(x[IPHI]) + HALF_L * abs(math.sin(x[IPHI])) > LANE_LINE + 0.01
+                   and occupies(oncoming_car(t, x=60.0).x - x[IX], -15.0, x[IU] * math.cos(x[IPHI]))
+                   for t, x, _ in trace)
+
+    trace = drive("puadm", source, problem, speed=20.0)
+    gap, stopped, _ = outcome(trace, source)
+    assert not over_the_line_while_occupied(trace)
+    assert stopped is not None and stopped >= 0.0
+    assert gap is None or gap >= 1.5 - 0.005          # once the car has gone by it may pass, with d_req
+    assert trace[0][2].stopping and trace[0][2].emergency
+    assert min(r.F_xT for *_, r in trace) < problem.config.force_min     # harder than the service brake
+    service_only = MPCProblem(VehicleModel(dt=DT), MPCConfig(emergency_force_min=MPCConfig().force_min,
+                                                             emergency_force_rate=MPCConfig().force_rate))
+    trace = drive("puadm", source, service_only, speed=20.0)
+    gap, stopped, _ = outcome(trace, source)
+    assert not over_the_line_while_occupied(trace)    # it still keeps out of the occupied lane ...
+    assert stopped is None and gap is not None and gap < 1.5   # ... but reaches the worker
+
+
+def test_a_worker_stepping_into_a_free_lane_at_low_speed_is_passed_with_d_req(problem):
+    """At 8 m/s the worker stands at the lane centre long before the ego arrives: directly behind
+    it the symmetric field has no lateral slope, and rows that came in only at the overlap (1 s
+    ahead) left too little time for the 2.7 m the ego must move (it passed with 1.15 m). The rows
+    fade in over 1.5 s ahead of the overlap."""
+    def source(t):
+        return [worker(t, lateral_speed=0.5, level=2)]
+    trace = drive("puadm", source, problem, speed=8.0)
+    gap, _, _ = outcome(trace, source)
+    assert gap is not None and gap >= 1.5 - 0.005
+    assert not any(r.stopping for *_, r in trace)
 
 
 def test_an_oncoming_car_beyond_the_nearest_objects_still_occupies_the_lane(problem):
