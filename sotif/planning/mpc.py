@@ -58,9 +58,10 @@ from sotif.planning.vehicle import IPHI, IU, IX, IY, NU, NX, VehicleModel
 # (the X the ego front must stay behind), and then one overlap weight per stage.
 OBJECT_ROW = ("x", "y", "heading", "speed", "length", "width", "sqrt_amplitude", "course",
               "clearance", "passing", "stopping", "stop_x")
-# After x0 and u_prev: these, then the reference speed at each stage, then the object rows. The
-# stop rows' braking distance u²/2a uses ``brake_decel`` (m/s²): the service or the emergency brake.
-_HEADER = ("y_ref", "right_edge", "left_edge", "corridor_right", "corridor_left", "brake_decel")
+# After x0 and u_prev: these, then the reference speed at each stage, the corridor's left bound at
+# each stage, then the object rows. The stop rows' braking distance u²/2a uses ``brake_decel``
+# (m/s²): the service or the emergency brake.
+_HEADER = ("y_ref", "right_edge", "left_edge", "corridor_right", "brake_decel")
 _INPUT_SCALE = np.array([1000.0, 0.01])  # N, rad per unit of the scaled unknowns
 _FREE = 1e3                               # a corridor bound that never binds, m
 _HEADING_EPS = 0.005                      # rad: |sin φ| ≈ √(sin²φ + ε²) keeps the corner smooth
@@ -247,15 +248,17 @@ class MPCProblem:
         return rows, dropped
 
     def parameters(self, x0, u_prev, y_ref: float, u_ref, road: Road, rows: np.ndarray,
-                   corridor: tuple[float, float] | None = None, emergency: bool = False) -> np.ndarray:
+                   corridor: tuple | None = None, emergency: bool = False) -> np.ndarray:
         """The parameter vector. ``u_ref`` is the reference speed, one for the horizon or one per
-        stage (m/s); ``corridor`` bounds the ego body's Y (right, left), m (``None``: free);
-        ``emergency``: the stop rows brake at the emergency brake's deceleration."""
-        corridor = (-_FREE, _FREE) if corridor is None else corridor
+        stage (m/s); ``corridor`` bounds the ego body's Y (right, left: one for the horizon or one
+        per stage), m (``None``: free); ``emergency``: the stop rows brake at the emergency brake's
+        deceleration."""
+        right, left = (-_FREE, _FREE) if corridor is None else corridor
         speeds = np.broadcast_to(np.asarray(u_ref, float), (self.config.horizon,))
+        lefts = np.broadcast_to(np.asarray(left, float), (self.config.horizon,))
         return np.concatenate([np.asarray(x0, float), np.asarray(u_prev, float),
-                               [y_ref, road.right_edge, road.left_edge, *corridor, self.brake_decel(emergency)],
-                               speeds, rows.ravel()])
+                               [y_ref, road.right_edge, road.left_edge, right, self.brake_decel(emergency)],
+                               speeds, lefts, rows.ravel()])
 
     def brake_decel(self, emergency: bool = False) -> float:
         """The most the vehicle brakes, m/s²: the service brake's, or the emergency brake's."""
@@ -312,7 +315,7 @@ class MPCProblem:
     def _build(self, n_objects: int) -> _Functions:
         c = self.config
         z = ca.SX.sym("z", self.nz)
-        p = ca.SX.sym("p", NX + NU + len(_HEADER) + c.horizon + n_objects * self.row_size)
+        p = ca.SX.sym("p", NX + NU + len(_HEADER) + 2 * c.horizon + n_objects * self.row_size)
         u = ca.reshape(z * ca.DM(self.scale), NU, c.control_horizon)
         stage_inputs = [u[:, min(k, c.control_horizon - 1)] for k in range(c.horizon)]
 
@@ -339,7 +342,7 @@ class MPCProblem:
         )
 
     def _rows(self, p, n_objects: int) -> list:
-        start = NX + NU + len(_HEADER) + self.config.horizon
+        start = NX + NU + len(_HEADER) + 2 * self.config.horizon
         return [p[start + i * self.row_size: start + (i + 1) * self.row_size] for i in range(n_objects)]
 
     def _constraints(self, states: list, p, n_objects: int):
@@ -349,14 +352,16 @@ class MPCProblem:
         ego body's right side (CG less half the width), less the row's clearance. While the ego
         yaws away from the object (left before it, back after it) this is less than the gap the
         summaries measure in the ego's frame, and the plan cannot widen it by yawing or braking. Stop (at the
-        last stage): the gap from the ego front plus its braking distance ``u²/2a_max`` to the stop
-        point behind the object's predicted centre. Corridor: the body's outermost corners within
-        the bounds.
+        last stage): the gap from the ego front plus its braking distance ``u²/2a`` (``a`` the
+        service or the emergency brake's) to the stop point. Corridor: the body's outermost
+        corners within the bounds (the left one per stage).
         """
         c = self.config
         vehicle = self.model.params
         half_l, half_w = vehicle.length / 2, vehicle.width / 2
-        corridor_right, corridor_left, brake_decel = p[NX + NU + 3], p[NX + NU + 4], p[NX + NU + 5]
+        corridor_right, brake_decel = p[NX + NU + 3], p[NX + NU + 4]
+        lefts = NX + NU + len(_HEADER) + c.horizon
+        corridor_left = p[lefts: lefts + c.horizon]
         rows = self._rows(p, n_objects)
         per_object: list[list] = [[] for _ in rows]
         left, right = [], []
@@ -375,7 +380,7 @@ class MPCProblem:
                 per_object[i].append(gate * lateral + row[10] * stop + (1 - gate - row[10]))
             cos_phi, sin_phi = ca.cos(x[IPHI]), ca.sin(x[IPHI])
             extent = half_w * cos_phi + half_l * ca.sqrt(sin_phi ** 2 + _HEADING_EPS ** 2)
-            left.append(corridor_left - x[IY] - extent)
+            left.append(corridor_left[k - 1] - x[IY] - extent)
             right.append(x[IY] - extent - corridor_right)
         corridor = [v for pair in zip(left, right) for v in pair]
         return ca.vertcat(*(v for rows_i in per_object for v in rows_i), *corridor)

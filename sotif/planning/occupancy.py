@@ -9,9 +9,8 @@ measure holds the planner to the rule the planner follows:
 with Δx the other vehicle's centre ahead of the ego's along the road, ``closing`` the speed at
 which that gap shrinks (0 when they move apart), D = 10 m (both bodies, 4.7 m + 4.6 m, and a
 margin) and T = 3 s (a time gap like the two-second rule plus a margin; an oncoming car closes at
-the sum of both speeds). The planner looks ahead: it treats the lane as occupied while this holds
-at any moment of the next ``window_s`` seconds (both at constant velocity), so that it does not
-start a pass it could not finish before the lane fills.
+the sum of both speeds). The planner predicts it (both at constant velocity): at each stage of its
+horizon, for the corridor, and over the time a pass would take, for the choice to pass or stop.
 """
 
 from __future__ import annotations
@@ -32,7 +31,12 @@ def occupies(dx, other_vx, ego_vx):
     return np.abs(dx) <= np.maximum(OCCUPIED_DISTANCE_M, OCCUPIED_TIME_GAP_S * closing)
 
 
-def occupies_within(dx: float, other_vx: float, ego_vx: float, window_s: float) -> bool:
-    """:func:`occupies` at any moment of the next ``window_s`` seconds, both at constant velocity."""
-    t = np.append(np.arange(0.0, window_s, WINDOW_STEP_S), window_s)
-    return bool(occupies(dx + (other_vx - ego_vx) * t, other_vx, ego_vx).any())
+def occupies_at(dx: float, other_vx: float, ego_vx: float, t):
+    """:func:`occupies` ``t`` seconds from now (an array of times), both at constant velocity."""
+    return occupies(dx + (other_vx - ego_vx) * np.asarray(t, float), other_vx, ego_vx)
+
+
+def occupies_between(dx: float, other_vx: float, ego_vx: float, start_s: float, end_s: float) -> bool:
+    """:func:`occupies_at` at any moment from ``start_s`` to ``end_s`` seconds from now."""
+    t = np.append(np.arange(start_s, end_s, WINDOW_STEP_S), end_s)
+    return bool(occupies_at(dx, other_vx, ego_vx, t).any())

@@ -29,7 +29,7 @@ from sotif.planning.clearance import ClearanceConfig, body_half_size, required_c
 from sotif.planning.field import Road, predicted_position
 from sotif.planning.mpc import MPCProblem, ObjectConstraint, make_solver
 from sotif.planning.objects import PlanningObject
-from sotif.planning.occupancy import occupies_within
+from sotif.planning.occupancy import occupies_at, occupies_between
 from sotif.planning.vehicle import IPHI, IU, IX, IY, NU, NX, EgoState, VehicleModel
 
 PLANNERS = ("baseline", "puadm")
@@ -206,7 +206,9 @@ class Planner:
         the corridor leaves no room for that, stopped before and held behind (with a release margin
         once stopping, so that the choice does not flicker) until there is room. A stop the service
         brake can no longer make takes the emergency brake. Objects in the adjacent lane occupy it
-        (:func:`sotif.planning.occupancy.occupies_within`). The baseline holds nothing, but its
+        (:mod:`sotif.planning.occupancy`): at the stages it is occupied the corridor ends at the
+        lane line, and an object is passed only if the lane is not occupied while the pass would
+        take the ego out of its lane (:meth:`_pass_window`). The baseline holds nothing, but its
         d_req is reported all the same.
         """
         road, config = self.road, self.problem.config
@@ -220,11 +222,14 @@ class Planner:
         largest = max(d_req.values()) if d_req else None
         if not self.uncertainty_aware:
             return _Held(None, None, speed, False, largest, [(o, d_req[i]) for i, o in evaded])
-        occupied = any(occupies_within(o.x - ego_x, o.speed * math.cos(o.motion_heading), ego_vx,
-                                       config.occupancy_horizon_s)
-                       for o in everything if lane_left <= o.y <= road.lane_line(self.lane + 2))
-        corridor = (road.right_edge, lane_left if occupied else road.left_edge)
+        traffic = [(o.x - ego_x, o.speed * math.cos(o.motion_heading))
+                   for o in everything if lane_left <= o.y <= road.lane_line(self.lane + 2)]
         times = np.arange(1, config.horizon + 1) * self.problem.model.dt
+        # The corridor keeps the body in its lane at every stage the adjacent lane is occupied then.
+        occupied = np.zeros(config.horizon, dtype=bool)
+        for dx, vx in traffic:
+            occupied |= occupies_at(dx, vx, ego_vx, times)
+        corridor = (road.right_edge, np.where(occupied, lane_left, road.left_edge))
         plan_x = self._predicted_x(ego_x, ego_u, times)
         lead = config.clearance_lead_s * ego_u
         constraints: list[ObjectConstraint | None] = [None] * len(objects)
@@ -236,8 +241,10 @@ class Planner:
             half_len, half_wid = body_half_size(obj.class_name, obj.level)
             clearance = half_wid + d_req[i]
             key = (obj.track_id, obj.class_name) if obj.track_id is not None else None
-            room = corridor[1] - (self._widest_y(obj, ego_x, ego_u, half_len) + clearance + 2 * half_w
-                                  + HEADING_ALLOWANCE_M)
+            needed = self._widest_y(obj, ego_x, ego_u, half_len) + clearance + half_w   # the CG's Y to pass
+            start, end = self._pass_window(obj, ego_x, ego_u, half_len, lead, needed - (lane_left - half_w))
+            free = not any(occupies_between(dx, vx, ego_vx, start, end) for dx, vx in traffic)
+            room = (road.left_edge if free else lane_left) - (needed + half_w + HEADING_ALLOWANCE_M)
             latched = self._stopping_for.get(key)
             if room < (config.release_margin_m if latched is not None else 0.0) or (
                     latched is not None and not self._can_swerve(x0, obj, half_len, clearance)):
@@ -275,6 +282,23 @@ class Planner:
         self._stopping_for = {k: v for k, v in stops.items() if k is not None}
         return _Held(constraints, corridor, reference, bool(stops), largest, [(o, d_req[i]) for i, o in evaded],
                      emergency)
+
+    def _pass_window(self, obj: PlanningObject, ego_x: float, ego_u: float, half_len: float,
+                     lead: float, over: float) -> tuple[float, float]:
+        """When a pass of ``obj`` that needs the CG ``over`` m left of where the body still fits in
+        its lane would have the ego out of the lane, s from now (at its current speed): from where
+        the rows' funnel asks for that (weight g = 1/(1 + over), a share 1 - g of the lead ahead
+        of the overlap) to the end of the overlap plus the lead's time to get back, within the
+        occupancy horizon; an ego not closing in on it by 1 m/s takes the whole horizon."""
+        config = self.problem.config
+        horizon_s = config.occupancy_horizon_s
+        closing = ego_u - obj.speed * math.cos(obj.motion_heading)
+        if closing <= 1.0:
+            return 0.0, horizon_s
+        reach = self.problem.model.params.length / 2 + half_len
+        enter = max(obj.x - ego_x - reach - lead * max(over, 0.0) / (1 + max(over, 0.0)), 0.0) / closing
+        leave = (obj.x - ego_x + reach) / closing + config.clearance_lead_s
+        return min(enter, horizon_s), min(leave, horizon_s)
 
     def _can_swerve(self, x0: np.ndarray, obj: PlanningObject, half_len: float, clearance: float) -> bool:
         """Whether the ego, standing or slow behind ``obj``, has the way along the road to move over
