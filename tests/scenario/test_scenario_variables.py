@@ -79,8 +79,11 @@ def test_scripted_perception_reports_the_adjacent_car_as_a_certain_car():
     assert (car.class_name, car.level, car.x, car.y, car.heading, car.speed) == (
         "car", 0, truth.x, truth.y, truth.heading, truth.speed)
     assert (worker.class_name, worker.level) == ("person", 2)   # the case's reading
+    # Reported while it may still occupy the adjacent lane (up to 10 m behind the ego), then dropped.
     passed = ego.copy()
-    passed[IX] = truth.x + 10.0
+    passed[IX] = truth.x + 9.9
+    assert ADJACENT in {o.track_id for o in source(1.0, passed)}
+    passed[IX] = truth.x + 10.1
     assert ADJACENT not in {o.track_id for o in source(1.0, passed)}
 
 
