@@ -103,6 +103,7 @@ class MPCConfig:
     steer_rate: float = 0.012         # |Δδ_f| per step, rad
     max_objects: int = 8              # objects beyond this many (the farthest) are dropped
     clearance_weight: float = 1e5     # w on each soft constraint's squared slack, 1/m²
+    corridor_priority: float = 100.0  # the corridor rows' weight is this times w
     clearance_smoothing: float = 0.02 # τ, the width over which the slack's max(·, 0) is smoothed, m
     stop_decel: float = 4.0           # the reference speed's deceleration to a stop point, m/s²
     stop_gap: float = 1.0             # ego front to the object's body at the stop point, m
@@ -134,7 +135,7 @@ class MPCConfig:
         if not (isinstance(self.max_objects, int) and self.max_objects >= 0):
             raise InputError(f"max_objects must be a non-negative integer, got {self.max_objects!r}")
         # A zero weight or deceleration would switch the clearance and the stop off.
-        for name in ("clearance_weight", "clearance_smoothing", "stop_decel", "overlap_pad"):
+        for name in ("clearance_weight", "corridor_priority", "clearance_smoothing", "stop_decel", "overlap_pad"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise InputError(f"MPC parameter {name} must be > 0, got {getattr(self, name)!r}")
         for name in ("stop_gap", "clearance_lead_s", "occupancy_horizon_s", "release_margin_m"):
@@ -408,7 +409,11 @@ class MPCProblem:
         u_flat = ca.vec(u)
         du = u_flat - ca.vertcat(u_prev, u_flat[:-NU])
         slack = softplus(-self._constraints(states, p, n_objects), c.clearance_smoothing)
-        soft = -math.sqrt(c.clearance_weight) * slack
+        # The corridor outranks d_req: where the two conflict (an object to pass while the lane
+        # beside it fills) the plan gives up clearance, never the occupied lane.
+        weights = np.full(slack.shape[0], math.sqrt(c.clearance_weight))
+        weights[self.constraint_slices(n_objects)["corridor"]] *= math.sqrt(c.corridor_priority)
+        soft = -ca.DM(weights) * slack
         return ca.vertcat(*tracking, *fields, *road, *heading, weights_r * u_flat, weights_s * du, soft)
 
 
