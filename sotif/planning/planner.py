@@ -420,7 +420,7 @@ class _Held:
     the stop takes the emergency brake."""
 
     constraints: list | None
-    corridor: tuple[float, float] | None
+    corridor: tuple | None              # (right, left per stage)
     speed: float | np.ndarray
     stopping: bool
     required_clearance: float | None
