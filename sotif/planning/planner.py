@@ -29,7 +29,7 @@ from sotif.planning.clearance import ClearanceConfig, body_half_size, required_c
 from sotif.planning.field import Road, predicted_position
 from sotif.planning.mpc import MPCProblem, ObjectConstraint, make_solver
 from sotif.planning.objects import PlanningObject
-from sotif.planning.occupancy import occupies_at, occupies_between
+from sotif.planning.occupancy import occupies, occupies_between
 from sotif.planning.vehicle import IPHI, IU, IX, IY, NU, NX, EgoState, VehicleModel
 
 PLANNERS = ("baseline", "puadm")
@@ -37,6 +37,7 @@ STATUS_OK = "ok"
 STATUS_FALLBACK = "fallback"
 CLEARANCE_TOLERANCE_M = 0.01    # a plan within this of every d_req keeps it (the slack is ~0)
 HEADING_ALLOWANCE_M = 0.1       # room for the ego body's yaw when it passes at its corridor's edge
+OCCUPANCY_PAD_S = 0.2           # the lane counts as occupied this much earlier and longer than predicted
 
 
 @dataclass(frozen=True)
@@ -127,7 +128,7 @@ class Planner:
         self._u_prev = np.asarray(u_prev, dtype=float).copy()
         self._z: np.ndarray | None = None
         self._plan_x: np.ndarray | None = None     # the last plan's predicted X, for the overlap
-        self._stopping_for: dict = {}                # object key -> (stop point X, emergency)
+        self._stopping_for: dict = {}                # track id -> (stop point X, emergency)
         self.solver.reset()
 
     def prepare(self, object_counts: Sequence[int] = (0, 1)) -> None:
@@ -224,13 +225,19 @@ class Planner:
             return _Held(None, None, speed, False, largest, [(o, d_req[i]) for i, o in evaded])
         traffic = [(o.x - ego_x, o.speed * math.cos(o.motion_heading))
                    for o in everything if lane_left <= o.y <= road.lane_line(self.lane + 2)]
-        times = np.arange(1, config.horizon + 1) * self.problem.model.dt
-        # The corridor keeps the body in its lane at every stage the adjacent lane is occupied then.
+        dt = self.problem.model.dt
+        times = np.arange(1, config.horizon + 1) * dt
+        plan_x = self._predicted_x(ego_x, ego_u, times)
+        # The corridor keeps the body in its lane at every stage the adjacent lane is occupied
+        # then, the ego where the last plan puts it (it may be braking), with OCCUPANCY_PAD_S
+        # either side for the plan to change by.
+        plan_vx = np.gradient(plan_x, dt) if plan_x.size > 1 else np.full(plan_x.shape, ego_vx)
         occupied = np.zeros(config.horizon, dtype=bool)
         for dx, vx in traffic:
-            occupied |= occupies_at(dx, vx, ego_vx, times)
+            occupied |= occupies(dx + ego_x + vx * times - plan_x, vx, plan_vx)
+        pad = round(OCCUPANCY_PAD_S / dt)
+        occupied = np.convolve(occupied, np.ones(2 * pad + 1), mode="same") > 0
         corridor = (road.right_edge, np.where(occupied, lane_left, road.left_edge))
-        plan_x = self._predicted_x(ego_x, ego_u, times)
         lead = config.clearance_lead_s * ego_u
         constraints: list[ObjectConstraint | None] = [None] * len(objects)
         stops: dict = {}
@@ -240,10 +247,11 @@ class Planner:
         for i, obj in evaded:
             half_len, half_wid = body_half_size(obj.class_name, obj.level)
             clearance = half_wid + d_req[i]
-            key = (obj.track_id, obj.class_name) if obj.track_id is not None else None
+            key = obj.track_id   # a class switch (case 2: cone to person) is the same object
             needed = self._widest_y(obj, ego_x, ego_u, half_len) + clearance + half_w   # the CG's Y to pass
             start, end = self._pass_window(obj, ego_x, ego_u, half_len, lead, needed - (lane_left - half_w))
-            free = not any(occupies_between(dx, vx, ego_vx, start, end) for dx, vx in traffic)
+            free = not any(occupies_between(dx, vx, ego_vx, max(start - OCCUPANCY_PAD_S, 0.0), end + OCCUPANCY_PAD_S)
+                           for dx, vx in traffic)
             room = (road.left_edge if free else lane_left) - (needed + half_w + HEADING_ALLOWANCE_M)
             latched = self._stopping_for.get(key)
             if room < (config.release_margin_m if latched is not None else 0.0) or (
