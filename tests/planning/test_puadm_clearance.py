@@ -160,6 +160,23 @@ def test_at_20_mps_only_the_emergency_brake_stops_before_the_worker(problem, lat
     assert stopped is None and gap is not None and gap < 1.5   # ... but reaches the worker
 
 
+def test_a_held_stop_survives_a_class_switch(problem):
+    """Case 2's reading (a cone, then a person, both uncertain) of a worker stepping to the lane
+    centre, the oncoming car in the way: PUADM stops and stays stopped 4 m behind, with no room to
+    swerve round from there, after the switch; keyed by class, the switch released it and it
+    crept on towards the worker."""
+    def source(t):
+        w = worker(t, y0=0.3, lateral_speed=0.5, level=2)
+        cls = "traffic_cone" if t < 4.0 else "person"
+        return [PlanningObject(cls, w.x, w.y, w.heading, w.speed, 2, track_id=1, course=w.course),
+                oncoming_car(t, x=60.0)]
+    trace = drive("puadm", source, problem, speed=8.0)
+    gap, stopped, _ = outcome(trace, source)
+    assert gap is None and stopped is not None and stopped > 0.0
+    assert all(r.stopping for t, _, r in trace if t >= 4.0)
+    assert trace[-1][1][IU] < 0.1
+
+
 def test_a_worker_stepping_into_a_free_lane_at_low_speed_is_passed_with_d_req(problem):
     """At 8 m/s the worker stands at the lane centre long before the ego arrives: directly behind
     it the symmetric field has no lateral slope, and rows that came in only at the overlap (1 s
