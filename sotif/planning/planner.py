@@ -288,6 +288,8 @@ class Planner:
                 overlap = np.clip(1.0 - (np.abs(ahead) - (half_l + half_len)) / fade, 0.0, 1.0)
                 constraints[i] = ObjectConstraint(clearance, tuple(float(v) for v in overlap))
         self._stopping_for = {k: v for k, v in stops.items() if k is not None}
+        if stops:   # a stop is made inside the lane (issue #11): the field must not push it over
+            corridor = (road.right_edge, np.full(config.horizon, lane_left))
         return _Held(constraints, corridor, reference, bool(stops), largest, [(o, d_req[i]) for i, o in evaded],
                      emergency)
 
