@@ -223,8 +223,22 @@ def test_realtime_solver_within_5cm_of_the_reference_on_the_step_in_case(problem
         assert np.abs(rt - ref).max() < 0.05
 
 
+def test_realtime_solver_within_5cm_of_the_reference_on_the_emergency_stop(problem):
+    """The emergency brake's bounds reach both solvers: ego 20 m/s, the worker stepping in, the
+    oncoming car in the way."""
+    def source(t):
+        return [worker(t, lateral_speed=0.5, level=2), oncoming_car(t, x=60.0)]
+    rt = drive("puadm", source, problem, "realtime", speed=20.0)
+    ref = drive("puadm", source, problem, "reference", speed=20.0)
+    assert all(r.ok for *_, r in ref) and ref[0][2].emergency
+    for i in (IX, IY):
+        assert np.abs(np.array([x[i] for _, x, _ in rt]) - np.array([x[i] for _, x, _ in ref])).max() < 0.05
+
+
 @pytest.mark.parametrize("kwargs", [dict(clearance_weight=0.0), dict(stop_decel=0.0), dict(stop_gap=-1.0),
-                                    dict(occupancy_horizon_s=math.nan)])
+                                    dict(occupancy_horizon_s=math.nan), dict(corridor_priority=0.0),
+                                    dict(emergency_force_min=-5000.0), dict(emergency_force_rate=100.0),
+                                    dict(clearance_lead_s=-1.0)])
 def test_settings_that_would_switch_the_clearance_off_are_input_errors(kwargs):
     with pytest.raises(InputError):
         MPCConfig(**kwargs)
