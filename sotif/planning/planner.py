@@ -78,6 +78,9 @@ class PlanResult:
     solve_cpu_ms: float = 0.0          # the solver call, CPU time of this thread (no preemption)
     clearance_ok: bool = True          # the plan keeps every evaded object's d_req (slack ≈ 0)
     stopping: bool = False             # PUADM stops before an object whose d_req it cannot keep
+    # The adjacent lane is occupied and PUADM cannot pass an object with its d_req inside its own
+    # lane while within its stop profile's distance of it: it stops, or is too late to.
+    cannot_pass: bool = False
     required_clearance_m: float | None = None   # the largest d_req among the objects it evades
 
     @property
@@ -188,7 +191,7 @@ class Planner:
             cost=float(residuals @ residuals), cost_terms=terms, active_constraints=active,
             constraint_activity=active / problem.constraint_matrix.shape[0], dropped_objects=dropped,
             solve_cpu_ms=solve_cpu_ms, clearance_ok=self._keeps_clearance(states, held.evaded),
-            stopping=held.stopping, required_clearance_m=held.required_clearance,
+            stopping=held.stopping, required_clearance_m=held.required_clearance, cannot_pass=held.cannot_pass,
         )
 
     # ------------------------------------------------------------------------------ d_req
@@ -221,7 +224,7 @@ class Planner:
         times = np.arange(1, config.horizon + 1) * self.problem.model.dt
         plan_x = self._predicted_x(ego_x, ego_u, times)
         constraints: list[ObjectConstraint | None] = [None] * len(objects)
-        stopping, reference = set(), np.full(config.horizon, speed)
+        stopping, reference, cannot_pass = set(), np.full(config.horizon, speed), False
         stop_reach = ego_u ** 2 / (2 * -config.force_min / vehicle.mass)
         brake_from = ego_u ** 2 / (2 * config.stop_decel)
         for i, obj in evaded:
@@ -233,6 +236,7 @@ class Planner:
             offset = half_len + config.stop_gap
             gap = obj.x - offset - ego_x - half_l
             latched = key in self._stopping_for
+            cannot_pass = cannot_pass or (occupied and room < 0.0 and 0.0 < gap <= brake_from)
             # A new stop when the stop profile begins to brake (not earlier: the object may still
             # make room) and while the ego can still stop short of it; too late, it passes as best
             # it can (the plan then reports clearance_ok False).
@@ -250,7 +254,8 @@ class Planner:
                 overlap = np.clip(1.0 - beyond / config.overlap_pad, 0.0, 1.0)
                 constraints[i] = ObjectConstraint(clearance, tuple(float(v) for v in overlap))
         self._stopping_for = stopping - {None}
-        return _Held(constraints, corridor, reference, bool(stopping), largest, [(o, d_req[i]) for i, o in evaded])
+        return _Held(constraints, corridor, reference, bool(stopping), largest, [(o, d_req[i]) for i, o in evaded],
+                     cannot_pass or (occupied and bool(stopping)))
 
     def _predicted_x(self, ego_x: float, ego_u: float, times: np.ndarray) -> np.ndarray:
         """The ego's X at each stage: the last plan shifted by a step, else at constant speed."""
@@ -368,6 +373,7 @@ class _Held:
     stopping: bool
     required_clearance: float | None
     evaded: list
+    cannot_pass: bool = False
 
 
 def make_planner(kind: str, solver: str = "realtime", **kwargs) -> Planner:

@@ -203,6 +203,15 @@ def _external_field(ego_x: float, ego_y: float, objects: Sequence[PlanningObject
     return best
 
 
+def _cannot_pass(plan: PlanResult | None) -> str | None:
+    """Why the last plan gave up passing with d_req (the supervisor's reason), None if it did not."""
+    if plan is None or not plan.cannot_pass:
+        return None
+    d_req = "" if plan.required_clearance_m is None else f" {plan.required_clearance_m:.2f} m"
+    return (f"the adjacent lane is occupied and the planner cannot pass with d_req{d_req} inside its lane "
+            f"({'it stops' if plan.stopping else 'too late to stop'} before the object)")
+
+
 class OnlineLoop:
     """Wires the stages; :meth:`run` drives ``steps`` steps and logs every one."""
 
@@ -334,7 +343,7 @@ class OnlineLoop:
         interface, self._interface_faults = self._interface_faults, []
         urgent = [f.message for f in interface if f.detail in LOSS_OF_CONTROL]
         transition = self.supervisor.step(t, terms, [f.message for f in faults + interface], urgent,
-                                          speed=float(state[IU]))
+                                          speed=float(state[IU]), cannot_pass=_cannot_pass(previous_plan))
         target_speed = self.supervisor.target_speed()
 
         t0 = time.perf_counter()

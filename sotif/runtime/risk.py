@@ -20,14 +20,19 @@ Policy (states and the reason of every transition are logged):
                                            larger fields: every object is planned one eq-5 level
                                            higher (``degraded_level_raise``), so PUADM sizes its
                                            field (eqs 8-11) as for a more uncertain object
-    minimal_risk  R ≥ too_high with R_e ≥ elevated, repeated faults, or the vehicle no longer under
-                  command: the minimal-risk manoeuvre (:mod:`sotif.runtime.manoeuvre`), a
-                  controlled stop inside the ego lane
+    minimal_risk  R ≥ too_high with R_e ≥ elevated, repeated faults, the vehicle no longer under
+                  command, or the planner cannot pass an object with its d_req (PUADM's
+                  ``PlanResult.cannot_pass``: the corridor the occupied adjacent lane leaves is too
+                  narrow and the object is within the plan's braking distance): the minimal-risk
+                  manoeuvre (:mod:`sotif.runtime.manoeuvre`), a controlled stop inside the ego lane
 
 The chain's own uncertainty (R_i: an uncertain object, one failed solve) is what the degraded
 state is for: PUADM's uncertainty-aware fields and a lower speed are the paper's answer to it, so
 R_i alone never calls for the manoeuvre; the scene must be dangerous along the plan too (R_e), or
-faults must repeat (a planner fallback is a fault, so repeated failed solves do).
+faults must repeat (a planner fallback is a fault, so repeated failed solves do). A planner that
+reports it cannot pass with d_req has given up the driving task's goal (pass keeping d_req) where
+it stands: what is left is a stop, and the manoeuvre's stop is the one that is held and never
+straddles a line, whatever the risk numbers say at that moment.
     minimal_risk_condition  the manoeuvre's end: standstill (speed ≤ ``standstill_mps``), brake held
 
 The target speed follows a state's change at ``speed_ramp_mps2``, not in a step: a step would drive
@@ -301,16 +306,17 @@ class Supervisor:
         return min(level + self.config.degraded_level_raise, 2) if self.state == DEGRADED else level
 
     def step(self, t: float, terms: RiskTerms, faults: Sequence[str] = (), urgent: Sequence[str] = (),
-             speed: float | None = None) -> Transition | None:
+             speed: float | None = None, cannot_pass: str | None = None) -> Transition | None:
         """One decision, and the target speed moved on towards the state's."""
-        transition = self._decide(t, terms, faults, urgent, speed)
+        transition = self._decide(t, terms, faults, urgent, speed, cannot_pass)
         self._ramp(t)
         return transition
 
     def _decide(self, t: float, terms: RiskTerms, faults: Sequence[str], urgent: Sequence[str],
-                speed: float | None) -> Transition | None:
+                speed: float | None, cannot_pass: str | None) -> Transition | None:
         """One decision. ``faults`` make this a faulty step; ``urgent`` ones (among them) call for the
-        minimal-risk manoeuvre at once: the vehicle no longer follows the loop's commands. ``speed``
+        minimal-risk manoeuvre at once: the vehicle no longer follows the loop's commands, and so
+        does ``cannot_pass`` (why the planner cannot pass with d_req; None: it can). ``speed``
         (m/s, the vehicle's) ends the manoeuvre in the minimal-risk condition at standstill."""
         c = self.config
         self._step += 1
@@ -326,6 +332,8 @@ class Supervisor:
             return None
         if urgent:
             return self._go(t, MINIMAL_RISK, f"vehicle not under command ({', '.join(urgent)})")
+        if cannot_pass is not None:
+            return self._go(t, MINIMAL_RISK, cannot_pass)
         if len(self._fault_steps) >= c.faults_for_minimal_risk:
             return self._go(t, MINIMAL_RISK, f"{len(self._fault_steps)} faulty steps in the last "
                                              f"{c.fault_window_steps} ({', '.join(faults) or 'recent faults'})")
