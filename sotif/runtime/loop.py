@@ -203,7 +203,7 @@ def _external_field(ego_x: float, ego_y: float, objects: Sequence[PlanningObject
     return best
 
 
-def _cannot_pass(plan: PlanResult | None) -> str | None:
+def cannot_pass_reason(plan: PlanResult | None) -> str | None:
     """Why the last plan gave up passing with d_req (the supervisor's reason), None if it did not."""
     if plan is None or not plan.cannot_pass:
         return None
@@ -343,7 +343,7 @@ class OnlineLoop:
         interface, self._interface_faults = self._interface_faults, []
         urgent = [f.message for f in interface if f.detail in LOSS_OF_CONTROL]
         transition = self.supervisor.step(t, terms, [f.message for f in faults + interface], urgent,
-                                          speed=float(state[IU]), cannot_pass=_cannot_pass(previous_plan))
+                                          speed=float(state[IU]), cannot_pass=cannot_pass_reason(previous_plan))
         target_speed = self.supervisor.target_speed()
 
         t0 = time.perf_counter()

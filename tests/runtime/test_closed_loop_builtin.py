@@ -1,11 +1,13 @@
 """The issue's closed-loop claims with the built-in ensemble in the loop (the `make demo` job)."""
 
+import numpy as np
 import pytest
 
 from sotif.perception.ensemble import Ensemble
+from sotif.runtime.demo import DEMO_RUNS
 from sotif.runtime.log import RunLog, load_runs
 from sotif.runtime.report import run_summary
-from sotif.runtime.risk import MINIMAL_RISK_CONDITION
+from sotif.runtime.risk import MINIMAL_RISK, MINIMAL_RISK_CONDITION
 from sotif.runtime.session import RunOptions, run_loop
 
 
@@ -44,3 +46,30 @@ def test_every_verdict_follows_from_its_numbers_and_every_stop_is_inside_the_lan
         if summary["final_state"] == MINIMAL_RISK_CONDITION:
             assert summary["final_speed_mps"] == 0.0, name
             assert summary["final_inside_right_line_m"] > 0 and summary["final_inside_left_line_m"] > 0, name
+
+
+@pytest.fixture(scope="module")
+def oncoming(tmp_path_factory):
+    """The demo's third run: PUADM, the built-in ensemble, an oncoming car in the adjacent lane."""
+    run = next(r for r in DEMO_RUNS if r.name == "puadm-oncoming")
+    path = tmp_path_factory.mktemp("oncoming") / "run.mcap"
+    with RunLog(path) as log:
+        run_loop(Ensemble.builtin(), run.run_options(RunOptions(), progress=False), log, f"/{run.name}")
+    return load_runs(path)[run.name]
+
+
+@pytest.mark.slow
+def test_with_an_oncoming_car_puadm_stops_in_its_lane_before_the_worker_and_holds(oncoming):
+    summary = run_summary(oncoming)
+    assert not summary["passed"] and not summary["collision"] and not summary["entered_occupied_lane"]
+    assert summary["lane_departure_m"] == 0.0                          # never over a line
+    assert summary["stopped_before_m"] > 0.5
+    assert summary["final_state"] == MINIMAL_RISK_CONDITION
+    assert summary["final_inside_right_line_m"] > 0 and summary["final_inside_left_line_m"] > 0
+    assert summary["verdict"].startswith("stopped") and "inside the lane" in summary["verdict"]
+    transitions = [s.state.transition for s in oncoming.steps if s.state.transition is not None]
+    assert [t.target for t in transitions] == [MINIMAL_RISK, MINIMAL_RISK_CONDITION]
+    assert "adjacent lane is occupied" in transitions[0].reason
+    still = next(k for k, s in enumerate(oncoming.steps) if s.state.state == MINIMAL_RISK_CONDITION)
+    held = np.array([[s.vehicle.u, s.vehicle.X] for s in oncoming.steps[still:]])
+    assert held[:, 0].max() < 1e-3 and np.ptp(held[:, 1]) < 1e-3         # held: no creeping
