@@ -8,6 +8,7 @@ and exit status 2.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
@@ -143,11 +144,11 @@ def _triggers(texts: list[str]) -> dict:
 
 
 # ---------------------------------------------------------------------------- ensemble options
-def add_ensemble_arguments(p: argparse.ArgumentParser) -> None:
+def add_ensemble_arguments(p: argparse.ArgumentParser, config_text: str = "") -> None:
     """The options that pick the models and the post-processing; shared by every model-running command."""
     from sotif.perception.layouts import layout_names
 
-    add_config_argument(p)
+    add_config_argument(p, config_text)
     g = p.add_argument_group("ensemble")
     pick = g.add_mutually_exclusive_group()
     _config_option(pick, "--models", "ensemble.models", _member_models, nargs="+", metavar="MODEL.onnx",
@@ -1041,8 +1042,9 @@ def _sweep_axes(text: str) -> dict:
 def _add_sweep(sub) -> None:
     from sotif.scenario.registry import get_scenario, scenario_names
 
-    p = sub.add_parser("sweep", help="a scenario's scripted cases over a grid of its parameters, both planners: "
-                                     "runs.jsonl, sweep.json, heat maps, report.html")
+    p = sub.add_parser("sweep", help="a scenario's scripted cases (or, with --closed-loop, its closed loop) over a "
+                                     "grid of its parameters, both planners: runs.jsonl, sweep.json, heat maps, "
+                                     "report.html")
     scenarios = p.add_subparsers(dest="scenario", required=True, parser_class=_Parser)
     for name in scenario_names():
         example = get_scenario(name)()
@@ -1060,7 +1062,10 @@ def _add_sweep(sub) -> None:
         _config_option(s, "--planner", "planning.planner", choices=["baseline", "puadm", "both"], help="default: both")
         s.add_argument("--out", required=True, help="output folder; a rerun into it skips the runs it holds")
         s.add_argument("--quiet", action="store_true", help="no progress bar")
-        add_config_argument(s, "; its scenario section is the point the grid varies")
+        _config_option(s, "--closed-loop", "sweep.closed_loop", action="store_const", const=True,
+                       help="each run the online loop (sotif run: the ensemble in the loop, default the built-in "
+                            "one; the supervisor on) instead of the scripted cases; the grid then has no case")
+        add_ensemble_arguments(s, "; its scenario section is the point the grid varies")
         s.set_defaults(func=_sweep)
 
 
@@ -1068,10 +1073,13 @@ def _sweep(a) -> None:
     from sotif.config import require_choice, write_config
     from sotif.parallel import Throughput
     from sotif.planning.planner import PLANNERS
-    from sotif.scenario.sweep import REPORT_FILE, RUNS_FILE, SWEEP_FILE, format_tally, run_sweep
+    from sotif.scenario.sweep import REPORT_FILE, RUNS_FILE, SCRIPTED, SWEEP_FILE, format_tally, run_sweep
 
-    resolved = resolve_config(a, defaults={"planning.planner": "both", "scenario.name": a.scenario},
-                              use_manifest=False)
+    defaults = {"planning.planner": "both", "scenario.name": a.scenario}
+    resolved = resolve_config(a, defaults=defaults, use_manifest=False)
+    closed_loop = resolved.config.sweep.closed_loop
+    if closed_loop:   # the ensemble is read only where the runs need one
+        resolved = resolve_config(a, defaults=defaults, default_ensemble=SYNTHETIC_WORLD)
     require_choice(resolved, "scenario.name", (a.scenario,), f"sweep {a.scenario}")
     solver = require_choice(resolved, "planning.solver", _ONE_SOLVER, "sweep")
     config = resolved.config
@@ -1084,10 +1092,18 @@ def _sweep(a) -> None:
 
     start, throughput = time.perf_counter(), Throughput()
     sweep = config.sweep
-    result = run_sweep(a.scenario, config.scenario.params.params(), sweep.grid, a.out, planners=planners,
-                       workers=sweep.workers, axes=sweep.axes, mpc=config.mpc, solver=solver,
-                       time_budget_s=budget, progress=progress, backend=sweep.backend,
-                       ray_address=sweep.ray_address, throughput=throughput)
+    with contextlib.ExitStack() as stack:
+        runner = SCRIPTED
+        if closed_loop:
+            from sotif.config import open_ensemble, run_options
+            from sotif.runtime.sweep import closed_loop_runner
+
+            ensemble = stack.enter_context(open_ensemble(resolved))
+            runner = closed_loop_runner(ensemble, run_options(resolved, planners[0], progress=False))
+        result = run_sweep(a.scenario, config.scenario.params.params(), sweep.grid, a.out, planners=planners,
+                           workers=sweep.workers, axes=sweep.axes, mpc=config.mpc, solver=solver,
+                           time_budget_s=budget, progress=progress, backend=sweep.backend,
+                           ray_address=sweep.ray_address, throughput=throughput, runner=runner)
     wall = throughput.wall_s = time.perf_counter() - start
     out = result.out
     write_config(resolved, out)   # after the sweep: a folder of other settings is refused, not overwritten
@@ -1099,7 +1115,8 @@ def _sweep(a) -> None:
         stats = by["all"]
         print(f"{planner:9s} " + ", ".join(f"{label} {format_tally(stats[key])}" for label, key in (
             ("collisions", "collisions"), ("clearance met", "clearance_met"), ("passed", "passes"),
-            ("stopped", "stops"), ("entered occupied lane", "entered_occupied_lane"))))
+            ("stopped", "stops"), ("entered occupied lane", "entered_occupied_lane")))
+              + "".join(f", ended {k} {n}" for k, n in stats["final_states"].items()))
     if throughput.by_worker:
         print(f"{sweep.backend}: {throughput.summary('runs')}")
 

@@ -13,17 +13,24 @@ the grid leaves it out). Every combination is one run of every planner. The fold
   the number of workers or the order runs finished in;
 - ``heatmap_min_clearance.png`` and ``heatmap_outcome.png`` over two axes, every other axis taken
   worst-case; ``report.html``.
+
+With ``closed_loop`` (``sotif sweep --closed-loop``) a run is the runtime's closed loop instead of
+a scripted case (:mod:`sotif.runtime.sweep`: the ensemble in the loop, the supervisor on), so the
+grid has no ``case``; the folder, resuming and the aggregation are the same, and each summary is
+the closed loop's (the same outcome measures, the supervisor's final state besides).
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 import math
 import time
 import typing
+from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -59,13 +66,15 @@ class SweepConfig:
     the heat maps are drawn over (default: the first two swept ones other than ``case``);
     ``backend``: where the runs go (:mod:`sotif.parallel`; default: a process pool); ``workers``: its
     size (default: every available core, or a Ray cluster's CPUs; 1 process runs in this one);
-    ``ray_address``: an existing Ray cluster (``auto`` or ``HOST:PORT``)."""
+    ``ray_address``: an existing Ray cluster (``auto`` or ``HOST:PORT``); ``closed_loop``: the runs
+    are the runtime's closed loop, not the scripted cases."""
 
     grid: tuple[str, ...] = ()
     axes: tuple[str, ...] = ()
     workers: int | None = None
     backend: Backend = "processes"
     ray_address: str | None = None
+    closed_loop: bool = False
 
     def __post_init__(self) -> None:
         if self.axes and len(self.axes) != 2:
@@ -124,10 +133,13 @@ def sweepable(scenario_name: str) -> dict[str, type | tuple]:
     return out
 
 
-def parse_grid(scenario_name: str, entries: Sequence[str]) -> Grid:
-    """The grid of ``entries``; ``case`` is added (every scripted case, last) when they leave it out.
-    Bad syntax, an unknown variable, an empty range or list, or a step <= 0 is an InputError."""
+def parse_grid(scenario_name: str, entries: Sequence[str], cases: bool = True) -> Grid:
+    """The grid of ``entries``; ``case`` is added (every scripted case, last) when they leave it out,
+    or, without ``cases`` (runs that are not the scripted cases), refused. Bad syntax, an unknown
+    variable, an empty range or list, or a step <= 0 is an InputError."""
     kinds = sweepable(scenario_name)
+    if not cases:
+        del kinds[CASE]
     axes: list[Axis] = []
     for entry in entries:
         name, sep, spec = entry.partition("=")
@@ -140,7 +152,7 @@ def parse_grid(scenario_name: str, entries: Sequence[str]) -> Grid:
         if name in (a.name for a in axes):
             raise InputError(f"grid entry {entry!r}: {name} is on the grid twice")
         axes.append(Axis(name, _axis_values(entry, spec.strip(), kinds[name])))
-    if CASE not in (a.name for a in axes):
+    if cases and CASE not in (a.name for a in axes):
         axes.append(Axis(CASE, tuple(kinds[CASE])))
     return Grid(tuple(axes))
 
@@ -210,7 +222,7 @@ class Task:
 
     scenario: str
     params: Mapping[str, Any]
-    case: int
+    case: int | None              # None: not a scripted case (a closed-loop run)
     planners: tuple[str, ...]
     mpc: MPCConfig | None
     solver: str = "realtime"
@@ -227,14 +239,30 @@ def run_task(task: Task) -> dict[str, dict]:
     return {name: scenario.summarise(record, problem.model.params) for name, record in records.items()}
 
 
-def timed_run(task: Task) -> tuple[dict[str, dict], str, float]:
-    """:func:`run_task`, with the worker that ran it and its seconds (for the throughput summary)."""
+@dataclass(frozen=True)
+class Runner:
+    """How a sweep's run is made at a parameter set: ``fn(task)``, or ``fn(shared, task)`` where
+    ``shared`` is given (sent to each worker once, not with every run), gives every planner's
+    summary; ``settings``: what the runs depend on besides the task (JSON data; a folder's runs
+    must agree on them); ``cases``: whether a run is a scripted case (the grid's ``case``)."""
+
+    fn: Callable[..., dict[str, dict]]
+    shared: Any = None
+    settings: Mapping[str, Any] = field(default_factory=dict)
+    cases: bool = True
+
+
+SCRIPTED = Runner(run_task)
+
+
+def timed_run(fn: Callable[..., dict[str, dict]], *args) -> tuple[dict[str, dict], str, float]:
+    """``fn(*args)``, with the worker that ran it and its seconds (for the throughput summary)."""
     started = time.perf_counter()
-    summaries = run_task(task)
+    summaries = fn(*args)
     return summaries, worker_name(), time.perf_counter() - started
 
 
-def _key(params: Mapping[str, Any], case: int) -> str:
+def _key(params: Mapping[str, Any], case: int | None) -> str:
     return json.dumps({"params": params, "case": case}, sort_keys=True)
 
 
@@ -262,6 +290,7 @@ def _check_settings(out: Path, settings: dict) -> None:
     """Runs in one folder are of one scenario, planner set and MPC configuration, or resuming
     would mix them."""
     path = out / SETTINGS_FILE
+    settings = json.loads(json.dumps(settings))   # as the file holds it (tuples are lists there)
     if path.exists():
         try:
             stored = json.loads(path.read_text(encoding="utf-8"))
@@ -288,13 +317,15 @@ def run_sweep(scenario_name: str, base: Mapping[str, Any], entries: Sequence[str
               planners: Sequence[str], workers: int | None = None, axes: Sequence[str] = (),
               mpc: MPCConfig | None = None, solver: str = "realtime", time_budget_s: float | None = None,
               progress: Callable[[Iterator, int], Iterable] | None = None, backend: str = "processes",
-              ray_address: str | None = None, throughput: Throughput | None = None) -> SweepResult:
+              ray_address: str | None = None, throughput: Throughput | None = None,
+              runner: Runner = SCRIPTED) -> SweepResult:
     """Run the grid of ``entries`` over the scenario parameters ``base`` into ``out`` and write
     ``sweep.json``, the heat maps and ``report.html``. ``progress(finished, total)`` wraps the
     stream of finished runs (a progress bar). The runs go to ``backend``'s workers (one process
     worker runs in this process); ``throughput`` gets each run's worker and seconds. Without
-    ``time_budget_s`` (the default) the results do not depend on machine load or on the backend."""
-    grid = parse_grid(scenario_name, entries)
+    ``time_budget_s`` (the default) the results do not depend on machine load or on the backend.
+    ``runner`` makes each run (default: the scripted cases)."""
+    grid = parse_grid(scenario_name, entries, cases=runner.cases)
     axes = _heat_map_axes(grid, axes)
     planners = tuple(planners)
     base = dict(base)
@@ -306,11 +337,12 @@ def run_sweep(scenario_name: str, base: Mapping[str, Any], entries: Sequence[str
             build_scenario(scenario_name, params)
         except InputError as exc:
             invalid[index] = str(exc)
-        tasks.append(Task(scenario_name, params, point[CASE], planners, mpc, solver, time_budget_s))
+        tasks.append(Task(scenario_name, params, point.get(CASE), planners, mpc, solver, time_budget_s))
     _refuse_values_no_run_takes(grid, points, invalid)
     out = prepare_out_dir(out)
     _check_settings(out, {"scenario": scenario_name, "planners": list(planners), "solver": solver,
-                          "time_budget_s": time_budget_s, "mpc": None if mpc is None else asdict(mpc)})
+                          "time_budget_s": time_budget_s, "mpc": None if mpc is None else asdict(mpc),
+                          **runner.settings})
     runs_path = out / RUNS_FILE
     recorded = read_runs(runs_path)
     keys = [_key(t.params, t.case) for t in tasks]
@@ -336,7 +368,8 @@ def run_sweep(scenario_name: str, base: Mapping[str, Any], entries: Sequence[str
             if index in invalid:
                 record(index, TaskError("InputError", invalid[index]))
         runnable = [i for i in todo if i not in invalid]
-        finished: Iterator = ((runnable[i], o) for i, o in executor.map(timed_run, [tasks[i] for i in runnable]))
+        finished: Iterator = ((runnable[i], o) for i, o in executor.map(
+            functools.partial(timed_run, runner.fn), [tasks[i] for i in runnable], shared=runner.shared))
         if progress is not None:
             finished = progress(finished, len(runnable))
         for index, outcome in finished:
@@ -424,6 +457,8 @@ def planner_stats(summaries: Sequence[Mapping], errors: int) -> dict[str, Any]:
         "lane_departure_m": _quantiles([s.get("lane_departure_m") for s in summaries]),
         "outcomes": {name: n for name in OUTCOMES
                      if (n := sum(outcome(s) == name for s in summaries))},
+        # A closed loop's supervisor state at the end (scripted cases have none: an empty tally).
+        "final_states": dict(sorted(Counter(s["final_state"] for s in summaries if s.get("final_state")).items())),
     }
 
 
@@ -434,7 +469,7 @@ def summarise_sweep(scenario_name: str, base: Mapping[str, Any], grid: Grid, pla
         done = [r["summaries"][planner] for r in selected if "summaries" in r]
         return planner_stats(done, sum("error" in r for r in selected))
 
-    cases = grid.axis(CASE).values
+    cases = grid.axis(CASE).values if CASE in grid.names else ()
     return {
         "scenario": scenario_name,
         "base": dict(base),
@@ -485,7 +520,7 @@ def write_heat_maps(grid: Grid, axes: tuple[str, str] | None, planners: Sequence
     most severe outcome."""
     if axes is None:
         return None
-    columns = [None] if CASE in axes else list(grid.axis(CASE).values)
+    columns = [None] if CASE in axes or CASE not in grid.names else list(grid.axis(CASE).values)
     points = [r["point"] for r in rows]
 
     def values(planner: str, case, of: Callable[[Mapping], float | None]) -> list[float | None]:
@@ -557,7 +592,8 @@ REPORT_COLUMNS = (("runs", lambda s: s["runs"]), ("errors", lambda s: s["errors"
                   ("clearance p5 m", lambda s: doc.format_value(s["min_lateral_clearance_m"]["p5"])),
                   ("clearance p50 m", lambda s: doc.format_value(s["min_lateral_clearance_m"]["p50"])),
                   ("lane departures", lambda s: format_tally(s["lane_departures"])),
-                  ("entered occupied lane", lambda s: format_tally(s["entered_occupied_lane"])))
+                  ("entered occupied lane", lambda s: format_tally(s["entered_occupied_lane"])),
+                  ("final states", lambda s: ", ".join(f"{k} {n}" for k, n in s["final_states"].items()) or "–"))
 
 
 def format_tally(tally: Mapping[str, int]) -> str:
