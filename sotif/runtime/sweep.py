@@ -46,5 +46,8 @@ def closed_loop_runner(ensemble: Ensemble, options: RunOptions) -> Runner:
                 "thresholds": list(ensemble.config.thresholds), "score": ensemble.config.score,
                 "seed": options.seed, "triggers": [repr(t) for t in options.triggers],
                 "faults": [repr(f) for f in options.faults], "loop": repr(options.loop)}
-    return Runner(closed_loop_summaries, shared=(ensemble, replace(options, progress=False)), settings=settings,
-                  cases=False)
+    # Eq 7's class sizes are a read-only mapping proxy, which pickle cannot send to a worker
+    # process; a plain dict of the same sizes plans the same.
+    field = replace(options.loop.field, class_sizes=dict(options.loop.field.class_sizes))
+    sent = replace(options, progress=False, loop=replace(options.loop, field=field))
+    return Runner(closed_loop_summaries, shared=(ensemble, sent), settings=settings, cases=False)
