@@ -84,3 +84,13 @@ def test_two_worker_processes_give_the_same_runs(one_worker, tmp_path):
     runs do not depend on where they ran."""
     assert sweep(tmp_path / "two", "--workers", "2", "--backend", "processes") == 0
     assert [without_timing(r) for r in lines(tmp_path / "two")] == [without_timing(r) for r in lines(one_worker)]
+
+
+def test_the_config_files_sweep_closed_loop_key_is_the_option(tmp_path, capsys):
+    config = tmp_path / "sweep.toml"
+    config.write_text("[sweep]\nclosed_loop = true\ngrid = [\"case=1\"]\n")
+    assert main(["sweep", SCENARIO, "--config", str(config), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    assert "has no variable 'case'" in capsys.readouterr().err     # closed-loop runs have no case
+    config.write_text("[sweep]\nclosed_loop = false\ngrid = [\"case=9\"]\n")
+    assert main(["sweep", SCENARIO, "--config", str(config), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    assert "is not one of" in capsys.readouterr().err               # scripted: case is a variable
