@@ -4,8 +4,10 @@ What the supervisor hands the vehicle to once it can no longer vouch for the cha
 minimal-risk state; ISO 21448's minimal-risk condition is its end). It is a plain control law, not
 the MPC, so it does not lean on the part of the chain that may have failed:
 
-- Where to stop laterally: the current lateral position pulled inside the ego lane, the body
-  ``lane_margin_m`` inside both of its lines (never straddling one), or the shoulder's centre where
+- Where to stop laterally: the lateral position at the manoeuvre's start pulled inside the ego lane,
+  the body ``lane_margin_m`` inside both of its lines (never straddling one), held from then on (a
+  target that followed the vehicle let a manoeuvre begun while heading for a line drift over it:
+  the law then only damped the heading), or the shoulder's centre where
   the road has a shoulder the body fits on with that margin. With an object in the way (ahead, and
   closer to the body's side than ``collision_margin_m``: the manoeuvre avoids collisions, the
   planner keeps d_req), the position inside that band farthest from it, so that a stop the brakes
@@ -77,10 +79,12 @@ class MinimalRiskManoeuvre:
         self.max_decel = -problem.config.force_min / params.mass
         self._u_prev = np.zeros(2)
         self._seen: dict[int | None, PlanningObject] = {}
+        self._y_target: float | None = None   # the lateral stop position, once chosen
 
     def start(self, command) -> None:
         self._u_prev = np.asarray(command, dtype=float).copy()
         self._seen = {}
+        self._y_target = None
 
     def stop_band(self) -> tuple[float, float]:
         """(lowest, highest) Y of the CG that keeps the body inside the ego lane, margins included."""
@@ -110,7 +114,7 @@ class MinimalRiskManoeuvre:
                 and abs(o.y - y) - self.half_width < self.config.collision_margin_m]
 
     def _stop_position(self, state, objects: Sequence[PlanningObject], low: float, high: float) -> float:
-        y = float(np.clip(state[IY], low, high))
+        y = float(np.clip(state[IY] if self._y_target is None else self._y_target, low, high))
         if not self._in_the_way(state, objects, y) or low == high:
             return y
         band = np.linspace(low, high, 15)
@@ -139,7 +143,7 @@ class MinimalRiskManoeuvre:
         self._seen = {k: o for k, o in self._seen.items() if o.x - state[IX] > -self.half_length}
         remembered = list(self._seen.values())
         low, high = self.stop_band()
-        y_stop = self._stop_position(state, remembered, low, high)
+        y_stop = self._y_target = self._stop_position(state, remembered, low, high)
         inside = self.inside(state)
         decel = self._decel(state, remembered, y_stop)
         if speed <= 1e-3:
