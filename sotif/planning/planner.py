@@ -82,6 +82,9 @@ class PlanResult:
     stopping: bool = False             # PUADM stops before an object whose d_req it cannot keep
     required_clearance_m: float | None = None   # the largest d_req among the objects it evades
     emergency: bool = False            # the stop needs the emergency brake (MPCConfig.emergency_force_min)
+    # The adjacent lane is occupied and PUADM cannot pass an object with its d_req inside its own
+    # lane, and its stop for it is due (the stop profile brakes now): the supervisor hands over.
+    cannot_pass: bool = False
 
     @property
     def command(self) -> np.ndarray:
@@ -192,6 +195,7 @@ class Planner:
             constraint_activity=active / problem.constraint_matrix.shape[0], dropped_objects=dropped,
             solve_cpu_ms=solve_cpu_ms, clearance_ok=self._keeps_clearance(states, held.evaded),
             stopping=held.stopping, required_clearance_m=held.required_clearance, emergency=held.emergency,
+            cannot_pass=held.cannot_pass,
         )
 
     # ------------------------------------------------------------------------------ d_req
@@ -242,7 +246,7 @@ class Planner:
         constraints: list[ObjectConstraint | None] = [None] * len(objects)
         stops: dict = {}
         reference = np.full(config.horizon, speed)
-        emergency = False
+        emergency = cannot_pass = False
         service, strongest = self.problem.brake_decel(False), self.problem.brake_decel(True)
         for i, obj in evaded:
             half_len, half_wid = body_half_size(obj.class_name, obj.level)
@@ -272,6 +276,8 @@ class Planner:
                 stop_x, gap = max(stop_x, ego_x + half_l + reach), max(gap, reach)
                 stops[key] = (stop_x, urgent)
                 emergency = emergency or urgent
+                # Only a stop that is due: further out the object may still make room.
+                cannot_pass = cannot_pass or (not free and (urgent or gap <= ego_u ** 2 / (2 * config.stop_decel)))
                 constraints[i] = ObjectConstraint(clearance, stop=True, stop_x=stop_x)
                 # The speed of a stop that ends at the stop point, at stop_decel (or, in an
                 # emergency, the emergency brake's deceleration).
@@ -291,7 +297,7 @@ class Planner:
         if stops:   # a stop is made inside the lane (issue #11): the field must not push it over
             corridor = (road.right_edge, np.full(config.horizon, lane_left))
         return _Held(constraints, corridor, reference, bool(stops), largest, [(o, d_req[i]) for i, o in evaded],
-                     emergency)
+                     emergency, cannot_pass)
 
     def _pass_window(self, obj: PlanningObject, ego_x: float, ego_u: float, half_len: float,
                      lead: float, over: float) -> tuple[float, float]:
@@ -426,8 +432,8 @@ class Planner:
 class _Held:
     """One step's constraints (aligned with the problem's nearest objects; ``None`` for the
     baseline), the corridor for the ego body's Y (right, left), the reference speed (per stage or
-    one), whether PUADM stops, the largest d_req, each evaded object with its d_req, and whether
-    the stop takes the emergency brake."""
+    one), whether PUADM stops, the largest d_req, each evaded object with its d_req, whether
+    the stop takes the emergency brake, and whether it cannot pass for the occupied adjacent lane."""
 
     constraints: list | None
     corridor: tuple | None              # (right, left per stage)
@@ -436,6 +442,7 @@ class _Held:
     required_clearance: float | None
     evaded: list
     emergency: bool = False
+    cannot_pass: bool = False
 
 
 def make_planner(kind: str, solver: str = "realtime", **kwargs) -> Planner:
