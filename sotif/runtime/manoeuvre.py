@@ -18,10 +18,8 @@ the MPC, so it does not lean on the part of the chain that may have failed:
   ``min_steering_speed`` so that it can still steer, unless an object ahead calls for the stop.
 - How hard to brake: ``comfortable_decel`` unless a collision would otherwise follow, i.e. unless
   that would not stop the body ``stop_gap_m`` before an object in the way (where the vehicle is,
-  or where it steers to); then the deceleration that stops there, up to the service
-  brake's (``-force_min / mass``) at the MPC's force rate and, where even that would not stop in
-  time, up to the emergency brake's (``-emergency_force_min / mass``) at its faster rate: the
-  planner's own two brakes (:meth:`sotif.planning.mpc.MPCProblem.brake_decel`). Objects in the way are
+  or where it steers to); then the deceleration that stops there, up to what the actuator gives
+  (``-force_min / mass``). The force moves at the MPC's force rate. Objects in the way are
   remembered, at their last position, until the vehicle is past them: a worker close beside the
   vehicle leaves the camera's view before it has stopped.
 - At standstill the vehicle is held: the wheels straight and the brake's reaction at once, the
@@ -78,7 +76,7 @@ class MinimalRiskManoeuvre:
         params = problem.model.params
         self.half_length, self.half_width = params.length / 2, params.width / 2
         self.wheelbase = params.lf + params.lr
-        self.service_decel, self.max_decel = problem.brake_decel(False), problem.brake_decel(True)
+        self.max_decel = -problem.config.force_min / params.mass
         self._u_prev = np.zeros(2)
         self._seen: dict[int | None, PlanningObject] = {}
         self._y_target: float | None = None   # the lateral stop position, once chosen
@@ -163,10 +161,9 @@ class MinimalRiskManoeuvre:
             k_y, k_phi = self.wheelbase * w * w / (u * u), 2 * zeta * w * self.wheelbase / u
             steer = -k_y * (state[IY] - y_stop) - k_phi * state[IPHI]
             target = np.array([force, float(np.clip(steer, -mpc.steer_max, mpc.steer_max))])
-        emergency = decel > self.service_decel
-        rate = np.array([mpc.emergency_force_rate if emergency else mpc.force_rate, mpc.steer_rate])
+        rate = np.array([mpc.force_rate, mpc.steer_rate])
         command = self._u_prev + np.clip(target - self._u_prev, -rate, rate)
-        command[0] = float(np.clip(command[0], mpc.emergency_force_min if emergency else mpc.force_min, mpc.force_max))
+        command[0] = float(np.clip(command[0], mpc.force_min, mpc.force_max))
         self._u_prev = command
         return self._result(state, command)
 

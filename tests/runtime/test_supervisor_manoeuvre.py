@@ -65,16 +65,3 @@ def test_with_a_shoulder_it_stops_on_the_shoulder():
     states, inside, _ = drive(road, [12.0, 0, 0, 0, 0, 0.0], 10.0)
     assert states[-1, IU] < STILL and inside[-1]
     assert states[-1, IY] == pytest.approx(road.right_edge + road.shoulder / 2, abs=0.1)
-
-
-def test_where_the_service_brake_cannot_stop_in_time_it_takes_the_emergency_brake():
-    road = Road()
-    person = PlanningObject("person", 22.0, 0.0, level=2, track_id=1)
-    half_l = PROBLEM.model.params.length / 2
-    assert 15.0 ** 2 / (2 * PROBLEM.brake_decel(False)) > person.x - half_l    # the service brake alone hits it
-    states, inside, commands = drive(road, [15.0, 0, 0, 0, 0, 0.0], 6.0, lambda k, x: (person,))
-    decel = -np.diff(states[:, IU]) / DT
-    assert decel.max() > PROBLEM.brake_decel(False) * 1.05
-    assert commands[:, 0].min() >= PROBLEM.config.emergency_force_min
-    assert states[-1, IU] < STILL and inside[-1]
-    assert states[-1, IX] + half_l < person.x - 0.5                            # stopped before the person
