@@ -72,4 +72,6 @@ def test_with_an_oncoming_car_puadm_stops_in_its_lane_before_the_worker_and_hold
     assert "adjacent lane is occupied" in transitions[0].reason
     still = next(k for k, s in enumerate(oncoming.steps) if s.state.state == MINIMAL_RISK_CONDITION)
     held = np.array([[s.vehicle.u, s.vehicle.X] for s in oncoming.steps[still:]])
-    assert held[:, 0].max() < 1e-3 and np.ptp(held[:, 1]) < 1e-3         # held: no creeping
+    # The condition is entered at speed <= standstill_mps (0.05 m/s), the stop still settling by
+    # millimetres; from the next step the brake holds the vehicle: no creeping.
+    assert held[0, 0] <= 0.05 and held[1:, 0].max() < 1e-3 and np.ptp(held[1:, 1]) < 1e-3
