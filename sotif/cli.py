@@ -998,9 +998,11 @@ def _add_scenario_options(p: argparse.ArgumentParser, kinds: Sequence[type] | No
         for f in fields(kind):
             flag = f"--{f.name.replace('_', '-')}"
             default = f.default if f.default is not MISSING else None
-            if flag in taken or isinstance(default, bool) or not isinstance(default, (int, float, str)):
+            optional = default is None and f.type == "float | None"   # e.g. an unset duration
+            if flag in taken or isinstance(default, bool) or not (optional or isinstance(default, (int, float, str))):
                 continue
-            text = f"{kind.parameter_help.get(f.name, f'scenario parameter {f.name}')} ({default})"
+            text = kind.parameter_help.get(f.name, f"scenario parameter {f.name}")
+            text += "" if optional else f" ({default})"
             choices = kind.parameter_choices.get(f.name)
             if choices is not None:
                 _config_option(p, flag, f"scenario.{f.name}", choices=choices, help=text)

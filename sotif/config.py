@@ -180,7 +180,7 @@ class RunConfig:
     limits: ResourceLimits = field(default_factory=ResourceLimits)
 
     def __post_init__(self) -> None:
-        self.limits.check_run(self.scenario.params.steps, self.mpc.horizon)
+        self.limits.check_run(self.scenario.params.max_steps, self.mpc.horizon)
         tracker = replace(self.loop.tracker, thresholds=self.postprocess.thresholds)
         object.__setattr__(self, "loop", replace(self.loop, tracker=tracker))
 

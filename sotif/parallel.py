@@ -31,6 +31,8 @@ import threading
 import traceback
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
+from multiprocessing.reduction import ForkingPickler
 from typing import Any, Literal, Protocol
 
 from sotif.errors import InputError
@@ -177,9 +179,10 @@ class LocalExecutor:
 _worker_shared: Any = None
 
 
-def _start_worker(shared: Any, driver: int) -> None:
+def _start_worker(shared: Any, stop: Connection) -> None:
+    """A pool worker's start: it watches ``stop`` (:func:`_exit_on_stop`) before it takes the
+    map's shared object from the queue ``shared`` (None: none)."""
     global _worker_shared
-    _worker_shared = shared
     # Ctrl-C reaches the whole process group; the driver alone handles it (it stops the pool), so
     # the workers do not each print a traceback.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -189,24 +192,19 @@ def _start_worker(shared: Any, driver: int) -> None:
     from tqdm import tqdm
 
     tqdm.set_lock(threading.RLock())
-    _exit_with(driver)
+    _exit_on_stop(stop)
+    _worker_shared = None if shared is None else ForkingPickler.loads(shared.get())
 
 
-def _exit_with(driver: int) -> None:
-    """End this worker as soon as the process ``driver`` has ended, however it ended (SIGKILL
-    included), so that no worker outlives the command computing for nobody. A pool worker is the
-    fork server's child, not the driver's, and the fork server stays while any worker does, so
-    neither a parent-death signal nor the pool's own shutdown reaches it: it watches the driver's
-    pidfd (Linux), which becomes readable when the driver exits."""
-    try:
-        watched = os.pidfd_open(driver)
-    except ProcessLookupError:   # gone already
-        os._exit(1)
-    except (AttributeError, OSError):   # not Linux (>= 5.3): the pool's shutdown is all there is
-        return
-
+def _exit_on_stop(stop: Connection) -> None:
+    """End this worker at once when the driver closes its end of ``stop``: to stop the pool (Ctrl-C,
+    SIGTERM, an error), or because the driver ended, however it ended (SIGKILL included: the kernel
+    closes its end), so that no worker outlives the command computing for nobody. A pool worker
+    is the fork server's child, not the driver's, and the fork server stays while any worker
+    does, so neither a parent-death signal nor the pool's own shutdown (which waits for the items
+    running) would reach it in time."""
     def watch() -> None:
-        select.select([watched], [], [])
+        select.select([stop], [], [])   # readable at end of file: the driver's end closed
         os._exit(1)
 
     threading.Thread(target=watch, name="sotif-driver-watch", daemon=True).start()
@@ -234,8 +232,19 @@ class ProcessExecutor:
     def map(self, fn, items, shared=None):
         context = multiprocessing.get_context("forkserver")
         context.set_forkserver_preload([fn.__module__])   # takes effect when the server starts
+        # The workers' stop line (_exit_on_stop): only this process holds its sending end.
+        watched, stop = context.Pipe(duplex=False)
+        # The shared object (an ensemble: megabytes of model bytes) goes to each worker through a
+        # queue its start reads, not in the data a worker is spawned with: the driver would block
+        # writing that into each new worker while the worker builds the models from it (the next
+        # worker spawned only then), and a signal mid-write would leave it a truncated pickle.
+        # Pickled here, once: an object that does not pickle fails in the driver, not in a worker.
+        queue = None if shared is None else context.Queue()
+        blob = None if shared is None else bytes(ForkingPickler.dumps(shared))
+        for _ in range(self.workers if queue is not None else 0):
+            queue.put(blob)
         pool = cf.ProcessPoolExecutor(self.workers, mp_context=context, initializer=_start_worker,
-                                      initargs=(shared, os.getpid()))
+                                      initargs=(queue, watched))
         completed = False
         try:
             for future, _ in as_finished(items, self.workers * (1 + QUEUED_PER_WORKER),
@@ -246,11 +255,14 @@ class ProcessExecutor:
         finally:
             if not completed:
                 # Interrupted (Ctrl-C, SIGTERM) or stopped by an error: the items running are
-                # thrown away, not waited for (a sweep point runs for seconds). The pool keeps its
-                # processes in a private attribute; there is no public way before Python 3.14.
-                for process in list((getattr(pool, "_processes", None) or {}).values()):
-                    process.terminate()
+                # thrown away, not waited for (a sweep point runs for seconds).
+                stop.close()
             pool.shutdown(wait=True, cancel_futures=True)
+            stop.close()
+            watched.close()
+            if queue is not None:   # copies no worker took (fewer items than workers) are dropped
+                queue.cancel_join_thread()
+                queue.close()
 
 
 def as_finished(items: Iterable, capacity: int, submit: Callable[[int, Any], Any],

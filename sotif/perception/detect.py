@@ -12,14 +12,16 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-import pickle
 import shutil
+import sys
 import time
+import zipfile
 from collections.abc import Iterable, Iterator, Sequence, Sized
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
+import numpy as np
 from tqdm import tqdm
 
 from sotif.data.datasets import GroundTruth
@@ -30,6 +32,7 @@ from sotif.outputs import atomic_output, prepare_out_dir, write_text_atomic
 from sotif.parallel import Executor, TaskError, Throughput, worker_name
 from sotif.perception.ensemble import Ensemble
 from sotif.perception.render import VideoWriter, draw_objects
+from sotif.quantify.scores import SCORES
 from sotif.quantify.types import EnsembleObjects, MemberDetections
 
 
@@ -67,6 +70,11 @@ class DatasetFrames:
 
     def __len__(self) -> int:
         return len(self.indices)
+
+    @property
+    def keys(self) -> list[tuple[str, int]]:
+        """Each frame's image and index, as a journal checks a shard it holds."""
+        return [(self.frames[index].source, index) for index in self.indices]
 
     def __iter__(self) -> Iterator[Frame]:
         for index in self.indices:
@@ -175,6 +183,11 @@ class ImageFiles:
     def __len__(self) -> int:
         return len(self.paths)
 
+    @property
+    def keys(self) -> list[tuple[str, int]]:
+        """Each frame's image and index, as a journal checks a shard it holds."""
+        return [(path, index) for index, path in enumerate(self.paths, self.first)]
+
     def __iter__(self) -> Iterator[Frame]:
         for index, path in enumerate(self.paths, self.first):
             try:
@@ -183,25 +196,155 @@ class ImageFiles:
                 yield Frame(path, index, None, str(exc))
 
 
-JOURNAL_FORMAT = "sotif-shards/1"
+JOURNAL_FORMAT = "sotif-shards/2"
 JOURNAL_SETTINGS = "settings.json"
+SHARD_SUFFIX = ".npz"
+# The array fields of EnsembleObjects, each with its dtype kind and shape in M objects, C classes
+# and T members: a crafted file must not hand the scorer arrays that disagree.
+_OBJECT_ARRAYS = (("boxes", "f", ("M", 4)), ("box_std", "f", ("M", 4)), ("probs", "f", ("M", "C")),
+                  ("detected", "i", ("M",)), ("entropy", "f", ("M",)), ("penalized_entropy", "f", ("M",)),
+                  ("level", "i", ("M",)), ("member_index", "i", ("M", "T")))
 
 
-class _ShardUnpickler(pickle.Unpickler):
-    """Unpickles a journal's shard, refusing any global but the frame types and numpy's array
-    rebuilding: a shard file cannot make the loader call anything else."""
+class ShardFileError(ValueError):
+    """A journal's shard file that is not a shard this run can take."""
 
-    ALLOWED = {("sotif.perception.detect", "DetectedShard"), ("sotif.perception.detect", "DetectedFrame"),
-               ("sotif.data.sources", "Frame"), ("sotif.quantify.types", "MemberDetections"),
-               ("sotif.quantify.types", "EnsembleObjects"), ("numpy", "ndarray"), ("numpy", "dtype"),
-               ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
-               ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
-               ("numpy._core.numeric", "_frombuffer"), ("numpy.core.numeric", "_frombuffer")}
 
-    def find_class(self, module: str, name: str):
-        if (module, name) not in self.ALLOWED:
-            raise pickle.UnpicklingError(f"{module}.{name} is not part of a shard")
-        return super().find_class(module, name)
+def write_shard(path: Path, shard: DetectedShard) -> None:
+    """``shard`` at ``path``, atomically, with no pickle in it: an uncompressed ``.npz`` of its
+    arrays, bit for bit, each field of every frame's members and objects in one array (numpy
+    writes and reads each array as a file of the archive: a dozen a shard, not one per frame and
+    member), and its frames, their rows, its lines and member names as JSON (``shard.json``)."""
+    columns: dict[str, list[np.ndarray]] = {}
+
+    def add(key: str, value) -> None:
+        columns.setdefault(key, []).append(np.asarray(value))
+
+    frames = []
+    for done in shard.detected:
+        entry = {"source": done.frame.source, "index": done.frame.index, "error": done.frame.error,
+                 "size": done.frame.size, "members": None, "objects": None}
+        if done.members is not None:
+            entry["members"] = [[m.member, m.name, len(m)] for m in done.members]
+            for m in done.members:
+                add("member.boxes", m.boxes)
+                add("member.probs", m.probs)
+        if done.objects is not None:
+            objects = done.objects
+            entry["objects"] = {"rows": len(objects), "members": objects.members,
+                                "class_names": list(objects.class_names), "score": objects.score,
+                                "member_entropy": objects.member_entropy is not None,
+                                "score_values": list(objects.score_values)}
+            for name, _, _ in _OBJECT_ARRAYS:
+                add(f"objects.{name}", getattr(objects, name))
+            if objects.member_entropy is not None:
+                add("objects.member_entropy", objects.member_entropy)
+            for name, values in objects.score_values.items():
+                add(f"objects.score.{name}", values)
+        frames.append(entry)
+    meta = {"format": JOURNAL_FORMAT, "worker": shard.worker, "seconds": shard.seconds, "lines": shard.lines,
+            "frames": frames}
+    arrays = {key: np.concatenate(parts) for key, parts in columns.items()}
+    arrays["shard.json"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    with atomic_output(path) as partial, open(partial, "wb") as f:
+        np.savez(f, **arrays)
+
+
+def read_shard(path: Path) -> DetectedShard:
+    """The shard :func:`write_shard` wrote at ``path``, its arrays bit for bit. Nothing in the file
+    is executed (``allow_pickle=False``), nothing is decompressed (a stored archive: its size bounds
+    what is read), every array's dtype and shape is checked and every row belongs to a frame;
+    anything else raises :class:`ShardFileError` saying what is wrong."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            if any(info.compress_type != zipfile.ZIP_STORED for info in archive.infolist()):
+                raise ShardFileError("compressed entries")
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {name: z[name] for name in z.files}
+        raw = arrays.pop("shard.json")
+        if raw.dtype != np.uint8 or raw.ndim != 1:
+            raise ShardFileError("shard.json is not bytes")
+        meta = json.loads(raw.tobytes().decode("utf-8"))
+        if meta["format"] != JOURNAL_FORMAT:
+            raise ShardFileError(f"format {meta['format']!r}")
+        rows = _Rows(arrays)
+        detected = [_read_frame(k, entry, rows) for k, entry in enumerate(meta["frames"])]
+        rows.check_all_taken()
+        lines = meta["lines"]
+        if not (isinstance(lines, list) and all(isinstance(line, dict) for line in lines)):
+            raise ShardFileError("lines are not records")
+        return DetectedShard(detected, lines, str(meta["worker"]), float(meta["seconds"]))
+    except ShardFileError:
+        raise
+    except (OSError, EOFError, MemoryError, zipfile.BadZipFile, KeyError, IndexError, TypeError, ValueError,
+            AttributeError, InputError) as exc:   # ValueError: bad JSON or UTF-8, a pickled array, a bad header
+        raise ShardFileError(f"{type(exc).__name__}: {exc}") from None
+
+
+class _Rows:
+    """A shard file's arrays, handed out a frame's rows at a time, each checked for its dtype kind
+    and shape (named sizes, as in :data:`_OBJECT_ARRAYS`: T is the frame's member count, the
+    others taken from the first array of the frame that has them)."""
+
+    def __init__(self, arrays: dict[str, np.ndarray]):
+        self.arrays = arrays
+        self.taken = dict.fromkeys(arrays, 0)
+
+    def take(self, key: str, count: int, kind: str, shape: tuple, sizes: dict[str, int]) -> np.ndarray:
+        value = self.arrays[key]
+        start = self.taken[key]
+        self.taken[key] = start + count
+        if value.dtype.kind != kind or value.ndim != len(shape) or self.taken[key] > len(value):
+            raise ShardFileError(f"{key}: {value.dtype} of shape {value.shape}, short of its frames' rows")
+        value = value[start:start + count]
+        for axis, want in zip(value.shape, shape):
+            if (sizes.setdefault(want, axis) if isinstance(want, str) else want) != axis:
+                raise ShardFileError(f"{key}: rows of shape {value.shape}, expected {shape} with {sizes}")
+        return value
+
+    def check_all_taken(self) -> None:
+        left = [key for key, value in self.arrays.items() if self.taken[key] != len(value)]
+        if left:
+            raise ShardFileError(f"{', '.join(left)}: rows of no frame")
+
+
+def _read_frame(k: int, entry: dict, rows: _Rows) -> DetectedFrame:
+    size = None if entry["size"] is None else tuple(int(v) for v in entry["size"])
+    error = entry["error"]
+    frame = Frame(str(entry["source"]), int(entry["index"]), None, None if error is None else str(error), size)
+    if (entry["members"] is None) != (entry["objects"] is None) or (entry["objects"] is None) == (error is None):
+        raise ShardFileError(f"frame {k}: detections and error do not go together")
+    if error is not None:
+        return DetectedFrame(frame, None, None)
+    members = []
+    for member, name, count in entry["members"]:
+        sizes = {"N": int(count)}
+        members.append(MemberDetections(rows.take("member.boxes", sizes["N"], "f", ("N", 4), sizes),
+                                        rows.take("member.probs", sizes["N"], "f", ("N", "C"), sizes),
+                                        int(member), str(name)))
+    about = entry["objects"]
+    count = int(about["rows"])
+    sizes = {"M": count, "T": len(members)}
+    fields = {name: rows.take(f"objects.{name}", count, kind, shape, sizes) for name, kind, shape in _OBJECT_ARRAYS}
+    member_rows = fields["member_index"]   # each object's row in each member's detections, or -1
+    if not (about["members"] == len(members) and np.isin(fields["level"], (0, 1, 2)).all()
+            and (member_rows >= -1).all() and (member_rows < np.array([len(m) for m in members])).all()
+            and about["score"] in SCORES):
+        raise ShardFileError(f"frame {k}: members, levels, member rows or score out of range")
+    member_entropy = (rows.take("objects.member_entropy", count, "f", ("M",), sizes) if about["member_entropy"]
+                      else None)
+    score_values = {str(name): rows.take(f"objects.score.{name}", count, "f", ("M",), sizes)
+                    for name in about["score_values"]}
+    objects = EnsembleObjects(**fields, members=len(members), class_names=tuple(str(c) for c in about["class_names"]),
+                              member_entropy=member_entropy, score_values=score_values, score=about["score"])
+    return DetectedFrame(frame, members, objects)
+
+
+def check_shard(shard: DetectedShard, keys: Sequence[tuple[str, int]]) -> None:
+    """Refuse ``shard`` unless it holds the frames ``keys`` (source, index), in order, a line each."""
+    held = [(done.source, done.index) for done in shard.detected]
+    if held != list(keys) or [(line.get("source"), line.get("frame")) for line in shard.lines] != held:
+        raise ShardFileError("its frames or lines are not those of this shard")
 
 
 class ShardJournal:
@@ -234,31 +377,32 @@ class ShardJournal:
         write_text_atomic(stored_path, json.dumps(self.settings, indent=2) + "\n")
 
     def _files(self) -> list[Path]:
-        return sorted(self.folder.glob("shard-" + "[0-9]" * 6 + ".pkl"))
+        return sorted(self.folder.glob("shard-" + "[0-9]" * 6 + SHARD_SUFFIX))
 
     def _path(self, index: int) -> Path:
-        return self.folder / f"shard-{index:06d}.pkl"
+        return self.folder / f"shard-{index:06d}{SHARD_SUFFIX}"
 
-    def finished(self, shards: int) -> dict[int, DetectedShard]:
-        """The shards of ``0..shards-1`` the journal holds. A file that does not load (cut short
-        by a crash of the machine) is run again."""
+    def finished(self, shards: Sequence[DatasetFrames | ImageFiles]) -> dict[int, DetectedShard]:
+        """The shards of ``shards`` the journal holds, by index. A file that does not load as that
+        shard (damaged, crafted, of other frames) is reported on stderr and run again: the journal
+        only saves work, and a run from it gives what a run without it would."""
         out = {}
-        for index in range(shards):
+        for index, expected in enumerate(shards):
             path = self._path(index)
             if not path.exists():
                 continue
             try:
-                with open(path, "rb") as f:
-                    shard = _ShardUnpickler(f).load()
-            except (pickle.UnpicklingError, EOFError, AttributeError, ValueError, TypeError):
+                shard = read_shard(path)
+                check_shard(shard, expected.keys)
+            except ShardFileError as exc:
+                print(f"sotif: warning: {path}: not a finished shard of this run ({exc}); running it again",
+                      file=sys.stderr)
                 continue
-            if isinstance(shard, DetectedShard):
-                out[index] = shard
+            out[index] = shard
         return out
 
     def record(self, index: int, shard: DetectedShard) -> None:
-        with atomic_output(self._path(index)) as partial:
-            partial.write_bytes(pickle.dumps(shard, protocol=5))
+        write_shard(self._path(index), shard)
 
     def remove(self) -> None:
         shutil.rmtree(self.folder, ignore_errors=True)
@@ -287,28 +431,33 @@ def resumable_detections(path: str | Path | None, ensemble: Ensemble, frames: Se
     journal.remove()
 
 
-def detect_shard(ensemble: Ensemble, shard: tuple[Iterable[Frame], bool]) -> DetectedShard:
-    """:func:`detect_frames` over one shard (its frames, and whether lines record the ensemble's
-    time), on whichever worker runs it."""
-    frames, record_timing = shard
+def detect_shard(ensemble: Ensemble, shard: tuple[Iterable[Frame], bool, bool]) -> DetectedShard:
+    """:func:`detect_frames` over one shard (its frames, whether lines record the ensemble's time,
+    and whether the frames keep their pixels), on whichever worker runs it."""
+    frames, record_timing, keep_images = shard
     started = time.perf_counter()
     lines = _Lines()
-    detected = [replace(done, frame=replace(done.frame, image=None))
+    detected = [done if keep_images else replace(done, frame=replace(done.frame, image=None))
                 for done in detect_frames(ensemble, frames, writer=lines, record_timing=record_timing)]
     return DetectedShard(detected, lines.records, worker_name(), time.perf_counter() - started)
 
 
-def detect_shards(ensemble: Ensemble, shards: Sequence[Iterable[Frame] | Sized], executor: Executor, *,
+def detect_shards(ensemble: Ensemble, shards: Sequence[DatasetFrames | ImageFiles], executor: Executor, *,
                   writer: JsonlWriter | None = None, progress: bool = False, throughput: Throughput | None = None,
-                  record_timing: bool = False, journal: ShardJournal | None = None) -> Iterator[DetectedFrame]:
+                  record_timing: bool = False, journal: ShardJournal | None = None,
+                  keep_images: bool = False) -> Iterator[DetectedFrame]:
     """The frames of every shard through the ensemble on ``executor``'s workers, which get the
-    ensemble (its model bytes) once, given back (without their pixels) and their lines written in
-    shard order: a shard that finishes early waits for those before it, so ``detections.jsonl`` and
-    every result built from the frames are the in-process ones. Each worker runs as many members
-    at once as it has cores (``executor.cores_per_worker``). ``throughput`` gets each shard's
-    frames and seconds by worker. One progress bar counts frames over all shards. ``journal``
-    gets each shard as it comes back, and the shards it already holds are not run again."""
-    waiting = {} if journal is None else journal.finished(len(shards))
+    ensemble (its model bytes) once, given back and their lines written in shard order: a shard
+    that finishes early waits for those before it, so ``detections.jsonl`` and every result built
+    from the frames are the in-process ones. The frames come back without their pixels, which
+    would cost a transfer each, but for ``keep_images`` on the local backend (free there: the
+    caller that draws them need not read them again), and never from the journal. Each worker
+    runs as many members at once as it has cores (``executor.cores_per_worker``). ``throughput``
+    gets each shard's frames and seconds by worker. One progress bar counts frames over all
+    shards. ``journal`` gets each shard as it comes back, and the shards it already holds are not
+    run again."""
+    keep_images = keep_images and executor.backend == "local"
+    waiting = {} if journal is None else journal.finished(shards)
     todo = [index for index in range(len(shards)) if index not in waiting]
     next_shard = 0
 
@@ -326,8 +475,8 @@ def detect_shards(ensemble: Ensemble, shards: Sequence[Iterable[Frame] | Sized],
               desc=f"detect ({executor.backend})", unit="frame", disable=not progress) as bar, \
             ensemble.with_pool(executor.cores_per_worker) as shared:
         yield from in_order()
-        for item, outcome in executor.map(detect_shard, [(shards[index], record_timing) for index in todo],
-                                          shared=shared):
+        items = [(shards[index], record_timing, keep_images) for index in todo]
+        for item, outcome in executor.map(detect_shard, items, shared=shared):
             index = todo[item]
             if isinstance(outcome, TaskError):
                 raise RuntimeError(f"shard {index} of {len(shards)}: {outcome}\n{outcome.traceback}")
@@ -417,7 +566,7 @@ def run_detect(ensemble: Ensemble, source: str | Path, out: str | Path, *, rende
             stream = detect_shards(ensemble, [ImageFiles(frames.images[start:start + SHARD_FRAMES], start)
                                               for start in range(0, len(frames), SHARD_FRAMES)],
                                    executor, writer=writer, progress=bar, throughput=throughput,
-                                   record_timing=True, journal=journal)
+                                   record_timing=True, journal=journal, keep_images=render)
         for done in stream:
             if done.error is not None:
                 summary["errors"].append({"source": done.source, "frame": done.index, "error": done.error})
@@ -425,7 +574,7 @@ def run_detect(ensemble: Ensemble, source: str | Path, out: str | Path, *, rende
             summary["frames"] += 1
             summary["objects"] += len(done.objects)
             if render:
-                # Shards come back without their pixels: the driver reads the image again to draw it.
+                # A shard run elsewhere, or taken from the journal, comes back without its pixels.
                 image = done.frame.image if done.frame.image is not None else read_image(done.source)
                 picture = draw_objects(image, done.objects)
                 if video is not None:

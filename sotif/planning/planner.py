@@ -253,7 +253,12 @@ class Planner:
             clearance = half_wid + d_req[i]
             key = obj.track_id   # a class switch (case 2: cone to person) is the same object
             needed = self._widest_y(obj, ego_x, ego_u, half_len) + clearance + half_w   # the CG's Y to pass
-            start, end = self._pass_window(obj, ego_x, ego_u, half_len, lead, needed - (lane_left - half_w))
+            # How far the pass takes the CG left of where the body still fits in its lane, with the
+            # yaw allowance that ``room`` asks for: without it a pass that needs the body exactly on
+            # the line had its window start at the overlap, and a car that freed the lane 0.03 s
+            # before that let PUADM set off, then stop too late (0.46 m of d_req 0.5 m, issue #11).
+            over = needed + HEADING_ALLOWANCE_M - (lane_left - half_w)
+            start, end = self._pass_window(obj, ego_x, ego_u, speed, half_len, lead, over)
             free = not any(occupies_between(dx, vx, ego_vx, max(start - OCCUPANCY_PAD_S, 0.0), end + OCCUPANCY_PAD_S)
                            for dx, vx in traffic)
             room = (road.left_edge if free else lane_left) - (needed + half_w + HEADING_ALLOWANCE_M)
@@ -299,32 +304,44 @@ class Planner:
         return _Held(constraints, corridor, reference, bool(stops), largest, [(o, d_req[i]) for i, o in evaded],
                      emergency, cannot_pass)
 
-    def _pass_window(self, obj: PlanningObject, ego_x: float, ego_u: float, half_len: float,
+    def _pass_window(self, obj: PlanningObject, ego_x: float, ego_u: float, target_speed: float, half_len: float,
                      lead: float, over: float) -> tuple[float, float]:
         """When a pass of ``obj`` that needs the CG ``over`` m left of where the body still fits in
-        its lane would have the ego out of the lane, s from now (at its current speed): from where
-        the rows' funnel asks for that (weight g = 1/(1 + over), a share 1 - g of the lead ahead
-        of the overlap) to the end of the overlap plus the lead's time to get back, within the
-        occupancy horizon; an ego not closing in on it by 1 m/s takes the whole horizon."""
+        its lane would have the ego out of the lane, s from now: from where the rows' funnel asks
+        for that (weight g = 1/(1 + over), a share 1 - g of the lead ahead of the overlap) to the end
+        of the overlap plus the lead's time to get back, within the occupancy horizon; an ego not
+        closing in on it by 1 m/s takes the whole horizon. The way out is timed at the faster of
+        the current and the target speed, the way back at the current one: a pass speeds back up
+        to the target, and timed at the speed of a stop being released the window began 0.4 s late
+        and the car it had waited for was still beside the worker when it got there."""
         config = self.problem.config
         horizon_s = config.occupancy_horizon_s
-        closing = ego_u - obj.speed * math.cos(obj.motion_heading)
+        along = obj.speed * math.cos(obj.motion_heading)
+        closing = ego_u - along
         if closing <= 1.0:
             return 0.0, horizon_s
         reach = self.problem.model.params.length / 2 + half_len
-        enter = max(obj.x - ego_x - reach - lead * max(over, 0.0) / (1 + max(over, 0.0)), 0.0) / closing
+        enter = max(obj.x - ego_x - reach - lead * max(over, 0.0) / (1 + max(over, 0.0)), 0.0) \
+            / (max(ego_u, target_speed) - along)
         leave = (obj.x - ego_x + reach) / closing + config.clearance_lead_s
         return min(enter, horizon_s), min(leave, horizon_s)
 
     def _can_swerve(self, x0: np.ndarray, obj: PlanningObject, half_len: float, clearance: float) -> bool:
-        """Whether the ego, standing or slow behind ``obj``, has the way along the road to move over
-        to its pass offset before it draws level: an S of two arcs at full lock (radius wheelbase /
-        δ_max) needs 2·√(R·Δy − Δy²/4) for a shift Δy. Released closer, the rows would be met only
-        in part: it crept past a worker with 0.86 m of 1.5 m."""
+        """Whether the ego, held behind ``obj``, has the way along the road to move over to its pass
+        offset before it draws level. Two bounds, both needed: at full lock (radius wheelbase /
+        δ_max) an S of two arcs takes 2·√(R·Δy − Δy²/4) for a shift Δy; and at speed u the steering
+        rate ρ limits the curvature's growth to ρ/(L·u) per metre, so an S of four clothoids takes
+        4·(Δy·L·u / 2ρ)^(1/3). Released closer, the rows would be met only in part: standing 1.5 m
+        behind a worker it crept past with 0.86 m of 1.5 m, and released at 10.7 m/s 4.6 m behind
+        one it passed with 0.46 m of 0.5 m (the geometric bound alone ignored the speed)."""
         params, config = self.problem.model.params, self.problem.config
-        radius = (params.lf + params.lr) / config.steer_max
+        wheelbase = params.lf + params.lr
+        radius = wheelbase / config.steer_max
         shift = min(max(obj.y + clearance + params.width / 2 - float(x0[IY]), 0.0), radius)
-        travel = 2 * math.sqrt(radius * shift - shift ** 2 / 4)
+        rate = config.steer_rate / self.problem.model.dt
+        speed = max(float(x0[IU]), 0.0)
+        travel = max(2 * math.sqrt(radius * shift - shift ** 2 / 4),
+                     4 * (shift * wheelbase * speed / (2 * rate)) ** (1 / 3))
         return obj.x - half_len - float(x0[IX]) - params.length / 2 >= travel
 
     def _stopping_distance(self, u: float, decel: float, rate: float) -> float:

@@ -49,6 +49,7 @@ from sotif.errors import InputError
 from sotif.perception.ensemble import Ensemble
 from sotif.planning.field import FieldConfig, field_size, object_field_exponent
 from sotif.planning.objects import PlanningObject
+from sotif.planning.occupancy import OCCUPIED_DISTANCE_M
 from sotif.planning.planner import STATUS_FALLBACK, Planner, PlanResult
 from sotif.planning.vehicle import IPHI, IU, IX, IY, VehiclePlant
 from sotif.quantify.scores import risk_score
@@ -231,9 +232,13 @@ class OnlineLoop:
         # The track's level is what PUADM sizes its fields from, so it must use the ensemble's
         # (possibly calibrated) thresholds on its selected score's scale, never Table II's by default.
         self.tracker = Tracker(replace(config.tracker, thresholds=ensemble.config.thresholds))
-        self.ranger = Ranger(camera, config.ranging)
+        # Traffic beyond the lane's left line is held out of view for the planner's occupancy. An
+        # object right of it matters only until the rear passes it, where a held prediction's
+        # growing 3σ extent read as a clearance shortfall (docs/fidelity.md).
+        self.ranger = Ranger(camera, config.ranging, traffic_left_of=planner.road.lane_line(planner.lane + 1))
         self.supervisor = Supervisor(nominal_speed, config.risk)
-        self.manoeuvre = MinimalRiskManoeuvre(planner.road, planner.problem, config.manoeuvre)
+        self.manoeuvre = MinimalRiskManoeuvre(planner.road, planner.problem, config.manoeuvre,
+                                              config.risk.velocity_sigmas)
         self.budgets = config.budgets
         self.faults = faults or FaultInjector()
         self.log = log
@@ -268,7 +273,10 @@ class OnlineLoop:
         road = self.planner.road
         for r in ranged:
             rel = float(to_ego(r.x, r.y, *ego_pose(state))[0])
-            if rel < -self._rear - 1.0 or rel > self.config.relevant_ahead_m:
+            # Traffic beyond the lane's left line stays while it may occupy the adjacent lane (a track
+            # coasted out of the camera's view); anything else matters no further than the rear.
+            behind = OCCUPIED_DISTANCE_M if r.y >= self.ranger.traffic_left_of else self._rear + 1.0
+            if rel < -behind or rel > self.config.relevant_ahead_m:
                 continue  # behind the vehicle, or too far to matter within the horizon
             margin = self.config.relevant_margin_m
             if not road.right_edge - margin <= r.y <= road.left_edge + margin:
@@ -282,10 +290,9 @@ class OnlineLoop:
                                       course=course))
         return out
 
-    def _risk(self, state: np.ndarray, ranged: Sequence[RangedTrack], objects: Sequence[PlanningObject],
+    def _risk(self, state: np.ndarray, ranged: Sequence[RangedTrack], predicted: Sequence[PredictedObject],
               plan: PlanResult | None) -> tuple[RiskTerms, PlanClearance]:
-        covariance = {r.track.id: r.covariance for r in ranged}
-        predicted = [PredictedObject(o, covariance.get(o.track_id)) for o in objects]
+        objects = [p.object for p in predicted]
         params = self.plant.params
         clearance = plan_clearance_risk(self._plan_ahead(state, plan), self.dt, predicted, params.length / 2,
                                         params.width / 2, self.supervisor.config)
@@ -337,14 +344,17 @@ class OnlineLoop:
         t0 = time.perf_counter()
         stalls["tracking"] = self.faults.stall("tracking", step)
         # Snapshots: the tracker mutates its tracks, the step record must keep this step's values.
-        tracks = [copy.copy(tr) for tr in self.tracker.update(objects, t) if tr.confirmed]
-        ranged = self.ranger.update([tr for tr in tracks if tr.misses == 0], t, float(state[IX]),
-                                    float(state[IY]), float(state[IPHI]),
+        pose = float(state[IX]), float(state[IY]), float(state[IPHI])
+        tracks = [copy.copy(tr) for tr in self.tracker.update(objects, t, self.ranger.out_of_view(t, *pose))
+                  if tr.confirmed]
+        ranged = self.ranger.update([tr for tr in tracks if tr.misses == 0], t, *pose,
                                     coasting=[tr for tr in tracks if tr.misses > 0])
         planning_objects = self._planning_objects(ranged, state)
+        covariance = {r.track.id: r.covariance for r in ranged}
+        predicted = [PredictedObject(o, covariance.get(o.track_id)) for o in planning_objects]
         timings["tracking"] = (time.perf_counter() - t0) * 1e3
 
-        terms, clearance = self._risk(state, ranged, planning_objects, previous_plan)
+        terms, clearance = self._risk(state, ranged, predicted, previous_plan)
         interface, self._interface_faults = self._interface_faults, []
         urgent = [f.message for f in interface if f.detail in LOSS_OF_CONTROL]
         transition = self.supervisor.step(t, terms, [f.message for f in faults + interface], urgent,
@@ -356,7 +366,7 @@ class OnlineLoop:
         if self.supervisor.state in MANOEUVRING:
             if transition is not None and transition.target == MINIMAL_RISK:
                 self.manoeuvre.start(previous_plan.command if previous_plan is not None else (0.0, 0.0))
-            plan = self.manoeuvre.step(state, planning_objects)
+            plan = self.manoeuvre.step(state, predicted)
         else:
             planned = [replace(o, level=self.supervisor.planned_level(o.level)) for o in planning_objects]
             plan = self.planner.step(state, planned, target_speed)

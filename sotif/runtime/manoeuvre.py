@@ -1,27 +1,28 @@
-"""The minimal-risk manoeuvre: a controlled stop inside the ego lane, then standstill with the brake held.
+"""The minimal-risk manoeuvre: a controlled stop inside a lane, then standstill with the brake held.
 
 What the supervisor hands the vehicle to once it can no longer vouch for the chain (Section III's
 minimal-risk state; ISO 21448's minimal-risk condition is its end). It is a plain control law, not
 the MPC, so it does not lean on the part of the chain that may have failed:
 
-- Where to stop laterally: the lateral position at the manoeuvre's start pulled inside the ego lane,
-  the body ``lane_margin_m`` inside both of its lines (never straddling one), held from then on (a
-  target that followed the vehicle let a manoeuvre begun while heading for a line drift over it:
-  the law then only damped the heading), or the shoulder's centre where
-  the road has a shoulder the body fits on with that margin. With an object in the way (ahead, and
-  closer to the body's side than ``collision_margin_m``: the manoeuvre avoids collisions, the
-  planner keeps d_req), the position inside that band farthest from it, so that a stop the brakes
-  cannot make in time still passes it as wide as the lane allows. A steering law with gains scheduled
-  on speed (``δ = −k_y(u)·(Y − Y_stop) − k_φ(u)·φ``, a second-order response of ``lateral_rate``
-  rad/s at damping ``lateral_damping`` whatever the speed) brings it there, at the MPC's steering
-  bounds and rates. While the body is not yet inside, the vehicle keeps rolling at
-  ``min_steering_speed`` so that it can still steer, unless an object ahead calls for the stop.
+- Every object it has seen is judged where it will be: at constant velocity from when it was last
+  seen, as the planner predicts it, with the risk's gate on noise-made motion
+  (:meth:`~sotif.runtime.risk.PredictedObject.position`), remembered until it falls behind the
+  rear (a worker close beside the vehicle leaves the camera's view before it is passed).
+- Where to stop laterally: a position across the ego lane's band, the body ``lane_margin_m`` inside
+  both of its lines (never straddling one), or the shoulder's centre where the road has a shoulder
+  the body fits on with that margin; or across the band of a lane the body already reaches into
+  when the manoeuvre starts (a lane change the planner began, finished rather than undone). A
+  steering law with gains scheduled on speed (``δ = −k_y(u)·(Y − Y_stop) − k_φ(u)·φ``, a
+  second-order response of ``lateral_rate`` rad/s at damping ``lateral_damping`` whatever the
+  speed) brings it there, at the MPC's steering bounds and rates.
 - How hard to brake: ``comfortable_decel`` unless a collision would otherwise follow, i.e. unless
-  that would not stop the body ``stop_gap_m`` before an object in the way (where the vehicle is,
-  or where it steers to); then the deceleration that stops there, up to what the actuator gives
-  (``-force_min / mass``). The force moves at the MPC's force rate. Objects in the way are
-  remembered, at their last position, until the vehicle is past them: a worker close beside the
-  vehicle leaves the camera's view before it has stopped.
+  that stop would not keep the body ``collision_margin_m`` beside and ``stop_gap_m`` behind every
+  predicted object; then the weakest service-brake step (up to ``-force_min / mass``) that does,
+  and the planner's emergency brake (``-emergency_force_min / mass``, at its own rate) exactly
+  where none does. Each brake's stop and the steering response are simulated over the stop itself
+  for every candidate position; :meth:`MinimalRiskManoeuvre._choose` gives the order of the
+  choice. While the body is not yet inside the lines, the vehicle keeps rolling at
+  ``min_steering_speed`` so that it can still steer, where no object ahead lies beside the way.
 - At standstill the vehicle is held: the wheels straight and the brake's reaction at once, the
   force that keeps the speed at zero over the next step and no more. A held brake is reactive: on
   the model's level road, with no creep torque, that force is (nearly) zero, while a fixed
@@ -38,13 +39,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from sotif.errors import InputError
+from sotif.planning.clearance import body_half_size
 from sotif.planning.field import Road
 from sotif.planning.mpc import MPCProblem
-from sotif.planning.objects import PlanningObject
 from sotif.planning.planner import PlanResult
 from sotif.planning.vehicle import IPHI, IR, IU, IV, IX, IY, NX
+from sotif.runtime.risk import PredictedObject, RiskConfig
 
 STATUS_MANOEUVRE = "minimal_risk"   # a plan the manoeuvre made (``Plan.status``)
+BRAKE_STEPS = 8            # service-brake decelerations judged, comfortable to the bound, evenly
+LATERAL_CANDIDATES = 9     # stop positions judged across each band
+JUDGE_STRIDE = 3           # steps between the samples a stop is judged at
 
 
 @dataclass(frozen=True)
@@ -52,6 +57,7 @@ class ManoeuvreConfig:
     comfortable_decel: float = 3.0      # m/s², a firm but ordinary stop
     stop_gap_m: float = 2.0             # body to an object in the way, at standstill
     collision_margin_m: float = 0.3     # an object closer to the body's side than this is in the way
+    clear_side_m: float = 1.0           # a stop position farther than this beside an object's path is no better
     lane_margin_m: float = 0.15         # body inside the lane lines by at least this
     lateral_rate: float = 1.2           # rad/s, of the lateral response
     lateral_damping: float = 0.9
@@ -61,7 +67,7 @@ class ManoeuvreConfig:
         for name in ("comfortable_decel", "lateral_rate", "lateral_damping", "min_steering_speed"):
             if not getattr(self, name) > 0:
                 raise InputError(f"manoeuvre parameter {name} must be > 0, got {getattr(self, name)}")
-        for name in ("stop_gap_m", "lane_margin_m", "collision_margin_m"):
+        for name in ("stop_gap_m", "lane_margin_m", "collision_margin_m", "clear_side_m"):
             if not getattr(self, name) >= 0:
                 raise InputError(f"manoeuvre parameter {name} must be >= 0, got {getattr(self, name)}")
 
@@ -69,28 +75,49 @@ class ManoeuvreConfig:
 class MinimalRiskManoeuvre:
     """The manoeuvre's control law; :meth:`start` with the command in force, then :meth:`step` each Δt."""
 
-    def __init__(self, road: Road, problem: MPCProblem, config: ManoeuvreConfig = ManoeuvreConfig()):
+    def __init__(self, road: Road, problem: MPCProblem, config: ManoeuvreConfig = ManoeuvreConfig(),
+                 velocity_sigmas: float = RiskConfig().velocity_sigmas):
         self.road = road
         self.problem = problem
         self.config = config
+        self.velocity_sigmas = velocity_sigmas   # the risk's gate on noise-made motion (PredictedObject.speed)
         params = problem.model.params
         self.half_length, self.half_width = params.length / 2, params.width / 2
         self.wheelbase = params.lf + params.lr
-        self.max_decel = -problem.config.force_min / params.mass
+        self.mass, self.dt = params.mass, problem.model.dt
+        self.service_decel, self.emergency_decel = problem.brake_decel(False), problem.brake_decel(True)
+        if config.comfortable_decel > self.service_decel:
+            raise InputError(f"manoeuvre parameter comfortable_decel ({config.comfortable_decel} m/s²) exceeds the "
+                             f"service brake's {self.service_decel:.2f} m/s²")
+        # The brakes the manoeuvre chooses from, weakest first: comfortable, service-brake steps up
+        # to its bound, then the emergency brake (the planner's, at its own rate).
+        self.decels = np.append(np.linspace(config.comfortable_decel, self.service_decel, BRAKE_STEPS),
+                                self.emergency_decel)
         self._u_prev = np.zeros(2)
-        self._seen: dict[int | None, PlanningObject] = {}
+        self._seen: dict[int | None, tuple[PredictedObject, int]] = {}
+        self._step = 0
+        self._lanes: list[tuple[float, float]] | None = None   # the bands it may stop in, once chosen
         self._y_target: float | None = None   # the lateral stop position, once chosen
+        self._emergency = False
 
     def start(self, command) -> None:
         self._u_prev = np.asarray(command, dtype=float).copy()
         self._seen = {}
+        self._step = 0
+        self._lanes = None
         self._y_target = None
+        self._emergency = False
+
+    def _band(self, lane: int) -> tuple[float, float]:
+        inner = self.half_width + self.config.lane_margin_m
+        return self.road.lane_line(lane) + inner, self.road.lane_line(lane + 1) - inner
 
     def stop_band(self) -> tuple[float, float]:
-        """(lowest, highest) Y of the CG that keeps the body inside the ego lane, margins included."""
+        """(lowest, highest) Y of the CG that keeps the body inside the ego lane, margins included
+        (the shoulder's centre where the road has a shoulder the body fits on)."""
         c, road = self.config, self.road
         inner = self.half_width + c.lane_margin_m
-        low, high = road.lane_line(0) + inner, road.lane_line(1) - inner
+        low, high = self._band(0)
         if road.shoulder >= 2 * inner:
             centre = road.right_edge + road.shoulder / 2
             return centre, centre
@@ -99,53 +126,192 @@ class MinimalRiskManoeuvre:
                              f"with {c.lane_margin_m} m margins")
         return low, high
 
-    def inside(self, state) -> bool:
-        """Whether every corner of the body lies within the stop band's lines (the lane or the shoulder)."""
-        low, high = self.stop_band()
-        slack = self.config.lane_margin_m
+    def _corner_ys(self, state) -> list[float]:
+        """Y of the body's four corners at ``state``."""
         c, s = math.cos(state[IPHI]), math.sin(state[IPHI])
-        ys = [state[IY] + a * s + b * c for a in (-self.half_length, self.half_length)
-              for b in (-self.half_width, self.half_width)]
-        return min(ys) >= low - self.half_width - slack - 1e-9 and max(ys) <= high + self.half_width + slack + 1e-9
+        return [state[IY] + a * s + b * c for a in (-self.half_length, self.half_length)
+                for b in (-self.half_width, self.half_width)]
 
-    def _in_the_way(self, state, objects: Sequence[PlanningObject], y: float) -> list[PlanningObject]:
-        """Objects ahead of the body's rear that the body would touch at ``y`` (within the collision margin)."""
-        return [o for o in objects if o.x - state[IX] > -self.half_length
-                and abs(o.y - y) - self.half_width < self.config.collision_margin_m]
+    def _bands(self, state) -> list[tuple[float, float]]:
+        """Where the body may come to rest: the ego lane's band (or the shoulder's centre), and the
+        band of every other lane the body already reaches into when the manoeuvre starts (a lane
+        change the planner began: the manoeuvre never starts one)."""
+        bands = [self.stop_band()]
+        ys = self._corner_ys(state)
+        for lane in range(1, self.road.lanes):
+            if max(ys) > self.road.lane_line(lane) and min(ys) < self.road.lane_line(lane + 1):
+                bands.append(self._band(lane))
+        return bands
 
-    def _stop_position(self, state, objects: Sequence[PlanningObject], low: float, high: float) -> float:
-        y = float(np.clip(state[IY] if self._y_target is None else self._y_target, low, high))
-        if not self._in_the_way(state, objects, y) or low == high:
-            return y
-        band = np.linspace(low, high, 15)
-        room = [min(abs(o.y - b) for o in self._in_the_way(state, objects, float(b))) if
-                self._in_the_way(state, objects, float(b)) else np.inf for b in band]
-        return float(band[int(np.argmax(room))])
+    def inside(self, state) -> bool:
+        """Whether every corner of the body lies within one lane's lines (or the shoulder's)."""
+        ys = self._corner_ys(state)
+        slack = self.config.lane_margin_m + self.half_width + 1e-9
+        bands = [self.stop_band()] + [self._band(lane) for lane in range(1, self.road.lanes)]
+        return any(min(ys) >= low - slack and max(ys) <= high + slack for low, high in bands)
 
-    def _decel(self, state, objects: Sequence[PlanningObject], y_stop: float) -> float:
-        """The deceleration to apply: comfortable, or what stops before the nearest object in the way
-        where the vehicle is or where it steers to (it may not get there before the object)."""
+    def _profiles(self, state) -> tuple[np.ndarray, np.ndarray]:
+        """Each brake's stop from now (rows: :attr:`decels`): the X travelled and the speed at each
+        step, the force built up from the command in force at that brake's rate."""
+        mpc = self.problem.config
         speed = float(state[IU])
-        needed = 0.0
-        here = self._in_the_way(state, objects, float(state[IY]))
-        there = self._in_the_way(state, objects, y_stop)
-        for obj in {id(o): o for o in here + there}.values():
-            gap = obj.x - state[IX] - self.half_length - self.config.stop_gap_m
-            needed = max(needed, self.max_decel if gap <= 0 else speed * speed / (2 * gap))
-        return min(max(needed, self.config.comfortable_decel), self.max_decel)
+        steps = math.ceil(speed / self.decels[0] / self.dt
+                          + abs(self.mass * self.decels[0] + self._u_prev[0]) / mpc.force_rate) + 2
+        target = -self.mass * self.decels
+        rate = np.where(self.decels > self.service_decel, mpc.emergency_force_rate, mpc.force_rate)
+        # Each step the force moves towards the brake's by at most its rate, then the speed by it
+        # (never below 0: a braking vehicle stops) and the position by the speed before.
+        k = np.arange(1, steps)
+        ramp = rate[:, None] * k
+        force = self._u_prev[0] + np.clip((target - self._u_prev[0])[:, None], -ramp, ramp)
+        us = np.empty((len(self.decels), steps))
+        us[:, 0] = speed
+        us[:, 1:] = np.maximum(speed + np.cumsum(force / self.mass * self.dt, axis=1), 0.0)
+        xs = np.zeros_like(us)
+        xs[:, 1:] = np.cumsum(us[:, :-1] * self.dt, axis=1)
+        return xs, us
 
-    def step(self, state, objects: Sequence[PlanningObject] = ()) -> PlanResult:
+    def _steer(self, y, phi, speed, y_stop):
+        """The steering law (arrays broadcast): gains scheduled on speed for a second-order lateral
+        response of ``lateral_rate`` rad/s at damping ``lateral_damping`` whatever the speed, at the
+        MPC's steering bound."""
+        c, mpc = self.config, self.problem.config
+        u = np.maximum(speed, c.min_steering_speed)
+        w = c.lateral_rate
+        k_y, k_phi = self.wheelbase * w * w / (u * u), 2 * c.lateral_damping * w * self.wheelbase / u
+        return np.clip(-k_y * (y - y_stop) - k_phi * phi, -mpc.steer_max, mpc.steer_max)
+
+    def _paths(self, state, ys: np.ndarray, us: np.ndarray, strides: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Y of the CG and the body's half extent across the road at each sample (positions × brakes
+        × samples) as the steering law steers towards each position ``ys`` along each brake's speed
+        profile ``us`` (sampled ``strides`` steps apart): a kinematic single-track model with the
+        steering at its rate limit."""
+        mpc = self.problem.config
+        shape = (len(ys), us.shape[0])
+        y = np.full(shape, float(state[IY]))
+        phi = np.full(shape, float(state[IPHI]))
+        delta = np.full(shape, float(self._u_prev[1]))
+        Y, extent = np.empty(shape + (us.shape[1],)), np.empty(shape + (us.shape[1],))
+        for k in range(us.shape[1]):
+            Y[:, :, k] = y
+            extent[:, :, k] = self.half_length * np.abs(np.sin(phi)) + self.half_width * np.abs(np.cos(phi))
+            if k == len(strides):
+                break
+            u, n = us[None, :, k], strides[k]
+            delta = delta + np.clip(self._steer(y, phi, u, ys[:, None]) - delta, -n * mpc.steer_rate,
+                                    n * mpc.steer_rate)
+            y = y + u * np.sin(phi) * n * self.dt
+            phi = phi + u * np.tan(delta) / self.wheelbase * n * self.dt
+        return Y, extent
+
+    def _choose(self, state, objects: Sequence[tuple[PredictedObject, float]]) -> tuple[float, int, bool]:
+        """The lateral stop position, the brake (index into :attr:`decels`) of the manoeuvre, and
+        whether it may roll on to get inside the lines.
+
+        Every candidate position (across each band) is judged with every brake: the body follows
+        the brake's stop along the road and the steering law across it (:meth:`_paths`, the
+        steering at its rate limit and the body's heading included), against every object at its
+        predicted position (:meth:`PredictedObject.position`, from when it was last seen) at the
+        same time, while the vehicle still moves. A pair is clear when its stop keeps the body
+        ``collision_margin_m`` beside every object and ``stop_gap_m`` behind it. The choice among
+        (position, brake) pairs, in order: one clear of everything (else the
+        emergency brake at the position it passes widest); the body crossing a line of its lane it
+        starts inside of the least (0.05 m steps); a body at rest inside both lines; the weakest
+        brake; the ego lane (or shoulder) over a lane the body was already entering at the start,
+        then the lane already chosen; farther from
+        the objects' predicted paths; the nearest to the position held so far (to the vehicle's, at
+        the start), so that the target moves only for a reason."""
+        c = self.config
+        xs, us = self._profiles(state)
+        # Judged every JUDGE_STRIDE steps (0.1 s: the vehicle moves at most 1.5 m between two
+        # samples, less than the body's length, so nothing slips through; the per-step cost stays
+        # a few milliseconds), the last step kept.
+        keep = np.unique(np.append(np.arange(0, xs.shape[1], JUDGE_STRIDE), xs.shape[1] - 1))
+        xs, us = xs[:, keep], us[:, keep]
+        t = keep * self.dt
+        moving = us > 1e-3
+        candidates = [(float(y), rank, low, high) for rank, (low, high) in enumerate(self._lanes)
+                      for y in (np.linspace(low, high, LATERAL_CANDIDATES) if high > low else [low])]
+        ys, lows, highs = (np.array([cand[i] for cand in candidates]) for i in (0, 2, 3))
+        y0 = float(state[IY])
+        lateral, extent = self._paths(state, ys, us, np.diff(keep))             # (positions, brakes, steps)
+        ego_x = float(state[IX]) + xs
+        clear = np.ones((len(ys), len(self.decels)), dtype=bool)
+        side = np.full((len(ys), len(self.decels)), np.inf)   # the least body-to-body gap across
+        # Rolling on at ``min_steering_speed`` to get inside the lines is the one motion the stops
+        # do not cover: a position allows it only with no object ahead within its reach beside
+        # the way there (beside the vehicle's position or the target, or between the two).
+        reach = self.half_length + c.stop_gap_m + c.min_steering_speed * t[-1]
+        free = np.ones(len(ys), dtype=bool)
+        for item, age in objects:
+            half_len, half_wid = body_half_size(item.object.class_name, item.object.level)
+            ox, oy = item.position(age + t, self.velocity_sigmas)
+            along = ox[None, :] - ego_x                                    # (brakes, steps)
+            # From the object's body reaching the front's stop gap to it falling behind the rear.
+            window = moving & (along > -(self.half_length + half_len)) & \
+                (along < self.half_length + half_len + c.stop_gap_m)
+            across = np.abs(oy[None, None, :] - lateral) - extent - half_wid   # (positions, brakes, steps)
+            clear &= ~(window[None] & (across < c.collision_margin_m)).any(axis=2)
+            side = np.minimum(side, np.where(window[None], across, np.inf).min(axis=2))
+            ahead = oy[(ox - state[IX] > -(self.half_length + half_len)) & (ox - state[IX] < reach + half_len)]
+            near = c.collision_margin_m + self.half_width + half_wid
+            free &= ~((np.abs(ahead - y0) < near)[None, :] | (np.abs(ahead[None, :] - ys[:, None]) < near)
+                      | ((ahead - y0)[None, :] * (ahead[None, :] - ys[:, None]) < 0)).any(axis=1)
+        # Every (position, brake) pair: the body's sides against the lines of the position's lane.
+        # A line it starts inside of it should not cross: how far it would (in 0.05 m steps) ranks
+        # right after a collision, so that where a crossing can no longer be avoided (a manoeuvre
+        # begun heading for the line) the brake that keeps it smallest is taken. At rest the body
+        # should be inside both lines (a body still outside may swing on first as its heading
+        # carries it, and may roll on to get inside where that is free).
+        right_line = (lows - self.half_width - c.lane_margin_m)[:, None, None]
+        left_line = (highs + self.half_width + c.lane_margin_m)[:, None, None]
+        top, bottom = lateral + extent, lateral - extent
+        over = np.maximum(np.where(top[..., :1] <= left_line, top - left_line, 0.0).max(axis=2),
+                          np.where(bottom[..., :1] >= right_line, right_line - bottom, 0.0).max(axis=2)).clip(0.0)
+        rests = ((top[..., -1] <= left_line[..., 0]) & (bottom[..., -1] >= right_line[..., 0])) | \
+            (free[:, None] & (np.arange(len(self.decels)) == 0)[None, :])
+        # Away from the objects' predicted paths: the side gap the comfortable stop would pass them
+        # at, in 0.1 m steps up to ``clear_side_m`` (wider is no better; the steps keep noise in the
+        # tracks from moving the target every step).
+        away = np.floor(np.minimum(side[:, :1], c.clear_side_m) * 10 + 1e-9)
+        held = y0 if self._y_target is None else self._y_target
+        shape = clear.shape
+        brakes = np.broadcast_to(np.arange(shape[1])[None, :], shape)
+        # The ego lane (or shoulder) first when the manoeuvre starts; then the band already chosen:
+        # a stop once placed in a lane is not moved across a line again once the way is clear.
+        lane = np.array([cand[1] for cand in candidates])
+        if self._y_target is not None:
+            lane = np.where((lows <= self._y_target + 1e-9) & (self._y_target <= highs + 1e-9), 0, 1)
+        rank = np.broadcast_to(lane[:, None], shape)
+        # With no pair clear of every object, a collision: the emergency brake where it passes widest.
+        hit = ~clear & ~((~clear.any()) & (brakes == shape[1] - 1))
+        widest = np.where(clear.any(), 0.0, -side)
+        order = np.lexsort([np.broadcast_to(np.abs(ys - held)[:, None], shape).ravel(),
+                            np.broadcast_to(-away, shape).ravel(), rank.ravel(), brakes.ravel(),
+                            ~rests.ravel(), np.ceil(over / 0.05 - 1e-9).ravel(), widest.ravel(), hit.ravel()])
+        i, b = np.unravel_index(order[0], shape)
+        return float(ys[i]), int(b), bool(free[i])
+
+    def step(self, state, objects: Sequence[PredictedObject] = ()) -> PlanResult:
         c, mpc = self.config, self.problem.config
         params = self.problem.model.params
         state = np.asarray(state, dtype=float)
         speed = float(state[IU])
-        self._seen.update({o.track_id: o for o in objects})
-        self._seen = {k: o for k, o in self._seen.items() if o.x - state[IX] > -self.half_length}
-        remembered = list(self._seen.values())
-        low, high = self.stop_band()
-        y_stop = self._y_target = self._stop_position(state, remembered, low, high)
+        if self._lanes is None:
+            self._lanes = self._bands(state)
+        self._step += 1
+        self._seen.update({o.object.track_id: (o, self._step) for o in objects})
+        # Remembered until passed, moving on as predicted: a worker close beside the vehicle leaves
+        # the camera's view before it is passed.
+        self._seen = {key: (o, k) for key, (o, k) in self._seen.items()
+                      if o.position((self._step - k) * self.dt, self.velocity_sigmas)[0] - state[IX]
+                      > -self.half_length}
+        remembered = [(o, (self._step - k) * self.dt) for o, k in self._seen.values()]
+        y_stop, brake, may_roll = self._choose(state, remembered)
+        self._y_target = y_stop
+        decel = float(self.decels[brake])
+        self._emergency = self._emergency or decel > self.service_decel
         inside = self.inside(state)
-        decel = self._decel(state, remembered, y_stop)
         if speed <= 1e-3:
             # The brake's reaction: exactly what keeps the speed at 0 over the next step (eq 14's
             # u̇ = v·r + F/m), never a push; applied at once, a held brake has nothing to ramp.
@@ -154,16 +320,15 @@ class MinimalRiskManoeuvre:
             self._u_prev[0] = target[0]
         else:
             force = -params.mass * decel
-            if not inside and decel <= c.comfortable_decel and speed <= c.min_steering_speed:
+            if not inside and may_roll and brake == 0 and speed <= c.min_steering_speed:
                 force = 0.0   # keep rolling until the body is back inside the lines
-            u = max(speed, c.min_steering_speed)
-            w, zeta = c.lateral_rate, c.lateral_damping
-            k_y, k_phi = self.wheelbase * w * w / (u * u), 2 * zeta * w * self.wheelbase / u
-            steer = -k_y * (state[IY] - y_stop) - k_phi * state[IPHI]
-            target = np.array([force, float(np.clip(steer, -mpc.steer_max, mpc.steer_max))])
-        rate = np.array([mpc.force_rate, mpc.steer_rate])
+            target = np.array([force, float(self._steer(state[IY], state[IPHI], speed, y_stop))])
+        # The emergency brake builds up at its own rate; once used, its force is eased off at the
+        # service rate (as the planner's bounds do), not dropped to the service brake's in a step.
+        rate = np.array([mpc.emergency_force_rate if decel > self.service_decel else mpc.force_rate, mpc.steer_rate])
         command = self._u_prev + np.clip(target - self._u_prev, -rate, rate)
-        command[0] = float(np.clip(command[0], mpc.force_min, mpc.force_max))
+        command[0] = float(np.clip(command[0], mpc.emergency_force_min if self._emergency else mpc.force_min,
+                                   mpc.force_max))
         self._u_prev = command
         return self._result(state, command)
 

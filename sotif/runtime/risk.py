@@ -56,6 +56,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sotif.planning.clearance import ClearanceConfig, required_clearance
+from sotif.planning.field import predicted_position
 from sotif.planning.objects import PlanningObject
 from sotif.planning.vehicle import IPHI, IU, IX, IY
 
@@ -159,6 +160,22 @@ class PredictedObject:
     object: PlanningObject
     covariance: np.ndarray | None = None
 
+    def speed(self, velocity_sigmas: float) -> float:
+        """The speed it is predicted to move at: the planner's (its filtered mean), unless that is
+        below ``velocity_sigmas`` σ of the filter's velocity along it: range noise makes a young or
+        distant track "move" at metres per second, which is no evidence of motion."""
+        obj = self.object
+        if self.covariance is None:
+            return obj.speed
+        direction = np.array([math.cos(obj.motion_heading), math.sin(obj.motion_heading)])
+        sigma_v = math.sqrt(max(float(direction @ np.asarray(self.covariance)[2:, 2:] @ direction), 0.0))
+        return 0.0 if obj.speed < velocity_sigmas * sigma_v else obj.speed
+
+    def position(self, t, velocity_sigmas: float):
+        """(x, y) ``t`` seconds from now (arrays broadcast) at constant velocity, as the planner predicts."""
+        return predicted_position(self.object.x, self.object.y, self.object.motion_heading,
+                                  self.speed(velocity_sigmas), t)
+
 
 @dataclass(frozen=True)
 class PlanClearance:
@@ -182,9 +199,9 @@ def plan_clearance_risk(plan: np.ndarray, dt: float, objects: Sequence[Predicted
                         clearance: ClearanceConfig | None = None) -> PlanClearance:
     """R_e along the plan. ``plan`` is the ego's predicted states (K, 6) from now, ``dt`` apart.
 
-    Each object moves at constant velocity (its filtered mean, as the planner predicts it, unless
-    its speed is below ``velocity_sigmas`` σ of the filter's velocity along it: range noise makes a
-    young or distant track "move" at metres per second, which is no evidence of motion); its
+    Each object moves at constant velocity (:meth:`PredictedObject.position`: its filtered mean, as
+    the planner predicts it, unless its speed is below ``velocity_sigmas`` σ of the filter's
+    velocity along it); its
     extent along and across the ego's axes is ``extent_sigmas`` times the σ of its present position
     (P_pp). The velocity's spread is not grown into it: a young track's velocity prior (3 m/s) would
     make the extent cover the whole road for its first second (docs/fidelity.md, Supervisor).
@@ -212,14 +229,7 @@ def plan_clearance_risk(plan: np.ndarray, dt: float, objects: Sequence[Predicted
     best = PlanClearance()
     for item in objects:
         obj = item.object
-        speed = obj.speed
-        if item.covariance is not None:
-            direction = np.array([math.cos(obj.motion_heading), math.sin(obj.motion_heading)])
-            sigma_v = math.sqrt(max(float(direction @ np.asarray(item.covariance)[2:, 2:] @ direction), 0.0))
-            if speed < config.velocity_sigmas * sigma_v:
-                speed = 0.0   # a velocity the filter cannot tell from noise: the object stands
-        ox = obj.x + speed * math.cos(obj.motion_heading) * t
-        oy = obj.y + speed * math.sin(obj.motion_heading) * t
+        ox, oy = item.position(t, config.velocity_sigmas)
         dx, dy = ox - X, oy - Y
         along, across = dx * c + dy * s, -dx * s + dy * c
         if item.covariance is None:

@@ -2,15 +2,23 @@
 
 Association is class-agnostic on purpose: the scenario's failure is a worker whose class flips
 between person and traffic_cone, and that must stay *one* track. Boxes are matched to the tracks'
-constant-velocity predictions by IoU with the Hungarian algorithm.
+constant-velocity predictions by IoU with the Hungarian algorithm, in a matching cascade that lets
+the most recently matched tracks choose first (:meth:`Tracker._associate`).
 
 Filtering (the paper's "simple filtering method", documented in docs/fidelity.md): the class vector
 is an exponential moving average; the selected risk score (``EnsembleObjects.risk``: the penalised
 entropy E* by default, the values the objects' levels follow) is an asymmetric one that follows a
 rise fast and a fall slowly, so one confident frame does not wipe out a warning. A track that
-misses a frame (or a frame that is lost) coasts on its prediction while its score grows towards
-the score's maximum (:meth:`~sotif.quantify.scores.RiskScore.maximum`), and is dropped after
-``max_misses`` frames. A track is *confirmed* after ``min_hits``
+misses a frame in view (or a frame that is lost) coasts on its prediction while its score grows
+towards the score's maximum (:meth:`~sotif.quantify.scores.RiskScore.maximum`), and is dropped after
+``max_misses`` frames, or after as many as it has matches if that is fewer: a track seen three
+times that then vanishes is as likely a duplicate or a ghost as an object, and coasting twelve
+frames its young velocity (σ ≈ 3 m/s) grew its ranged position's 3σ past a metre, which the
+supervisor read as a clearance shortfall (docs/fidelity.md, warning accuracy). A track predicted
+*out of the camera's view* (the caller says which: :meth:`sotif.runtime.ranging.Ranger.out_of_view`)
+has left it, not been missed: it coasts with its score held — the miss says nothing about how well perception sees
+it — for as long as the caller keeps it out of view, and is dropped as an ordinary miss once the
+caller judges it clear (or it comes back into view unmatched). A track is *confirmed* after ``min_hits``
 matches; a tentative one is dropped at its first miss, so one member's one-frame ghost never
 becomes an object the planner avoids.
 
@@ -25,6 +33,7 @@ along the lane.
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -88,6 +97,7 @@ class Track:
     confirmed: bool = False
     score: str = DEFAULT_SCORE    # the risk score ``entropy`` and the level are of
     box_std: np.ndarray = field(default_factory=lambda: np.zeros(4))   # the members' spread, px
+    out_of_view: bool = False     # coasting because it is predicted outside the camera's view
 
     def lateral_sigma_m(self, range_m: float, focal: float) -> float:
         """σ of the object's lateral position (m) from the members' spread of its box centre
@@ -119,7 +129,7 @@ class Track:
                 "confidence": round(self.confidence, 4), "entropy": round(self.entropy, 4),
                 "raw_entropy": round(self.raw_entropy, 4), "level": self.level, "detected": self.detected,
                 "members": self.members, "hits": self.hits, "misses": self.misses, "confirmed": self.confirmed,
-                "born": round(self.born, 4), "score": self.score}
+                "born": round(self.born, 4), "score": self.score, "out_of_view": self.out_of_view}
 
 
 class Tracker:
@@ -129,8 +139,9 @@ class Tracker:
         self._next_id = 1
         self._directions: dict[int, np.ndarray] = {}   # track id -> EMA of its velocity's unit vector
 
-    def update(self, objects: EnsembleObjects | None, t: float) -> list[Track]:
-        """One frame's objects (``None``: the frame was lost) → the live tracks."""
+    def update(self, objects: EnsembleObjects | None, t: float, out_of_view: Collection[int] = ()) -> list[Track]:
+        """One frame's objects (``None``: the frame was lost) → the live tracks. ``out_of_view``:
+        ids of tracks predicted outside the camera's view and not yet clear (module docstring)."""
         c = self.config
         risk = None if objects is None else objects.risk   # computed once: every score is derived anew
         if objects is not None and any(tr.score != objects.score for tr in self.tracks):
@@ -139,24 +150,48 @@ class Tracker:
             matches, unmatched_tracks = [], list(range(len(self.tracks)))
             unmatched_objects = list(range(len(objects))) if objects is not None else []
         else:
-            predicted = np.array([tr.predicted_box(t) for tr in self.tracks])
-            iou = box_iou(predicted, objects.boxes)
-            rows, cols = linear_sum_assignment(-iou)
-            good = iou[rows, cols] >= c.iou_threshold
-            matches = list(zip(rows[good].tolist(), cols[good].tolist()))
-            unmatched_tracks = sorted(set(range(len(self.tracks))) - set(rows[good].tolist()))
-            unmatched_objects = sorted(set(range(len(objects))) - set(cols[good].tolist()))
+            matches = self._associate(objects.boxes, t)
+            unmatched_tracks = sorted(set(range(len(self.tracks))) - {ti for ti, _ in matches})
+            unmatched_objects = sorted(set(range(len(objects))) - {oi for _, oi in matches})
         for ti, oi in matches:
             self._correct(self.tracks[ti], objects, risk, oi, t)
         for ti in unmatched_tracks:
-            self._coast(self.tracks[ti])
-        # A tentative track that misses is a one-off (often a member's ghost): drop it at once.
-        self.tracks = [tr for tr in self.tracks if tr.misses <= (c.max_misses if tr.confirmed else 0)]
+            self._coast(self.tracks[ti], self.tracks[ti].id in out_of_view)
+        # A tentative track that misses is a one-off (often a member's ghost): drop it at once; a
+        # confirmed one coasts in view for at most as many frames as it was matched.
+        self.tracks = [tr for tr in self.tracks
+                       if tr.misses <= (min(c.max_misses, tr.hits) if tr.confirmed else 0)
+                       or (tr.confirmed and tr.out_of_view)]
         for oi in unmatched_objects:
             self.tracks.append(self._birth(objects, risk, oi, t))
         live = {tr.id for tr in self.tracks}
         self._directions = {k: v for k, v in self._directions.items() if k in live}
         return list(self.tracks)
+
+    def _associate(self, boxes: np.ndarray, t: float) -> list[tuple[int, int]]:
+        """(track index, object index) pairs: a matching cascade (DeepSORT's), the Hungarian on IoU
+        with the predicted boxes, confirmed tracks by how recently they were matched (misses 0
+        first), then tentative ones, each level on the objects the levels before left. In one
+        Hungarian over all tracks a track that had coasted for frames, its box extrapolated onto a
+        neighbour's object, or a duplicate's young track took the worker's detection from the
+        worker's own track (demo run (a), docs/fidelity.md)."""
+        c = self.config
+        iou = box_iou(np.array([tr.predicted_box(t) for tr in self.tracks]), boxes)
+        levels = sorted({tr.misses for tr in self.tracks if tr.confirmed})
+        cascade = [[i for i, tr in enumerate(self.tracks) if tr.confirmed and tr.misses == m] for m in levels]
+        cascade.append([i for i, tr in enumerate(self.tracks) if not tr.confirmed])
+        free = list(range(len(boxes)))
+        matches: list[tuple[int, int]] = []
+        for level in cascade:
+            if not level or not free:
+                continue
+            sub = iou[np.ix_(level, free)]
+            rows, cols = linear_sum_assignment(-sub)
+            good = sub[rows, cols] >= c.iou_threshold
+            taken = [(level[r], free[k]) for r, k in zip(rows[good].tolist(), cols[good].tolist())]
+            matches += taken
+            free = [oi for oi in free if oi not in {o for _, o in taken}]
+        return matches
 
     def planning_motion(self, track_id: int, vx: float, vy: float, lane_heading: float = 0.0):
         """``(heading, course, speed)`` for the planner from a track's road-frame velocity (m/s),
@@ -199,10 +234,14 @@ class Tracker:
         track.updated = t
         track.hits += 1
         track.misses = 0
+        track.out_of_view = False
         track.confirmed = track.confirmed or track.hits >= c.min_hits
 
-    def _coast(self, track: Track) -> None:
+    def _coast(self, track: Track, out_of_view: bool) -> None:
         track.misses += 1
+        track.out_of_view = out_of_view
+        if out_of_view:
+            return   # left the view: its score says what perception last saw of it
         classes = len(track.probs)
         maximum = risk_score(track.score).maximum(classes)
         # Grow towards the maximum but never lower an E* that the eq 4 penalty already put above it.

@@ -6,9 +6,9 @@ Ground truth comes from the synthetic world, never from the risk score being jud
 - **a posture the ensemble confuses.** For each posture the key actor takes in the run, the share
   of its frames in which the ensemble's per-frame output is *wrong* about it — no ensemble object
   overlaps its rendered box with IoU ≥ 0.5, or the best-overlapping one has another class than
-  the actor's. A posture is *confused* when that share is at least one half: the ensemble is wrong
-  about the actor in it at least as often as right. Every frame in a confused posture should warn
-  (the risk lies in the posture, not in the frame's luck).
+  the actor's. A posture is *confused* when that share is at least ``CONFUSED_ERROR_SHARE`` (one
+  in ten: a triggering condition in ISO 21448's sense, docs/fidelity.md). Every frame in a confused
+  posture should warn (the risk lies in the posture, not in the frame's luck).
 - **a wrong class.** A frame whose confirmed track on the actor carries another class than the
   actor's (e.g. the worker tracked as a traffic cone) should warn whatever the posture.
 

@@ -24,10 +24,20 @@ from sotif.errors import InputError
 from sotif.planning.field import Road
 from sotif.planning.objects import PlanningObject, field_heading
 from sotif.planning.occupancy import OCCUPIED_DISTANCE_M
-from sotif.planning.vehicle import IX, VehicleParams
+from sotif.planning.vehicle import IU, IX, VehicleParams
+from sotif.scenario.geometry import ego_pose, is_past, to_ego
 from sotif.scenario.record import ActorState, RunRecord
-from sotif.scenario.summary import clearance_summary
+from sotif.scenario.summary import STANDSTILL_MPS, clearance_summary
 from sotif.synth import world as synth
+
+# A scenario without a set ``duration`` runs until its outcome is settled (docs/fidelity.md, the
+# scenario space): every key actor passed SETTLED_S ago, or the ego standing still (the summary's
+# standstill) behind one for SETTLED_S; never shorter than MIN_DURATION_S (the 5 s the scripted
+# cases always ran, so that Table II's runs and figures are what they were) nor longer than
+# MAX_DURATION_S.
+MIN_DURATION_S = 5.0
+SETTLED_S = 2.0
+MAX_DURATION_S = 20.0
 
 
 class PerceptionSource(Protocol):
@@ -84,7 +94,13 @@ class Scenario(Protocol):
         """The parameters as JSON values: ``from_mapping(params())`` rebuilds the scenario."""
 
     @property
-    def steps(self) -> int: ...
+    def steps(self) -> int:
+        """How many steps a run takes: all of them with a set duration; the fewest with none
+        (what the closed loop runs), a scripted run going on until :meth:`run_end` says."""
+
+    @property
+    def max_steps(self) -> int:
+        """The most steps a run may take (what the resource limits check)."""
 
     @property
     def road(self) -> Road: ...
@@ -118,6 +134,10 @@ class Scenario(Protocol):
     # --- a run
     def markers(self) -> list[tuple[float, str]]:
         """Moments of the scenario's own script worth marking on a closed-loop run's time plots."""
+
+    def run_end(self, vehicle: VehicleParams | None = None) -> Callable[[float, np.ndarray], bool] | None:
+        """For a scripted run without a set duration: ``ends(t, state)``, called after every step
+        with the time and state reached, True once the run is over; None with a set duration."""
 
     def summarise(self, record: RunRecord, vehicle: VehicleParams | None = None) -> dict[str, Any]:
         """The numbers ``summary.json`` holds for one run of this scenario."""
@@ -185,9 +205,9 @@ class LaneScenario:
     def __post_init__(self) -> None:
         hints = typing.get_type_hints(type(self))
         for f in fields(self):
-            if hints[f.name] is not float:
-                continue
             value = getattr(self, f.name)
+            if hints[f.name] is not float and not (hints[f.name] == float | None and value is not None):
+                continue
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise InputError(f"scenario parameter {f.name} must be a finite number, got {value!r}")
             object.__setattr__(self, f.name, float(value))
@@ -198,7 +218,7 @@ class LaneScenario:
         if self.lane_width <= 0:
             raise InputError(f"lane width must be > 0 m, got {self.lane_width}")
         for name in ("dt", "duration"):
-            if getattr(self, name) <= 0:
+            if getattr(self, name) is not None and getattr(self, name) <= 0:
                 raise InputError(f"{name} must be > 0 s, got {getattr(self, name)}")
 
     # ----------------------------------------------------------------------------- parameters
@@ -235,7 +255,11 @@ class LaneScenario:
 
     @property
     def steps(self) -> int:
-        return math.ceil(self.duration / self.dt - 1e-9)
+        return math.ceil((MIN_DURATION_S if self.duration is None else self.duration) / self.dt - 1e-9)
+
+    @property
+    def max_steps(self) -> int:
+        return math.ceil((MAX_DURATION_S if self.duration is None else self.duration) / self.dt - 1e-9)
 
     def initial_state(self) -> np.ndarray:
         return np.array([self.ego_speed, 0.0, 0.0, 0.0, 0.0, 0.0])
@@ -260,8 +284,37 @@ class LaneScenario:
     def markers(self) -> list[tuple[float, str]]:
         return []
 
+    def run_end(self, vehicle: VehicleParams | None = None) -> Callable[[float, np.ndarray], bool] | None:
+        return None if self.duration is not None else _SettledOutcome(self, vehicle or VehicleParams())
+
     def summarise(self, record: RunRecord, vehicle: VehicleParams | None = None) -> dict[str, Any]:
         return clearance_summary(record, self, vehicle)
 
     def report_tables(self, summaries: Mapping[str, dict]) -> list[ReportTable]:
         return []
+
+
+class _SettledOutcome:
+    """The end of a scripted run without a set duration (:data:`SETTLED_S`): called after every step
+    with the time and state reached. "Passed" is the summary's (the ego's rear end beyond the key
+    actor's body), and so is standing still. A held-then-released pass, PUADM waiting for the
+    oncoming car and then setting off round the worker, is thus seen through: with a fixed 5 s it
+    ended alongside the worker (26 runs of the default grid neither passed nor stopped)."""
+
+    def __init__(self, scenario: LaneScenario, vehicle: VehicleParams):
+        self.scenario = scenario
+        self.half_length = vehicle.length / 2
+        self.passed: set[int] = set()
+        self.since: float | None = None    # when the outcome last became settled
+
+    def __call__(self, t: float, state: np.ndarray) -> bool:
+        X, Y, phi = ego_pose(state)
+        keys = [a for a in self.scenario.actors(t) if a.key]
+        for actor in keys:
+            along, _ = to_ego(actor.x, actor.y, X, Y, phi)
+            if is_past(along, self.half_length, actor.radius):
+                self.passed.add(actor.ident)
+        settled = all(a.ident in self.passed for a in keys) or float(state[IU]) < STANDSTILL_MPS
+        self.since = (self.since if self.since is not None else t) if settled else None
+        return t >= MAX_DURATION_S - 1e-9 or (t >= MIN_DURATION_S - 1e-9 and self.since is not None
+                                               and t - self.since >= SETTLED_S - 1e-9)

@@ -7,7 +7,7 @@ ensemble in the runtime.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -19,8 +19,11 @@ from sotif.scenario.record import Plan, RunInfo, RunRecord, Step, VehicleState
 
 
 def simulate(planner: Planner, plant: VehiclePlant, source: PerceptionSource, x0, steps: int, info: RunInfo,
-             target_speed: float | None = None) -> RunRecord:
-    """Run ``steps`` steps of Δt = ``plant.dt`` from state ``x0``; the record is named after the planner."""
+             target_speed: float | None = None,
+             ends: Callable[[float, np.ndarray], bool] | None = None) -> RunRecord:
+    """Run ``steps`` steps of Δt = ``plant.dt`` from state ``x0``, or fewer where ``ends(t, state)``,
+    asked after each step with the time and state reached, says the run is over; the record is
+    named after the planner."""
     x = np.asarray(x0, dtype=float).copy()
     record = RunRecord(planner.name, info)
     for k in range(steps):
@@ -28,6 +31,8 @@ def simulate(planner: Planner, plant: VehiclePlant, source: PerceptionSource, x0
         result = planner.step(x, list(source(t, x)), target_speed)
         record.steps.append(Step(t=t, plan=Plan.of(result), vehicle=VehicleState.of(t, x)))
         x = plant.step(x, result.command)
+        if ends is not None and ends((k + 1) * plant.dt, x):
+            break
     record.final_state = x
     return record
 
@@ -50,5 +55,6 @@ def run_case(scenario: Scenario, case: int, planners: Sequence[str] = PLANNERS, 
         planner.prepare((0, 1))
         source = ScriptedPerception(scenario, scripted.label, problem.model.params)
         info = RunInfo(name, planner.solver.name, scenario.dt, scenario.name, scenario.params(), case=scripted.number)
-        records[name] = simulate(planner, plant, source, scenario.initial_state(), scenario.steps, info)
+        records[name] = simulate(planner, plant, source, scenario.initial_state(), scenario.max_steps, info,
+                                 ends=scenario.run_end(problem.model.params))
     return records

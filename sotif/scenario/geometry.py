@@ -29,3 +29,9 @@ def from_ego(ahead, left, ego_x, ego_y, ego_heading) -> tuple:
     """Inverse of :func:`to_ego`: body-frame points back in the road frame."""
     c, s = np.cos(ego_heading), np.sin(ego_heading)
     return ego_x + ahead * c - left * s, ego_y + ahead * s + left * c
+
+
+def is_past(along, half_length: float, radius):
+    """Whether a body of ``radius`` at ``along`` m ahead of the ego CG (negative: behind) is behind
+    the ego's rear end, all of it: the ego has passed it. Arrays broadcast."""
+    return np.asarray(along) < -(half_length + np.asarray(radius))

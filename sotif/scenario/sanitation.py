@@ -55,7 +55,9 @@ class SanitationScenario(LaneScenario):
     parameter_help: ClassVar[dict[str, str]] = {
         "ego_speed": "ego speed and MPC reference speed, m/s", "x0": "worker ahead of the ego vehicle at t = 0, m",
         "y0": "worker to the right of the lane centre, m", "worker_speed": "worker walking speed along the road, m/s",
-        "lane_width": "lane width, m", "dt": "time step, s", "duration": "simulated time, s",
+        "lane_width": "lane width, m", "dt": "time step, s",
+        "duration": "simulated time, s; unset, a scripted run goes on until its outcome is settled "
+                    "(5 to 20 s: passed the worker or standing 2 s) and the closed loop runs 5 s",
         "worker_radius": "worker's body radius for clearance and collision, m",
         "worker_lateral_speed": "worker's sideways speed towards worker_stop_y from step_in_at, m/s",
         "step_in_at": "when the worker starts stepping sideways, s", "worker_stop_y":
@@ -72,7 +74,7 @@ class SanitationScenario(LaneScenario):
     worker_speed: float = 1.0      # v_p, m/s, walking along the road
     lane_width: float = 3.5        # w_l, m
     dt: float = 0.033              # Δt, s
-    duration: float = 5.0          # s
+    duration: float | None = None  # s; None: until the outcome is settled (base.MIN_DURATION_S ... MAX_DURATION_S)
     worker_radius: float = 0.3     # body radius for clearance and collision, m
     postures: tuple[tuple[float, str], ...] = DEFAULT_POSTURES   # the rendered worker's script
     shoulder_cones: bool = True

@@ -13,7 +13,7 @@ from sotif.planning.clearance import required_clearance
 from sotif.planning.occupancy import occupies
 from sotif.planning.vehicle import IU, VehicleParams
 from sotif.quantify.nms import box_iou
-from sotif.scenario.geometry import ego_pose, to_ego
+from sotif.scenario.geometry import ego_pose, is_past, to_ego
 from sotif.scenario.record import ActorState, RunRecord, Step, TrackState
 from sotif.synth.world import VEHICLE_SIZE
 
@@ -123,7 +123,7 @@ def clearance_summary(record: RunRecord, scenario, vehicle: VehicleParams | None
     offset = Y - road.lane_centre(0)
     level = np.flatnonzero((X[:, None] >= ax).any(axis=1))
     pass_index = int(level[0]) if level.size else None
-    got_past = (along < -(half_l + radius)).any(axis=0)
+    got_past = is_past(along, half_l, radius).any(axis=0)
     passed = bool(ax.shape[1]) and bool(got_past.all())
     speed = states[:, IU]
 

@@ -129,6 +129,8 @@ def sweepable(scenario_name: str) -> dict[str, type | tuple]:
             out[f.name] = typing.get_args(tp)
         elif tp in (float, int, bool, str):
             out[f.name] = tp
+        elif tp == float | None:   # unset by default (a duration): a value on the grid sets it
+            out[f.name] = float
     out[CASE] = kind().case_numbers
     return out
 

@@ -20,5 +20,10 @@ def test_bench_scale_reports_rates_speedups_overheads_and_identical_results(caps
     assert report["sweep"]["identical_to_local"] == {"processes": True}
     assert set(report["sweep"]["points_per_s"]) == {"local", "processes"}
     overhead = report["overhead"]["processes"]
-    assert overhead["empty_item_ms"] > 0 and 0 < overhead["share_of_a_frame_shard"] < 1
+    assert overhead["empty_map_of_one_s"] > 0 and overhead["share_of_a_frame_shard"] < 1
+    losses = report["evaluate"]["losses"]["processes"]
+    assert 0 < losses["busy_share"] <= 1 and losses["frame_cost_ratio"] == round(
+        losses["one_core_frame_ms"] / losses["worker_frame_ms"], 3)
     assert report["ray_cluster_start_s"] is None and "ray" not in report["overhead"]
+    cpu = report["evaluate"]["cpu_ms_per_frame"]
+    assert set(cpu) == {"local", "processes", "local_1_core"} and all(v > 0 for v in cpu.values())

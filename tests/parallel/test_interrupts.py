@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from sotif.cli import main
-from sotif.perception.detect import SHARD_FRAMES
+from sotif.perception.detect import SHARD_FRAMES, SHARD_SUFFIX
 from sotif.synth.dataset import generate_dataset
 
 REPO = Path(__file__).resolve().parents[2]
@@ -99,7 +99,7 @@ def test_a_signalled_driver_leaves_no_pool_worker_running(kind, signum, shared_d
 
 
 def shard_files(journal: Path) -> list[Path]:
-    return sorted(journal.glob("shard-" + "[0-9]" * 6 + ".pkl"))
+    return sorted(journal.glob("shard-" + "[0-9]" * 6 + SHARD_SUFFIX))
 
 
 @pytest.fixture(scope="module")

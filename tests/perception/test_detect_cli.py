@@ -165,3 +165,33 @@ def test_frame_loop_records_failed_frames_and_keeps_the_labelled_size(tmp_path):
     # Where one frame is the whole job, the ensemble's error is the job's.
     with pytest.raises(InputError, match="NaN"):
         list(detect_frames(_Ensemble(), DatasetFrames(gt, [1]), skip_failures=False))
+
+
+def test_local_detect_of_a_folder_reads_each_image_once_and_draws_what_a_stream_draws(tmp_path, model, monkeypatch):
+    """The local backend runs a folder in shards (for its journal), and its frames keep their
+    pixels for the drawing: one read an image, and the annotated images of a run frame by frame."""
+    import sotif.perception.detect as detect
+    from sotif.parallel import make_executor
+    from sotif.perception.ensemble import Ensemble
+
+    folder = tmp_path / "many"
+    folder.mkdir()
+    rng = np.random.default_rng(1)
+    for i in range(detect.SHARD_FRAMES + 3):   # two shards
+        cv2.imwrite(str(folder / f"{i:02d}.png"), rng.integers(0, 255, (64, 96, 3), dtype=np.uint8))
+    reads: list[str] = []
+
+    def counted(path):
+        reads.append(str(path))
+        return read_image(path)
+
+    read_image = detect.read_image
+    monkeypatch.setattr(detect, "read_image", counted)
+    with Ensemble.from_paths([model, model]) as ensemble:
+        detect.run_detect(ensemble, folder, tmp_path / "sharded", progress=False, executor=make_executor("local"))
+        assert sorted(reads) == sorted(str(p) for p in folder.iterdir())
+        detect.run_detect(ensemble, folder, tmp_path / "stream", progress=False)
+    drawn = sorted((tmp_path / "sharded" / "annotated").iterdir())
+    assert len(drawn) == detect.SHARD_FRAMES + 3
+    for path in drawn:
+        assert path.read_bytes() == (tmp_path / "stream" / "annotated" / path.name).read_bytes(), path.name

@@ -49,7 +49,10 @@ def test_the_manoeuvre_ends_at_standstill_inside_the_lane_and_stays_there(person
     decel = -np.diff(x[:, IU]) / scenario.dt
     assert decel.max() <= 3.0 * 1.05                                  # nothing in the way: comfortable
     still = states.index(MINIMAL_RISK_CONDITION)
-    assert x[still:, IU].max() < 1e-3 and np.ptp(x[still:, IX]) < 1e-3   # held: no creeping
+    # The condition is entered at speed <= standstill_mps (0.05 m/s), the last braking step still
+    # to come; from the next step the brake holds the vehicle: no creeping.
+    assert x[still, IU] <= 0.05
+    assert x[still + 1:, IU].max() < 1e-3 and np.ptp(x[still + 1:, IX]) < 1e-3   # held: no creeping
     assert all(s.plan.status == "minimal_risk" for s in summary.steps[4:])
     road, half_w = scenario.road, 1.85 / 2
     assert (road.lane_line(0) < x[:, 5] - half_w).all() and (x[:, 5] + half_w < road.lane_line(1)).all()

@@ -8,6 +8,7 @@ from sotif.planning.mpc import MPCProblem
 from sotif.planning.objects import PlanningObject
 from sotif.planning.vehicle import IU, IX, IY, VehicleModel, VehiclePlant
 from sotif.runtime.manoeuvre import MinimalRiskManoeuvre
+from sotif.runtime.risk import PredictedObject
 
 DT = 0.033
 PROBLEM = MPCProblem(VehicleModel(dt=DT))
@@ -21,7 +22,7 @@ def drive(road, x0, seconds, objects=lambda k, x: ()):
     x = np.asarray(x0, dtype=float)
     states, inside, commands = [x], [manoeuvre.inside(x)], []
     for k in range(int(seconds / DT)):
-        plan = manoeuvre.step(x, objects(k, x))
+        plan = manoeuvre.step(x, [PredictedObject(o) for o in objects(k, x)])
         commands.append(plan.command)
         x = plant.step(x, plan.command)
         states.append(x)
@@ -65,3 +66,55 @@ def test_with_a_shoulder_it_stops_on_the_shoulder():
     states, inside, _ = drive(road, [12.0, 0, 0, 0, 0, 0.0], 10.0)
     assert states[-1, IU] < STILL and inside[-1]
     assert states[-1, IY] == pytest.approx(road.right_edge + road.shoulder / 2, abs=0.1)
+
+
+def test_a_person_stepping_into_the_lane_is_judged_where_it_will_be():
+    """At its present position the person (1.6 m right of the centre) is not in the way of a stop
+    at the lane's centre; stepping in at 0.5 m/s it is by the time the vehicle gets there."""
+    road = Road()
+    half_l = PROBLEM.model.params.length / 2
+    def stepping(k, x):
+        t = k * DT
+        return (PlanningObject("person", 35.0, min(-1.6 + 0.5 * t, 0.0), speed=0.5 if t < 3.2 else 0.0,
+                               course=np.pi / 2, track_id=1),)
+    states, inside, commands = drive(road, [15.0, 0, 0, 0, 0, 0.0], 8.0, stepping)
+    assert states[-1, IU] < STILL and inside[-1]
+    assert states[-1, IX] + half_l < 35.0 - 0.3 - 1.0                          # stopped before where it went
+    # It brakes harder than comfortably from the start, while the person is still beside the lane
+    # (its body 0.3 m off the vehicle's side or more for the first 1.2 s).
+    early = commands[: int(1.0 / DT), 0]
+    assert early.min() < -PROBLEM.model.params.mass * 3.0 * 1.05
+
+
+def test_the_emergency_brake_exactly_where_the_service_brake_would_not_stop_in_time():
+    road = Road()
+    half_l = PROBLEM.model.params.length / 2
+    service, emergency = PROBLEM.brake_decel(False), PROBLEM.brake_decel(True)
+    near = PlanningObject("person", 22.0, 0.0, level=2, track_id=1)
+    assert 15.0 ** 2 / (2 * service) > near.x - half_l                          # the service brake alone hits it
+    states, inside, commands = drive(road, [15.0, 0, 0, 0, 0, 0.0], 6.0, lambda k, x: (near,))
+    decel = -np.diff(states[:, IU]) / DT
+    assert decel.max() > service * 1.05 and decel.max() <= emergency * 1.02
+    assert commands[:, 0].min() >= PROBLEM.config.emergency_force_min
+    assert states[-1, IU] < STILL and inside[-1] and states[-1, IX] + half_l < near.x - 0.3
+    # Farther out the service brake stops in time: no force beyond it.
+    far = PlanningObject("person", 45.0, 0.0, level=2, track_id=1)
+    states, _, commands = drive(road, [15.0, 0, 0, 0, 0, 0.0], 8.0, lambda k, x: (far,))
+    assert commands[:, 0].min() >= PROBLEM.config.force_min - 1e-6
+    assert states[-1, IU] < STILL and states[-1, IX] + half_l < far.x - 0.3
+
+
+def test_a_manoeuvre_begun_mid_lane_change_ends_inside_the_lane_it_was_entering():
+    """Begun while the planner evades a person stepping into the ego lane, the adjacent lane free:
+    the stop is made inside the adjacent lane, away from where the person goes, not back across."""
+    road = Road()
+    def stepping(k, x):   # into the lane at 0.5 m/s, to its centre
+        t = k * DT
+        return (PlanningObject("person", 25.0, min(-0.6 + 0.5 * t, 0.0), speed=0.5 if t < 1.2 else 0.0,
+                               course=np.pi / 2, track_id=1),)
+    states, inside, _ = drive(road, [12.0, 0, 0, 0.15, 0, 2.0], 10.0, stepping)
+    half_w = PROBLEM.model.params.width / 2
+    assert states[-1, IU] < STILL and inside[-1]
+    right, left = states[-1, IY] - half_w - road.lane_line(1), road.lane_line(2) - states[-1, IY] - half_w
+    assert right > 0 and left > 0                                              # inside the adjacent lane's lines
+    assert np.ptp(states[-int(2 / DT):, IY]) < 1e-3                            # and held there

@@ -29,6 +29,7 @@ def test_class_flip_keeps_one_track_and_filters_class_and_entropy():
 
 def test_lost_frames_coast_with_growing_entropy_then_drop():
     tracker = Tracker(TrackerConfig(miss_entropy_growth=0.5, max_misses=3, min_hits=2))
+    tracker.update(objects([[0, 0, 10, 10]], [[0.9, 0.1]], [0.3]), -1.0)   # seen three times: may coast three
     tracker.update(objects([[0, 0, 10, 10]], [[0.9, 0.1]], [0.3]), 0.0)
     tracker.update(objects([[2, 0, 12, 10]], [[0.9, 0.1]], [0.3]), 1.0)
     history = [tracker.update(None, 1.0 + k)[0].entropy for k in range(1, 4)]
@@ -49,6 +50,8 @@ def test_the_selected_score_is_filtered_and_grows_towards_its_own_maximum():
                                     thresholds=(0.3, 0.6)))
     tracks = tracker.update(objects([[0, 0, 10, 10]], [[0.9, 0.1]], [1.3], score="confidence"), 0.0)
     assert tracks[0].score == "confidence" and tracks[0].entropy == pytest.approx(0.1) and tracks[0].level == 0
+    for t in (0.03, 0.06):   # seen four times, so that it may coast four frames
+        tracker.update(objects([[0, 0, 10, 10]], [[0.9, 0.1]], [1.3], score="confidence"), t)
     tracks = tracker.update(objects([[0, 0, 10, 10]], [[0.5, 0.1]], [1.3], score="confidence"), 0.1)
     assert tracks[0].entropy == pytest.approx(0.5 * 0.1 + 0.5 * 0.5) and tracks[0].raw_entropy == pytest.approx(0.5)
     assert tracks[0].level == 1
@@ -163,3 +166,150 @@ def test_lateral_sigma_follows_the_members_box_spread_and_range():
     obj.box_std[:] = [4.0, 1.0, 3.0, 1.0]
     (track,) = tracker.update(obj, 0.0)
     assert track.lateral_sigma_m(30.0, 600.0) == pytest.approx(np.hypot(4.0, 3.0) / 2 * 30.0 / 600.0)
+
+
+def _confirmed(tracker, box=(0, 0, 10, 10), entropy=0.3, hits=3, t0=0.0):
+    for k in range(hits):
+        tracker.update(objects([list(box)], [[0.9, 0.1]], [entropy]), t0 + 0.1 * k)
+    return tracker.tracks[0]
+
+
+def test_a_track_out_of_view_is_kept_with_its_score_held_until_the_caller_clears_it():
+    tracker = Tracker(TrackerConfig(max_misses=2, miss_entropy_growth=0.5))
+    track = _confirmed(tracker)
+    held = [tracker.update(None, 0.3 + 0.1 * k, out_of_view={track.id}) for k in range(6)]
+    assert all(len(h) == 1 and h[0].out_of_view for h in held)        # far past max_misses
+    assert tracker.tracks[0].misses == 6 and tracker.tracks[0].entropy == pytest.approx(0.3)
+    assert tracker.tracks[0].record()["out_of_view"] is True
+    assert tracker.update(None, 0.9) == []                             # judged clear: an ordinary miss
+
+
+def test_a_track_missed_in_view_still_expires_and_grows_its_score():
+    tracker = Tracker(TrackerConfig(max_misses=2, miss_entropy_growth=0.5))
+    track = _confirmed(tracker)
+    # Another track being out of view changes nothing for this one.
+    history = [[(t.entropy, t.out_of_view) for t in tracker.update(None, 0.3 + 0.1 * k, out_of_view={track.id + 1})]
+               for k in range(3)]
+    assert history[:2] == [[(pytest.approx(0.8), False)], [(pytest.approx(1.3), False)]] and history[2] == []
+
+
+def test_a_track_seen_again_after_leaving_the_view_is_in_view_and_resets_its_misses():
+    tracker = Tracker(TrackerConfig(max_misses=2))
+    track = _confirmed(tracker)
+    for k in range(4):
+        tracker.update(None, 0.3 + 0.1 * k, out_of_view={track.id})
+    tracks = tracker.update(objects([[0, 0, 10, 10]], [[0.9, 0.1]], [0.3]), 0.7)
+    assert [t.id for t in tracks] == [track.id] and tracks[0].misses == 0 and not tracks[0].out_of_view
+
+
+def _car_track(ident=7):
+    from sotif.runtime.tracking import Track
+
+    return Track(ident, np.array([0, 0, 10, 10.0]), np.zeros(4), np.array([0.9, 0.1]), 0.1, 0.1, 5, 5, 0.0, 0.0,
+                 class_names=("car", "person"), confirmed=True)
+
+
+def _ranger_with(x, y, vx, t=0.0, sigma=0.2):
+    from sotif.runtime.ranging import Ranger, RangingConfig, _Filter
+    from sotif.synth.camera import Camera
+
+    ranger = Ranger(Camera().scaled(320, 192), RangingConfig(camera_ahead_of_cg_m=1.0))
+    ranger._filters[7] = _Filter(np.array([x, y, vx, 0.0]), np.diag([sigma ** 2] * 2 + [0.1, 0.1]), t)
+    return ranger
+
+
+def test_ranging_says_which_tracks_are_predicted_outside_the_view_until_they_are_clear():
+    # An oncoming car in the adjacent lane (3.5 m left), ego at the origin heading along the road.
+    assert _ranger_with(30.0, 3.5, -15.0).out_of_view(0.0, 0.0, 0.0, 0.0) == set()       # ahead, in view
+    # 5 m ahead of the CG (4 m ahead of the camera) and 3.5 m left is beyond the 25° half-angle.
+    assert _ranger_with(5.0, 3.5, -15.0).out_of_view(0.0, 0.0, 0.0, 0.0) == {7}
+    assert _ranger_with(-6.0, 3.5, -15.0).out_of_view(0.0, 0.0, 0.0, 0.0) == {7}         # behind, may occupy
+    # Predicted: seen 5 m ahead at t = 0, 15 m/s towards the ego: 1 s later 10 m behind, plus the
+    # prediction's own 2σ (0.2 m and the unmodelled acceleration) still inside 10 m, 0.2 s later not.
+    ranger = _ranger_with(5.0, 3.5, -15.0)
+    assert ranger.out_of_view(1.0, 0.0, 0.0, 0.0) == {7}
+    assert ranger.out_of_view(1.2, 0.0, 0.0, 0.0) == set()
+    # Nor is anything kept past max_coast_s without being seen, wherever it is predicted.
+    assert _ranger_with(5.0, 3.5, 0.0).out_of_view(3.01, 0.0, 0.0, 0.0) == set()
+    assert _ranger_with(5.0, 3.5, 0.0).out_of_view(2.99, 0.0, 0.0, 0.0) == {7}
+
+
+def test_a_coasted_track_is_predicted_at_constant_velocity_with_growing_uncertainty():
+    ranger = _ranger_with(5.0, 3.5, -15.0)
+    track = _car_track()
+    track.misses = 1
+    first = ranger.update([], 0.5, 0.0, 0.0, 0.0, coasting=[track])[0]
+    second = ranger.update([], 1.0, 0.0, 0.0, 0.0, coasting=[track])[0]
+    assert (first.x, second.x) == pytest.approx((-2.5, -10.0)) and second.vx == pytest.approx(-15.0)
+    assert second.sigma_x > first.sigma_x > 0.2
+
+
+def test_a_new_vehicle_track_gets_a_speed_prior_wide_enough_for_traffic():
+    from sotif.runtime.ranging import RangingConfig
+
+    config = RangingConfig()
+    assert config.speed_prior_sigma("person") == config.speed_prior_sigma("traffic_cone") == 3.0
+    assert config.speed_prior_sigma("car") == 20.0 and config.speed_prior_sigma("rider") == 5.0
+
+
+def test_a_young_confirmed_track_coasts_no_longer_than_it_was_seen():
+    tracker = Tracker(TrackerConfig(max_misses=12, min_hits=3))
+    _confirmed(tracker, hits=4)
+    assert [len(tracker.update(None, 0.4 + 0.1 * k)) for k in range(5)] == [1, 1, 1, 1, 0]
+    _confirmed(tracker, hits=20, t0=1.0)
+    assert [len(tracker.update(None, 3.0 + 0.1 * k)) for k in range(13)] == [1] * 12 + [0]   # max_misses
+
+
+def test_a_box_cut_by_the_image_border_leaves_the_filter_on_its_prediction():
+    from sotif.synth.camera import Camera
+
+    camera = Camera().scaled(320, 192)
+    ranger = _ranger_with(8.0, 3.5, -15.0)
+    ranger.camera = camera
+    track = _car_track()
+    # Cut by the left border: its bottom edge and centre column say where the cut is, not the car.
+    track.box = np.array([0.0, 60.0, 40.0, 150.0])
+    ranged = ranger.update([track], 0.1, 0.0, 0.0, 0.0)[0]
+    assert (ranged.x, ranged.y, ranged.vx) == pytest.approx((6.5, 3.5, -15.0))
+    # Inside the image, the same car's box corrects the filter.
+    track.box = np.array([10.0, 60.0, 40.0, 150.0])
+    assert ranger.update([track], 0.2, 0.0, 0.0, 0.0)[0].x != pytest.approx(5.0)
+
+
+def test_only_traffic_is_held_out_of_view_and_predicted_through_border_cut_boxes():
+    from dataclasses import replace
+
+    def lane(ranger):
+        return replace(ranger, traffic_left_of=1.75)
+
+    assert lane(_ranger_with(-6.0, 3.5, -15.0)).out_of_view(0.0, 0.0, 0.0, 0.0) == {7}
+    assert lane(_ranger_with(-1.0, -1.0, 0.0)).out_of_view(0.0, 0.0, 0.0, 0.0) == set()
+    assert _ranger_with(-1.0, -1.0, 0.0).out_of_view(0.0, 0.0, 0.0, 0.0) == {7}
+    # The worker right of the line, its box cut by the right border: still ranged from the box.
+    ranger = lane(_ranger_with(8.0, -1.0, 0.0))
+    track = _car_track()
+    track.box = np.array([300.0, 90.0, 320.0, 150.0])
+    assert ranger.update([track], 0.1, 0.0, 0.0, 0.0)[0].x != pytest.approx(8.0)
+
+
+def test_a_recently_matched_track_keeps_its_object_before_a_coasted_one_is_matched():
+    """The cascade: a track that coasted matches only what the tracks matched last frame left, even
+    where its predicted box overlaps the object more (one Hungarian over all gave it the object)."""
+    tracker = Tracker(TrackerConfig(max_misses=12, iou_threshold=0.2))
+    worker_box, cone_box = [100, 0, 110, 30], [92, 0, 102, 30]
+    for k in range(3):
+        tracker.update(objects([worker_box, cone_box], [[0.9, 0.1]] * 2, [0.2, 1.3]), 0.1 * k)
+    worker, cone = tracker.tracks
+    for k in range(3, 6):   # the cone is missed for three frames and coasts
+        tracker.update(objects([worker_box], [[0.9, 0.1]], [0.2]), 0.1 * k)
+    assert (worker.misses, cone.misses) == (0, 3) and cone.confirmed
+    box = [95, 0, 105, 30]   # the worker's detection, shifted towards the cone
+    assert box_overlap(cone.predicted_box(0.6), box) > box_overlap(worker.predicted_box(0.6), box) >= 0.2
+    tracker.update(objects([box], [[0.9, 0.1]], [0.2]), 0.6)
+    assert (worker.misses, cone.misses) == (0, 4) and worker.entropy == pytest.approx(0.2)
+
+
+def box_overlap(a, b):
+    from sotif.quantify.nms import box_iou
+
+    return float(box_iou(np.array([a], float), np.array([b], float))[0, 0])

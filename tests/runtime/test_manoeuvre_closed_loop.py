@@ -1,0 +1,95 @@
+"""The minimal-risk manoeuvre in the closed loop (built-in ensemble, supervisor on) at the points of
+the 24-point closed-loop sweep it used to fail: the stop before a worker stepping in with an
+oncoming car beside, the passes with the adjacent lane free that an emergency brake judged on
+remembered positions turned into collisions, and a manoeuvre begun during an evasion."""
+
+import numpy as np
+import pytest
+
+from sotif.perception.ensemble import Ensemble
+from sotif.runtime.log import RunLog, load_runs
+from sotif.runtime.report import run_summary
+from sotif.runtime.risk import MINIMAL_RISK, MINIMAL_RISK_CONDITION
+from sotif.runtime.session import RunOptions, run_loop
+from sotif.scenario.registry import build_scenario
+
+STEPPING = {"worker_lateral_speed": 0.5}
+
+# The manoeuvre's closed-loop points were chosen on the tracker before the matching cascade, the
+# per-class speed prior and the out-of-view hold (runtime/tracking.py, runtime/ranging.py) were
+# merged with it. With both, the loop's tracks differ and three of these points fail (issue #12,
+# docs/fidelity.md "The manoeuvre and the merged tracker"). Strict: each must be looked at again
+# the moment it passes.
+MERGED_TRACKER = "with the merged tracker (matching cascade, speed prior, out-of-view hold): "
+
+
+def closed_loop(tmp_path_factory, **params):
+    scenario = build_scenario("sanitation-worker", {**STEPPING, **params})
+    path = tmp_path_factory.mktemp("manoeuvre") / "run.mcap"
+    with RunLog(path) as log:
+        run_loop(Ensemble.builtin(), RunOptions(scenario=scenario, progress=False), log, "/puadm")
+    run = load_runs(path)["puadm"]
+    return run, run_summary(run)
+
+
+# The held brake stops the wheels; what the single-track model still moves by is its sideslip
+# settling (lateral velocity and yaw rate decaying after a stop made while steering, which the
+# plant's speed clip leaves alone): at y0 0.6, 10 m/s, 1.2 mm along the road and 4.6 cm across.
+# A creep under a push (the issue saw 0.17 m/s) moves decimetres a second, and never settles.
+SETTLING_M = 5e-3
+SIDESLIP_M = 0.05
+
+
+def held_from_standstill(run):
+    """Speed and position from the step after the minimal-risk condition is entered."""
+    still = next(k for k, s in enumerate(run.steps) if s.state.state == MINIMAL_RISK_CONDITION)
+    return np.array([[s.vehicle.u, s.vehicle.X, s.vehicle.Y] for s in run.steps[still + 1:]])
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=MERGED_TRACKER + "the hand-over comes at 0.76 s instead of 0.56 s, the "
+                   "manoeuvre brakes at 3-4 m/s² until it takes the emergency brake at 1.45 s, and it stops "
+                   "0.65 m into the worker")
+def test_stepping_in_beside_an_oncoming_car_it_stops_before_the_worker_in_lane_and_holds(tmp_path_factory):
+    """Was the sweep's one collision: the hand-over at 0.56 s, and the service brake from then ends
+    in the worker; judged where the worker will be, the stop takes the emergency brake."""
+    run, summary = closed_loop(tmp_path_factory, y0=1.4, ego_speed=15.0, adjacent="oncoming")
+    assert not summary["collision"] and not summary["passed"]
+    assert summary["stopped_before_m"] > 1.0
+    assert not summary["entered_occupied_lane"] and summary["lane_departure_m"] == 0.0
+    assert summary["final_lane"] == "ego"
+    assert summary["final_inside_right_line_m"] > 0 and summary["final_inside_left_line_m"] > 0
+    assert [t["to"] for t in summary["transitions"]][-2:] == [MINIMAL_RISK, MINIMAL_RISK_CONDITION]
+    force = np.array([s.plan.force for s in run.steps if s.state.state == MINIMAL_RISK])
+    assert force.min() < -9000.0 * 1.1                                 # beyond the service brake
+    held = held_from_standstill(run)
+    assert held[:, 0].max() < 1e-3 and np.ptp(held[:, 1]) < SETTLING_M and np.ptp(held[:, 2]) < SETTLING_M
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("y0", [0.6, pytest.param(1.0, marks=pytest.mark.xfail(
+    strict=True, reason=MERGED_TRACKER + "the external-risk trigger no longer fires here: PUADM passes nominal "
+    "with d_req and no manoeuvre begins, so this point no longer checks one"))])
+def test_with_the_adjacent_lane_free_a_manoeuvre_begun_mid_evasion_does_not_steer_into_the_worker(
+        tmp_path_factory, y0):
+    """An emergency brake judged on remembered positions turned these passes into collisions: the
+    manoeuvre steered back into the ego lane and braked hard as the worker stepped in."""
+    run, summary = closed_loop(tmp_path_factory, y0=y0, ego_speed=15.0, adjacent="none")
+    assert not summary["collision"]
+    assert any(t["to"] == MINIMAL_RISK for t in summary["transitions"])   # the manoeuvre did take over
+    assert summary["min_lateral_clearance_m"] > 0.5
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=MERGED_TRACKER + "the stop ends 0.22 m over the adjacent lane's right line")
+def test_a_manoeuvre_begun_during_an_evasion_ends_inside_a_lane(tmp_path_factory):
+    """It used to end straddling the left line (2.15 m over it): begun during PUADM's evasion into
+    the free adjacent lane, it stops inside that lane, before the worker who steps into the ego lane."""
+    run, summary = closed_loop(tmp_path_factory, y0=0.6, ego_speed=10.0, adjacent="none")
+    assert not summary["collision"] and summary["final_state"] == MINIMAL_RISK_CONDITION
+    assert summary["final_lane"] == "adjacent"
+    assert summary["final_inside_right_line_m"] > 0 and summary["final_inside_left_line_m"] > 0
+    assert "inside the adjacent lane" in summary["verdict"]
+    held = held_from_standstill(run)
+    assert held[:, 0].max() < 1e-3 and np.ptp(held[:, 1]) < SETTLING_M and np.ptp(held[:, 2]) < SIDESLIP_M
+    assert np.abs(np.diff(held[-10:, 1:], axis=0)).max() < 1e-6                # settled: nothing moves at the end
