@@ -12,12 +12,12 @@ import contextlib
 import json
 import signal
 import sys
-import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from sotif.errors import InputError
+from sotif.interrupts import Terminated, raise_if_interrupted, signals_as_interrupts
 
 EXIT_BAD_INPUT = 2
 # A batch command (over frames or images) that processed some of its input but not all: the
@@ -1163,9 +1163,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     try:
-        with command_scope(), _terminate_as_interrupt():
+        with command_scope(), signals_as_interrupts():
             try:
                 result = args.func(args)
+                raise_if_interrupted()   # a signal whose exception was swallowed still stops the command
             finally:
                 apply_limits(ResourceLimits())   # a command's limits end with it (main may run again in-process)
     except InputError as exc:
@@ -1182,27 +1183,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("sotif: interrupted", file=sys.stderr)
         return 130
     return int(result or 0)
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised where the command is, as Ctrl-C is: ``finally`` blocks run, so a pool's
-    workers are stopped, partial outputs removed and the finished shards or runs stay on disk."""
-
-
-@contextlib.contextmanager
-def _terminate_as_interrupt() -> Iterator[None]:
-    if threading.current_thread() is not threading.main_thread():
-        yield   # signals reach the main thread only; a command run from another has its caller's handling
-        return
-
-    def terminate(signum, frame):
-        raise Terminated()
-
-    previous = signal.signal(signal.SIGTERM, terminate)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def _refuse(message: str) -> int:

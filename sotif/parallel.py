@@ -36,6 +36,7 @@ from multiprocessing.reduction import ForkingPickler
 from typing import Any, Literal, Protocol
 
 from sotif.errors import InputError
+from sotif.interrupts import raise_if_interrupted
 
 Backend = Literal["local", "processes", "ray"]
 BACKENDS = ("local", "processes", "ray")
@@ -172,6 +173,7 @@ class LocalExecutor:
 
     def map(self, fn, items, shared=None):
         for index, item in enumerate(items):
+            raise_if_interrupted()
             yield _call(fn, index, item, shared)
 
 
@@ -281,6 +283,7 @@ def as_finished(items: Iterable, capacity: int, submit: Callable[[int, Any], Any
             if not pending:
                 return
             for handle in sorted(wait(list(pending)), key=pending.__getitem__):
+                raise_if_interrupted()
                 yield handle, pending.pop(handle)
     finally:
         cancel(list(pending))

@@ -28,6 +28,7 @@ from sotif.data.datasets import GroundTruth
 from sotif.data.records import JsonlWriter, error_record, frame_record
 from sotif.data.sources import Frame, FrameSource, read_image
 from sotif.errors import InputError
+from sotif.interrupts import raise_if_interrupted
 from sotif.outputs import atomic_output, prepare_out_dir, write_text_atomic
 from sotif.parallel import Executor, TaskError, Throughput, worker_name
 from sotif.perception.ensemble import Ensemble
@@ -98,6 +99,7 @@ def detect_frames(ensemble: Ensemble, frames: Iterable[Frame], *, writer: JsonlW
     """
     total = len(frames) if isinstance(frames, Sized) else 0  # a video may not know its length: 0
     for frame in tqdm(frames, total=total or None, desc="detect", unit="frame", disable=not progress):
+        raise_if_interrupted()
         if frame.error is None:
             try:
                 started = time.perf_counter()

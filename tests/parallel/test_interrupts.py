@@ -78,19 +78,28 @@ def pool_args(kind: str, shared_dir: Path, out: Path) -> list[str]:
             "--no-render", *pool]
 
 
+def first_item_done(kind: str, out: Path) -> bool:
+    if kind == "sweep":
+        runs = out / "runs.jsonl"
+        return runs.exists() and runs.read_text().count("\n") >= 1
+    return bool(shard_files(out / "detections.jsonl.shards"))
+
+
 @pytest.mark.parametrize("kind, signum", [("sweep", signal.SIGTERM), ("evaluate", signal.SIGTERM),
                                           ("detect", signal.SIGTERM), ("sweep", signal.SIGKILL)])
 def test_a_signalled_driver_leaves_no_pool_worker_running(kind, signum, shared_dir, tmp_path):
-    driver = start(pool_args(kind, shared_dir, tmp_path / "out"))
-    # The fork server and its two workers, the workers busy with their first items.
-    wait_for(lambda: len(children(driver.pid)) >= 3, driver, "pool of two workers")
-    time.sleep(1.0)
+    out = tmp_path / "out"
+    driver = start(pool_args(kind, shared_dir, out))
+    # The fork server and its two workers, the workers busy with the items after their first: a
+    # fixed wait let a quiet machine finish the whole job before the signal.
+    wait_for(lambda: len(children(driver.pid)) >= 3 and first_item_done(kind, out), driver,
+             "pool of two workers with one item done", poll_s=0.02)
     pool = children(driver.pid)
     driver.send_signal(signum)
     driver.wait(timeout=30)
-    assert driver.returncode == (128 + signal.SIGTERM if signum == signal.SIGTERM else -signal.SIGKILL)
+    err = driver.stderr.read()
+    assert driver.returncode == (128 + signal.SIGTERM if signum == signal.SIGTERM else -signal.SIGKILL), err
     if signum == signal.SIGTERM:
-        err = driver.stderr.read()
         assert err.strip().splitlines()[-1] == "sotif: terminated", err
     deadline = time.monotonic() + 5.0
     while alive(pool) and time.monotonic() < deadline:
@@ -129,7 +138,7 @@ def test_an_interrupted_evaluation_resumes_from_its_shards_to_the_uninterrupted_
     wait_for(lambda: len(shard_files(journal)) >= 2, driver, "two finished shards", poll_s=0.02)
     driver.send_signal(signal.SIGINT)
     driver.wait(timeout=30)
-    assert driver.returncode == 130
+    assert driver.returncode == 130, driver.stderr.read()
     kept = shard_files(journal)
     assert 2 <= len(kept) < -(-frames // SHARD_FRAMES)
     assert not (out / "metrics.json").exists() and not (out / "detections.jsonl").exists()
@@ -169,7 +178,8 @@ def test_an_interrupted_detect_over_a_pool_resumes_to_the_uninterrupted_lines(sy
              poll_s=0.02)
     driver.send_signal(signal.SIGTERM)
     driver.wait(timeout=30)
-    assert driver.returncode == 128 + signal.SIGTERM and shard_files(out / "detections.jsonl.shards")
+    assert driver.returncode == 128 + signal.SIGTERM, driver.stderr.read()
+    assert shard_files(out / "detections.jsonl.shards")
     assert main([*args, "--out", str(out), "--backend", "processes", "--workers", "2"]) == 0
     assert lines(out) == lines(tmp_path / "reference")
     assert not (out / "detections.jsonl.shards").exists()

@@ -81,9 +81,14 @@ def test_a_rerun_resumes_and_other_settings_or_a_case_are_refused(one_worker, tm
 @pytest.mark.slow
 def test_two_worker_processes_give_the_same_runs(one_worker, tmp_path):
     """The ensemble goes to each worker once (pickled with its model bytes); on simulated time the
-    runs do not depend on where they ran."""
+    runs do not depend on where they ran. runs.jsonl is in the order the runs finished (it is the
+    resume journal), so its lines are compared point by point; sweep.json is in grid order."""
     assert sweep(tmp_path / "two", "--workers", "2", "--backend", "processes") == 0
-    assert [without_timing(r) for r in lines(tmp_path / "two")] == [without_timing(r) for r in lines(one_worker)]
+
+    def by_point(out):
+        return {json.dumps(r["point"], sort_keys=True): without_timing(r) for r in lines(out)}
+    assert by_point(tmp_path / "two") == by_point(one_worker)
+    assert (tmp_path / "two" / SWEEP_FILE).read_text() == (one_worker / SWEEP_FILE).read_text()
 
 
 def test_the_config_files_sweep_closed_loop_key_is_the_option(tmp_path, capsys):
