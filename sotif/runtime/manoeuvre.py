@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.planning.clearance import body_half_size
+from sotif.planning.clearance import VULNERABLE_CLASSES, body_half_size, seen_as
 from sotif.planning.field import Road
 from sotif.planning.mpc import MPCProblem
 from sotif.planning.planner import PlanResult
@@ -62,12 +62,15 @@ class ManoeuvreConfig:
     lateral_rate: float = 1.2           # rad/s, of the lateral response
     lateral_damping: float = 0.9
     min_steering_speed: float = 2.0     # m/s kept while the body is still outside the lane
+    # A person ahead may step sideways into the path at up to this speed, whatever its track's
+    # velocity says (docs/fidelity.md, "The manoeuvre and a person who may step in").
+    vru_lateral_speed: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("comfortable_decel", "lateral_rate", "lateral_damping", "min_steering_speed"):
             if not getattr(self, name) > 0:
                 raise InputError(f"manoeuvre parameter {name} must be > 0, got {getattr(self, name)}")
-        for name in ("stop_gap_m", "lane_margin_m", "collision_margin_m", "clear_side_m"):
+        for name in ("stop_gap_m", "lane_margin_m", "collision_margin_m", "clear_side_m", "vru_lateral_speed"):
             if not getattr(self, name) >= 0:
                 raise InputError(f"manoeuvre parameter {name} must be >= 0, got {getattr(self, name)}")
 
@@ -251,6 +254,12 @@ class MinimalRiskManoeuvre:
             window = moving & (along > -(self.half_length + half_len)) & \
                 (along < self.half_length + half_len + c.stop_gap_m)
             across = np.abs(oy[None, None, :] - lateral) - extent - half_wid   # (positions, brakes, steps)
+            if seen_as(item.object.class_name, item.object.level) in VULNERABLE_CLASSES:
+                # A person ahead of the front may step towards the path at vru_lateral_speed from
+                # when it was last seen: its track's lateral velocity is too noisy to clear the
+                # risk's gate before it is in the way.
+                step_in = np.where(along > self.half_length, c.vru_lateral_speed * (age + t)[None, :], 0.0)
+                across = across - step_in[None]
             clear &= ~(window[None] & (across < c.collision_margin_m)).any(axis=2)
             side = np.minimum(side, np.where(window[None], across, np.inf).min(axis=2))
             ahead = oy[(ox - state[IX] > -(self.half_length + half_len)) & (ox - state[IX] < reach + half_len)]
