@@ -7,7 +7,7 @@ from sotif.planning.field import Road
 from sotif.planning.mpc import MPCProblem
 from sotif.planning.objects import PlanningObject
 from sotif.planning.vehicle import IU, IX, IY, VehicleModel, VehiclePlant
-from sotif.runtime.manoeuvre import MinimalRiskManoeuvre
+from sotif.runtime.manoeuvre import ManoeuvreConfig, MinimalRiskManoeuvre
 from sotif.runtime.risk import PredictedObject
 
 DT = 0.033
@@ -15,8 +15,8 @@ PROBLEM = MPCProblem(VehicleModel(dt=DT))
 STILL = 1e-5   # m/s: standstill, up to the integrator's rounding
 
 
-def drive(road, x0, seconds, objects=lambda k, x: ()):
-    manoeuvre = MinimalRiskManoeuvre(road, PROBLEM)
+def drive(road, x0, seconds, objects=lambda k, x: (), config=None):
+    manoeuvre = MinimalRiskManoeuvre(road, PROBLEM, config or ManoeuvreConfig())
     manoeuvre.start((0.0, 0.0))
     plant = VehiclePlant(PROBLEM.model.params, DT)
     x = np.asarray(x0, dtype=float)
@@ -118,3 +118,33 @@ def test_a_manoeuvre_begun_mid_lane_change_ends_inside_the_lane_it_was_entering(
     right, left = states[-1, IY] - half_w - road.lane_line(1), road.lane_line(2) - states[-1, IY] - half_w
     assert right > 0 and left > 0                                              # inside the adjacent lane's lines
     assert np.ptp(states[-int(2 / DT):, IY]) < 1e-3                            # and held there
+
+
+def test_a_person_standing_at_the_lane_edge_may_step_in_and_is_stopped_for():
+    """A person standing 0.3 m inside the right line, 25 m ahead at 15 m/s: at its position a stop
+    at the lane's far side passes it 0.6 m off the body, but it may step in at 0.5 m/s while the
+    vehicle comes up, and only the emergency brake stops short of where it can reach. Standing
+    still, its track's velocity never tells."""
+    road = Road()
+    half_l, mass = PROBLEM.model.params.length / 2, PROBLEM.model.params.mass
+    person = PlanningObject("person", 25.0, road.lane_line(0) + 0.3, level=0, track_id=1)
+    states, inside, commands = drive(road, [15.0, 0, 0, 0, 0, 0.0], 8.0, lambda k, x: (person,))
+    assert states[-1, IU] < STILL and inside[-1]
+    assert states[-1, IX] + half_l < person.x - 0.3 - 1.0                      # stopped before it
+    assert commands[:, 0].min() < PROBLEM.config.force_min                     # on the emergency brake
+    # Without the bound it is passed on the comfortable brake; a cone there cannot step in.
+    cone = PlanningObject("traffic_cone", person.x, person.y, level=0, track_id=1)
+    for config, item in ((ManoeuvreConfig(vru_lateral_speed=0.0), person), (ManoeuvreConfig(), cone)):
+        states, _, commands = drive(road, [15.0, 0, 0, 0, 0, 0.0], 8.0, lambda k, x, item=item: (item,), config)
+        assert states[-1, IX] - half_l > person.x                              # passed
+        assert commands[:, 0].min() >= -mass * 3.0 - 1e-6
+
+
+def test_a_person_well_clear_of_the_path_calls_for_no_harder_brake():
+    """0.75 m off the road's edge, 25 m ahead: it cannot reach the path of a stop at the lane's far
+    side before the vehicle is past, so the stop stays comfortable (no needless emergency stop)."""
+    road = Road()
+    person = PlanningObject("person", 25.0, road.lane_line(0) - 0.75, level=0, track_id=1)
+    states, inside, commands = drive(road, [15.0, 0, 0, 0, 0, 0.0], 8.0, lambda k, x: (person,))
+    assert states[-1, IU] < STILL and inside[-1]
+    assert commands[:, 0].min() >= -PROBLEM.model.params.mass * 3.0 - 1e-6
