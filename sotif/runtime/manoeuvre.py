@@ -7,7 +7,12 @@ the MPC, so it does not lean on the part of the chain that may have failed:
 - Every object it has seen is judged where it will be: at constant velocity from when it was last
   seen, as the planner predicts it, with the risk's gate on noise-made motion
   (:meth:`~sotif.runtime.risk.PredictedObject.position`), remembered until it falls behind the
-  rear (a worker close beside the vehicle leaves the camera's view before it is passed).
+  rear (a worker close beside the vehicle leaves the camera's view before it is passed). A person
+  (any object d_req is kept from as a vulnerable road user, :func:`~sotif.planning.clearance.seen_as`)
+  ahead of the front may besides step towards the path at ``vru_lateral_speed`` from when it was
+  last seen: its reach across, ``v·(age + t)``, is taken off its gap to the body while the front
+  has not reached it (RSS's lateral bound for a pedestrian; its track's sideways velocity, noise
+  at first, would clear the risk's velocity gate only once it is in the way).
 - Where to stop laterally: a position across the ego lane's band, the body ``lane_margin_m`` inside
   both of its lines (never straddling one), or the shoulder's centre where the road has a shoulder
   the body fits on with that margin; or across the band of a lane the body already reaches into
@@ -216,7 +221,8 @@ class MinimalRiskManoeuvre:
         steering at its rate limit and the body's heading included), against every object at its
         predicted position (:meth:`PredictedObject.position`, from when it was last seen) at the
         same time, while the vehicle still moves. A pair is clear when its stop keeps the body
-        ``collision_margin_m`` beside every object and ``stop_gap_m`` behind it. The choice among
+        ``collision_margin_m`` beside every object (beside where a person ahead of the front can
+        have stepped by then, ``vru_lateral_speed``) and ``stop_gap_m`` behind it. The choice among
         (position, brake) pairs, in order: one clear of everything (else the
         emergency brake at the position it passes widest); the body crossing a line of its lane it
         starts inside of the least (0.05 m steps); a body at rest inside both lines; the weakest
