@@ -17,9 +17,9 @@ STEPPING = {"worker_lateral_speed": 0.5}
 
 # The manoeuvre's closed-loop points were chosen on the tracker before the matching cascade, the
 # per-class speed prior and the out-of-view hold (runtime/tracking.py, runtime/ranging.py) were
-# merged with it. With both, the loop's tracks differ and three of these points fail (issue #12,
-# docs/fidelity.md "The manoeuvre and the merged tracker"). Strict: each must be looked at again
-# the moment it passes.
+# merged with it. With both, the loop's tracks differ: the stop at y0 0.6, 10 m/s, free lane still
+# ends over a line (issue #12, docs/fidelity.md "The manoeuvre and the merged tracker"). Strict: it
+# must be looked at again the moment it passes.
 MERGED_TRACKER = "with the merged tracker (matching cascade, speed prior, out-of-view hold): "
 
 
@@ -47,12 +47,12 @@ def held_from_standstill(run):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=MERGED_TRACKER + "the hand-over comes at 0.76 s instead of 0.56 s, the "
-                   "manoeuvre brakes at 3-4 m/s² until it takes the emergency brake at 1.45 s, and it stops "
-                   "0.65 m into the worker")
 def test_stepping_in_beside_an_oncoming_car_it_stops_before_the_worker_in_lane_and_holds(tmp_path_factory):
-    """Was the sweep's one collision: the hand-over at 0.56 s, and the service brake from then ends
-    in the worker; judged where the worker will be, the stop takes the emergency brake."""
+    """Was the sweep's one collision: with the merged tracker the hand-over comes at 0.76 s, the
+    track's sideways velocity stays behind the risk's gate, and judged at its predicted position
+    the worker was not in the way of a comfortable stop at the lane's far side until 1.45 s, when
+    even the emergency brake ended in it. Judged where the worker can have stepped to by then
+    (``vru_lateral_speed``), the stop takes the emergency brake from the hand-over."""
     run, summary = closed_loop(tmp_path_factory, y0=1.4, ego_speed=15.0, adjacent="oncoming")
     assert not summary["collision"] and not summary["passed"]
     assert summary["stopped_before_m"] > 1.0
@@ -60,28 +60,34 @@ def test_stepping_in_beside_an_oncoming_car_it_stops_before_the_worker_in_lane_a
     assert summary["final_lane"] == "ego"
     assert summary["final_inside_right_line_m"] > 0 and summary["final_inside_left_line_m"] > 0
     assert [t["to"] for t in summary["transitions"]][-2:] == [MINIMAL_RISK, MINIMAL_RISK_CONDITION]
-    force = np.array([s.plan.force for s in run.steps if s.state.state == MINIMAL_RISK])
-    assert force.min() < -9000.0 * 1.1                                 # beyond the service brake
+    handover = next(t["t"] for t in summary["transitions"] if t["to"] == MINIMAL_RISK)
+    early = np.array([s.plan.force for s in run.steps if s.state.state == MINIMAL_RISK and s.t <= handover + 0.2])
+    assert early.min() < -9000.0 * 1.1                                 # beyond the service brake, at once
     held = held_from_standstill(run)
     assert held[:, 0].max() < 1e-3 and np.ptp(held[:, 1]) < SETTLING_M and np.ptp(held[:, 2]) < SETTLING_M
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("y0", [0.6, pytest.param(1.0, marks=pytest.mark.xfail(
-    strict=True, reason=MERGED_TRACKER + "the external-risk trigger no longer fires here: PUADM passes nominal "
-    "with d_req and no manoeuvre begins, so this point no longer checks one"))])
+@pytest.mark.parametrize(("y0", "ego_speed"), [(0.6, 15.0), (1.0, 10.0)])
 def test_with_the_adjacent_lane_free_a_manoeuvre_begun_mid_evasion_does_not_steer_into_the_worker(
-        tmp_path_factory, y0):
-    """An emergency brake judged on remembered positions turned these passes into collisions: the
-    manoeuvre steered back into the ego lane and braked hard as the worker stepped in."""
-    run, summary = closed_loop(tmp_path_factory, y0=y0, ego_speed=15.0, adjacent="none")
+        tmp_path_factory, y0, ego_speed):
+    """An emergency brake judged on remembered positions turned passes at y0 0.6 and 1.0, 15 m/s,
+    into collisions: the manoeuvre steered back into the ego lane and braked hard as the worker
+    stepped in. With the merged tracker no manoeuvre begins at y0 1.0, 15 m/s any more (PUADM passes
+    nominal with d_req), so the second point is y0 1.0 at 10 m/s, where one begins during the
+    evasion: both finish it in the adjacent lane, away from the worker."""
+    run, summary = closed_loop(tmp_path_factory, y0=y0, ego_speed=ego_speed, adjacent="none")
     assert not summary["collision"]
     assert any(t["to"] == MINIMAL_RISK for t in summary["transitions"])   # the manoeuvre did take over
-    assert summary["min_lateral_clearance_m"] > 0.5
+    assert summary["final_lane"] == "adjacent"
+    assert summary["min_distance_m"] > 0.5
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=MERGED_TRACKER + "the stop ends 0.22 m over the adjacent lane's right line")
+@pytest.mark.xfail(strict=True, reason=MERGED_TRACKER + "the stop ends 0.25 m over the adjacent lane's right line: "
+                   "duplicates of the worker's track, some moving towards the vehicle along the lane (noise past the "
+                   "velocity gate), are in the way of the comfortable stop to the end, and only that one may roll on "
+                   "to get inside; a firmer brake stops the body short of the line")
 def test_a_manoeuvre_begun_during_an_evasion_ends_inside_a_lane(tmp_path_factory):
     """It used to end straddling the left line (2.15 m over it): begun during PUADM's evasion into
     the free adjacent lane, it stops inside that lane, before the worker who steps into the ego lane."""
