@@ -179,6 +179,7 @@ def test_the_readme_example_is_a_valid_config():
     ("[loop.risk]\nextent_sigmas = 0.0\n", r"run\.toml: loop\.risk: extent_sigmas"),
     ("[loop.ranging]\npixel_sigma = 0.0\n", r"run\.toml: loop\.ranging: pixel_sigma must be > 0"),
     ("[loop]\njpeg_quality = 0\n", r"run\.toml: loop: jpeg_quality must lie in \[1, 100\]"),
+    ("[loop.manoeuvre]\nvru_lateral_speed = -0.5\n", r"run\.toml: loop\.manoeuvre: .*vru_lateral_speed must be >= 0"),
     ("[loop.field]\nshape = 0.5\n", r"run\.toml: loop\.field: field shape factor b_c must be >= 1"),
     ("[mpc]\nq_lateral = -1.0\n", r"run\.toml: mpc: MPC weight q_lateral must be >= 0"),
     ("[loop.tracker]\nclass_alpha = 2.0\n", r"run\.toml: loop\.tracker: class_alpha must lie in \[0, 1\]"),
