@@ -7,7 +7,12 @@ the MPC, so it does not lean on the part of the chain that may have failed:
 - Every object it has seen is judged where it will be: at constant velocity from when it was last
   seen, as the planner predicts it, with the risk's gate on noise-made motion
   (:meth:`~sotif.runtime.risk.PredictedObject.position`), remembered until it falls behind the
-  rear (a worker close beside the vehicle leaves the camera's view before it is passed).
+  rear (a worker close beside the vehicle leaves the camera's view before it is passed). A person
+  (any object d_req is kept from as a vulnerable road user, :func:`~sotif.planning.clearance.seen_as`)
+  ahead of the front may besides step towards the path at ``vru_lateral_speed`` from when it was
+  last seen: its reach across, ``v·(age + t)``, is taken off its gap to the body while the front
+  has not reached it (RSS's lateral bound for a pedestrian; its track's sideways velocity, noise
+  at first, would clear the risk's velocity gate only once it is in the way).
 - Where to stop laterally: a position across the ego lane's band, the body ``lane_margin_m`` inside
   both of its lines (never straddling one), or the shoulder's centre where the road has a shoulder
   the body fits on with that margin; or across the band of a lane the body already reaches into
@@ -39,7 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.planning.clearance import body_half_size
+from sotif.planning.clearance import VULNERABLE_CLASSES, body_half_size, seen_as
 from sotif.planning.field import Road
 from sotif.planning.mpc import MPCProblem
 from sotif.planning.planner import PlanResult
@@ -62,12 +67,15 @@ class ManoeuvreConfig:
     lateral_rate: float = 1.2           # rad/s, of the lateral response
     lateral_damping: float = 0.9
     min_steering_speed: float = 2.0     # m/s kept while the body is still outside the lane
+    # A person ahead may step sideways into the path at up to this speed, whatever its track's
+    # velocity says (docs/fidelity.md, "The manoeuvre and a person who may step in").
+    vru_lateral_speed: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("comfortable_decel", "lateral_rate", "lateral_damping", "min_steering_speed"):
             if not getattr(self, name) > 0:
                 raise InputError(f"manoeuvre parameter {name} must be > 0, got {getattr(self, name)}")
-        for name in ("stop_gap_m", "lane_margin_m", "collision_margin_m", "clear_side_m"):
+        for name in ("stop_gap_m", "lane_margin_m", "collision_margin_m", "clear_side_m", "vru_lateral_speed"):
             if not getattr(self, name) >= 0:
                 raise InputError(f"manoeuvre parameter {name} must be >= 0, got {getattr(self, name)}")
 
@@ -213,7 +221,8 @@ class MinimalRiskManoeuvre:
         steering at its rate limit and the body's heading included), against every object at its
         predicted position (:meth:`PredictedObject.position`, from when it was last seen) at the
         same time, while the vehicle still moves. A pair is clear when its stop keeps the body
-        ``collision_margin_m`` beside every object and ``stop_gap_m`` behind it. The choice among
+        ``collision_margin_m`` beside every object (beside where a person ahead of the front can
+        have stepped by then, ``vru_lateral_speed``) and ``stop_gap_m`` behind it. The choice among
         (position, brake) pairs, in order: one clear of everything (else the
         emergency brake at the position it passes widest); the body crossing a line of its lane it
         starts inside of the least (0.05 m steps); a body at rest inside both lines; the weakest
@@ -251,6 +260,12 @@ class MinimalRiskManoeuvre:
             window = moving & (along > -(self.half_length + half_len)) & \
                 (along < self.half_length + half_len + c.stop_gap_m)
             across = np.abs(oy[None, None, :] - lateral) - extent - half_wid   # (positions, brakes, steps)
+            if seen_as(item.object.class_name, item.object.level) in VULNERABLE_CLASSES:
+                # A person ahead of the front may step towards the path at vru_lateral_speed from
+                # when it was last seen: its track's lateral velocity is too noisy to clear the
+                # risk's gate before it is in the way.
+                step_in = np.where(along > self.half_length, c.vru_lateral_speed * (age + t)[None, :], 0.0)
+                across = across - step_in[None]
             clear &= ~(window[None] & (across < c.collision_margin_m)).any(axis=2)
             side = np.minimum(side, np.where(window[None], across, np.inf).min(axis=2))
             ahead = oy[(ox - state[IX] > -(self.half_length + half_len)) & (ox - state[IX] < reach + half_len)]
