@@ -6,11 +6,16 @@ time budget applies, so a slow step is measured rather than replaced by the fall
 solves include its d_req, stop and corridor constraints (the baseline has none), so the real-time
 solver's numbers are also given per planner, against the targets (issue #11: median ≤ 0.5 ms,
 p99 ≤ 2 ms on a quiet machine; goal 0.25 ms median).
+
+The MPC's functions are compiled before anything is timed (:mod:`sotif.planning.codegen`; once per
+machine, then cached): ``compile_wait_s`` is that wait, ``mpc_code`` says which form served each
+object count (``interpreted`` where there is no C compiler or ``SOTIF_MPC_COMPILE=off``).
 """
 
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Sequence
 
 import numpy as np
@@ -28,6 +33,10 @@ def run(horizon: int = 30, control_horizon: int = 10, cases: Sequence[int] | Non
     cases = world.case_numbers if cases is None else tuple(cases)
     config = MPCConfig(horizon=horizon, control_horizon=min(control_horizon, horizon))
     problem = make_problem(world, config)
+    start = time.perf_counter()
+    for n in (0, 1):   # the object counts every scripted case starts with (run_case prepares them)
+        problem.prepare(n, wait=True)
+    compile_wait_s = time.perf_counter() - start
     times: dict[str, list[np.ndarray]] = {"realtime": [], "reference": []}
     cpu: dict[str, list[np.ndarray]] = {"realtime": [], "reference": []}
     by_planner: dict[str, list[np.ndarray]] = {name: [] for name in PLANNERS}
@@ -70,6 +79,8 @@ def run(horizon: int = 30, control_horizon: int = 10, cases: Sequence[int] | Non
                                        "cpu_median_ms": _ms(np.concatenate(by_planner_cpu[name]), 50),
                                        "cpu_p99_ms": _ms(np.concatenate(by_planner_cpu[name]), 99)}
                                 for name in PLANNERS},
+        "mpc_code": {str(n): code for n, code in problem.codes().items()},
+        "compile_wait_s": round(compile_wait_s, 2),
         "realtime_targets_ms": {"median": 0.5, "p99": 2.0, "goal_median": 0.25},
         "budget_ms": round(world.dt * 1e3, 1),
     }

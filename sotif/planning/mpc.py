@@ -31,15 +31,20 @@ Unknowns are scaled (kN, centiradians) so that both solvers see a well-condition
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import math
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Protocol
 
 import casadi as ca
 import numpy as np
 
 from sotif.errors import InputError
+from sotif.planning import codegen
 from sotif.planning.field import (
     FieldConfig,
     Road,
@@ -181,13 +186,54 @@ class _Evaluator:
 
 
 @dataclass
-class _Functions:
-    """The CasADi functions for one object count (shared by every planner on the problem)."""
+class _Built:
+    """The CasADi functions for one problem definition and object count. Built once per process
+    and shared by every :class:`MPCProblem` with that definition: they keep nothing between calls."""
 
-    residuals_jacobian: _Evaluator      # (z, p) -> (r, ∂r/∂z)
-    rollout: _Evaluator                 # (z, p) -> (states (NX, N_p+1), r)
+    residuals_jacobian: ca.Function     # (z, p) -> (r, ∂r/∂z)
+    rollout: ca.Function                # (z, p) -> (states (NX, N_p+1), r)
     nlp: dict                           # the lifted NLP for nlpsol: unknowns [z, x_1..x_Np]
+    compiled: codegen.Compiled          # the first two as machine code, once built
     nlp_solvers: dict = field(default_factory=dict)  # options key -> nlpsol Function
+
+
+class _Functions:
+    """One problem's evaluators of the shared functions: the interpreted ones until the compiled
+    ones are ready (they give the same results bitwise). Evaluators are per problem because their
+    buffers are not re-entrant; that is all a problem keeps of its own."""
+
+    def __init__(self, built: _Built):
+        self.built = built
+        self.nlp = built.nlp
+        self.nlp_solvers = built.nlp_solvers
+        self._use(built.compiled.functions or {})
+
+    def _use(self, compiled: dict[str, ca.Function]) -> None:
+        self.residuals_jacobian = _Evaluator(compiled.get("mpc_rj", self.built.residuals_jacobian))
+        self.rollout = _Evaluator(compiled.get("mpc_rollout", self.built.rollout))
+        self.code = "compiled" if compiled else "interpreted"
+
+    def refresh(self, wait: bool = False) -> str:
+        """Switch to the compiled functions if they are ready (``wait``: build them first)."""
+        if self.code == "interpreted":
+            compiled = self.built.compiled.poll(wait)
+            if compiled is not None:
+                self._use(compiled)
+        return self.code
+
+
+# Problem definition (and compile setting) -> its functions, for every MPCProblem in the process.
+_BUILT: dict[tuple, _Built] = {}
+
+
+@functools.cache
+def _code_digest() -> str:
+    """A digest of the modules the CasADi expressions are built from, so that a compiled library
+    built from other code is never found under the same fingerprint."""
+    digest = hashlib.sha256()
+    for module in (__name__, "sotif.planning.field", "sotif.planning.vehicle"):
+        digest.update(Path(sys.modules[module].__file__).read_bytes())
+    return digest.hexdigest()
 
 
 class MPCProblem:
@@ -309,11 +355,43 @@ class MPCProblem:
 
     # ------------------------------------------------------------------------------- symbolic
     def functions(self, n_objects: int) -> _Functions:
+        """This problem's evaluators for ``n_objects`` objects (built on first use; see :meth:`prepare`)."""
         if n_objects not in self._cache:
-            self._cache[n_objects] = self._build(n_objects)
+            definition = repr((self.model.params, self.model.dt, self.config, self.field_config, n_objects))
+            key = (definition, codegen.setting())
+            if key not in _BUILT:
+                _BUILT[key] = self._build(n_objects, definition)
+            self._cache[n_objects] = _Functions(_BUILT[key])
         return self._cache[n_objects]
 
-    def _build(self, n_objects: int) -> _Functions:
+    def prepare(self, n_objects: int, wait: bool = False) -> str:
+        """Build the functions for ``n_objects`` objects and switch to their compiled form if it is
+        ready (:mod:`sotif.planning.codegen`; ``wait``: compile it first). Returns which form
+        serves: ``"compiled"`` or ``"interpreted"``. Cheap once built: a planner calls it each step."""
+        return self.functions(n_objects).refresh(wait)
+
+    def codes(self) -> dict[int, str]:
+        """Which form serves each object count built so far: ``"compiled"`` or ``"interpreted"``."""
+        return {n: funcs.code for n, funcs in sorted(self._cache.items())}
+
+    def _probe(self, n_objects: int) -> list[np.ndarray]:
+        """Arguments ``(z, p)`` at which compiled and interpreted functions must agree: a plausible
+        scene (the ego at 12 m/s, yawing a little; objects ahead on both sides, one passed with
+        its clearance rows on, the next stopped for), every term finite and most of them active."""
+        c = self.config
+        rows = np.zeros((n_objects, self.row_size))
+        for i in range(n_objects):
+            passing = i % 2 == 0
+            rows[i, :12] = (12.0 + 7.0 * i, -1.0 + 0.8 * i, 0.05, 0.5, 15.0, 1.5, 1.6, 0.3,
+                            1.7, float(passing), float(not passing), 20.0 + 7.0 * i)
+            rows[i, 12:] = np.linspace(0.0, 1.0, c.horizon) if passing else 0.0
+        x0 = np.array([12.0, 0.1, 0.02, 0.01, 0.0, 0.2])
+        p = self.parameters(x0, (300.0, 0.005), 0.0, np.linspace(12.0, 10.0, c.horizon), Road(), rows,
+                            (-1.6, np.linspace(5.0, 1.8, c.horizon)))
+        z = self.scaled(np.tile([-400.0, 0.01], (c.control_horizon, 1)))
+        return [z, p]
+
+    def _build(self, n_objects: int, definition: str) -> _Built:
         c = self.config
         z = ca.SX.sym("z", self.nz)
         p = ca.SX.sym("p", NX + NU + len(_HEADER) + 2 * c.horizon + n_objects * self.row_size)
@@ -336,11 +414,11 @@ class MPCProblem:
         nlp = {"x": ca.vertcat(z, ca.vec(lifted)), "p": p,
                "f": ca.sumsqr(self._residuals(lifted_states, u, p, n_objects)),
                "g": ca.vertcat(rate_rows, *defects)}
-        return _Functions(
-            residuals_jacobian=_Evaluator(ca.Function("mpc_rj", [z, p], [r, ca.densify(ca.jacobian(r, z))])),
-            rollout=_Evaluator(ca.Function("mpc_rollout", [z, p], [ca.densify(ca.horzcat(*states)), r])),
-            nlp=nlp,
-        )
+        residuals_jacobian = ca.Function("mpc_rj", [z, p], [r, ca.densify(ca.jacobian(r, z))])
+        rollout = ca.Function("mpc_rollout", [z, p], [ca.densify(ca.horzcat(*states)), r])
+        compiled = codegen.Compiled([residuals_jacobian, rollout], f"{definition}\0{_code_digest()}",
+                                    self._probe(n_objects))
+        return _Built(residuals_jacobian, rollout, nlp, compiled)
 
     def _rows(self, p, n_objects: int) -> list:
         start = NX + NU + len(_HEADER) + 2 * self.config.horizon
@@ -471,7 +549,7 @@ class RealtimeSolver:
         """Nothing to forget: each QP starts from the guess it is given."""
 
     def prepare(self, n_objects: int) -> None:
-        self.problem.functions(n_objects)
+        self.problem.prepare(n_objects)
 
     def solve(self, n_objects: int, p: np.ndarray, z_guess: np.ndarray, u_prev,
               emergency: bool = False) -> SolverOutput:
@@ -526,6 +604,7 @@ class ReferenceSolver:
         return funcs.nlp_solvers[self._key]
 
     def prepare(self, n_objects: int) -> None:
+        self.problem.prepare(n_objects)   # the compiled rollout, for the initial states
         self._solver(n_objects)
 
     def solve(self, n_objects: int, p: np.ndarray, z_guess: np.ndarray, u_prev,

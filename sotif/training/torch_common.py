@@ -14,14 +14,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from sotif.cache import cache_dir
 from sotif.errors import InputError
 from sotif.training.checkpoint import CheckpointInfo, require_trust
-
-
-def _config_dir() -> Path:
-    base = os.environ.get("SOTIF_CACHE_DIR") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "sotif")
-    return Path(base) / "ultralytics"
 
 
 def prepare_offline_ultralytics() -> None:
@@ -34,7 +29,7 @@ def prepare_offline_ultralytics() -> None:
     """
     os.environ["YOLO_OFFLINE"] = "1"
     os.environ.setdefault("YOLO_VERBOSE", "False")
-    config = Path(os.environ.setdefault("YOLO_CONFIG_DIR", str(_config_dir())))
+    config = Path(os.environ.setdefault("YOLO_CONFIG_DIR", str(cache_dir("ultralytics"))))
     font = config / "Arial.ttf"
     if not font.exists():
         import matplotlib
