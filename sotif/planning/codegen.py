@@ -199,7 +199,9 @@ class Compiled:
                     return loaded
                 if self._rebuilt:
                     return self._give_up(f"{library.path} differs from the interpreted functions")
-                # Stale (built from other code under the same fingerprint) or damaged: once more.
+                # Stale (built from other code under the same fingerprint) or damaged: once more,
+                # after closing it (the loader would hand back an open library of that path).
+                loaded = None
                 log.debug("rebuilding %s: it differs from the interpreted functions", library.path)
                 library.path.unlink(missing_ok=True)
                 self._rebuilt = True

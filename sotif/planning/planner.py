@@ -240,7 +240,8 @@ class Planner:
         for dx, vx in traffic:
             occupied |= occupies(dx + ego_x + vx * times - plan_x, vx, plan_vx)
         pad = round(OCCUPANCY_PAD_S / dt)
-        occupied = np.convolve(occupied, np.ones(2 * pad + 1), mode="same") > 0
+        # Dilated by the pad, the horizon's length kept ("same" returns the pad's where that is longer).
+        occupied = np.convolve(occupied, np.ones(2 * pad + 1))[pad:pad + config.horizon] > 0
         corridor = (road.right_edge, np.where(occupied, lane_left, road.left_edge))
         lead = config.clearance_lead_s * ego_u
         constraints: list[ObjectConstraint | None] = [None] * len(objects)

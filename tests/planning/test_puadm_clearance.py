@@ -212,6 +212,15 @@ def test_free_adjacent_lane_again_lets_puadm_pass_the_same_worker(problem):
     assert gap >= 1.5 - 0.01 and not any(r.stopping for *_, r in trace)
 
 
+def test_a_horizon_shorter_than_the_occupancy_pad_still_plans():
+    """N_p = 8 stages is less than the 2·0.2 s + 1 stage the occupancy is dilated by: the occupied
+    stages once came back longer than the horizon, and every PUADM step fell back."""
+    short = MPCProblem(VehicleModel(dt=DT), MPCConfig(horizon=8, control_horizon=4))
+    planner = make_planner("puadm", problem=short, time_budget_s=None)
+    result = planner.step(np.array([15.0, 0, 0, 0, 0, 0]), [worker(0.0)])
+    assert result.ok, result.fallback_reason
+
+
 def test_realtime_solver_within_5cm_of_the_reference_on_the_step_in_case(problem):
     def source(t):
         return [worker(t, lateral_speed=0.5, level=2)]
