@@ -168,17 +168,22 @@ class _Evaluator:
         self._buffer, self._eval = fn.buffer()
         self._args = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
         self._results = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
-        self._shapes = [fn.size_out(i) for i in range(fn.n_out())]
+        shapes = [fn.size_out(i) for i in range(fn.n_out())]
         for i, arg in enumerate(self._args):
             self._buffer.set_arg(i, memoryview(arg))
         for i, res in enumerate(self._results):
             self._buffer.set_res(i, memoryview(res))
+        self._views = tuple(res.reshape(shape, order="F") for res, shape in zip(self._results, shapes))
 
     def __call__(self, *args) -> tuple[np.ndarray, ...]:
+        return tuple(view.copy() for view in self.views(*args))
+
+    def views(self, *args) -> tuple[np.ndarray, ...]:
+        """As a call, but the results are the buffers themselves: valid until the next evaluation."""
         for buf, value in zip(self._args, args):
             buf[:] = np.ravel(value, order="F")
         self._eval()
-        return tuple(res.reshape(shape, order="F").copy() for res, shape in zip(self._results, self._shapes))
+        return self._views
 
     def stats(self) -> dict:
         """The last evaluation's statistics (a solver's return status)."""
@@ -190,7 +195,7 @@ class _Built:
     """The CasADi functions for one problem definition and object count. Built once per process
     and shared by every :class:`MPCProblem` with that definition: they keep nothing between calls."""
 
-    residuals_jacobian: ca.Function     # (z, p) -> (r, ∂r/∂z)
+    residuals_jacobian: ca.Function     # (z, p) -> (r, (∂r/∂z)ᵀ)
     rollout: ca.Function                # (z, p) -> (states (NX, N_p+1), r)
     nlp: dict                           # the lifted NLP for nlpsol: unknowns [z, x_1..x_Np]
     compiled: codegen.Compiled          # the first two as machine code, once built
@@ -414,7 +419,7 @@ class MPCProblem:
         nlp = {"x": ca.vertcat(z, ca.vec(lifted)), "p": p,
                "f": ca.sumsqr(self._residuals(lifted_states, u, p, n_objects)),
                "g": ca.vertcat(rate_rows, *defects)}
-        residuals_jacobian = ca.Function("mpc_rj", [z, p], [r, ca.densify(ca.jacobian(r, z))])
+        residuals_jacobian = ca.Function("mpc_rj", [z, p], [r, ca.densify(ca.jacobian(r, z)).T])
         rollout = ca.Function("mpc_rollout", [z, p], [ca.densify(ca.horzcat(*states)), r])
         compiled = codegen.Compiled([residuals_jacobian, rollout], f"{definition}\0{_code_digest()}",
                                     self._probe(n_objects))
@@ -564,15 +569,18 @@ class RealtimeSolver:
 
     def _gauss_newton_step(self, n_objects: int, p: np.ndarray, z_guess: np.ndarray, bounds) -> SolverOutput:
         problem = self.problem
-        r, jac = problem.functions(n_objects).residuals_jacobian(z_guess, p)
-        r = r.ravel()
-        if not (np.isfinite(r).all() and np.isfinite(jac).all()):
+        # Views of the evaluators' buffers (no copies: this is most of the step's Python time).
+        # The Jacobian comes transposed, so that jac is row-major as numpy's products want it.
+        r, jac_t = problem.functions(n_objects).residuals_jacobian.views(z_guess, p)
+        r, jac = r.ravel(), jac_t.T
+        # A finite sum means finite terms; only where it is not (or overflows) look at each.
+        if not math.isfinite(r.sum() + jac.sum()) and not (np.isfinite(r).all() and np.isfinite(jac).all()):
             return SolverOutput(z_guess, False, "non-finite residuals or derivatives", 0)
         lz, uz, lr, ur = bounds
         base = self._rate @ z_guess
         # Inputs: h, g, a, lba, uba, lbx, ubx (dense, column-major); the rest stay zero.
-        (step, *_) = self._qp(2.0 * jac.T @ jac, 2.0 * jac.T @ r, self._rate, lr - base, ur - base,
-                             lz - z_guess, uz - z_guess)
+        (step, *_) = self._qp.views(2.0 * jac.T @ jac, 2.0 * jac.T @ r, self._rate, lr - base, ur - base,
+                                    lz - z_guess, uz - z_guess)
         stats = self._qp.stats()
         if not stats.get("success", False):
             return SolverOutput(z_guess, False, f"QP {stats.get('return_status', 'failed')}", 1)
