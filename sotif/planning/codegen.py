@@ -9,13 +9,16 @@ bitwise. :meth:`Compiled.poll` checks that on a probe before a library is used, 
 depends on whether, or from which step on, compiled code served it.
 
 Compiling is slow (10-40 s per object count at -O1, which runs as fast as -O2 here and compiles in
-two thirds of its time), so a planning step never waits for it. A missing library is built by a
-detached child process, at most one at a time on the machine (a lock file in the cache), while the
-interpreted functions serve; the planner polls for it between steps, and the next run on the machine
-finds it built. Only :meth:`Compiled.poll` with ``wait`` (the benchmark, the tests) blocks until it
-is built. The child writes to a temporary file and renames it, so no process ever loads a
-half-written library; a library that does not load is removed and built again, and a compiler error
-is recorded next to it (``KEY.failed``) and not retried: delete the cache folder to retry.
+two thirds of its time), and even generating the C costs more than building the functions, so a
+planning step never waits for either. A missing library is built by a detached child process, at
+most one at a time on the machine (a lock file in the cache): it rebuilds the functions from a
+recipe, generates their C and compiles it, while the interpreted functions serve; the planner polls
+for the library between steps, and the next run on the machine finds it built. Only
+:meth:`Compiled.poll` with ``wait`` (the benchmark, the tests) blocks until it is built. The child
+writes to a temporary file and renames it, so no process ever loads a half-written library; a
+library that does not load, or does not reproduce the interpreted functions, is removed and built
+again; a failed build is recorded next to it (``KEY.failed``) and not retried: delete the cache
+folder to retry.
 
 No compiler (``$CC``, else ``cc``, not found) or ``SOTIF_MPC_COMPILE=off``: the interpreted
 functions serve throughout.
@@ -25,14 +28,17 @@ from __future__ import annotations
 
 import fcntl
 import hashlib
+import importlib
 import logging
 import os
+import pickle
 import shlex
 import shutil
 import subprocess
 import sys
 import tempfile
 import time
+import traceback
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -51,6 +57,9 @@ LIBS = ("-lm",)
 POLL_S = 0.5          # between looks at the cache while a library is being built
 _LOCK = "compile.lock"
 _PACKAGE_ROOT = str(Path(__file__).resolve().parents[2])
+
+# (module, function, arguments): the function returns the CasADi functions of a library.
+Recipe = tuple[str, str, tuple]
 
 
 def mode() -> str:
@@ -79,9 +88,9 @@ def setting() -> tuple:
 
 
 class Library:
-    """One shared library in the cache, holding ``names``; ``fingerprint`` is everything its C source
-    depends on (the caller's), so that finding it needs no code generation (which costs more than
-    building the SX functions)."""
+    """One shared library in the cache, holding the functions ``names``. Its file name is a digest
+    of ``fingerprint`` (the caller's: everything the functions' C depends on), CasADi's version and
+    the compiler command, so that finding it needs no code generation."""
 
     def __init__(self, names: Sequence[str], fingerprint: str, command: Sequence[str]):
         self.names = tuple(names)
@@ -103,8 +112,8 @@ class Library:
             self.path.unlink(missing_ok=True)
             return None
 
-    def build(self, functions: Sequence[ca.Function], wait: bool) -> bool:
-        """Start the child that compiles ``functions`` into the library (``wait``: and wait for it).
+    def build(self, recipe: Recipe, wait: bool) -> bool:
+        """Start the child that compiles the library from ``recipe`` (``wait``: and wait for it).
 
         Returns False, without waiting, where another build holds the machine's lock.
         """
@@ -118,18 +127,15 @@ class Library:
                 return False
             if self.path.is_file() or self.failed.is_file():
                 return True   # built (or failed) by another process while this one looked
-            generator = ca.CodeGenerator(f"sotif_{self.key}.c", {"with_header": False})
-            for fn in functions:
-                generator.add(fn)
-            handle, source = tempfile.mkstemp(suffix=".c", prefix=f".{self.key}.", dir=root)
-            with os.fdopen(handle, "w") as out:
-                out.write(generator.dump())
+            handle, order = tempfile.mkstemp(suffix=".pickle", prefix=f".{self.key}.", dir=root)
+            with os.fdopen(handle, "wb") as out:
+                pickle.dump(recipe, out)
             env = dict(os.environ, PYTHONPATH=os.pathsep.join(
                 filter(None, [_PACKAGE_ROOT, os.environ.get("PYTHONPATH")])))
             # The child inherits the lock (the same open file), which holds until it exits.
             child = subprocess.Popen(
                 [sys.executable, "-c", "import sys; from sotif.planning.codegen import main; main(sys.argv[1:])",
-                 source, str(self.path), *self.command],
+                 order, str(self.path), *self.command],
                 pass_fds=(lock,), start_new_session=True, env=env,
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             log.debug("building %s (%s) in process %d", self.path, " ".join(self.names), child.pid)
@@ -141,29 +147,43 @@ class Library:
 
 
 def main(argv: Sequence[str]) -> None:
-    """The build child: compile ``SOURCE`` into a temporary file, then rename it to ``LIBRARY``."""
-    source, library, *command = argv
+    """The build child: rebuild the functions from the recipe in ``ORDER``, generate their C,
+    compile it into a temporary file, and rename that to ``LIBRARY``. Any error but a signal is
+    recorded in ``KEY.failed`` (so that no process starts the same failing build again)."""
+    order, library, *command = argv
     target = Path(library)
     partial = target.with_name(f".{target.stem}.{os.getpid()}.so")
+    source = partial.with_suffix(".c")
     try:
-        os.nice(10)   # a cache build: the planner's own work comes first
-        done = subprocess.run([*command, "-o", str(partial), source, *LIBS], capture_output=True, text=True)
+        os.nice(10)   # a cache build: the planners' own work comes first
+        module, name, args = pickle.loads(Path(order).read_bytes())
+        generator = ca.CodeGenerator(f"sotif_{target.stem}.c", {"with_header": False})
+        for fn in getattr(importlib.import_module(module), name)(*args):
+            generator.add(fn)
+        source.write_text(generator.dump())
+        done = subprocess.run([*command, "-o", str(partial), str(source), *LIBS], capture_output=True, text=True)
         if done.returncode == 0:
             os.replace(partial, target)
         elif done.returncode > 0:   # a compiler error; a signal (OOM killer, shutdown) is retried
             target.with_suffix(".failed").write_text(f"{shlex.join(done.args)}\n{done.stderr[-4000:]}")
+    except Exception:  # noqa: BLE001 - whatever stops the build is recorded where the planner looks
+        target.with_suffix(".failed").write_text(traceback.format_exc())
     finally:
-        partial.unlink(missing_ok=True)
-        Path(source).unlink(missing_ok=True)
+        for path in (partial, source, Path(order)):
+            path.unlink(missing_ok=True)
 
 
 class Compiled:
     """The compiled twins of ``functions`` (interpreted CasADi functions), once they are built and
-    reproduce ``functions`` bitwise at ``probe`` (one argument list for every function)."""
+    reproduce ``functions`` bitwise at ``probe`` (one argument list for every function). ``recipe``
+    rebuilds ``functions`` in the build child, so that generating their C (which costs more than
+    building them) never holds up the process that plans."""
 
-    def __init__(self, functions: Sequence[ca.Function], fingerprint: str, probe: Sequence[np.ndarray]):
+    def __init__(self, functions: Sequence[ca.Function], fingerprint: str, probe: Sequence[np.ndarray],
+                 recipe: Recipe):
         self.interpreted = tuple(functions)
-        self.probe = [ca.DM(np.asarray(a, float)) for a in probe]
+        self.fingerprint, self.recipe = fingerprint, recipe
+        self.probe = [np.asarray(a, float) for a in probe]
         command = compiler() if mode() == "auto" else None
         self.library = None if command is None else Library([f.name() for f in functions], fingerprint, command)
         self.why = (f"{MODE_ENV}=off" if mode() == "off" else "no C compiler") if command is None else "not built yet"
@@ -205,13 +225,18 @@ class Compiled:
                 log.debug("rebuilding %s: it differs from the interpreted functions", library.path)
                 library.path.unlink(missing_ok=True)
                 self._rebuilt = True
-            if not library.build(self.interpreted, wait) or not wait:
+            if not library.build(self.recipe, wait) or not wait:
                 return None
         return self._give_up(f"{library.path} was not built")
 
     def _reproduces(self, compiled: dict[str, ca.Function]) -> bool:
+        probe = [ca.DM(a) for a in self.probe]
         for fn in self.interpreted:
-            want, got = fn.call(self.probe), compiled[fn.name()].call(self.probe)
+            try:
+                got = compiled[fn.name()].call(probe)
+            except RuntimeError:   # other argument sizes: built for another problem
+                return False
+            want = fn.call(probe)
             if not all(np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True) for a, b in zip(want, got)):
                 return False
         return True

@@ -36,7 +36,7 @@ import hashlib
 import math
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields as dataclass_fields
 from pathlib import Path
 from typing import Protocol
 
@@ -241,6 +241,13 @@ def _code_digest() -> str:
     return digest.hexdigest()
 
 
+def condensed_functions(params, dt: float, config: MPCConfig, field_config: dict, n_objects: int) -> list[ca.Function]:
+    """The real-time solver's functions rebuilt from a problem's definition: the recipe by which
+    the compile child (:mod:`sotif.planning.codegen`) generates their C."""
+    problem = MPCProblem(VehicleModel(params, dt), config, FieldConfig(**field_config))
+    return problem._condensed(n_objects)
+
+
 class MPCProblem:
     """Eq 20 for one vehicle model, MPC configuration and field configuration.
 
@@ -397,33 +404,46 @@ class MPCProblem:
         return [z, p]
 
     def _build(self, n_objects: int, definition: str) -> _Built:
+        residuals_jacobian, rollout = self._condensed(n_objects)
+        fc = self.field_config
+        fields = {f.name: getattr(fc, f.name) for f in dataclass_fields(fc)} | {"class_sizes": dict(fc.class_sizes)}
+        recipe = (__name__, "condensed_functions", (self.model.params, self.model.dt, self.config, fields, n_objects))
+        compiled = codegen.Compiled([residuals_jacobian, rollout], f"{definition}\0{_code_digest()}",
+                                    self._probe(n_objects), recipe)
+        return _Built(residuals_jacobian, rollout, self._lifted(n_objects), compiled)
+
+    def _unknowns(self, n_objects: int) -> tuple:
+        """The scaled inputs z, the parameters p, the inputs per control step and per stage."""
         c = self.config
         z = ca.SX.sym("z", self.nz)
         p = ca.SX.sym("p", NX + NU + len(_HEADER) + 2 * c.horizon + n_objects * self.row_size)
         u = ca.reshape(z * ca.DM(self.scale), NU, c.control_horizon)
-        stage_inputs = [u[:, min(k, c.control_horizon - 1)] for k in range(c.horizon)]
+        return z, p, u, [u[:, min(k, c.control_horizon - 1)] for k in range(c.horizon)]
 
-        # Condensed: the states are the RK rollout from x0 (the real-time solver's problem).
+    def _condensed(self, n_objects: int) -> list[ca.Function]:
+        """The real-time solver's functions: the states are the rollout from x0."""
+        z, p, u, stage_inputs = self._unknowns(n_objects)
         states = [p[:NX]]
-        for k in range(c.horizon):
+        for k in range(self.config.horizon):
             states.append(self.model.discrete(states[-1], stage_inputs[k]))
         r = self._residuals(states, u, p, n_objects)
+        return [ca.Function("mpc_rj", [z, p], [r, ca.densify(ca.jacobian(r, z)).T]),
+                ca.Function("mpc_rollout", [z, p], [ca.densify(ca.horzcat(*states)), r])]
 
-        # Lifted (multiple shooting): the states are unknowns tied by equality constraints. Same
-        # optimum, but a block-sparse Hessian that IPOPT evaluates and factorises far faster.
+    def _lifted(self, n_objects: int) -> dict:
+        """The reference solver's NLP, lifted (multiple shooting): the states are unknowns tied by
+        equality constraints. Same optimum, but a block-sparse Hessian that IPOPT evaluates and
+        factorises far faster."""
+        c = self.config
+        z, p, u, stage_inputs = self._unknowns(n_objects)
         lifted = ca.SX.sym("x", NX, c.horizon)
         lifted_states = [p[:NX]] + [lifted[:, k] for k in range(c.horizon)]
         defects = [lifted_states[k + 1] - self.model.discrete(lifted_states[k], stage_inputs[k])
                    for k in range(c.horizon)]
         rate_rows = ca.DM(self.constraint_matrix[self.nz:]) @ z
-        nlp = {"x": ca.vertcat(z, ca.vec(lifted)), "p": p,
-               "f": ca.sumsqr(self._residuals(lifted_states, u, p, n_objects)),
-               "g": ca.vertcat(rate_rows, *defects)}
-        residuals_jacobian = ca.Function("mpc_rj", [z, p], [r, ca.densify(ca.jacobian(r, z)).T])
-        rollout = ca.Function("mpc_rollout", [z, p], [ca.densify(ca.horzcat(*states)), r])
-        compiled = codegen.Compiled([residuals_jacobian, rollout], f"{definition}\0{_code_digest()}",
-                                    self._probe(n_objects))
-        return _Built(residuals_jacobian, rollout, nlp, compiled)
+        return {"x": ca.vertcat(z, ca.vec(lifted)), "p": p,
+                "f": ca.sumsqr(self._residuals(lifted_states, u, p, n_objects)),
+                "g": ca.vertcat(rate_rows, *defects)}
 
     def _rows(self, p, n_objects: int) -> list:
         start = NX + NU + len(_HEADER) + 2 * self.config.horizon

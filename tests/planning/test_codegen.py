@@ -2,10 +2,12 @@
 a cache that rebuilds what it cannot use, and the interpreted path where there is no compiler.
 
 Each test compiles into a cache folder of its own (tests/conftest.py switches compiling off for
-every other test), and only small functions or short horizons, so each build takes seconds.
+every other test), and only short horizons, so that each build takes a few seconds.
 """
 
 from __future__ import annotations
+
+import shutil
 
 import casadi as ca
 import numpy as np
@@ -13,8 +15,9 @@ import pytest
 
 from sotif.errors import InputError
 from sotif.planning import codegen
-from sotif.planning.mpc import MPCConfig
+from sotif.planning.mpc import MPCConfig, MPCProblem
 from sotif.planning.planner import PLANNERS
+from sotif.planning.vehicle import VehicleModel
 from sotif.scenario.closed_loop import make_problem, run_case
 from sotif.scenario.registry import build_scenario
 
@@ -28,13 +31,20 @@ def cache(tmp_path, monkeypatch):
     return tmp_path / "mpc"
 
 
-def _functions(scale: float = 1.0) -> list[ca.Function]:
-    x = ca.SX.sym("x", 3)
-    y = ca.sin(x[0]) * ca.exp(x[1]) + ca.log1p(x[2] ** 2) * scale
-    return [ca.Function("f", [x], [y, ca.jacobian(y, x)])]
+TINY = MPCConfig(horizon=3, control_horizon=2)   # a library that compiles in about a second
 
 
-PROBE = [np.array([0.3, -0.2, 1.5])]
+def _compiled(config: MPCConfig = TINY, n_objects: int = 1) -> codegen.Compiled:
+    """A fresh handle on the compiled form of a problem's functions (none loaded in this process)."""
+    c = MPCProblem(VehicleModel(), config).functions(n_objects).built.compiled
+    return codegen.Compiled(c.interpreted, c.fingerprint, c.probe, c.recipe)
+
+
+def _agrees(compiled: codegen.Compiled) -> bool:
+    probe = [ca.DM(a) for a in compiled.probe]
+    return all(np.array_equal(np.asarray(a), np.asarray(b))
+               for fn in compiled.interpreted
+               for a, b in zip(fn.call(probe), compiled.functions[fn.name()].call(probe)))
 
 
 def test_compiled_and_interpreted_give_the_same_plans(cache, monkeypatch):
@@ -57,19 +67,18 @@ def test_compiled_and_interpreted_give_the_same_plans(cache, monkeypatch):
 
 
 def test_a_missing_library_is_built_and_then_found(cache):
-    first = codegen.Compiled(_functions(), "missing", PROBE)
+    first = _compiled()
     assert first.code == "interpreted" and first.poll(wait=True) is not None
-    assert first.code == "compiled" and first.library.path.is_file()
-    again = codegen.Compiled(_functions(), "missing", PROBE)
+    assert first.code == "compiled" and _agrees(first)
+    built = first.library.path.stat().st_mtime_ns
+    again = _compiled()
     assert again.library.path == first.library.path
-    assert again.poll() is not None    # loaded from the cache, nothing built
-    out = again.functions["f"](PROBE[0])
-    want = _functions()[0](PROBE[0])
-    assert all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(out, want))
+    assert again.poll() is not None and _agrees(again)   # loaded from the cache
+    assert again.library.path.stat().st_mtime_ns == built   # nothing built again
 
 
 def test_without_wait_the_build_runs_in_the_background(cache):
-    compiled = codegen.Compiled(_functions(), "background", PROBE)
+    compiled = _compiled()
     assert compiled.poll() is None and compiled.code == "interpreted"
     # The build child holds the machine's compile lock until it is done.
     with open(cache / "compile.lock") as lock:
@@ -79,28 +88,29 @@ def test_without_wait_the_build_runs_in_the_background(cache):
 
 
 def test_a_corrupt_library_is_removed_and_rebuilt(cache):
-    compiled = codegen.Compiled(_functions(), "corrupt", PROBE)
-    assert compiled.library.build(compiled.interpreted, wait=True)
+    compiled = _compiled()
+    assert compiled.library.build(compiled.recipe, wait=True)
     compiled.library.path.write_bytes(b"not a shared library")
-    assert compiled.poll(wait=True) is not None and compiled.code == "compiled"
+    assert compiled.poll(wait=True) is not None and _agrees(compiled)
     assert compiled.library.path.read_bytes()[:4] == b"\x7fELF"
 
 
-def test_a_library_that_computes_something_else_is_rebuilt(cache):
-    # Built from other code under the same fingerprint: it loads, but differs at the probe.
-    stale = codegen.Compiled(_functions(scale=2.0), "stale", PROBE)
-    assert stale.library.build(stale.interpreted, wait=True) and stale.library.path.is_file()
-    fresh = codegen.Compiled(_functions(), "stale", PROBE)
-    assert fresh.library.path == stale.library.path
-    assert fresh.poll(wait=True) is not None and fresh.code == "compiled"
-    assert np.array_equal(np.asarray(fresh.functions["f"](PROBE[0])[0]),
-                          np.asarray(_functions()[0](PROBE[0])[0]))
+@pytest.mark.parametrize("other", [MPCConfig(horizon=3, control_horizon=2, q_lateral=2.0),
+                                   MPCConfig(horizon=4, control_horizon=2)], ids=["weights", "sizes"])
+def test_a_library_that_computes_something_else_is_rebuilt(cache, other):
+    # Found under this problem's name but built for another (stale code under the same fingerprint).
+    stale = _compiled(other)
+    assert stale.library.build(stale.recipe, wait=True)
+    fresh = _compiled()
+    fresh.library.path.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(stale.library.path, fresh.library.path)
+    assert fresh.poll(wait=True) is not None and _agrees(fresh)
 
 
 def test_no_compiler_leaves_the_interpreted_functions_serving(cache, monkeypatch):
     monkeypatch.setenv("CC", str(cache / "no-such-cc"))
     assert codegen.compiler() is None
-    compiled = codegen.Compiled(_functions(), "no-cc", PROBE)
+    compiled = _compiled()
     assert compiled.poll(wait=True) is None and compiled.code == "interpreted"
     assert compiled.why == "no C compiler" and not cache.exists()
     # A planner on such a problem plans as ever.
@@ -113,14 +123,21 @@ def test_no_compiler_leaves_the_interpreted_functions_serving(cache, monkeypatch
 
 def test_a_compiler_error_is_recorded_and_not_retried(cache, monkeypatch):
     monkeypatch.setenv("CC", "false")    # runs, and fails
-    compiled = codegen.Compiled(_functions(), "failing", PROBE)
+    compiled = _compiled()
     assert compiled.poll(wait=True) is None and compiled.code == "interpreted"
     assert "the build failed" in compiled.why
     failed = next(cache.glob("*.failed"))
     assert "false" in failed.read_text()
-    again = codegen.Compiled(_functions(), "failing", PROBE)
+    again = _compiled()
     assert again.poll(wait=True) is None and "the build failed" in again.why
-    assert not list(cache.glob("*.so")) and not list(cache.glob(".*"))  # no leftovers
+    assert [p.name for p in cache.iterdir()] == ["compile.lock", failed.name]   # no leftovers
+
+
+def test_a_recipe_that_raises_is_recorded_as_a_failed_build(cache):
+    good = _compiled()
+    broken = codegen.Compiled(good.interpreted, "broken", good.probe, ("sotif.no_such_module", "f", ()))
+    assert broken.poll(wait=True) is None and "the build failed" in broken.why
+    assert "ModuleNotFoundError" in next(cache.glob("*.failed")).read_text()
 
 
 def test_an_unknown_compile_mode_is_an_input_error(monkeypatch):

@@ -15,7 +15,7 @@ ROOT = Path(sotif.__file__).parent
 # Lowest first. Packages on one line are peers: they may not import each other.
 LAYERS = [
     {"errors"},
-    {"timing"},
+    {"timing", "cache"},
     {"parallel"},
     {"quantify"},
     {"data", "outputs"},
