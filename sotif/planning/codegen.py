@@ -26,7 +26,6 @@ functions serve throughout.
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import importlib
 import logging
@@ -44,6 +43,11 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
+
+try:
+    import fcntl  # the build lock: POSIX; elsewhere the functions stay interpreted
+except ImportError:
+    fcntl = None
 
 from sotif.cache import cache_dir
 from sotif.errors import InputError
@@ -70,9 +74,10 @@ def mode() -> str:
 
 
 def compiler() -> tuple[str, ...] | None:
-    """The C compiler command (``$CC``, else ``cc``), or None where it is not found."""
+    """The C compiler command (``$CC``, else ``cc``), or None where it is not found (or there is no
+    ``fcntl`` for the build lock: not POSIX)."""
     command = shlex.split(os.environ.get("CC", "cc"))
-    if not command:
+    if not command or fcntl is None:
         return None
     found = shutil.which(command[0])
     return None if found is None else (found, *command[1:])
@@ -99,6 +104,7 @@ class Library:
         self.key = digest.hexdigest()[:32]
         self.path = folder() / f"{self.key}.so"
         self.failed = self.path.with_suffix(".failed")
+        self._child: subprocess.Popen | None = None
 
     def load(self) -> dict[str, ca.Function] | None:
         """The compiled functions, None if the library is not built; one that does not load (a
@@ -139,6 +145,7 @@ class Library:
                 pass_fds=(lock,), start_new_session=True, env=env,
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             log.debug("building %s (%s) in process %d", self.path, " ".join(self.names), child.pid)
+            self._child = child   # kept, so that it is reaped rather than dropped while it runs
             if wait:
                 child.wait()
             return True

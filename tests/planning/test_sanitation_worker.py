@@ -172,3 +172,5 @@ def test_bench_mpc_reports_both_solvers(capsys):
         assert result[key] > 0
     assert result["horizon"] == 30 and result["steps_per_solver"] == 2 * 16
     assert result["realtime_vs_reference_max_lateral_m"] < 0.05
+    # Which code served each object count the cases planned with (sotif.planning.codegen).
+    assert set(result["mpc_code"]) == {"0", "1"} and set(result["mpc_code"].values()) <= {"compiled", "interpreted"}
