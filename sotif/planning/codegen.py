@@ -213,6 +213,12 @@ class Compiled:
         if not wait and now < self._next_poll:
             return None
         self._next_poll = now + POLL_S
+        try:
+            return self._look(wait)
+        except OSError as exc:   # a cache folder that cannot be written (read-only home, disk full)
+            return self._give_up(f"the cache: {exc}")
+
+    def _look(self, wait: bool) -> dict[str, ca.Function] | None:
         library = self.library
         # At most: load a damaged or stale file, build, load, rebuild, load.
         for _ in range(3):

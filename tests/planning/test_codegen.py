@@ -121,6 +121,15 @@ def test_no_compiler_leaves_the_interpreted_functions_serving(cache, monkeypatch
     assert all(r.fallback_steps == 0 for r in records.values())
 
 
+def test_a_cache_that_cannot_be_written_leaves_the_interpreted_functions_serving(cache, monkeypatch):
+    blocked = cache.parent / "a-file"
+    blocked.write_text("not a folder")
+    monkeypatch.setenv("SOTIF_CACHE_DIR", str(blocked))
+    compiled = _compiled()
+    assert compiled.poll(wait=True) is None and compiled.code == "interpreted"
+    assert compiled.why.startswith("the cache: ")
+
+
 def test_a_compiler_error_is_recorded_and_not_retried(cache, monkeypatch):
     monkeypatch.setenv("CC", "false")    # runs, and fails
     compiled = _compiled()
