@@ -22,7 +22,8 @@ constant 1.
 - :class:`ReferenceSolver` hands the problem to IPOPT (exact Hessian) and solves it to convergence.
 - :class:`RealtimeSolver` takes a Gauss-Newton step per call (real-time iteration; a few where the
   plan changes fast): the residual Jacobian, from CasADi's automatic differentiation through the
-  rollout, turns the problem into a convex QP in the input correction, solved by DAQP. Since every
+  rollout (compiled to machine code where a C compiler is found: :mod:`sotif.planning.codegen`),
+  turns the problem into a convex QP in the input correction, solved by DAQP. Since every
   term is a squared residual the Gauss-Newton Hessian ``JᵀJ`` is positive definite and the QP is
   exact up to the linearisation.
 
@@ -55,7 +56,7 @@ from sotif.planning.field import (
     road_field_roots,
 )
 from sotif.planning.objects import PlanningObject
-from sotif.planning.vehicle import IPHI, IU, IX, IY, NU, NX, VehicleModel
+from sotif.planning.vehicle import IPHI, IU, IX, IY, NU, NX, VehicleModel, VehicleParams
 
 # Per-object parameter row: position, heading (eq 7), speed, field size, √amplitude, course (the
 # direction of motion), then the constraint: lateral clearance from the object's centre to the ego
@@ -241,7 +242,8 @@ def _code_digest() -> str:
     return digest.hexdigest()
 
 
-def condensed_functions(params, dt: float, config: MPCConfig, field_config: dict, n_objects: int) -> list[ca.Function]:
+def condensed_functions(params: VehicleParams, dt: float, config: MPCConfig, field_config: dict,
+                        n_objects: int) -> list[ca.Function]:
     """The real-time solver's functions rebuilt from a problem's definition: the recipe by which
     the compile child (:mod:`sotif.planning.codegen`) generates their C."""
     problem = MPCProblem(VehicleModel(params, dt), config, FieldConfig(**field_config))
@@ -589,7 +591,7 @@ class RealtimeSolver:
 
     def _gauss_newton_step(self, n_objects: int, p: np.ndarray, z_guess: np.ndarray, bounds) -> SolverOutput:
         problem = self.problem
-        # Views of the evaluators' buffers (no copies: this is most of the step's Python time).
+        # Views of the evaluators' buffers: nothing here keeps them past the step, so no copies.
         # The Jacobian comes transposed, so that jac is row-major as numpy's products want it.
         r, jac_t = problem.functions(n_objects).residuals_jacobian.views(z_guess, p)
         r, jac = r.ravel(), jac_t.T
