@@ -139,7 +139,7 @@ def test_a_compiler_error_is_recorded_and_not_retried(cache, monkeypatch):
     assert "false" in failed.read_text()
     again = _compiled()
     assert again.poll(wait=True) is None and "the build failed" in again.why
-    assert [p.name for p in cache.iterdir()] == ["compile.lock", failed.name]   # no leftovers
+    assert {p.name for p in cache.iterdir()} == {"compile.lock", failed.name}   # no leftovers
 
 
 def test_a_recipe_that_raises_is_recorded_as_a_failed_build(cache):
