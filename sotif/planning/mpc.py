@@ -37,7 +37,7 @@ import hashlib
 import math
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields as dataclass_fields
+from dataclasses import dataclass, field, fields as dataclass_fields, replace
 from pathlib import Path
 from typing import Protocol
 
@@ -371,7 +371,10 @@ class MPCProblem:
     def functions(self, n_objects: int) -> _Functions:
         """This problem's evaluators for ``n_objects`` objects (built on first use; see :meth:`prepare`)."""
         if n_objects not in self._cache:
-            definition = repr((self.model.params, self.model.dt, self.config, self.field_config, n_objects))
+            # max_objects only caps how many counts a planner uses: the functions are per count, so
+            # the online loop (4) and the scripted runs (8) share them, and their compiled libraries.
+            config = replace(self.config, max_objects=MPCConfig.max_objects)
+            definition = repr((self.model.params, self.model.dt, config, self.field_config, n_objects))
             key = (definition, codegen.setting())
             if key not in _BUILT:
                 _BUILT[key] = self._build(n_objects, definition)

@@ -8,6 +8,7 @@ every other test), and only short horizons, so that each build takes a few secon
 from __future__ import annotations
 
 import shutil
+from dataclasses import replace
 
 import casadi as ca
 import numpy as np
@@ -147,6 +148,13 @@ def test_a_recipe_that_raises_is_recorded_as_a_failed_build(cache):
     broken = codegen.Compiled(good.interpreted, "broken", good.probe, ("sotif.no_such_module", "f", ()))
     assert broken.poll(wait=True) is None and "the build failed" in broken.why
     assert "ModuleNotFoundError" in next(cache.glob("*.failed")).read_text()
+
+
+def test_problems_that_differ_only_in_their_object_cap_share_their_functions(cache):
+    # The online loop plans with at most 4 objects, the scripted runs with 8: one build serves both.
+    capped = MPCProblem(VehicleModel(), replace(TINY, max_objects=4)).functions(1).built
+    assert capped is MPCProblem(VehicleModel(), TINY).functions(1).built
+    assert capped is not MPCProblem(VehicleModel(), replace(TINY, q_lateral=2.0)).functions(1).built
 
 
 def test_an_unknown_compile_mode_is_an_input_error(monkeypatch):
