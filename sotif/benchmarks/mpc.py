@@ -9,7 +9,8 @@ p99 ≤ 2 ms on a quiet machine; goal 0.25 ms median).
 
 The MPC's functions are compiled before anything is timed (:mod:`sotif.planning.codegen`; once per
 machine, then cached): ``compile_wait_s`` is that wait, ``mpc_code`` says which form served each
-object count (``interpreted`` where there is no C compiler or ``SOTIF_MPC_COMPILE=off``).
+object count, and ``mpc_interpreted_why`` why any was interpreted (no C compiler,
+``SOTIF_MPC_COMPILE=off``, a failed build).
 """
 
 from __future__ import annotations
@@ -80,6 +81,8 @@ def run(horizon: int = 30, control_horizon: int = 10, cases: Sequence[int] | Non
                                        "cpu_p99_ms": _ms(np.concatenate(by_planner_cpu[name]), 99)}
                                 for name in PLANNERS},
         "mpc_code": {str(n): code for n, code in problem.codes().items()},
+        "mpc_interpreted_why": {str(n): problem.functions(n).built.compiled.why
+                                for n, code in problem.codes().items() if code == "interpreted"},
         "compile_wait_s": round(compile_wait_s, 2),
         "realtime_targets_ms": {"median": 0.5, "p99": 2.0, "goal_median": 0.25},
         "budget_ms": round(world.dt * 1e3, 1),

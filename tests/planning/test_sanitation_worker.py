@@ -174,3 +174,4 @@ def test_bench_mpc_reports_both_solvers(capsys):
     assert result["realtime_vs_reference_max_lateral_m"] < 0.05
     # Which code served each object count the cases planned with (sotif.planning.codegen).
     assert set(result["mpc_code"]) == {"0", "1"} and set(result["mpc_code"].values()) <= {"compiled", "interpreted"}
+    assert set(result["mpc_interpreted_why"]) == {n for n, code in result["mpc_code"].items() if code == "interpreted"}
