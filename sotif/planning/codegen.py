@@ -18,7 +18,7 @@ for the library between steps, and the next run on the machine finds it built. O
 writes to a temporary file and renames it, so no process ever loads a half-written library; a
 library that does not load, or does not reproduce the interpreted functions, is removed and built
 again; a failed build is recorded next to it (``KEY.failed``) and not retried: delete the cache
-folder to retry.
+folder to retry. A build keeps the :data:`KEEP` newest libraries.
 
 No compiler (``$CC``, else ``cc``, not found) or ``SOTIF_MPC_COMPILE=off``: the interpreted
 functions serve throughout.
@@ -59,6 +59,7 @@ MODES = ("auto", "off")
 FLAGS = ("-O1", "-fPIC", "-shared", "-ffp-contract=off")
 LIBS = ("-lm",)
 POLL_S = 0.5          # between looks at the cache while a library is being built
+KEEP = 64             # libraries kept in the cache (~1 MB each); a build removes the oldest beyond
 _LOCK = "compile.lock"
 _PACKAGE_ROOT = str(Path(__file__).resolve().parents[2])
 
@@ -171,6 +172,7 @@ def main(argv: Sequence[str]) -> None:
         done = subprocess.run([*command, "-o", str(partial), str(source), *LIBS], capture_output=True, text=True)
         if done.returncode == 0:
             os.replace(partial, target)
+            prune(target.parent)
         elif done.returncode > 0:   # a compiler error; a signal (OOM killer, shutdown) is retried
             target.with_suffix(".failed").write_text(f"{shlex.join(done.args)}\n{done.stderr[-4000:]}")
     except Exception:  # noqa: BLE001 - whatever stops the build is recorded where the planner looks
@@ -178,6 +180,15 @@ def main(argv: Sequence[str]) -> None:
     finally:
         for path in (partial, source, Path(order)):
             path.unlink(missing_ok=True)
+
+
+def prune(root: Path, keep: int = KEEP) -> None:
+    """Remove all but the ``keep`` newest libraries in ``root``: every edit of the modules the
+    functions are built from gives new names, and the old ones are never found again. (A process
+    that has one loaded keeps it: the file goes, its mapping stays.)"""
+    libraries = sorted(root.glob("*.so"), key=lambda p: p.stat().st_mtime_ns, reverse=True)
+    for old in libraries[keep:]:
+        old.unlink(missing_ok=True)
 
 
 class Compiled:

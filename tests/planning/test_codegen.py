@@ -7,6 +7,7 @@ every other test), and only short horizons, so that each build takes a few secon
 
 from __future__ import annotations
 
+import os
 import shutil
 from dataclasses import replace
 
@@ -155,6 +156,16 @@ def test_problems_that_differ_only_in_their_object_cap_share_their_functions(cac
     capped = MPCProblem(VehicleModel(), replace(TINY, max_objects=4)).functions(1).built
     assert capped is MPCProblem(VehicleModel(), TINY).functions(1).built
     assert capped is not MPCProblem(VehicleModel(), replace(TINY, q_lateral=2.0)).functions(1).built
+
+
+def test_a_build_keeps_only_the_newest_libraries(cache):
+    cache.mkdir(parents=True)
+    for i in range(5):
+        old = cache / f"{i:032x}.so"
+        old.write_bytes(b"")
+        os.utime(old, ns=(i * 10**9, i * 10**9))
+    codegen.prune(cache, keep=3)
+    assert sorted(p.name for p in cache.glob("*.so")) == [f"{i:032x}.so" for i in (2, 3, 4)]
 
 
 def test_an_unknown_compile_mode_is_an_input_error(monkeypatch):
