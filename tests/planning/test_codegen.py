@@ -23,7 +23,7 @@ from sotif.planning.vehicle import VehicleModel
 from sotif.scenario.closed_loop import make_problem, run_case
 from sotif.scenario.registry import build_scenario
 
-pytestmark = pytest.mark.skipif(codegen.compiler() is None, reason="needs a C compiler (cc or $CC)")
+needs_cc = pytest.mark.skipif(codegen.compiler() is None, reason="needs a C compiler (cc or $CC)")
 
 
 @pytest.fixture
@@ -49,6 +49,7 @@ def _agrees(compiled: codegen.Compiled) -> bool:
                for a, b in zip(fn.call(probe), compiled.functions[fn.name()].call(probe)))
 
 
+@needs_cc
 def test_compiled_and_interpreted_give_the_same_plans(cache, monkeypatch):
     # A short run of case 4 (PUADM holds d_req: clearance, stop and corridor rows), both planners.
     world = build_scenario("sanitation-worker", {"duration": 1.0})
@@ -68,6 +69,7 @@ def test_compiled_and_interpreted_give_the_same_plans(cache, monkeypatch):
         np.testing.assert_allclose(auto.plan_values("cost"), off.plan_values("cost"), rtol=1e-12, atol=0)
 
 
+@needs_cc
 def test_a_missing_library_is_built_and_then_found(cache):
     first = _compiled()
     assert first.code == "interpreted" and first.poll(wait=True) is not None
@@ -79,6 +81,7 @@ def test_a_missing_library_is_built_and_then_found(cache):
     assert again.library.path.stat().st_mtime_ns == built   # nothing built again
 
 
+@needs_cc
 def test_without_wait_the_build_runs_in_the_background(cache):
     compiled = _compiled()
     assert compiled.poll() is None and compiled.code == "interpreted"
@@ -89,6 +92,7 @@ def test_without_wait_the_build_runs_in_the_background(cache):
     assert compiled.poll() is not None and compiled.code == "compiled"
 
 
+@needs_cc
 def test_a_corrupt_library_is_removed_and_rebuilt(cache):
     compiled = _compiled()
     assert compiled.library.build(compiled.recipe, wait=True)
@@ -97,6 +101,7 @@ def test_a_corrupt_library_is_removed_and_rebuilt(cache):
     assert compiled.library.path.read_bytes()[:4] == b"\x7fELF"
 
 
+@needs_cc
 @pytest.mark.parametrize("other", [MPCConfig(horizon=3, control_horizon=2, q_lateral=2.0),
                                    MPCConfig(horizon=4, control_horizon=2)], ids=["weights", "sizes"])
 def test_a_library_that_computes_something_else_is_rebuilt(cache, other):
@@ -123,6 +128,7 @@ def test_no_compiler_leaves_the_interpreted_functions_serving(cache, monkeypatch
     assert all(r.fallback_steps == 0 for r in records.values())
 
 
+@needs_cc
 def test_a_cache_that_cannot_be_written_leaves_the_interpreted_functions_serving(cache, monkeypatch):
     blocked = cache.parent / "a-file"
     blocked.write_text("not a folder")
@@ -132,6 +138,7 @@ def test_a_cache_that_cannot_be_written_leaves_the_interpreted_functions_serving
     assert compiled.why.startswith("the cache: ")
 
 
+@needs_cc
 def test_a_compiler_error_is_recorded_and_not_retried(cache, monkeypatch):
     monkeypatch.setenv("CC", "false")    # runs, and fails
     compiled = _compiled()
@@ -144,6 +151,7 @@ def test_a_compiler_error_is_recorded_and_not_retried(cache, monkeypatch):
     assert {p.name for p in cache.iterdir()} == {"compile.lock", failed.name}   # no leftovers
 
 
+@needs_cc
 def test_a_recipe_that_raises_is_recorded_as_a_failed_build(cache):
     good = _compiled()
     broken = codegen.Compiled(good.interpreted, "broken", good.probe, ("sotif.no_such_module", "f", ()))
