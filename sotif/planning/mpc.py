@@ -22,7 +22,8 @@ constant 1.
 - :class:`ReferenceSolver` hands the problem to IPOPT (exact Hessian) and solves it to convergence.
 - :class:`RealtimeSolver` takes a Gauss-Newton step per call (real-time iteration; a few where the
   plan changes fast): the residual Jacobian, from CasADi's automatic differentiation through the
-  rollout, turns the problem into a convex QP in the input correction, solved by DAQP. Since every
+  rollout (compiled to machine code where a C compiler is found: :mod:`sotif.planning.codegen`),
+  turns the problem into a convex QP in the input correction, solved by DAQP. Since every
   term is a squared residual the Gauss-Newton Hessian ``JᵀJ`` is positive definite and the QP is
   exact up to the linearisation.
 
@@ -31,15 +32,20 @@ Unknowns are scaled (kN, centiradians) so that both solvers see a well-condition
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import math
+import sys
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields as dataclass_fields, replace
+from pathlib import Path
 from typing import Protocol
 
 import casadi as ca
 import numpy as np
 
 from sotif.errors import InputError
+from sotif.planning import codegen
 from sotif.planning.field import (
     FieldConfig,
     Road,
@@ -50,7 +56,7 @@ from sotif.planning.field import (
     road_field_roots,
 )
 from sotif.planning.objects import PlanningObject
-from sotif.planning.vehicle import IPHI, IU, IX, IY, NU, NX, VehicleModel
+from sotif.planning.vehicle import IPHI, IU, IX, IY, NU, NX, VehicleModel, VehicleParams
 
 # Per-object parameter row: position, heading (eq 7), speed, field size, √amplitude, course (the
 # direction of motion), then the constraint: lateral clearance from the object's centre to the ego
@@ -163,17 +169,22 @@ class _Evaluator:
         self._buffer, self._eval = fn.buffer()
         self._args = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
         self._results = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
-        self._shapes = [fn.size_out(i) for i in range(fn.n_out())]
+        shapes = [fn.size_out(i) for i in range(fn.n_out())]
         for i, arg in enumerate(self._args):
             self._buffer.set_arg(i, memoryview(arg))
         for i, res in enumerate(self._results):
             self._buffer.set_res(i, memoryview(res))
+        self._views = tuple(res.reshape(shape, order="F") for res, shape in zip(self._results, shapes))
 
     def __call__(self, *args) -> tuple[np.ndarray, ...]:
+        return tuple(view.copy() for view in self.views(*args))
+
+    def views(self, *args) -> tuple[np.ndarray, ...]:
+        """As a call, but the results are the buffers themselves: valid until the next evaluation."""
         for buf, value in zip(self._args, args):
             buf[:] = np.ravel(value, order="F")
         self._eval()
-        return tuple(res.reshape(shape, order="F").copy() for res, shape in zip(self._results, self._shapes))
+        return self._views
 
     def stats(self) -> dict:
         """The last evaluation's statistics (a solver's return status)."""
@@ -181,13 +192,62 @@ class _Evaluator:
 
 
 @dataclass
-class _Functions:
-    """The CasADi functions for one object count (shared by every planner on the problem)."""
+class _Built:
+    """The CasADi functions for one problem definition and object count. Built once per process
+    and shared by every :class:`MPCProblem` with that definition: they keep nothing between calls."""
 
-    residuals_jacobian: _Evaluator      # (z, p) -> (r, ∂r/∂z)
-    rollout: _Evaluator                 # (z, p) -> (states (NX, N_p+1), r)
+    residuals_jacobian: ca.Function     # (z, p) -> (r, (∂r/∂z)ᵀ)
+    rollout: ca.Function                # (z, p) -> (states (NX, N_p+1), r)
     nlp: dict                           # the lifted NLP for nlpsol: unknowns [z, x_1..x_Np]
+    compiled: codegen.Compiled          # the first two as machine code, once built
     nlp_solvers: dict = field(default_factory=dict)  # options key -> nlpsol Function
+
+
+class _Functions:
+    """One problem's evaluators of the shared functions: the interpreted ones until the compiled
+    ones are ready (they give the same results bitwise). Evaluators are per problem because their
+    buffers are not re-entrant; that is all a problem keeps of its own."""
+
+    def __init__(self, built: _Built):
+        self.built = built
+        self.nlp = built.nlp
+        self.nlp_solvers = built.nlp_solvers
+        self._use(built.compiled.functions or {})
+
+    def _use(self, compiled: dict[str, ca.Function]) -> None:
+        self.residuals_jacobian = _Evaluator(compiled.get("mpc_rj", self.built.residuals_jacobian))
+        self.rollout = _Evaluator(compiled.get("mpc_rollout", self.built.rollout))
+        self.code = "compiled" if compiled else "interpreted"
+
+    def refresh(self, wait: bool = False) -> str:
+        """Switch to the compiled functions if they are ready (``wait``: build them first)."""
+        if self.code == "interpreted":
+            compiled = self.built.compiled.poll(wait)
+            if compiled is not None:
+                self._use(compiled)
+        return self.code
+
+
+# Problem definition (and compile setting) -> its functions, for every MPCProblem in the process.
+_BUILT: dict[tuple, _Built] = {}
+
+
+@functools.cache
+def _code_digest() -> str:
+    """A digest of the modules the CasADi expressions are built from, so that a compiled library
+    built from other code is never found under the same fingerprint."""
+    digest = hashlib.sha256()
+    for module in (__name__, "sotif.planning.field", "sotif.planning.vehicle"):
+        digest.update(Path(sys.modules[module].__file__).read_bytes())
+    return digest.hexdigest()
+
+
+def condensed_functions(params: VehicleParams, dt: float, config: MPCConfig, field_config: dict,
+                        n_objects: int) -> list[ca.Function]:
+    """The real-time solver's functions rebuilt from a problem's definition: the recipe by which
+    the compile child (:mod:`sotif.planning.codegen`) generates their C."""
+    problem = MPCProblem(VehicleModel(params, dt), config, FieldConfig(**field_config))
+    return problem._condensed(n_objects)
 
 
 class MPCProblem:
@@ -309,38 +369,86 @@ class MPCProblem:
 
     # ------------------------------------------------------------------------------- symbolic
     def functions(self, n_objects: int) -> _Functions:
+        """This problem's evaluators for ``n_objects`` objects (built on first use; see :meth:`prepare`)."""
         if n_objects not in self._cache:
-            self._cache[n_objects] = self._build(n_objects)
+            # max_objects only caps how many counts a planner uses: the functions are per count, so
+            # the online loop (4) and the scripted runs (8) share them, and their compiled libraries.
+            config = replace(self.config, max_objects=MPCConfig.max_objects)
+            definition = repr((self.model.params, self.model.dt, config, self.field_config, n_objects))
+            key = (definition, codegen.setting())
+            if key not in _BUILT:
+                _BUILT[key] = self._build(n_objects, definition)
+            self._cache[n_objects] = _Functions(_BUILT[key])
         return self._cache[n_objects]
 
-    def _build(self, n_objects: int) -> _Functions:
+    def prepare(self, n_objects: int, wait: bool = False) -> str:
+        """Build the functions for ``n_objects`` objects and switch to their compiled form if it is
+        ready (:mod:`sotif.planning.codegen`; ``wait``: compile it first). Returns which form
+        serves: ``"compiled"`` or ``"interpreted"``. Cheap once built: a planner calls it each step."""
+        return self.functions(n_objects).refresh(wait)
+
+    def codes(self) -> dict[int, str]:
+        """Which form serves each object count built so far: ``"compiled"`` or ``"interpreted"``."""
+        return {n: funcs.code for n, funcs in sorted(self._cache.items())}
+
+    def _probe(self, n_objects: int) -> list[np.ndarray]:
+        """Arguments ``(z, p)`` at which compiled and interpreted functions must agree: a plausible
+        scene (the ego at 12 m/s, yawing a little; objects ahead on both sides, one passed with
+        its clearance rows on, the next stopped for), every term finite and most of them active."""
+        c = self.config
+        rows = np.zeros((n_objects, self.row_size))
+        for i in range(n_objects):
+            passing = i % 2 == 0
+            rows[i, :12] = (12.0 + 7.0 * i, -1.0 + 0.8 * i, 0.05, 0.5, 15.0, 1.5, 1.6, 0.3,
+                            1.7, float(passing), float(not passing), 20.0 + 7.0 * i)
+            rows[i, 12:] = np.linspace(0.0, 1.0, c.horizon) if passing else 0.0
+        x0 = np.array([12.0, 0.1, 0.02, 0.01, 0.0, 0.2])
+        p = self.parameters(x0, (300.0, 0.005), 0.0, np.linspace(12.0, 10.0, c.horizon), Road(), rows,
+                            (-1.6, np.linspace(5.0, 1.8, c.horizon)))
+        z = self.scaled(np.tile([-400.0, 0.01], (c.control_horizon, 1)))
+        return [z, p]
+
+    def _build(self, n_objects: int, definition: str) -> _Built:
+        residuals_jacobian, rollout = self._condensed(n_objects)
+        fc = self.field_config
+        fields = {f.name: getattr(fc, f.name) for f in dataclass_fields(fc)} | {"class_sizes": dict(fc.class_sizes)}
+        recipe = (__name__, "condensed_functions", (self.model.params, self.model.dt, self.config, fields, n_objects))
+        compiled = codegen.Compiled([residuals_jacobian, rollout], f"{definition}\0{_code_digest()}",
+                                    self._probe(n_objects), recipe)
+        return _Built(residuals_jacobian, rollout, self._lifted(n_objects), compiled)
+
+    def _unknowns(self, n_objects: int) -> tuple:
+        """The scaled inputs z, the parameters p, the inputs per control step and per stage."""
         c = self.config
         z = ca.SX.sym("z", self.nz)
         p = ca.SX.sym("p", NX + NU + len(_HEADER) + 2 * c.horizon + n_objects * self.row_size)
         u = ca.reshape(z * ca.DM(self.scale), NU, c.control_horizon)
-        stage_inputs = [u[:, min(k, c.control_horizon - 1)] for k in range(c.horizon)]
+        return z, p, u, [u[:, min(k, c.control_horizon - 1)] for k in range(c.horizon)]
 
-        # Condensed: the states are the RK rollout from x0 (the real-time solver's problem).
+    def _condensed(self, n_objects: int) -> list[ca.Function]:
+        """The real-time solver's functions: the states are the rollout from x0."""
+        z, p, u, stage_inputs = self._unknowns(n_objects)
         states = [p[:NX]]
-        for k in range(c.horizon):
+        for k in range(self.config.horizon):
             states.append(self.model.discrete(states[-1], stage_inputs[k]))
         r = self._residuals(states, u, p, n_objects)
+        return [ca.Function("mpc_rj", [z, p], [r, ca.densify(ca.jacobian(r, z)).T]),
+                ca.Function("mpc_rollout", [z, p], [ca.densify(ca.horzcat(*states)), r])]
 
-        # Lifted (multiple shooting): the states are unknowns tied by equality constraints. Same
-        # optimum, but a block-sparse Hessian that IPOPT evaluates and factorises far faster.
+    def _lifted(self, n_objects: int) -> dict:
+        """The reference solver's NLP, lifted (multiple shooting): the states are unknowns tied by
+        equality constraints. Same optimum, but a block-sparse Hessian that IPOPT evaluates and
+        factorises far faster."""
+        c = self.config
+        z, p, u, stage_inputs = self._unknowns(n_objects)
         lifted = ca.SX.sym("x", NX, c.horizon)
         lifted_states = [p[:NX]] + [lifted[:, k] for k in range(c.horizon)]
         defects = [lifted_states[k + 1] - self.model.discrete(lifted_states[k], stage_inputs[k])
                    for k in range(c.horizon)]
         rate_rows = ca.DM(self.constraint_matrix[self.nz:]) @ z
-        nlp = {"x": ca.vertcat(z, ca.vec(lifted)), "p": p,
-               "f": ca.sumsqr(self._residuals(lifted_states, u, p, n_objects)),
-               "g": ca.vertcat(rate_rows, *defects)}
-        return _Functions(
-            residuals_jacobian=_Evaluator(ca.Function("mpc_rj", [z, p], [r, ca.densify(ca.jacobian(r, z))])),
-            rollout=_Evaluator(ca.Function("mpc_rollout", [z, p], [ca.densify(ca.horzcat(*states)), r])),
-            nlp=nlp,
-        )
+        return {"x": ca.vertcat(z, ca.vec(lifted)), "p": p,
+                "f": ca.sumsqr(self._residuals(lifted_states, u, p, n_objects)),
+                "g": ca.vertcat(rate_rows, *defects)}
 
     def _rows(self, p, n_objects: int) -> list:
         start = NX + NU + len(_HEADER) + 2 * self.config.horizon
@@ -471,7 +579,7 @@ class RealtimeSolver:
         """Nothing to forget: each QP starts from the guess it is given."""
 
     def prepare(self, n_objects: int) -> None:
-        self.problem.functions(n_objects)
+        self.problem.prepare(n_objects)
 
     def solve(self, n_objects: int, p: np.ndarray, z_guess: np.ndarray, u_prev,
               emergency: bool = False) -> SolverOutput:
@@ -486,15 +594,18 @@ class RealtimeSolver:
 
     def _gauss_newton_step(self, n_objects: int, p: np.ndarray, z_guess: np.ndarray, bounds) -> SolverOutput:
         problem = self.problem
-        r, jac = problem.functions(n_objects).residuals_jacobian(z_guess, p)
-        r = r.ravel()
-        if not (np.isfinite(r).all() and np.isfinite(jac).all()):
+        # Views of the evaluators' buffers: nothing here keeps them past the step, so no copies.
+        # The Jacobian comes transposed, so that jac is row-major as numpy's products want it.
+        r, jac_t = problem.functions(n_objects).residuals_jacobian.views(z_guess, p)
+        r, jac = r.ravel(), jac_t.T
+        # A finite sum means finite terms; only where it is not (or overflows) look at each.
+        if not math.isfinite(r.sum() + jac.sum()) and not (np.isfinite(r).all() and np.isfinite(jac).all()):
             return SolverOutput(z_guess, False, "non-finite residuals or derivatives", 0)
         lz, uz, lr, ur = bounds
         base = self._rate @ z_guess
         # Inputs: h, g, a, lba, uba, lbx, ubx (dense, column-major); the rest stay zero.
-        (step, *_) = self._qp(2.0 * jac.T @ jac, 2.0 * jac.T @ r, self._rate, lr - base, ur - base,
-                             lz - z_guess, uz - z_guess)
+        (step, *_) = self._qp.views(2.0 * jac.T @ jac, 2.0 * jac.T @ r, self._rate, lr - base, ur - base,
+                                    lz - z_guess, uz - z_guess)
         stats = self._qp.stats()
         if not stats.get("success", False):
             return SolverOutput(z_guess, False, f"QP {stats.get('return_status', 'failed')}", 1)
@@ -526,6 +637,7 @@ class ReferenceSolver:
         return funcs.nlp_solvers[self._key]
 
     def prepare(self, n_objects: int) -> None:
+        self.problem.prepare(n_objects)   # the compiled rollout, for the initial states
         self._solver(n_objects)
 
     def solve(self, n_objects: int, p: np.ndarray, z_guess: np.ndarray, u_prev,
