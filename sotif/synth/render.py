@@ -166,43 +166,41 @@ class _Canvas:
     def project_polys(self, polys: np.ndarray) -> tuple[list[np.ndarray | None], list[np.ndarray | None]]:
         """Planar polygons ``(K, n, 3)`` in the vehicle frame, clipped at the near plane: their pixels
         and the same in OpenCV's fixed-point form (None for one wholly behind it); one array pass
-        for those in front."""
+        for those in front and one for those that cross it."""
         cam = (polys - self.offset) @ self.rotation_t
         behind = cam[..., 2].min(axis=-1) < _NEAR
         depth = np.where(behind[:, None, None], 1.0, cam[..., 2:3])
         uv = cam[..., :2] * (self.camera.focal / depth) + self.centre
         uvs, pts = list(uv), list(self._pts(uv))
-        for k in np.flatnonzero(behind):
-            clipped = _clip_near(cam[k])
-            uvs[k] = None if clipped is None else self._uv(clipped)
-            pts[k] = None if clipped is None else self._pts(uvs[k])
+        crossing = np.flatnonzero(behind)
+        if len(crossing):
+            clipped, keep = _clip_near(cam[crossing])
+            depth = np.where(keep[..., None], clipped[..., 2:3], 1.0)
+            cuv = clipped[..., :2] * (self.camera.focal / depth) + self.centre
+            cpts = self._pts(cuv)
+            for k, c_uv, c_pts, m in zip(crossing.tolist(), cuv, cpts, keep):
+                ok = m.sum() >= 3
+                uvs[k] = c_uv[m] if ok else None
+                pts[k] = c_pts[m] if ok else None
         return uvs, pts
 
-    def fill_3d(self, poly: np.ndarray, colour: Colour, ident: int) -> np.ndarray | None:
-        """A planar polygon in the vehicle frame, clipped at the near plane; returns its pixels."""
-        cam = (poly - self.offset) @ self.rotation_t
-        if cam[:, 2].min() < _NEAR:
-            cam = _clip_near(cam)
-            if cam is None:
-                return None
-        uv = self._uv(cam)
-        self.fill_px(uv, colour, ident)
-        return uv
+    def fill_3d(self, poly: np.ndarray, colour: Colour, ident: int) -> None:
+        """A planar polygon ``(n, 3)`` in the vehicle frame, clipped at the near plane."""
+        self.fill_pts(self.project_polys(poly[None])[1][0], colour, ident)
 
 
-def _clip_near(cam: np.ndarray) -> np.ndarray | None:
-    """Sutherland–Hodgman against the plane depth = _NEAR (camera frame)."""
-    out = []
-    n = len(cam)
-    for i in range(n):
-        a, b = cam[i], cam[(i + 1) % n]
-        ina, inb = a[2] >= _NEAR, b[2] >= _NEAR
-        if ina:
-            out.append(a)
-        if ina != inb:
-            t = (_NEAR - a[2]) / (b[2] - a[2])
-            out.append(a + t * (b - a))
-    return np.asarray(out) if len(out) >= 3 else None
+def _clip_near(cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sutherland–Hodgman against the plane depth = _NEAR (camera frame) for polygons ``(K, n, 3)``
+    at once: every polygon's candidate vertices ``(K, 2n, 3)`` (each vertex, then where the edge
+    from it crosses the plane) and which of them the clipped polygon keeps, in order."""
+    nxt = np.roll(cam, -1, axis=1)
+    inside, inside_next = cam[..., 2] >= _NEAR, nxt[..., 2] >= _NEAR
+    cross = inside != inside_next
+    t = np.where(cross, (_NEAR - cam[..., 2]) / np.where(cross, nxt[..., 2] - cam[..., 2], 1.0), 0.0)
+    at = cam + t[..., None] * (nxt - cam)
+    k, n = cam.shape[:2]
+    candidates = np.stack([cam, at], axis=2).reshape(k, 2 * n, 3)
+    return candidates, np.stack([inside, cross], axis=2).reshape(k, 2 * n)
 
 
 # ------------------------------------------------------------------------------- 3D boxes
