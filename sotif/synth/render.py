@@ -346,40 +346,78 @@ def _decorations(cls: str, part: str, face: str) -> tuple[tuple[float, float, fl
     return tuple(out)
 
 
+@dataclass(frozen=True)
+class _VehicleModel:
+    """A vehicle class's polygons in its own frame (x ahead, y left from its footprint centre), in
+    drawing order: every part's faces in :data:`_FACES` order, each followed by its decorations.
+
+    ``owner`` is the face (part × 5 + face) whose facing the camera decides whether a polygon is
+    drawn; ``mids`` and ``normals`` ``(parts × 5, 3)`` make that test. A polygon's colour is its
+    ``fixed`` colour, or for a face its part's paint (``role``) shaded by ``shade``; ``strength``
+    makes it a lamp."""
+
+    polys: np.ndarray
+    owner: np.ndarray
+    mids: np.ndarray
+    normals: np.ndarray
+    role: tuple[str, ...]
+    shade: tuple[float, ...]
+    fixed: tuple[Colour | None, ...]
+    strength: tuple[float | None, ...]
+
+
+@functools.cache
+def _vehicle_model(cls: str) -> _VehicleModel:
+    names, lx, ly, length, width, z0, z1 = zip(*_vehicle_parts(cls))
+    corners = _box_corners(np.array(lx), np.array(ly), 0.0, length, width, z0, z1)
+    faces = corners[:, _FACE_INDEX, :]                                    # (P, 5, 4, 3)
+    mids = faces.sum(axis=-2) / 4
+    normals = mids - (corners.sum(axis=-2) / 8)[:, None, :]
+    normals[..., 2] = 0.0
+    normals[:, -1, :] = (0.0, 0.0, 1.0)                                   # the top face
+    polys, owner, role, shade, fixed, strength = [], [], [], [], [], []
+    for i, part in enumerate(names):
+        for f, face in enumerate(_FACE_NAMES):
+            polys.append(faces[i, f])
+            owner.append(i * 5 + f)
+            role.append(part)
+            shade.append(_SHADE[face])
+            fixed.append(None)
+            strength.append(None)
+            for s0, s1, t0, t1, deco, lamp in _decorations(cls, part, face):
+                polys.append(_sub_quad(faces[i, f], s0, s1, t0, t1))
+                owner.append(i * 5 + f)
+                role.append(part)
+                shade.append(1.0)
+                fixed.append(deco)
+                strength.append(lamp)
+    for array in (polys := np.array(polys), owner := np.array(owner), mids := mids.reshape(-1, 3),
+                  normals := normals.reshape(-1, 3)):
+        array.flags.writeable = False
+    return _VehicleModel(polys, owner, mids, normals, tuple(role), tuple(shade), tuple(fixed), tuple(strength))
+
+
 def _draw_vehicle(canvas: _Canvas, p: _Placed, ident: int, rng: np.random.Generator,
                   lights: list[LightSource]) -> None:
     """The vehicle's parts far face first within each part, every face followed by its decorations;
-    projected in one pass."""
+    the faces that face the camera picked in the vehicle's own frame, placed and projected in one pass."""
     a = p.actor
     palette = BUS_PAINT if a.cls == "bus" else VEHICLE_PAINT
     paint = a.colour or palette[int(rng.integers(0, len(palette)))]
     cab_paint = VEHICLE_PAINT[int(rng.integers(0, 10))]
-    parts = _vehicle_parts(a.cls)
-    names, lx, ly, length, width, z0, z1 = zip(*parts)
-    lx, ly = np.array(lx), np.array(ly)
+    paints = {"wheels": (25, 25, 25), "cab": cab_paint, "chassis": (50, 50, 50)}
+    model = _vehicle_model(a.cls)
     c, s = math.cos(p.heading), math.sin(p.heading)
-    corners = _box_corners(p.cx + c * lx - s * ly, p.cy + s * lx + c * ly, p.heading, length, width, z0, z1)
-    faces, facing = _box_faces(corners, canvas.cam_pos)
-    polys, colours, lamps, specs = [], [], [], []
-    for i, f in zip(*np.nonzero(facing)):
-        part, face = names[i], _FACE_NAMES[f]
-        colour = (25, 25, 25) if part == "wheels" else cab_paint if part == "cab" else (
-            (50, 50, 50) if part == "chassis" else paint)
-        polys.append(faces[i, f])
-        colours.append(_shade(colour, _SHADE[face]))
-        lamps.append(None)
-        for s0, s1, t0, t1, deco, strength in _decorations(a.cls, part, face):
-            specs.append((len(polys), i, f, s0, s1, t0, t1))
-            polys.append(None)
-            colours.append(deco)
-            lamps.append(strength)
-    if specs:
-        at, pi, pf, s0, s1, t0, t1 = (np.array(v) for v in zip(*specs))
-        for k, quad in zip(at.tolist(), _sub_quad(faces[pi, pf], s0, s1, t0, t1)):
-            polys[k] = quad
-    uvs, pts = canvas.project_polys(np.array(polys))
-    for uv, q, colour, strength in zip(uvs, pts, colours, lamps):
+    rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    where = np.array([p.cx, p.cy, 0.0])
+    camera = (canvas.cam_pos - where) @ rotation                         # in the vehicle's own frame
+    facing = np.einsum("ij,ij->i", model.normals, camera - model.mids) > 0
+    drawn = np.flatnonzero(facing[model.owner])
+    uvs, pts = canvas.project_polys(model.polys[drawn] @ rotation.T + where)
+    for k, uv, q in zip(drawn.tolist(), uvs, pts):
+        colour = model.fixed[k] or _shade(paints.get(model.role[k], paint), model.shade[k])
         canvas.fill_pts(q, colour, ident)
+        strength = model.strength[k]
         if strength is not None and uv is not None:
             centre = uv.sum(axis=0) / len(uv)
             lights.append(LightSource(float(centre[0]), float(centre[1]),
