@@ -218,9 +218,14 @@ def _box_corners(cx, cy, heading, length, width, z0, z1) -> np.ndarray:
     else:
         cx, cy, heading, length, width, z0, z1 = (np.asarray(v, dtype=np.float64)[..., None]
                                                   for v in np.broadcast_arrays(*args))
-    c, s = np.cos(heading), np.sin(heading)
-    lx, ly = _UNIT_FOOTPRINT[:, 0] * length, _UNIT_FOOTPRINT[:, 1] * width
-    out = np.empty(cx.shape[:-1] + (8, 3))
+    return _footprint_corners(cx, cy, np.cos(heading), np.sin(heading), _UNIT_FOOTPRINT[:, 0] * length,
+                              _UNIT_FOOTPRINT[:, 1] * width, z0, z1)
+
+
+def _footprint_corners(cx, cy, c, s, lx, ly, z0, z1) -> np.ndarray:
+    """:func:`_box_corners` from the boxes' centres ``(..., 1)``, heading cosines and sines and
+    their footprints' corner offsets ``(..., 4)`` along and across them."""
+    out = np.empty(lx.shape[:-1] + (8, 3))
     out[..., :4, 0] = out[..., 4:, 0] = cx + c * lx - s * ly
     out[..., :4, 1] = out[..., 4:, 1] = cy + s * lx + c * ly
     out[..., :4, 2] = z0
@@ -665,66 +670,136 @@ _WINDOW_ROWS = 4
 _WINDOWS_MAX_M = 90.0      # farther buildings are drawn without windows
 
 
+@dataclass(frozen=True)
+class _PropTable:
+    """A backdrop's props as arrays, in the order buildings, trees, lamps: world ground points, kind
+    (0 building, 1 tree, 2 lamp), tree height, the box's footprint corner offsets ``(N, 4)`` along
+    and across it and its top, each face's shaded colour ``(N, 5, 3)``, window rows (buildings),
+    and where a tree's crown or a lamp's head is (height, and a lamp's lean over the road)."""
+
+    n_b: int
+    n_t: int
+    world: np.ndarray
+    kind: np.ndarray
+    tree_h: np.ndarray
+    lx: np.ndarray
+    ly: np.ndarray
+    top: np.ndarray
+    shaded: np.ndarray
+    rows: np.ndarray
+    head_z: np.ndarray
+    head_lean: np.ndarray
+
+
+def _prop_table(backdrop: Backdrop) -> _PropTable:
+    """The backdrop's :class:`_PropTable`. A closed loop draws one backdrop every frame, so it is
+    kept with it, for as long as its lists are the same objects of the same lengths (a backdrop is
+    not meant to change once drawn)."""
+    key = tuple((id(v), len(v)) for v in (backdrop.buildings, backdrop.trees, backdrop.lamps))
+    cached = backdrop.__dict__.get("_props")
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    n_b, n_t, n_l = len(backdrop.buildings), len(backdrop.trees), len(backdrop.lamps)
+    n = n_b + n_t + n_l
+    buildings = np.array([b[:5] for b in backdrop.buildings], dtype=np.float64).reshape(n_b, 5)
+    trees = np.array(backdrop.trees, dtype=np.float64).reshape(n_t, 3)
+    lamps = np.array(backdrop.lamps, dtype=np.float64).reshape(n_l, 2)
+    world = np.concatenate([buildings[:, :2], trees[:, :2], lamps])
+    kind = np.repeat([0, 1, 2], [n_b, n_t, n_l])
+    tree_h = np.zeros(n)
+    tree_h[kind == 1] = trees[:, 2]
+    # Each prop's box: a building at its size and the road's heading, a tree's trunk, a lamp's pole.
+    length = np.where(kind == 1, 0.3, 0.15)
+    width = length.copy()
+    top = np.where(kind == 1, tree_h * 0.55, 6.5)
+    length[:n_b], width[:n_b], top[:n_b] = buildings[:, 2], buildings[:, 3], buildings[:, 4]
+    base = np.array([(40, 60, 80), (110, 110, 115)], dtype=np.float64)[np.maximum(kind - 1, 0)]
+    base[:n_b] = [b[5] for b in backdrop.buildings]
+    rows = np.zeros(n, dtype=np.int64)
+    rows[:n_b] = np.minimum(_WINDOW_ROWS, np.maximum(1, (buildings[:, 4] / 4.0).astype(np.int64)))
+    table = _PropTable(
+        n_b, n_t, world, kind, tree_h, _UNIT_FOOTPRINT[:, 0] * length[:, None], _UNIT_FOOTPRINT[:, 1] * width[:, None],
+        top[:, None], np.clip(base[:, None, :] * _PROP_SHADE[None, :, None], 0, 255).astype(np.int64), rows,
+        np.where(kind == 1, tree_h * 0.68, 6.4), np.where(kind == 2, 0.8, 0.0))
+    for array in vars(table).values():
+        if isinstance(array, np.ndarray):
+            array.flags.writeable = False
+    backdrop.__dict__["_props"] = (key, table)
+    return table
+
+
+def _prop_plan(backdrop: Backdrop, sel: np.ndarray, facing: np.ndarray, windowed: np.ndarray, table: _PropTable):
+    """Which polygons the selected props ``sel`` draw and in what order, given the faces that face
+    the camera ``(S, 5)`` and the props near enough for windows ``(S,)``: faces ``(fp, ff)``,
+    windows on faces ``(wp, wf)`` between heights ``t0`` and ``t1``, the draw order over the
+    faces-then-windows list, where each prop's polygons end in it, and their colours in that order.
+
+    Consecutive frames of a closed loop mostly see the same of these, so the last plan is kept
+    with the backdrop, keyed by them and the table it was made from."""
+    key = (sel.tobytes(), facing.tobytes(), windowed.tobytes())
+    cached = backdrop.__dict__.get("_prop_plan")
+    if cached is not None and cached[0] is table and cached[1] == key:
+        return cached[2]
+    s = len(sel)
+    rows = table.rows[sel]
+    slot = np.arange(_WINDOW_ROWS)
+    has_window = (windowed[:, None, None] & facing[:, :4, None] & (slot[None, None, :] < rows[:, None, None]))
+    wp, wf, wr = np.nonzero(has_window)                                              # (S, 4, R)
+    t0 = (wr + 0.35) / rows[wp]
+    fp, ff = np.nonzero(facing)
+    # Draw order: prop, then face, then the face itself before its windows.
+    keys = np.concatenate([(fp * 5 + ff) * (_WINDOW_ROWS + 1), (wp * 5 + wf) * (_WINDOW_ROWS + 1) + 1 + wr])
+    owner = np.concatenate([fp, wp])
+    ranked = np.argsort(keys, kind="stable")
+    colours = np.concatenate([table.shaded[sel[fp], ff], np.broadcast_to(np.array([90, 80, 70]), (len(wp), 3))])
+    # A prop's polygons end where the next prop's begin; its crown or lamp head comes after them.
+    ends = np.searchsorted(owner[ranked], np.arange(s), side="right")
+    plan = (fp, ff, wp, wf, t0, t0 + 0.3 / rows[wp], ranked, ends.tolist(), colours[ranked].tolist())
+    backdrop.__dict__["_prop_plan"] = (table, key, plan)
+    return plan
+
+
 def _draw_props(canvas: _Canvas, ego: EgoPose, backdrop: Backdrop, rng: np.random.Generator,
                 lights: list[LightSource], depth_of: dict[int, float], max_id: int, prop_ids: bool) -> int:
     """Buildings, trees and street lamps, far to near along the road (props beside the road do not
     overlap much sideways); a prop's faces in :data:`_FACES` order, each followed by its windows,
     then a tree's crown or a lamp's head."""
     cam = canvas.camera
-    n_b, n_t, n_l = len(backdrop.buildings), len(backdrop.trees), len(backdrop.lamps)
-    n = n_b + n_t + n_l
-    if n == 0:
+    table = _prop_table(backdrop)
+    n_b, n_t, kind = table.n_b, table.n_t, table.kind
+    if len(kind) == 0:
         return 1
-    buildings, world, kind, tree_h, length, width, top = _prop_table(backdrop)
-    anchor = ego.to_vehicle(world)
-    ax, ay = anchor[:, 0], anchor[:, 1]
-    corners = _box_corners(ax, ay, np.where(kind == 0, -ego.heading, 0.0), length, width, 0.0, top)
+    # The props' ground points in the vehicle frame (as EgoPose.to_vehicle).
+    dx, dy = table.world[:, 0] - ego.x, table.world[:, 1] - ego.y
+    c, s = math.cos(ego.heading), math.sin(ego.heading)
+    ax, ay = c * dx + s * dy, -s * dx + c * dy
+    heading = np.where(kind == 0, -ego.heading, 0.0)[:, None]
+    corners = _footprint_corners(ax[:, None], ay[:, None], np.cos(heading), np.sin(heading), table.lx, table.ly,
+                                 0.0, table.top)
     # A trunk or pole counts as in view where its crown or lamp (leaning over the road) could be.
-    lean = np.where(kind == 0, 0.0, np.copysign(np.where(kind == 1, tree_h * 0.3, 1.0), -ay))
+    lean = np.where(kind == 0, 0.0, np.copysign(np.where(kind == 1, table.tree_h * 0.3, 1.0), -ay))
     probe = corners.copy()
     probe[..., 1] += lean[:, None]
     drawable = (-30.0 < ax) & (ax < 220.0) & _in_view(cam, probe) & ((kind == 0) | (ax >= 1.0))
     # The ids left after the props belong to the actors: the farthest props get theirs first.
     order = np.argsort(-ax, kind="stable")
     sel = order[drawable[order]][:max(0, max_id - 1)]
-    s = len(sel)
-    if s == 0:
+    if len(sel) == 0:
         return 1
 
     faces, facing = _box_faces(corners[sel], canvas.cam_pos)                      # (S, 5, 4, 3), (S, 5)
-    base = np.array([(40, 60, 80), (110, 110, 115)], dtype=np.float64)[np.maximum(kind[sel] - 1, 0)]
-    is_b = kind[sel] == 0
-    if is_b.any():
-        base[is_b] = [backdrop.buildings[k][5] for k in sel[is_b]]
-    shaded = np.clip(base[:, None, :] * _PROP_SHADE[None, :, None], 0, 255).astype(np.int64)
     # Windows: rows on each side face of a building nearer than _WINDOWS_MAX_M.
-    rows = np.zeros(s, dtype=np.int64)
-    rows[is_b] = np.minimum(_WINDOW_ROWS, np.maximum(1, (buildings[sel[is_b], 4] / 4.0).astype(np.int64)))
-    slot = np.arange(_WINDOW_ROWS)
-    has_window = ((is_b & (ax[sel] <= _WINDOWS_MAX_M))[:, None, None] & facing[:, :4, None]
-                  & (slot[None, None, :] < rows[:, None, None]))                    # (S, 4, R)
-    wp, wf, wr = np.nonzero(has_window)
-    t0 = (wr + 0.35) / rows[wp]
-    windows = _sub_quad(faces[wp, wf], 0.1, 0.9, t0, t0 + 0.3 / rows[wp])
-    fp, ff = np.nonzero(facing)
-    # Draw order: prop, then face, then the face itself before its windows.
-    keys = np.concatenate([(fp * 5 + ff) * (_WINDOW_ROWS + 1), (wp * 5 + wf) * (_WINDOW_ROWS + 1) + 1 + wr])
-    polys = np.concatenate([faces[fp, ff], windows])
-    owner = np.concatenate([fp, wp])
-    colours = np.concatenate([shaded[fp, ff], np.broadcast_to(np.array([90, 80, 70]), (len(wp), 3))]).tolist()
-    ranked = np.argsort(keys, kind="stable")
+    windowed = (kind[sel] == 0) & (ax[sel] <= _WINDOWS_MAX_M)
+    fp, ff, wp, wf, t0, t1, ranked, ends, colours = _prop_plan(backdrop, sel, facing, windowed, table)
+    polys = np.concatenate([faces[fp, ff], _sub_quad(faces[wp, wf], 0.1, 0.9, t0, t1)])
     pts = canvas.project_polys(polys[ranked])[1]
-    # A prop's polygons end where the next prop's begin; its crown or lamp head comes after them.
-    ends = np.searchsorted(owner[ranked], np.arange(s), side="right")
 
-    tops = np.column_stack([ax, ay - np.copysign(0.8, ay), np.full(n, 6.4)])[sel]
-    crowns = kind[sel] == 1
-    tops[crowns] = np.column_stack([ax, ay, tree_h * 0.68])[sel][crowns]
+    sel_ay = ay[sel]
+    tops = np.column_stack([ax[sel], sel_ay - np.copysign(table.head_lean[sel], sel_ay), table.head_z[sel]])
     top_uv, top_depth = cam.project(tops)
     image, ids = canvas.image, canvas.ids
-    colours = [colours[j] for j in ranked.tolist()]
     drawn = 0
-    for i, (k, end, uv, depth) in enumerate(zip(sel.tolist(), ends.tolist(), top_uv.tolist(), top_depth.tolist())):
+    for i, (k, end, uv, depth) in enumerate(zip(sel.tolist(), ends, top_uv.tolist(), top_depth.tolist())):
         ident = i + 1
         for j in range(drawn, end):
             if pts[j] is not None:
@@ -737,41 +812,11 @@ def _draw_props(canvas: _Canvas, ego: EgoPose, backdrop: Backdrop, rng: np.rando
             canvas.ellipse_px(uv, (r * 1.5, r * 0.6), (200, 220, 230), ident if prop_ids else None)
             lights.append(LightSource(uv[0], uv[1], max(1.0, r * 0.8), (120, 200, 255), 0.5))
         elif k >= n_b:
-            r = cam.focal * float(tree_h[k]) * 0.28 / max(depth, _NEAR)
+            r = cam.focal * float(table.tree_h[k]) * 0.28 / max(depth, _NEAR)
             shade = 110 + int(rng.integers(0, 40))
             canvas.ellipse_px(uv, (r, r * 1.1), (40, shade, 50), ident if prop_ids else None)
         depth_of[ident] = max(float(ax[k]), 1.0)
-    return s + 1
-
-
-def _prop_table(backdrop: Backdrop) -> tuple[np.ndarray, ...]:
-    """The backdrop's props as arrays: buildings ``(B, 5)``, every prop's ground point ``(N, 3)``,
-    its kind (building, tree, lamp), tree height, and its box's length, width and top. A closed
-    loop draws one backdrop every frame, so they are kept with it, for as long as its lists are
-    the same objects of the same lengths (a backdrop is not meant to change once drawn)."""
-    key = tuple((id(v), len(v)) for v in (backdrop.buildings, backdrop.trees, backdrop.lamps))
-    cached = backdrop.__dict__.get("_prop_table")
-    if cached is not None and cached[0] == key:
-        return cached[1]
-    n_b, n_t, n_l = len(backdrop.buildings), len(backdrop.trees), len(backdrop.lamps)
-    n = n_b + n_t + n_l
-    buildings = np.array([b[:5] for b in backdrop.buildings], dtype=np.float64).reshape(n_b, 5)
-    trees = np.array(backdrop.trees, dtype=np.float64).reshape(n_t, 3)
-    lamps = np.array(backdrop.lamps, dtype=np.float64).reshape(n_l, 2)
-    world = np.column_stack([np.concatenate([buildings[:, :2], trees[:, :2], lamps]), np.zeros(n)])
-    kind = np.repeat([0, 1, 2], [n_b, n_t, n_l])            # building, tree, lamp
-    tree_h = np.zeros(n)
-    tree_h[kind == 1] = trees[:, 2]
-    # Each prop's box: a building at its size and the road's heading, a tree's trunk, a lamp's pole.
-    length = np.where(kind == 1, 0.3, 0.15)
-    width = length.copy()
-    top = np.where(kind == 1, tree_h * 0.55, 6.5)
-    length[:n_b], width[:n_b], top[:n_b] = buildings[:, 2], buildings[:, 3], buildings[:, 4]
-    table = (buildings, world, kind, tree_h, length, width, top)
-    for array in table:
-        array.flags.writeable = False
-    backdrop.__dict__["_prop_table"] = (key, table)
-    return table
+    return len(sel) + 1
 
 
 def _in_view(camera: Camera, corners: np.ndarray) -> np.ndarray:
