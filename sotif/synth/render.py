@@ -714,7 +714,7 @@ def _prop_table(backdrop: Backdrop) -> _PropTable:
     top = np.where(kind == 1, tree_h * 0.55, 6.5)
     length[:n_b], width[:n_b], top[:n_b] = buildings[:, 2], buildings[:, 3], buildings[:, 4]
     base = np.array([(40, 60, 80), (110, 110, 115)], dtype=np.float64)[np.maximum(kind - 1, 0)]
-    base[:n_b] = [b[5] for b in backdrop.buildings]
+    base[:n_b] = np.array([b[5] for b in backdrop.buildings], dtype=np.float64).reshape(n_b, 3)
     rows = np.zeros(n, dtype=np.int64)
     rows[:n_b] = np.minimum(_WINDOW_ROWS, np.maximum(1, (buildings[:, 4] / 4.0).astype(np.int64)))
     table = _PropTable(
