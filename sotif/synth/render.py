@@ -184,10 +184,6 @@ class _Canvas:
                 pts[k] = c_pts[m] if ok else None
         return uvs, pts
 
-    def fill_3d(self, poly: np.ndarray, colour: Colour, ident: int) -> None:
-        """A planar polygon ``(n, 3)`` in the vehicle frame, clipped at the near plane."""
-        self.fill_pts(self.project_polys(poly[None])[1][0], colour, ident)
-
 
 def _clip_near(cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Sutherland–Hodgman against the plane depth = _NEAR (camera frame) for polygons ``(K, n, 3)``
@@ -299,6 +295,8 @@ class _Placed:
     heading: float
     distance: float = 0.0
     corners: np.ndarray | None = None   # the 3D extent that bounds the label box
+    box: np.ndarray | None = None       # its projection (xyxy pixels); None where it reaches behind the camera
+    shadow: np.ndarray | None = None    # the ground shadow's polygon (OpenCV's fixed-point pixels)
 
 
 def _vehicle_parts(cls: str) -> list[tuple[str, float, float, float, float, float, float]]:
@@ -427,15 +425,6 @@ def _draw_vehicle(canvas: _Canvas, p: _Placed, ident: int, rng: np.random.Genera
             centre = uv.sum(axis=0) / len(uv)
             lights.append(LightSource(float(centre[0]), float(centre[1]),
                                       float(max(1.0, (uv[:, 0].max() - uv[:, 0].min()) / 2)), colour, strength))
-
-
-def _person_box_corners(p: _Placed) -> np.ndarray:
-    """The person's 3D extent, its footprint aligned with the viewing ray (a billboard's box)."""
-    a = p.actor
-    depth, width = POSTURE_FOOTPRINT[a.posture]
-    scale = a.height / 1.75
-    bearing = math.atan2(p.cy, p.cx)
-    return _box_corners(p.cx, p.cy, bearing, depth * scale, width * scale, 0.0, a.height * POSTURE_HEIGHT[a.posture])
 
 
 def _person_look(a: Actor, rng: np.random.Generator) -> dict[str, Colour]:
@@ -595,21 +584,6 @@ def _draw_shapes(canvas: _Canvas, box, name: str, colours: dict[str, Colour | No
         else:
             u, v, ru, rv = geom
             canvas.ellipse_px((x0 + u * bw, y0 + v * bh), (ru * bw, rv * bh), colour, ident)
-
-
-def _projected_box(camera: Camera, corners: np.ndarray) -> np.ndarray | None:
-    uv, depth = camera.project(corners)
-    if (depth < _NEAR).any():
-        return None
-    return np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
-
-
-def _ground_shadow(canvas: _Canvas, corners: np.ndarray, grow: float, darkness: float, base: Colour) -> None:
-    bottom = corners[:4].copy()
-    centre = bottom.sum(axis=0) / 4
-    bottom[:, :2] = centre[:2] + (bottom[:, :2] - centre[:2]) * grow
-    bottom[:, 2] = 0.0
-    canvas.fill_3d(bottom, _shade(base, darkness), 0)
 
 
 # ------------------------------------------------------------------------------- scene
@@ -838,21 +812,48 @@ def _place(actors: Sequence[Actor], ego: EgoPose) -> list[_Placed]:
     return [_Placed(a, i, v[0], v[1], a.heading - ego.heading) for i, (a, v) in enumerate(zip(actors, where))]
 
 
-def _extent(p: _Placed) -> np.ndarray:
-    """All corners that bound the actor's label box, in the vehicle frame."""
+def _extent_box(p: _Placed) -> tuple[float, ...]:
+    """(centre ahead, centre left, heading, length, width, bottom, top) of the box that bounds the
+    actor's label box, in the vehicle frame; a person's, cone's, sign's or light's footprint is
+    aligned with the viewing ray (a billboard's box)."""
     a = p.actor
     if a.cls in VEHICLE_SIZE:
         length, width, height = VEHICLE_SIZE[a.cls]
-        return _box_corners(p.cx, p.cy, p.heading, length, width, 0.0, height)
+        return p.cx, p.cy, p.heading, length, width, 0.0, height
+    bearing = math.atan2(p.cy, p.cx)
     if a.cls == "person":
-        return _person_box_corners(p)
+        depth, width = POSTURE_FOOTPRINT[a.posture]
+        scale = a.height / 1.75
+        return p.cx, p.cy, bearing, depth * scale, width * scale, 0.0, a.height * POSTURE_HEIGHT[a.posture]
     if a.cls == "traffic_cone":
         length, width, height = CONE_SIZE
-        return _box_corners(p.cx, p.cy, math.atan2(p.cy, p.cx), length, width, 0.0, height)
+        return p.cx, p.cy, bearing, length, width, 0.0, height
     if a.cls == "traffic_sign":
-        return _box_corners(p.cx, p.cy, math.atan2(p.cy, p.cx), 0.05, SIGN_PLATE, SIGN_BOTTOM, SIGN_BOTTOM + SIGN_PLATE)
+        return p.cx, p.cy, bearing, 0.05, SIGN_PLATE, SIGN_BOTTOM, SIGN_BOTTOM + SIGN_PLATE
     d, w, hgt = LIGHT_HOUSING
-    return _box_corners(p.cx, p.cy, math.atan2(p.cy, p.cx), d, w, LIGHT_BOTTOM, LIGHT_BOTTOM + hgt)
+    return p.cx, p.cy, bearing, d, w, LIGHT_BOTTOM, LIGHT_BOTTOM + hgt
+
+
+# Ground shadows (grown footprint, darkness of the asphalt) of the actors that cast one.
+_SHADOWS = {**{cls: (1.08, 0.55) for cls in VEHICLE_SIZE}, "person": (1.3, 0.6), "traffic_cone": (1.2, 0.6)}
+
+
+def _locate(canvas: _Canvas, placed: list[_Placed]) -> None:
+    """Every placed actor's extent, distance (its nearest ground point ahead), projected box and
+    shadow polygon, all actors in one array pass."""
+    corners = _box_corners(*np.array([_extent_box(p) for p in placed]).T)          # (P, 8, 3)
+    uv, depth = canvas.camera.project(corners)
+    in_front = (depth >= _NEAR).all(axis=1)
+    boxes = np.concatenate([uv.min(axis=1), uv.max(axis=1)], axis=1)
+    bottom = corners[:, :4].copy()
+    centre = bottom.sum(axis=1) / 4
+    grow = np.array([_SHADOWS.get(p.actor.cls, (1.0, 1.0))[0] for p in placed])[:, None, None]
+    bottom[..., :2] = centre[:, None, :2] + (bottom[..., :2] - centre[:, None, :2]) * grow
+    bottom[..., 2] = 0.0
+    shadows = canvas.project_polys(bottom)[1]
+    for p, c, d, ok, box, shadow in zip(placed, corners, corners[:, :4, 0].min(axis=1).tolist(), in_front.tolist(),
+                                        boxes, shadows):
+        p.corners, p.distance, p.box, p.shadow = c, d, box if ok else None, shadow
 
 
 def _draw_pole(canvas: _Canvas, p: _Placed, top: float, ident: int) -> None:
@@ -860,20 +861,18 @@ def _draw_pole(canvas: _Canvas, p: _Placed, top: float, ident: int) -> None:
     _draw_box(canvas, corners, (120, 120, 125), ident)
 
 
-def _draw_actor(canvas: _Canvas, p: _Placed, box: np.ndarray, ident: int, rng: np.random.Generator,
+def _draw_actor(canvas: _Canvas, p: _Placed, ident: int, rng: np.random.Generator,
                 lights: list[LightSource], backdrop: Backdrop) -> None:
-    """The actor ``p`` whose extent projects to ``box`` (xyxy pixels)."""
-    a = p.actor
-    corners = p.corners
+    """The actor ``p`` (located: its extent projects to ``p.box``, xyxy pixels)."""
+    a, box = p.actor, p.box
+    if a.cls in _SHADOWS:
+        canvas.fill_pts(p.shadow, _shade(backdrop.asphalt, _SHADOWS[a.cls][1]), 0)
     if a.cls in VEHICLE_SIZE:
-        _ground_shadow(canvas, corners, 1.08, 0.55, backdrop.asphalt)
         _draw_vehicle(canvas, p, ident, rng, lights)
         return
     if a.cls == "person":
-        _ground_shadow(canvas, corners, 1.3, 0.6, backdrop.asphalt)
         _draw_shapes(canvas, box, f"person:{a.posture}", _person_look(a, rng), ident)
     elif a.cls == "traffic_cone":
-        _ground_shadow(canvas, corners, 1.2, 0.6, backdrop.asphalt)
         jitter = rng.integers(-10, 10, 3)
         body = tuple(min(255, max(0, c + j)) for c, j in zip(ORANGE, jitter.tolist()))
         _draw_shapes(canvas, box, "traffic_cone", {"base": (35, 35, 40), "body": body, "stripe": CONE_WHITE}, ident)
@@ -935,20 +934,19 @@ def render_frame(camera: Camera, ego: EgoPose, actors: Sequence[Actor], triggers
     next_id = _draw_backdrop(canvas, ego, road, backdrop, rng, lights, depth_of, 255 - len(actors), depth_needed)
 
     placed = [p for p in _place(actors, ego) if p.cx > 0.0]
-    for p in placed:
-        p.corners = _extent(p)
-        p.distance = float(p.corners[:4, 0].min())
+    if placed:
+        _locate(canvas, placed)
     placed.sort(key=lambda p: -p.distance)
     w, h = camera.size
     drawn: list[tuple[_Placed, int, np.ndarray, int]] = []
     for p in placed:
-        box = _projected_box(camera, p.corners)
+        box = p.box
         if box is None or box[2] <= 0 or box[0] >= w or box[3] <= 0 or box[1] >= h:
             continue
         ident = next_id
         next_id += 1
         depth_of[ident] = p.distance
-        _draw_actor(canvas, p, box, ident, rng, lights, backdrop)
+        _draw_actor(canvas, p, ident, rng, lights, backdrop)
         clipped = _clip_box(box, w, h)
         full = _count(canvas.ids, clipped, ident)
         drawn.append((p, ident, box, full))
