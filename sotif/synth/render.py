@@ -163,26 +163,30 @@ class _Canvas:
     def _uv(self, cam: np.ndarray) -> np.ndarray:
         return cam[..., :2] * (self.camera.focal / cam[..., 2:3]) + self.centre
 
-    def project_polys(self, polys: np.ndarray) -> tuple[list[np.ndarray | None], list[np.ndarray | None]]:
-        """Planar polygons ``(K, n, 3)`` in the vehicle frame, clipped at the near plane: their pixels
-        and the same in OpenCV's fixed-point form (None for one wholly behind it); one array pass
-        for those in front and one for those that cross it."""
-        cam = (polys - self.offset) @ self.rotation_t
+    def project_polys(self, polys: np.ndarray, *, with_uv: bool = False):
+        """Planar polygons ``(K, n, 3)`` in the vehicle frame, clipped at the near plane: each one's
+        vertices in OpenCV's fixed-point pixels (None for one wholly behind it), and with ``with_uv``
+        before that the same in pixels. One array pass for those in front and one for those that
+        cross it."""
+        k, n = polys.shape[:2]
+        # One 2D product: numpy's stacked (K, n, 3) @ (3, 3) takes a slower loop, for the same values.
+        cam = ((polys.reshape(-1, 3) - self.offset) @ self.rotation_t).reshape(k, n, 3)
         behind = cam[..., 2].min(axis=-1) < _NEAR
         depth = np.where(behind[:, None, None], 1.0, cam[..., 2:3])
         uv = cam[..., :2] * (self.camera.focal / depth) + self.centre
-        uvs, pts = list(uv), list(self._pts(uv))
+        uvs, pts = list(uv) if with_uv else None, list(self._pts(uv))
         crossing = np.flatnonzero(behind)
         if len(crossing):
             clipped, keep = _clip_near(cam[crossing])
             depth = np.where(keep[..., None], clipped[..., 2:3], 1.0)
             cuv = clipped[..., :2] * (self.camera.focal / depth) + self.centre
             cpts = self._pts(cuv)
-            for k, c_uv, c_pts, m in zip(crossing.tolist(), cuv, cpts, keep):
+            for j, c_uv, c_pts, m in zip(crossing.tolist(), cuv, cpts, keep):
                 ok = m.sum() >= 3
-                uvs[k] = c_uv[m] if ok else None
-                pts[k] = c_pts[m] if ok else None
-        return uvs, pts
+                pts[j] = c_pts[m] if ok else None
+                if with_uv:
+                    uvs[j] = c_uv[m] if ok else None
+        return (uvs, pts) if with_uv else pts
 
 
 def _clip_near(cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -279,7 +283,7 @@ def _draw_box(canvas: _Canvas, corners: np.ndarray, colour: Colour, ident: int) 
     faces, facing = _box_faces(corners, canvas.cam_pos)
     visible = np.flatnonzero(facing)
     if len(visible):
-        for k, pts in zip(visible.tolist(), canvas.project_polys(faces[visible])[1]):
+        for k, pts in zip(visible.tolist(), canvas.project_polys(faces[visible])):
             canvas.fill_pts(pts, _shade(colour, _SHADE[_FACE_NAMES[k]]), ident)
 
 
@@ -416,7 +420,8 @@ def _draw_vehicle(canvas: _Canvas, p: _Placed, ident: int, rng: np.random.Genera
     camera = (canvas.cam_pos - where) @ rotation                         # in the vehicle's own frame
     facing = np.einsum("ij,ij->i", model.normals, camera - model.mids) > 0
     drawn = np.flatnonzero(facing[model.owner])
-    uvs, pts = canvas.project_polys(model.polys[drawn] @ rotation.T + where)
+    placed = (model.polys[drawn].reshape(-1, 3) @ rotation.T + where).reshape(-1, 4, 3)
+    uvs, pts = canvas.project_polys(placed, with_uv=True)
     for k, uv, q in zip(drawn.tolist(), uvs, pts):
         colour = model.fixed[k] or _shade(paints.get(model.role[k], paint), model.shade[k])
         canvas.fill_pts(q, colour, ident)
@@ -618,7 +623,7 @@ def _draw_backdrop(canvas: _Canvas, ego: EgoPose, road: Road, backdrop: Backdrop
     quads = np.zeros((len(strips), 4, 3))
     quads[..., 0] = rect[:, [0, 1, 1, 0]]
     quads[..., 1] = rect[:, [2, 2, 3, 3]]
-    for pts, strip in zip(canvas.project_polys(ego.to_vehicle(quads))[1], strips):
+    for pts, strip in zip(canvas.project_polys(ego.to_vehicle(quads)), strips):
         if pts is not None:
             cv2.fillPoly(canvas.image, [pts], strip[4], cv2.LINE_AA, _SHIFT)
     return _draw_props(canvas, ego, backdrop, rng, lights, depth_of, max_id, prop_ids)
@@ -766,7 +771,7 @@ def _draw_props(canvas: _Canvas, ego: EgoPose, backdrop: Backdrop, rng: np.rando
     windowed = (kind[sel] == 0) & (ax[sel] <= _WINDOWS_MAX_M)
     fp, ff, wp, wf, t0, t1, ranked, ends, colours = _prop_plan(backdrop, sel, facing, windowed, table)
     polys = np.concatenate([faces[fp, ff], _sub_quad(faces[wp, wf], 0.1, 0.9, t0, t1)])
-    pts = canvas.project_polys(polys[ranked])[1]
+    pts = canvas.project_polys(polys[ranked])
 
     sel_ay = ay[sel]
     tops = np.column_stack([ax[sel], sel_ay - np.copysign(table.head_lean[sel], sel_ay), table.head_z[sel]])
@@ -850,7 +855,7 @@ def _locate(canvas: _Canvas, placed: list[_Placed]) -> None:
     grow = np.array([_SHADOWS.get(p.actor.cls, (1.0, 1.0))[0] for p in placed])[:, None, None]
     bottom[..., :2] = centre[:, None, :2] + (bottom[..., :2] - centre[:, None, :2]) * grow
     bottom[..., 2] = 0.0
-    shadows = canvas.project_polys(bottom)[1]
+    shadows = canvas.project_polys(bottom)
     for p, c, d, ok, box, shadow in zip(placed, corners, corners[:, :4, 0].min(axis=1).tolist(), in_front.tolist(),
                                         boxes, shadows):
         p.corners, p.distance, p.box, p.shadow = c, d, box if ok else None, shadow
