@@ -156,9 +156,13 @@ class _Canvas:
         scale = 1 << _SHIFT
         c = (int(round((float(centre[0]) - 0.5) * scale)), int(round((float(centre[1]) - 0.5) * scale)))
         a = (max(1, int(round(float(axes[0]) * scale))), max(1, int(round(float(axes[1]) * scale))))
-        cv2.ellipse(self.image, c, a, 0, 0, 360, colour, -1, cv2.LINE_AA, _SHIFT)
+        self.ellipse_fixed(c, a, colour, ident)
+
+    def ellipse_fixed(self, centre: tuple[int, int], axes: tuple[int, int], colour: Colour, ident: int | None) -> None:
+        """:meth:`ellipse_px` with centre and half-axes already in OpenCV's fixed-point pixels."""
+        cv2.ellipse(self.image, centre, axes, 0, 0, 360, colour, -1, cv2.LINE_AA, _SHIFT)
         if ident is not None:
-            cv2.ellipse(self.ids, c, a, 0, 0, 360, ident, -1, cv2.LINE_8, _SHIFT)
+            cv2.ellipse(self.ids, centre, axes, 0, 0, 360, ident, -1, cv2.LINE_8, _SHIFT)
 
     def _uv(self, cam: np.ndarray) -> np.ndarray:
         return cam[..., :2] * (self.camera.focal / cam[..., 2:3]) + self.centre
@@ -776,9 +780,19 @@ def _draw_props(canvas: _Canvas, ego: EgoPose, backdrop: Backdrop, rng: np.rando
     sel_ay = ay[sel]
     tops = np.column_stack([ax[sel], sel_ay - np.copysign(table.head_lean[sel], sel_ay), table.head_z[sel]])
     top_uv, top_depth = cam.project(tops)
+    # Lamp heads (r·1.5 × r·0.6) and crowns (r × r·1.1) as ellipse_px places them, all at once.
+    lamp = kind[sel] == 2
+    reach = np.maximum(top_depth, _NEAR)
+    r_lamp, r_tree = cam.focal * 0.25 / reach, cam.focal * table.tree_h[sel] * 0.28 / reach
+    scale = 1 << _SHIFT
+    centres = np.round((top_uv - 0.5) * scale).astype(np.int64).tolist()
+    half_axes = np.maximum(1, np.round(np.column_stack([np.where(lamp, r_lamp * 1.5, r_tree),
+                                                        np.where(lamp, r_lamp * 0.6, r_tree * 1.1)]) * scale)
+                           .astype(np.int64)).tolist()
     image, ids = canvas.image, canvas.ids
     drawn = 0
-    for i, (k, end, uv, depth) in enumerate(zip(sel.tolist(), ends, top_uv.tolist(), top_depth.tolist())):
+    for i, (k, end, uv, r, centre, half) in enumerate(zip(sel.tolist(), ends, top_uv.tolist(), r_lamp.tolist(),
+                                                          centres, half_axes)):
         ident = i + 1
         for j in range(drawn, end):
             if pts[j] is not None:
@@ -787,13 +801,11 @@ def _draw_props(canvas: _Canvas, ego: EgoPose, backdrop: Backdrop, rng: np.rando
                     cv2.fillPoly(ids, [pts[j]], ident, cv2.LINE_8, _SHIFT)
         drawn = end
         if k >= n_b + n_t:
-            r = cam.focal * 0.25 / max(depth, _NEAR)
-            canvas.ellipse_px(uv, (r * 1.5, r * 0.6), (200, 220, 230), ident if prop_ids else None)
+            canvas.ellipse_fixed(tuple(centre), tuple(half), (200, 220, 230), ident if prop_ids else None)
             lights.append(LightSource(uv[0], uv[1], max(1.0, r * 0.8), (120, 200, 255), 0.5))
         elif k >= n_b:
-            r = cam.focal * float(table.tree_h[k]) * 0.28 / max(depth, _NEAR)
             shade = 110 + int(rng.integers(0, 40))
-            canvas.ellipse_px(uv, (r, r * 1.1), (40, shade, 50), ident if prop_ids else None)
+            canvas.ellipse_fixed(tuple(centre), tuple(half), (40, shade, 50), ident if prop_ids else None)
         depth_of[ident] = max(float(ax[k]), 1.0)
     return len(sel) + 1
 
