@@ -148,6 +148,11 @@ class _Canvas:
         if with_ids:
             cv2.fillPoly(self.ids, [pts], ident, cv2.LINE_8, _SHIFT)
 
+    def fill_ids(self, contours: list[np.ndarray], ident: int) -> None:
+        """Non-overlapping polygons (e.g. the faces of one box) into the id buffer in one call: the
+        same pixels as one call each, since every one sets the same ``ident``."""
+        cv2.fillPoly(self.ids, contours, ident, cv2.LINE_8, _SHIFT)
+
     def fill_px(self, uv: np.ndarray, colour: Colour, ident: int) -> None:
         self.fill_pts(self._pts(np.asarray(uv, np.float64)), colour, ident)
 
@@ -363,14 +368,15 @@ class _VehicleModel:
     drawing order: every part's faces in :data:`_FACES` order, each followed by its decorations.
 
     ``owner`` is the face (part × 5 + face) whose facing the camera decides whether a polygon is
-    drawn; ``mids`` and ``normals`` ``(parts × 5, 3)`` make that test. A polygon's colour is its
-    ``fixed`` colour, or for a face its part's paint (``role``) shaded by ``shade``; ``strength``
-    makes it a lamp."""
+    drawn; ``mids`` and ``normals`` ``(parts × 5, 3)`` make that test; ``part`` is its part's index.
+    A polygon's colour is its ``fixed`` colour, or for a face its part's paint (``role``) shaded by
+    ``shade``; ``strength`` makes it a lamp."""
 
     polys: np.ndarray
     owner: np.ndarray
     mids: np.ndarray
     normals: np.ndarray
+    part: tuple[int, ...]
     role: tuple[str, ...]
     shade: tuple[float, ...]
     fixed: tuple[Colour | None, ...]
@@ -405,13 +411,15 @@ def _vehicle_model(cls: str) -> _VehicleModel:
     for array in (polys := np.array(polys), owner := np.array(owner), mids := mids.reshape(-1, 3),
                   normals := normals.reshape(-1, 3)):
         array.flags.writeable = False
-    return _VehicleModel(polys, owner, mids, normals, tuple(role), tuple(shade), tuple(fixed), tuple(strength))
+    return _VehicleModel(polys, owner, mids, normals, tuple((owner // 5).tolist()), tuple(role), tuple(shade),
+                         tuple(fixed), tuple(strength))
 
 
 def _draw_vehicle(canvas: _Canvas, p: _Placed, ident: int, rng: np.random.Generator,
                   lights: list[LightSource]) -> None:
     """The vehicle's parts far face first within each part, every face followed by its decorations;
-    the faces that face the camera picked in the vehicle's own frame, placed and projected in one pass."""
+    the faces that face the camera picked in the vehicle's own frame, placed and projected in one pass.
+    The id buffer gets each part's faces in one call (its decorations lie on them)."""
     a = p.actor
     palette = BUS_PAINT if a.cls == "bus" else VEHICLE_PAINT
     paint = a.colour or palette[int(rng.integers(0, len(palette)))]
@@ -426,14 +434,19 @@ def _draw_vehicle(canvas: _Canvas, p: _Placed, ident: int, rng: np.random.Genera
     drawn = np.flatnonzero(facing[model.owner])
     placed = (model.polys[drawn].reshape(-1, 3) @ rotation.T + where).reshape(-1, 4, 3)
     uvs, pts = canvas.project_polys(placed, with_uv=True)
+    faces: dict[int, list[np.ndarray]] = {}
     for k, uv, q in zip(drawn.tolist(), uvs, pts):
         colour = model.fixed[k] or _shade(paints.get(model.role[k], paint), model.shade[k])
-        canvas.fill_pts(q, colour, ident)
+        canvas.fill_pts(q, colour, ident, with_ids=False)
+        if model.fixed[k] is None and q is not None:
+            faces.setdefault(model.part[k], []).append(q)
         strength = model.strength[k]
         if strength is not None and uv is not None:
             centre = uv.sum(axis=0) / len(uv)
             lights.append(LightSource(float(centre[0]), float(centre[1]),
                                       float(max(1.0, (uv[:, 0].max() - uv[:, 0].min()) / 2)), colour, strength))
+    for contours in faces.values():
+        canvas.fill_ids(contours, ident)
 
 
 def _person_look(a: Actor, rng: np.random.Generator) -> dict[str, Colour]:
