@@ -202,14 +202,16 @@ def _clip_near(cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Sutherland–Hodgman against the plane depth = _NEAR (camera frame) for polygons ``(K, n, 3)``
     at once: every polygon's candidate vertices ``(K, 2n, 3)`` (each vertex, then where the edge
     from it crosses the plane) and which of them the clipped polygon keeps, in order."""
-    nxt = np.roll(cam, -1, axis=1)
-    inside, inside_next = cam[..., 2] >= _NEAR, nxt[..., 2] >= _NEAR
-    cross = inside != inside_next
-    t = np.where(cross, (_NEAR - cam[..., 2]) / np.where(cross, nxt[..., 2] - cam[..., 2], 1.0), 0.0)
-    at = cam + t[..., None] * (nxt - cam)
     k, n = cam.shape[:2]
-    candidates = np.stack([cam, at], axis=2).reshape(k, 2 * n, 3)
-    return candidates, np.stack([inside, cross], axis=2).reshape(k, 2 * n)
+    nxt = np.concatenate([cam[:, 1:], cam[:, :1]], axis=1)
+    candidates = np.empty((k, n, 2, 3))
+    keep = np.empty((k, n, 2), dtype=bool)
+    inside = keep[..., 0] = cam[..., 2] >= _NEAR
+    cross = keep[..., 1] = inside != (nxt[..., 2] >= _NEAR)
+    t = np.where(cross, (_NEAR - cam[..., 2]) / np.where(cross, nxt[..., 2] - cam[..., 2], 1.0), 0.0)
+    candidates[..., 0, :] = cam
+    candidates[..., 1, :] = cam + t[..., None] * (nxt - cam)
+    return candidates.reshape(k, 2 * n, 3), keep.reshape(k, 2 * n)
 
 
 # ------------------------------------------------------------------------------- 3D boxes
@@ -628,21 +630,20 @@ def _draw_backdrop(canvas: _Canvas, ego: EgoPose, road: Road, backdrop: Backdrop
     x0, x1 = ego.x - 5.0, ego.x + 400.0
     edge = road.half_width
     paint = (215, 215, 215)
-    strips = [(x0, x1, edge, edge + road.sidewalk, backdrop.sidewalk),
-              (x0, x1, -edge - road.sidewalk, -edge, backdrop.sidewalk),
-              (x0, x1, -edge, edge, backdrop.asphalt)]
-    strips += [(x0, x1, y - 0.07, y + 0.07, paint) for y in (-edge + 0.15, edge - 0.15)]
+    strips = [(x0, x1, edge, edge + road.sidewalk), (x0, x1, -edge - road.sidewalk, -edge), (x0, x1, -edge, edge)]
+    strips += [(x0, x1, y - 0.07, y + 0.07) for y in (-edge + 0.15, edge - 0.15)]
     start = math.floor((ego.x - backdrop.dash_phase) / 9.0) * 9.0 + backdrop.dash_phase
-    for lane in range(1, road.lanes):
-        y = -edge + lane * road.lane_width
-        strips += [(xa, xa + 3.0, y - 0.07, y + 0.07, paint) for xa in np.arange(start, ego.x + 120.0, 9.0)]
-    rect = np.array([s[:4] for s in strips], dtype=np.float64)
-    quads = np.zeros((len(strips), 4, 3))
+    dash = np.arange(start, ego.x + 120.0, 9.0)
+    rect = np.concatenate([np.array(strips)] + [
+        np.column_stack([dash, dash + 3.0, np.full_like(dash, y - 0.07), np.full_like(dash, y + 0.07)])
+        for y in (-edge + lane * road.lane_width for lane in range(1, road.lanes))])
+    colours = [backdrop.sidewalk, backdrop.sidewalk, backdrop.asphalt] + [paint] * (len(rect) - 3)
+    quads = np.zeros((len(rect), 4, 3))
     quads[..., 0] = rect[:, [0, 1, 1, 0]]
     quads[..., 1] = rect[:, [2, 2, 3, 3]]
-    for pts, strip in zip(canvas.project_polys(ego.to_vehicle(quads)), strips):
+    for pts, colour in zip(canvas.project_polys(ego.to_vehicle(quads)), colours):
         if pts is not None:
-            cv2.fillPoly(canvas.image, [pts], strip[4], cv2.LINE_AA, _SHIFT)
+            cv2.fillPoly(canvas.image, [pts], colour, cv2.LINE_AA, _SHIFT)
     return _draw_props(canvas, ego, backdrop, rng, lights, depth_of, max_id, prop_ids)
 
 
