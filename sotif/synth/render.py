@@ -261,15 +261,14 @@ def _shaded(colour: Colour, factor: float) -> Colour:
     return tuple(int(min(255, max(0, c * factor))) for c in colour)
 
 
-def _sub_quad(face: np.ndarray, s0, s1, t0, t1) -> np.ndarray:
-    """The part of a planar face ``(..., 4, 3)`` between fractions s (along the bottom edge) and t
-    (upwards); the fractions broadcast against the face's leading axes."""
-    p0, p1, p2, p3 = (face[..., i, :] for i in range(4))
-    s0, s1, t0, t1 = (np.asarray(v, dtype=np.float64)[..., None] for v in (s0, s1, t0, t1))
-    bottom0, bottom1 = p0 + s0 * (p1 - p0), p0 + s1 * (p1 - p0)
-    top0, top1 = p3 + s0 * (p2 - p3), p3 + s1 * (p2 - p3)
-    return np.stack([bottom0 + t0 * (top0 - bottom0), bottom1 + t0 * (top1 - bottom1),
-                     bottom1 + t1 * (top1 - bottom1), bottom0 + t1 * (top0 - bottom0)], axis=-2)
+def _sub_quad_weights(s0, s1, t0, t1) -> np.ndarray:
+    """Weights ``(..., 4, 4)`` on a planar face's corners (bottom-left, bottom-right, top-right,
+    top-left) that give the corners, in the same order, of its part between fractions s (along the
+    bottom edge) and t (upwards): bilinear in (s, t). The fractions broadcast together; a face
+    ``(..., 4, 3)`` times them is the part (one matrix product, where a frame draws many)."""
+    s0, s1, t0, t1 = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (s0, s1, t0, t1)))
+    s, t = np.stack([s0, s1, s1, s0], axis=-1), np.stack([t0, t0, t1, t1], axis=-1)
+    return np.stack([(1 - s) * (1 - t), s * (1 - t), s * t, (1 - s) * t], axis=-1)
 
 
 _FACE_INDEX = np.array(list(_FACES.values()))
@@ -341,7 +340,7 @@ _HEAD: Colour = (200, 240, 255)
 @functools.cache
 def _decorations(cls: str, part: str, face: str) -> tuple[tuple[float, float, float, float, Colour, float | None], ...]:
     """What is painted on a vehicle part's face, in order: (s0, s1, t0, t1, colour, light strength
-    or None) with the fractions of :func:`_sub_quad`; a strength makes it a lamp (a light source)."""
+    or None) with the fractions of :func:`_sub_quad_weights`; a strength makes it a lamp (a light source)."""
     out = []
     if part in ("body", "chassis"):
         if face == "rear":
@@ -404,7 +403,7 @@ def _vehicle_model(cls: str) -> _VehicleModel:
             fixed.append(None)
             strength.append(None)
             for s0, s1, t0, t1, deco, lamp in _decorations(cls, part, face):
-                polys.append(_sub_quad(faces[i, f], s0, s1, t0, t1))
+                polys.append(_sub_quad_weights(s0, s1, t0, t1) @ faces[i, f])
                 owner.append(i * 5 + f)
                 role.append(part)
                 shade.append(1.0)
@@ -728,7 +727,7 @@ def _prop_table(backdrop: Backdrop) -> _PropTable:
 def _prop_plan(backdrop: Backdrop, sel: np.ndarray, facing: np.ndarray, windowed: np.ndarray, table: _PropTable):
     """Which polygons the selected props ``sel`` draw and in what order, given the faces that face
     the camera ``(S, 5)`` and the props near enough for windows ``(S,)``: faces ``(fp, ff)``,
-    windows on faces ``(wp, wf)`` between heights ``t0`` and ``t1``, the draw order over the
+    windows on faces ``(wp, wf)`` as weights on their corners (:func:`_sub_quad_weights`), the draw order over the
     faces-then-windows list, where each prop's polygons end in it, and their colours in that order.
 
     Consecutive frames of a closed loop mostly see the same of these, so the last plan is kept
@@ -751,7 +750,8 @@ def _prop_plan(backdrop: Backdrop, sel: np.ndarray, facing: np.ndarray, windowed
     colours = np.concatenate([table.shaded[sel[fp], ff], np.broadcast_to(np.array([90, 80, 70]), (len(wp), 3))])
     # A prop's polygons end where the next prop's begin; its crown or lamp head comes after them.
     ends = np.searchsorted(owner[ranked], np.arange(s), side="right")
-    plan = (fp, ff, wp, wf, t0, t0 + 0.3 / rows[wp], ranked, ends.tolist(), colours[ranked].tolist())
+    plan = (fp, ff, wp, wf, _sub_quad_weights(0.1, 0.9, t0, t0 + 0.3 / rows[wp]), ranked, ends.tolist(),
+            colours[ranked].tolist())
     backdrop.__dict__["_prop_plan"] = (table, key, plan)
     return plan
 
@@ -787,8 +787,8 @@ def _draw_props(canvas: _Canvas, ego: EgoPose, backdrop: Backdrop, rng: np.rando
     faces, facing = _box_faces(corners[sel], canvas.cam_pos)                      # (S, 5, 4, 3), (S, 5)
     # Windows: rows on each side face of a building nearer than _WINDOWS_MAX_M.
     windowed = (kind[sel] == 0) & (ax[sel] <= _WINDOWS_MAX_M)
-    fp, ff, wp, wf, t0, t1, ranked, ends, colours = _prop_plan(backdrop, sel, facing, windowed, table)
-    polys = np.concatenate([faces[fp, ff], _sub_quad(faces[wp, wf], 0.1, 0.9, t0, t1)])
+    fp, ff, wp, wf, windows, ranked, ends, colours = _prop_plan(backdrop, sel, facing, windowed, table)
+    polys = np.concatenate([faces[fp, ff], windows @ faces[wp, wf]])
     pts = canvas.project_polys(polys[ranked])
 
     sel_ay = ay[sel]
