@@ -70,7 +70,8 @@ class Camera:
     def to_camera(self, points: np.ndarray) -> np.ndarray:
         """Vehicle-frame points ``(..., 3)`` → camera frame ``(..., 3)``: right, down, forward."""
         p = np.asarray(points, dtype=np.float64) - (0.0, 0.0, self.mount_height)
-        return p @ self.rotation.T
+        # One 2D product: numpy's stacked (..., n, 3) @ (3, 3) takes a slower loop, for the same values.
+        return (p.reshape(-1, 3) @ self.rotation.T).reshape(p.shape)
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Vehicle-frame points ``(..., 3)`` → pixels ``(..., 2)`` and depth along the optical axis.
