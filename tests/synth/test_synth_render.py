@@ -1,3 +1,4 @@
+import cv2
 import numpy as np
 import pytest
 
@@ -116,3 +117,41 @@ def test_closed_loop_frames_share_the_world():
 def test_too_many_actors_is_input_error():
     with pytest.raises(InputError, match="at most 200 actors"):
         render_frame(CAM, EgoPose(), [Actor("traffic_cone", 10.0 + i, 0.0) for i in range(201)])
+
+
+def test_a_backdrop_drawn_before_gives_the_same_frame_as_a_fresh_one():
+    """The arrays and the draw plan a backdrop keeps between frames change nothing: a frame drawn
+    after others with the same backdrop equals the same frame with a never-drawn copy of it."""
+    road = Road()
+    backdrop = Backdrop.random(np.random.default_rng(2), road, -20.0, 300.0)
+    actors = _scene()
+    for x in (0.0, 0.3, 40.0, 0.6):     # plans kept and replaced, facing sides changed
+        render_frame(CAM, EgoPose(x, -1.75, 0.02 * x), actors, seed=1, backdrop=backdrop, road=road)
+    for pose in (EgoPose(0.6, -1.75, 0.012), EgoPose(0.9, -1.75, 0.0)):
+        a, la = render_frame(CAM, pose, actors, [Trigger("particulate", 0.5)], seed=3, backdrop=backdrop, road=road)
+        fresh = Backdrop.random(np.random.default_rng(2), road, -20.0, 300.0)
+        b, lb = render_frame(CAM, pose, actors, [Trigger("particulate", 0.5)], seed=3, backdrop=fresh, road=road)
+        assert np.array_equal(a, b) and la == lb
+
+
+def test_a_boxs_faces_fill_the_id_buffer_in_one_call_as_one_call_each():
+    """The renderer puts a vehicle part's faces into the id buffer in one OpenCV call: faces of a
+    convex box do not overlap and set one id, so the pixels are those of one call per face (boxes
+    of every size, heading and range, some cut by the near plane)."""
+    from sotif.synth.render import _SHIFT, _box_corners, _box_faces, _Canvas
+
+    rng = np.random.default_rng(4)
+    canvas = _Canvas(CAM)
+    for _ in range(300):
+        corners = _box_corners(*(float(v) for v in rng.uniform([0.5, -8, -3.2, 0.2, 0.2, 0.0, 0.8],
+                                                                 [60, 8, 3.2, 12, 3, 0.6, 4])))
+        faces, facing = _box_faces(corners, canvas.cam_pos)
+        contours = [q for q in canvas.project_polys(faces[facing]) if q is not None]
+        if not contours:
+            continue
+        one_each = np.zeros_like(canvas.ids)
+        for q in contours:
+            cv2.fillPoly(one_each, [q], 9, cv2.LINE_8, _SHIFT)
+        canvas.ids[:] = 0
+        canvas.fill_ids(contours, 9)
+        assert np.array_equal(canvas.ids, one_each)
