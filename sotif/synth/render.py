@@ -104,7 +104,7 @@ class Backdrop:
                     near = edge + building_setback + rng.uniform(1.0, 8.0)
                     grey = int(rng.integers(90, 210))
                     tint = rng.integers(-25, 25, 3)
-                    colour = tuple(int(np.clip(grey + t, 40, 230)) for t in tint)
+                    colour = tuple(min(max(int(grey + t), 40), 230) for t in tint)
                     buildings.append((x + length / 2, side * (near + depth / 2), length, depth,
                                       rng.uniform(*building_heights), colour))
                 x += length + rng.uniform(1, 12)
@@ -621,7 +621,7 @@ def _draw_backdrop(canvas: _Canvas, ego: EgoPose, road: Road, backdrop: Backdrop
     """
     cam = canvas.camera
     w, h = cam.size
-    horizon = int(np.clip(math.floor(cam.horizon_row), 0, h))
+    horizon = min(max(math.floor(cam.horizon_row), 0), h)
     np.copyto(canvas.image, _sky_and_verge(w, h, horizon, tuple(backdrop.sky_top), tuple(backdrop.sky_horizon),
                                            tuple(backdrop.verge)))
 
@@ -953,7 +953,7 @@ def render_frame(camera: Camera, ego: EgoPose, actors: Sequence[Actor], triggers
     ``ident`` is the actor's ``ident`` (or its index in ``actors``).
     """
     road = road or Road()
-    rng = np.random.default_rng(seed)
+    rng = np.random.Generator(np.random.PCG64(seed))     # default_rng(seed)'s stream, without its dispatch
     if backdrop is None:
         backdrop = Backdrop.random(rng, road, ego.x - 20.0, ego.x + 250.0)
     canvas = _Canvas(camera)
@@ -994,7 +994,7 @@ def render_frame(camera: Camera, ego: EgoPose, actors: Sequence[Actor], triggers
         degraded = degradation(triggers, p.distance)
         key = a.is_low_posture or degraded >= KEY_DEGRADATION or visible < KEY_VISIBLE
         labels.append(ObjectLabel(
-            cls=a.class_index, box=tuple(np.round(clipped, 3).tolist()), key=bool(key),
+            cls=a.class_index, box=tuple(clipped.round(3).tolist()), key=bool(key),
             ident=a.ident if a.ident >= 0 else p.index, distance=round(p.distance, 3), lateral=round(p.cy, 3),
             posture=a.posture if a.cls == "person" else None, look=a.look if a.cls == "person" else None,
             visible=round(float(visible), 3), degradation=round(float(degraded), 3),
