@@ -181,8 +181,8 @@ class _Canvas:
         # One 2D product: numpy's stacked (K, n, 3) @ (3, 3) takes a slower loop, for the same values.
         cam = ((polys.reshape(-1, 3) - self.offset) @ self.rotation_t).reshape(k, n, 3)
         behind = cam[..., 2].min(axis=-1) < _NEAR
-        depth = np.where(behind[:, None, None], 1.0, cam[..., 2:3])
-        uv = cam[..., :2] * (self.camera.focal / depth) + self.centre
+        # Those behind are clipped below; the floor only keeps their first, discarded pixels finite.
+        uv = cam[..., :2] * (self.camera.focal / np.maximum(cam[..., 2:3], _NEAR)) + self.centre
         uvs, pts = list(uv) if with_uv else None, list(self._pts(uv))
         crossing = np.flatnonzero(behind)
         if len(crossing):
