@@ -416,6 +416,16 @@ def _vehicle_model(cls: str) -> _VehicleModel:
                          tuple(fixed), tuple(strength))
 
 
+@functools.lru_cache(maxsize=1024)
+def _vehicle_colours(cls: str, paint: Colour, cab_paint: Colour) -> tuple[Colour, ...]:
+    """The colour of every polygon of :func:`_vehicle_model` for a vehicle painted ``paint`` with a
+    ``cab_paint`` cab (a few hundred combinations: kept)."""
+    model = _vehicle_model(cls)
+    paints = {"wheels": (25, 25, 25), "cab": cab_paint, "chassis": (50, 50, 50)}
+    return tuple(fixed or _shade(paints.get(role, paint), shade)
+                 for role, shade, fixed in zip(model.role, model.shade, model.fixed))
+
+
 def _draw_vehicle(canvas: _Canvas, p: _Placed, ident: int, rng: np.random.Generator,
                   lights: list[LightSource]) -> None:
     """The vehicle's parts far face first within each part, every face followed by its decorations;
@@ -425,7 +435,7 @@ def _draw_vehicle(canvas: _Canvas, p: _Placed, ident: int, rng: np.random.Genera
     palette = BUS_PAINT if a.cls == "bus" else VEHICLE_PAINT
     paint = a.colour or palette[int(rng.integers(0, len(palette)))]
     cab_paint = VEHICLE_PAINT[int(rng.integers(0, 10))]
-    paints = {"wheels": (25, 25, 25), "cab": cab_paint, "chassis": (50, 50, 50)}
+    colours = _vehicle_colours(a.cls, tuple(paint), cab_paint)
     model = _vehicle_model(a.cls)
     c, s = math.cos(p.heading), math.sin(p.heading)
     rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -437,7 +447,7 @@ def _draw_vehicle(canvas: _Canvas, p: _Placed, ident: int, rng: np.random.Genera
     uvs, pts = canvas.project_polys(placed, with_uv=True)
     faces: dict[int, list[np.ndarray]] = {}
     for k, uv, q in zip(drawn.tolist(), uvs, pts):
-        colour = model.fixed[k] or _shade(paints.get(model.role[k], paint), model.shade[k])
+        colour = colours[k]
         canvas.fill_pts(q, colour, ident, with_ids=False)
         if model.fixed[k] is None and q is not None:
             faces.setdefault(model.part[k], []).append(q)
