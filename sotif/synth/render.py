@@ -169,9 +169,6 @@ class _Canvas:
         if ident is not None:
             cv2.ellipse(self.ids, centre, axes, 0, 0, 360, ident, -1, cv2.LINE_8, _SHIFT)
 
-    def _uv(self, cam: np.ndarray) -> np.ndarray:
-        return cam[..., :2] * (self.camera.focal / cam[..., 2:3]) + self.centre
-
     def project_polys(self, polys: np.ndarray, *, with_uv: bool = False):
         """Planar polygons ``(K, n, 3)`` in the vehicle frame, clipped at the near plane: each one's
         vertices in OpenCV's fixed-point pixels (None for one wholly behind it), and with ``with_uv``
