@@ -1026,13 +1026,9 @@ def _count(ids: np.ndarray, box: np.ndarray, ident: int) -> int:
 
 
 def _depth_map(camera: Camera, ids: np.ndarray, depth_of: dict[int, float]) -> np.ndarray:
-    h, w = ids.shape
-    rows = camera.ground_range(np.arange(h) + 0.5)
+    rows = camera.ground_range(np.arange(ids.shape[0]) + 0.5)
     row_depth = np.where(np.isfinite(rows), np.minimum(rows, _SKY_DEPTH), _SKY_DEPTH).astype(np.float32)
     lut = np.zeros(256, np.float32)
     for ident, d in depth_of.items():
         lut[ident] = d
-    depth = lut[ids]
-    background = ids == 0
-    depth[background] = np.broadcast_to(row_depth[:, None], (h, w))[background]
-    return depth
+    return np.where(ids == 0, row_depth[:, None], lut[ids])

@@ -120,6 +120,13 @@ def apply_triggers(image: np.ndarray, depth: np.ndarray, triggers: Iterable[Trig
     return image
 
 
+def _channels(image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The B, G and R planes of an ``(H, W, 3)`` image, as views. Scaling or shifting the image by
+    an ``(H, W)`` plane one channel at a time gives the values of broadcasting the plane over the
+    channels, where numpy's inner loop would run over three values at a time (about 3× slower)."""
+    return image[..., 0], image[..., 1], image[..., 2]
+
+
 def _low_light(image, s, lights, horizon_row, scale, rng) -> None:
     h, w = image.shape[:2]
     gain = 1.0 - 0.82 * s
@@ -131,7 +138,8 @@ def _low_light(image, s, lights, horizon_row, scale, rng) -> None:
     beam = cv2.GaussianBlur(beam, (0, 0), max(2.0, 18 * scale))
     rows = np.linspace(0.0, 1.0, h, dtype=np.float32)[:, None]
     lit = gain + (1.0 - gain) * 0.75 * beam * rows
-    image *= lit[..., None]
+    for channel in _channels(image):
+        channel *= lit
     # Sodium street-lamp tint and a bluish sky at night.
     image[..., 0] *= 0.9 + 0.2 * float(rng.random())
     image[..., 2] *= 1.0 + 0.1 * s
@@ -165,8 +173,10 @@ def _particulate(image, depth, s, night, rng) -> None:
     # Dust is yellowish-grey, fog neutral grey: a random mixture of the two.
     yellow = float(rng.random()) * 0.25
     colour = np.array([tone * (1.0 - yellow), tone * (1.0 - 0.3 * yellow), tone], np.float32)
-    image *= t[..., None]
-    image += (1.0 - t)[..., None] * colour
+    veil = 1.0 - t
+    for channel, airlight in zip(_channels(image), colour):
+        channel *= t
+        channel += veil * airlight
 
 
 def _rain(image, s, scale, rng) -> None:
@@ -182,7 +192,9 @@ def _rain(image, s, scale, rng) -> None:
     for x, y, a in zip(xs, ys, rng.uniform(0.3, 1.0, n)):
         cv2.line(layer, (int(x), int(y)), (int(x + dx), int(y + dy)), float(a), 1, cv2.LINE_AA)
     layer = cv2.GaussianBlur(layer, (0, 0), 0.6 + 0.4 * scale)
-    image += layer[..., None] * (110.0 * s)
+    streaks = layer * (110.0 * s)
+    for channel in _channels(image):
+        channel += streaks
     # Water on the lens: a slight overall blur.
     k = 1 + 2 * int(round(1.5 * s * scale + 0.25))
     if k > 1:
@@ -198,8 +210,11 @@ def _snow(image, s, scale, rng) -> None:
     for x, y, r in zip(rng.uniform(0, w, n), rng.uniform(0, h, n), rng.gamma(2.0, 0.9, n)):
         cv2.circle(layer, (int(x), int(y)), max(1, int(r * scale + 0.5)), 1.0, -1, cv2.LINE_AA)
     layer = cv2.GaussianBlur(layer, (0, 0), 0.7 * max(scale, 0.5))
-    image *= (1.0 - 0.85 * np.clip(layer, 0, 1))[..., None]
-    image += (np.clip(layer, 0, 1) * 0.85 * 245.0)[..., None]
+    cover = np.clip(layer, 0, 1)
+    keep, flakes = 1.0 - 0.85 * cover, cover * 0.85 * 245.0
+    for channel in _channels(image):
+        channel *= keep
+        channel += flakes
 
 
 def _motion_blur(image, s, scale, rng) -> np.ndarray:
@@ -218,5 +233,7 @@ def _motion_blur(image, s, scale, rng) -> np.ndarray:
 def _sensor_noise(image, s, rng) -> None:
     h, w = image.shape[:2]
     sigma = 4.0 + 32.0 * s
-    image += rng.normal(0.0, sigma, (h, w, 1)).astype(np.float32) * 0.6
+    grain = rng.normal(0.0, sigma, (h, w)).astype(np.float32) * 0.6      # one value for all three channels
+    for channel in _channels(image):
+        channel += grain
     image += rng.normal(0.0, sigma * 0.5, (h, w, 3)).astype(np.float32)
