@@ -104,7 +104,7 @@ class Backdrop:
                     near = edge + building_setback + rng.uniform(1.0, 8.0)
                     grey = int(rng.integers(90, 210))
                     tint = rng.integers(-25, 25, 3)
-                    colour = tuple(int(np.clip(grey + t, 40, 230)) for t in tint)
+                    colour = tuple(min(max(int(grey + t), 40), 230) for t in tint)
                     buildings.append((x + length / 2, side * (near + depth / 2), length, depth,
                                       rng.uniform(*building_heights), colour))
                 x += length + rng.uniform(1, 12)
@@ -148,6 +148,11 @@ class _Canvas:
         if with_ids:
             cv2.fillPoly(self.ids, [pts], ident, cv2.LINE_8, _SHIFT)
 
+    def fill_ids(self, contours: list[np.ndarray], ident: int) -> None:
+        """Non-overlapping polygons (e.g. the faces of one box) into the id buffer in one call: the
+        same pixels as one call each, since every one sets the same ``ident``."""
+        cv2.fillPoly(self.ids, contours, ident, cv2.LINE_8, _SHIFT)
+
     def fill_px(self, uv: np.ndarray, colour: Colour, ident: int) -> None:
         self.fill_pts(self._pts(np.asarray(uv, np.float64)), colour, ident)
 
@@ -156,53 +161,54 @@ class _Canvas:
         scale = 1 << _SHIFT
         c = (int(round((float(centre[0]) - 0.5) * scale)), int(round((float(centre[1]) - 0.5) * scale)))
         a = (max(1, int(round(float(axes[0]) * scale))), max(1, int(round(float(axes[1]) * scale))))
-        cv2.ellipse(self.image, c, a, 0, 0, 360, colour, -1, cv2.LINE_AA, _SHIFT)
+        self.ellipse_fixed(c, a, colour, ident)
+
+    def ellipse_fixed(self, centre: tuple[int, int], axes: tuple[int, int], colour: Colour, ident: int | None) -> None:
+        """:meth:`ellipse_px` with centre and half-axes already in OpenCV's fixed-point pixels."""
+        cv2.ellipse(self.image, centre, axes, 0, 0, 360, colour, -1, cv2.LINE_AA, _SHIFT)
         if ident is not None:
-            cv2.ellipse(self.ids, c, a, 0, 0, 360, ident, -1, cv2.LINE_8, _SHIFT)
+            cv2.ellipse(self.ids, centre, axes, 0, 0, 360, ident, -1, cv2.LINE_8, _SHIFT)
 
-    def _uv(self, cam: np.ndarray) -> np.ndarray:
-        return cam[..., :2] * (self.camera.focal / cam[..., 2:3]) + self.centre
-
-    def project_polys(self, polys: np.ndarray) -> tuple[list[np.ndarray | None], list[np.ndarray | None]]:
-        """Planar polygons ``(K, n, 3)`` in the vehicle frame, clipped at the near plane: their pixels
-        and the same in OpenCV's fixed-point form (None for one wholly behind it); one array pass
-        for those in front."""
-        cam = (polys - self.offset) @ self.rotation_t
+    def project_polys(self, polys: np.ndarray, *, with_uv: bool = False):
+        """Planar polygons ``(K, n, 3)`` in the vehicle frame, clipped at the near plane: each one's
+        vertices in OpenCV's fixed-point pixels (None for one wholly behind it), and with ``with_uv``
+        before that the same in pixels. One array pass for those in front and one for those that
+        cross it."""
+        k, n = polys.shape[:2]
+        # One 2D product: numpy's stacked (K, n, 3) @ (3, 3) takes a slower loop, for the same values.
+        cam = ((polys.reshape(-1, 3) - self.offset) @ self.rotation_t).reshape(k, n, 3)
         behind = cam[..., 2].min(axis=-1) < _NEAR
-        depth = np.where(behind[:, None, None], 1.0, cam[..., 2:3])
-        uv = cam[..., :2] * (self.camera.focal / depth) + self.centre
-        uvs, pts = list(uv), list(self._pts(uv))
-        for k in np.flatnonzero(behind):
-            clipped = _clip_near(cam[k])
-            uvs[k] = None if clipped is None else self._uv(clipped)
-            pts[k] = None if clipped is None else self._pts(uvs[k])
-        return uvs, pts
-
-    def fill_3d(self, poly: np.ndarray, colour: Colour, ident: int) -> np.ndarray | None:
-        """A planar polygon in the vehicle frame, clipped at the near plane; returns its pixels."""
-        cam = (poly - self.offset) @ self.rotation_t
-        if cam[:, 2].min() < _NEAR:
-            cam = _clip_near(cam)
-            if cam is None:
-                return None
-        uv = self._uv(cam)
-        self.fill_px(uv, colour, ident)
-        return uv
+        # Those behind are clipped below; the floor only keeps their first, discarded pixels finite.
+        uv = cam[..., :2] * (self.camera.focal / np.maximum(cam[..., 2:3], _NEAR)) + self.centre
+        uvs, pts = list(uv) if with_uv else None, list(self._pts(uv))
+        crossing = np.flatnonzero(behind)
+        if len(crossing):
+            clipped, keep = _clip_near(cam[crossing])
+            depth = np.where(keep[..., None], clipped[..., 2:3], 1.0)
+            cuv = clipped[..., :2] * (self.camera.focal / depth) + self.centre
+            cpts = self._pts(cuv)
+            for j, c_uv, c_pts, m in zip(crossing.tolist(), cuv, cpts, keep):
+                ok = m.sum() >= 3
+                pts[j] = c_pts[m] if ok else None
+                if with_uv:
+                    uvs[j] = c_uv[m] if ok else None
+        return (uvs, pts) if with_uv else pts
 
 
-def _clip_near(cam: np.ndarray) -> np.ndarray | None:
-    """Sutherland–Hodgman against the plane depth = _NEAR (camera frame)."""
-    out = []
-    n = len(cam)
-    for i in range(n):
-        a, b = cam[i], cam[(i + 1) % n]
-        ina, inb = a[2] >= _NEAR, b[2] >= _NEAR
-        if ina:
-            out.append(a)
-        if ina != inb:
-            t = (_NEAR - a[2]) / (b[2] - a[2])
-            out.append(a + t * (b - a))
-    return np.asarray(out) if len(out) >= 3 else None
+def _clip_near(cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sutherland–Hodgman against the plane depth = _NEAR (camera frame) for polygons ``(K, n, 3)``
+    at once: every polygon's candidate vertices ``(K, 2n, 3)`` (each vertex, then where the edge
+    from it crosses the plane) and which of them the clipped polygon keeps, in order."""
+    k, n = cam.shape[:2]
+    nxt = np.concatenate([cam[:, 1:], cam[:, :1]], axis=1)
+    candidates = np.empty((k, n, 2, 3))
+    keep = np.empty((k, n, 2), dtype=bool)
+    inside = keep[..., 0] = cam[..., 2] >= _NEAR
+    cross = keep[..., 1] = inside != (nxt[..., 2] >= _NEAR)
+    t = np.where(cross, (_NEAR - cam[..., 2]) / np.where(cross, nxt[..., 2] - cam[..., 2], 1.0), 0.0)
+    candidates[..., 0, :] = cam
+    candidates[..., 1, :] = cam + t[..., None] * (nxt - cam)
+    return candidates.reshape(k, 2 * n, 3), keep.reshape(k, 2 * n)
 
 
 # ------------------------------------------------------------------------------- 3D boxes
@@ -220,9 +226,14 @@ def _box_corners(cx, cy, heading, length, width, z0, z1) -> np.ndarray:
     else:
         cx, cy, heading, length, width, z0, z1 = (np.asarray(v, dtype=np.float64)[..., None]
                                                   for v in np.broadcast_arrays(*args))
-    c, s = np.cos(heading), np.sin(heading)
-    lx, ly = _UNIT_FOOTPRINT[:, 0] * length, _UNIT_FOOTPRINT[:, 1] * width
-    out = np.empty(cx.shape[:-1] + (8, 3))
+    return _footprint_corners(cx, cy, np.cos(heading), np.sin(heading), _UNIT_FOOTPRINT[:, 0] * length,
+                              _UNIT_FOOTPRINT[:, 1] * width, z0, z1)
+
+
+def _footprint_corners(cx, cy, c, s, lx, ly, z0, z1) -> np.ndarray:
+    """:func:`_box_corners` from the boxes' centres ``(..., 1)``, heading cosines and sines and
+    their footprints' corner offsets ``(..., 4)`` along and across them."""
+    out = np.empty(lx.shape[:-1] + (8, 3))
     out[..., :4, 0] = out[..., 4:, 0] = cx + c * lx - s * ly
     out[..., :4, 1] = out[..., 4:, 1] = cy + s * lx + c * ly
     out[..., :4, 2] = z0
@@ -247,15 +258,14 @@ def _shaded(colour: Colour, factor: float) -> Colour:
     return tuple(int(min(255, max(0, c * factor))) for c in colour)
 
 
-def _sub_quad(face: np.ndarray, s0, s1, t0, t1) -> np.ndarray:
-    """The part of a planar face ``(..., 4, 3)`` between fractions s (along the bottom edge) and t
-    (upwards); the fractions broadcast against the face's leading axes."""
-    p0, p1, p2, p3 = (face[..., i, :] for i in range(4))
-    s0, s1, t0, t1 = (np.asarray(v, dtype=np.float64)[..., None] for v in (s0, s1, t0, t1))
-    bottom0, bottom1 = p0 + s0 * (p1 - p0), p0 + s1 * (p1 - p0)
-    top0, top1 = p3 + s0 * (p2 - p3), p3 + s1 * (p2 - p3)
-    return np.stack([bottom0 + t0 * (top0 - bottom0), bottom1 + t0 * (top1 - bottom1),
-                     bottom1 + t1 * (top1 - bottom1), bottom0 + t1 * (top0 - bottom0)], axis=-2)
+def _sub_quad_weights(s0, s1, t0, t1) -> np.ndarray:
+    """Weights ``(..., 4, 4)`` on a planar face's corners (bottom-left, bottom-right, top-right,
+    top-left) that give the corners, in the same order, of its part between fractions s (along the
+    bottom edge) and t (upwards): bilinear in (s, t). The fractions broadcast together; a face
+    ``(..., 4, 3)`` times them is the part (one matrix product, where a frame draws many)."""
+    s0, s1, t0, t1 = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (s0, s1, t0, t1)))
+    s, t = np.stack([s0, s1, s1, s0], axis=-1), np.stack([t0, t0, t1, t1], axis=-1)
+    return np.stack([(1 - s) * (1 - t), s * (1 - t), s * t, (1 - s) * t], axis=-1)
 
 
 _FACE_INDEX = np.array(list(_FACES.values()))
@@ -280,7 +290,7 @@ def _draw_box(canvas: _Canvas, corners: np.ndarray, colour: Colour, ident: int) 
     faces, facing = _box_faces(corners, canvas.cam_pos)
     visible = np.flatnonzero(facing)
     if len(visible):
-        for k, pts in zip(visible.tolist(), canvas.project_polys(faces[visible])[1]):
+        for k, pts in zip(visible.tolist(), canvas.project_polys(faces[visible])):
             canvas.fill_pts(pts, _shade(colour, _SHADE[_FACE_NAMES[k]]), ident)
 
 
@@ -296,6 +306,8 @@ class _Placed:
     heading: float
     distance: float = 0.0
     corners: np.ndarray | None = None   # the 3D extent that bounds the label box
+    box: np.ndarray | None = None       # its projection (xyxy pixels); None where it reaches behind the camera
+    shadow: np.ndarray | None = None    # the ground shadow's polygon (OpenCV's fixed-point pixels)
 
 
 def _vehicle_parts(cls: str) -> list[tuple[str, float, float, float, float, float, float]]:
@@ -325,7 +337,7 @@ _HEAD: Colour = (200, 240, 255)
 @functools.cache
 def _decorations(cls: str, part: str, face: str) -> tuple[tuple[float, float, float, float, Colour, float | None], ...]:
     """What is painted on a vehicle part's face, in order: (s0, s1, t0, t1, colour, light strength
-    or None) with the fractions of :func:`_sub_quad`; a strength makes it a lamp (a light source)."""
+    or None) with the fractions of :func:`_sub_quad_weights`; a strength makes it a lamp (a light source)."""
     out = []
     if part in ("body", "chassis"):
         if face == "rear":
@@ -348,53 +360,101 @@ def _decorations(cls: str, part: str, face: str) -> tuple[tuple[float, float, fl
     return tuple(out)
 
 
+@dataclass(frozen=True)
+class _VehicleModel:
+    """A vehicle class's polygons in its own frame (x ahead, y left from its footprint centre), in
+    drawing order: every part's faces in :data:`_FACES` order, each followed by its decorations.
+
+    ``owner`` is the face (part × 5 + face) whose facing the camera decides whether a polygon is
+    drawn; ``mids`` and ``normals`` ``(parts × 5, 3)`` make that test; ``part`` is its part's index.
+    A polygon's colour is its ``fixed`` colour, or for a face its part's paint (``role``) shaded by
+    ``shade``; ``strength`` makes it a lamp."""
+
+    polys: np.ndarray
+    owner: np.ndarray
+    mids: np.ndarray
+    normals: np.ndarray
+    part: tuple[int, ...]
+    role: tuple[str, ...]
+    shade: tuple[float, ...]
+    fixed: tuple[Colour | None, ...]
+    strength: tuple[float | None, ...]
+
+
+@functools.cache
+def _vehicle_model(cls: str) -> _VehicleModel:
+    names, lx, ly, length, width, z0, z1 = zip(*_vehicle_parts(cls))
+    corners = _box_corners(np.array(lx), np.array(ly), 0.0, length, width, z0, z1)
+    faces = corners[:, _FACE_INDEX, :]                                    # (P, 5, 4, 3)
+    mids = faces.sum(axis=-2) / 4
+    normals = mids - (corners.sum(axis=-2) / 8)[:, None, :]
+    normals[..., 2] = 0.0
+    normals[:, -1, :] = (0.0, 0.0, 1.0)                                   # the top face
+    polys, owner, role, shade, fixed, strength = [], [], [], [], [], []
+    for i, part in enumerate(names):
+        for f, face in enumerate(_FACE_NAMES):
+            polys.append(faces[i, f])
+            owner.append(i * 5 + f)
+            role.append(part)
+            shade.append(_SHADE[face])
+            fixed.append(None)
+            strength.append(None)
+            for s0, s1, t0, t1, deco, lamp in _decorations(cls, part, face):
+                polys.append(_sub_quad_weights(s0, s1, t0, t1) @ faces[i, f])
+                owner.append(i * 5 + f)
+                role.append(part)
+                shade.append(1.0)
+                fixed.append(deco)
+                strength.append(lamp)
+    for array in (polys := np.array(polys), owner := np.array(owner), mids := mids.reshape(-1, 3),
+                  normals := normals.reshape(-1, 3)):
+        array.flags.writeable = False
+    return _VehicleModel(polys, owner, mids, normals, tuple((owner // 5).tolist()), tuple(role), tuple(shade),
+                         tuple(fixed), tuple(strength))
+
+
+@functools.lru_cache(maxsize=1024)
+def _vehicle_colours(cls: str, paint: Colour, cab_paint: Colour) -> tuple[Colour, ...]:
+    """The colour of every polygon of :func:`_vehicle_model` for a vehicle painted ``paint`` with a
+    ``cab_paint`` cab (a few hundred combinations: kept)."""
+    model = _vehicle_model(cls)
+    paints = {"wheels": (25, 25, 25), "cab": cab_paint, "chassis": (50, 50, 50)}
+    return tuple(fixed or _shade(paints.get(role, paint), shade)
+                 for role, shade, fixed in zip(model.role, model.shade, model.fixed))
+
+
 def _draw_vehicle(canvas: _Canvas, p: _Placed, ident: int, rng: np.random.Generator,
                   lights: list[LightSource]) -> None:
     """The vehicle's parts far face first within each part, every face followed by its decorations;
-    projected in one pass."""
+    the faces that face the camera picked in the vehicle's own frame, placed and projected in one pass.
+    The id buffer gets each part's faces in one call (its decorations lie on them)."""
     a = p.actor
     palette = BUS_PAINT if a.cls == "bus" else VEHICLE_PAINT
     paint = a.colour or palette[int(rng.integers(0, len(palette)))]
     cab_paint = VEHICLE_PAINT[int(rng.integers(0, 10))]
-    parts = _vehicle_parts(a.cls)
-    names, lx, ly, length, width, z0, z1 = zip(*parts)
-    lx, ly = np.array(lx), np.array(ly)
+    colours = _vehicle_colours(a.cls, tuple(paint), cab_paint)
+    model = _vehicle_model(a.cls)
     c, s = math.cos(p.heading), math.sin(p.heading)
-    corners = _box_corners(p.cx + c * lx - s * ly, p.cy + s * lx + c * ly, p.heading, length, width, z0, z1)
-    faces, facing = _box_faces(corners, canvas.cam_pos)
-    polys, colours, lamps, specs = [], [], [], []
-    for i, f in zip(*np.nonzero(facing)):
-        part, face = names[i], _FACE_NAMES[f]
-        colour = (25, 25, 25) if part == "wheels" else cab_paint if part == "cab" else (
-            (50, 50, 50) if part == "chassis" else paint)
-        polys.append(faces[i, f])
-        colours.append(_shade(colour, _SHADE[face]))
-        lamps.append(None)
-        for s0, s1, t0, t1, deco, strength in _decorations(a.cls, part, face):
-            specs.append((len(polys), i, f, s0, s1, t0, t1))
-            polys.append(None)
-            colours.append(deco)
-            lamps.append(strength)
-    if specs:
-        at, pi, pf, s0, s1, t0, t1 = (np.array(v) for v in zip(*specs))
-        for k, quad in zip(at.tolist(), _sub_quad(faces[pi, pf], s0, s1, t0, t1)):
-            polys[k] = quad
-    uvs, pts = canvas.project_polys(np.array(polys))
-    for uv, q, colour, strength in zip(uvs, pts, colours, lamps):
-        canvas.fill_pts(q, colour, ident)
+    rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    where = np.array([p.cx, p.cy, 0.0])
+    camera = (canvas.cam_pos - where) @ rotation                         # in the vehicle's own frame
+    facing = np.einsum("ij,ij->i", model.normals, camera - model.mids) > 0
+    drawn = np.flatnonzero(facing[model.owner])
+    placed = (model.polys[drawn].reshape(-1, 3) @ rotation.T + where).reshape(-1, 4, 3)
+    uvs, pts = canvas.project_polys(placed, with_uv=True)
+    faces: dict[int, list[np.ndarray]] = {}
+    for k, uv, q in zip(drawn.tolist(), uvs, pts):
+        colour = colours[k]
+        canvas.fill_pts(q, colour, ident, with_ids=False)
+        if model.fixed[k] is None and q is not None:
+            faces.setdefault(model.part[k], []).append(q)
+        strength = model.strength[k]
         if strength is not None and uv is not None:
             centre = uv.sum(axis=0) / len(uv)
             lights.append(LightSource(float(centre[0]), float(centre[1]),
                                       float(max(1.0, (uv[:, 0].max() - uv[:, 0].min()) / 2)), colour, strength))
-
-
-def _person_box_corners(p: _Placed) -> np.ndarray:
-    """The person's 3D extent, its footprint aligned with the viewing ray (a billboard's box)."""
-    a = p.actor
-    depth, width = POSTURE_FOOTPRINT[a.posture]
-    scale = a.height / 1.75
-    bearing = math.atan2(p.cy, p.cx)
-    return _box_corners(p.cx, p.cy, bearing, depth * scale, width * scale, 0.0, a.height * POSTURE_HEIGHT[a.posture])
+    for contours in faces.values():
+        canvas.fill_ids(contours, ident)
 
 
 def _person_look(a: Actor, rng: np.random.Generator) -> dict[str, Colour]:
@@ -556,21 +616,6 @@ def _draw_shapes(canvas: _Canvas, box, name: str, colours: dict[str, Colour | No
             canvas.ellipse_px((x0 + u * bw, y0 + v * bh), (ru * bw, rv * bh), colour, ident)
 
 
-def _projected_box(camera: Camera, corners: np.ndarray) -> np.ndarray | None:
-    uv, depth = camera.project(corners)
-    if (depth < _NEAR).any():
-        return None
-    return np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
-
-
-def _ground_shadow(canvas: _Canvas, corners: np.ndarray, grow: float, darkness: float, base: Colour) -> None:
-    bottom = corners[:4].copy()
-    centre = bottom.sum(axis=0) / 4
-    bottom[:, :2] = centre[:2] + (bottom[:, :2] - centre[:2]) * grow
-    bottom[:, 2] = 0.0
-    canvas.fill_3d(bottom, _shade(base, darkness), 0)
-
-
 # ------------------------------------------------------------------------------- scene
 def _draw_backdrop(canvas: _Canvas, ego: EgoPose, road: Road, backdrop: Backdrop,
                    rng: np.random.Generator, lights: list[LightSource], depth_of: dict[int, float],
@@ -583,7 +628,7 @@ def _draw_backdrop(canvas: _Canvas, ego: EgoPose, road: Road, backdrop: Backdrop
     """
     cam = canvas.camera
     w, h = cam.size
-    horizon = int(np.clip(math.floor(cam.horizon_row), 0, h))
+    horizon = min(max(math.floor(cam.horizon_row), 0), h)
     np.copyto(canvas.image, _sky_and_verge(w, h, horizon, tuple(backdrop.sky_top), tuple(backdrop.sky_horizon),
                                            tuple(backdrop.verge)))
 
@@ -591,21 +636,20 @@ def _draw_backdrop(canvas: _Canvas, ego: EgoPose, road: Road, backdrop: Backdrop
     x0, x1 = ego.x - 5.0, ego.x + 400.0
     edge = road.half_width
     paint = (215, 215, 215)
-    strips = [(x0, x1, edge, edge + road.sidewalk, backdrop.sidewalk),
-              (x0, x1, -edge - road.sidewalk, -edge, backdrop.sidewalk),
-              (x0, x1, -edge, edge, backdrop.asphalt)]
-    strips += [(x0, x1, y - 0.07, y + 0.07, paint) for y in (-edge + 0.15, edge - 0.15)]
+    strips = [(x0, x1, edge, edge + road.sidewalk), (x0, x1, -edge - road.sidewalk, -edge), (x0, x1, -edge, edge)]
+    strips += [(x0, x1, y - 0.07, y + 0.07) for y in (-edge + 0.15, edge - 0.15)]
     start = math.floor((ego.x - backdrop.dash_phase) / 9.0) * 9.0 + backdrop.dash_phase
-    for lane in range(1, road.lanes):
-        y = -edge + lane * road.lane_width
-        strips += [(xa, xa + 3.0, y - 0.07, y + 0.07, paint) for xa in np.arange(start, ego.x + 120.0, 9.0)]
-    rect = np.array([s[:4] for s in strips], dtype=np.float64)
-    quads = np.zeros((len(strips), 4, 3))
+    dash = np.arange(start, ego.x + 120.0, 9.0)
+    rect = np.concatenate([np.array(strips)] + [
+        np.column_stack([dash, dash + 3.0, np.full_like(dash, y - 0.07), np.full_like(dash, y + 0.07)])
+        for y in (-edge + lane * road.lane_width for lane in range(1, road.lanes))])
+    colours = [backdrop.sidewalk, backdrop.sidewalk, backdrop.asphalt] + [paint] * (len(rect) - 3)
+    quads = np.zeros((len(rect), 4, 3))
     quads[..., 0] = rect[:, [0, 1, 1, 0]]
     quads[..., 1] = rect[:, [2, 2, 3, 3]]
-    for pts, strip in zip(canvas.project_polys(ego.to_vehicle(quads))[1], strips):
+    for pts, colour in zip(canvas.project_polys(ego.to_vehicle(quads)), colours):
         if pts is not None:
-            cv2.fillPoly(canvas.image, [pts], strip[4], cv2.LINE_AA, _SHIFT)
+            cv2.fillPoly(canvas.image, [pts], colour, cv2.LINE_AA, _SHIFT)
     return _draw_props(canvas, ego, backdrop, rng, lights, depth_of, max_id, prop_ids)
 
 
@@ -629,66 +673,147 @@ _WINDOW_ROWS = 4
 _WINDOWS_MAX_M = 90.0      # farther buildings are drawn without windows
 
 
+@dataclass(frozen=True)
+class _PropTable:
+    """A backdrop's props as arrays, in the order buildings, trees, lamps: world ground points, kind
+    (0 building, 1 tree, 2 lamp), tree height, the box's footprint corner offsets ``(N, 4)`` along
+    and across it and its top, each face's shaded colour ``(N, 5, 3)``, window rows (buildings),
+    and where a tree's crown or a lamp's head is (height, and a lamp's lean over the road)."""
+
+    n_b: int
+    n_t: int
+    world: np.ndarray
+    kind: np.ndarray
+    tree_h: np.ndarray
+    lx: np.ndarray
+    ly: np.ndarray
+    top: np.ndarray
+    shaded: np.ndarray
+    rows: np.ndarray
+    head_z: np.ndarray
+    head_lean: np.ndarray
+
+
+def _prop_table(backdrop: Backdrop) -> _PropTable:
+    """The backdrop's :class:`_PropTable`. A closed loop draws one backdrop every frame, so it is
+    kept with it, for as long as its lists are the same objects of the same lengths (a backdrop is
+    not meant to change once drawn)."""
+    key = tuple((id(v), len(v)) for v in (backdrop.buildings, backdrop.trees, backdrop.lamps))
+    cached = backdrop.__dict__.get("_props")
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    n_b, n_t, n_l = len(backdrop.buildings), len(backdrop.trees), len(backdrop.lamps)
+    n = n_b + n_t + n_l
+    buildings = np.array([b[:5] for b in backdrop.buildings], dtype=np.float64).reshape(n_b, 5)
+    trees = np.array(backdrop.trees, dtype=np.float64).reshape(n_t, 3)
+    lamps = np.array(backdrop.lamps, dtype=np.float64).reshape(n_l, 2)
+    world = np.concatenate([buildings[:, :2], trees[:, :2], lamps])
+    kind = np.repeat([0, 1, 2], [n_b, n_t, n_l])
+    tree_h = np.zeros(n)
+    tree_h[kind == 1] = trees[:, 2]
+    # Each prop's box: a building at its size and the road's heading, a tree's trunk, a lamp's pole.
+    length = np.where(kind == 1, 0.3, 0.15)
+    width = length.copy()
+    top = np.where(kind == 1, tree_h * 0.55, 6.5)
+    length[:n_b], width[:n_b], top[:n_b] = buildings[:, 2], buildings[:, 3], buildings[:, 4]
+    base = np.array([(40, 60, 80), (110, 110, 115)], dtype=np.float64)[np.maximum(kind - 1, 0)]
+    base[:n_b] = np.array([b[5] for b in backdrop.buildings], dtype=np.float64).reshape(n_b, 3)
+    rows = np.zeros(n, dtype=np.int64)
+    rows[:n_b] = np.minimum(_WINDOW_ROWS, np.maximum(1, (buildings[:, 4] / 4.0).astype(np.int64)))
+    table = _PropTable(
+        n_b, n_t, world, kind, tree_h, _UNIT_FOOTPRINT[:, 0] * length[:, None], _UNIT_FOOTPRINT[:, 1] * width[:, None],
+        top[:, None], np.clip(base[:, None, :] * _PROP_SHADE[None, :, None], 0, 255).astype(np.int64), rows,
+        np.where(kind == 1, tree_h * 0.68, 6.4), np.where(kind == 2, 0.8, 0.0))
+    for array in vars(table).values():
+        if isinstance(array, np.ndarray):
+            array.flags.writeable = False
+    backdrop.__dict__["_props"] = (key, table)
+    return table
+
+
+def _prop_plan(backdrop: Backdrop, sel: np.ndarray, facing: np.ndarray, windowed: np.ndarray, table: _PropTable):
+    """Which polygons the selected props ``sel`` draw and in what order, given the faces that face
+    the camera ``(S, 5)`` and the props near enough for windows ``(S,)``: faces ``(fp, ff)``,
+    windows on faces ``(wp, wf)`` as weights on their corners (:func:`_sub_quad_weights`), the draw order over the
+    faces-then-windows list, where each prop's polygons end in it, and their colours in that order.
+
+    Consecutive frames of a closed loop mostly see the same of these, so the last plan is kept
+    with the backdrop, keyed by them and the table it was made from."""
+    key = (sel.tobytes(), facing.tobytes(), windowed.tobytes())
+    cached = backdrop.__dict__.get("_prop_plan")
+    if cached is not None and cached[0] is table and cached[1] == key:
+        return cached[2]
+    s = len(sel)
+    rows = table.rows[sel]
+    slot = np.arange(_WINDOW_ROWS)
+    has_window = (windowed[:, None, None] & facing[:, :4, None] & (slot[None, None, :] < rows[:, None, None]))
+    wp, wf, wr = np.nonzero(has_window)                                              # (S, 4, R)
+    t0 = (wr + 0.35) / rows[wp]
+    fp, ff = np.nonzero(facing)
+    # Draw order: prop, then face, then the face itself before its windows.
+    keys = np.concatenate([(fp * 5 + ff) * (_WINDOW_ROWS + 1), (wp * 5 + wf) * (_WINDOW_ROWS + 1) + 1 + wr])
+    owner = np.concatenate([fp, wp])
+    ranked = np.argsort(keys, kind="stable")
+    colours = np.concatenate([table.shaded[sel[fp], ff], np.broadcast_to(np.array([90, 80, 70]), (len(wp), 3))])
+    # A prop's polygons end where the next prop's begin; its crown or lamp head comes after them.
+    ends = np.searchsorted(owner[ranked], np.arange(s), side="right")
+    plan = (fp, ff, wp, wf, _sub_quad_weights(0.1, 0.9, t0, t0 + 0.3 / rows[wp]), ranked, ends.tolist(),
+            colours[ranked].tolist())
+    backdrop.__dict__["_prop_plan"] = (table, key, plan)
+    return plan
+
+
 def _draw_props(canvas: _Canvas, ego: EgoPose, backdrop: Backdrop, rng: np.random.Generator,
                 lights: list[LightSource], depth_of: dict[int, float], max_id: int, prop_ids: bool) -> int:
     """Buildings, trees and street lamps, far to near along the road (props beside the road do not
     overlap much sideways); a prop's faces in :data:`_FACES` order, each followed by its windows,
     then a tree's crown or a lamp's head."""
     cam = canvas.camera
-    n_b, n_t, n_l = len(backdrop.buildings), len(backdrop.trees), len(backdrop.lamps)
-    n = n_b + n_t + n_l
-    if n == 0:
+    table = _prop_table(backdrop)
+    n_b, n_t, kind = table.n_b, table.n_t, table.kind
+    if len(kind) == 0:
         return 1
-    buildings, world, kind, tree_h, length, width, top = _prop_table(backdrop)
-    anchor = ego.to_vehicle(world)
-    ax, ay = anchor[:, 0], anchor[:, 1]
-    corners = _box_corners(ax, ay, np.where(kind == 0, -ego.heading, 0.0), length, width, 0.0, top)
+    # The props' ground points in the vehicle frame (as EgoPose.to_vehicle).
+    dx, dy = table.world[:, 0] - ego.x, table.world[:, 1] - ego.y
+    c, s = math.cos(ego.heading), math.sin(ego.heading)
+    ax, ay = c * dx + s * dy, -s * dx + c * dy
+    heading = np.where(kind == 0, -ego.heading, 0.0)[:, None]
+    corners = _footprint_corners(ax[:, None], ay[:, None], np.cos(heading), np.sin(heading), table.lx, table.ly,
+                                 0.0, table.top)
     # A trunk or pole counts as in view where its crown or lamp (leaning over the road) could be.
-    lean = np.where(kind == 0, 0.0, np.copysign(np.where(kind == 1, tree_h * 0.3, 1.0), -ay))
+    lean = np.where(kind == 0, 0.0, np.copysign(np.where(kind == 1, table.tree_h * 0.3, 1.0), -ay))
     probe = corners.copy()
     probe[..., 1] += lean[:, None]
     drawable = (-30.0 < ax) & (ax < 220.0) & _in_view(cam, probe) & ((kind == 0) | (ax >= 1.0))
     # The ids left after the props belong to the actors: the farthest props get theirs first.
     order = np.argsort(-ax, kind="stable")
     sel = order[drawable[order]][:max(0, max_id - 1)]
-    s = len(sel)
-    if s == 0:
+    if len(sel) == 0:
         return 1
 
     faces, facing = _box_faces(corners[sel], canvas.cam_pos)                      # (S, 5, 4, 3), (S, 5)
-    base = np.array([(40, 60, 80), (110, 110, 115)], dtype=np.float64)[np.maximum(kind[sel] - 1, 0)]
-    is_b = kind[sel] == 0
-    if is_b.any():
-        base[is_b] = [backdrop.buildings[k][5] for k in sel[is_b]]
-    shaded = np.clip(base[:, None, :] * _PROP_SHADE[None, :, None], 0, 255).astype(np.int64)
     # Windows: rows on each side face of a building nearer than _WINDOWS_MAX_M.
-    rows = np.zeros(s, dtype=np.int64)
-    rows[is_b] = np.minimum(_WINDOW_ROWS, np.maximum(1, (buildings[sel[is_b], 4] / 4.0).astype(np.int64)))
-    slot = np.arange(_WINDOW_ROWS)
-    has_window = ((is_b & (ax[sel] <= _WINDOWS_MAX_M))[:, None, None] & facing[:, :4, None]
-                  & (slot[None, None, :] < rows[:, None, None]))                    # (S, 4, R)
-    wp, wf, wr = np.nonzero(has_window)
-    t0 = (wr + 0.35) / rows[wp]
-    windows = _sub_quad(faces[wp, wf], 0.1, 0.9, t0, t0 + 0.3 / rows[wp])
-    fp, ff = np.nonzero(facing)
-    # Draw order: prop, then face, then the face itself before its windows.
-    keys = np.concatenate([(fp * 5 + ff) * (_WINDOW_ROWS + 1), (wp * 5 + wf) * (_WINDOW_ROWS + 1) + 1 + wr])
-    polys = np.concatenate([faces[fp, ff], windows])
-    owner = np.concatenate([fp, wp])
-    colours = np.concatenate([shaded[fp, ff], np.broadcast_to(np.array([90, 80, 70]), (len(wp), 3))]).tolist()
-    ranked = np.argsort(keys, kind="stable")
-    pts = canvas.project_polys(polys[ranked])[1]
-    # A prop's polygons end where the next prop's begin; its crown or lamp head comes after them.
-    ends = np.searchsorted(owner[ranked], np.arange(s), side="right")
+    windowed = (kind[sel] == 0) & (ax[sel] <= _WINDOWS_MAX_M)
+    fp, ff, wp, wf, windows, ranked, ends, colours = _prop_plan(backdrop, sel, facing, windowed, table)
+    polys = np.concatenate([faces[fp, ff], windows @ faces[wp, wf]])
+    pts = canvas.project_polys(polys[ranked])
 
-    tops = np.column_stack([ax, ay - np.copysign(0.8, ay), np.full(n, 6.4)])[sel]
-    crowns = kind[sel] == 1
-    tops[crowns] = np.column_stack([ax, ay, tree_h * 0.68])[sel][crowns]
+    sel_ay = ay[sel]
+    tops = np.column_stack([ax[sel], sel_ay - np.copysign(table.head_lean[sel], sel_ay), table.head_z[sel]])
     top_uv, top_depth = cam.project(tops)
+    # Lamp heads (r·1.5 × r·0.6) and crowns (r × r·1.1) as ellipse_px places them, all at once.
+    lamp = kind[sel] == 2
+    reach = np.maximum(top_depth, _NEAR)
+    r_lamp, r_tree = cam.focal * 0.25 / reach, cam.focal * table.tree_h[sel] * 0.28 / reach
+    scale = 1 << _SHIFT
+    centres = np.round((top_uv - 0.5) * scale).astype(np.int64).tolist()
+    half_axes = np.maximum(1, np.round(np.column_stack([np.where(lamp, r_lamp * 1.5, r_tree),
+                                                        np.where(lamp, r_lamp * 0.6, r_tree * 1.1)]) * scale)
+                           .astype(np.int64)).tolist()
     image, ids = canvas.image, canvas.ids
-    colours = [colours[j] for j in ranked.tolist()]
     drawn = 0
-    for i, (k, end, uv, depth) in enumerate(zip(sel.tolist(), ends.tolist(), top_uv.tolist(), top_depth.tolist())):
+    for i, (k, end, uv, r, centre, half) in enumerate(zip(sel.tolist(), ends, top_uv.tolist(), r_lamp.tolist(),
+                                                          centres, half_axes)):
         ident = i + 1
         for j in range(drawn, end):
             if pts[j] is not None:
@@ -697,45 +822,13 @@ def _draw_props(canvas: _Canvas, ego: EgoPose, backdrop: Backdrop, rng: np.rando
                     cv2.fillPoly(ids, [pts[j]], ident, cv2.LINE_8, _SHIFT)
         drawn = end
         if k >= n_b + n_t:
-            r = cam.focal * 0.25 / max(depth, _NEAR)
-            canvas.ellipse_px(uv, (r * 1.5, r * 0.6), (200, 220, 230), ident if prop_ids else None)
+            canvas.ellipse_fixed(tuple(centre), tuple(half), (200, 220, 230), ident if prop_ids else None)
             lights.append(LightSource(uv[0], uv[1], max(1.0, r * 0.8), (120, 200, 255), 0.5))
         elif k >= n_b:
-            r = cam.focal * float(tree_h[k]) * 0.28 / max(depth, _NEAR)
             shade = 110 + int(rng.integers(0, 40))
-            canvas.ellipse_px(uv, (r, r * 1.1), (40, shade, 50), ident if prop_ids else None)
+            canvas.ellipse_fixed(tuple(centre), tuple(half), (40, shade, 50), ident if prop_ids else None)
         depth_of[ident] = max(float(ax[k]), 1.0)
-    return s + 1
-
-
-def _prop_table(backdrop: Backdrop) -> tuple[np.ndarray, ...]:
-    """The backdrop's props as arrays: buildings ``(B, 5)``, every prop's ground point ``(N, 3)``,
-    its kind (building, tree, lamp), tree height, and its box's length, width and top. A closed
-    loop draws one backdrop every frame, so they are kept with it, for as long as its lists are
-    the same objects of the same lengths (a backdrop is not meant to change once drawn)."""
-    key = tuple((id(v), len(v)) for v in (backdrop.buildings, backdrop.trees, backdrop.lamps))
-    cached = backdrop.__dict__.get("_prop_table")
-    if cached is not None and cached[0] == key:
-        return cached[1]
-    n_b, n_t, n_l = len(backdrop.buildings), len(backdrop.trees), len(backdrop.lamps)
-    n = n_b + n_t + n_l
-    buildings = np.array([b[:5] for b in backdrop.buildings], dtype=np.float64).reshape(n_b, 5)
-    trees = np.array(backdrop.trees, dtype=np.float64).reshape(n_t, 3)
-    lamps = np.array(backdrop.lamps, dtype=np.float64).reshape(n_l, 2)
-    world = np.column_stack([np.concatenate([buildings[:, :2], trees[:, :2], lamps]), np.zeros(n)])
-    kind = np.repeat([0, 1, 2], [n_b, n_t, n_l])            # building, tree, lamp
-    tree_h = np.zeros(n)
-    tree_h[kind == 1] = trees[:, 2]
-    # Each prop's box: a building at its size and the road's heading, a tree's trunk, a lamp's pole.
-    length = np.where(kind == 1, 0.3, 0.15)
-    width = length.copy()
-    top = np.where(kind == 1, tree_h * 0.55, 6.5)
-    length[:n_b], width[:n_b], top[:n_b] = buildings[:, 2], buildings[:, 3], buildings[:, 4]
-    table = (buildings, world, kind, tree_h, length, width, top)
-    for array in table:
-        array.flags.writeable = False
-    backdrop.__dict__["_prop_table"] = (key, table)
-    return table
+    return len(sel) + 1
 
 
 def _in_view(camera: Camera, corners: np.ndarray) -> np.ndarray:
@@ -757,21 +850,48 @@ def _place(actors: Sequence[Actor], ego: EgoPose) -> list[_Placed]:
     return [_Placed(a, i, v[0], v[1], a.heading - ego.heading) for i, (a, v) in enumerate(zip(actors, where))]
 
 
-def _extent(p: _Placed) -> np.ndarray:
-    """All corners that bound the actor's label box, in the vehicle frame."""
+def _extent_box(p: _Placed) -> tuple[float, ...]:
+    """(centre ahead, centre left, heading, length, width, bottom, top) of the box that bounds the
+    actor's label box, in the vehicle frame; a person's, cone's, sign's or light's footprint is
+    aligned with the viewing ray (a billboard's box)."""
     a = p.actor
     if a.cls in VEHICLE_SIZE:
         length, width, height = VEHICLE_SIZE[a.cls]
-        return _box_corners(p.cx, p.cy, p.heading, length, width, 0.0, height)
+        return p.cx, p.cy, p.heading, length, width, 0.0, height
+    bearing = math.atan2(p.cy, p.cx)
     if a.cls == "person":
-        return _person_box_corners(p)
+        depth, width = POSTURE_FOOTPRINT[a.posture]
+        scale = a.height / 1.75
+        return p.cx, p.cy, bearing, depth * scale, width * scale, 0.0, a.height * POSTURE_HEIGHT[a.posture]
     if a.cls == "traffic_cone":
         length, width, height = CONE_SIZE
-        return _box_corners(p.cx, p.cy, math.atan2(p.cy, p.cx), length, width, 0.0, height)
+        return p.cx, p.cy, bearing, length, width, 0.0, height
     if a.cls == "traffic_sign":
-        return _box_corners(p.cx, p.cy, math.atan2(p.cy, p.cx), 0.05, SIGN_PLATE, SIGN_BOTTOM, SIGN_BOTTOM + SIGN_PLATE)
+        return p.cx, p.cy, bearing, 0.05, SIGN_PLATE, SIGN_BOTTOM, SIGN_BOTTOM + SIGN_PLATE
     d, w, hgt = LIGHT_HOUSING
-    return _box_corners(p.cx, p.cy, math.atan2(p.cy, p.cx), d, w, LIGHT_BOTTOM, LIGHT_BOTTOM + hgt)
+    return p.cx, p.cy, bearing, d, w, LIGHT_BOTTOM, LIGHT_BOTTOM + hgt
+
+
+# Ground shadows (grown footprint, darkness of the asphalt) of the actors that cast one.
+_SHADOWS = {**{cls: (1.08, 0.55) for cls in VEHICLE_SIZE}, "person": (1.3, 0.6), "traffic_cone": (1.2, 0.6)}
+
+
+def _locate(canvas: _Canvas, placed: list[_Placed]) -> None:
+    """Every placed actor's extent, distance (its nearest ground point ahead), projected box and
+    shadow polygon, all actors in one array pass."""
+    corners = _box_corners(*np.array([_extent_box(p) for p in placed]).T)          # (P, 8, 3)
+    uv, depth = canvas.camera.project(corners)
+    in_front = (depth >= _NEAR).all(axis=1)
+    boxes = np.concatenate([uv.min(axis=1), uv.max(axis=1)], axis=1)
+    bottom = corners[:, :4].copy()
+    centre = bottom.sum(axis=1) / 4
+    grow = np.array([_SHADOWS.get(p.actor.cls, (1.0, 1.0))[0] for p in placed])[:, None, None]
+    bottom[..., :2] = centre[:, None, :2] + (bottom[..., :2] - centre[:, None, :2]) * grow
+    bottom[..., 2] = 0.0
+    shadows = canvas.project_polys(bottom)
+    for p, c, d, ok, box, shadow in zip(placed, corners, corners[:, :4, 0].min(axis=1).tolist(), in_front.tolist(),
+                                        boxes, shadows):
+        p.corners, p.distance, p.box, p.shadow = c, d, box if ok else None, shadow
 
 
 def _draw_pole(canvas: _Canvas, p: _Placed, top: float, ident: int) -> None:
@@ -779,20 +899,18 @@ def _draw_pole(canvas: _Canvas, p: _Placed, top: float, ident: int) -> None:
     _draw_box(canvas, corners, (120, 120, 125), ident)
 
 
-def _draw_actor(canvas: _Canvas, p: _Placed, box: np.ndarray, ident: int, rng: np.random.Generator,
+def _draw_actor(canvas: _Canvas, p: _Placed, ident: int, rng: np.random.Generator,
                 lights: list[LightSource], backdrop: Backdrop) -> None:
-    """The actor ``p`` whose extent projects to ``box`` (xyxy pixels)."""
-    a = p.actor
-    corners = p.corners
+    """The actor ``p`` (located: its extent projects to ``p.box``, xyxy pixels)."""
+    a, box = p.actor, p.box
+    if a.cls in _SHADOWS:
+        canvas.fill_pts(p.shadow, _shade(backdrop.asphalt, _SHADOWS[a.cls][1]), 0)
     if a.cls in VEHICLE_SIZE:
-        _ground_shadow(canvas, corners, 1.08, 0.55, backdrop.asphalt)
         _draw_vehicle(canvas, p, ident, rng, lights)
         return
     if a.cls == "person":
-        _ground_shadow(canvas, corners, 1.3, 0.6, backdrop.asphalt)
         _draw_shapes(canvas, box, f"person:{a.posture}", _person_look(a, rng), ident)
     elif a.cls == "traffic_cone":
-        _ground_shadow(canvas, corners, 1.2, 0.6, backdrop.asphalt)
         jitter = rng.integers(-10, 10, 3)
         body = tuple(min(255, max(0, c + j)) for c, j in zip(ORANGE, jitter.tolist()))
         _draw_shapes(canvas, box, "traffic_cone", {"base": (35, 35, 40), "body": body, "stripe": CONE_WHITE}, ident)
@@ -842,7 +960,7 @@ def render_frame(camera: Camera, ego: EgoPose, actors: Sequence[Actor], triggers
     ``ident`` is the actor's ``ident`` (or its index in ``actors``).
     """
     road = road or Road()
-    rng = np.random.default_rng(seed)
+    rng = np.random.Generator(np.random.PCG64(seed))     # default_rng(seed)'s stream, without its dispatch
     if backdrop is None:
         backdrop = Backdrop.random(rng, road, ego.x - 20.0, ego.x + 250.0)
     canvas = _Canvas(camera)
@@ -854,20 +972,19 @@ def render_frame(camera: Camera, ego: EgoPose, actors: Sequence[Actor], triggers
     next_id = _draw_backdrop(canvas, ego, road, backdrop, rng, lights, depth_of, 255 - len(actors), depth_needed)
 
     placed = [p for p in _place(actors, ego) if p.cx > 0.0]
-    for p in placed:
-        p.corners = _extent(p)
-        p.distance = float(p.corners[:4, 0].min())
+    if placed:
+        _locate(canvas, placed)
     placed.sort(key=lambda p: -p.distance)
     w, h = camera.size
     drawn: list[tuple[_Placed, int, np.ndarray, int]] = []
     for p in placed:
-        box = _projected_box(camera, p.corners)
+        box = p.box
         if box is None or box[2] <= 0 or box[0] >= w or box[3] <= 0 or box[1] >= h:
             continue
         ident = next_id
         next_id += 1
         depth_of[ident] = p.distance
-        _draw_actor(canvas, p, box, ident, rng, lights, backdrop)
+        _draw_actor(canvas, p, ident, rng, lights, backdrop)
         clipped = _clip_box(box, w, h)
         full = _count(canvas.ids, clipped, ident)
         drawn.append((p, ident, box, full))
@@ -884,7 +1001,7 @@ def render_frame(camera: Camera, ego: EgoPose, actors: Sequence[Actor], triggers
         degraded = degradation(triggers, p.distance)
         key = a.is_low_posture or degraded >= KEY_DEGRADATION or visible < KEY_VISIBLE
         labels.append(ObjectLabel(
-            cls=a.class_index, box=tuple(np.round(clipped, 3).tolist()), key=bool(key),
+            cls=a.class_index, box=tuple(clipped.round(3).tolist()), key=bool(key),
             ident=a.ident if a.ident >= 0 else p.index, distance=round(p.distance, 3), lateral=round(p.cy, 3),
             posture=a.posture if a.cls == "person" else None, look=a.look if a.cls == "person" else None,
             visible=round(float(visible), 3), degradation=round(float(degraded), 3),
@@ -909,13 +1026,9 @@ def _count(ids: np.ndarray, box: np.ndarray, ident: int) -> int:
 
 
 def _depth_map(camera: Camera, ids: np.ndarray, depth_of: dict[int, float]) -> np.ndarray:
-    h, w = ids.shape
-    rows = camera.ground_range(np.arange(h) + 0.5)
+    rows = camera.ground_range(np.arange(ids.shape[0]) + 0.5)
     row_depth = np.where(np.isfinite(rows), np.minimum(rows, _SKY_DEPTH), _SKY_DEPTH).astype(np.float32)
     lut = np.zeros(256, np.float32)
     for ident, d in depth_of.items():
         lut[ident] = d
-    depth = lut[ids]
-    background = ids == 0
-    depth[background] = np.broadcast_to(row_depth[:, None], (h, w))[background]
-    return depth
+    return np.where(ids == 0, row_depth[:, None], lut[ids])
