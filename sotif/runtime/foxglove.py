@@ -24,7 +24,6 @@ install for about a hundred lines of plain data definitions.
 from __future__ import annotations
 
 import enum
-import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -37,7 +36,16 @@ from sotif.planning.clearance import VULNERABLE_CLASSES, required_clearance
 from sotif.planning.field import FieldConfig, Road, field_size
 from sotif.planning.vehicle import VehicleParams
 from sotif.quantify.types import LEVEL_NAMES, PESOTIF_CLASSES, EnsembleObjects, three_sigma_boxes
-from sotif.scenario.record import CompressedImage, Event, Perception, RunInfo, Step, Timestamp, TrackState
+from sotif.scenario.record import (
+    CompressedImage,
+    Event,
+    Perception,
+    RunInfo,
+    Step,
+    Timestamp,
+    TrackState,
+    to_json,
+)
 
 MAP_FRAME = "map"
 
@@ -349,6 +357,11 @@ class Log:
 # The Foxglove types a run log writes on a run's topics besides the camera frame (a step message).
 VIEW_TYPES: tuple[type, ...] = (ImageAnnotations, SceneUpdate, FrameTransform, Log)
 WELL_KNOWN_TYPES: tuple[type, ...] = (CompressedImage, *VIEW_TYPES)
+# The road is a scene of its own: Foxglove keeps a scene's entities per topic, so the step's
+# SceneUpdate (which deletes all of its topic's) leaves it standing, and a seek finds it as the
+# topic's latest message.
+ROAD_TOPIC = "/scene/road"
+VIEW_TOPICS: dict[str, type] = {**{tp.TOPIC: tp for tp in VIEW_TYPES}, ROAD_TOPIC: SceneUpdate}
 
 
 # ------------------------------------------------------------------------------ the views
@@ -378,59 +391,107 @@ class SceneSetup:
 
 LEVEL_COLOURS = tuple(Color(round(r / 255, 3), round(g / 255, 3), round(b / 255, 3))   # Fig. 10's, as RGB
                       for b, g, r in LEVEL_COLOURS_BGR)
-_CLEAR = Color(0.0, 0.0, 0.0, 0.0)
-_LABEL_BACKGROUND = Color(0.0, 0.0, 0.0, 0.7)
 _FONT_PX = 10.0
 _DASH_PX = 6.0
-_AHEAD_M, _BEHIND_M = 120.0, 30.0      # how much road the scene draws around the ego vehicle
+_AHEAD_M, _BEHIND_M = 120.0, 30.0      # how much road the top view shows around the ego vehicle at least
+_ROAD_STRETCH_M = 300.0                # the road is drawn anew each time the ego vehicle has driven this far
 _LANE_DASH_M, _LANE_GAP_M = 3.0, 6.0
 # Body (length, width, height) drawn for a track, m: a person-sized post for the vulnerable classes.
 _VULNERABLE_BODY = (0.6, 0.6, 1.8)
 _VEHICLE_BODY = (4.5, 1.8, 1.5)
 _SMALL_BODY = (0.4, 0.4, 0.8)
 _VEHICLES = ("car", "bus", "truck", "train")
+_ELLIPSE_POINTS = 16
+
+# The two high-volume views (the annotations, the scene: hundreds of points a step) are built as
+# their JSON, plain dicts shaped by the dataclasses above, whose parts that never change are made
+# once here: a Point2/Point3 object per point and json_default's call for each would cost several
+# times the encoding itself on the log's thread. Defaults are tuples so that no message can change
+# another's by appending to a shared list.
+_WIRE = {kind: {k: tuple(v) if isinstance(v, list) else v for k, v in to_json(message).items()}
+         for kind, message in (("entity", SceneEntity(Timestamp(0, 0), MAP_FRAME, "")),
+                               ("line", LinePrimitive(LineType.LINE_STRIP, Pose(), 0.0, False, [], Color(0, 0, 0))),
+                               ("triangles", TriangleListPrimitive(Pose(), [], Color(0, 0, 0))),
+                               ("points", PointsAnnotation(Timestamp(0, 0), PointsAnnotationType.UNKNOWN, [],
+                                                           Color(0, 0, 0), 0.0)))}
+_NO_ROTATION = to_json(Quaternion())
+_WHITE = to_json(Color(1.0, 1.0, 1.0))
+_LEVEL_WIRE = tuple(to_json(c) for c in LEVEL_COLOURS)
+_LABEL_BACKGROUND = to_json(Color(0.0, 0.0, 0.0, 0.7))
+_EGO_BLUE = to_json(Color(0.12, 0.47, 0.71))
+_BAND_ORANGE = to_json(Color(1.0, 0.5, 0.05, 0.9))
+_PLAN_GREEN = to_json(Color(0.2, 0.9, 0.3))
+_ROAD_GREY = to_json(Color(0.25, 0.25, 0.27))
+# A track's three outlines about its position, per unit half-size: the ±2σ spread and the field
+# footprint (ellipses), the d_req band (a rectangle); scaled per track by one array product.
+_OUTLINES = np.vstack([np.cos(np.arange(_ELLIPSE_POINTS) * 2 * np.pi / _ELLIPSE_POINTS),
+                       np.sin(np.arange(_ELLIPSE_POINTS) * 2 * np.pi / _ELLIPSE_POINTS)]).T
+_OUTLINES = np.vstack([_OUTLINES, _OUTLINES, [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)]])
+_OUTLINE_SIZES = (_ELLIPSE_POINTS, _ELLIPSE_POINTS, 4)
 
 
-def _box_points(box: Sequence[float]) -> list[Point2]:
-    x1, y1, x2, y2 = (round(float(v), 1) for v in box)
-    return [Point2(x1, y1), Point2(x2, y1), Point2(x2, y2), Point2(x1, y2)]
+def _stamp(t: float) -> dict[str, int]:
+    stamp = Timestamp.of(t)
+    return {"sec": stamp.sec, "nsec": stamp.nsec}
 
 
-def dashed_box(box: Sequence[float], dash: float = _DASH_PX) -> list[Point2]:
-    """The box's outline as LINE_LIST dashes of ``dash`` px with equal gaps (Fig. 10's 3σ boxes)."""
-    corners = _box_points(box)
-    out = []
-    for a, b in zip(corners, corners[1:] + corners[:1]):
-        length = math.hypot(b.x - a.x, b.y - a.y)
-        for k in range(math.ceil(length / (2 * dash))):
-            for s in (2 * dash * k, min(2 * dash * k + dash, length)):
-                f = s / length
-                out.append(Point2(round(a.x + (b.x - a.x) * f, 1), round(a.y + (b.y - a.y) * f, 1)))
-    return out
+def _points2(xy: Sequence[Sequence[float]]) -> list[dict[str, float]]:
+    return [{"x": x, "y": y} for x, y in xy]
 
 
-def image_annotations(perception: Perception, t: float) -> ImageAnnotations:
-    """Fig. 10 on the camera frame: each object's box, its dashed 3σ boxes and its info lines,
-    coloured by level; the most uncertain drawn last, as in the annotated video."""
+def _points3(xy: Sequence[Sequence[float]]) -> list[dict[str, float]]:
+    return [{"x": x, "y": y, "z": 0.0} for x, y in xy]
+
+
+def _box_corners(boxes: np.ndarray) -> np.ndarray:
+    """(n, 4) boxes x1 y1 x2 y2 → (n, 4, 2) corners to 0.1 px, clockwise from the top left."""
+    x1, y1, x2, y2 = np.round(np.asarray(boxes, dtype=np.float64).reshape(-1, 4), 1).T
+    return np.stack([np.stack(c, axis=-1) for c in ((x1, y1), (x2, y1), (x2, y2), (x1, y2))], axis=1)
+
+
+def dashed_boxes(boxes: np.ndarray, dash: float = _DASH_PX) -> list[list[list[float]]]:
+    """Each box's outline as LINE_LIST dashes of ``dash`` px with equal gaps (Fig. 10's 3σ boxes):
+    per box, the dashes' end points [x, y] to 0.1 px, every box of a step in one array pass."""
+    start = _box_corners(boxes).reshape(-1, 2)                        # each edge's first corner
+    edge = np.roll(_box_corners(boxes), -1, axis=1).reshape(-1, 2) - start
+    length = np.hypot(edge[:, 0], edge[:, 1])
+    count = np.ceil(length / (2 * dash)).astype(np.int64)             # dashes per edge
+    which = np.repeat(np.arange(len(length)), count)                  # each dash's edge
+    k = np.arange(len(which)) - np.repeat(np.cumsum(count) - count, count)
+    s = np.stack([2 * dash * k, np.minimum(2 * dash * k + dash, length[which])], axis=-1)   # along the edge, px
+    ends = np.round(start[which, None, :] + edge[which, None, :] * (s / length[which, None])[..., None], 1)
+    flat = ends.reshape(-1, 2).tolist()
+    bounds = np.concatenate([[0], np.cumsum(2 * count.reshape(-1, 4).sum(axis=1))]).tolist()
+    return [flat[a:b] for a, b in zip(bounds, bounds[1:])]
+
+
+def image_annotations(perception: Perception, t: float) -> dict[str, Any]:
+    """Fig. 10 on the camera frame (a ``foxglove.ImageAnnotations``): each object's box, its dashed
+    3σ boxes and its info lines, coloured by level; the most uncertain drawn last, as in the
+    annotated video."""
     objects = EnsembleObjects.from_records(perception.objects, perception.members, perception.class_names,
                                            num_classes=len(perception.class_names))
-    stamp = Timestamp.of(t)
+    stamp = _stamp(t)
     inner, outer = three_sigma_boxes(objects.boxes, objects.box_std)
+    corners = _box_corners(objects.boxes).tolist()
+    dashes = dashed_boxes(np.stack([outer, inner], axis=1))    # outer then inner, object by object
     points, texts = [], []
-    for i in np.argsort(objects.penalized_entropy, kind="stable"):
-        colour = LEVEL_COLOURS[int(objects.level[i])]
-        box = [float(v) for v in objects.boxes[i]]
-        points.append(PointsAnnotation(stamp, PointsAnnotationType.LINE_LOOP, _box_points(box), colour, 2.0))
-        for sigma_box in (outer[i], inner[i]):
-            points.append(PointsAnnotation(stamp, PointsAnnotationType.LINE_LIST, dashed_box(sigma_box), colour, 1.0))
-        lines = info_lines(objects, int(i))
-        x1, y1, _, y2 = (round(v, 1) for v in box)
+    line_loop, line_list = int(PointsAnnotationType.LINE_LOOP), int(PointsAnnotationType.LINE_LIST)
+    for i in np.argsort(objects.penalized_entropy, kind="stable").tolist():
+        colour = _LEVEL_WIRE[int(objects.level[i])]
+        points.append({**_WIRE["points"], "timestamp": stamp, "type": line_loop, "points": _points2(corners[i]),
+                       "outline_color": colour, "thickness": 2.0})
+        for sigma_box in dashes[2 * i:2 * i + 2]:
+            points.append({**_WIRE["points"], "timestamp": stamp, "type": line_list, "points": _points2(sigma_box),
+                           "outline_color": colour, "thickness": 1.0})
+        lines = info_lines(objects, i)
+        (x1, y1), _, (_, y2), _ = corners[i]
         top = y1 - (_FONT_PX + 2) * len(lines)
         top = top if top >= 0 else y2 + 2
-        for k, text in enumerate(lines):
-            texts.append(TextAnnotation(stamp, Point2(x1, top + (_FONT_PX + 2) * (k + 1)), text, _FONT_PX, colour,
-                                        _LABEL_BACKGROUND))
-    return ImageAnnotations([], points, texts)
+        texts += [{"timestamp": stamp, "position": {"x": x1, "y": top + (_FONT_PX + 2) * (k + 1)}, "text": text,
+                   "font_size": _FONT_PX, "text_color": colour, "background_color": _LABEL_BACKGROUND}
+                  for k, text in enumerate(lines)]
+    return {"circles": [], "points": points, "texts": texts}
 
 
 def _body(class_name: str) -> tuple[float, float, float]:
@@ -439,59 +500,60 @@ def _body(class_name: str) -> tuple[float, float, float]:
     return _VEHICLE_BODY if class_name in _VEHICLES else _SMALL_BODY
 
 
-def _line(kind: LineType, xy: Sequence[tuple[float, float]], colour: Color, thickness: float) -> LinePrimitive:
-    return LinePrimitive(kind, Pose(), thickness, False, [Point3(round(x, 3), round(y, 3)) for x, y in xy], colour)
+def _line(kind: LineType, points: list[dict[str, float]], colour: dict, thickness: float) -> dict[str, Any]:
+    return {**_WIRE["line"], "type": int(kind), "thickness": thickness, "points": points, "color": colour}
 
 
-def _ellipse(x: float, y: float, half_length: float, half_width: float, n: int = 16) -> list[tuple[float, float]]:
-    return [(x + half_length * c, y + half_width * s) for c, s in _unit_circle(n)]
+def _pose(x: float, y: float, z: float, orientation: dict = _NO_ROTATION) -> dict[str, Any]:
+    return {"position": {"x": x, "y": y, "z": z}, "orientation": orientation}
 
 
-@functools.cache
-def _unit_circle(n: int) -> tuple[tuple[float, float], ...]:
-    return tuple((math.cos(a), math.sin(a)) for a in (2 * math.pi * k / n for k in range(n)))
+def _text(x: float, y: float, z: float, text: str, colour: dict) -> dict[str, Any]:
+    return {"pose": _pose(round(x, 3), round(y, 3), z), "billboard": True, "font_size": 14.0, "scale_invariant": True,
+            "color": colour, "text": text}
 
 
-def _rectangle(x: float, y: float, half_length: float, half_width: float) -> list[tuple[float, float]]:
-    return [(x - half_length, y - half_width), (x + half_length, y - half_width),
-            (x + half_length, y + half_width), (x - half_length, y + half_width)]
+def road_stretch(x: float) -> int:
+    """Which stretch of road the top view draws while the ego vehicle is at ``x``, m."""
+    return math.floor(x / _ROAD_STRETCH_M)
 
 
-def _text(x: float, y: float, z: float, text: str, colour: Color) -> TextPrimitive:
-    return TextPrimitive(Pose(Vector3(round(x, 3), round(y, 3), z)), True, 14.0, True, colour, text)
-
-
-def _road(setup: SceneSetup, t: float, ego_x: float) -> SceneEntity:
+def road_update(setup: SceneSetup, stretch: int, t: float) -> dict[str, Any]:
+    """The road of :func:`road_stretch` ``stretch`` (a ``foxglove.SceneUpdate`` for ``ROAD_TOPIC``),
+    its lane lines and shoulder: while the ego vehicle is on it, at least ``_BEHIND_M`` behind and
+    ``_AHEAD_M`` ahead of it. It replaces the previous stretch (the same entity id)."""
     road = setup.road
-    x0, x1 = float(ego_x) - _BEHIND_M, float(ego_x) + _AHEAD_M
+    x0 = stretch * _ROAD_STRETCH_M - _BEHIND_M
+    x1 = (stretch + 1) * _ROAD_STRETCH_M + _AHEAD_M
     surface = [(x0, road.right_edge), (x1, road.right_edge), (x1, road.left_edge),
                (x0, road.right_edge), (x1, road.left_edge), (x0, road.left_edge)]
-    white = Color(1.0, 1.0, 1.0)
-    lines = [_line(LineType.LINE_STRIP, [(x0, y), (x1, y)], white, 0.15) for y in (road.right_edge, road.left_edge)]
+    lines = [_line(LineType.LINE_STRIP, _points3([(x0, y), (x1, y)]), _WHITE, 0.15)
+             for y in (road.right_edge, road.left_edge)]
     if road.shoulder > 0:   # the ego lane's right line, between the lane and its shoulder
-        lines.append(_line(LineType.LINE_STRIP, [(x0, road.lane_line(0)), (x1, road.lane_line(0))], white, 0.12))
+        lines.append(_line(LineType.LINE_STRIP, _points3([(x0, road.lane_line(0)), (x1, road.lane_line(0))]),
+                           _WHITE, 0.12))
     period = _LANE_DASH_M + _LANE_GAP_M
     first = math.floor(x0 / period)   # dashes fixed on the road, not moving with the ego vehicle
     dashes = [(x, road.lane_line(i)) for i in range(1, road.lanes)
               for k in range(first, math.ceil(x1 / period)) for x in (k * period, k * period + _LANE_DASH_M)]
     if dashes:
-        lines.append(_line(LineType.LINE_LIST, dashes, white, 0.12))
-    grey = Color(0.25, 0.25, 0.27)
-    return SceneEntity(Timestamp.of(t), MAP_FRAME, "road", lines=lines, triangles=[
-        TriangleListPrimitive(Pose(Vector3(z=-0.02)), [Point3(round(x, 3), round(y, 3)) for x, y in surface], grey)])
+        lines.append(_line(LineType.LINE_LIST, _points3(np.round(dashes, 3).tolist()), _WHITE, 0.12))
+    triangles = {**_WIRE["triangles"], "pose": _pose(0.0, 0.0, -0.02),
+                 "points": _points3(np.round(surface, 3).tolist()), "color": _ROAD_GREY}
+    entity = {**_WIRE["entity"], "timestamp": _stamp(t), "id": "road", "lines": lines, "triangles": (triangles,)}
+    return {"deletions": [], "entities": [entity]}
 
 
-def _ego(setup: SceneSetup, step: Step) -> SceneEntity:
+def _ego(setup: SceneSetup, step: Step, stamp: dict) -> dict[str, Any]:
     v = setup.vehicle
     state = step.state.state if step.state is not None else "-"
-    return SceneEntity(
-        Timestamp.of(step.t), setup.ego_frame, "ego", frame_locked=True,
-        cubes=[CubePrimitive(Pose(Vector3(z=0.75)), Vector3(v.length, v.width, 1.5), Color(0.12, 0.47, 0.71))],
-        texts=[_text(0.0, 0.0, 2.2, f"{setup.run} {step.vehicle.u:.1f} m/s {state}", Color(1.0, 1.0, 1.0))])
+    cube = {"pose": _pose(0.0, 0.0, 0.75), "size": {"x": v.length, "y": v.width, "z": 1.5}, "color": _EGO_BLUE}
+    return {**_WIRE["entity"], "timestamp": stamp, "frame_id": setup.ego_frame, "id": "ego", "frame_locked": True,
+            "cubes": (cube,), "texts": (_text(0.0, 0.0, 2.2, f"{setup.run} {step.vehicle.u:.1f} m/s {state}", _WHITE),)}
 
 
-def _track(setup: SceneSetup, track: TrackState, t: float) -> SceneEntity:
-    colour = LEVEL_COLOURS[track.level]
+def _track(setup: SceneSetup, track: TrackState, stamp: dict) -> dict[str, Any]:
+    colour = _LEVEL_WIRE[track.level]
     length, width, height = _body(track.class_name)
     # The planner plans a class it has no field for as a person (sotif.runtime.loop): so does the scene.
     planned_as = track.class_name if track.class_name in PESOTIF_CLASSES else "person"
@@ -499,35 +561,40 @@ def _track(setup: SceneSetup, track: TrackState, t: float) -> SceneEntity:
     d_req = required_clearance(planned_as, track.level, track.sigma_y)
     band = width / 2 + d_req + setup.vehicle.width / 2    # where the ego's centre line must not come
     heading = math.atan2(track.vy, track.vx) if (track.vx or track.vy) else 0.0
-    spread = _ellipse(track.x, track.y, max(2 * track.sigma_x, 0.05), max(2 * track.sigma_y, 0.05))
-    lines = [
-        _line(LineType.LINE_LOOP, spread, colour, 0.06),
-        _line(LineType.LINE_LOOP, _ellipse(track.x, track.y, lam_x, lam_y), Color(colour.r, colour.g, colour.b, 0.5),
-              0.05),
-        _line(LineType.LINE_LOOP, _rectangle(track.x, track.y, (length + setup.vehicle.length) / 2, band),
-              Color(1.0, 0.5, 0.05, 0.9), 0.08),
-    ]
+    half = np.repeat([[max(2 * track.sigma_x, 0.05), max(2 * track.sigma_y, 0.05)], [lam_x, lam_y],
+                      [(length + setup.vehicle.length) / 2, band]], _OUTLINE_SIZES, axis=0)
+    outline = np.round(_OUTLINES * half + (track.x, track.y), 3).tolist()
+    spread, footprint, box = (outline[a:b] for a, b in ((0, 16), (16, 32), (32, 36)))
+    lines = (_line(LineType.LINE_LOOP, _points3(spread), colour, 0.06),
+             _line(LineType.LINE_LOOP, _points3(footprint), {**colour, "a": 0.5}, 0.05),
+             _line(LineType.LINE_LOOP, _points3(box), _BAND_ORANGE, 0.08))
     label = (f"#{track.id} {track.class_name} {track.score} {track.entropy:.2f} {LEVEL_NAMES[track.level]}\n"
              f"d_req {d_req:.2f} m")
-    return SceneEntity(
-        Timestamp.of(t), MAP_FRAME, f"track/{track.id}", lines=lines,
-        metadata=[KeyValuePair("class", track.class_name), KeyValuePair("level", LEVEL_NAMES[track.level]),
-                  KeyValuePair("d_req_m", f"{d_req:.3f}")],
-        cubes=[CubePrimitive(Pose(Vector3(round(track.x, 3), round(track.y, 3), height / 2), Quaternion.yaw(heading)),
-                             Vector3(length, width, height), colour)],
-        texts=[_text(track.x, track.y, height + 0.6, label, colour)])
+    x, y = round(track.x, 3), round(track.y, 3)
+    cube = {"pose": _pose(x, y, height / 2, to_json(Quaternion.yaw(heading))),
+            "size": {"x": length, "y": width, "z": height}, "color": colour}
+    return {**_WIRE["entity"], "timestamp": stamp, "id": f"track/{track.id}", "lines": lines,
+            "metadata": ({"key": "class", "value": track.class_name},
+                         {"key": "level", "value": LEVEL_NAMES[track.level]},
+                         {"key": "d_req_m", "value": f"{d_req:.3f}"}),
+            "cubes": (cube,), "texts": (_text(track.x, track.y, height + 0.6, label, colour),)}
 
 
-def _plan(step: Step) -> SceneEntity:
-    return SceneEntity(Timestamp.of(step.t), MAP_FRAME, "plan", lines=[
-        _line(LineType.LINE_STRIP, [tuple(p) for p in step.plan.trajectory], Color(0.2, 0.9, 0.3), 0.12)])
+def _plan(step: Step, stamp: dict) -> dict[str, Any]:
+    path = np.round(np.asarray(step.plan.trajectory, dtype=np.float64).reshape(-1, 2), 3).tolist()
+    return {**_WIRE["entity"], "timestamp": stamp, "id": "plan",
+            "lines": (_line(LineType.LINE_STRIP, _points3(path), _PLAN_GREEN, 0.12),)}
 
 
-def scene_update(setup: SceneSetup, step: Step) -> SceneUpdate:
-    """The top view of one step in the ``map`` frame; it replaces the previous step's entities."""
-    entities = [_road(setup, step.t, step.vehicle.X), _ego(setup, step), _plan(step)]
-    entities += [_track(setup, track, step.t) for track in (step.tracks.tracks if step.tracks else [])]
-    return SceneUpdate([SceneEntityDeletion(Timestamp.of(step.t), SceneEntityDeletionType.ALL)], entities)
+def scene_update(setup: SceneSetup, step: Step) -> dict[str, Any]:
+    """The top view of one step in the ``map`` frame (a ``foxglove.SceneUpdate``): the ego vehicle,
+    its planned path and every track; it replaces the previous step's entities on its topic (the
+    road has its own, :func:`road_update`)."""
+    stamp = _stamp(step.t)
+    entities = [_ego(setup, step, stamp), _plan(step, stamp)]
+    entities += [_track(setup, track, stamp) for track in (step.tracks.tracks if step.tracks else [])]
+    return {"deletions": [{"timestamp": stamp, "type": int(SceneEntityDeletionType.ALL), "id": ""}],
+            "entities": entities}
 
 
 def ego_transform(setup: SceneSetup, step: Step) -> FrameTransform:
@@ -546,16 +613,28 @@ def log_entry(setup: SceneSetup, event: Event, t: float) -> Log:
     return Log(Timestamp.of(t), level, text, name)
 
 
-def view_messages(setup: SceneSetup, step: Step) -> list[tuple[str, Any]]:
-    """(topic within the run, message) of every Foxglove view of ``step``."""
-    out: list[tuple[str, Any]] = []
-    if step.image is not None and step.perception is not None:
-        out.append((ImageAnnotations.TOPIC, image_annotations(step.perception, step.t)))
-    out.append((FrameTransform.TOPIC, ego_transform(setup, step)))
-    out.append((SceneUpdate.TOPIC, scene_update(setup, step)))
-    out += [(Log.TOPIC, log_entry(setup, event, step.t)) for event in step.events]
-    return out
+class RunViews:
+    """The Foxglove views of one run's steps, handed in order: what :func:`view_messages` makes of
+    each, and the stretch of road last drawn, which is drawn again only when the ego vehicle
+    reaches the next (the road is static: redrawing it every step was most of the scene)."""
 
+    def __init__(self, setup: SceneSetup):
+        self.setup = setup
+        self._stretch: int | None = None
+
+    def messages(self, step: Step) -> list[tuple[str, Any]]:
+        """(topic within the run, message) of every Foxglove view of ``step``."""
+        out: list[tuple[str, Any]] = []
+        if step.image is not None and step.perception is not None:
+            out.append((ImageAnnotations.TOPIC, image_annotations(step.perception, step.t)))
+        out.append((FrameTransform.TOPIC, ego_transform(self.setup, step)))
+        stretch = road_stretch(step.vehicle.X)
+        if stretch != self._stretch:
+            self._stretch = stretch
+            out.append((ROAD_TOPIC, road_update(self.setup, stretch, step.t)))
+        out.append((SceneUpdate.TOPIC, scene_update(self.setup, step)))
+        out += [(Log.TOPIC, log_entry(self.setup, event, step.t)) for event in step.events]
+        return out
 
 # ------------------------------------------------------------------------------- the layout
 LAYOUT_NAME = "foxglove_layout.json"
@@ -566,7 +645,8 @@ def layout(runs: Sequence[str]) -> dict[str, Any]:
     """The shipped Foxglove layout (``sotif/assets/foxglove/layout.json``, drawn for a run named
     ``puadm``) for a log's ``runs``: the camera with its annotations, the top view following the
     first run's ego vehicle, its risk terms and the worker's E* over time, its supervisor states
-    and log; every further run's scene joins the top view and its overall risk the risk plot."""
+    and log; every further run's scene and road join the top view and its overall risk the risk
+    plot."""
     import json
     from importlib.resources import files
 
@@ -588,7 +668,8 @@ def layout(runs: Sequence[str]) -> dict[str, Any]:
     out = rename(template)
     panels = out["configById"]
     for run in others:
-        panels["3D!sotif-top-view"]["topics"][f"/{run}{SceneUpdate.TOPIC}"] = {"visible": True}
+        for topic in (ROAD_TOPIC, SceneUpdate.TOPIC):
+            panels["3D!sotif-top-view"]["topics"][f"/{run}{topic}"] = {"visible": True}
         panels["Plot!sotif-risk"]["paths"].append({"value": f"/{run}/risk.overall", "enabled": True,
                                                    "timestampMethod": "receiveTime", "label": f"{run} overall"})
     return out

@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from sotif.errors import InputError
-from sotif.runtime.foxglove import LAYOUT_NAME, VIEW_TYPES, SceneSetup, layout, view_messages
+from sotif.runtime.foxglove import LAYOUT_NAME, VIEW_TOPICS, RunViews, SceneSetup, layout
 from sotif.scenario.record import (
     INTERFACE_TYPES,
     MESSAGE_TYPES,
@@ -55,7 +55,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {tp.TOPIC: json_schema(tp) for tp in MESSAG
 # A run whose plant is reached over CAN also writes these.
 INTERFACE_SCHEMAS: dict[str, dict[str, Any]] = {tp.TOPIC: json_schema(tp) for tp in INTERFACE_TYPES}
 # What Foxglove draws of each step (sotif.runtime.foxglove); no report reads them.
-VIEW_SCHEMAS: dict[str, dict[str, Any]] = {tp.TOPIC: json_schema(tp) for tp in VIEW_TYPES}
+VIEW_SCHEMAS: dict[str, dict[str, Any]] = {topic: json_schema(tp) for topic, tp in VIEW_TOPICS.items()}
 # First path segment of every topic a run writes; anything before it is a run's prefix.
 TOPIC_ROOTS = frozenset(topic.strip("/").split("/")[0] for topic in SCHEMAS | INTERFACE_SCHEMAS | VIEW_SCHEMAS)
 _OBJECT = {"type": "object"}
@@ -103,7 +103,7 @@ class RunLog:
         self._file.flush()   # from here on the partial log reads as an MCAP file, if an empty one
         self._channels: dict[str, int] = {}
         self._runs: list[str] = []                  # in the order their info was written
-        self._scenes: dict[str, SceneSetup] = {}    # by prefix
+        self._views: dict[str, RunViews] = {}       # by prefix
         self._closed = False
         self._writer_thread: ThreadPoolExecutor | None = None   # write_step_later's, started on first use
         self._pending: Future | None = None                     # the step it is writing
@@ -143,7 +143,7 @@ class RunLog:
         self.wait()
         prefix = prefix.rstrip("/")
         self._write(prefix + RunInfo.TOPIC, 0.0, info)
-        self._scenes[prefix] = SceneSetup.of(split_topic(prefix + RunInfo.TOPIC)[0], info)
+        self._views[prefix] = RunViews(SceneSetup.of(split_topic(prefix + RunInfo.TOPIC)[0], info))
 
     def write_step(self, prefix: str, step: Step) -> None:
         """Every message of ``step`` on the run's topics and its Foxglove views, then :meth:`end_step`."""
@@ -177,8 +177,9 @@ class RunLog:
             value = getattr(step, name)
             for message in (value if many else [] if value is None else [value]):
                 self._write(prefix + tp.TOPIC, step.t, message)
-        scene = self._scenes.get(prefix) or SceneSetup(split_topic(prefix + RunInfo.TOPIC)[0])
-        for topic, message in view_messages(scene, step):
+        if prefix not in self._views:   # a run written without its info: the default road and planner
+            self._views[prefix] = RunViews(SceneSetup(split_topic(prefix + RunInfo.TOPIC)[0]))
+        for topic, message in self._views[prefix].messages(step):
             self._write(prefix + topic, step.t, message)
         self._writer.flush()
 

@@ -9,6 +9,7 @@ import sys
 import textwrap
 
 import jsonschema
+import numpy as np
 import pytest
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
@@ -21,10 +22,13 @@ from sotif.planning.field import field_size
 from sotif.quantify.types import EnsembleObjects
 from sotif.runtime.foxglove import (
     LAYOUT_NAME,
+    ROAD_TOPIC,
     WELL_KNOWN_TYPES,
     LineType,
     PointsAnnotationType,
+    RunViews,
     SceneSetup,
+    dashed_boxes,
     image_annotations,
     layout,
     log_entry,
@@ -86,7 +90,7 @@ TOPIC_SCHEMAS = {
     "/tracks": "sotif.Tracks", "/risk": "sotif.Risk", "/state": "sotif.SupervisorState", "/plan": "sotif.Plan",
     "/vehicle": "sotif.VehicleState", "/timings": "sotif.StageTimings", "/truth": "sotif.GroundTruth",
     "/events": "sotif.Event", "/camera/annotations": "foxglove.ImageAnnotations", "/scene": "foxglove.SceneUpdate",
-    "/tf": "foxglove.FrameTransform", "/log": "foxglove.Log",
+    "/scene/road": "foxglove.SceneUpdate", "/tf": "foxglove.FrameTransform", "/log": "foxglove.Log",
 }
 
 
@@ -145,6 +149,7 @@ def test_every_message_matches_its_channels_schema(run_dir):
     assert steps >= 10 and all(counts[f"/puadm{t}"] == steps for t in ("/scene", "/tf", "/state", "/vehicle"))
     assert counts["/puadm/camera/annotations"] == counts["/puadm/camera/image"]
     assert counts["/puadm/log"] == counts["/puadm/events"] >= 1    # the corrupted frame, at least
+    assert counts["/puadm/scene/road"] == 1     # a 0.5 s run stays on its first stretch of road
 
 
 def test_replay_rebuilds_the_runs_own_outputs(run_dir, tmp_path):
@@ -169,7 +174,7 @@ def test_the_layout_beside_the_log_shows_its_topics(run_dir):
     assert {p.rsplit(".", 1)[1] for p in plotted} == {"overall", "inherent", "external", "entropy", "raw_entropy"}
     assert panels["RosOut!sotif-log"]["topicToRender"] in topics
     both = layout(["puadm", "baseline"])["configById"]
-    assert "/baseline/scene" in both["3D!sotif-top-view"]["topics"]
+    assert {"/baseline/scene", "/baseline/scene/road"} <= set(both["3D!sotif-top-view"]["topics"])
     assert both["Plot!sotif-risk"]["paths"][-1]["value"] == "/baseline/risk.overall"
 
 
@@ -186,17 +191,29 @@ def _objects():
 def test_image_annotations_draw_fig10():
     perception = _objects()
     annotations = image_annotations(perception, 1.25)
-    boxes = [p for p in annotations.points if p.type == PointsAnnotationType.LINE_LOOP]
-    dashes = [p for p in annotations.points if p.type == PointsAnnotationType.LINE_LIST]
-    colours = [(b.outline_color.r, b.outline_color.g, b.outline_color.b) for b in boxes]
+    boxes = [p for p in annotations["points"] if p["type"] == PointsAnnotationType.LINE_LOOP]
+    dashes = [p for p in annotations["points"] if p["type"] == PointsAnnotationType.LINE_LIST]
+    colours = [(b["outline_color"]["r"], b["outline_color"]["g"], b["outline_color"]["b"]) for b in boxes]
     assert colours == [(1.0, 1.0, 1.0), (1.0, 0.0, 0.0)]     # white low, red high; the most uncertain last
-    assert [(b.points[0].x, b.points[2].y) for b in boxes] == [(10.0, 90.0), (100.0, 60.0)]
-    assert len(dashes) == 4 and all(len(d.points) % 2 == 0 and len(d.points) >= 8 for d in dashes)
-    outer = dashes[2].points   # the high-level object's outer 3σ box: 3·4 px outside its box
-    assert min(p.x for p in outer) == 88.0 and max(p.y for p in outer) == 72.0
+    assert [(b["points"][0]["x"], b["points"][2]["y"]) for b in boxes] == [(10.0, 90.0), (100.0, 60.0)]
+    assert len(dashes) == 4 and all(len(d["points"]) % 2 == 0 and len(d["points"]) >= 8 for d in dashes)
+    outer = dashes[2]["points"]   # the high-level object's outer 3σ box: 3·4 px outside its box
+    assert min(p["x"] for p in outer) == 88.0 and max(p["y"] for p in outer) == 72.0
     objects = EnsembleObjects.from_records(perception.objects, 5, perception.class_names, num_classes=2)
-    assert [t.text for t in annotations.texts] == info_lines(objects, 0) + info_lines(objects, 1)
-    assert annotations.texts[0].timestamp.sec == 1 and annotations.texts[0].timestamp.nsec == 250_000_000
+    assert [t["text"] for t in annotations["texts"]] == info_lines(objects, 0) + info_lines(objects, 1)
+    assert annotations["texts"][0]["timestamp"] == {"sec": 1, "nsec": 250_000_000}
+
+
+def test_dashes_are_dash_long_with_equal_gaps_along_every_edge():
+    """Fig. 10's dashed 3σ boxes: 6 px dashes from each corner, 6 px apart, the last one cut at
+    the next corner; a box whose edge has no length gets no dashes on it."""
+    wide, flat = dashed_boxes(np.array([[0.0, 0.0, 30.0, 12.0], [5.0, 5.0, 20.0, 5.0]]))
+    top = [p for p in zip(wide[0::2], wide[1::2]) if p[0][1] == p[1][1] == 0.0]
+    assert top == [([0.0, 0.0], [6.0, 0.0]), ([12.0, 0.0], [18.0, 0.0]), ([24.0, 0.0], [30.0, 0.0])]
+    right = [p for p in zip(wide[0::2], wide[1::2]) if p[0][0] == p[1][0] == 30.0]
+    assert right == [([30.0, 0.0], [30.0, 6.0])]                    # 12 px: one dash, then the gap
+    assert len(wide) == 2 * (3 + 1 + 3 + 1)
+    assert len(flat) == 2 * (2 * 2) and all(y == 5.0 for _, y in flat)   # the two 15 px edges only
 
 
 def _track(level, sigma_y=0.0):
@@ -214,24 +231,46 @@ def test_the_scene_shows_road_ego_tracks_their_fields_and_d_req():
     step = _step(_track(2, sigma_y=0.3))
     puadm, baseline = SceneSetup("puadm"), SceneSetup("baseline", uncertainty_aware=False)
     update = scene_update(puadm, step)
-    entities = {e.id: e for e in update.entities}
-    assert set(entities) == {"road", "ego", "plan", "track/7"} and update.deletions[0].type == 1
-    assert entities["ego"].frame_id == "puadm/ego" and entities["ego"].frame_locked
-    assert all(e.frame_id == "map" for k, e in entities.items() if k != "ego")
-    assert [(p.x, p.y) for p in entities["plan"].lines[0].points] == [(0.0, 0.0), (0.5, 0.01), (1.0, 0.03)]
-    road_lines = {round(line.points[0].y, 3) for line in entities["road"].lines}
-    assert road_lines == {-1.75, 5.25, 1.75}     # both edges and the dashed line between the lanes
+    entities = {e["id"]: e for e in update["entities"]}
+    assert set(entities) == {"ego", "plan", "track/7"} and update["deletions"][0]["type"] == 1
+    assert entities["ego"]["frame_id"] == "puadm/ego" and entities["ego"]["frame_locked"]
+    assert all(e["frame_id"] == "map" for k, e in entities.items() if k != "ego")
+    assert [(p["x"], p["y"]) for p in entities["plan"]["lines"][0]["points"]] == [(0.0, 0.0), (0.5, 0.01), (1.0, 0.03)]
     track = entities["track/7"]
-    spread, footprint, band = track.lines
-    assert max(p.y for p in spread.points) == pytest.approx(-1.0 + 2 * 0.3)        # ±2σ_y
+    spread, footprint, band = track["lines"]
+    assert max(p["y"] for p in spread["points"]) == pytest.approx(-1.0 + 2 * 0.3)        # ±2σ_y
     d_req = required_clearance("person", 2, 0.3)
-    assert dict((kv.key, kv.value) for kv in track.metadata)["d_req_m"] == f"{d_req:.3f}"
-    assert max(p.y for p in band.points) == pytest.approx(-1.0 + 0.3 + d_req + 1.85 / 2, abs=1e-3)
+    assert {kv["key"]: kv["value"] for kv in track["metadata"]}["d_req_m"] == f"{d_req:.3f}"
+    assert max(p["y"] for p in band["points"]) == pytest.approx(-1.0 + 0.3 + d_req + 1.85 / 2, abs=1e-3)
     lam_x, lam_y = field_size("person", 2, True)
-    assert max(p.x for p in footprint.points) == pytest.approx(30.0 + lam_x, abs=1e-3)
-    baseline_footprint = {e.id: e for e in scene_update(baseline, step).entities}["track/7"].lines[1]
-    assert max(p.y for p in baseline_footprint.points) < max(p.y for p in footprint.points)   # eqs 8-11
-    assert track.cubes[0].color.r == 1.0 and track.cubes[0].color.g == 0.0     # red: high level
+    assert max(p["x"] for p in footprint["points"]) == pytest.approx(30.0 + lam_x, abs=1e-3)
+    baseline_entities = {e["id"]: e for e in scene_update(baseline, step)["entities"]}
+    baseline_footprint = baseline_entities["track/7"]["lines"][1]
+    assert max(p["y"] for p in baseline_footprint["points"]) < max(p["y"] for p in footprint["points"])  # eqs 8-11
+    assert track["cubes"][0]["color"]["r"] == 1.0 and track["cubes"][0]["color"]["g"] == 0.0   # red: high level
+
+
+def test_the_road_is_drawn_once_per_stretch_around_the_ego_vehicle():
+    """The road, its edges and the dashed line between the lanes, on its own topic: drawn at the
+    first step and again only when the ego vehicle reaches the next stretch, always reaching at
+    least 30 m behind and 120 m ahead of it."""
+    views = RunViews(SceneSetup("puadm"))
+    drawn = []
+    for k, x in enumerate([0.0, 7.5, 150.0, 299.0, 301.0, 305.0, 620.0]):
+        step = _step(t=0.1 * k)
+        step.vehicle.X = x
+        roads = [m for topic, m in views.messages(step) if topic == ROAD_TOPIC]
+        drawn += [(x, road) for road in roads]
+    assert [x for x, _ in drawn] == [0.0, 301.0, 620.0]
+    for x, road in drawn:
+        (entity,) = road["entities"]
+        assert entity["id"] == "road" and entity["frame_id"] == "map" and entity["lifetime"] == {"sec": 0, "nsec": 0}
+        lines = entity["lines"]
+        assert {round(line["points"][0]["y"], 3) for line in lines} == {-1.75, 5.25, 1.75}
+        ends = [p["x"] for line in lines for p in line["points"]]
+        assert min(ends) <= x - 30.0 and max(ends) >= x + 120.0
+        dashes = lines[-1]["points"]
+        assert lines[-1]["type"] == LineType.LINE_LIST and {p["x"] % 9.0 for p in dashes} == {0.0, 3.0}
 
 
 def test_transitions_and_faults_become_log_entries():
@@ -357,12 +396,10 @@ def test_a_killed_logs_cut_tail_is_dropped_not_an_error(tmp_path):
 
 def test_messages_are_written_as_to_json_writes_them():
     """The log serialises messages with json's C encoder and a per-type hook (json_default): the
-    bytes are those of to_json + json.dumps, for the views and the typed messages alike (numpy
-    values, enums, a None left out where it defaults to None, one written where it does not)."""
-    import numpy as np
-
+    bytes are those of to_json + json.dumps for every dataclass message (numpy values, enums, a None
+    left out where it defaults to None, one written where it does not); the views built as their
+    JSON (annotations, scene, road) hold plain values only, which the C encoder writes alone."""
     from sotif.outputs import jsonable
-    from sotif.runtime.foxglove import view_messages
     from sotif.scenario.record import STEP_MESSAGES, CompressedImage, json_default
 
     step = _step(_track(1, sigma_y=0.2), _track(2), events=[
@@ -372,10 +409,16 @@ def test_messages_are_written_as_to_json_writes_them():
     step.plan.cost_terms = {"tracking": np.float64(3.25), "effort": np.float32(0.5)}
     messages = [m for name, (_, many) in STEP_MESSAGES.items()
                 for m in (getattr(step, name) if many else [getattr(step, name)]) if m is not None]
-    messages += [m for _, m in view_messages(SceneSetup("puadm"), step)]
+    messages += [m for _, m in RunViews(SceneSetup("puadm")).messages(step)]
     assert {type(m).__name__ for m in messages} >= {"Plan", "Tracks", "Event", "Perception", "CompressedImage",
-                                                     "ImageAnnotations", "SceneUpdate", "FrameTransform", "Log"}
+                                                     "dict", "FrameTransform", "Log"}   # the views' JSON: dicts
+    def no_hook(value):
+        raise AssertionError(f"a view built as its JSON holds a {type(value).__name__}")
+
     for m in messages:
+        if isinstance(m, dict):   # a high-volume view, built as its JSON: plain values only, no hook runs
+            json.dumps(m, default=no_hook)
+            continue
         assert json.dumps(m, separators=(",", ":"), default=json_default) == \
             json.dumps(to_json(m), separators=(",", ":"), default=jsonable)
     assert "from" not in json.loads(json.dumps(step.events[1], default=json_default))   # None by default: left out
