@@ -2,15 +2,18 @@
 
 A run log keeps the typed messages of :mod:`sotif.scenario.record` (the camera frame among them,
 already a ``foxglove.CompressedImage``); beside them :class:`~sotif.runtime.log.RunLog` writes what
-:func:`view_messages` makes of every step, on the run's topics:
+a run's :class:`RunViews` makes of every step, on the run's topics:
 
 - ``/camera/annotations`` (``foxglove.ImageAnnotations``): each ensemble object drawn on the frame
   as in Fig. 10 — the mean box and the two dashed 3σ boxes coloured by level (white, yellow, red),
   and the object's info lines (:func:`sotif.perception.render.info_lines`, the annotated video's);
-- ``/scene`` (``foxglove.SceneUpdate``, frame ``map`` = the road frame): the road, its lane lines
-  and shoulder, the ego vehicle (in its own frame), every track with its ±2σ position spread, the
-  potential-field footprint its planner gives it (eqs 8-11), the d_req band PUADM keeps clear of
+- ``/scene`` (``foxglove.SceneUpdate``, frame ``map`` = the road frame): the ego vehicle (in its
+  own frame), every track with its ±2σ position spread, the potential-field footprint its planner
+  gives it (eqs 8-11), the d_req band PUADM keeps clear of
   (:func:`sotif.planning.clearance.required_clearance`) and the MPC's planned path;
+- ``/scene/road`` (``foxglove.SceneUpdate``): the road, its lane lines and shoulder, for the
+  stretch of road the ego vehicle is on; written at a run's first step and again only when the ego
+  vehicle reaches the next stretch (every 300 m), since the road does not change;
 - ``/tf`` (``foxglove.FrameTransform``): ``map`` → ``RUN/ego``, the ego pose;
 - ``/log`` (``foxglove.Log``): supervisor transitions and faults.
 
@@ -18,7 +21,9 @@ The message types are dataclasses of Foxglove's published schemas (docs.foxglove
 schemas: field names, types and enums), so their JSON schemas come from the same derivation as our
 own (:func:`sotif.scenario.record.json_schema`); a log reader validates either kind alike. Writing
 them ourselves instead of depending on ``foxglove-sdk`` keeps a 19 MB native wheel out of the
-install for about a hundred lines of plain data definitions.
+install for about a hundred lines of plain data definitions. The annotations, the scene and the
+road are built directly as their JSON (plain dicts in those dataclasses' shape), the log thread's
+cost being per point drawn.
 """
 
 from __future__ import annotations
@@ -614,9 +619,9 @@ def log_entry(setup: SceneSetup, event: Event, t: float) -> Log:
 
 
 class RunViews:
-    """The Foxglove views of one run's steps, handed in order: what :func:`view_messages` makes of
-    each, and the stretch of road last drawn, which is drawn again only when the ego vehicle
-    reaches the next (the road is static: redrawing it every step was most of the scene)."""
+    """The Foxglove views of one run's steps, handed to :meth:`messages` in order; it remembers
+    the stretch of road last drawn, which is drawn again only when the ego vehicle reaches the
+    next (the road does not change: redrawing it every step was a third of the scene's JSON)."""
 
     def __init__(self, setup: SceneSetup):
         self.setup = setup

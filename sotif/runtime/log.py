@@ -5,7 +5,8 @@ The topics, their JSON schemas, the writer and the reader all come from the type
 run, e.g. ``/puadm``); a run whose plant is reached over CAN also writes every frame of the vehicle
 interface on ``PREFIX/can/frames`` (:class:`~sotif.scenario.record.CanFrame`). Beside each step the
 writer puts its Foxglove views (:mod:`sotif.runtime.foxglove`: image annotations, the top-view
-scene, the ego transform, the state log), which the reader leaves alone: a report is rebuilt from
+scene, the ego transform, the state log, and the road whenever the ego vehicle reaches a new
+stretch of it), which the reader leaves alone: a report is rebuilt from
 the typed messages only. Every channel carries its message type's JSON schema, named by its title
 (``sotif.Plan``, ``foxglove.SceneUpdate``, ...).
 
