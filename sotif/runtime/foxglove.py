@@ -37,7 +37,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from sotif.perception.render import LEVEL_COLOURS_BGR, info_lines
-from sotif.planning.clearance import VULNERABLE_CLASSES, required_clearance
+from sotif.planning.clearance import VULNERABLE_CLASSES, ClearanceConfig, required_clearance
 from sotif.planning.field import FieldConfig, Road, field_size
 from sotif.planning.vehicle import VehicleParams
 from sotif.quantify.types import LEVEL_NAMES, PESOTIF_CLASSES, EnsembleObjects, three_sigma_boxes
@@ -407,6 +407,7 @@ _VEHICLE_BODY = (4.5, 1.8, 1.5)
 _SMALL_BODY = (0.4, 0.4, 0.8)
 _VEHICLES = ("car", "bus", "truck", "train")
 _ELLIPSE_POINTS = 16
+_CLEARANCE = ClearanceConfig()   # the planner's (its defaults), checked once, not per track
 
 # The two high-volume views (the annotations, the scene: hundreds of points a step) are built as
 # their JSON, plain dicts shaped by the dataclasses above, whose parts that never change are made
@@ -448,17 +449,20 @@ def _points3(xy: Sequence[Sequence[float]]) -> list[dict[str, float]]:
     return [{"x": x, "y": y, "z": 0.0} for x, y in xy]
 
 
+_CORNERS = [0, 1, 2, 1, 2, 3, 0, 3]   # x1 y1 x2 y2 → (x1, y1), (x2, y1), (x2, y2), (x1, y2)
+
+
 def _box_corners(boxes: np.ndarray) -> np.ndarray:
     """(n, 4) boxes x1 y1 x2 y2 → (n, 4, 2) corners to 0.1 px, clockwise from the top left."""
-    x1, y1, x2, y2 = np.round(np.asarray(boxes, dtype=np.float64).reshape(-1, 4), 1).T
-    return np.stack([np.stack(c, axis=-1) for c in ((x1, y1), (x2, y1), (x2, y2), (x1, y2))], axis=1)
+    return np.round(np.asarray(boxes, dtype=np.float64).reshape(-1, 4), 1)[:, _CORNERS].reshape(-1, 4, 2)
 
 
 def dashed_boxes(boxes: np.ndarray, dash: float = _DASH_PX) -> list[list[list[float]]]:
     """Each box's outline as LINE_LIST dashes of ``dash`` px with equal gaps (Fig. 10's 3σ boxes):
     per box, the dashes' end points [x, y] to 0.1 px, every box of a step in one array pass."""
-    start = _box_corners(boxes).reshape(-1, 2)                        # each edge's first corner
-    edge = np.roll(_box_corners(boxes), -1, axis=1).reshape(-1, 2) - start
+    corners = _box_corners(boxes)
+    start = corners.reshape(-1, 2)                                    # each edge's first corner
+    edge = corners[:, [1, 2, 3, 0]].reshape(-1, 2) - start
     length = np.hypot(edge[:, 0], edge[:, 1])
     count = np.ceil(length / (2 * dash)).astype(np.int64)             # dashes per edge
     which = np.repeat(np.arange(len(length)), count)                  # each dash's edge
@@ -563,7 +567,7 @@ def _track(setup: SceneSetup, track: TrackState, stamp: dict) -> dict[str, Any]:
     # The planner plans a class it has no field for as a person (sotif.runtime.loop): so does the scene.
     planned_as = track.class_name if track.class_name in PESOTIF_CLASSES else "person"
     lam_x, lam_y = field_size(planned_as, track.level, setup.uncertainty_aware, setup.fields)
-    d_req = required_clearance(planned_as, track.level, track.sigma_y)
+    d_req = required_clearance(planned_as, track.level, track.sigma_y, _CLEARANCE)
     band = width / 2 + d_req + setup.vehicle.width / 2    # where the ego's centre line must not come
     heading = math.atan2(track.vy, track.vx) if (track.vx or track.vy) else 0.0
     half = np.repeat([[max(2 * track.sigma_x, 0.05), max(2 * track.sigma_y, 0.05)], [lam_x, lam_y],

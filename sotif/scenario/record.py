@@ -304,7 +304,7 @@ class Plan:
         return cls(p.status, p.fallback_reason, float(p.F_xT), float(p.delta_f), float(p.solve_ms),
                    float(p.solve_cpu_ms), float(p.step_ms), float(p.cost),
                    {k: float(v) for k, v in p.cost_terms.items()}, float(p.constraint_activity),
-                   [[round(float(x), 3), round(float(y), 3)] for x, y in p.predicted_states[:, [IX, IY]]])
+                   [[round(x, 3), round(y, 3)] for x, y in p.predicted_states[:, [IX, IY]].tolist()])
 
     @property
     def command(self) -> np.ndarray:
