@@ -430,10 +430,11 @@ _PLAN_GREEN = to_json(Color(0.2, 0.9, 0.3))
 _ROAD_GREY = to_json(Color(0.25, 0.25, 0.27))
 # A track's three outlines about its position, per unit half-size: the ±2σ spread and the field
 # footprint (ellipses), the d_req band (a rectangle); scaled per track by one array product.
-_OUTLINES = np.vstack([np.cos(np.arange(_ELLIPSE_POINTS) * 2 * np.pi / _ELLIPSE_POINTS),
-                       np.sin(np.arange(_ELLIPSE_POINTS) * 2 * np.pi / _ELLIPSE_POINTS)]).T
-_OUTLINES = np.vstack([_OUTLINES, _OUTLINES, [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)]])
+_CIRCLE = np.stack([np.cos(np.arange(_ELLIPSE_POINTS) * 2 * np.pi / _ELLIPSE_POINTS),
+                    np.sin(np.arange(_ELLIPSE_POINTS) * 2 * np.pi / _ELLIPSE_POINTS)], axis=1)
+_OUTLINES = np.vstack([_CIRCLE, _CIRCLE, [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)]])
 _OUTLINE_SIZES = (_ELLIPSE_POINTS, _ELLIPSE_POINTS, 4)
+_OUTLINE_BOUNDS = tuple(zip(np.cumsum((0, *_OUTLINE_SIZES[:-1])).tolist(), np.cumsum(_OUTLINE_SIZES).tolist()))
 
 
 def _stamp(t: float) -> dict[str, int]:
@@ -573,7 +574,7 @@ def _track(setup: SceneSetup, track: TrackState, stamp: dict) -> dict[str, Any]:
     half = np.repeat([[max(2 * track.sigma_x, 0.05), max(2 * track.sigma_y, 0.05)], [lam_x, lam_y],
                       [(length + setup.vehicle.length) / 2, band]], _OUTLINE_SIZES, axis=0)
     outline = np.round(_OUTLINES * half + (track.x, track.y), 3).tolist()
-    spread, footprint, box = (outline[a:b] for a, b in ((0, 16), (16, 32), (32, 36)))
+    spread, footprint, box = (outline[a:b] for a, b in _OUTLINE_BOUNDS)
     lines = (_line(LineType.LINE_LOOP, _points3(spread), colour, 0.06),
              _line(LineType.LINE_LOOP, _points3(footprint), {**colour, "a": 0.5}, 0.05),
              _line(LineType.LINE_LOOP, _points3(box), _BAND_ORANGE, 0.08))
