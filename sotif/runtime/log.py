@@ -243,8 +243,8 @@ def _encode(message: Any) -> bytes:
 @functools.cache
 def _view_encoder() -> Callable[[Any], bytes]:
     """How the Foxglove views are encoded: with orjson where it is installed (it is no dependency:
-    ``pip install orjson`` takes the views' JSON, most of it hundreds of points a step, from about
-    a third of the log thread's time to a twentieth), else as every other message. The two write
+    ``pip install orjson`` encodes the views, hundreds of points a step, about six times as fast
+    as json's C encoder), else as every other message. The two write
     the same values, in other spellings for some (orjson's ``1e-5`` is json's ``1e-05``); a view
     that held a NaN would read as null from orjson where json writes ``NaN``, which is no JSON and
     which Foxglove cannot parse. The typed messages, which a report is rebuilt from, are always
