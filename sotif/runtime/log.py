@@ -6,9 +6,9 @@ run, e.g. ``/puadm``); a run whose plant is reached over CAN also writes every f
 interface on ``PREFIX/can/frames`` (:class:`~sotif.scenario.record.CanFrame`). Beside each step the
 writer puts its Foxglove views (:mod:`sotif.runtime.foxglove`: image annotations, the top-view
 scene, the ego transform, the state log, and the road whenever the ego vehicle reaches a new
-stretch of it), which the reader leaves alone: a report is rebuilt from
-the typed messages only. Every channel carries its message type's JSON schema, named by its title
-(``sotif.Plan``, ``foxglove.SceneUpdate``, ...).
+stretch of it), which the reader leaves alone: a report is rebuilt from the typed messages only.
+Every channel carries its message type's JSON schema, named by its title (``sotif.Plan``,
+``foxglove.SceneUpdate``, ...).
 
 Crash safety and size: each step's messages form one zstd-compressed MCAP chunk, written and
 flushed when the step ends, so a run killed with SIGKILL loses at most the step it was writing
@@ -242,13 +242,12 @@ def _encode(message: Any) -> bytes:
 
 @functools.cache
 def _view_encoder() -> Callable[[Any], bytes]:
-    """How the Foxglove views are encoded: with orjson where it is installed (it is no dependency:
+    """How the Foxglove views are encoded: with orjson where it is installed (no dependency:
     ``pip install orjson`` encodes the views, hundreds of points a step, about six times as fast
-    as json's C encoder), else as every other message. The two write
-    the same values, in other spellings for some (orjson's ``1e-5`` is json's ``1e-05``); a view
-    that held a NaN would read as null from orjson where json writes ``NaN``, which is no JSON and
-    which Foxglove cannot parse. The typed messages, which a report is rebuilt from, are always
-    written by json."""
+    as json's C encoder), else as every other message. The two write the same values, some in
+    other spellings (orjson's ``1e-5`` is json's ``1e-05``); a view holding a NaN would read as null
+    from orjson where json writes ``NaN``, which is no JSON and which Foxglove cannot parse. The
+    typed messages, which a report is rebuilt from, are always written by json."""
     try:
         import orjson
     except ImportError:
