@@ -5,9 +5,10 @@ The topics, their JSON schemas, the writer and the reader all come from the type
 run, e.g. ``/puadm``); a run whose plant is reached over CAN also writes every frame of the vehicle
 interface on ``PREFIX/can/frames`` (:class:`~sotif.scenario.record.CanFrame`). Beside each step the
 writer puts its Foxglove views (:mod:`sotif.runtime.foxglove`: image annotations, the top-view
-scene, the ego transform, the state log), which the reader leaves alone: a report is rebuilt from
-the typed messages only. Every channel carries its message type's JSON schema, named by its title
-(``sotif.Plan``, ``foxglove.SceneUpdate``, ...).
+scene, the ego transform, the state log, and the road whenever the ego vehicle reaches a new
+stretch of it), which the reader leaves alone: a report is rebuilt from the typed messages only.
+Every channel carries its message type's JSON schema, named by its title (``sotif.Plan``,
+``foxglove.SceneUpdate``, ...).
 
 Crash safety and size: each step's messages form one zstd-compressed MCAP chunk, written and
 flushed when the step ends, so a run killed with SIGKILL loses at most the step it was writing
@@ -28,6 +29,7 @@ naming the file, the topic and the time (never a silently shortened report).
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import os
 import time
@@ -37,7 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from sotif.errors import InputError
-from sotif.runtime.foxglove import LAYOUT_NAME, VIEW_TYPES, SceneSetup, layout, view_messages
+from sotif.runtime.foxglove import LAYOUT_NAME, VIEW_TOPICS, RunViews, SceneSetup, layout
 from sotif.scenario.record import (
     INTERFACE_TYPES,
     MESSAGE_TYPES,
@@ -55,7 +57,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {tp.TOPIC: json_schema(tp) for tp in MESSAG
 # A run whose plant is reached over CAN also writes these.
 INTERFACE_SCHEMAS: dict[str, dict[str, Any]] = {tp.TOPIC: json_schema(tp) for tp in INTERFACE_TYPES}
 # What Foxglove draws of each step (sotif.runtime.foxglove); no report reads them.
-VIEW_SCHEMAS: dict[str, dict[str, Any]] = {tp.TOPIC: json_schema(tp) for tp in VIEW_TYPES}
+VIEW_SCHEMAS: dict[str, dict[str, Any]] = {topic: json_schema(tp) for topic, tp in VIEW_TOPICS.items()}
 # First path segment of every topic a run writes; anything before it is a run's prefix.
 TOPIC_ROOTS = frozenset(topic.strip("/").split("/")[0] for topic in SCHEMAS | INTERFACE_SCHEMAS | VIEW_SCHEMAS)
 _OBJECT = {"type": "object"}
@@ -103,7 +105,7 @@ class RunLog:
         self._file.flush()   # from here on the partial log reads as an MCAP file, if an empty one
         self._channels: dict[str, int] = {}
         self._runs: list[str] = []                  # in the order their info was written
-        self._scenes: dict[str, SceneSetup] = {}    # by prefix
+        self._views: dict[str, RunViews] = {}       # by prefix
         self._closed = False
         self._writer_thread: ThreadPoolExecutor | None = None   # write_step_later's, started on first use
         self._pending: Future | None = None                     # the step it is writing
@@ -131,19 +133,19 @@ class RunLog:
         self.wait()
         self._write(topic, t, message)
 
-    def _write(self, topic: str, t: float, message: Any) -> None:
+    def _write(self, topic: str, t: float, message: Any, encode: Callable[[Any], bytes] | None = None) -> None:
         run, key = split_topic(topic)
         if key == RunInfo.TOPIC and run not in self._runs:
             self._runs.append(run)
         stamp = int(round(t * 1e9))
         self._writer.add_message(self._channel(topic), log_time=stamp, publish_time=stamp,
-                                 data=json.dumps(message, separators=(",", ":"), default=json_default).encode())
+                                 data=(encode or _encode)(message))
 
     def write_info(self, prefix: str, info: RunInfo) -> None:
         self.wait()
         prefix = prefix.rstrip("/")
         self._write(prefix + RunInfo.TOPIC, 0.0, info)
-        self._scenes[prefix] = SceneSetup.of(split_topic(prefix + RunInfo.TOPIC)[0], info)
+        self._views[prefix] = RunViews(SceneSetup.of(split_topic(prefix + RunInfo.TOPIC)[0], info))
 
     def write_step(self, prefix: str, step: Step) -> None:
         """Every message of ``step`` on the run's topics and its Foxglove views, then :meth:`end_step`."""
@@ -177,9 +179,11 @@ class RunLog:
             value = getattr(step, name)
             for message in (value if many else [] if value is None else [value]):
                 self._write(prefix + tp.TOPIC, step.t, message)
-        scene = self._scenes.get(prefix) or SceneSetup(split_topic(prefix + RunInfo.TOPIC)[0])
-        for topic, message in view_messages(scene, step):
-            self._write(prefix + topic, step.t, message)
+        if prefix not in self._views:   # a run written without its info: the default road and planner
+            self._views[prefix] = RunViews(SceneSetup(split_topic(prefix + RunInfo.TOPIC)[0]))
+        encode = _view_encoder()
+        for topic, message in self._views[prefix].messages(step):
+            self._write(prefix + topic, step.t, message, encode)
         self._writer.flush()
 
     def write_frames(self, prefix: str, t: float, frames: Sequence[CanFrame]) -> None:
@@ -230,6 +234,25 @@ class RunLog:
             with contextlib.suppress(Exception):
                 self.wait()
             self._finish()   # a failed run's log stays under its partial name; the last good one stays too
+
+
+def _encode(message: Any) -> bytes:
+    return json.dumps(message, separators=(",", ":"), default=json_default).encode()
+
+
+@functools.cache
+def _view_encoder() -> Callable[[Any], bytes]:
+    """How the Foxglove views are encoded: with orjson where it is installed (no dependency:
+    ``pip install orjson`` encodes the views, hundreds of points a step, about six times as fast
+    as json's C encoder), else as every other message. The two write the same values, some in
+    other spellings (orjson's ``1e-5`` is json's ``1e-05``); a view holding a NaN would read as null
+    from orjson where json writes ``NaN``, which is no JSON and which Foxglove cannot parse. The
+    typed messages, which a report is rebuilt from, are always written by json."""
+    try:
+        import orjson
+    except ImportError:
+        return _encode
+    return functools.partial(orjson.dumps, default=json_default, option=orjson.OPT_PASSTHROUGH_DATACLASS)
 
 
 def split_topic(topic: str) -> tuple[str, str]:
