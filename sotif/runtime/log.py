@@ -29,7 +29,6 @@ naming the file, the topic and the time (never a silently shortened report).
 from __future__ import annotations
 
 import contextlib
-import functools
 import json
 import os
 import time
@@ -133,13 +132,13 @@ class RunLog:
         self.wait()
         self._write(topic, t, message)
 
-    def _write(self, topic: str, t: float, message: Any, encode: Callable[[Any], bytes] | None = None) -> None:
+    def _write(self, topic: str, t: float, message: Any) -> None:
         run, key = split_topic(topic)
         if key == RunInfo.TOPIC and run not in self._runs:
             self._runs.append(run)
         stamp = int(round(t * 1e9))
         self._writer.add_message(self._channel(topic), log_time=stamp, publish_time=stamp,
-                                 data=(encode or _encode)(message))
+                                 data=_encode(message))
 
     def write_info(self, prefix: str, info: RunInfo) -> None:
         self.wait()
@@ -181,9 +180,8 @@ class RunLog:
                 self._write(prefix + tp.TOPIC, step.t, message)
         if prefix not in self._views:   # a run written without its info: the default road and planner
             self._views[prefix] = RunViews(SceneSetup(split_topic(prefix + RunInfo.TOPIC)[0]))
-        encode = _view_encoder()
         for topic, message in self._views[prefix].messages(step):
-            self._write(prefix + topic, step.t, message, encode)
+            self._write(prefix + topic, step.t, message)
         self._writer.flush()
 
     def write_frames(self, prefix: str, t: float, frames: Sequence[CanFrame]) -> None:
@@ -238,21 +236,6 @@ class RunLog:
 
 def _encode(message: Any) -> bytes:
     return json.dumps(message, separators=(",", ":"), default=json_default).encode()
-
-
-@functools.cache
-def _view_encoder() -> Callable[[Any], bytes]:
-    """How the Foxglove views are encoded: with orjson where it is installed (no dependency:
-    ``pip install orjson`` encodes the views, hundreds of points a step, about six times as fast
-    as json's C encoder), else as every other message. The two write the same values, some in
-    other spellings (orjson's ``1e-5`` is json's ``1e-05``); a view holding a NaN would read as null
-    from orjson where json writes ``NaN``, which is no JSON and which Foxglove cannot parse. The
-    typed messages, which a report is rebuilt from, are always written by json."""
-    try:
-        import orjson
-    except ImportError:
-        return _encode
-    return functools.partial(orjson.dumps, default=json_default, option=orjson.OPT_PASSTHROUGH_DATACLASS)
 
 
 def split_topic(topic: str) -> tuple[str, str]:

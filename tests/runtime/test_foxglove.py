@@ -424,19 +424,3 @@ def test_messages_are_written_as_to_json_writes_them():
             json.dumps(to_json(m), separators=(",", ":"), default=jsonable)
     assert "from" not in json.loads(json.dumps(step.events[1], default=json_default))   # None by default: left out
     assert json.loads(json.dumps(step.plan, default=json_default))["fallback_reason"] is None   # no default: kept
-
-
-def test_views_read_the_same_whichever_encoder_writes_them():
-    """orjson, where installed, encodes the views (sotif.runtime.log._view_encoder): the values read
-    back are json's, for the dict-built views and the dataclass ones alike."""
-    pytest.importorskip("orjson")
-    from sotif.runtime.log import _encode, _view_encoder
-
-    assert _view_encoder() is not _encode
-    step = _step(_track(1, sigma_y=0.2), _track(2), events=[Event.of_fault("frame_lost", "render", "frame lost")])
-    step.perception = _objects()
-    step.image = CompressedImage.from_jpeg(b"\xff\xd8jpeg", 0.5)
-    messages = [m for _, m in RunViews(SceneSetup("puadm")).messages(step)]
-    assert len(messages) == 5    # annotations, transform, road, scene, log
-    for m in messages:
-        assert json.loads(_view_encoder()(m)) == json.loads(_encode(m))
