@@ -15,7 +15,7 @@ ROOT = Path(sotif.__file__).parent
 # Lowest first. Packages on one line are peers: they may not import each other.
 LAYERS = [
     {"errors"},
-    {"timing", "cache"},
+    {"timing", "cache", "interrupts"},
     {"parallel"},
     {"quantify"},
     {"data", "outputs"},
