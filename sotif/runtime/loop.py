@@ -61,6 +61,7 @@ from sotif.runtime.ranging import RangedTrack, Ranger, RangingConfig
 from sotif.runtime.risk import (
     MANOEUVRING,
     MINIMAL_RISK,
+    MINIMAL_RISK_CONDITION,
     PlanClearance,
     PredictedObject,
     RiskConfig,
@@ -347,6 +348,8 @@ class OnlineLoop:
         pose = float(state[IX]), float(state[IY]), float(state[IPHI])
         tracks = [copy.copy(tr) for tr in self.tracker.update(objects, t, self.ranger.out_of_view(t, *pose))
                   if tr.confirmed]
+        # Asked before ranging forgets them: the tracks just dropped while predicted in view.
+        missed = self.ranger.in_view(self.tracker.dropped, t, *pose)
         ranged = self.ranger.update([tr for tr in tracks if tr.misses == 0], t, *pose,
                                     coasting=[tr for tr in tracks if tr.misses > 0])
         planning_objects = self._planning_objects(ranged, state)
@@ -366,7 +369,7 @@ class OnlineLoop:
         if self.supervisor.state in MANOEUVRING:
             if transition is not None and transition.target == MINIMAL_RISK:
                 self.manoeuvre.start(previous_plan.command if previous_plan is not None else (0.0, 0.0))
-            plan = self.manoeuvre.step(state, predicted)
+            plan = self.manoeuvre.step(state, predicted, missed)
         else:
             planned = [replace(o, level=self.supervisor.planned_level(o.level)) for o in planning_objects]
             plan = self.planner.step(state, planned, target_speed)
@@ -384,7 +387,13 @@ class OnlineLoop:
                           plan, timings, faults, transition, clearance, planning_objects,
                           self.truth(t) if self.truth else None, image)
 
-    def run(self, steps: int, x0, progress: bool = True, desc: str = "loop") -> RunSummary:
+    def run(self, steps: int, x0, progress: bool = True, desc: str = "loop",
+            ends: Callable[[float, np.ndarray, bool], bool] | None = None) -> RunSummary:
+        """At most ``steps`` steps from ``x0``; fewer where ``ends(t, state, held)`` (the scenario's
+        :meth:`~sotif.scenario.base.Scenario.run_end`), asked after each step with the time and
+        state reached, says the outcome is settled; ``held``: the supervisor is in the minimal-risk
+        condition, the one standstill that is for good (the manoeuvre holds it; a planner that
+        stops may set off again)."""
         if steps < 1:
             raise InputError(f"steps must be >= 1, got {steps}")
         state = np.asarray(x0, dtype=float).copy()
@@ -403,6 +412,8 @@ class OnlineLoop:
                 record.image = None
             else:
                 self._unlogged = record
+            if ends is not None and ends((k + 1) * self.dt, state, self.supervisor.state == MINIMAL_RISK_CONDITION):
+                break
         if self.log is not None:
             self._hand_to_log()
             self.log.wait()   # every step on disk before the caller reads or changes the records

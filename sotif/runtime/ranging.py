@@ -30,7 +30,7 @@ distance it is judged by.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -179,16 +179,29 @@ class Ranger:
             mean, cov = kf.predicted(t, c.accel_sigma)
             if mean[1] < self.traffic_left_of:
                 continue
-            ahead, left = to_ego(float(mean[0]), float(mean[1]), ego_x, ego_y, ego_heading)
+            ahead, _ = to_ego(float(mean[0]), float(mean[1]), ego_x, ego_y, ego_heading)
             # The nearest plausible position along the ego's axis: 2σ of the predicted one towards it.
             axis = np.array([math.cos(ego_heading), math.sin(ego_heading)])
             sigma = math.sqrt(max(float(axis @ cov[:2, :2] @ axis), 0.0))
             if ahead + 2 * sigma < -c.coast_behind_m or t - kf.seen > c.max_coast_s:
                 continue
-            (u, _), depth = self.camera.project(np.array([ahead - c.camera_ahead_of_cg_m, left, 0.0]))
-            if depth <= 0 or not 0.0 <= u <= self.camera.image_width:
+            if not self._seen_at(mean, ego_x, ego_y, ego_heading):
                 out.add(track_id)
         return out
+
+    def in_view(self, track_ids: Collection[int], t: float, ego_x: float, ego_y: float,
+                ego_heading: float) -> set[int]:
+        """Those of ``track_ids`` predicted at ``t`` inside the camera's view (as :meth:`out_of_view`
+        judges it): for a track the tracker has just dropped, missed there, not gone from view."""
+        return {i for i in track_ids if i in self._filters
+                and self._seen_at(self._filters[i].predicted(t, self.config.accel_sigma)[0], ego_x, ego_y, ego_heading)}
+
+    def _seen_at(self, mean: np.ndarray, ego_x: float, ego_y: float, ego_heading: float) -> bool:
+        """Whether a road point (``mean``'s x, y) lies in front of the camera and within its
+        horizontal field of view."""
+        ahead, left = to_ego(float(mean[0]), float(mean[1]), ego_x, ego_y, ego_heading)
+        (u, _), depth = self.camera.project(np.array([ahead - self.config.camera_ahead_of_cg_m, left, 0.0]))
+        return bool(depth > 0 and 0.0 <= u <= self.camera.image_width)
 
     def update(self, tracks: Sequence[Track], t: float, ego_x: float, ego_y: float, ego_heading: float,
                coasting: Sequence[Track] = ()) -> list[RangedTrack]:

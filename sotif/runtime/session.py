@@ -67,11 +67,13 @@ def run_loop(ensemble: Ensemble, options: RunOptions, log: RunLog | None, topic_
         camera = model_camera(ensemble)
         frames = SyntheticFrames(scenario, camera, options.loop.ranging.camera_ahead_of_cg_m, options.triggers,
                                  options.seed)
-        steps = scenario.steps
+        # Until the outcome is settled (the scenario's run_end), at most max_steps; a set duration's
+        # run_end is None and its steps are max_steps.
+        steps, ends = scenario.max_steps, scenario.run_end(problem.model.params)
         truth = frames.truth
     else:
         frames = RecordedFrames(options.source)
-        steps = len(frames) or scenario.steps
+        steps, ends = len(frames) or scenario.steps, None
         first = next(iter(frames.source)).image
         h, w = first.shape[:2] if first is not None else (192, 320)
         camera = camera_for_fov(w, h, options.camera_hfov_deg, mount_height=options.camera_height_m)
@@ -89,4 +91,4 @@ def run_loop(ensemble: Ensemble, options: RunOptions, log: RunLog | None, topic_
                 list(ensemble.member_names), list(ensemble.class_names), [asdict(f) for f in options.faults],
                 options.config))
         return loop.run(steps, scenario.initial_state(), progress=options.progress,
-                        desc=f"{options.planner} loop")
+                        desc=f"{options.planner} loop", ends=ends)

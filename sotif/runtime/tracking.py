@@ -138,6 +138,9 @@ class Tracker:
         self.tracks: list[Track] = []
         self._next_id = 1
         self._directions: dict[int, np.ndarray] = {}   # track id -> EMA of its velocity's unit vector
+        # Ids of the confirmed tracks the last update dropped (what remembers tracks beyond the
+        # tracker, the minimal-risk manoeuvre, is told).
+        self.dropped: set[int] = set()
 
     def update(self, objects: EnsembleObjects | None, t: float, out_of_view: Collection[int] = ()) -> list[Track]:
         """One frame's objects (``None``: the frame was lost) → the live tracks. ``out_of_view``:
@@ -159,9 +162,11 @@ class Tracker:
             self._coast(self.tracks[ti], self.tracks[ti].id in out_of_view)
         # A tentative track that misses is a one-off (often a member's ghost): drop it at once; a
         # confirmed one coasts in view for at most as many frames as it was matched.
-        self.tracks = [tr for tr in self.tracks
-                       if tr.misses <= (min(c.max_misses, tr.hits) if tr.confirmed else 0)
-                       or (tr.confirmed and tr.out_of_view)]
+        kept = [tr for tr in self.tracks
+                if tr.misses <= (min(c.max_misses, tr.hits) if tr.confirmed else 0)
+                or (tr.confirmed and tr.out_of_view)]
+        self.dropped = {tr.id for tr in self.tracks if tr.confirmed and tr not in kept}
+        self.tracks = kept
         for oi in unmatched_objects:
             self.tracks.append(self._birth(objects, risk, oi, t))
         live = {tr.id for tr in self.tracks}

@@ -32,9 +32,9 @@ from sotif.synth import world as synth
 
 # A scenario without a set ``duration`` runs until its outcome is settled (docs/fidelity.md, the
 # scenario space): every key actor passed SETTLED_S ago, or the ego standing still (the summary's
-# standstill) behind one for SETTLED_S; never shorter than MIN_DURATION_S (the 5 s the scripted
-# cases always ran, so that Table II's runs and figures are what they were) nor longer than
-# MAX_DURATION_S.
+# standstill) behind one for SETTLED_S, in the closed loop only in the minimal-risk condition;
+# never shorter than MIN_DURATION_S (the 5 s every run used to take, so that Table II's runs and
+# figures and the demo's settled runs are what they were) nor longer than MAX_DURATION_S.
 MIN_DURATION_S = 5.0
 SETTLED_S = 2.0
 MAX_DURATION_S = 20.0
@@ -135,9 +135,11 @@ class Scenario(Protocol):
     def markers(self) -> list[tuple[float, str]]:
         """Moments of the scenario's own script worth marking on a closed-loop run's time plots."""
 
-    def run_end(self, vehicle: VehicleParams | None = None) -> Callable[[float, np.ndarray], bool] | None:
-        """For a scripted run without a set duration: ``ends(t, state)``, called after every step
-        with the time and state reached, True once the run is over; None with a set duration."""
+    def run_end(self, vehicle: VehicleParams | None = None) -> Callable[[float, np.ndarray, bool], bool] | None:
+        """For a run without a set duration: ``ends(t, state, held)``, called after every step with
+        the time and state reached and whether a standstill there is held for good (a scripted
+        run's always; the closed loop's in the minimal-risk condition only), True once the run is
+        over; None with a set duration."""
 
     def summarise(self, record: RunRecord, vehicle: VehicleParams | None = None) -> dict[str, Any]:
         """The numbers ``summary.json`` holds for one run of this scenario."""
@@ -284,7 +286,7 @@ class LaneScenario:
     def markers(self) -> list[tuple[float, str]]:
         return []
 
-    def run_end(self, vehicle: VehicleParams | None = None) -> Callable[[float, np.ndarray], bool] | None:
+    def run_end(self, vehicle: VehicleParams | None = None) -> Callable[[float, np.ndarray, bool], bool] | None:
         return None if self.duration is not None else _SettledOutcome(self, vehicle or VehicleParams())
 
     def summarise(self, record: RunRecord, vehicle: VehicleParams | None = None) -> dict[str, Any]:
@@ -295,11 +297,14 @@ class LaneScenario:
 
 
 class _SettledOutcome:
-    """The end of a scripted run without a set duration (:data:`SETTLED_S`): called after every step
-    with the time and state reached. "Passed" is the summary's (the ego's rear end beyond the key
+    """The end of a run without a set duration (:data:`SETTLED_S`): called after every step with
+    the time and state reached. "Passed" is the summary's (the ego's rear end beyond the key
     actor's body), and so is standing still. A held-then-released pass, PUADM waiting for the
     oncoming car and then setting off round the worker, is thus seen through: with a fixed 5 s it
-    ended alongside the worker (26 runs of the default grid neither passed nor stopped)."""
+    ended alongside the worker (26 runs of the default grid neither passed nor stopped). A standstill
+    settles the run only where ``held`` says it is for good: in the closed loop, the minimal-risk
+    condition's, so that a manoeuvre still stopping (or rolling on inside a lane) is seen to its
+    rest, and a stop the planner may leave again is not taken for an outcome."""
 
     def __init__(self, scenario: LaneScenario, vehicle: VehicleParams):
         self.scenario = scenario
@@ -307,14 +312,14 @@ class _SettledOutcome:
         self.passed: set[int] = set()
         self.since: float | None = None    # when the outcome last became settled
 
-    def __call__(self, t: float, state: np.ndarray) -> bool:
+    def __call__(self, t: float, state: np.ndarray, held: bool) -> bool:
         X, Y, phi = ego_pose(state)
         keys = [a for a in self.scenario.actors(t) if a.key]
         for actor in keys:
             along, _ = to_ego(actor.x, actor.y, X, Y, phi)
             if is_past(along, self.half_length, actor.radius):
                 self.passed.add(actor.ident)
-        settled = all(a.ident in self.passed for a in keys) or float(state[IU]) < STANDSTILL_MPS
+        settled = all(a.ident in self.passed for a in keys) or (held and float(state[IU]) < STANDSTILL_MPS)
         self.since = (self.since if self.since is not None else t) if settled else None
         return t >= MAX_DURATION_S - 1e-9 or (t >= MIN_DURATION_S - 1e-9 and self.since is not None
                                                and t - self.since >= SETTLED_S - 1e-9)

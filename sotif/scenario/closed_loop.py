@@ -20,9 +20,10 @@ from sotif.scenario.record import Plan, RunInfo, RunRecord, Step, VehicleState
 
 def simulate(planner: Planner, plant: VehiclePlant, source: PerceptionSource, x0, steps: int, info: RunInfo,
              target_speed: float | None = None,
-             ends: Callable[[float, np.ndarray], bool] | None = None) -> RunRecord:
-    """Run ``steps`` steps of Δt = ``plant.dt`` from state ``x0``, or fewer where ``ends(t, state)``,
-    asked after each step with the time and state reached, says the run is over; the record is
+             ends: Callable[[float, np.ndarray, bool], bool] | None = None) -> RunRecord:
+    """Run ``steps`` steps of Δt = ``plant.dt`` from state ``x0``, or fewer where ``ends(t, state,
+    True)``, asked after each step with the time and state reached, says the run is over (a
+    scripted run's standstill settles it, as it always has: no supervisor holds it); the record is
     named after the planner."""
     x = np.asarray(x0, dtype=float).copy()
     record = RunRecord(planner.name, info)
@@ -31,7 +32,7 @@ def simulate(planner: Planner, plant: VehiclePlant, source: PerceptionSource, x0
         result = planner.step(x, list(source(t, x)), target_speed)
         record.steps.append(Step(t=t, plan=Plan.of(result), vehicle=VehicleState.of(t, x)))
         x = plant.step(x, result.command)
-        if ends is not None and ends((k + 1) * plant.dt, x):
+        if ends is not None and ends((k + 1) * plant.dt, x, True):
             break
     record.final_state = x
     return record
