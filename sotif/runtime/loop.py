@@ -348,8 +348,12 @@ class OnlineLoop:
         pose = float(state[IX]), float(state[IY]), float(state[IPHI])
         tracks = [copy.copy(tr) for tr in self.tracker.update(objects, t, self.ranger.out_of_view(t, *pose))
                   if tr.confirmed]
-        # Asked before ranging forgets them: the tracks just dropped while predicted in view.
-        missed = self.ranger.in_view(self.tracker.dropped, t, *pose)
+        # What the manoeuvre's memory forgets: a young track the tracker has just dropped outside
+        # the camera's view (asked before ranging forgets it), as likely a duplicate of the worker as
+        # the worker, whose established track it keeps. One missed in view stays remembered: the
+        # tracker also drops a worker the ensemble fails on, squatting (docs/fidelity.md, "The
+        # manoeuvre's memory and the tracker's drops").
+        forget = self.tracker.vanished - self.ranger.in_view(self.tracker.vanished, t, *pose)
         ranged = self.ranger.update([tr for tr in tracks if tr.misses == 0], t, *pose,
                                     coasting=[tr for tr in tracks if tr.misses > 0])
         planning_objects = self._planning_objects(ranged, state)
@@ -369,7 +373,7 @@ class OnlineLoop:
         if self.supervisor.state in MANOEUVRING:
             if transition is not None and transition.target == MINIMAL_RISK:
                 self.manoeuvre.start(previous_plan.command if previous_plan is not None else (0.0, 0.0))
-            plan = self.manoeuvre.step(state, predicted, missed)
+            plan = self.manoeuvre.step(state, predicted, forget)
         else:
             planned = [replace(o, level=self.supervisor.planned_level(o.level)) for o in planning_objects]
             plan = self.planner.step(state, planned, target_speed)

@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Collection, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -102,8 +102,7 @@ class MinimalRiskManoeuvre:
         self.decels = np.append(np.linspace(config.comfortable_decel, self.service_decel, BRAKE_STEPS),
                                 self.emergency_decel)
         self._u_prev = np.zeros(2)
-        # Track id -> (object, step last seen, whether it may still step in: see step()).
-        self._seen: dict[int | None, tuple[PredictedObject, int, bool]] = {}
+        self._seen: dict[int | None, tuple[PredictedObject, int]] = {}
         self._step = 0
         self._lanes: list[tuple[float, float]] | None = None   # the bands it may stop in, once chosen
         self._y_target: float | None = None   # the lateral stop position, once chosen
@@ -213,7 +212,7 @@ class MinimalRiskManoeuvre:
             phi = phi + u * np.tan(delta) / self.wheelbase * n * self.dt
         return Y, extent
 
-    def _choose(self, state, objects: Sequence[tuple[PredictedObject, float, bool]]) -> tuple[float, int, bool]:
+    def _choose(self, state, objects: Sequence[tuple[PredictedObject, float]]) -> tuple[float, int, bool]:
         """The lateral stop position, the brake (index into :attr:`decels`) of the manoeuvre, and
         whether it may roll on to get inside the lines.
 
@@ -253,7 +252,7 @@ class MinimalRiskManoeuvre:
         # the way there (beside the vehicle's position or the target, or between the two).
         reach = self.half_length + c.stop_gap_m + c.min_steering_speed * t[-1]
         free = np.ones(len(ys), dtype=bool)
-        for item, age, stepping in objects:
+        for item, age in objects:
             half_len, half_wid = body_half_size(item.object.class_name, item.object.level)
             ox, oy = item.position(age + t, self.velocity_sigmas)
             along = ox[None, :] - ego_x                                    # (brakes, steps)
@@ -261,7 +260,7 @@ class MinimalRiskManoeuvre:
             window = moving & (along > -(self.half_length + half_len)) & \
                 (along < self.half_length + half_len + c.stop_gap_m)
             across = np.abs(oy[None, None, :] - lateral) - extent - half_wid   # (positions, brakes, steps)
-            if stepping and seen_as(item.object.class_name, item.object.level) in VULNERABLE_CLASSES:
+            if seen_as(item.object.class_name, item.object.level) in VULNERABLE_CLASSES:
                 # A person ahead of the front may step towards the path at vru_lateral_speed from
                 # when it was last seen: its track's lateral velocity is too noisy to clear the
                 # risk's gate before it is in the way.
@@ -308,9 +307,10 @@ class MinimalRiskManoeuvre:
         i, b = np.unravel_index(order[0], shape)
         return float(ys[i]), int(b), bool(free[i])
 
-    def step(self, state, objects: Sequence[PredictedObject] = (), missed: Collection[int] = ()) -> PlanResult:
-        """One Δt's command from ``state``; ``objects`` as seen this step; ``missed``: ids of tracks
-        the tracker has just dropped while they were predicted inside the camera's view."""
+    def step(self, state, objects: Sequence[PredictedObject] = (), forget: Collection[int] = ()) -> PlanResult:
+        """One Δt's command from ``state``; ``objects`` as seen this step; ``forget``: ids of tracks
+        no longer to be remembered (the loop's: a young track the tracker dropped outside the
+        camera's view, :meth:`~sotif.runtime.loop.OnlineLoop.step`)."""
         c, mpc = self.config, self.problem.config
         params = self.problem.model.params
         state = np.asarray(state, dtype=float)
@@ -318,24 +318,14 @@ class MinimalRiskManoeuvre:
         if self._lanes is None:
             self._lanes = self._bands(state)
         self._step += 1
-        self._seen.update({o.object.track_id: (o, self._step, True) for o in objects})
-        # A track the tracker dropped while predicted in view was missed there for as many frames
-        # as it coasts: a duplicate or a ghost, or a person the ensemble fails on (a squatting
-        # worker, who works where it squats). Either way neither its young velocity nor a step
-        # towards the path is evidence any more: it is kept standing where it was predicted, an
-        # obstacle that is not passed through, but with no reach across (docs/fidelity.md, "The
-        # manoeuvre's memory and the tracker's drops").
-        for key in set(missed) & set(self._seen):
-            o, k, _ = self._seen[key]
-            x, y = o.position((self._step - k) * self.dt, self.velocity_sigmas)
-            self._seen[key] = (PredictedObject(replace(o.object, x=float(x), y=float(y), speed=0.0)), self._step,
-                               False)
+        self._seen.update({o.object.track_id: (o, self._step) for o in objects})
         # Remembered until passed, moving on as predicted: a worker close beside the vehicle leaves
-        # the camera's view before it is passed.
-        self._seen = {key: (o, k, stepping) for key, (o, k, stepping) in self._seen.items()
-                      if o.position((self._step - k) * self.dt, self.velocity_sigmas)[0] - state[IX]
+        # the camera's view before it is passed. Not what the caller says to forget.
+        self._seen = {key: (o, k) for key, (o, k) in self._seen.items()
+                      if key not in forget
+                      and o.position((self._step - k) * self.dt, self.velocity_sigmas)[0] - state[IX]
                       > -self.half_length}
-        remembered = [(o, (self._step - k) * self.dt, stepping) for o, k, stepping in self._seen.values()]
+        remembered = [(o, (self._step - k) * self.dt) for o, k in self._seen.values()]
         y_stop, brake, may_roll = self._choose(state, remembered)
         self._y_target = y_stop
         decel = float(self.decels[brake])

@@ -138,9 +138,10 @@ class Tracker:
         self.tracks: list[Track] = []
         self._next_id = 1
         self._directions: dict[int, np.ndarray] = {}   # track id -> EMA of its velocity's unit vector
-        # Ids of the confirmed tracks the last update dropped (what remembers tracks beyond the
-        # tracker, the minimal-risk manoeuvre, is told).
-        self.dropped: set[int] = set()
+        # Ids of the confirmed tracks the last update dropped sooner than an established one would
+        # be (matched fewer than max_misses times, so dropped after as many misses): as likely a
+        # duplicate or a ghost as an object (module docstring).
+        self.vanished: set[int] = set()
 
     def update(self, objects: EnsembleObjects | None, t: float, out_of_view: Collection[int] = ()) -> list[Track]:
         """One frame's objects (``None``: the frame was lost) → the live tracks. ``out_of_view``:
@@ -165,7 +166,8 @@ class Tracker:
         kept = [tr for tr in self.tracks
                 if tr.misses <= (min(c.max_misses, tr.hits) if tr.confirmed else 0)
                 or (tr.confirmed and tr.out_of_view)]
-        self.dropped = {tr.id for tr in self.tracks if tr.confirmed and tr not in kept}
+        self.vanished = {tr.id for tr in self.tracks
+                         if tr.confirmed and tr.hits < c.max_misses and tr not in kept}
         self.tracks = kept
         for oi in unmatched_objects:
             self.tracks.append(self._birth(objects, risk, oi, t))

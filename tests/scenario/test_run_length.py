@@ -1,4 +1,4 @@
-"""How long a scripted run lasts (docs/fidelity.md, the scenario space): a set ``duration`` exactly;
+"""How long a run lasts (docs/fidelity.md, the scenario space): a set ``duration`` exactly;
 unset, until the outcome is settled (every key actor passed 2 s ago, or the ego standing 2 s),
 at least 5 s and at most 20 s. And the pass PUADM makes after holding for an oncoming car."""
 
@@ -70,3 +70,23 @@ def test_a_run_standing_before_the_worker_ends_2_s_into_the_standstill():
     end = len(record) * scenario.dt
     assert end >= MIN_DURATION_S - 1e-9
     assert end - since * scenario.dt == pytest.approx(SETTLED_S, abs=scenario.dt)
+
+
+def test_a_standstill_settles_a_run_only_where_it_is_held():
+    """The closed loop asks with ``held`` true only in the minimal-risk condition: a vehicle standing
+    before the worker that may set off again (a planner's stop) runs on to the upper bound, a held
+    one ends SETTLED_S into its standstill, never before MIN_DURATION_S; a set duration has no end."""
+    scenario = build_scenario(SCENARIO, {})
+    standing = np.zeros(6)                      # at X 0, 30 m short of the worker, speed 0
+    dt = scenario.dt
+
+    def end_of(held):
+        ends = scenario.run_end()
+        return next(k * dt for k in range(1, scenario.max_steps + 1) if ends(k * dt, standing, held))
+
+    assert end_of(False) == pytest.approx(MAX_DURATION_S, abs=dt)
+    assert end_of(True) == pytest.approx(MIN_DURATION_S, abs=dt)
+    late, held_from = scenario.run_end(), steps_of(4.0)      # held from 4 s on: ends 2 s later
+    end = next(k for k in range(1, scenario.max_steps + 1) if late(k * dt, standing, k >= held_from))
+    assert (end - held_from) * dt == pytest.approx(SETTLED_S, abs=dt)
+    assert build_scenario(SCENARIO, {"duration": 3.0}).run_end() is None
