@@ -516,7 +516,8 @@ def _add_loop_arguments(p: argparse.ArgumentParser) -> None:
     _config_option(g, "--trigger", "world.triggers", _triggers, nargs="+", metavar="NAME:SEVERITY",
                    help="trigger conditions over the whole run, e.g. rain:0.5")
     _config_option(g, "--seed", "world.seed", type=int, help="the world's random seed (backdrop, noise; 0)")
-    _config_option(g, "--duration", "scenario.duration", type=float, help="simulated time, s (default 5)")
+    _config_option(g, "--duration", "scenario.duration", type=float,
+                   help="simulated time, s (default: until the outcome is settled, 5-20 s)")
     _config_option(g, "--realtime", "loop.realtime", action="store_const", const=True,
                    help="judge member deadlines, stage budgets and the planner's time budget on the wall clock, "
                         "as on a vehicle (default: simulated time, so a run reproduces whatever the machine load)")

@@ -7,7 +7,8 @@ the MPC, so it does not lean on the part of the chain that may have failed:
 - Every object it has seen is judged where it will be: at constant velocity from when it was last
   seen, as the planner predicts it, with the risk's gate on noise-made motion
   (:meth:`~sotif.runtime.risk.PredictedObject.position`), remembered until it falls behind the
-  rear (a worker close beside the vehicle leaves the camera's view before it is passed). A person
+  rear (a worker close beside the vehicle leaves the camera's view before it is passed), unless
+  the loop says to forget it (a young track the tracker dropped outside the view). A person
   (any object d_req is kept from as a vulnerable road user, :func:`~sotif.planning.clearance.seen_as`)
   ahead of the front may besides step towards the path at ``vru_lateral_speed`` from when it was
   last seen: its reach across, ``v·(age + t)``, is taken off its gap to the body while the front

@@ -11,6 +11,7 @@ from sotif.runtime.log import RunLog, load_runs
 from sotif.runtime.report import run_summary
 from sotif.runtime.risk import MINIMAL_RISK, MINIMAL_RISK_CONDITION
 from sotif.runtime.session import RunOptions, run_loop
+from sotif.scenario.base import MIN_DURATION_S, SETTLED_S
 from sotif.scenario.registry import build_scenario
 
 STEPPING = {"worker_lateral_speed": 0.5}
@@ -100,3 +101,26 @@ def test_a_manoeuvre_begun_during_an_evasion_ends_inside_a_lane(tmp_path_factory
     held = held_from_standstill(run)
     assert held[:, 0].max() < 1e-3 and np.ptp(held[:, 1]) < SETTLING_M and np.ptp(held[:, 2]) < SIDESLIP_M
     assert np.abs(np.diff(held[-10:, 1:], axis=0)).max() < 1e-6                # settled: nothing moves at the end
+
+
+@pytest.mark.slow
+def test_a_stop_begun_across_the_lane_line_rolls_on_to_rest_inside_the_free_lane_and_the_run_sees_it_through(
+        tmp_path_factory):
+    """y0 1.0, 10 m/s, free lane, worker standing: the manoeuvre takes over at 3.4 s with the body
+    across the left line, 2.4 m short of the worker. A young duplicate of the worker's track, dropped
+    as it left the camera's view beside the vehicle, was remembered moving on at its noise-made
+    1.9 m/s across the free lane, so no stop there was clear: the emergency brake left the body
+    0.46 m over the line, at rest. Forgotten (the tracker's drop of a young track outside the
+    view), the stop rolls on into the free lane and rests inside it. It comes to rest after 5 s,
+    when the fixed-length run would have ended with the vehicle still rolling; the run now ends
+    SETTLED_S into the held standstill."""
+    run, summary = closed_loop(tmp_path_factory, y0=1.0, ego_speed=10.0, adjacent="none", worker_lateral_speed=0.0)
+    assert not summary["collision"] and summary["final_state"] == MINIMAL_RISK_CONDITION
+    assert summary["final_lane"] == "adjacent"
+    assert summary["final_inside_right_line_m"] > 0 and summary["final_inside_left_line_m"] > 0
+    dt = run.info.dt
+    still = next(s.t for s in run.steps if s.state.state == MINIMAL_RISK_CONDITION)
+    end = len(run.steps) * dt
+    assert still > MIN_DURATION_S and end - still == pytest.approx(SETTLED_S + dt, abs=dt)
+    held = held_from_standstill(run)
+    assert held[:, 0].max() < 1e-3 and np.ptp(held[:, 1]) < SETTLING_M and np.ptp(held[:, 2]) < SIDESLIP_M
