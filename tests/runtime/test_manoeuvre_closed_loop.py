@@ -86,10 +86,11 @@ def test_with_the_adjacent_lane_free_a_manoeuvre_begun_mid_evasion_does_not_stee
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=MERGED_TRACKER + "the stop ends 0.25 m over the adjacent lane's right line: a "
-                   "duplicate of the worker (a cone at level high, so a person here) that the tracker dropped is "
-                   "remembered 2.3 m ahead of the front in the ego lane; the comfortable stop, the one that may roll "
-                   "on to get the body inside, would end within stop_gap_m of it, so a firmer one stops short of "
-                   "the line")
+                   "cone at level high (so a person here), ranged in the ego lane moving towards the path, 0.15 m "
+                   "beside the body's way, leaves only the emergency brake clear at 4.2 m/s; below 3 m/s only the "
+                   "comfortable stop's roll-on gets the body inside, within its step-in reach; the track is neither "
+                   "young nor dropped inside the view, so it is remembered (docs/fidelity.md, \"The manoeuvre's "
+                   "memory and the tracker's drops\")")
 def test_a_manoeuvre_begun_during_an_evasion_ends_inside_a_lane(tmp_path_factory):
     """It used to end straddling the left line (2.15 m over it): begun during PUADM's evasion into
     the free adjacent lane, it stops inside that lane, before the worker who steps into the ego lane."""

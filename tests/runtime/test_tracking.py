@@ -276,6 +276,36 @@ def test_a_box_cut_by_the_image_border_leaves_the_filter_on_its_prediction():
     assert ranger.update([track], 0.2, 0.0, 0.0, 0.0)[0].x != pytest.approx(5.0)
 
 
+def test_a_confirmed_track_dropped_sooner_than_an_established_one_has_vanished():
+    """What the minimal-risk manoeuvre may forget: a confirmed track matched fewer than max_misses
+    times, dropped after as many misses; not an established one, nor a tentative one."""
+    tracker = Tracker(TrackerConfig(max_misses=12, min_hits=3))
+    young = _confirmed(tracker, hits=4).id
+    for k in range(4):
+        tracker.update(None, 0.4 + 0.1 * k)
+        assert tracker.vanished == set()
+    tracker.update(None, 0.8)
+    assert tracker.vanished == {young}
+    tracker.update(None, 0.9)
+    assert tracker.vanished == set()                                   # only the last update's drops
+    _confirmed(tracker, hits=20, t0=1.0)
+    vanished = set()
+    for k in range(13):
+        tracker.update(None, 3.0 + 0.1 * k)
+        vanished |= tracker.vanished
+    assert tracker.tracks == [] and vanished == set()                  # dropped, but not young
+
+
+def test_ranging_says_which_tracks_are_predicted_inside_the_view():
+    # 30 m ahead and 3.5 m left is in view; 5 m ahead of the CG and 3.5 m left is beyond the 25°
+    # half-angle, and so is anything behind; an id ranging has no filter for is in no view.
+    assert _ranger_with(30.0, 3.5, 0.0).in_view({7, 8}, 0.0, 0.0, 0.0, 0.0) == {7}
+    assert _ranger_with(5.0, 3.5, 0.0).in_view({7}, 0.0, 0.0, 0.0, 0.0) == set()
+    assert _ranger_with(-6.0, 3.5, 0.0).in_view({7}, 0.0, 0.0, 0.0, 0.0) == set()
+    # Predicted at t: seen 30 m ahead at t = 0, 15 m/s towards the ego, 1.7 s later 4.5 m ahead.
+    assert _ranger_with(30.0, 3.5, -15.0).in_view({7}, 1.7, 0.0, 0.0, 0.0) == set()
+
+
 def test_only_traffic_is_held_out_of_view_and_predicted_through_border_cut_boxes():
     from dataclasses import replace
 
