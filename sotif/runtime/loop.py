@@ -349,10 +349,10 @@ class OnlineLoop:
         tracks = [copy.copy(tr) for tr in self.tracker.update(objects, t, self.ranger.out_of_view(t, *pose))
                   if tr.confirmed]
         # What the manoeuvre's memory forgets: a young track the tracker has just dropped outside
-        # the camera's view (asked before ranging forgets it), as likely a duplicate of the worker as
-        # the worker, whose established track it keeps. One missed in view stays remembered: the
-        # tracker also drops a worker the ensemble fails on, squatting (docs/fidelity.md, "The
-        # manoeuvre's memory and the tracker's drops").
+        # the camera's view (asked before ranging forgets it), as likely a duplicate or a ghost as
+        # an object. An established one (the worker leaving the view beside the vehicle) and one
+        # missed in view (the tracker also drops a worker the ensemble fails on, squatting) stay
+        # remembered (docs/fidelity.md, "The manoeuvre's memory and the tracker's drops").
         forget = self.tracker.vanished - self.ranger.in_view(self.tracker.vanished, t, *pose)
         ranged = self.ranger.update([tr for tr in tracks if tr.misses == 0], t, *pose,
                                     coasting=[tr for tr in tracks if tr.misses > 0])
