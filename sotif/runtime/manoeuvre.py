@@ -7,7 +7,8 @@ the MPC, so it does not lean on the part of the chain that may have failed:
 - Every object it has seen is judged where it will be: at constant velocity from when it was last
   seen, as the planner predicts it, with the risk's gate on noise-made motion
   (:meth:`~sotif.runtime.risk.PredictedObject.position`), remembered until it falls behind the
-  rear (a worker close beside the vehicle leaves the camera's view before it is passed). A person
+  rear (a worker close beside the vehicle leaves the camera's view before it is passed), unless
+  the loop says to forget it (a young track the tracker dropped outside the view). A person
   (any object d_req is kept from as a vulnerable road user, :func:`~sotif.planning.clearance.seen_as`)
   ahead of the front may besides step towards the path at ``vru_lateral_speed`` from when it was
   last seen: its reach across, ``v·(age + t)``, is taken off its gap to the body while the front
@@ -38,7 +39,7 @@ the MPC, so it does not lean on the part of the chain that may have failed:
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -307,7 +308,10 @@ class MinimalRiskManoeuvre:
         i, b = np.unravel_index(order[0], shape)
         return float(ys[i]), int(b), bool(free[i])
 
-    def step(self, state, objects: Sequence[PredictedObject] = ()) -> PlanResult:
+    def step(self, state, objects: Sequence[PredictedObject] = (), forget: Collection[int] = ()) -> PlanResult:
+        """One Δt's command from ``state``; ``objects`` as seen this step; ``forget``: ids of tracks
+        no longer to be remembered (the loop's: a young track the tracker dropped outside the
+        camera's view, :meth:`~sotif.runtime.loop.OnlineLoop.step`)."""
         c, mpc = self.config, self.problem.config
         params = self.problem.model.params
         state = np.asarray(state, dtype=float)
@@ -317,9 +321,10 @@ class MinimalRiskManoeuvre:
         self._step += 1
         self._seen.update({o.object.track_id: (o, self._step) for o in objects})
         # Remembered until passed, moving on as predicted: a worker close beside the vehicle leaves
-        # the camera's view before it is passed.
+        # the camera's view before it is passed. Not what the caller says to forget.
         self._seen = {key: (o, k) for key, (o, k) in self._seen.items()
-                      if o.position((self._step - k) * self.dt, self.velocity_sigmas)[0] - state[IX]
+                      if key not in forget
+                      and o.position((self._step - k) * self.dt, self.velocity_sigmas)[0] - state[IX]
                       > -self.half_length}
         remembered = [(o, (self._step - k) * self.dt) for o, k in self._seen.values()]
         y_stop, brake, may_roll = self._choose(state, remembered)
