@@ -35,7 +35,6 @@ import shlex
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 import traceback
 from collections.abc import Sequence
@@ -134,17 +133,17 @@ class Library:
                 return False
             if self.path.is_file() or self.failed.is_file():
                 return True   # built (or failed) by another process while this one looked
-            handle, order = tempfile.mkstemp(suffix=".pickle", prefix=f".{self.key}.", dir=root)
-            with os.fdopen(handle, "wb") as out:
-                pickle.dump(recipe, out)
             env = dict(os.environ, PYTHONPATH=os.pathsep.join(
                 filter(None, [_PACKAGE_ROOT, os.environ.get("PYTHONPATH")])))
-            # The child inherits the lock (the same open file), which holds until it exits.
+            # The child inherits the lock (the same open file), which holds until it exits. The
+            # recipe goes through its stdin, never through a file another process could replace.
             child = subprocess.Popen(
                 [sys.executable, "-c", "import sys; from sotif.planning.codegen import main; main(sys.argv[1:])",
-                 order, str(self.path), *self.command],
+                 str(self.path), *self.command],
                 pass_fds=(lock,), start_new_session=True, env=env,
-                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            with child.stdin:
+                child.stdin.write(pickle.dumps(recipe))
             log.debug("building %s (%s) in process %d", self.path, " ".join(self.names), child.pid)
             self._child = child   # kept, so that it is reaped rather than dropped while it runs
             if wait:
@@ -155,16 +154,17 @@ class Library:
 
 
 def main(argv: Sequence[str]) -> None:
-    """The build child: rebuild the functions from the recipe in ``ORDER``, generate their C,
-    compile it into a temporary file, and rename that to ``LIBRARY``. Any error but a signal is
-    recorded in ``KEY.failed`` (so that no process starts the same failing build again)."""
-    order, library, *command = argv
+    """The build child: rebuild the functions from the recipe its parent pickled into its stdin,
+    generate their C, compile it into a temporary file, and rename that to ``LIBRARY``. Any error
+    but a signal is recorded in ``KEY.failed`` (so that no process starts the same failing build
+    again)."""
+    library, *command = argv
     target = Path(library)
     partial = target.with_name(f".{target.stem}.{os.getpid()}.so")
     source = partial.with_suffix(".c")
     try:
         os.nice(10)   # a cache build: the planners' own work comes first
-        module, name, args = pickle.loads(Path(order).read_bytes())
+        module, name, args = pickle.loads(sys.stdin.buffer.read())
         generator = ca.CodeGenerator(f"sotif_{target.stem}.c", {"with_header": False})
         for fn in getattr(importlib.import_module(module), name)(*args):
             generator.add(fn)
@@ -178,7 +178,7 @@ def main(argv: Sequence[str]) -> None:
     except Exception:  # noqa: BLE001 - whatever stops the build is recorded where the planner looks
         target.with_suffix(".failed").write_text(traceback.format_exc())
     finally:
-        for path in (partial, source, Path(order)):
+        for path in (partial, source):
             path.unlink(missing_ok=True)
 
 
