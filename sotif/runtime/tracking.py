@@ -166,8 +166,9 @@ class Tracker:
         kept = [tr for tr in self.tracks
                 if tr.misses <= (min(c.max_misses, tr.hits) if tr.confirmed else 0)
                 or (tr.confirmed and tr.out_of_view)]
+        kept_ids = {tr.id for tr in kept}
         self.vanished = {tr.id for tr in self.tracks
-                         if tr.confirmed and tr.hits < c.max_misses and tr not in kept}
+                         if tr.confirmed and tr.hits < c.max_misses and tr.id not in kept_ids}
         self.tracks = kept
         for oi in unmatched_objects:
             self.tracks.append(self._birth(objects, risk, oi, t))
