@@ -17,18 +17,22 @@ the MPC, so it does not lean on the part of the chain that may have failed:
 - Where to stop laterally: a position across the ego lane's band, the body ``lane_margin_m`` inside
   both of its lines (never straddling one), or the shoulder's centre where the road has a shoulder
   the body fits on with that margin; or across the band of a lane the body already reaches into
-  when the manoeuvre starts (a lane change the planner began, finished rather than undone). A
-  steering law with gains scheduled on speed (``δ = −k_y(u)·(Y − Y_stop) − k_φ(u)·φ``, a
-  second-order response of ``lateral_rate`` rad/s at damping ``lateral_damping`` whatever the
-  speed) brings it there, at the MPC's steering bounds and rates.
+  when the manoeuvre starts (a lane change the planner began, finished rather than undone). While
+  braking, the steering follows the cubic path that ends at that position with the heading along
+  the lane where the brake's stop ends (the path's curvature within PATH_CURVATURE_SHARE of the
+  steering bound's, the wheels straight again by the stop), so that the body comes to rest
+  straight, not yawed across a line; while rolling, a law with gains scheduled on speed
+  (``δ = −k_y(u)·(Y − Y_stop) − k_φ(u)·φ``, a second-order response of ``lateral_rate`` rad/s at
+  damping ``lateral_damping``). Both at the MPC's steering bounds and rates.
 - How hard to brake: ``comfortable_decel`` unless a collision would otherwise follow, i.e. unless
   that stop would not keep the body ``collision_margin_m`` beside and ``stop_gap_m`` behind every
   predicted object; then the weakest service-brake step (up to ``-force_min / mass``) that does,
   and the planner's emergency brake (``-emergency_force_min / mass``, at its own rate) exactly
   where none does. Each brake's stop and the steering response are simulated over the stop itself
   for every candidate position; :meth:`MinimalRiskManoeuvre._choose` gives the order of the
-  choice. While the body is not yet inside the lines, the vehicle keeps rolling at
-  ``min_steering_speed`` so that it can still steer, where no object ahead lies beside the way.
+  choice. While the stop from where it is would not rest ``lane_margin_m`` inside the lines, the
+  vehicle keeps rolling below ``min_steering_speed`` so that it can still steer, where no object
+  ahead lies beside the way.
 - At standstill the vehicle is held: the wheels straight and the brake's reaction at once, the
   force that keeps the speed at zero over the next step and no more. A held brake is reactive: on
   the model's level road, with no creep torque, that force is (nearly) zero, while a fixed
@@ -56,6 +60,7 @@ STATUS_MANOEUVRE = "minimal_risk"   # a plan the manoeuvre made (``Plan.status``
 BRAKE_STEPS = 8            # service-brake decelerations judged, comfortable to the bound, evenly
 LATERAL_CANDIDATES = 9     # stop positions judged across each band
 JUDGE_STRIDE = 3           # steps between the samples a stop is judged at
+PATH_CURVATURE_SHARE = 0.8  # of the steering bound's curvature, the most a stop's path asks for
 
 
 @dataclass(frozen=True)
@@ -180,15 +185,36 @@ class MinimalRiskManoeuvre:
         xs[:, 1:] = np.cumsum(us[:, :-1] * self.dt, axis=1)
         return xs, us
 
-    def _steer(self, y, phi, speed, y_stop):
-        """The steering law (arrays broadcast): gains scheduled on speed for a second-order lateral
-        response of ``lateral_rate`` rad/s at damping ``lateral_damping`` whatever the speed, at the
-        MPC's steering bound."""
+    def _steer(self, y, phi, speed, y_stop, decel):
+        """The steering law (arrays broadcast), at the MPC's steering bound.
+
+        Braking at ``decel``: along the cubic path that reaches ``y_stop`` with the heading along
+        the lane where the stop ends, ``u²/(2·decel)`` ahead (``z(x) = e + φx + a x² + b x³`` with
+        ``z(s) = z'(s) = 0``: ``a = −(3e + 2φs)/s²``, ``b = (2e + φs)/s³``), so that the body comes
+        to rest straight. Its curvature is linear in x, largest at the ends (``−(6e + 4φs)/s²``
+        and ``(6e + 2φs)/s²``); where reaching ``y_stop`` would need more than
+        PATH_CURVATURE_SHARE of the steering bound's, the path ends as near it as that allows, and
+        where the heading alone is more than that can take out, the steering takes it out at the
+        bound. Rolling (``decel`` 0): gains scheduled on speed for a second-order lateral response
+        of ``lateral_rate`` rad/s at damping ``lateral_damping``."""
         c, mpc = self.config, self.problem.config
         u = np.maximum(speed, c.min_steering_speed)
         w = c.lateral_rate
         k_y, k_phi = self.wheelbase * w * w / (u * u), 2 * c.lateral_damping * w * self.wheelbase / u
-        return np.clip(-k_y * (y - y_stop) - k_phi * phi, -mpc.steer_max, mpc.steer_max)
+        rolling = -k_y * (y - y_stop) - k_phi * phi
+        s = np.maximum(np.maximum(speed, 0.0) ** 2 / (2 * np.maximum(decel, 1e-9)), 1e-3)
+        bound = PATH_CURVATURE_SHARE * math.tan(mpc.steer_max) / self.wheelbase * s * s
+        low = np.maximum(-bound - 4 * phi * s, -bound - 2 * phi * s) / 6
+        high = np.minimum(bound - 4 * phi * s, bound - 2 * phi * s) / 6
+        e = np.clip(y - y_stop, low, np.maximum(low, high))
+        path = np.where(low <= high, np.arctan(-self.wheelbase * (6 * e + 4 * phi * s) / (s * s)),
+                        -np.sign(phi) * mpc.steer_max)
+        # The wheels straight by the time the stop ends, at the steering's rate: the held brake
+        # straightens them, and what still steers at standstill only turns the body where it stands.
+        straight_by = np.minimum(mpc.steer_max, mpc.steer_rate / self.dt * np.maximum(speed, 0.0)
+                                 / np.maximum(decel, 1e-9))
+        path = np.clip(path, -straight_by, straight_by)
+        return np.clip(np.where(decel > 0, path, rolling), -mpc.steer_max, mpc.steer_max)
 
     def _paths(self, state, ys: np.ndarray, us: np.ndarray, strides: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Y of the CG and the body's half extent across the road at each sample (positions × brakes
@@ -207,15 +233,16 @@ class MinimalRiskManoeuvre:
             if k == len(strides):
                 break
             u, n = us[None, :, k], strides[k]
-            delta = delta + np.clip(self._steer(y, phi, u, ys[:, None]) - delta, -n * mpc.steer_rate,
-                                    n * mpc.steer_rate)
+            steer = self._steer(y, phi, u, ys[:, None], self.decels[None, :])
+            delta = delta + np.clip(steer - delta, -n * mpc.steer_rate, n * mpc.steer_rate)
             y = y + u * np.sin(phi) * n * self.dt
             phi = phi + u * np.tan(delta) / self.wheelbase * n * self.dt
         return Y, extent
 
-    def _choose(self, state, objects: Sequence[tuple[PredictedObject, float]]) -> tuple[float, int, bool]:
-        """The lateral stop position, the brake (index into :attr:`decels`) of the manoeuvre, and
-        whether it may roll on to get inside the lines.
+    def _choose(self, state, objects: Sequence[tuple[PredictedObject, float]]) -> tuple[float, int, bool, bool]:
+        """The lateral stop position, the brake (index into :attr:`decels`) of the manoeuvre,
+        whether it may roll on to get inside the lines, and whether that stop from here rests
+        ``lane_margin_m`` inside them.
 
         Every candidate position (across each band) is judged with every brake: the body follows
         the brake's stop along the road and the steering law across it (:meth:`_paths`, the
@@ -226,7 +253,8 @@ class MinimalRiskManoeuvre:
         have stepped by then, ``vru_lateral_speed``) and ``stop_gap_m`` behind it. The choice among
         (position, brake) pairs, in order: one clear of everything (else the
         emergency brake at the position it passes widest); the body crossing a line of its lane it
-        starts inside of the least (0.05 m steps); a body at rest inside both lines; the weakest
+        starts inside of the least (0.05 m steps); a body at rest ``lane_margin_m`` inside both
+        lines, or as near that as it gets (0.05 m steps); the weakest
         brake; the ego lane (or shoulder) over a lane the body was already entering at the start,
         then the lane already chosen; farther from
         the objects' predicted paths; the nearest to the position held so far (to the vehicle's, at
@@ -277,15 +305,19 @@ class MinimalRiskManoeuvre:
         # A line it starts inside of it should not cross: how far it would (in 0.05 m steps) ranks
         # right after a collision, so that where a crossing can no longer be avoided (a manoeuvre
         # begun heading for the line) the brake that keeps it smallest is taken. At rest the body
-        # should be inside both lines (a body still outside may swing on first as its heading
-        # carries it, and may roll on to get inside where that is free).
+        # should be lane_margin_m inside both lines (to within a 0.05 m step), else as near that as
+        # it gets: a stop that cannot rest inside should at least rest the least across (a body
+        # still outside may swing on first as its heading carries it, and may roll on to get inside
+        # where that is free).
         right_line = (lows - self.half_width - c.lane_margin_m)[:, None, None]
         left_line = (highs + self.half_width + c.lane_margin_m)[:, None, None]
         top, bottom = lateral + extent, lateral - extent
         over = np.maximum(np.where(top[..., :1] <= left_line, top - left_line, 0.0).max(axis=2),
                           np.where(bottom[..., :1] >= right_line, right_line - bottom, 0.0).max(axis=2)).clip(0.0)
-        rests = ((top[..., -1] <= left_line[..., 0]) & (bottom[..., -1] >= right_line[..., 0])) | \
-            (free[:, None] & (np.arange(len(self.decels)) == 0)[None, :])
+        short = np.floor(np.maximum(np.maximum(top[..., -1] - left_line[..., 0], right_line[..., 0] - bottom[..., -1])
+                                    + c.lane_margin_m, 0.0) / 0.05)
+        settles = short == 0
+        short = np.where(free[:, None] & (np.arange(len(self.decels)) == 0)[None, :], 0.0, short)
         # Away from the objects' predicted paths: the side gap the comfortable stop would pass them
         # at, in 0.1 m steps up to ``clear_side_m`` (wider is no better; the steps keep noise in the
         # tracks from moving the target every step).
@@ -304,9 +336,10 @@ class MinimalRiskManoeuvre:
         widest = np.where(clear.any(), 0.0, -side)
         order = np.lexsort([np.broadcast_to(np.abs(ys - held)[:, None], shape).ravel(),
                             np.broadcast_to(-away, shape).ravel(), rank.ravel(), brakes.ravel(),
-                            ~rests.ravel(), np.ceil(over / 0.05 - 1e-9).ravel(), widest.ravel(), hit.ravel()])
+                            short.ravel(), np.ceil(over / 0.05 - 1e-9).ravel(),
+                            widest.ravel(), hit.ravel()])
         i, b = np.unravel_index(order[0], shape)
-        return float(ys[i]), int(b), bool(free[i])
+        return float(ys[i]), int(b), bool(free[i]), bool(settles[i, b])
 
     def step(self, state, objects: Sequence[PredictedObject] = (), forget: Collection[int] = ()) -> PlanResult:
         """One Δt's command from ``state``; ``objects`` as seen this step; ``forget``: ids of tracks
@@ -327,11 +360,10 @@ class MinimalRiskManoeuvre:
                       and o.position((self._step - k) * self.dt, self.velocity_sigmas)[0] - state[IX]
                       > -self.half_length}
         remembered = [(o, (self._step - k) * self.dt) for o, k in self._seen.values()]
-        y_stop, brake, may_roll = self._choose(state, remembered)
+        y_stop, brake, may_roll, settles = self._choose(state, remembered)
         self._y_target = y_stop
         decel = float(self.decels[brake])
         self._emergency = self._emergency or decel > self.service_decel
-        inside = self.inside(state)
         if speed <= 1e-3:
             # The brake's reaction: exactly what keeps the speed at 0 over the next step (eq 14's
             # u̇ = v·r + F/m), never a push; applied at once, a held brake has nothing to ramp.
@@ -340,9 +372,10 @@ class MinimalRiskManoeuvre:
             self._u_prev[0] = target[0]
         else:
             force = -params.mass * decel
-            if not inside and may_roll and brake == 0 and speed <= c.min_steering_speed:
-                force = 0.0   # keep rolling until the body is back inside the lines
-            target = np.array([force, float(self._steer(state[IY], state[IPHI], speed, y_stop))])
+            if not settles and may_roll and brake == 0 and speed <= c.min_steering_speed:
+                force = 0.0   # keep rolling until the stop from here rests inside the lines
+            steer = self._steer(state[IY], state[IPHI], speed, y_stop, -force / self.mass)
+            target = np.array([force, float(steer)])
         # The emergency brake builds up at its own rate; once used, its force is eased off at the
         # service rate (as the planner's bounds do), not dropped to the service brake's in a step.
         rate = np.array([mpc.emergency_force_rate if decel > self.service_decel else mpc.force_rate, mpc.steer_rate])

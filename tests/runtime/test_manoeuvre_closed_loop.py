@@ -16,13 +16,6 @@ from sotif.scenario.registry import build_scenario
 
 STEPPING = {"worker_lateral_speed": 0.5}
 
-# The manoeuvre's closed-loop points were chosen on the tracker before the matching cascade, the
-# per-class speed prior and the out-of-view hold (runtime/tracking.py, runtime/ranging.py) were
-# merged with it. With both, the loop's tracks differ: the stop at y0 0.6, 10 m/s, free lane still
-# ends over a line (issue #12, docs/fidelity.md "The manoeuvre and the merged tracker"). Strict: it
-# must be looked at again the moment it passes.
-MERGED_TRACKER = "with the merged tracker (matching cascade, speed prior, out-of-view hold): "
-
 
 def closed_loop(tmp_path_factory, **params):
     scenario = build_scenario("sanitation-worker", {**STEPPING, **params})
@@ -85,15 +78,13 @@ def test_with_the_adjacent_lane_free_a_manoeuvre_begun_mid_evasion_does_not_stee
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=MERGED_TRACKER + "the stop ends 0.25 m over the adjacent lane's right line: a "
-                   "cone at level high (so a person here), ranged in the ego lane moving towards the path, 0.15 m "
-                   "beside the body's way, leaves only the emergency brake clear at 4.2 m/s; below 3 m/s only the "
-                   "comfortable stop's roll-on gets the body inside, within its step-in reach; the track is neither "
-                   "young nor dropped inside the view, so it is remembered (docs/fidelity.md, \"The manoeuvre's "
-                   "memory and the tracker's drops\")")
 def test_a_manoeuvre_begun_during_an_evasion_ends_inside_a_lane(tmp_path_factory):
-    """It used to end straddling the left line (2.15 m over it): begun during PUADM's evasion into
-    the free adjacent lane, it stops inside that lane, before the worker who steps into the ego lane."""
+    """It used to end straddling the left line (2.15 m over it), and with the merged tracker 0.25 m
+    over the adjacent lane's right line, yawed: begun during PUADM's evasion into the free adjacent
+    lane, the stops that stay clear of the worker's noisy tracks are short, and the steering law
+    chased the far side of the band while the speed fell, turning the body instead of straightening
+    it. Along a path that ends straight it stops inside that lane, before the worker who steps into
+    the ego lane (docs/fidelity.md, "The manoeuvre's stop comes to rest straight")."""
     run, summary = closed_loop(tmp_path_factory, y0=0.6, ego_speed=10.0, adjacent="none")
     assert not summary["collision"] and summary["final_state"] == MINIMAL_RISK_CONDITION
     assert summary["final_lane"] == "adjacent"

@@ -6,7 +6,7 @@ import pytest
 from sotif.planning.field import Road
 from sotif.planning.mpc import MPCProblem
 from sotif.planning.objects import PlanningObject
-from sotif.planning.vehicle import IU, IX, IY, VehicleModel, VehiclePlant
+from sotif.planning.vehicle import IPHI, IU, IX, IY, VehicleModel, VehiclePlant
 from sotif.runtime.manoeuvre import ManoeuvreConfig, MinimalRiskManoeuvre
 from sotif.runtime.risk import PredictedObject
 
@@ -130,7 +130,9 @@ def test_a_person_standing_at_the_lane_edge_may_step_in_and_is_stopped_for():
     person = PlanningObject("person", 25.0, road.lane_line(0) + 0.3, level=0, track_id=1)
     states, inside, commands = drive(road, [15.0, 0, 0, 0, 0, 0.0], 8.0, lambda k, x: (person,))
     assert states[-1, IU] < STILL and inside[-1]
-    assert states[-1, IX] + half_l < person.x - 0.3 - 1.0                      # stopped before it
+    # Stopped before it, at the lane's far side: reached within the emergency stop's first second,
+    # where the person's reach leaves a weaker brake clear after that.
+    assert states[-1, IX] + half_l < person.x - 0.3 - 0.5
     assert commands[:, 0].min() < PROBLEM.config.force_min                     # on the emergency brake
     # Without the bound it is passed on the comfortable brake; a cone there cannot step in.
     cone = PlanningObject("traffic_cone", person.x, person.y, level=0, track_id=1)
@@ -148,3 +150,16 @@ def test_a_person_well_clear_of_the_path_calls_for_no_harder_brake():
     states, inside, commands = drive(road, [15.0, 0, 0, 0, 0, 0.0], 8.0, lambda k, x: (person,))
     assert states[-1, IU] < STILL and inside[-1]
     assert commands[:, 0].min() >= -PROBLEM.model.params.mass * 3.0 - 1e-6
+
+
+def test_a_stop_that_finishes_a_lane_change_comes_to_rest_straight():
+    """Begun at 8 m/s heading 0.18 rad into the free adjacent lane, a person in the ego lane ahead:
+    the stop is made inside the adjacent lane. The steering follows a path that ends with the heading
+    along the lane where the stop ends; the speed-scheduled law chased the band's far side as the
+    speed fell and came to rest yawed 0.19 rad, its rear corner swung towards the line."""
+    road = Road()
+    person = PlanningObject("person", 14.0, -0.3, level=2, track_id=1)
+    states, inside, _ = drive(road, [8.0, 0, 0, 0.18, 0, 1.4], 8.0, lambda k, x: (person,))
+    assert states[-1, IU] < STILL and inside[-1]
+    assert states[-1, IY] - PROBLEM.model.params.width / 2 > road.lane_line(1)   # in the adjacent lane
+    assert abs(states[-1, IPHI]) < 0.03                                        # at rest along the lane
