@@ -195,7 +195,9 @@ class MinimalRiskManoeuvre:
         and ``(6e + 2φs)/s²``); where reaching ``y_stop`` would need more than
         PATH_CURVATURE_SHARE of the steering bound's, the path ends as near it as that allows, and
         where the heading alone is more than that can take out, the steering takes it out at the
-        bound. Rolling (``decel`` 0): gains scheduled on speed for a second-order lateral response
+        bound; and it stays within what its rate can undo in the stop's remaining time
+        ``u/decel``, so that the wheels are straight when the vehicle comes to rest. Rolling
+        (``decel`` 0): gains scheduled on speed for a second-order lateral response
         of ``lateral_rate`` rad/s at damping ``lateral_damping``."""
         c, mpc = self.config, self.problem.config
         u = np.maximum(speed, c.min_steering_speed)
@@ -203,7 +205,7 @@ class MinimalRiskManoeuvre:
         k_y, k_phi = self.wheelbase * w * w / (u * u), 2 * c.lateral_damping * w * self.wheelbase / u
         rolling = -k_y * (y - y_stop) - k_phi * phi
         s = np.maximum(np.maximum(speed, 0.0) ** 2 / (2 * np.maximum(decel, 1e-9)), 1e-3)
-        bound = PATH_CURVATURE_SHARE * math.tan(mpc.steer_max) / self.wheelbase * s * s
+        bound = PATH_CURVATURE_SHARE * math.tan(mpc.steer_max) / self.wheelbase * s * s   # curvature · s²
         low = np.maximum(-bound - 4 * phi * s, -bound - 2 * phi * s) / 6
         high = np.minimum(bound - 4 * phi * s, bound - 2 * phi * s) / 6
         e = np.clip(y - y_stop, low, np.maximum(low, high))
