@@ -50,6 +50,12 @@ class VehicleParams:
             if not (math.isfinite(value) and value > 0):
                 raise InputError(f"vehicle parameter {f.name} must be a positive number, got {value!r}")
 
+    def corner_ys(self, state) -> list[float]:
+        """Y of the body's four corners at ``state`` (rear right, rear left, front right, front left)."""
+        c, s = math.cos(state[IPHI]), math.sin(state[IPHI])
+        return [state[IY] + a * s + b * c for a in (-self.length / 2, self.length / 2)
+                for b in (-self.width / 2, self.width / 2)]
+
 
 def continuous_dynamics(x, u, params: VehicleParams):
     """Eqs 14-18 with the standard lateral-force convention (see docs/fidelity.md, Planning).

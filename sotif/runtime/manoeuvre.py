@@ -140,29 +140,16 @@ class MinimalRiskManoeuvre:
                              f"with {c.lane_margin_m} m margins")
         return low, high
 
-    def _corner_ys(self, state) -> list[float]:
-        """Y of the body's four corners at ``state``."""
-        c, s = math.cos(state[IPHI]), math.sin(state[IPHI])
-        return [state[IY] + a * s + b * c for a in (-self.half_length, self.half_length)
-                for b in (-self.half_width, self.half_width)]
-
     def _bands(self, state) -> list[tuple[float, float]]:
         """Where the body may come to rest: the ego lane's band (or the shoulder's centre), and the
         band of every other lane the body already reaches into when the manoeuvre starts (a lane
         change the planner began: the manoeuvre never starts one)."""
         bands = [self.stop_band()]
-        ys = self._corner_ys(state)
+        ys = self.problem.model.params.corner_ys(state)
         for lane in range(1, self.road.lanes):
             if max(ys) > self.road.lane_line(lane) and min(ys) < self.road.lane_line(lane + 1):
                 bands.append(self._band(lane))
         return bands
-
-    def inside(self, state) -> bool:
-        """Whether every corner of the body lies within one lane's lines (or the shoulder's)."""
-        ys = self._corner_ys(state)
-        slack = self.config.lane_margin_m + self.half_width + 1e-9
-        bands = [self.stop_band()] + [self._band(lane) for lane in range(1, self.road.lanes)]
-        return any(min(ys) >= low - slack and max(ys) <= high + slack for low, high in bands)
 
     def _profiles(self, state) -> tuple[np.ndarray, np.ndarray]:
         """Each brake's stop from now (rows: :attr:`decels`): the X travelled and the speed at each

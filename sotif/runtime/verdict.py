@@ -13,7 +13,7 @@ import math
 from typing import Any
 
 from sotif.planning.field import Road
-from sotif.planning.vehicle import IPHI, IU, IY, VehicleParams
+from sotif.planning.vehicle import IU, IY, VehicleParams
 from sotif.scenario.base import Scenario
 from sotif.scenario.record import RunRecord
 
@@ -38,10 +38,8 @@ def run_outcome(run: RunRecord, scenario: Scenario, vehicle: VehicleParams | Non
     the key actor's name;
     passing, d_req and the stop gap are the scenario's summary's (``clearance_summary``)."""
     vehicle = vehicle or VehicleParams()
-    half_l, half_w = vehicle.length / 2, vehicle.width / 2
     final = run.states[-1]
-    corners = [final[IY] + a * math.sin(final[IPHI]) + b * math.cos(final[IPHI])
-               for a in (-half_l, half_l) for b in (-half_w, half_w)]
+    corners = vehicle.corner_ys(final)
     road = scenario.road
     right, left, lane = resting_lines(road, float(final[IY]))
     out: dict[str, Any] = {"final_speed_mps": _round(final[IU]), "final_lane": lane,

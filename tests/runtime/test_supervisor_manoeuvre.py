@@ -9,10 +9,18 @@ from sotif.planning.objects import PlanningObject
 from sotif.planning.vehicle import IPHI, IU, IX, IY, VehicleModel, VehiclePlant
 from sotif.runtime.manoeuvre import ManoeuvreConfig, MinimalRiskManoeuvre
 from sotif.runtime.risk import PredictedObject
+from sotif.runtime.verdict import resting_lines
 
 DT = 0.033
 PROBLEM = MPCProblem(VehicleModel(dt=DT))
 STILL = 1e-5   # m/s: standstill, up to the integrator's rounding
+
+
+def within_lines(road, x) -> bool:
+    """Every corner of the body inside the lines of the lane (or shoulder) its CG is in."""
+    right, left, _ = resting_lines(road, float(x[IY]))
+    corners = PROBLEM.model.params.corner_ys(x)
+    return right - 1e-9 <= min(corners) and max(corners) <= left + 1e-9
 
 
 def drive(road, x0, seconds, objects=lambda k, x: (), config=None):
@@ -20,13 +28,13 @@ def drive(road, x0, seconds, objects=lambda k, x: (), config=None):
     manoeuvre.start((0.0, 0.0))
     plant = VehiclePlant(PROBLEM.model.params, DT)
     x = np.asarray(x0, dtype=float)
-    states, inside, commands = [x], [manoeuvre.inside(x)], []
+    states, inside, commands = [x], [within_lines(road, x)], []
     for k in range(int(seconds / DT)):
         plan = manoeuvre.step(x, [PredictedObject(o) for o in objects(k, x)])
         commands.append(plan.command)
         x = plant.step(x, plan.command)
         states.append(x)
-        inside.append(manoeuvre.inside(x))
+        inside.append(within_lines(road, x))
     return np.array(states), np.array(inside), np.array(commands)
 
 
