@@ -215,9 +215,10 @@ def _losses(busy_share: float, shard_s: float, one_core_ms: float) -> dict:
     driver) times ``frame_cost_ratio`` (a frame's time alone on one core over its time in a worker:
     below 1 where the workers and the driver slow each other down). Their product is about the
     efficiency against one core."""
-    worker_ms = 1e3 * shard_s / SHARD_FRAMES
-    return {"busy_share": round(busy_share, 3), "worker_frame_ms": round(worker_ms, 2),
-            "one_core_frame_ms": round(one_core_ms, 2), "frame_cost_ratio": round(one_core_ms / worker_ms, 3)}
+    # The ratio of the two figures as reported, so that the report checks against itself.
+    worker_ms, one_core_ms = round(1e3 * shard_s / SHARD_FRAMES, 2), round(one_core_ms, 2)
+    return {"busy_share": round(busy_share, 3), "worker_frame_ms": worker_ms, "one_core_frame_ms": one_core_ms,
+            "frame_cost_ratio": round(one_core_ms / worker_ms, 3)}
 
 
 def _sweeps(tmp: Path, ways: dict[str, tuple[int | None, str]], points: int, repeats: int) -> dict:
