@@ -55,8 +55,8 @@ from sotif.planning.mpc import MPCProblem
 from sotif.planning.planner import PlanResult
 from sotif.planning.vehicle import IPHI, IR, IU, IV, IX, IY, NX
 from sotif.runtime.risk import PredictedObject, RiskConfig
+from sotif.scenario.record import MANOEUVRE_STATUS
 
-STATUS_MANOEUVRE = "minimal_risk"   # a plan the manoeuvre made (``Plan.status``)
 BRAKE_STEPS = 8            # service-brake decelerations judged, comfortable to the bound, evenly
 LATERAL_CANDIDATES = 9     # stop positions judged across each band
 JUDGE_STRIDE = 3           # steps between the samples a stop is judged at
@@ -383,7 +383,7 @@ class MinimalRiskManoeuvre:
             nxt = np.asarray(model.discrete(states[k], command)).ravel()
             nxt[IU] = max(nxt[IU], 0.0)   # braking holds a vehicle at standstill, as the plant does
             states[k + 1] = nxt
-        return PlanResult(F_xT=float(command[0]), delta_f=float(command[1]), status=STATUS_MANOEUVRE,
+        return PlanResult(F_xT=float(command[0]), delta_f=float(command[1]), status=MANOEUVRE_STATUS,
                           fallback_reason=None, predicted_states=states,
                           predicted_inputs=np.tile(command, (mpc.horizon, 1)), solve_ms=0.0, step_ms=0.0,
                           solver="minimal-risk manoeuvre", iterations=0, cost=math.nan)

@@ -15,6 +15,9 @@ from sotif.scenario.record import RunRecord
 _STYLE = {"baseline": dict(color="tab:blue", label="MPC-YOLO (baseline)"),
           "puadm": dict(color="tab:red", label="PUADM")}
 _ACTOR_COLOURS = ("tab:green", "tab:olive", "tab:cyan", "tab:brown")
+# Runs of other names (the demo's "puadm-oncoming"), in colours neither the planners nor the actors
+# use: matplotlib's own cycle would start again at the baseline's blue.
+_OTHER_RUN_COLOURS = ("tab:purple", "tab:orange", "tab:pink", "tab:gray")
 
 
 def plot_case(records: Mapping[str, RunRecord], scenario: Scenario, case: ScriptedCase, path: str | Path) -> Path:
@@ -49,8 +52,9 @@ def plot_fig9(records: Mapping[str, RunRecord], scenario: Scenario, path: str | 
     for colour, trail in zip(_ACTOR_COLOURS, trails.values()):
         traj.plot([a.x for a in trail], [a.y for a in trail], color=colour, lw=3, alpha=0.6,
                   label=trail[0].name or trail[0].cls)
+    others = iter(_OTHER_RUN_COLOURS * len(records))
     for name, r in records.items():
-        style = _STYLE.get(name, dict(label=name))
+        style = _STYLE.get(name) or dict(color=next(others), label=name)
         states, commands = r.states, r.commands
         traj.plot(states[:, IX], states[:, IY], **style)
         speed.plot(r.t, states[:, IU], **style)

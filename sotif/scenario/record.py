@@ -282,6 +282,9 @@ class VehicleState:
         return np.array([self.u, self.v, self.r, self.phi, self.X, self.Y])
 
 
+MANOEUVRE_STATUS = "minimal_risk"   # Plan.status of a step the minimal-risk manoeuvre commanded
+
+
 @dataclass
 class Plan:
     TOPIC: ClassVar[str] = "/plan"
@@ -614,9 +617,12 @@ class RunRecord:
     def commands(self) -> np.ndarray:
         return np.array([s.plan.command for s in self.steps]).reshape(-1, 2)
 
-    def plan_values(self, name: str) -> np.ndarray:
-        """A numeric field of every step's plan (``solve_ms``, ``step_ms``, ...)."""
-        return np.array([getattr(s.plan, name) for s in self.steps], dtype=float)
+    def plan_values(self, name: str, planned_only: bool = False) -> np.ndarray:
+        """A numeric field of every step's plan (``solve_ms``, ``step_ms``, ...); ``planned_only``:
+        of the steps the planner planned, not those the minimal-risk manoeuvre commanded (which
+        solve nothing: their times are 0)."""
+        return np.array([getattr(s.plan, name) for s in self.steps
+                         if not planned_only or s.plan.status != MANOEUVRE_STATUS], dtype=float)
 
     @property
     def fallback_steps(self) -> int:

@@ -160,7 +160,7 @@ def clearance_summary(record: RunRecord, scenario, vehicle: VehicleParams | None
     evading = np.flatnonzero(np.abs(offset) > EVASION_THRESHOLD_M)
     if pass_index is not None:
         evading = evading[evading < pass_index]
-    solve_ms, step_ms = record.plan_values("solve_ms"), record.plan_values("step_ms")
+    solve_ms, step_ms = (record.plan_values(name, planned_only=True) for name in ("solve_ms", "step_ms"))
     return {
         "passed": passed,
         "speed_at_pass_mps": _round(speed[pass_index]) if pass_index is not None else None,

@@ -4,12 +4,26 @@ a car in the adjacent lane, and an evasion that starts only after the pass."""
 
 import math
 
+import matplotlib.colors
+import matplotlib.figure
 import numpy as np
 import pytest
 
 from sotif.planning.clearance import required_clearance
 from sotif.planning.vehicle import VehicleParams
-from sotif.scenario.record import ActorState, Plan, RunInfo, RunRecord, Step, Tracks, TrackState, Truth, VehicleState
+from sotif.scenario import plots
+from sotif.scenario.record import (
+    MANOEUVRE_STATUS,
+    ActorState,
+    Plan,
+    RunInfo,
+    RunRecord,
+    Step,
+    Tracks,
+    TrackState,
+    Truth,
+    VehicleState,
+)
 from sotif.scenario.sanitation import SanitationScenario
 from sotif.scenario.summary import CLEARANCE_TOLERANCE_M, clearance_summary
 
@@ -179,3 +193,44 @@ def test_in_the_closed_loop_d_req_is_of_the_track_on_the_worker_at_the_pass():
     s = clearance_summary(run, sc, VEHICLE)
     assert s["pass_time_s"] == pytest.approx(2.0)
     assert s["required_clearance_m"] == required_clearance("person", 1) == 1.0   # the latest track before the pass
+
+
+def test_the_solver_timings_leave_out_the_steps_the_minimal_risk_manoeuvre_commanded():
+    """The manoeuvre solves nothing (its plans' times are 0): counted, a run the manoeuvre took over
+    early would report a solver median of 0 ms."""
+    sc = scenario()
+    run = record(sc, *straight(sc, 0.8))
+    manoeuvre = Plan(MANOEUVRE_STATUS, None, -5000.0, 0.0, 0.0, 0.0, 0.0, math.nan, {}, 0.0, [])
+    for step in run.steps[3:]:
+        step.plan = manoeuvre
+    s = clearance_summary(run, sc, VEHICLE)
+    assert s["solve_ms_median"] == 0.2 and s["step_ms_median"] == 0.3
+    assert len(run.plan_values("solve_ms")) == len(run.steps)
+    assert len(run.plan_values("solve_ms", planned_only=True)) == 3
+    for step in run.steps:
+        step.plan = manoeuvre
+    s = clearance_summary(run, sc, VEHICLE)
+    assert s["solve_ms_median"] is None and s["step_ms_p99"] is None
+
+
+def test_every_run_of_fig9_has_its_own_colour(tmp_path, monkeypatch):
+    """Runs the planners' styles do not name each get a colour of their own: the demo's third run,
+    "puadm-oncoming", was drawn in matplotlib's first colour, the baseline's blue."""
+    figures = []
+
+    class Kept(matplotlib.figure.Figure):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            figures.append(self)
+
+    monkeypatch.setattr(plots, "Figure", Kept)
+    sc = scenario()
+    runs = {name: record(sc, *straight(sc, y)) for name, y in
+            (("puadm", 0.8), ("baseline", 0.4), ("puadm-oncoming", 0.0), ("another", -0.2))}
+    assert plots.plot_fig9(runs, sc, tmp_path / "fig9.png", "four runs").is_file()
+    labels = ("PUADM", "MPC-YOLO (baseline)", "puadm-oncoming", "another")
+    colours = {line.get_label(): matplotlib.colors.to_hex(line.get_color()) for line in figures[0].axes[0].get_lines()
+               if line.get_label() in labels}
+    assert len(colours) == 4 and len(set(colours.values())) == 4, colours
+    assert colours["PUADM"] == matplotlib.colors.to_hex("tab:red")
+    assert colours["MPC-YOLO (baseline)"] == matplotlib.colors.to_hex("tab:blue")
