@@ -25,8 +25,10 @@ import contextlib
 import multiprocessing
 import os
 import select
+import shutil
 import signal
 import socket
+import tempfile
 import threading
 import traceback
 from collections.abc import Callable, Iterable, Iterator
@@ -49,6 +51,11 @@ RAY_TASK_RETRIES = 3
 # Items queued per worker beyond the one it runs: enough that no worker waits for the driver, few
 # enough that an interrupted run has little queued work to throw away.
 QUEUED_PER_WORKER = 2
+# A pool worker's result at most this big (pickled) goes through the pool's result pipe; a bigger
+# one through a file (:class:`_SpilledResult`). The pipe's message is then one write of under
+# PIPE_BUF (4096) bytes, which the kernel makes atomic, so a worker stopped mid-send never leaves
+# a partial message that the pool's manager thread would wait on for ever.
+INLINE_RESULT_BYTES = 2048
 
 
 @dataclass(frozen=True)
@@ -177,14 +184,45 @@ class LocalExecutor:
             yield _call(fn, index, item, shared)
 
 
-# What the driver shares with every item of one map, in a worker process (set once per worker).
+# What the driver shares with every item of one map, in a worker process (set once per worker),
+# and the folder the worker's big results go through.
 _worker_shared: Any = None
+_worker_spill: str | None = None
 
 
-def _start_worker(shared: Any, stop: Connection) -> None:
+@dataclass(frozen=True)
+class _SpilledResult:
+    """A pool worker's result too big for the result pipe, pickled into ``path`` in the map's own
+    folder (made by the driver, private to its user: the same trust as the pipe). A worker stopped
+    mid-write leaves only a temporary file, which the map's folder takes with it."""
+
+    path: str
+
+    @classmethod
+    def of(cls, result: Any) -> Any:
+        """``result`` as it goes back to the driver: itself when small, else written to a file."""
+        data = ForkingPickler.dumps(result)
+        if len(data) <= INLINE_RESULT_BYTES:
+            return result
+        handle, partial = tempfile.mkstemp(dir=_worker_spill, suffix=".partial")
+        with os.fdopen(handle, "wb") as out:
+            out.write(data)
+        path = partial[:-len(".partial")] + ".pickle"
+        os.replace(partial, path)
+        return cls(path)
+
+    def load(self) -> Any:
+        with open(self.path, "rb") as f:
+            data = f.read()
+        os.unlink(self.path)
+        return ForkingPickler.loads(data)
+
+
+def _start_worker(shared: Any, stop: Connection, spill: str) -> None:
     """A pool worker's start: it watches ``stop`` (:func:`_exit_on_stop`) before it takes the
-    map's shared object from the queue ``shared`` (None: none)."""
-    global _worker_shared
+    map's shared object from the queue ``shared`` (None: none); big results go through ``spill``."""
+    global _worker_shared, _worker_spill
+    _worker_spill = spill
     # Ctrl-C reaches the whole process group; the driver alone handles it (it stops the pool), so
     # the workers do not each print a traceback.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -212,8 +250,8 @@ def _exit_on_stop(stop: Connection) -> None:
     threading.Thread(target=watch, name="sotif-driver-watch", daemon=True).start()
 
 
-def _call_in_worker(fn: Callable[..., Any], index: int, item: Any) -> tuple[int, Any]:
-    return _call(fn, index, item, _worker_shared)
+def _call_in_worker(fn: Callable[..., Any], index: int, item: Any) -> Any:
+    return _SpilledResult.of(_call(fn, index, item, _worker_shared))
 
 
 class ProcessExecutor:
@@ -245,14 +283,16 @@ class ProcessExecutor:
         blob = None if shared is None else bytes(ForkingPickler.dumps(shared))
         for _ in range(self.workers if queue is not None else 0):
             queue.put(blob)
+        spill = tempfile.mkdtemp(prefix="sotif-results-")
         pool = cf.ProcessPoolExecutor(self.workers, mp_context=context, initializer=_start_worker,
-                                      initargs=(queue, watched))
+                                      initargs=(queue, watched, spill))
         completed = False
         try:
             for future, _ in as_finished(items, self.workers * (1 + QUEUED_PER_WORKER),
                                          lambda index, item: pool.submit(_call_in_worker, fn, index, item),
                                          lambda futures: cf.wait(futures, return_when=cf.FIRST_COMPLETED)[0]):
-                yield future.result()
+                result = future.result()
+                yield result.load() if isinstance(result, _SpilledResult) else result
             completed = True
         finally:
             if not completed:
@@ -265,6 +305,7 @@ class ProcessExecutor:
             if queue is not None:   # copies no worker took (fewer items than workers) are dropped
                 queue.cancel_join_thread()
                 queue.close()
+            shutil.rmtree(spill, ignore_errors=True)   # the results an interrupted map did not take
 
 
 def as_finished(items: Iterable, capacity: int, submit: Callable[[int, Any], Any],

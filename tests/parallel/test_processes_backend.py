@@ -2,10 +2,12 @@
 what the command writes is the in-process run's."""
 
 import json
+import tempfile
 
+from sotif import parallel
 from sotif.cli import main
 from sotif.data.datasets import read_dataset
-from sotif.parallel import Throughput, make_executor
+from sotif.parallel import INLINE_RESULT_BYTES, Throughput, make_executor
 from sotif.perception.detect import SHARD_FRAMES, detect_dataset_frames
 from sotif.perception.ensemble import Ensemble
 
@@ -45,3 +47,38 @@ def test_detect_of_a_folder_over_processes_writes_the_in_process_lines_in_frame_
         lines.append([{k: v for k, v in r.items() if k != "ensemble_ms"} for r in records])   # a wall time
     assert lines[0] == lines[1] and [r["frame"] for r in lines[1]] == list(range(len(lines[1])))
     assert "frames/s overall on 2 worker(s)" in capsys.readouterr().err
+
+
+def test_big_results_come_back_through_files_that_the_map_removes(tmp_path, monkeypatch):
+    """A result bigger than INLINE_RESULT_BYTES is written to a file in the map's own folder: sent
+    through the pool's pipe, a worker stopped mid-send (Ctrl-C, SIGTERM) left a partial message
+    there, which the pool's manager thread waited on for ever, and the driver with it. Small
+    results still come through the pipe."""
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+
+    def folders():   # multiprocessing keeps its own (pymp-*) there too
+        return sorted(tmp_path.glob("sotif-results-*"))
+
+    sizes = [10, 3 * INLINE_RESULT_BYTES, 200_000, 0]
+    seen = []
+    results = {}
+    for index, outcome in make_executor("processes", 2).map(bytes, sizes):
+        results[index] = outcome
+        seen.append(folders())
+    assert results == {i: bytes(n) for i, n in enumerate(sizes)}
+    assert all(len(found) == 1 for found in seen) and len(set(map(tuple, seen))) == 1, seen
+    assert not folders()                                             # the folder goes with the map
+    # Interrupted: the results no one took go too.
+    spilled = make_executor("processes", 2).map(bytes, [200_000] * 6)
+    next(spilled)
+    spilled.close()
+    assert not folders()
+
+
+def test_a_spilled_result_is_read_once_and_its_file_removed(tmp_path, monkeypatch):
+    monkeypatch.setattr(parallel, "_worker_spill", str(tmp_path))
+    assert parallel._SpilledResult.of((1, "small")) == (1, "small")
+    spilled = parallel._SpilledResult.of((2, b"x" * (INLINE_RESULT_BYTES + 1)))
+    assert isinstance(spilled, parallel._SpilledResult) and [p.suffix for p in tmp_path.iterdir()] == [".pickle"]
+    assert spilled.load() == (2, b"x" * (INLINE_RESULT_BYTES + 1))
+    assert not any(tmp_path.iterdir())
