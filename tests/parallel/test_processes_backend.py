@@ -2,7 +2,11 @@
 what the command writes is the in-process run's."""
 
 import json
+import os
+import subprocess
+import sys
 import tempfile
+from pathlib import Path
 
 from sotif import parallel
 from sotif.cli import main
@@ -10,6 +14,8 @@ from sotif.data.datasets import read_dataset
 from sotif.parallel import INLINE_RESULT_BYTES, Throughput, make_executor
 from sotif.perception.detect import SHARD_FRAMES, detect_dataset_frames
 from sotif.perception.ensemble import Ensemble
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_ensemble_evaluate_over_processes_is_the_in_process_report_and_counts_every_frame_once(shared_dir, capsys):
@@ -82,3 +88,19 @@ def test_a_spilled_result_is_read_once_and_its_file_removed(tmp_path, monkeypatc
     assert isinstance(spilled, parallel._SpilledResult) and [p.suffix for p in tmp_path.iterdir()] == [".pickle"]
     assert spilled.load() == (2, b"x" * (INLINE_RESULT_BYTES + 1))
     assert not any(tmp_path.iterdir())
+
+
+def test_a_map_stopped_while_its_workers_send_big_results_ends():
+    """Stopping a map (as Ctrl-C and SIGTERM do) stops its workers wherever they are. When one was
+    sending a 20 MB result through the pool's pipe, the pool's manager thread waited for the rest
+    of the message for ever, and the driver in the pool's shutdown with it (every time, before big
+    results went through files). Run in its own interpreter, so that a hang fails the test."""
+    code = ("from sotif.parallel import make_executor\n"
+            "for _ in range(3):\n"
+            "    results = make_executor('processes', 2).map(bytes, [20_000_000] * 8)\n"
+            "    next(results)\n"
+            "    results.close()\n"
+            "print('stopped')\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    done = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout == "stopped\n", done.stderr
