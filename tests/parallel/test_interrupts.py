@@ -50,9 +50,25 @@ def alive(pids: set[int]) -> set[int]:
 
 
 def start(args: list[str]) -> subprocess.Popen:
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    # faulthandler: a driver that does not end is made to print every thread's stack (stopped).
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
+           "PYTHONFAULTHANDLER": "1"}
     return subprocess.Popen([sys.executable, "-m", "sotif", *args], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def ended(driver: subprocess.Popen, timeout_s: float = 30.0) -> None:
+    """Until ``driver`` ends; one still running after ``timeout_s`` fails with its threads' stacks."""
+    try:
+        driver.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        driver.send_signal(signal.SIGABRT)   # faulthandler prints the stacks, then the process dies
+        try:
+            _, err = driver.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            driver.kill()
+            _, err = driver.communicate()
+        raise AssertionError(f"the driver still ran {timeout_s:.0f} s after the signal:\n{err[-20000:]}") from None
 
 
 def wait_for(condition, driver: subprocess.Popen, what: str, timeout_s: float = 120.0, poll_s: float = 0.1) -> None:
@@ -96,7 +112,7 @@ def test_a_signalled_driver_leaves_no_pool_worker_running(kind, signum, shared_d
              "pool of two workers with one item done", poll_s=0.02)
     pool = children(driver.pid)
     driver.send_signal(signum)
-    driver.wait(timeout=30)
+    ended(driver)
     err = driver.stderr.read()
     assert driver.returncode == (128 + signal.SIGTERM if signum == signal.SIGTERM else -signal.SIGKILL), err
     if signum == signal.SIGTERM:
@@ -137,7 +153,7 @@ def test_an_interrupted_evaluation_resumes_from_its_shards_to_the_uninterrupted_
     driver = start(evaluate_args(synthetic_set, out))
     wait_for(lambda: len(shard_files(journal)) >= 2, driver, "two finished shards", poll_s=0.02)
     driver.send_signal(signal.SIGINT)
-    driver.wait(timeout=30)
+    ended(driver)
     assert driver.returncode == 130, driver.stderr.read()
     kept = shard_files(journal)
     assert 2 <= len(kept) < -(-frames // SHARD_FRAMES)
@@ -177,7 +193,7 @@ def test_an_interrupted_detect_over_a_pool_resumes_to_the_uninterrupted_lines(sy
     wait_for(lambda: len(shard_files(out / "detections.jsonl.shards")) >= 2, driver, "two finished shards",
              poll_s=0.02)
     driver.send_signal(signal.SIGTERM)
-    driver.wait(timeout=30)
+    ended(driver)
     assert driver.returncode == 128 + signal.SIGTERM, driver.stderr.read()
     assert shard_files(out / "detections.jsonl.shards")
     assert main([*args, "--out", str(out), "--backend", "processes", "--workers", "2"]) == 0
