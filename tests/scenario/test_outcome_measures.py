@@ -11,19 +11,8 @@ import pytest
 
 from sotif.planning.clearance import required_clearance
 from sotif.planning.vehicle import VehicleParams
-from sotif.scenario import plots
-from sotif.scenario.record import (
-    MANOEUVRE_STATUS,
-    ActorState,
-    Plan,
-    RunInfo,
-    RunRecord,
-    Step,
-    Tracks,
-    TrackState,
-    Truth,
-    VehicleState,
-)
+from sotif.scenario import plots, record as run_record
+from sotif.scenario.record import ActorState, Plan, RunInfo, RunRecord, Step, Tracks, TrackState, Truth, VehicleState
 from sotif.scenario.sanitation import SanitationScenario
 from sotif.scenario.summary import CLEARANCE_TOLERANCE_M, clearance_summary
 
@@ -200,7 +189,7 @@ def test_the_solver_timings_leave_out_the_steps_the_minimal_risk_manoeuvre_comma
     early would report a solver median of 0 ms."""
     sc = scenario()
     run = record(sc, *straight(sc, 0.8))
-    manoeuvre = Plan(MANOEUVRE_STATUS, None, -5000.0, 0.0, 0.0, 0.0, 0.0, math.nan, {}, 0.0, [])
+    manoeuvre = Plan(run_record.MANOEUVRE_STATUS, None, -5000.0, 0.0, 0.0, 0.0, 0.0, math.nan, {}, 0.0, [])
     for step in run.steps[3:]:
         step.plan = manoeuvre
     s = clearance_summary(run, sc, VEHICLE)
