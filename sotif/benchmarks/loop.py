@@ -13,9 +13,11 @@ process's CPU time over the same span.
 With ``log_path`` every run is done twice, without the MCAP log and with it (flushed every step,
 as ``sotif run`` writes it), the two alternating so that both see the same machine load; the
 logging's cost per step is the difference of the medians of wall time per step, and, steadier on
-a busy machine, of the process's CPU time per step. The log is built, encoded and written on its
-own thread (:meth:`~sotif.runtime.log.RunLog.write_step_later`); ``log_thread_cpu_ms_per_step_median``
-is that thread's own CPU time per step, the part of the cost that no longer runs on the loop's thread.
+a busy machine, of the process's CPU time per step. A step's messages are built on the log's own
+thread (:meth:`~sotif.runtime.log.RunLog.write_step_later`) and encoded and written by the log's
+writer process; ``log_thread_cpu_ms_per_step_median`` is that thread's own CPU time per step (the
+part of the cost that no longer runs on the loop's thread), ``log_process_cpu_ms_per_step_median``
+the writer process's (no part of the loop's process: it competes for the cores, not for the lock).
 """
 
 from __future__ import annotations
@@ -66,6 +68,7 @@ def _one_run(ensemble: Ensemble, scenario: str, duration_s: float, log_path: str
            "cpu_ms_per_step": cpu * 1e3 / (steps - 1), "timings": [s.timings_ms for s in summary.steps]}
     if log is not None:
         out["log_thread_cpu_ms_per_step"] = log.writer_cpu_s * 1e3 / steps
+        out["log_process_cpu_ms_per_step"] = log.process_cpu_s * 1e3 / steps
     return out
 
 
@@ -80,8 +83,8 @@ def _summary(runs: list[dict]) -> dict:
         "cpu_ms_per_step_median": round(statistics.median(r["cpu_ms_per_step"] for r in runs), 3),
         "step_ms_median": round(statistics.median(per_step), 3),
         "stage_ms_median": {k: round(statistics.median(t[k] for t in timings), 3) for k in STAGES},
-        **({"log_thread_cpu_ms_per_step_median": round(statistics.median(r["log_thread_cpu_ms_per_step"] for r in runs),
-                                                        3)} if "log_thread_cpu_ms_per_step" in runs[0] else {}),
+        **{f"{key}_median": round(statistics.median(r[key] for r in runs), 3)
+           for key in ("log_thread_cpu_ms_per_step", "log_process_cpu_ms_per_step") if key in runs[0]},
     }
 
 

@@ -30,10 +30,14 @@ from __future__ import annotations
 
 import contextlib
 import json
+import multiprocessing
+import multiprocessing.connection
 import os
+import signal
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
@@ -71,6 +75,18 @@ def partial_path(path: str | Path) -> Path:
     return path.with_name(f"{path.stem}.partial{path.suffix}")
 
 
+class RunLogError(RuntimeError):
+    """The log's writer process ended without being asked to (killed, out of memory): the run
+    cannot be logged any further."""
+
+
+# The writer process is forked from a server that has imported this module once (spawning a fresh
+# interpreter per log would cost a second of imports; forking the loop's process would copy its
+# ONNX Runtime threads' state).
+_PROCESSES = multiprocessing.get_context("forkserver")
+_PROCESSES.set_forkserver_preload([__name__])
+
+
 class RunLog:
     """Append-only MCAP writer with one JSON-schema channel per topic, written to
     :func:`partial_path` and renamed to ``path`` by :meth:`close`; a run that ends in an exception
@@ -78,15 +94,164 @@ class RunLog:
     log, :meth:`close` writes a Foxglove layout for its runs (``foxglove_layout.json``). ``title``
     is what the log's report is called (``sotif replay`` gives it the same title);
     ``scripted_cases`` what :func:`log_scripted_cases` gives back (the demo's scripted cases, which
-    replay runs again: they are deterministic and carry no perception to log)."""
+    replay runs again: they are deterministic and carry no perception to log).
+
+    The file, its MCAP writer and the Foxglove views belong to a writer process (:class:`_Sink`,
+    started once per log), so that encoding, compressing and writing run beside the loop instead of
+    competing with it for the interpreter's lock. Every method but :meth:`write_step_later` returns
+    once the writer process has done it; what it raised is raised here; a writer process that has
+    ended is a :class:`RunLogError`. It ends with the pipe: a process killed with its log open
+    leaves the log as a kill leaves it (every flushed step, no footer)."""
 
     def __init__(self, path: str | Path, title: str | None = None, scripted_cases: Mapping[str, Any] | None = None):
-        from mcap.writer import CompressionType, Writer
-
         self.path = Path(path)
         self.partial = partial_path(self.path)
         if not self.path.parent.is_dir():
             raise InputError("log folder does not exist", source=str(self.path.parent))
+        self._conn, child = _PROCESSES.Pipe()
+        self._process = _PROCESSES.Process(target=_serve, args=(child, self.path, title, scripted_cases),
+                                           name="sotif-log", daemon=True)
+        self._process.start()
+        child.close()   # the writer's end lives in the writer only: it sees EOF when this process dies
+        self._closed = False
+        self._owed = False                                       # an answer the writer owes for a step
+        self._writer_thread: ThreadPoolExecutor | None = None   # write_step_later's, started on first use
+        self._pending: Future | None = None                     # the step it is building and sending
+        self.writer_cpu_s = 0.0    # the writer thread's CPU time so far (what `sotif bench loop` reports)
+        self.process_cpu_s = 0.0   # the writer process's, known once the log is closed
+        try:
+            self._answer()   # the log is open (or why not)
+        except BaseException:
+            self._closed = True
+            self._process.join()
+            raise
+
+    def wait(self) -> None:
+        """Until the step handed to :meth:`write_step_later` is on disk; what building or writing it
+        raised is raised here."""
+        if self._pending is not None:
+            pending, self._pending = self._pending, None
+            pending.result()
+        if self._owed:
+            self._answer()
+
+    def _send(self, request: tuple) -> None:
+        try:
+            self._conn.send(request)
+        except (BrokenPipeError, ConnectionResetError):
+            raise self._ended() from None
+
+    def _ended(self) -> RunLogError:
+        self._process.join()
+        return RunLogError(f"{self.partial}: the log's writer process ended (exit code {self._process.exitcode}); "
+                           "the log holds the steps written before")
+
+    def _answer(self) -> Any:
+        """The writer's answer to the last request: its result, or what it raised, raised here."""
+        self._owed = False
+        ready = multiprocessing.connection.wait([self._conn, self._process.sentinel])
+        try:
+            if self._conn not in ready:
+                raise EOFError
+            status, value = self._conn.recv()
+        except (EOFError, ConnectionResetError):
+            raise self._ended() from None
+        if status == "error":
+            raise value
+        return value
+
+    def _request(self, *request: Any) -> Any:
+        self.wait()
+        self._send(request)
+        return self._answer()
+
+    def write(self, topic: str, t: float, message: dict[str, Any]) -> None:
+        """One JSON message; a known topic (after the run prefix) gets its message type's schema."""
+        self._request("write", topic, t, message)
+
+    def write_info(self, prefix: str, info: RunInfo) -> None:
+        self._request("write_info", prefix, info)
+
+    def write_step(self, prefix: str, step: Step) -> None:
+        """Every message of ``step`` on the run's topics and its Foxglove views, then :meth:`end_step`."""
+        self._request("write_step", prefix, step, [])
+
+    def write_step_later(self, prefix: str, make_step: Callable[[], Step], frames: Sequence[CanFrame] = ()) -> None:
+        """:meth:`write_frames` of ``frames`` and :meth:`write_step` of ``make_step()``, returning at
+        once: ``make_step`` runs on the log's thread, which hands the step to the writer process, so
+        that building, encoding, compressing and writing a step overlap the loop's next one. The
+        step handed over before is on disk first (this waits for it; what its building or writing
+        raised is raised here), so a killed run loses at most this step, and a run holds at most one
+        step in memory beyond its own. ``make_step`` must read only what the loop no longer changes."""
+        self.wait()
+        if self._writer_thread is None:
+            self._writer_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sotif-log")
+        self._pending = self._writer_thread.submit(self._send_made_step, prefix, make_step, list(frames))
+
+    def _send_made_step(self, prefix: str, make_step: Callable[[], Step], frames: list[CanFrame]) -> None:
+        start = time.thread_time()
+        try:
+            self._send(("write_step", prefix, make_step(), frames))
+            self._owed = True
+        finally:
+            self.writer_cpu_s += time.thread_time() - start
+
+    def write_frames(self, prefix: str, t: float, frames: Sequence[CanFrame]) -> None:
+        """The vehicle interface's frames of the step at ``t`` (before :meth:`write_step` flushes it)."""
+        self._request("write_frames", prefix, t, list(frames))
+
+    def end_step(self) -> None:
+        """Close the step's chunk and push it to the OS: after this a SIGKILL cannot lose it."""
+        self._request("end_step")
+
+    def _finish(self, complete: bool) -> None:
+        """Finish the log; ``complete``: rename it into place and write its layout."""
+        if self._writer_thread is not None:
+            self._writer_thread.shutdown(wait=True)
+            self._writer_thread = None
+        self._closed = True
+        try:
+            self.process_cpu_s = self._request("finish", complete)
+        finally:
+            self._conn.close()
+            self._process.join()
+
+    def close(self) -> None:
+        """Finish the log, rename it into place and write its Foxglove layout beside it."""
+        if not self._closed:
+            try:
+                self.wait()
+            except BaseException:
+                # A step that could not be written: the log stays under its partial name.
+                with contextlib.suppress(Exception):
+                    self._finish(complete=False)
+                raise
+            self._finish(complete=True)
+
+    def __enter__(self) -> RunLog:
+        return self
+
+    def __exit__(self, exc_type, *exc) -> None:
+        if exc_type is None:
+            self.close()
+        elif not self._closed:
+            # The step the writer had when the run failed, and the writer itself: the run's error is
+            # the one to see. A failed run's log stays under its partial name; the last good one stays too.
+            with contextlib.suppress(Exception):
+                self.wait()
+            with contextlib.suppress(Exception):
+                self._finish(complete=False)
+
+
+class _Sink:
+    """What the writer process owns: the partial log file, its MCAP writer and the runs' views.
+    Its methods are :class:`RunLog`'s requests."""
+
+    def __init__(self, path: Path, title: str | None, scripted_cases: Mapping[str, Any] | None):
+        from mcap.writer import CompressionType, Writer
+
+        self.path = path
+        self.partial = partial_path(path)
         try:
             self._file = open(self.partial, "wb")
         except OSError as exc:
@@ -105,16 +270,6 @@ class RunLog:
         self._channels: dict[str, int] = {}
         self._runs: list[str] = []                  # in the order their info was written
         self._views: dict[str, RunViews] = {}       # by prefix
-        self._closed = False
-        self._writer_thread: ThreadPoolExecutor | None = None   # write_step_later's, started on first use
-        self._pending: Future | None = None                     # the step it is writing
-        self.writer_cpu_s = 0.0   # the writer thread's CPU time so far (what `sotif bench loop` reports)
-
-    def wait(self) -> None:
-        """Until the step handed to the writer thread is on disk; what it raised is raised here."""
-        if self._pending is not None:
-            pending, self._pending = self._pending, None
-            pending.result()
 
     def _channel(self, topic: str) -> int:
         if topic not in self._channels:
@@ -127,12 +282,7 @@ class RunLog:
                                                                   schema_id=schema_id)
         return self._channels[topic]
 
-    def write(self, topic: str, t: float, message: dict[str, Any]) -> None:
-        """One JSON message; a known topic (after the run prefix) gets its message type's schema."""
-        self.wait()
-        self._write(topic, t, message)
-
-    def _write(self, topic: str, t: float, message: Any) -> None:
+    def write(self, topic: str, t: float, message: Any) -> None:
         run, key = split_topic(topic)
         if key == RunInfo.TOPIC and run not in self._runs:
             self._runs.append(run)
@@ -141,97 +291,80 @@ class RunLog:
                                  data=_encode(message))
 
     def write_info(self, prefix: str, info: RunInfo) -> None:
-        self.wait()
         prefix = prefix.rstrip("/")
-        self._write(prefix + RunInfo.TOPIC, 0.0, info)
+        self.write(prefix + RunInfo.TOPIC, 0.0, info)
         self._views[prefix] = RunViews(SceneSetup.of(split_topic(prefix + RunInfo.TOPIC)[0], info))
 
-    def write_step(self, prefix: str, step: Step) -> None:
-        """Every message of ``step`` on the run's topics and its Foxglove views, then :meth:`end_step`."""
-        self.wait()
-        self._write_step(prefix, step)
+    def write_frames(self, prefix: str, t: float, frames: Sequence[CanFrame]) -> None:
+        for frame in frames:
+            self.write(prefix.rstrip("/") + CanFrame.TOPIC, t, frame)
 
-    def write_step_later(self, prefix: str, make_step: Callable[[], Step], frames: Sequence[CanFrame] = ()) -> None:
-        """:meth:`write_frames` of ``frames`` and :meth:`write_step` of ``make_step()`` on the log's
-        writer thread, so that building, encoding, compressing and writing a step overlap the loop's
-        next one. The step handed over before is on disk first (this waits for it; what its writing
-        raised is raised here), so a killed run loses at most this step, and a run holds at most one
-        step in memory beyond its own. ``make_step`` runs on the writer thread: it must read only
-        what the loop no longer changes."""
-        self.wait()
-        if self._writer_thread is None:
-            self._writer_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sotif-log")
-        self._pending = self._writer_thread.submit(self._write_made_step, prefix, make_step, list(frames))
-
-    def _write_made_step(self, prefix: str, make_step: Callable[[], Step], frames: list[CanFrame]) -> None:
-        start = time.thread_time()
-        try:
-            step = make_step()
-            self._write_frames(prefix, step.t, frames)
-            self._write_step(prefix, step)
-        finally:
-            self.writer_cpu_s += time.thread_time() - start
-
-    def _write_step(self, prefix: str, step: Step) -> None:
+    def write_step(self, prefix: str, step: Step, frames: Sequence[CanFrame]) -> None:
+        """``frames``, every message of ``step`` and its views, then :meth:`end_step`."""
+        self.write_frames(prefix, step.t, frames)
         prefix = prefix.rstrip("/")
         for name, (tp, many) in STEP_MESSAGES.items():
             value = getattr(step, name)
             for message in (value if many else [] if value is None else [value]):
-                self._write(prefix + tp.TOPIC, step.t, message)
+                self.write(prefix + tp.TOPIC, step.t, message)
         if prefix not in self._views:   # a run written without its info: the default road and planner
             self._views[prefix] = RunViews(SceneSetup(split_topic(prefix + RunInfo.TOPIC)[0]))
         for topic, message in self._views[prefix].messages(step):
-            self._write(prefix + topic, step.t, message)
-        self._writer.flush()
-
-    def write_frames(self, prefix: str, t: float, frames: Sequence[CanFrame]) -> None:
-        """The vehicle interface's frames of the step at ``t`` (before :meth:`write_step` flushes it)."""
-        self.wait()
-        self._write_frames(prefix, t, frames)
-
-    def _write_frames(self, prefix: str, t: float, frames: Sequence[CanFrame]) -> None:
-        for frame in frames:
-            self._write(prefix.rstrip("/") + CanFrame.TOPIC, t, frame)
+            self.write(prefix + topic, step.t, message)
+        self.end_step()
 
     def end_step(self) -> None:
-        """Close the step's chunk and push it to the OS: after this a SIGKILL cannot lose it."""
-        self.wait()
         self._writer.flush()
 
-    def _finish(self) -> None:
-        if self._writer_thread is not None:
-            self._writer_thread.shutdown(wait=True)
-            self._writer_thread = None
-        self._writer.finish()
-        self._file.close()
-        self._closed = True
-
-    def close(self) -> None:
-        """Finish the log, rename it into place and write its Foxglove layout beside it."""
-        if not self._closed:
-            try:
-                self.wait()
-            except BaseException:
-                self._finish()   # a step that could not be written: the log stays under its partial name
-                raise
-            self._finish()
+    def finish(self, complete: bool) -> float:
+        """Finish the log (renamed into place with its layout where ``complete``); the process's CPU time."""
+        try:
+            self._writer.finish()
+        finally:
+            self._file.close()
+        if complete:
             os.replace(self.partial, self.path)
             if self._runs:
                 target = self.path.parent / LAYOUT_NAME
                 partial_path(target).write_text(json.dumps(layout(self._runs), indent=1) + "\n", encoding="utf-8")
                 os.replace(partial_path(target), target)
+        return time.process_time()
 
-    def __enter__(self) -> RunLog:
-        return self
 
-    def __exit__(self, exc_type, *exc) -> None:
-        if exc_type is None:
-            self.close()
-        elif not self._closed:
-            # The step the writer thread had when the run failed: the run's error is the one to see.
-            with contextlib.suppress(Exception):
-                self.wait()
-            self._finish()   # a failed run's log stays under its partial name; the last good one stays too
+def _serve(conn: Connection, path: Path, title: str | None, scripted_cases: Mapping[str, Any] | None) -> None:
+    """The writer process: one :class:`_Sink` doing ``conn``'s requests in order, each answered
+    ("ok", result) or ("error", what it raised), until ``finish`` or the end of the pipe (the log's
+    process has died: the log stays as it is, every flushed step on disk)."""
+    # Ctrl-C and a terminating signal reach the whole process group: the loop's process handles
+    # them and finishes the log, which this process must outlive to do.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    sink = None
+    request: tuple = ("open",)
+    while True:
+        try:
+            result = _Sink(path, title, scripted_cases) if sink is None else getattr(sink, request[0])(*request[1:])
+        except Exception as exc:  # noqa: BLE001 - whatever the request raised is the log's caller's to see
+            if isinstance(exc, OSError) and exc.filename is None:
+                exc = OSError(exc.errno, exc.strerror, str(partial_path(path)))   # a full disk: name the file
+            try:
+                conn.send(("error", exc))
+            except Exception:  # noqa: BLE001 - an exception that does not pickle: its text does
+                conn.send(("error", RuntimeError(f"{type(exc).__name__}: {exc}")))
+            if sink is None or request[0] == "finish":
+                return
+        else:
+            if sink is None:
+                sink, result = result, None
+            conn.send(("ok", result))
+            if request[0] == "finish":
+                return
+        try:
+            request = conn.recv()
+        except EOFError:
+            # SIGKILL's semantics: what a step had not flushed is lost, the flushed chunks stay.
+            sink._file.close()
+            return
 
 
 def _encode(message: Any) -> bytes:

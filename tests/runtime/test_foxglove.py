@@ -340,16 +340,18 @@ def test_a_failing_run_keeps_the_previous_log(tmp_path):
 
 def _finished_log(tmp_path, raw=None):
     """A complete one-step log; ``raw`` = (topic, bytes) written as the last message of the step."""
+    from sotif.runtime.log import _Sink
     from sotif.scenario.record import RunInfo
 
     path = tmp_path / "run.mcap"
-    with RunLog(path) as log:
-        log.write_info("/puadm", RunInfo("puadm", "realtime", 0.033, None, None))
-        step = _step()
-        for name in ("plan", "vehicle"):
-            log.write(f"/puadm/{name}", step.t, to_json(getattr(step, name)))
-        if raw is not None:
-            log._writer.add_message(log._channel(raw[0]), log_time=int(step.t * 1e9), publish_time=0, data=raw[1])
+    sink = _Sink(path, None, None)   # the writer process's side, here in-process: it can write raw bytes
+    sink.write_info("/puadm", RunInfo("puadm", "realtime", 0.033, None, None))
+    step = _step()
+    for name in ("plan", "vehicle"):
+        sink.write(f"/puadm/{name}", step.t, to_json(getattr(step, name)))
+    if raw is not None:
+        sink._writer.add_message(sink._channel(raw[0]), log_time=int(step.t * 1e9), publish_time=0, data=raw[1])
+    sink.finish(complete=True)
     return path
 
 

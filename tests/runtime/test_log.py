@@ -154,12 +154,13 @@ def test_what_the_writer_raises_is_raised_in_the_loop(tmp_path):
     assert [t for topic, t, _ in read_log(tmp_path / "run.mcap") if topic == "/vehicle"] == [0.0]
 
 
-def test_a_run_whose_log_cannot_be_written_exits_2(tmp_path, capsys, monkeypatch):
+def test_a_run_whose_log_cannot_be_written_exits_2(tmp_path, capsys):
+    """The writer process's OSError comes back to the loop's process naming the log it could not
+    write (a full disk: /dev/full fails every write with ENOSPC)."""
     from sotif.cli import main
 
-    def full(self, prefix, step):
-        raise OSError(28, "No space left on device", str(self.partial))
-    monkeypatch.setattr(RunLog, "_write_step", full)
+    (tmp_path / "o").mkdir()
+    (tmp_path / "o" / "run.partial.mcap").symlink_to("/dev/full")
     assert main(["run", "--out", str(tmp_path / "o"), "--quiet", "--duration", "0.2"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "No space left on device" in err and "run.partial.mcap" in err
