@@ -34,6 +34,7 @@ import multiprocessing
 import multiprocessing.connection
 import os
 import signal
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -185,7 +186,8 @@ class RunLog:
         step in memory beyond its own. ``make_step`` must read only what the loop no longer changes."""
         self.wait()
         if self._writer_thread is None:
-            self._writer_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sotif-log")
+            self._writer_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sotif-log",
+                                                     initializer=lambda: os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19))
         self._pending = self._writer_thread.submit(self._send_made_step, prefix, make_step, list(frames))
 
     def _send_made_step(self, prefix: str, make_step: Callable[[], Step], frames: list[CanFrame]) -> None:
@@ -339,6 +341,7 @@ def _serve(conn: Connection, path: Path, title: str | None, scripted_cases: Mapp
     # them and finishes the log, which this process must outlive to do.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    os.nice(19)
     sink = None
     request: tuple = ("open",)
     while True:
