@@ -81,11 +81,12 @@ class RunLogError(RuntimeError):
     cannot be logged any further."""
 
 
-# The writer process is forked from a server that has imported this module once (spawning a fresh
+# The writer process is forked from a server that has imported the loop once (spawning a fresh
 # interpreter per log would cost a second of imports; forking the loop's process would copy its
 # ONNX Runtime threads' state).
 _PROCESSES = multiprocessing.get_context("forkserver")
-_PROCESSES.set_forkserver_preload([__name__])
+# What the writer imports to unpickle the loop's steps (sotif.runtime.loop imports this module).
+_PROCESSES.set_forkserver_preload(["sotif.runtime.loop"])
 
 
 class RunLog:
@@ -179,21 +180,23 @@ class RunLog:
 
     def write_step_later(self, prefix: str, make_step: Callable[[], Step], frames: Sequence[CanFrame] = ()) -> None:
         """:meth:`write_frames` of ``frames`` and :meth:`write_step` of ``make_step()``, returning at
-        once: ``make_step`` runs on the log's thread, which hands the step to the writer process, so
-        that building, encoding, compressing and writing a step overlap the loop's next one. The
-        step handed over before is on disk first (this waits for it; what its building or writing
-        raised is raised here), so a killed run loses at most this step, and a run holds at most one
-        step in memory beyond its own. ``make_step`` must read only what the loop no longer changes."""
+        once: the log's thread pickles ``make_step`` (a module-level function or a partial of one,
+        with what it reads) and hands it to the writer process, which calls it, so that building,
+        encoding, compressing and writing a step overlap the loop's next one. The step handed over
+        before is on disk first (this waits for it; what its building or writing raised is raised
+        here), so a killed run loses at most this step, and a run holds at most one step in memory
+        beyond its own."""
         self.wait()
         if self._writer_thread is None:
+            # Lowest priority, as the writer's: it runs on the core the loop leaves idle.
             self._writer_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sotif-log",
-                                                     initializer=lambda: os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19))
+                                                     initializer=_lowest_priority)
         self._pending = self._writer_thread.submit(self._send_made_step, prefix, make_step, list(frames))
 
     def _send_made_step(self, prefix: str, make_step: Callable[[], Step], frames: list[CanFrame]) -> None:
         start = time.thread_time()
         try:
-            self._send(("write_step", prefix, make_step(), frames))
+            self._send(("write_made_step", prefix, make_step, frames))
             self._owed = True
         finally:
             self.writer_cpu_s += time.thread_time() - start
@@ -315,6 +318,9 @@ class _Sink:
             self.write(prefix + topic, step.t, message)
         self.end_step()
 
+    def write_made_step(self, prefix: str, make_step: Callable[[], Step], frames: Sequence[CanFrame]) -> None:
+        self.write_step(prefix, make_step(), frames)
+
     def end_step(self) -> None:
         self._writer.flush()
 
@@ -333,6 +339,13 @@ class _Sink:
         return time.process_time()
 
 
+def _lowest_priority() -> None:
+    """The calling thread at the lowest CPU priority (Linux: a thread's own nice value): the
+    scheduler gives it a core only where the loop's threads leave one idle, which on two cores
+    they do for a third of every step, instead of taking turns with the ensemble's members."""
+    os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+
+
 def _serve(conn: Connection, path: Path, title: str | None, scripted_cases: Mapping[str, Any] | None) -> None:
     """The writer process: one :class:`_Sink` doing ``conn``'s requests in order, each answered
     ("ok", result) or ("error", what it raised), until ``finish`` or the end of the pipe (the log's
@@ -341,7 +354,7 @@ def _serve(conn: Connection, path: Path, title: str | None, scripted_cases: Mapp
     # them and finishes the log, which this process must outlive to do.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    os.nice(19)
+    _lowest_priority()
     sink = None
     request: tuple = ("open",)
     while True:

@@ -168,7 +168,7 @@ class LoopConfig:
 
 @dataclass
 class StepRecord:
-    """One step as the stages left it (live objects); :meth:`OnlineLoop.message` turns it into the
+    """One step as the stages left it (live objects); :func:`step_message` turns it into the
     step's logged :class:`~sotif.scenario.record.Step`."""
 
     step: int
@@ -424,16 +424,15 @@ class OnlineLoop:
         return summary
 
     def _hand_to_log(self) -> None:
-        """The last whole step to the log's thread, which builds its message and writes it (the
-        record is final: no stage changes it any more)."""
+        """The last whole step to the log, whose writer process builds its message and writes it
+        (the record is final: no stage changes it any more; the record travels pickled, its frame
+        raw: encoding the JPEG is the writer's work too)."""
         record, self._unlogged = self._unlogged, None
         if record is not None:
-            self.log.write_step_later(self.prefix, functools.partial(self._logged, record), record.can_frames)
-
-    def _logged(self, record: StepRecord) -> Step:
-        step = self.message(record)
-        record.image = None
-        return step
+            image, record.image = record.image, None
+            self.log.write_step_later(self.prefix, functools.partial(
+                step_message, record, image, tuple(self.ensemble.class_names), len(self.ensemble),
+                self.config.jpeg_quality), record.can_frames)
 
     def _take_interface(self, record: StepRecord) -> None:
         """What the step's period brought at the vehicle interface: its faults join the step's, its
@@ -443,24 +442,26 @@ class OnlineLoop:
         record.faults += self._interface_faults
         record.can_frames = [from_json(CanFrame, f) for f in self.plant.take_frames()]
 
-    # ----------------------------------------------------------------------------------- log
-    def message(self, r: StepRecord) -> Step:
-        """The step as the run log keeps it."""
-        image = None
-        if r.image is not None:
-            ok, jpeg = cv2.imencode(".jpg", r.image, [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality])
-            image = CompressedImage.from_jpeg(jpeg.tobytes(), r.t) if ok else None
-        transition = None if r.transition is None else from_json(StateChange, r.transition.record())
-        events = list(r.faults) + ([] if transition is None else [Event.of_transition(transition)])
-        return Step(
-            t=r.t, image=image,
-            perception=Perception(r.objects.records() if r.objects is not None else [],
-                                  list(self.ensemble.class_names), len(self.ensemble), r.objects is None),
-            tracks=Tracks([from_json(TrackState, {**x.track.record(), **x.record()}) for x in r.ranged]),
-            risk=from_json(Risk, {**r.risk.record(), **r.clearance.record()}),
-            state=SupervisorState(r.state_name, float(r.target_speed), transition),
-            plan=Plan.of(r.plan), vehicle=VehicleState.of(r.t, r.state),
-            timings=Timings({k: round(v, 3) for k, v in r.timings_ms.items()},
-                            [e.stage for e in r.faults if e.fault == OVER_BUDGET]),
-            truth=None if r.truth is None else Truth(r.truth),
-            events=events)
+
+def step_message(r: StepRecord, image: np.ndarray | None, class_names: Sequence[str], members: int,
+                 jpeg_quality: int) -> Step:
+    """The step as the run log keeps it: ``r`` with its camera frame ``image`` (JPEG-encoded at
+    ``jpeg_quality``), perceived by ``members`` members that know ``class_names``."""
+    jpeg = None
+    if image is not None:
+        ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+        jpeg = CompressedImage.from_jpeg(data.tobytes(), r.t) if ok else None
+    transition = None if r.transition is None else from_json(StateChange, r.transition.record())
+    events = list(r.faults) + ([] if transition is None else [Event.of_transition(transition)])
+    return Step(
+        t=r.t, image=jpeg,
+        perception=Perception(r.objects.records() if r.objects is not None else [],
+                              list(class_names), members, r.objects is None),
+        tracks=Tracks([from_json(TrackState, {**x.track.record(), **x.record()}) for x in r.ranged]),
+        risk=from_json(Risk, {**r.risk.record(), **r.clearance.record()}),
+        state=SupervisorState(r.state_name, float(r.target_speed), transition),
+        plan=Plan.of(r.plan), vehicle=VehicleState.of(r.t, r.state),
+        timings=Timings({k: round(v, 3) for k, v in r.timings_ms.items()},
+                        [e.stage for e in r.faults if e.fault == OVER_BUDGET]),
+        truth=None if r.truth is None else Truth(r.truth),
+        events=events)

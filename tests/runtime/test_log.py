@@ -109,32 +109,36 @@ def test_a_log_without_complete_steps_is_an_input_error(tmp_path):
         load_runs(path)
 
 
-# ------------------------------------------------------------------ the log's writer thread
+# ------------------------------------------------------------------ the log's writer process
+def _step_built_elsewhere(k, parent_pid):
+    """Step k, built by write_step_later's make_step: in the writer process, not the caller's."""
+    import os
+
+    assert os.getpid() != parent_pid
+    return _step(t=k * 0.1)
+
+
+def _disk_full():
+    raise OSError(28, "No space left on device")
+
+
 def test_a_step_handed_to_the_writer_is_on_disk_when_the_next_is_handed_over(tmp_path):
-    """write_step_later builds and writes on the log's thread, but never more than one step behind:
-    once step k+1 is handed over, step k reads back from the partial log (what a kill leaves)."""
-    import threading
+    """write_step_later builds and writes in the log's writer process, but never more than one step
+    behind: once step k+1 is handed over, step k reads back from the partial log (what a kill leaves)."""
+    import functools
+    import os
 
     from sotif.scenario.record import CanFrame
-
-    threads = []
-
-    def make(k):
-        def build():
-            threads.append(threading.current_thread().name)
-            return _step(t=k * 0.1)
-        return build
 
     with RunLog(tmp_path / "run.mcap") as log:
         for k in range(5):
             frames = [CanFrame(k, "tx", 1.0e9, 0x100, False, 2, "00ff")] if k == 2 else []
-            log.write_step_later("/puadm", make(k), frames)
+            log.write_step_later("/puadm", functools.partial(_step_built_elsewhere, k, os.getpid()), frames)
             times = sorted({round(t, 3) for _, t, _ in read_log(log.partial)})
             # Every step before this one is whole on disk; this one may be too already.
             assert times[:k] == [round(j * 0.1, 3) for j in range(k)] and len(times) <= k + 1
         log.write("/puadm/note", 9.0, {"after": "the steps"})           # waits for the last step first
     messages = list(read_log(tmp_path / "run.mcap"))
-    assert set(threads) != {threading.current_thread().name} and len(threads) == 5
     assert messages[-1][0] == "/puadm/note"
     frames = [m for topic, t, m in messages if topic == "/puadm/can/frames"]
     assert len(frames) == 1 and frames[0]["data"] == "00ff"
@@ -142,16 +146,37 @@ def test_a_step_handed_to_the_writer_is_on_disk_when_the_next_is_handed_over(tmp
 
 
 def test_what_the_writer_raises_is_raised_in_the_loop(tmp_path):
-    def broken():
-        raise OSError(28, "No space left on device")
+    import functools
 
     log = RunLog(tmp_path / "run.mcap")
-    log.write_step_later("", lambda: _step(t=0.0))
-    log.write_step_later("", broken)
-    with pytest.raises(OSError, match="No space left"):
-        log.write_step_later("", lambda: _step(t=0.2))
+    log.write_step_later("", functools.partial(_step, t=0.0))
+    log.write_step_later("", _disk_full)
+    with pytest.raises(OSError, match="No space left") as raised:
+        log.write_step_later("", functools.partial(_step, t=0.2))
+    assert raised.value.filename == str(log.partial)   # the writer names the file it could not write
+    with pytest.raises(TypeError, match="not JSON serialisable"):   # raised in the writer, seen here
+        log.write("/note", 0.1, {"x": object()})
     log.close()
     assert [t for topic, t, _ in read_log(tmp_path / "run.mcap") if topic == "/vehicle"] == [0.0]
+
+
+def test_a_dead_writer_is_an_error_not_a_hang(tmp_path):
+    import os
+    import signal
+
+    from sotif.runtime.log import RunLogError
+
+    path = tmp_path / "run.mcap"
+    path.write_bytes(b"the previous run's complete log")
+    log = RunLog(path)
+    log.write_step("", _step(t=0.0))
+    os.kill(log._process.pid, signal.SIGKILL)
+    with pytest.raises(RunLogError, match="writer process ended"):
+        log.write_step("", _step(t=0.1))
+    with pytest.raises(RunLogError):
+        log.close()
+    assert path.read_bytes() == b"the previous run's complete log"
+    assert [t for topic, t, _ in read_log(log.partial) if topic == "/vehicle"] == [0.0]
 
 
 def test_a_run_whose_log_cannot_be_written_exits_2(tmp_path, capsys):
