@@ -34,10 +34,8 @@ import multiprocessing
 import multiprocessing.connection
 import os
 import signal
-import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
@@ -111,15 +109,15 @@ class RunLog:
         if not self.path.parent.is_dir():
             raise InputError("log folder does not exist", source=str(self.path.parent))
         self._conn, child = _PROCESSES.Pipe()
-        self._process = _PROCESSES.Process(target=_serve, args=(child, self.path, title, scripted_cases),
+        self._go = _PROCESSES.Event()   # clear while the loop's ensemble runs: the writer waits
+        self._go.set()
+        self._process = _PROCESSES.Process(target=_serve, args=(child, self._go, self.path, title, scripted_cases),
                                            name="sotif-log", daemon=True)
         self._process.start()
         child.close()   # the writer's end lives in the writer only: it sees EOF when this process dies
         self._closed = False
-        self._owed = False                                       # an answer the writer owes for a step
-        self._writer_thread: ThreadPoolExecutor | None = None   # write_step_later's, started on first use
-        self._pending: Future | None = None                     # the step it is building and sending
-        self.writer_cpu_s = 0.0    # the writer thread's CPU time so far (what `sotif bench loop` reports)
+        self._owed = False         # an answer the writer owes for a step
+        self.writer_cpu_s = 0.0    # the caller's CPU time handing steps over (what `sotif bench loop` reports)
         self.process_cpu_s = 0.0   # the writer process's, known once the log is closed
         try:
             self._answer()   # the log is open (or why not)
@@ -131,9 +129,6 @@ class RunLog:
     def wait(self) -> None:
         """Until the step handed to :meth:`write_step_later` is on disk; what building or writing it
         raised is raised here."""
-        if self._pending is not None:
-            pending, self._pending = self._pending, None
-            pending.result()
         if self._owed:
             self._answer()
 
@@ -187,19 +182,23 @@ class RunLog:
         here), so a killed run loses at most this step, and a run holds at most one step in memory
         beyond its own."""
         self.wait()
-        if self._writer_thread is None:
-            # Lowest priority, as the writer's: it runs on the core the loop leaves idle.
-            self._writer_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sotif-log",
-                                                     initializer=_lowest_priority)
-        self._pending = self._writer_thread.submit(self._send_made_step, prefix, make_step, list(frames))
-
-    def _send_made_step(self, prefix: str, make_step: Callable[[], Step], frames: list[CanFrame]) -> None:
         start = time.thread_time()
         try:
-            self._send(("write_made_step", prefix, make_step, frames))
+            self._send(("write_made_step", prefix, make_step, list(frames)))
             self._owed = True
         finally:
             self.writer_cpu_s += time.thread_time() - start
+
+    @contextlib.contextmanager
+    def keep_off(self) -> Iterator[None]:
+        """While this lasts the writer process pauses (between messages): the loop wraps its
+        ensemble in it, which takes every core, so the writer works only on the core the loop's
+        one-thread stages leave idle."""
+        self._go.clear()
+        try:
+            yield
+        finally:
+            self._go.set()
 
     def write_frames(self, prefix: str, t: float, frames: Sequence[CanFrame]) -> None:
         """The vehicle interface's frames of the step at ``t`` (before :meth:`write_step` flushes it)."""
@@ -211,9 +210,7 @@ class RunLog:
 
     def _finish(self, complete: bool) -> None:
         """Finish the log; ``complete``: rename it into place and write its layout."""
-        if self._writer_thread is not None:
-            self._writer_thread.shutdown(wait=True)
-            self._writer_thread = None
+        self._go.set()
         self._closed = True
         try:
             self.process_cpu_s = self._request("finish", complete)
@@ -252,9 +249,10 @@ class _Sink:
     """What the writer process owns: the partial log file, its MCAP writer and the runs' views.
     Its methods are :class:`RunLog`'s requests."""
 
-    def __init__(self, path: Path, title: str | None, scripted_cases: Mapping[str, Any] | None):
+    def __init__(self, go, path: Path, title: str | None, scripted_cases: Mapping[str, Any] | None):
         from mcap.writer import CompressionType, Writer
 
+        self._go = go
         self.path = path
         self.partial = partial_path(path)
         try:
@@ -288,6 +286,7 @@ class _Sink:
         return self._channels[topic]
 
     def write(self, topic: str, t: float, message: Any) -> None:
+        self._go.wait()
         run, key = split_topic(topic)
         if key == RunInfo.TOPIC and run not in self._runs:
             self._runs.append(run)
@@ -314,11 +313,13 @@ class _Sink:
                 self.write(prefix + tp.TOPIC, step.t, message)
         if prefix not in self._views:   # a run written without its info: the default road and planner
             self._views[prefix] = RunViews(SceneSetup(split_topic(prefix + RunInfo.TOPIC)[0]))
+        self._go.wait()
         for topic, message in self._views[prefix].messages(step):
             self.write(prefix + topic, step.t, message)
         self.end_step()
 
     def write_made_step(self, prefix: str, make_step: Callable[[], Step], frames: Sequence[CanFrame]) -> None:
+        self._go.wait()
         self.write_step(prefix, make_step(), frames)
 
     def end_step(self) -> None:
@@ -339,14 +340,7 @@ class _Sink:
         return time.process_time()
 
 
-def _lowest_priority() -> None:
-    """The calling thread at the lowest CPU priority (Linux: a thread's own nice value): the
-    scheduler gives it a core only where the loop's threads leave one idle, which on two cores
-    they do for a third of every step, instead of taking turns with the ensemble's members."""
-    os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
-
-
-def _serve(conn: Connection, path: Path, title: str | None, scripted_cases: Mapping[str, Any] | None) -> None:
+def _serve(conn: Connection, go, path: Path, title: str | None, scripted_cases: Mapping[str, Any] | None) -> None:
     """The writer process: one :class:`_Sink` doing ``conn``'s requests in order, each answered
     ("ok", result) or ("error", what it raised), until ``finish`` or the end of the pipe (the log's
     process has died: the log stays as it is, every flushed step on disk)."""
@@ -354,12 +348,11 @@ def _serve(conn: Connection, path: Path, title: str | None, scripted_cases: Mapp
     # them and finishes the log, which this process must outlive to do.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    _lowest_priority()
     sink = None
     request: tuple = ("open",)
     while True:
         try:
-            result = _Sink(path, title, scripted_cases) if sink is None else getattr(sink, request[0])(*request[1:])
+            result = _Sink(go, path, title, scripted_cases) if sink is None else getattr(sink, request[0])(*request[1:])
         except Exception as exc:  # noqa: BLE001 - whatever the request raised is the log's caller's to see
             if isinstance(exc, OSError) and exc.filename is None:
                 exc = OSError(exc.errno, exc.strerror, str(partial_path(path)))   # a full disk: name the file

@@ -33,6 +33,7 @@ not the planner; in the degraded state the planner gets every object one level m
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import functools
 import math
@@ -329,17 +330,17 @@ class OnlineLoop:
         stalls: dict[str, float] = {}   # injected, s: a stage's time on the simulated clock
         self.faults.set_step(step)
 
+        # The log's writer process works on the step before beside this one's one-thread stages.
+        self._hand_to_log()
         t0 = time.perf_counter()
         stalls["render"] = self.faults.stall("render", step)
         image = self.faults.corrupt_frame(step, self.frames(step, t, state))
         timings["render"] = (time.perf_counter() - t0) * 1e3
 
-        # The log's thread works on the step before while this one waits for its members: Python
-        # work next to rendering or planning would hold up this thread's every return from a C call.
-        self._hand_to_log()
         t0 = time.perf_counter()
         stalls["perception"] = self.faults.stall("perception", step)
-        objects = self._perceive(step, image, faults)
+        with self.log.keep_off() if self.log is not None else contextlib.nullcontext():
+            objects = self._perceive(step, image, faults)
         timings["perception"] = (time.perf_counter() - t0) * 1e3
 
         t0 = time.perf_counter()
