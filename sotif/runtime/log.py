@@ -249,10 +249,11 @@ class _Sink:
     """What the writer process owns: the partial log file, its MCAP writer and the runs' views.
     Its methods are :class:`RunLog`'s requests."""
 
-    def __init__(self, go, path: Path, title: str | None, scripted_cases: Mapping[str, Any] | None):
+    def __init__(self, path: Path, title: str | None, scripted_cases: Mapping[str, Any] | None,
+                 gate: Callable[[], None] = lambda: None):
         from mcap.writer import CompressionType, Writer
 
-        self._go = go
+        self._gate = gate   # called between messages: returns once the loop lets the writer work
         self.path = path
         self.partial = partial_path(path)
         try:
@@ -286,7 +287,7 @@ class _Sink:
         return self._channels[topic]
 
     def write(self, topic: str, t: float, message: Any) -> None:
-        self._go.wait()
+        self._gate()
         run, key = split_topic(topic)
         if key == RunInfo.TOPIC and run not in self._runs:
             self._runs.append(run)
@@ -313,17 +314,22 @@ class _Sink:
                 self.write(prefix + tp.TOPIC, step.t, message)
         if prefix not in self._views:   # a run written without its info: the default road and planner
             self._views[prefix] = RunViews(SceneSetup(split_topic(prefix + RunInfo.TOPIC)[0]))
-        self._go.wait()
+        self._gate()
         for topic, message in self._views[prefix].messages(step):
             self.write(prefix + topic, step.t, message)
         self.end_step()
 
     def write_made_step(self, prefix: str, make_step: Callable[[], Step], frames: Sequence[CanFrame]) -> None:
-        self._go.wait()
+        self._gate()
         self.write_step(prefix, make_step(), frames)
 
     def end_step(self) -> None:
         self._writer.flush()
+
+    def abandon(self) -> None:
+        """The loop's process is gone: SIGKILL's semantics, what a step had not flushed is lost and
+        the flushed chunks stay, no footer."""
+        self._file.close()
 
     def finish(self, complete: bool) -> float:
         """Finish the log (renamed into place with its layout where ``complete``); the process's CPU time."""
@@ -340,6 +346,13 @@ class _Sink:
         return time.process_time()
 
 
+class _Abandoned(Exception):
+    """The loop's process is gone while the writer waited to go on."""
+
+
+_ABANDONED_POLL_S = 0.2   # how often a paused writer checks that the loop's process is still there
+
+
 def _serve(conn: Connection, go, path: Path, title: str | None, scripted_cases: Mapping[str, Any] | None) -> None:
     """The writer process: one :class:`_Sink` doing ``conn``'s requests in order, each answered
     ("ok", result) or ("error", what it raised), until ``finish`` or the end of the pipe (the log's
@@ -348,11 +361,25 @@ def _serve(conn: Connection, go, path: Path, title: str | None, scripted_cases: 
     # them and finishes the log, which this process must outlive to do.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+    def gate() -> None:
+        while not go.wait(_ABANDONED_POLL_S):
+            # Requests and answers alternate, so while one is being done nothing else arrives: a
+            # readable pipe is the loop's process gone (killed inside keep_off, with the gate shut).
+            if conn.poll():
+                raise _Abandoned
+
     sink = None
     request: tuple = ("open",)
     while True:
         try:
-            result = _Sink(go, path, title, scripted_cases) if sink is None else getattr(sink, request[0])(*request[1:])
+            if sink is None:
+                result = _Sink(path, title, scripted_cases, gate)
+            else:
+                result = getattr(sink, request[0])(*request[1:])
+        except _Abandoned:
+            sink.abandon()
+            return
         except Exception as exc:  # noqa: BLE001 - whatever the request raised is the log's caller's to see
             if isinstance(exc, OSError) and exc.filename is None:
                 exc = OSError(exc.errno, exc.strerror, str(partial_path(path)))   # a full disk: name the file
@@ -371,8 +398,7 @@ def _serve(conn: Connection, go, path: Path, title: str | None, scripted_cases: 
         try:
             request = conn.recv()
         except EOFError:
-            # SIGKILL's semantics: what a step had not flushed is lost, the flushed chunks stay.
-            sink._file.close()
+            sink.abandon()
             return
 
 
