@@ -382,16 +382,22 @@ class SceneSetup:
     fields: FieldConfig = FieldConfig()
 
     @classmethod
-    def of(cls, run: str, info: RunInfo) -> SceneSetup:
-        from sotif.scenario.registry import build_scenario
-
-        road = Road() if info.scenario is None else build_scenario(info.scenario, info.params or {},
-                                                                   source=f"run {run} info").road
-        return cls(run, road, info.planner == "puadm")
+    def of(cls, run: str, info: RunInfo, road: Road | None = None) -> SceneSetup:
+        """The scene of the run ``info`` describes, on ``road`` or else its scenario's road."""
+        return cls(run, scenario_road(run, info) if road is None else road, info.planner == "puadm")
 
     @property
     def ego_frame(self) -> str:
         return f"{self.run}/ego"
+
+
+def scenario_road(run: str, info: RunInfo) -> Road:
+    """The road of the scenario the run ``info`` describes (the default road without one)."""
+    from sotif.scenario.registry import build_scenario
+
+    if info.scenario is None:
+        return Road()
+    return build_scenario(info.scenario, info.params or {}, source=f"run {run} info").road
 
 
 LEVEL_COLOURS = tuple(Color(round(r / 255, 3), round(g / 255, 3), round(b / 255, 3))   # Fig. 10's, as RGB

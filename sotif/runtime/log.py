@@ -41,7 +41,8 @@ from pathlib import Path
 from typing import Any
 
 from sotif.errors import InputError
-from sotif.runtime.foxglove import LAYOUT_NAME, VIEW_TOPICS, RunViews, SceneSetup, layout
+from sotif.planning.field import Road
+from sotif.runtime.foxglove import LAYOUT_NAME, VIEW_TOPICS, RunViews, SceneSetup, layout, scenario_road
 from sotif.scenario.record import (
     INTERFACE_TYPES,
     MESSAGE_TYPES,
@@ -167,7 +168,10 @@ class RunLog:
         self._request("write", topic, t, message)
 
     def write_info(self, prefix: str, info: RunInfo) -> None:
-        self._request("write_info", prefix, info)
+        # The scene is set up here, where the run's scenario is registered (a plugin registered at
+        # run time is unknown to the writer process).
+        prefix = prefix.rstrip("/")
+        self._request("write_info", prefix, info, scenario_road(split_topic(prefix + RunInfo.TOPIC)[0], info))
 
     def write_step(self, prefix: str, step: Step) -> None:
         """Every message of ``step`` on the run's topics and its Foxglove views, then :meth:`end_step`."""
@@ -295,10 +299,9 @@ class _Sink:
         self._writer.add_message(self._channel(topic), log_time=stamp, publish_time=stamp,
                                  data=_encode(message))
 
-    def write_info(self, prefix: str, info: RunInfo) -> None:
-        prefix = prefix.rstrip("/")
+    def write_info(self, prefix: str, info: RunInfo, road: Road) -> None:
         self.write(prefix + RunInfo.TOPIC, 0.0, info)
-        self._views[prefix] = RunViews(SceneSetup.of(split_topic(prefix + RunInfo.TOPIC)[0], info))
+        self._views[prefix] = RunViews(SceneSetup.of(split_topic(prefix + RunInfo.TOPIC)[0], info, road))
 
     def write_frames(self, prefix: str, t: float, frames: Sequence[CanFrame]) -> None:
         for frame in frames:

@@ -32,6 +32,7 @@ from sotif.runtime.foxglove import (
     image_annotations,
     layout,
     log_entry,
+    scenario_road,
     scene_update,
 )
 from sotif.runtime.log import RunLog, load_runs, partial_path, read_log, repair_log
@@ -345,7 +346,8 @@ def _finished_log(tmp_path, raw=None):
 
     path = tmp_path / "run.mcap"
     sink = _Sink(path, None, None)   # the writer process's side, here in-process: it can write raw bytes
-    sink.write_info("/puadm", RunInfo("puadm", "realtime", 0.033, None, None))
+    info = RunInfo("puadm", "realtime", 0.033, None, None)
+    sink.write_info("/puadm", info, scenario_road("puadm", info))
     step = _step()
     for name in ("plan", "vehicle"):
         sink.write(f"/puadm/{name}", step.t, to_json(getattr(step, name)))

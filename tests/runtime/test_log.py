@@ -179,6 +179,71 @@ def test_a_dead_writer_is_an_error_not_a_hang(tmp_path):
     assert [t for topic, t, _ in read_log(log.partial) if topic == "/vehicle"] == [0.0]
 
 
+def _written_times(path):
+    return sorted({round(t, 3) for topic, t, _ in read_log(path) if topic == "/vehicle"})
+
+
+def test_the_writer_waits_while_the_loop_keeps_it_off_the_cores(tmp_path):
+    """A step handed over inside keep_off (the loop's ensemble running) is written only once it ends."""
+    import functools
+    import time
+
+    with RunLog(tmp_path / "run.mcap") as log:
+        log.write_step_later("", functools.partial(_step, t=0.0))
+        log.wait()
+        with log.keep_off():
+            log.write_step_later("", functools.partial(_step, t=0.1))
+            time.sleep(1.0)   # ample for one step: it is written in milliseconds when let go
+            assert _written_times(log.partial) == [0.0]
+        log.wait()
+        assert _written_times(log.partial) == [0.0, 0.1]
+
+
+_KILLED_INSIDE_KEEP_OFF = """
+import functools, os, signal, sys
+sys.path.insert(0, {tests!r})
+from test_log import _step
+from sotif.runtime.log import RunLog
+log = RunLog({path!r})
+log.write_step("", _step(t=0.0))
+print(log._process.pid, flush=True)
+with log.keep_off():
+    log.write_step_later("", functools.partial(_step, t=0.1))
+    os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def test_a_writer_kept_off_by_a_process_that_is_killed_ends_keeping_the_steps_written(tmp_path):
+    """SIGKILL inside keep_off leaves the gate shut: the writer must notice its caller is gone
+    rather than wait for ever, and leave the log as a kill does (every step written before)."""
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    path = tmp_path / "run.mcap"
+    script = _KILLED_INSIDE_KEEP_OFF.format(tests=str(Path(__file__).parent), path=str(path))
+    out = tmp_path / "out.txt"
+    with open(out, "w") as sink:   # not a pipe: the writer inherits it, and a pipe would wait for the writer
+        done = subprocess.run([sys.executable, "-c", script], stdout=sink, stderr=subprocess.STDOUT, timeout=120)
+    assert done.returncode == -9, out.read_text()
+    writer = int(out.read_text().split()[0])
+    def running(pid):   # a zombie has ended: its parent (the dead caller's forkserver) cannot reap it
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except FileNotFoundError:
+            return False
+
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        if not running(writer):
+            break
+        time.sleep(0.05)
+    else:
+        pytest.fail(f"the writer process {writer} outlived its caller by 30 s")
+    assert not path.exists() and _written_times(tmp_path / "run.partial.mcap") == [0.0]
+
+
 def test_a_run_whose_log_cannot_be_written_exits_2(tmp_path, capsys):
     """The writer process's OSError comes back to the loop's process naming the log it could not
     write (a full disk: /dev/full fails every write with ENOSPC)."""
