@@ -131,7 +131,13 @@ class RunLog:
         """Until the step handed to :meth:`write_step_later` is on disk; what building or writing it
         raised is raised here."""
         if self._owed:
-            self._answer()
+            kept_off = not self._go.is_set()
+            self._go.set()   # a writer kept off the cores could not finish the step
+            try:
+                self._answer()
+            finally:
+                if kept_off:
+                    self._go.clear()
 
     def _send(self, request: tuple) -> None:
         try:
