@@ -37,6 +37,8 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
+import orjson
+
 from sotif.errors import InputError
 from sotif.runtime.foxglove import LAYOUT_NAME, VIEW_TOPICS, RunViews, SceneSetup, layout
 from sotif.scenario.record import (
@@ -137,8 +139,9 @@ class RunLog:
         if key == RunInfo.TOPIC and run not in self._runs:
             self._runs.append(run)
         stamp = int(round(t * 1e9))
+        encode = _encode_view if key in VIEW_SCHEMAS else _encode
         self._writer.add_message(self._channel(topic), log_time=stamp, publish_time=stamp,
-                                 data=_encode(message))
+                                 data=encode(message))
 
     def write_info(self, prefix: str, info: RunInfo) -> None:
         self.wait()
@@ -236,6 +239,19 @@ class RunLog:
 
 def _encode(message: Any) -> bytes:
     return json.dumps(message, separators=(",", ":"), default=json_default).encode()
+
+
+def _encode_view(message: Any) -> bytes:
+    """A Foxglove view as :func:`_encode` writes it (the same JSON values), through orjson: the
+    views are most of a step's JSON, which orjson encodes about five times faster. Dataclasses go
+    through ``json_default`` as in :func:`_encode` (orjson's own form would keep their None fields
+    and Python names). orjson writes a NaN or an infinity as ``null`` where json writes ``NaN``;
+    the views' numbers are finite but for a run whose ego state went non-finite (its fallback plan
+    is NaN throughout), and no view holds a None, so a ``null`` in orjson's output sends the view
+    to :func:`_encode`, and a log never differs by the encoder (a text holding "null" is merely
+    encoded twice)."""
+    data = orjson.dumps(message, default=json_default, option=orjson.OPT_PASSTHROUGH_DATACLASS)
+    return _encode(message) if b"null" in data else data
 
 
 def split_topic(topic: str) -> tuple[str, str]:
