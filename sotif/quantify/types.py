@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from sotif.errors import InputError
+from sotif.outputs import rounded
 from sotif.quantify.scores import DEFAULT_SCORE, SCORES
 
 LEVEL_NAMES = ("low", "medium", "high")
@@ -202,33 +203,39 @@ class EnsembleObjects(_ClassVectorRows):
                    tuple(class_names), z.copy(), score=score)
 
     def records(self) -> list[dict[str, Any]]:
-        """Every field of every object as plain JSON-ready values."""
+        """Every field of every object as plain JSON-ready values (each rounded as the builtin
+        ``round`` would, in two array passes: the run log writes these every step)."""
         inner, outer = three_sigma_boxes(self.boxes, self.box_std)
-        labels, conf = self.labels, self.confidence
+        labels = self.labels.tolist()
         scores = self.scores
+        known = () if self.member_entropy is None else (self.member_entropy,)
+        member_index = np.asarray(self.member_index).astype(np.int64).tolist()
+        geometry = rounded(np.concatenate([self.boxes, self.box_std, inner, outer], axis=1).reshape(-1, 4, 4), 3)
+        fine = rounded(np.concatenate([self.probs, np.stack([self.confidence, self.entropy, self.penalized_entropy,
+                                                             *known, *scores.values()], axis=1)], axis=1), 6)
         out = []
-        for i in range(len(self)):
-            level = int(self.level[i])
-            known = {} if self.member_entropy is None else {"member_entropy": round(float(self.member_entropy[i]), 6)}
+        for i, ((box, box_std, inner_box, outer_box), row) in enumerate(zip(geometry, fine)):
+            level, label = int(self.level[i]), labels[i]
+            confidence, entropy, penalized, *rest = row[self.num_classes:]
             out.append({
-                "box": _floats(self.boxes[i]),
-                "box_std": _floats(self.box_std[i]),
-                "inner_box": _floats(inner[i]),
-                "outer_box": _floats(outer[i]),
-                "probs": _floats(self.probs[i], 6),
-                "label": int(labels[i]),
-                "class": self.class_name(int(labels[i])),
-                "confidence": round(float(conf[i]), 6),
+                "box": box,
+                "box_std": box_std,
+                "inner_box": inner_box,
+                "outer_box": outer_box,
+                "probs": row[:self.num_classes],
+                "label": label,
+                "class": self.class_name(label),
+                "confidence": confidence,
                 "detected": int(self.detected[i]),
                 "members": int(self.members),
-                "entropy": round(float(self.entropy[i]), 6),
-                "penalized_entropy": round(float(self.penalized_entropy[i]), 6),
+                "entropy": entropy,
+                "penalized_entropy": penalized,
                 "level": level,
                 "level_name": LEVEL_NAMES[level],
                 "level_meaning": LEVEL_MEANINGS[level],
-                "member_index": [int(v) for v in self.member_index[i]],
-                **known,
-                "scores": {name: round(float(values[i]), 6) for name, values in scores.items()},
+                "member_index": member_index[i],
+                **({"member_entropy": rest[0]} if known else {}),
+                "scores": dict(zip(scores, rest[len(known):])),
             })
         return out
 
@@ -281,7 +288,3 @@ def three_sigma_boxes(boxes: np.ndarray, std: np.ndarray) -> tuple[np.ndarray, n
     inner[crossed_x, 0] = inner[crossed_x, 2] = centre[crossed_x, 0]
     inner[crossed_y, 1] = inner[crossed_y, 3] = centre[crossed_y, 1]
     return inner, outer
-
-
-def _floats(values: np.ndarray, digits: int = 3) -> list[float]:
-    return [round(float(v), digits) for v in values]

@@ -562,18 +562,33 @@ def _ego(setup: SceneSetup, step: Step, stamp: dict) -> dict[str, Any]:
             "cubes": (cube,), "texts": (_text(0.0, 0.0, 2.2, f"{setup.run} {step.vehicle.u:.1f} m/s {state}", _WHITE),)}
 
 
-def _track(setup: SceneSetup, track: TrackState, stamp: dict) -> dict[str, Any]:
+def _tracks(setup: SceneSetup, tracks: Sequence[TrackState], stamp: dict) -> list[dict[str, Any]]:
+    """Each track's entity: its body, its label and its three outlines (the ±2σ spread, the field
+    footprint, the d_req band), every track's outlines made in one array pass (per track, numpy's
+    fixed cost was most of the entity's)."""
+    sizes = []
+    for track in tracks:
+        length, width, height = _body(track.class_name)
+        # The planner plans a class it has no field for as a person (sotif.runtime.loop): so does the scene.
+        planned_as = track.class_name if track.class_name in PESOTIF_CLASSES else "person"
+        lam_x, lam_y = field_size(planned_as, track.level, setup.uncertainty_aware, setup.fields)
+        d_req = required_clearance(planned_as, track.level, track.sigma_y, _CLEARANCE)
+        band = width / 2 + d_req + setup.vehicle.width / 2    # where the ego's centre line must not come
+        sizes.append(((length, width, height), d_req,
+                      ((max(2 * track.sigma_x, 0.05), max(2 * track.sigma_y, 0.05)), (lam_x, lam_y),
+                       ((length + setup.vehicle.length) / 2, band))))
+    half = np.repeat(np.array([s for _, _, s in sizes], dtype=np.float64).reshape(-1, 3, 2), _OUTLINE_SIZES, axis=1)
+    centre = np.array([(track.x, track.y) for track in tracks], dtype=np.float64).reshape(-1, 1, 2)
+    outlines = np.round(_OUTLINES * half + centre, 3).tolist()
+    return [_track(track, body, d_req, outline, stamp)
+            for track, (body, d_req, _), outline in zip(tracks, sizes, outlines)]
+
+
+def _track(track: TrackState, body: tuple[float, float, float], d_req: float, outline: list[list[float]],
+           stamp: dict) -> dict[str, Any]:
     colour = _LEVEL_WIRE[track.level]
-    length, width, height = _body(track.class_name)
-    # The planner plans a class it has no field for as a person (sotif.runtime.loop): so does the scene.
-    planned_as = track.class_name if track.class_name in PESOTIF_CLASSES else "person"
-    lam_x, lam_y = field_size(planned_as, track.level, setup.uncertainty_aware, setup.fields)
-    d_req = required_clearance(planned_as, track.level, track.sigma_y, _CLEARANCE)
-    band = width / 2 + d_req + setup.vehicle.width / 2    # where the ego's centre line must not come
+    length, width, height = body
     heading = math.atan2(track.vy, track.vx) if (track.vx or track.vy) else 0.0
-    half = np.repeat([[max(2 * track.sigma_x, 0.05), max(2 * track.sigma_y, 0.05)], [lam_x, lam_y],
-                      [(length + setup.vehicle.length) / 2, band]], _OUTLINE_SIZES, axis=0)
-    outline = np.round(_OUTLINES * half + (track.x, track.y), 3).tolist()
     spread, footprint, box = (outline[a:b] for a, b in _OUTLINE_BOUNDS)
     lines = (_line(LineType.LINE_LOOP, _points3(spread), colour, 0.06),
              _line(LineType.LINE_LOOP, _points3(footprint), {**colour, "a": 0.5}, 0.05),
@@ -602,7 +617,7 @@ def scene_update(setup: SceneSetup, step: Step) -> dict[str, Any]:
     road has its own, :func:`road_update`)."""
     stamp = _stamp(step.t)
     entities = [_ego(setup, step, stamp), _plan(step, stamp)]
-    entities += [_track(setup, track, stamp) for track in (step.tracks.tracks if step.tracks else [])]
+    entities += _tracks(setup, step.tracks.tracks if step.tracks else [], stamp)
     return {"deletions": [{"timestamp": stamp, "type": int(SceneEntityDeletionType.ALL), "id": ""}],
             "entities": entities}
 

@@ -29,7 +29,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.outputs import jsonable
+from sotif.outputs import jsonable, rounded
 from sotif.planning.planner import PlanResult
 from sotif.planning.vehicle import IX, IY, NX
 from sotif.quantify.scores import DEFAULT_SCORE
@@ -307,7 +307,7 @@ class Plan:
         return cls(p.status, p.fallback_reason, float(p.F_xT), float(p.delta_f), float(p.solve_ms),
                    float(p.solve_cpu_ms), float(p.step_ms), float(p.cost),
                    {k: float(v) for k, v in p.cost_terms.items()}, float(p.constraint_activity),
-                   [[round(x, 3), round(y, 3)] for x, y in p.predicted_states[:, [IX, IY]].tolist()])
+                   rounded(p.predicted_states[:, [IX, IY]], 3))
 
     @property
     def command(self) -> np.ndarray:
