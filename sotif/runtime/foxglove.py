@@ -458,21 +458,24 @@ def _box_corners(boxes: np.ndarray) -> np.ndarray:
     return np.round(np.asarray(boxes, dtype=np.float64).reshape(-1, 4), 1)[:, _CORNERS].reshape(-1, 4, 2)
 
 
-def dashed_boxes(boxes: np.ndarray, dash: float = _DASH_PX) -> list[list[list[float]]]:
+def dashed_boxes(boxes: np.ndarray, dash: float = _DASH_PX) -> list[list[dict[str, float]]]:
     """Each box's outline as LINE_LIST dashes of ``dash`` px with equal gaps (Fig. 10's 3σ boxes):
-    per box, the dashes' end points [x, y] to 0.1 px, every box of a step in one array pass."""
+    per box, the dashes' end points to 0.1 px as Point2 JSON, every box of a step in one array pass
+    (a step draws a few hundred dashes: no [x, y] list is made per point on the way)."""
     corners = _box_corners(boxes)
     start = corners.reshape(-1, 2)                                    # each edge's first corner
     edge = corners[:, [1, 2, 3, 0]].reshape(-1, 2) - start
     length = np.hypot(edge[:, 0], edge[:, 1])
     count = np.ceil(length / (2 * dash)).astype(np.int64)             # dashes per edge
     which = np.repeat(np.arange(len(length)), count)                  # each dash's edge
-    k = np.arange(len(which)) - np.repeat(np.cumsum(count) - count, count)
-    s = np.stack([2 * dash * k, np.minimum(2 * dash * k + dash, length[which])], axis=-1)   # along the edge, px
-    ends = np.round(start[which, None, :] + edge[which, None, :] * (s / length[which, None])[..., None], 1)
-    flat = ends.reshape(-1, 2).tolist()
-    bounds = np.concatenate([[0], np.cumsum(2 * count.reshape(-1, 4).sum(axis=1))]).tolist()
-    return [flat[a:b] for a, b in zip(bounds, bounds[1:])]
+    last = np.cumsum(count)
+    k = np.arange(len(which)) - np.repeat(last - count, count)
+    along = length[which]
+    s = np.stack([2 * dash * k, np.minimum(2 * dash * k + dash, along)], axis=-1) / along[:, None]   # of the edge
+    ends = np.round(start[which, None, :] + edge[which, None, :] * s[..., None], 1)
+    xs, ys = ends[..., 0].ravel().tolist(), ends[..., 1].ravel().tolist()
+    bounds = [0, *(2 * last[3::4]).tolist()]                          # two end points per dash, four edges per box
+    return [[{"x": x, "y": y} for x, y in zip(xs[a:b], ys[a:b])] for a, b in zip(bounds, bounds[1:])]
 
 
 def image_annotations(perception: Perception, t: float) -> dict[str, Any]:
@@ -492,7 +495,7 @@ def image_annotations(perception: Perception, t: float) -> dict[str, Any]:
         points.append({**_WIRE["points"], "timestamp": stamp, "type": line_loop, "points": _points2(corners[i]),
                        "outline_color": colour, "thickness": 2.0})
         for sigma_box in dashes[2 * i:2 * i + 2]:
-            points.append({**_WIRE["points"], "timestamp": stamp, "type": line_list, "points": _points2(sigma_box),
+            points.append({**_WIRE["points"], "timestamp": stamp, "type": line_list, "points": sigma_box,
                            "outline_color": colour, "thickness": 1.0})
         lines = info_lines(objects, i)
         (x1, y1), _, (_, y2), _ = corners[i]

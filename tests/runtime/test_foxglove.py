@@ -208,7 +208,8 @@ def test_image_annotations_draw_fig10():
 def test_dashes_are_dash_long_with_equal_gaps_along_every_edge():
     """Fig. 10's dashed 3σ boxes: 6 px dashes from each corner, 6 px apart, the last one cut at
     the next corner; a box whose edge has no length gets no dashes on it."""
-    wide, flat = dashed_boxes(np.array([[0.0, 0.0, 30.0, 12.0], [5.0, 5.0, 20.0, 5.0]]))
+    wide, flat = (np.array([(p["x"], p["y"]) for p in box]).tolist()
+                  for box in dashed_boxes(np.array([[0.0, 0.0, 30.0, 12.0], [5.0, 5.0, 20.0, 5.0]])))
     top = [p for p in zip(wide[0::2], wide[1::2]) if p[0][1] == p[1][1] == 0.0]
     assert top == [([0.0, 0.0], [6.0, 0.0]), ([12.0, 0.0], [18.0, 0.0]), ([24.0, 0.0], [30.0, 0.0])]
     right = [p for p in zip(wide[0::2], wide[1::2]) if p[0][0] == p[1][0] == 30.0]
