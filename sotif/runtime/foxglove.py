@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import enum
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -442,11 +442,11 @@ def _stamp(t: float) -> dict[str, int]:
     return {"sec": stamp.sec, "nsec": stamp.nsec}
 
 
-def _points2(xy: Sequence[Sequence[float]]) -> list[dict[str, float]]:
+def _points2(xy: Iterable[Sequence[float]]) -> list[dict[str, float]]:
     return [{"x": x, "y": y} for x, y in xy]
 
 
-def _points3(xy: Sequence[Sequence[float]]) -> list[dict[str, float]]:
+def _points3(xy: Iterable[Sequence[float]]) -> list[dict[str, float]]:
     return [{"x": x, "y": y, "z": 0.0} for x, y in xy]
 
 
@@ -582,17 +582,17 @@ def _tracks(setup: SceneSetup, tracks: Sequence[TrackState], stamp: dict) -> lis
                        ((length + setup.vehicle.length) / 2, band))))
     half = np.repeat(np.array([s for _, _, s in sizes], dtype=np.float64).reshape(-1, 3, 2), _OUTLINE_SIZES, axis=1)
     centre = np.array([(track.x, track.y) for track in tracks], dtype=np.float64).reshape(-1, 1, 2)
-    outlines = np.round(_OUTLINES * half + centre, 3).tolist()
-    return [_track(track, body, d_req, outline, stamp)
-            for track, (body, d_req, _), outline in zip(tracks, sizes, outlines)]
+    outlines = np.round(_OUTLINES * half + centre, 3)
+    xs, ys = outlines[..., 0].tolist(), outlines[..., 1].tolist()   # per track, its outlines' points
+    return [_track(track, body, d_req, x, y, stamp) for track, (body, d_req, _), x, y in zip(tracks, sizes, xs, ys)]
 
 
-def _track(track: TrackState, body: tuple[float, float, float], d_req: float, outline: list[list[float]],
+def _track(track: TrackState, body: tuple[float, float, float], d_req: float, xs: list[float], ys: list[float],
            stamp: dict) -> dict[str, Any]:
     colour = _LEVEL_WIRE[track.level]
     length, width, height = body
     heading = math.atan2(track.vy, track.vx) if (track.vx or track.vy) else 0.0
-    spread, footprint, box = (outline[a:b] for a, b in _OUTLINE_BOUNDS)
+    spread, footprint, box = (zip(xs[a:b], ys[a:b]) for a, b in _OUTLINE_BOUNDS)
     lines = (_line(LineType.LINE_LOOP, _points3(spread), colour, 0.06),
              _line(LineType.LINE_LOOP, _points3(footprint), {**colour, "a": 0.5}, 0.05),
              _line(LineType.LINE_LOOP, _points3(box), _BAND_ORANGE, 0.08))
@@ -609,9 +609,9 @@ def _track(track: TrackState, body: tuple[float, float, float], d_req: float, ou
 
 
 def _plan(step: Step, stamp: dict) -> dict[str, Any]:
-    path = np.round(np.asarray(step.plan.trajectory, dtype=np.float64).reshape(-1, 2), 3).tolist()
+    xs, ys = np.round(np.asarray(step.plan.trajectory, dtype=np.float64).reshape(-1, 2), 3).T.tolist()
     return {**_WIRE["entity"], "timestamp": stamp, "id": "plan",
-            "lines": (_line(LineType.LINE_STRIP, _points3(path), _PLAN_GREEN, 0.12),)}
+            "lines": (_line(LineType.LINE_STRIP, _points3(zip(xs, ys)), _PLAN_GREEN, 0.12),)}
 
 
 def scene_update(setup: SceneSetup, step: Step) -> dict[str, Any]:
