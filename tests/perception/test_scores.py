@@ -20,7 +20,7 @@ from sotif.quantify.scores import (
     learned_features,
     risk_score,
 )
-from sotif.quantify.types import EnsembleObjects, MemberDetections
+from sotif.quantify.types import LEVEL_MEANINGS, LEVEL_NAMES, EnsembleObjects, MemberDetections, three_sigma_boxes
 
 
 def h(p):
@@ -178,3 +178,43 @@ def test_old_detections_without_scores_still_read(tmp_path):
     path.write_text(json.dumps({**record, "score": "bogus"}) + "\n")
     with pytest.raises(InputError, match=r"old.jsonl:1: unknown risk score 'bogus'"):
         next(read_detections(path))
+
+
+@pytest.mark.parametrize("with_member_entropy", [True, False])
+def test_records_round_every_value_as_the_builtin_round(with_member_entropy):
+    """records() rounds in array passes; each value must be round(float(v), digits) of its field,
+    on values next to a decimal half above all (where np.round alone gives the other neighbour)."""
+    rng = np.random.default_rng(3)
+    m, c = 40, 3
+    near_half = (rng.integers(0, 10 ** 6, (m, 4)) + 0.5) / 1000.0
+    boxes = np.sort(np.concatenate([near_half[:, :2], near_half[:, 2:] + 50.0], axis=1), axis=1)
+    std = np.nextafter((rng.integers(0, 5000, (m, 4)) + 0.5) / 1000.0, np.inf)
+    probs = np.nextafter((rng.integers(0, 10 ** 6, (m, c)) + 0.5) / 1e6, -np.inf)
+    entropy, pen = rng.uniform(0, 2, m), (rng.integers(0, 2 * 10 ** 6, m) + 0.5) / 1e6
+    objects = EnsembleObjects(boxes, std, probs, rng.integers(1, 6, m), 5, entropy, pen, rng.integers(0, 3, m),
+                              rng.integers(-1, 3, (m, 5)), ("person", "car", "bus"),
+                              member_entropy=rng.uniform(0, 1, m) if with_member_entropy else None)
+    inner, outer = three_sigma_boxes(boxes, std)
+    scores = objects.scores
+
+    def r(values, digits):
+        return [round(float(v), digits) for v in values]
+
+    records = objects.records()
+    assert len(records) == m
+    assert np.round(np.concatenate([boxes, std], axis=1), 3).tolist() != [r(row, 3) for row in
+                                                                           np.concatenate([boxes, std], axis=1)]
+    for i, rec in enumerate(records):
+        label = int(np.argmax(probs[i]))
+        assert rec == {"box": r(boxes[i], 3), "box_std": r(std[i], 3), "inner_box": r(inner[i], 3),
+                       "outer_box": r(outer[i], 3), "probs": r(probs[i], 6), "label": label,
+                       "class": ("person", "car", "bus")[label], "confidence": round(float(probs[i].max()), 6),
+                       "detected": int(objects.detected[i]), "members": 5, "entropy": round(float(entropy[i]), 6),
+                       "penalized_entropy": round(float(pen[i]), 6), "level": int(objects.level[i]),
+                       "level_name": LEVEL_NAMES[int(objects.level[i])],
+                       "level_meaning": LEVEL_MEANINGS[int(objects.level[i])],
+                       "member_index": [int(v) for v in objects.member_index[i]],
+                       **({"member_entropy": round(float(objects.member_entropy[i]), 6)} if with_member_entropy
+                          else {}),
+                       "scores": {name: round(float(values[i]), 6) for name, values in scores.items()}}
+        assert list(rec) == list(records[0])   # the same key order for every object

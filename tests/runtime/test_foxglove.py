@@ -2,6 +2,7 @@
 that stays readable (and refuses to be misread) whatever happened to the run or the file."""
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -19,22 +20,38 @@ from sotif.errors import InputError
 from sotif.perception.render import info_lines
 from sotif.planning.clearance import required_clearance
 from sotif.planning.field import field_size
-from sotif.quantify.types import EnsembleObjects
+from sotif.quantify.types import LEVEL_NAMES, PESOTIF_CLASSES, EnsembleObjects, three_sigma_boxes
 from sotif.runtime.foxglove import (
     LAYOUT_NAME,
+    LEVEL_COLOURS,
     ROAD_TOPIC,
     WELL_KNOWN_TYPES,
+    Color,
+    CubePrimitive,
+    ImageAnnotations,
+    KeyValuePair,
+    LinePrimitive,
     LineType,
+    Point2,
+    Point3,
+    PointsAnnotation,
     PointsAnnotationType,
+    Pose,
+    Quaternion,
     RunViews,
+    SceneEntity,
     SceneSetup,
+    TextAnnotation,
+    TextPrimitive,
+    Vector3,
+    _body,
     dashed_boxes,
     image_annotations,
     layout,
     log_entry,
     scene_update,
 )
-from sotif.runtime.log import RunLog, load_runs, partial_path, read_log, repair_log
+from sotif.runtime.log import RunLog, _encode_view, load_runs, partial_path, read_log, repair_log
 from sotif.scenario.record import (
     CompressedImage,
     Event,
@@ -42,9 +59,11 @@ from sotif.scenario.record import (
     Plan,
     StateChange,
     Step,
+    Timestamp,
     Tracks,
     TrackState,
     VehicleState,
+    json_default,
     json_schema,
     to_json,
 )
@@ -425,3 +444,114 @@ def test_messages_are_written_as_to_json_writes_them():
             json.dumps(to_json(m), separators=(",", ":"), default=jsonable)
     assert "from" not in json.loads(json.dumps(step.events[1], default=json_default))   # None by default: left out
     assert json.loads(json.dumps(step.plan, default=json_default))["fallback_reason"] is None   # no default: kept
+
+
+# --------------------------------------------- the views' values, against the plain way to make them
+def _plain_dashes(box, dash=6.0):
+    """Fig. 10's dashed box edge by edge, dash by dash (what dashed_boxes does in one array pass)."""
+    x1, y1, x2, y2 = np.round(np.asarray(box, dtype=np.float64), 1)
+    corners = [(x1, y1), (x2, y1), (x2, y2), (x1, y2)]
+    points = []
+    for (ax, ay), (bx, by) in zip(corners, corners[1:] + corners[:1]):
+        ex, ey = bx - ax, by - ay
+        length = np.hypot(ex, ey)
+        for k in range(int(np.ceil(length / (2 * dash)))):
+            for s in (2 * dash * k, min(2 * dash * k + dash, length)):
+                points.append(Point2(float(np.round(ax + ex * (s / length), 1)),
+                                     float(np.round(ay + ey * (s / length), 1))))
+    return points
+
+
+def _plain_annotations(perception, t):
+    objects = EnsembleObjects.from_records(perception.objects, perception.members, perception.class_names,
+                                           num_classes=len(perception.class_names))
+    inner, outer = three_sigma_boxes(objects.boxes, objects.box_std)
+    points, texts = [], []
+    for i in np.argsort(objects.penalized_entropy, kind="stable"):
+        colour = LEVEL_COLOURS[int(objects.level[i])]
+        x1, y1, x2, y2 = (float(v) for v in np.round(objects.boxes[i], 1))
+        points.append(PointsAnnotation(Timestamp.of(t), PointsAnnotationType.LINE_LOOP,
+                                       [Point2(x1, y1), Point2(x2, y1), Point2(x2, y2), Point2(x1, y2)], colour, 2.0))
+        points += [PointsAnnotation(Timestamp.of(t), PointsAnnotationType.LINE_LIST, _plain_dashes(box), colour, 1.0)
+                   for box in (outer[i], inner[i])]
+        lines = info_lines(objects, i)
+        top = y1 - 12.0 * len(lines)
+        top = top if top >= 0 else y2 + 2
+        texts += [TextAnnotation(Timestamp.of(t), Point2(x1, top + 12.0 * (k + 1)), text, 10.0, colour,
+                                 Color(0.0, 0.0, 0.0, 0.7)) for k, text in enumerate(lines)]
+    return ImageAnnotations([], points, texts)
+
+
+def _plain_track(setup, track, t):
+    colour = LEVEL_COLOURS[track.level]
+    length, width, height = _body(track.class_name)
+    planned_as = track.class_name if track.class_name in PESOTIF_CLASSES else "person"
+    d_req = required_clearance(planned_as, track.level, track.sigma_y)
+    lam_x, lam_y = field_size(planned_as, track.level, setup.uncertainty_aware)
+    ego = setup.vehicle
+    circle = [(np.cos(a), np.sin(a)) for a in np.arange(16) * 2 * np.pi / 16]
+    rectangle = [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)]
+
+    def outline(unit, half_x, half_y):
+        return [Point3(float(np.round(ux * half_x + track.x, 3)), float(np.round(uy * half_y + track.y, 3)))
+                for ux, uy in unit]
+
+    lines = [LinePrimitive(LineType.LINE_LOOP, Pose(), 0.06, False,
+                           outline(circle, max(2 * track.sigma_x, 0.05), max(2 * track.sigma_y, 0.05)), colour),
+             LinePrimitive(LineType.LINE_LOOP, Pose(), 0.05, False, outline(circle, lam_x, lam_y),
+                           Color(colour.r, colour.g, colour.b, 0.5)),
+             LinePrimitive(LineType.LINE_LOOP, Pose(), 0.08, False,
+                           outline(rectangle, (length + ego.length) / 2, width / 2 + d_req + ego.width / 2),
+                           Color(1.0, 0.5, 0.05, 0.9))]
+    heading = math.atan2(track.vy, track.vx) if (track.vx or track.vy) else 0.0
+    x, y = round(track.x, 3), round(track.y, 3)
+    level = LEVEL_NAMES[track.level]
+    label = f"#{track.id} {track.class_name} {track.score} {track.entropy:.2f} {level}\nd_req {d_req:.2f} m"
+    return SceneEntity(Timestamp.of(t), "map", f"track/{track.id}", lines=lines,
+                       metadata=[KeyValuePair("class", track.class_name), KeyValuePair("level", level),
+                                 KeyValuePair("d_req_m", f"{d_req:.3f}")],
+                       cubes=[CubePrimitive(Pose(Vector3(x, y, height / 2), Quaternion.yaw(heading)),
+                                            Vector3(length, width, height), colour)],
+                       texts=[TextPrimitive(Pose(Vector3(x, y, height + 0.6)), True, 14.0, True, colour, label)])
+
+
+def _json(message):
+    """A message's JSON values as a log reader gets them back, written the plain way (stdlib json)."""
+    return json.loads(json.dumps(message, default=json_default))
+
+
+def test_views_of_real_steps_are_those_made_the_plain_way(run_dir):
+    """The views are built in array passes as their JSON and encoded with orjson; every value must be
+    what the plain way gives (dataclass by dataclass, point by point, stdlib json): Fig. 10's boxes,
+    dashes and info lines, every track's outlines, body and label, the plan, on a real run's steps
+    and on tracks of both bodies at every level, moving and standing."""
+    steps = load_runs(run_dir / "run.mcap")["puadm"].steps
+    tracks = [TrackState(k, [0.0, 0.0, 1.0, 1.0], cls, 0.7, 1.4 + 0.001 * k, 1.5, level, 4, 5, 10, 0, True, 0.0,
+                         30.0 + 7.31 * k, -1.0 + 0.123 * k, 0.7 * (k % 2), -0.2 * (k % 3), 30.0, -1.0,
+                         sigma_x=0.4 + 0.01 * k, sigma_y=0.0013 * k)
+              for k, (cls, level) in enumerate((c, lv) for c in ("person", "car") for lv in (0, 1, 2))]
+    steps.append(_step(*tracks, t=0.75))
+    assert sum(len(s.tracks.tracks) for s in steps) >= 20 and sum(len(s.perception.objects) for s in steps
+                                                                  if s.perception) >= 20
+    setup = SceneSetup("puadm")
+    for step in steps:
+        views = dict(RunViews(setup).messages(step))
+        written = {topic: json.loads(_encode_view(view)) for topic, view in views.items()}
+        assert written == {topic: _json(view) for topic, view in views.items()}   # orjson: the values json writes
+        if step.image is not None:
+            assert written[ImageAnnotations.TOPIC] == _json(_plain_annotations(step.perception, step.t))
+        entities = {e["id"]: e for e in written["/scene"]["entities"]}
+        for track in step.tracks.tracks:
+            assert entities[f"track/{track.id}"] == _json(_plain_track(setup, track, step.t))
+        path = [Point3(float(np.round(x, 3)), float(np.round(y, 3))) for x, y in step.plan.trajectory]
+        assert entities["plan"]["lines"] == [_json(LinePrimitive(LineType.LINE_STRIP, Pose(), 0.12, False, path,
+                                                                 Color(0.2, 0.9, 0.3)))]
+
+
+def test_a_view_holding_a_nan_is_written_by_json_as_before():
+    """orjson would write a NaN as null: a view holding one (a plan of a non-finite ego state) is
+    encoded by json, as it always was."""
+    view = scene_update(SceneSetup("puadm"), _step())
+    view["entities"][1]["lines"][0]["points"][0]["x"] = float("nan")
+    assert _encode_view(view) == json.dumps(view, separators=(",", ":"), default=json_default).encode()
+    assert b"NaN" in _encode_view(view)
