@@ -28,14 +28,14 @@ def dashed_rectangle(image: np.ndarray, box, colour, thickness: int = 1, dash: i
             cv2.line(image, p, q, colour, thickness, cv2.LINE_AA)
 
 
-def info_lines(objects: EnsembleObjects, i: int) -> list[str]:
-    label = int(objects.labels[i])
-    return [
-        f"{objects.class_name(label)} {objects.confidence[i]:.2f}",
-        f"detected: {int(objects.detected[i])}/{objects.members}",
-        f"entropy: {objects.penalized_entropy[i]:.2f}",
-        f"uncertain: {LEVEL_NAMES[int(objects.level[i])]}",
-    ]
+def info_lines(objects: EnsembleObjects) -> list[list[str]]:
+    """Each object's info lines (Fig. 10): its class and confidence, how many members detected it,
+    E* and its level (the class vectors' winners found once for all objects)."""
+    return [[f"{objects.class_name(label)} {confidence:.2f}", f"detected: {int(detected)}/{objects.members}",
+             f"entropy: {entropy:.2f}", f"uncertain: {LEVEL_NAMES[int(level)]}"]
+            for label, confidence, detected, entropy, level in zip(
+                objects.labels.tolist(), objects.confidence.tolist(), objects.detected.tolist(),
+                objects.penalized_entropy.tolist(), objects.level.tolist())]
 
 
 def draw_objects(image: np.ndarray, objects: EnsembleObjects, *, scale: float | None = None) -> np.ndarray:
@@ -46,6 +46,7 @@ def draw_objects(image: np.ndarray, objects: EnsembleObjects, *, scale: float | 
     thickness = max(1, int(round(font_scale * 2)))
     line_h = int(22 * font_scale) + 4
     inner, outer = three_sigma_boxes(objects.boxes, objects.box_std)
+    info = info_lines(objects)
     # Draw the most uncertain last so a red warning is never hidden under a white box.
     for i in np.argsort(objects.penalized_entropy, kind="stable"):
         colour = LEVEL_COLOURS_BGR[int(objects.level[i])]
@@ -53,7 +54,7 @@ def draw_objects(image: np.ndarray, objects: EnsembleObjects, *, scale: float | 
         cv2.rectangle(canvas, (x1, y1), (x2, y2), colour, thickness, cv2.LINE_AA)
         dashed_rectangle(canvas, outer[i], colour, 1)
         dashed_rectangle(canvas, inner[i], colour, 1)
-        lines = info_lines(objects, i)
+        lines = info[i]
         top = y1 - line_h * len(lines)
         if top < 0:
             top = min(y2 + 2, h - line_h * len(lines))

@@ -490,6 +490,7 @@ def image_annotations(perception: Perception, t: float) -> dict[str, Any]:
     dashes = dashed_boxes(np.stack([outer, inner], axis=1))    # outer then inner, object by object
     points, texts = [], []
     line_loop, line_list = int(PointsAnnotationType.LINE_LOOP), int(PointsAnnotationType.LINE_LIST)
+    info = info_lines(objects)
     for i in np.argsort(objects.penalized_entropy, kind="stable").tolist():
         colour = _LEVEL_WIRE[int(objects.level[i])]
         points.append({**_WIRE["points"], "timestamp": stamp, "type": line_loop, "points": _points2(corners[i]),
@@ -497,7 +498,7 @@ def image_annotations(perception: Perception, t: float) -> dict[str, Any]:
         for sigma_box in dashes[2 * i:2 * i + 2]:
             points.append({**_WIRE["points"], "timestamp": stamp, "type": line_list, "points": sigma_box,
                            "outline_color": colour, "thickness": 1.0})
-        lines = info_lines(objects, i)
+        lines = info[i]
         (x1, y1), _, (_, y2), _ = corners[i]
         top = y1 - (_FONT_PX + 2) * len(lines)
         top = top if top >= 0 else y2 + 2

@@ -220,7 +220,7 @@ def test_image_annotations_draw_fig10():
     outer = dashes[2]["points"]   # the high-level object's outer 3σ box: 3·4 px outside its box
     assert min(p["x"] for p in outer) == 88.0 and max(p["y"] for p in outer) == 72.0
     objects = EnsembleObjects.from_records(perception.objects, 5, perception.class_names, num_classes=2)
-    assert [t["text"] for t in annotations["texts"]] == info_lines(objects, 0) + info_lines(objects, 1)
+    assert [t["text"] for t in annotations["texts"]] == [line for lines in info_lines(objects) for line in lines]
     assert annotations["texts"][0]["timestamp"] == {"sec": 1, "nsec": 250_000_000}
 
 
@@ -474,7 +474,9 @@ def _plain_annotations(perception, t):
                                        [Point2(x1, y1), Point2(x2, y1), Point2(x2, y2), Point2(x1, y2)], colour, 2.0))
         points += [PointsAnnotation(Timestamp.of(t), PointsAnnotationType.LINE_LIST, _plain_dashes(box), colour, 1.0)
                    for box in (outer[i], inner[i])]
-        lines = info_lines(objects, i)
+        lines = [f"{objects.class_name(int(objects.labels[i]))} {objects.confidence[i]:.2f}",
+                 f"detected: {int(objects.detected[i])}/{objects.members}",
+                 f"entropy: {objects.penalized_entropy[i]:.2f}", f"uncertain: {LEVEL_NAMES[int(objects.level[i])]}"]
         top = y1 - 12.0 * len(lines)
         top = top if top >= 0 else y2 + 2
         texts += [TextAnnotation(Timestamp.of(t), Point2(x1, top + 12.0 * (k + 1)), text, 10.0, colour,
