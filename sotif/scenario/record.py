@@ -174,36 +174,44 @@ def _decode(tp, value):
 @functools.cache
 def _decoder(tp) -> Callable[[Any], Any]:
     """The function that decodes a JSON value into ``tp``, built once per type: a run log decodes
-    every step's messages, and the loop builds them from its stages' records the same way."""
+    every step's messages, and the loop builds them from its stages' records the same way. The
+    decoders of a type's parts are looked up on its first use (a type may hold itself) and kept:
+    the cache's lookup hashes the type, which for ``list[float]`` or ``str | None`` costs more
+    than decoding its value."""
     inner = _optional_inner(tp)
     if inner is not None:
-        return lambda value: None if value is None else _decoder(inner)(value)
+        decode_inner = _Parts(lambda: _decoder(inner))
+        return lambda value: None if value is None else decode_inner.get()(value)
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin is list:
+        items = _Parts(lambda: _decoder(args[0]))
+
         def decode_list(value):
             if not isinstance(value, list):
                 raise TypeError(f"expected a list, got {type(value).__name__}")
-            item = _decoder(args[0])
+            item = items.get()
             return [item(v) for v in value]
         return decode_list
     if origin is dict:
+        values = _Parts(lambda: _decoder(args[1]))
+
         def decode_dict(value):
             if not isinstance(value, dict):
                 raise TypeError(f"expected an object, got {type(value).__name__}")
-            item = _decoder(args[1])
+            item = values.get()
             return {k: item(v) for k, v in value.items()}
         return decode_dict
     if is_dataclass(tp):
         hints = _hints(tp)
-        plan = tuple((f.name, _json_name(f), hints[f.name], _required(f)) for f in fields(tp))
+        plan = _Parts(lambda: tuple((f.name, _json_name(f), _decoder(hints[f.name]), _required(f)) for f in fields(tp)))
 
         def decode_object(value):
             if not isinstance(value, dict):
                 raise TypeError(f"expected an object, got {type(value).__name__}")
             kwargs = {}
-            for attr, name, field_type, required in plan:
+            for attr, name, decode, required in plan.get():
                 if name in value:
-                    kwargs[attr] = _decoder(field_type)(value[name])
+                    kwargs[attr] = decode(value[name])
                 elif required:
                     raise KeyError(name)
             return tp(**kwargs)
@@ -233,6 +241,18 @@ def _decoder(tp) -> Callable[[Any], Any]:
             return value
         return decode_str
     return lambda value: value
+
+
+class _Parts:
+    """What ``make`` gives, made on the first :meth:`get` and kept."""
+
+    def __init__(self, make: Callable[[], Any]):
+        self._make, self._value = make, None
+
+    def get(self) -> Any:
+        if self._make is not None:
+            self._value, self._make = self._make(), None
+        return self._value
 
 
 # --------------------------------------------------------------------------------- messages
