@@ -532,7 +532,11 @@ class CompressedImage:
 
     @classmethod
     def from_jpeg(cls, data: bytes, t: float, frame_id: str = "camera") -> CompressedImage:
-        return cls(Timestamp.of(t), frame_id, "jpeg", base64.b64encode(data).decode("ascii"))
+        # Base64 by construction: __post_init__'s check (decoding the frame again) is for a log's text.
+        image = object.__new__(cls)
+        image.timestamp, image.frame_id, image.format = Timestamp.of(t), frame_id, "jpeg"
+        image.data = base64.b64encode(data).decode("ascii")
+        return image
 
     @property
     def jpeg(self) -> bytes:
