@@ -107,15 +107,16 @@ class Track:
 
     @property
     def label(self) -> int:
-        return int(np.argmax(self.probs))
+        return int(self.probs.argmax())
 
     @property
     def class_name(self) -> str:
-        return self.class_names[self.label] if self.label < len(self.class_names) else str(self.label)
+        label = self.label   # one argmax: the loop and its log ask for every track's class each step
+        return self.class_names[label] if label < len(self.class_names) else str(label)
 
     @property
     def confidence(self) -> float:
-        return float(np.max(self.probs))
+        return float(self.probs.max())
 
     @property
     def level(self) -> int:
