@@ -419,7 +419,8 @@ def test_messages_are_written_as_to_json_writes_them():
     """The log serialises messages with json's C encoder and a per-type hook (json_default): the
     bytes are those of to_json + json.dumps for every dataclass message (numpy values, enums, a None
     left out where it defaults to None, one written where it does not); the views built as their
-    JSON (annotations, scene, road) hold plain values only, which the C encoder writes alone."""
+    JSON (annotations, scene, road) hold plain values only, which an encoder writes alone (the log
+    writes the views with orjson: test_views_of_real_steps_are_those_made_the_plain_way)."""
     from sotif.outputs import jsonable
     from sotif.scenario.record import STEP_MESSAGES, json_default
 
