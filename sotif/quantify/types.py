@@ -15,7 +15,6 @@ from typing import Any
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.outputs import rounded
 from sotif.quantify.scores import DEFAULT_SCORE, SCORES
 
 LEVEL_NAMES = ("low", "medium", "high")
@@ -288,3 +287,22 @@ def three_sigma_boxes(boxes: np.ndarray, std: np.ndarray) -> tuple[np.ndarray, n
     inner[crossed_x, 0] = inner[crossed_x, 2] = centre[crossed_x, 0]
     inner[crossed_y, 1] = inner[crossed_y, 3] = centre[crossed_y, 1]
     return inner, outer
+
+
+def rounded(values: Any, digits: int) -> list:
+    """``values`` (an array of any shape) as nested lists of ``round(float(v), digits)``, equal to
+    the builtin's to the bit but in one array pass (a log step rounds a few hundred numbers).
+    ``rint(v·10^d) / 10^d`` (np.round's way) divides exactly rounded, so it is the builtin's double
+    wherever ``rint`` picks the builtin's integer: unless ``v·10^d`` lies within a few ulps of a
+    half, where the product's own rounding may have crossed it. Those few (a tolerance of 4 ulps
+    that also takes every value beyond 2^49, non-finite values and overflows) take the builtin."""
+    values = np.asarray(values, dtype=np.float64)
+    scale = 10.0 ** digits
+    with np.errstate(over="ignore", invalid="ignore"):
+        scaled = values * scale
+        whole = np.rint(scaled)
+        out = whole / scale
+        close = ~(np.abs(np.abs(scaled - whole) - 0.5) > np.abs(scaled) * 2.0 ** -50)
+    if close.any():
+        out[close] = [round(v, digits) for v in values[close].tolist()]
+    return out.tolist()

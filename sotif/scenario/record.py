@@ -29,10 +29,11 @@ from typing import Any, ClassVar
 import numpy as np
 
 from sotif.errors import InputError
-from sotif.outputs import jsonable, rounded
+from sotif.outputs import jsonable
 from sotif.planning.planner import PlanResult
 from sotif.planning.vehicle import IX, IY, NX
 from sotif.quantify.scores import DEFAULT_SCORE
+from sotif.quantify.types import rounded
 
 JSON = dict[str, Any]
 

@@ -20,7 +20,14 @@ from sotif.quantify.scores import (
     learned_features,
     risk_score,
 )
-from sotif.quantify.types import LEVEL_MEANINGS, LEVEL_NAMES, EnsembleObjects, MemberDetections, three_sigma_boxes
+from sotif.quantify.types import (
+    LEVEL_MEANINGS,
+    LEVEL_NAMES,
+    EnsembleObjects,
+    MemberDetections,
+    rounded,
+    three_sigma_boxes,
+)
 
 
 def h(p):
@@ -218,3 +225,32 @@ def test_records_round_every_value_as_the_builtin_round(with_member_entropy):
                           else {}),
                        "scores": {name: round(float(values[i]), 6) for name, values in scores.items()}}
         assert list(rec) == list(records[0])   # the same key order for every object
+
+
+def _builtin(values, digits):
+    return [round(float(v), digits) for v in values]
+
+
+@pytest.mark.parametrize("digits", [1, 2, 3, 4, 6])
+def test_rounded_is_the_builtin_round_to_the_bit(digits):
+    """np.round alone differs from round() on values next to a decimal half (it rounds v·10^d,
+    whose product may cross the half); rounded() must not, on those above all."""
+    rng = np.random.default_rng(digits)
+    halves = (rng.integers(-10 ** 7, 10 ** 7, 20_000) + 0.5) / 10.0 ** digits
+    values = np.concatenate([rng.uniform(-2000, 2000, 20_000), rng.uniform(-1, 1, 20_000), halves,
+                             np.nextafter(halves, np.inf), np.nextafter(halves, -np.inf),
+                             rng.integers(-4096, 4096, 2_000) / 64.0,     # exact binary halves
+                             [0.0, -0.0, -1e-9, np.inf, -np.inf, 1e300, -1e300, 5e-324, 2.675, 1.0005, 0.0035]])
+    assert np.round(values, digits).tolist() != _builtin(values, digits)   # the cases are there
+    got, want = rounded(values, digits), _builtin(values, digits)
+    assert got == want
+    assert np.signbit(got).tolist() == np.signbit(want).tolist()
+    assert all(type(v) is float for v in got)
+    nan = rounded([np.nan], digits)[0]
+    assert nan != nan
+
+
+def test_rounded_keeps_the_shape_as_nested_lists():
+    values = np.arange(12, dtype=np.float64).reshape(2, 3, 2) / 7
+    assert rounded(values, 3) == [[[round(float(v), 3) for v in row] for row in block] for block in values]
+    assert rounded(np.zeros((0, 4)), 3) == []
