@@ -205,7 +205,7 @@ class EnsembleObjects(_ClassVectorRows):
         """Every field of every object as plain JSON-ready values (each rounded as the builtin
         ``round`` would, in two array passes: the run log writes these every step)."""
         inner, outer = three_sigma_boxes(self.boxes, self.box_std)
-        labels = self.labels.tolist()
+        labels, classes = self.labels.tolist(), self.num_classes
         scores = self.scores
         known = () if self.member_entropy is None else (self.member_entropy,)
         member_index = np.asarray(self.member_index).astype(np.int64).tolist()
@@ -215,13 +215,13 @@ class EnsembleObjects(_ClassVectorRows):
         out = []
         for i, ((box, box_std, inner_box, outer_box), row) in enumerate(zip(geometry, fine)):
             level, label = int(self.level[i]), labels[i]
-            confidence, entropy, penalized, *rest = row[self.num_classes:]
+            confidence, entropy, penalized, *rest = row[classes:]
             out.append({
                 "box": box,
                 "box_std": box_std,
                 "inner_box": inner_box,
                 "outer_box": outer_box,
-                "probs": row[:self.num_classes],
+                "probs": row[:classes],
                 "label": label,
                 "class": self.class_name(label),
                 "confidence": confidence,

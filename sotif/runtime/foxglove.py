@@ -568,8 +568,8 @@ def _ego(setup: SceneSetup, step: Step, stamp: dict) -> dict[str, Any]:
 
 def _tracks(setup: SceneSetup, tracks: Sequence[TrackState], stamp: dict) -> list[dict[str, Any]]:
     """Each track's entity: its body, its label and its three outlines (the ±2σ spread, the field
-    footprint, the d_req band), every track's outlines made in one array pass (per track, numpy's
-    fixed cost was most of the entity's)."""
+    footprint, the d_req band), every track's outlines made in one array pass (numpy's fixed cost
+    per call paid once per step, not per track)."""
     sizes = []
     for track in tracks:
         length, width, height = _body(track.class_name)
