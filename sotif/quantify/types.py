@@ -202,33 +202,39 @@ class EnsembleObjects(_ClassVectorRows):
                    tuple(class_names), z.copy(), score=score)
 
     def records(self) -> list[dict[str, Any]]:
-        """Every field of every object as plain JSON-ready values."""
+        """Every field of every object as plain JSON-ready values (each rounded as the builtin
+        ``round`` would, in two array passes: the run log writes these every step)."""
         inner, outer = three_sigma_boxes(self.boxes, self.box_std)
-        labels, conf = self.labels, self.confidence
+        labels, classes = self.labels.tolist(), self.num_classes
         scores = self.scores
+        known = () if self.member_entropy is None else (self.member_entropy,)
+        member_index = np.asarray(self.member_index).astype(np.int64).tolist()
+        geometry = rounded(np.concatenate([self.boxes, self.box_std, inner, outer], axis=1).reshape(-1, 4, 4), 3)
+        fine = rounded(np.concatenate([self.probs, np.stack([self.confidence, self.entropy, self.penalized_entropy,
+                                                             *known, *scores.values()], axis=1)], axis=1), 6)
         out = []
-        for i in range(len(self)):
-            level = int(self.level[i])
-            known = {} if self.member_entropy is None else {"member_entropy": round(float(self.member_entropy[i]), 6)}
+        for i, ((box, box_std, inner_box, outer_box), row) in enumerate(zip(geometry, fine)):
+            level, label = int(self.level[i]), labels[i]
+            confidence, entropy, penalized, *rest = row[classes:]
             out.append({
-                "box": _floats(self.boxes[i]),
-                "box_std": _floats(self.box_std[i]),
-                "inner_box": _floats(inner[i]),
-                "outer_box": _floats(outer[i]),
-                "probs": _floats(self.probs[i], 6),
-                "label": int(labels[i]),
-                "class": self.class_name(int(labels[i])),
-                "confidence": round(float(conf[i]), 6),
+                "box": box,
+                "box_std": box_std,
+                "inner_box": inner_box,
+                "outer_box": outer_box,
+                "probs": row[:classes],
+                "label": label,
+                "class": self.class_name(label),
+                "confidence": confidence,
                 "detected": int(self.detected[i]),
                 "members": int(self.members),
-                "entropy": round(float(self.entropy[i]), 6),
-                "penalized_entropy": round(float(self.penalized_entropy[i]), 6),
+                "entropy": entropy,
+                "penalized_entropy": penalized,
                 "level": level,
                 "level_name": LEVEL_NAMES[level],
                 "level_meaning": LEVEL_MEANINGS[level],
-                "member_index": [int(v) for v in self.member_index[i]],
-                **known,
-                "scores": {name: round(float(values[i]), 6) for name, values in scores.items()},
+                "member_index": member_index[i],
+                **({"member_entropy": rest[0]} if known else {}),
+                "scores": dict(zip(scores, rest[len(known):])),
             })
         return out
 
@@ -283,5 +289,20 @@ def three_sigma_boxes(boxes: np.ndarray, std: np.ndarray) -> tuple[np.ndarray, n
     return inner, outer
 
 
-def _floats(values: np.ndarray, digits: int = 3) -> list[float]:
-    return [round(float(v), digits) for v in values]
+def rounded(values: Any, digits: int) -> list:
+    """``values`` (an array of any shape) as nested lists of ``round(float(v), digits)``, equal to
+    the builtin's to the bit but in one array pass (a log step rounds a few hundred numbers).
+    ``rint(v·10^d) / 10^d`` (np.round's way) divides exactly rounded, so it is the builtin's double
+    wherever ``rint`` picks the builtin's integer: unless ``v·10^d`` lies within a few ulps of a
+    half, where the product's own rounding may have crossed it. Those few (a tolerance of 4 ulps
+    that also takes every value beyond 2^49, non-finite values and overflows) take the builtin."""
+    values = np.asarray(values, dtype=np.float64)
+    scale = 10.0 ** digits
+    with np.errstate(over="ignore", invalid="ignore"):
+        scaled = values * scale
+        whole = np.rint(scaled)
+        out = whole / scale
+        close = ~(np.abs(np.abs(scaled - whole) - 0.5) > np.abs(scaled) * 2.0 ** -50)
+    if close.any():
+        out[close] = [round(v, digits) for v in values[close].tolist()]
+    return out.tolist()

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import enum
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -448,11 +448,11 @@ def _stamp(t: float) -> dict[str, int]:
     return {"sec": stamp.sec, "nsec": stamp.nsec}
 
 
-def _points2(xy: Sequence[Sequence[float]]) -> list[dict[str, float]]:
+def _points2(xy: Iterable[Sequence[float]]) -> list[dict[str, float]]:
     return [{"x": x, "y": y} for x, y in xy]
 
 
-def _points3(xy: Sequence[Sequence[float]]) -> list[dict[str, float]]:
+def _points3(xy: Iterable[Sequence[float]]) -> list[dict[str, float]]:
     return [{"x": x, "y": y, "z": 0.0} for x, y in xy]
 
 
@@ -464,21 +464,24 @@ def _box_corners(boxes: np.ndarray) -> np.ndarray:
     return np.round(np.asarray(boxes, dtype=np.float64).reshape(-1, 4), 1)[:, _CORNERS].reshape(-1, 4, 2)
 
 
-def dashed_boxes(boxes: np.ndarray, dash: float = _DASH_PX) -> list[list[list[float]]]:
+def dashed_boxes(boxes: np.ndarray, dash: float = _DASH_PX) -> list[list[dict[str, float]]]:
     """Each box's outline as LINE_LIST dashes of ``dash`` px with equal gaps (Fig. 10's 3σ boxes):
-    per box, the dashes' end points [x, y] to 0.1 px, every box of a step in one array pass."""
+    per box, the dashes' end points to 0.1 px as Point2 JSON, every box of a step in one array pass
+    (a step draws a few hundred dashes: no [x, y] list is made per point on the way)."""
     corners = _box_corners(boxes)
     start = corners.reshape(-1, 2)                                    # each edge's first corner
     edge = corners[:, [1, 2, 3, 0]].reshape(-1, 2) - start
     length = np.hypot(edge[:, 0], edge[:, 1])
     count = np.ceil(length / (2 * dash)).astype(np.int64)             # dashes per edge
     which = np.repeat(np.arange(len(length)), count)                  # each dash's edge
-    k = np.arange(len(which)) - np.repeat(np.cumsum(count) - count, count)
-    s = np.stack([2 * dash * k, np.minimum(2 * dash * k + dash, length[which])], axis=-1)   # along the edge, px
-    ends = np.round(start[which, None, :] + edge[which, None, :] * (s / length[which, None])[..., None], 1)
-    flat = ends.reshape(-1, 2).tolist()
-    bounds = np.concatenate([[0], np.cumsum(2 * count.reshape(-1, 4).sum(axis=1))]).tolist()
-    return [flat[a:b] for a, b in zip(bounds, bounds[1:])]
+    last = np.cumsum(count)
+    k = np.arange(len(which)) - np.repeat(last - count, count)
+    along = length[which]
+    s = np.stack([2 * dash * k, np.minimum(2 * dash * k + dash, along)], axis=-1) / along[:, None]   # of the edge
+    ends = np.round(start[which, None, :] + edge[which, None, :] * s[..., None], 1)
+    xs, ys = ends[..., 0].ravel().tolist(), ends[..., 1].ravel().tolist()
+    bounds = [0, *(2 * last[3::4]).tolist()]                          # two end points per dash, four edges per box
+    return [[{"x": x, "y": y} for x, y in zip(xs[a:b], ys[a:b])] for a, b in zip(bounds, bounds[1:])]
 
 
 def image_annotations(perception: Perception, t: float) -> dict[str, Any]:
@@ -493,14 +496,15 @@ def image_annotations(perception: Perception, t: float) -> dict[str, Any]:
     dashes = dashed_boxes(np.stack([outer, inner], axis=1))    # outer then inner, object by object
     points, texts = [], []
     line_loop, line_list = int(PointsAnnotationType.LINE_LOOP), int(PointsAnnotationType.LINE_LIST)
+    info = info_lines(objects)
     for i in np.argsort(objects.penalized_entropy, kind="stable").tolist():
         colour = _LEVEL_WIRE[int(objects.level[i])]
         points.append({**_WIRE["points"], "timestamp": stamp, "type": line_loop, "points": _points2(corners[i]),
                        "outline_color": colour, "thickness": 2.0})
         for sigma_box in dashes[2 * i:2 * i + 2]:
-            points.append({**_WIRE["points"], "timestamp": stamp, "type": line_list, "points": _points2(sigma_box),
+            points.append({**_WIRE["points"], "timestamp": stamp, "type": line_list, "points": sigma_box,
                            "outline_color": colour, "thickness": 1.0})
-        lines = info_lines(objects, i)
+        lines = info[i]
         (x1, y1), _, (_, y2), _ = corners[i]
         top = y1 - (_FONT_PX + 2) * len(lines)
         top = top if top >= 0 else y2 + 2
@@ -568,19 +572,34 @@ def _ego(setup: SceneSetup, step: Step, stamp: dict) -> dict[str, Any]:
             "cubes": (cube,), "texts": (_text(0.0, 0.0, 2.2, f"{setup.run} {step.vehicle.u:.1f} m/s {state}", _WHITE),)}
 
 
-def _track(setup: SceneSetup, track: TrackState, stamp: dict) -> dict[str, Any]:
+def _tracks(setup: SceneSetup, tracks: Sequence[TrackState], stamp: dict) -> list[dict[str, Any]]:
+    """Each track's entity: its body, its label and its three outlines (the ±2σ spread, the field
+    footprint, the d_req band), every track's outlines made in one array pass (numpy's fixed cost
+    per call paid once per step, not per track)."""
+    sizes = []
+    for track in tracks:
+        length, width, height = _body(track.class_name)
+        # The planner plans a class it has no field for as a person (sotif.runtime.loop): so does the scene.
+        planned_as = track.class_name if track.class_name in PESOTIF_CLASSES else "person"
+        lam_x, lam_y = field_size(planned_as, track.level, setup.uncertainty_aware, setup.fields)
+        d_req = required_clearance(planned_as, track.level, track.sigma_y, _CLEARANCE)
+        band = width / 2 + d_req + setup.vehicle.width / 2    # where the ego's centre line must not come
+        sizes.append(((length, width, height), d_req,
+                      ((max(2 * track.sigma_x, 0.05), max(2 * track.sigma_y, 0.05)), (lam_x, lam_y),
+                       ((length + setup.vehicle.length) / 2, band))))
+    half = np.repeat(np.array([s for _, _, s in sizes], dtype=np.float64).reshape(-1, 3, 2), _OUTLINE_SIZES, axis=1)
+    centre = np.array([(track.x, track.y) for track in tracks], dtype=np.float64).reshape(-1, 1, 2)
+    outlines = np.round(_OUTLINES * half + centre, 3)
+    xs, ys = outlines[..., 0].tolist(), outlines[..., 1].tolist()   # per track, its outlines' points
+    return [_track(track, body, d_req, x, y, stamp) for track, (body, d_req, _), x, y in zip(tracks, sizes, xs, ys)]
+
+
+def _track(track: TrackState, body: tuple[float, float, float], d_req: float, xs: list[float], ys: list[float],
+           stamp: dict) -> dict[str, Any]:
     colour = _LEVEL_WIRE[track.level]
-    length, width, height = _body(track.class_name)
-    # The planner plans a class it has no field for as a person (sotif.runtime.loop): so does the scene.
-    planned_as = track.class_name if track.class_name in PESOTIF_CLASSES else "person"
-    lam_x, lam_y = field_size(planned_as, track.level, setup.uncertainty_aware, setup.fields)
-    d_req = required_clearance(planned_as, track.level, track.sigma_y, _CLEARANCE)
-    band = width / 2 + d_req + setup.vehicle.width / 2    # where the ego's centre line must not come
+    length, width, height = body
     heading = math.atan2(track.vy, track.vx) if (track.vx or track.vy) else 0.0
-    half = np.repeat([[max(2 * track.sigma_x, 0.05), max(2 * track.sigma_y, 0.05)], [lam_x, lam_y],
-                      [(length + setup.vehicle.length) / 2, band]], _OUTLINE_SIZES, axis=0)
-    outline = np.round(_OUTLINES * half + (track.x, track.y), 3).tolist()
-    spread, footprint, box = (outline[a:b] for a, b in _OUTLINE_BOUNDS)
+    spread, footprint, box = (zip(xs[a:b], ys[a:b]) for a, b in _OUTLINE_BOUNDS)
     lines = (_line(LineType.LINE_LOOP, _points3(spread), colour, 0.06),
              _line(LineType.LINE_LOOP, _points3(footprint), {**colour, "a": 0.5}, 0.05),
              _line(LineType.LINE_LOOP, _points3(box), _BAND_ORANGE, 0.08))
@@ -597,9 +616,9 @@ def _track(setup: SceneSetup, track: TrackState, stamp: dict) -> dict[str, Any]:
 
 
 def _plan(step: Step, stamp: dict) -> dict[str, Any]:
-    path = np.round(np.asarray(step.plan.trajectory, dtype=np.float64).reshape(-1, 2), 3).tolist()
+    xs, ys = np.round(np.asarray(step.plan.trajectory, dtype=np.float64).reshape(-1, 2), 3).T.tolist()
     return {**_WIRE["entity"], "timestamp": stamp, "id": "plan",
-            "lines": (_line(LineType.LINE_STRIP, _points3(path), _PLAN_GREEN, 0.12),)}
+            "lines": (_line(LineType.LINE_STRIP, _points3(zip(xs, ys)), _PLAN_GREEN, 0.12),)}
 
 
 def scene_update(setup: SceneSetup, step: Step) -> dict[str, Any]:
@@ -608,7 +627,7 @@ def scene_update(setup: SceneSetup, step: Step) -> dict[str, Any]:
     road has its own, :func:`road_update`)."""
     stamp = _stamp(step.t)
     entities = [_ego(setup, step, stamp), _plan(step, stamp)]
-    entities += [_track(setup, track, stamp) for track in (step.tracks.tracks if step.tracks else [])]
+    entities += _tracks(setup, step.tracks.tracks if step.tracks else [], stamp)
     return {"deletions": [{"timestamp": stamp, "type": int(SceneEntityDeletionType.ALL), "id": ""}],
             "entities": entities}
 

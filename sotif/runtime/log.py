@@ -8,7 +8,9 @@ writer puts its Foxglove views (:mod:`sotif.runtime.foxglove`: image annotations
 scene, the ego transform, the state log, and the road whenever the ego vehicle reaches a new
 stretch of it), which the reader leaves alone: a report is rebuilt from the typed messages only.
 Every channel carries its message type's JSON schema, named by its title (``sotif.Plan``,
-``foxglove.SceneUpdate``, ...).
+``foxglove.SceneUpdate``, ...). The typed messages are written by json's encoder, which keeps a
+NaN as ``NaN`` (a manoeuvre's plan has no cost); the views, most of a step's JSON and finite, by
+orjson (:func:`_encode_view`), with the same JSON values.
 
 Crash safety and size: each step's messages form one zstd-compressed MCAP chunk, written and
 flushed when the step ends, so a run killed with SIGKILL loses at most the step it was writing
@@ -39,6 +41,8 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
+
+import orjson
 
 from sotif.errors import InputError
 from sotif.planning.field import Road
@@ -302,8 +306,9 @@ class _Sink:
         if key == RunInfo.TOPIC and run not in self._runs:
             self._runs.append(run)
         stamp = int(round(t * 1e9))
+        encode = _encode_view if key in VIEW_SCHEMAS else _encode
         self._writer.add_message(self._channel(topic), log_time=stamp, publish_time=stamp,
-                                 data=_encode(message))
+                                 data=encode(message))
 
     def write_info(self, prefix: str, info: RunInfo, road: Road) -> None:
         self.write(prefix + RunInfo.TOPIC, 0.0, info)
@@ -413,6 +418,19 @@ def _serve(conn: Connection, go, path: Path, title: str | None, scripted_cases: 
 
 def _encode(message: Any) -> bytes:
     return json.dumps(message, separators=(",", ":"), default=json_default).encode()
+
+
+def _encode_view(message: Any) -> bytes:
+    """A Foxglove view as :func:`_encode` writes it (the same JSON values), through orjson: the
+    views are most of a step's JSON, which orjson encodes about five times faster. Dataclasses go
+    through ``json_default`` as in :func:`_encode` (orjson's own form would keep their None fields
+    and Python names). orjson writes a NaN or an infinity as ``null`` where json writes ``NaN``;
+    the views' numbers are finite but for a run whose ego state went non-finite (its fallback plan
+    is NaN throughout), and no view holds a None, so a ``null`` in orjson's output sends the view
+    to :func:`_encode`, and a log never differs by the encoder (a text holding "null" is merely
+    encoded twice)."""
+    data = orjson.dumps(message, default=json_default, option=orjson.OPT_PASSTHROUGH_DATACLASS)
+    return _encode(message) if b"null" in data else data
 
 
 def split_topic(topic: str) -> tuple[str, str]:
