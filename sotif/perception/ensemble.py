@@ -12,10 +12,9 @@ from __future__ import annotations
 import copy
 import hashlib
 import pickle
-import threading
 import time
-from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor, TimeoutError as FutureTimeout, wait as futures_wait
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor, TimeoutError as FutureTimeout
 from contextlib import ExitStack
 from dataclasses import dataclass
 from importlib import resources
@@ -95,9 +94,6 @@ def shipped_manifest_path(name: str) -> Path:
     if name not in SHIPPED_ENSEMBLES:
         raise InputError(f"no shipped ensemble {name!r}; choose from {', '.join(SHIPPED_ENSEMBLES)}")
     return Path(str(resources.files("sotif") / "assets" / SHIPPED_ENSEMBLES[name] / "ensemble.json"))
-
-
-_MEMBERS_START_S = 0.005   # how long `meanwhile` waits for the members to begin, at most
 
 
 def builtin_manifest_path() -> Path:
@@ -276,17 +272,14 @@ class Ensemble:
         """Every member's candidates, calibrated and class-mapped, before NMS; a failing member raises."""
         return self._run_members(image, deadline_s=None, tolerate_faults=False)[0]
 
-    def tolerant_member_candidates(self, image: np.ndarray, deadline_s: float | None = None,
-                                   meanwhile: Callable[[], None] | None = None
+    def tolerant_member_candidates(self, image: np.ndarray, deadline_s: float | None = None
                                    ) -> tuple[list[MemberDetections], list[MemberFault]]:
         """As :meth:`member_candidates`, but a member that raises, returns invalid values or misses
         the deadline contributes no detections (so every object's d drops and eq 4 penalises it)
-        and is reported as a fault instead. ``meanwhile`` is called on this thread once the members
-        are running: work of the caller's that overlaps their inference (the online loop hands
-        its log the step before); what it raises is raised once the members have ended."""
-        return self._run_members(image, deadline_s, tolerate_faults=True, meanwhile=meanwhile)
+        and is reported as a fault instead."""
+        return self._run_members(image, deadline_s, tolerate_faults=True)
 
-    def _run_members(self, image, deadline_s, tolerate_faults, meanwhile=None):
+    def _run_members(self, image, deadline_s, tolerate_faults):
         if image is None or image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise InputError("expected a BGR uint8 image of shape (H, W, 3)")
         tensors: dict[InputSpec, tuple[np.ndarray, Transform]] = {}
@@ -299,27 +292,8 @@ class Ensemble:
         # member filters where its maps reach the threshold.
         conf = self.config.conf_threshold
         floors = [conf if c is None else c.raw_floor(conf) for c in self.calibrations]
-        started = threading.Semaphore(0)
-
-        def run(member: Detector, *args):
-            started.release()
-            return member.candidates(*args)
-
-        futures = [self._pool.submit(run, m, *tensors[m.spec], t, self.member_names[t], floor)
+        futures = [self._pool.submit(m.candidates, *tensors[m.spec], t, self.member_names[t], floor)
                    for t, (m, floor) in enumerate(zip(self.members, floors))]
-        if meanwhile is not None:
-            # Once every member has begun (until then a member waits for the interpreter's lock,
-            # which the caller's work would hold), or a member's thread is still busy with a frame
-            # before (one that missed its deadline): the wait is bounded.
-            until = time.perf_counter() + _MEMBERS_START_S
-            for _ in futures:
-                if not started.acquire(timeout=max(until - time.perf_counter(), 0.0)):
-                    break
-            try:
-                meanwhile()
-            except BaseException:
-                futures_wait(futures)   # no member left running on a frame nobody reads
-                raise
         out: list[MemberDetections] = []
         faults: list[MemberFault] = []
         for t, (future, cmap, calibration) in enumerate(zip(futures, self.class_maps, self.calibrations)):

@@ -135,13 +135,7 @@ class RunLog:
         """Until the step handed to :meth:`write_step_later` is on disk; what building or writing it
         raised is raised here."""
         if self._owed:
-            kept_off = not self._go.is_set()
-            self._go.set()   # a writer kept off the cores could not finish the step
-            try:
-                self._answer()
-            finally:
-                if kept_off:
-                    self._go.clear()
+            self._answer()
 
     def _send(self, request: tuple) -> None:
         try:

@@ -250,8 +250,7 @@ class OnlineLoop:
         self.score_maximum = risk_score(ensemble.config.score).maximum(len(ensemble.class_names))
         self._rear = plant.params.length / 2
         self._interface_faults: list[Event] = []   # of the last plant step, for the next decision
-        self._unlogged: StepRecord | None = None   # the last whole step, until the log has it
-        self._log_failure: BaseException | None = None   # what handing a step to the log raised
+        self._unlogged: StepRecord | None = None   # the last whole step, until the log's thread has it
 
     # -------------------------------------------------------------------------------- stages
     def _perceive(self, step: int, image: np.ndarray | None, faults: list[Event]) -> EnsembleObjects | None:
@@ -261,8 +260,7 @@ class OnlineLoop:
             return None
         try:
             deadline_s = self.budgets.member_deadline_ms / 1e3 if self.config.realtime else None
-            dets, member_faults = self.ensemble.tolerant_member_candidates(image, deadline_s=deadline_s,
-                                                                           meanwhile=self._hand_to_log_meanwhile)
+            dets, member_faults = self.ensemble.tolerant_member_candidates(image, deadline_s=deadline_s)
             faults += [Event.of_fault(MEMBER_FAULT, "perception", f"member {f.member} {f.kind}: {f.message}",
                                       member=f.member, detail=f.kind) for f in member_faults]
             return self.ensemble.merge(self.ensemble.suppress(dets))
@@ -332,11 +330,8 @@ class OnlineLoop:
         stalls: dict[str, float] = {}   # injected, s: a stage's time on the simulated clock
         self.faults.set_step(step)
 
-        # The log's writer process writes the step before beside this step's one-thread stages and
-        # keeps off the cores while the members run; the step is handed to it while they run too,
-        # since this thread would only wait for them.
-        if self.log is not None:
-            self.log.wait()
+        # The log's writer process works on the step before beside this one's one-thread stages.
+        self._hand_to_log()
         t0 = time.perf_counter()
         stalls["render"] = self.faults.stall("render", step)
         image = self.faults.corrupt_frame(step, self.frames(step, t, state))
@@ -347,9 +342,6 @@ class OnlineLoop:
         with self.log.keep_off() if self.log is not None else contextlib.nullcontext():
             objects = self._perceive(step, image, faults)
         timings["perception"] = (time.perf_counter() - t0) * 1e3
-        self._hand_to_log()   # where the members did not run (a lost frame, a failed perception)
-        if self._log_failure is not None:
-            raise self._log_failure
 
         t0 = time.perf_counter()
         stalls["tracking"] = self.faults.stall("tracking", step)
@@ -442,15 +434,6 @@ class OnlineLoop:
             self.log.write_step_later(self.prefix, functools.partial(
                 step_message, record, image, tuple(self.ensemble.class_names), len(self.ensemble),
                 self.config.jpeg_quality), record.can_frames)
-
-    def _hand_to_log_meanwhile(self) -> None:
-        """:meth:`_hand_to_log` while the members run; what it raises waits until perception has
-        ended (perception turns whatever is raised inside it into a fault, and a log that cannot be
-        written must end the run)."""
-        try:
-            self._hand_to_log()
-        except BaseException as exc:  # noqa: BLE001 - raised by step() once perception is done
-            self._log_failure = exc
 
     def _take_interface(self, record: StepRecord) -> None:
         """What the step's period brought at the vehicle interface: its faults join the step's, its
