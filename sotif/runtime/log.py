@@ -32,16 +32,19 @@ from __future__ import annotations
 
 import contextlib
 import json
+import mmap
 import multiprocessing
-import multiprocessing.connection
 import os
 import signal
+import tempfile
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from multiprocessing.connection import Connection
+from multiprocessing.reduction import DupFd
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import orjson
 
 from sotif.errors import InputError
@@ -116,8 +119,9 @@ class RunLog:
         self._conn, child = _PROCESSES.Pipe()
         self._go = _PROCESSES.Event()   # clear while the loop's ensemble runs: the writer waits
         self._go.set()
-        self._process = _PROCESSES.Process(target=_serve, args=(child, self._go, self.path, title, scripted_cases),
-                                           name="sotif-log", daemon=True)
+        self._frames = _SharedFrames()
+        self._process = _PROCESSES.Process(target=_serve, name="sotif-log", daemon=True,
+                                           args=(child, self._go, self._frames, self.path, title, scripted_cases))
         self._process.start()
         child.close()   # the writer's end lives in the writer only: it sees EOF when this process dies
         self._closed = False
@@ -151,11 +155,8 @@ class RunLog:
     def _answer(self) -> Any:
         """The writer's answer to the last request: its result, or what it raised, raised here."""
         self._owed = False
-        ready = multiprocessing.connection.wait([self._conn, self._process.sentinel])
         try:
-            if self._conn not in ready:
-                raise EOFError
-            status, value = self._conn.recv()
+            status, value = self._conn.recv()   # the writer holds the only other end: its death is EOF
         except (EOFError, ConnectionResetError):
             raise self._ended() from None
         if status == "error":
@@ -181,18 +182,21 @@ class RunLog:
         """Every message of ``step`` on the run's topics and its Foxglove views, then :meth:`end_step`."""
         self._request("write_step", prefix, step, [])
 
-    def write_step_later(self, prefix: str, make_step: Callable[[], Step], frames: Sequence[CanFrame] = ()) -> None:
-        """:meth:`write_frames` of ``frames`` and :meth:`write_step` of ``make_step()``, returning at
-        once: the log's thread pickles ``make_step`` (a module-level function or a partial of one,
-        with what it reads) and hands it to the writer process, which calls it, so that building,
-        encoding, compressing and writing a step overlap the loop's next one. The step handed over
-        before is on disk first (this waits for it; what its building or writing raised is raised
-        here), so a killed run loses at most this step, and a run holds at most one step in memory
-        beyond its own."""
+    def write_step_later(self, prefix: str, make_step: Callable[[np.ndarray | None], Step],
+                         frames: Sequence[CanFrame] = (), image: np.ndarray | None = None) -> None:
+        """:meth:`write_frames` of ``frames`` and :meth:`write_step` of ``make_step(image)``, returning
+        at once: ``make_step`` (a module-level function or a partial of one, with what it reads) is
+        pickled and handed to the writer process, which calls it, so that building, encoding,
+        compressing and writing a step overlap the loop's next one. ``image`` (a camera frame)
+        travels through memory the two processes share, not the pipe. The step handed over before
+        is on disk first (this waits for it; what its building or writing raised is raised here),
+        so a killed run loses at most this step, and a run holds at most one step in memory beyond
+        its own."""
         self.wait()
         start = time.thread_time()
         try:
-            self._send(("write_made_step", prefix, make_step, list(frames)))
+            frame = None if image is None else self._frames.put(image)
+            self._send(("write_made_step", prefix, make_step, list(frames), frame))
             self._owed = True
         finally:
             self.writer_cpu_s += time.thread_time() - start
@@ -220,6 +224,7 @@ class RunLog:
         """Finish the log; ``complete``: rename it into place and write its layout."""
         self._go.set()
         self._closed = True
+        self._frames.close()
         try:
             self.process_cpu_s = self._request("finish", complete)
         finally:
@@ -258,10 +263,11 @@ class _Sink:
     Its methods are :class:`RunLog`'s requests."""
 
     def __init__(self, path: Path, title: str | None, scripted_cases: Mapping[str, Any] | None,
-                 gate: Callable[[], None] = lambda: None):
+                 gate: Callable[[], None] = lambda: None, frames: _SharedFrames | None = None):
         from mcap.writer import CompressionType, Writer
 
         self._gate = gate   # called between messages: returns once the loop lets the writer work
+        self._frames = frames
         self.path = path
         self.partial = partial_path(path)
         try:
@@ -327,9 +333,10 @@ class _Sink:
             self.write(prefix + topic, step.t, message)
         self.end_step()
 
-    def write_made_step(self, prefix: str, make_step: Callable[[], Step], frames: Sequence[CanFrame]) -> None:
+    def write_made_step(self, prefix: str, make_step: Callable[[np.ndarray | None], Step],
+                        frames: Sequence[CanFrame], frame: tuple | None) -> None:
         self._gate()
-        self.write_step(prefix, make_step(), frames)
+        self.write_step(prefix, make_step(None if frame is None else self._frames.get(*frame)), frames)
 
     def end_step(self) -> None:
         self._writer.flush()
@@ -354,6 +361,57 @@ class _Sink:
         return time.process_time()
 
 
+class _SharedFrames:
+    """Camera frames from the loop's process to the writer's, one at a time, through a file both
+    map (unnamed, in memory where /dev/shm is): copying a frame in costs the loop a fraction of
+    pickling it through the pipe. One frame suffices: the loop puts the next only once the
+    writer has answered for the step before. Pickled into the writer's arguments, it takes the
+    open file along."""
+
+    def __init__(self, fd: int | None = None):
+        if fd is None:
+            shm = Path("/dev/shm")
+            self._file = tempfile.TemporaryFile(dir=shm if shm.is_dir() and os.access(shm, os.W_OK) else None)
+            fd = self._file.fileno()
+        else:
+            self._file = None
+        self._fd = fd
+        self._map: mmap.mmap | None = None
+
+    def __reduce__(self):
+        return _SharedFrames._inherited, (DupFd(self._fd),)
+
+    @staticmethod
+    def _inherited(dup) -> _SharedFrames:
+        return _SharedFrames(dup.detach())
+
+    def _mapped(self, nbytes: int) -> mmap.mmap:
+        if self._map is None or len(self._map) < nbytes:
+            if os.fstat(self._fd).st_size < nbytes:
+                os.ftruncate(self._fd, nbytes)   # the writer maps the file anew when a frame no longer fits
+            self._map = mmap.mmap(self._fd, os.fstat(self._fd).st_size)
+        return self._map
+
+    def put(self, image: np.ndarray) -> tuple[tuple[int, ...], str]:
+        """``image`` into the shared file; what :meth:`get` needs to read it back."""
+        image = np.ascontiguousarray(image)
+        np.copyto(np.ndarray(image.shape, image.dtype, buffer=self._mapped(image.nbytes)), image)
+        return image.shape, image.dtype.str
+
+    def close(self) -> None:
+        if self._map is not None:
+            self._map.close()
+        if self._file is None:
+            os.close(self._fd)
+        else:
+            self._file.close()
+
+    def get(self, shape: tuple[int, ...], dtype: str) -> np.ndarray:
+        """The frame :meth:`put` put there (a view of the shared file: valid until the next)."""
+        nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
+        return np.ndarray(shape, dtype, buffer=self._mapped(nbytes))
+
+
 class _Abandoned(Exception):
     """The loop's process is gone while the writer waited to go on."""
 
@@ -361,7 +419,8 @@ class _Abandoned(Exception):
 _ABANDONED_POLL_S = 0.2   # how often a paused writer checks that the loop's process is still there
 
 
-def _serve(conn: Connection, go, path: Path, title: str | None, scripted_cases: Mapping[str, Any] | None) -> None:
+def _serve(conn: Connection, go, frames: _SharedFrames, path: Path, title: str | None,
+           scripted_cases: Mapping[str, Any] | None) -> None:
     """The writer process: one :class:`_Sink` doing ``conn``'s requests in order, each answered
     ("ok", result) or ("error", what it raised), until ``finish`` or the end of the pipe (the log's
     process has died: the log stays as it is, every flushed step on disk)."""
@@ -382,7 +441,7 @@ def _serve(conn: Connection, go, path: Path, title: str | None, scripted_cases: 
     while True:
         try:
             if sink is None:
-                result = _Sink(path, title, scripted_cases, gate)
+                result = _Sink(path, title, scripted_cases, gate, frames)
             else:
                 result = getattr(sink, request[0])(*request[1:])
         except _Abandoned:

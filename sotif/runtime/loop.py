@@ -427,13 +427,13 @@ class OnlineLoop:
     def _hand_to_log(self) -> None:
         """The last whole step to the log, whose writer process builds its message and writes it
         (the record is final: no stage changes it any more; the record travels pickled, its frame
-        raw: encoding the JPEG is the writer's work too)."""
+        raw through shared memory: encoding the JPEG is the writer's work too)."""
         record, self._unlogged = self._unlogged, None
         if record is not None:
             image, record.image = record.image, None
             self.log.write_step_later(self.prefix, functools.partial(
-                step_message, record, image, tuple(self.ensemble.class_names), len(self.ensemble),
-                self.config.jpeg_quality), record.can_frames)
+                step_message, record, class_names=tuple(self.ensemble.class_names), members=len(self.ensemble),
+                jpeg_quality=self.config.jpeg_quality), record.can_frames, image)
 
     def _take_interface(self, record: StepRecord) -> None:
         """What the step's period brought at the vehicle interface: its faults join the step's, its

@@ -110,16 +110,51 @@ def test_a_log_without_complete_steps_is_an_input_error(tmp_path):
 
 
 # ------------------------------------------------------------------ the log's writer process
-def _step_built_elsewhere(k, parent_pid):
+def _step_built_elsewhere(k, parent_pid, image):
     """Step k, built by write_step_later's make_step: in the writer process, not the caller's."""
     import os
 
-    assert os.getpid() != parent_pid
+    assert os.getpid() != parent_pid and image is None
     return _step(t=k * 0.1)
 
 
-def _disk_full():
+def _jpeg(image):
+    import cv2
+
+    return cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+
+
+def _made_step(image, t):
+    """write_step_later's make_step: the step at ``t``, with the camera frame it was handed as JPEG."""
+    from sotif.scenario.record import CompressedImage
+
+    return _step(t) if image is None else _step(t, image=CompressedImage.from_jpeg(_jpeg(image), t))
+
+
+def _disk_full(image):
     raise OSError(28, "No space left on device")
+
+
+def test_camera_frames_reach_the_writer_whole_whatever_their_size(tmp_path):
+    """Frames travel through memory shared with the writer, one at a time: each step's frame is the
+    one handed over with it, also when a frame is larger than any before (the shared file grows)."""
+    import functools
+
+    import numpy as np
+
+    rng = np.random.default_rng(3)
+    sizes = [(48, 64), (96, 128), (32, 40), (200, 300), (96, 128)]
+    images = [rng.integers(0, 256, (*size, 3), dtype=np.uint8) for size in sizes]
+    with RunLog(tmp_path / "run.mcap") as log:
+        for k, image in enumerate(images):
+            log.write_step_later("", functools.partial(_made_step, t=k * 0.1), image=image)
+            image[:] = 0   # the caller may reuse its buffer once the step is handed over
+    from sotif.scenario.record import CompressedImage, from_json
+
+    written = [from_json(CompressedImage, m).jpeg for topic, _, m in read_log(tmp_path / "run.mcap")
+               if topic == "/camera/image"]
+    rng = np.random.default_rng(3)
+    assert written == [_jpeg(rng.integers(0, 256, (*size, 3), dtype=np.uint8)) for size in sizes]
 
 
 def test_a_step_handed_to_the_writer_is_on_disk_when_the_next_is_handed_over(tmp_path):
@@ -149,10 +184,10 @@ def test_what_the_writer_raises_is_raised_in_the_loop(tmp_path):
     import functools
 
     log = RunLog(tmp_path / "run.mcap")
-    log.write_step_later("", functools.partial(_step, t=0.0))
+    log.write_step_later("", functools.partial(_made_step, t=0.0))
     log.write_step_later("", _disk_full)
     with pytest.raises(OSError, match="No space left") as raised:
-        log.write_step_later("", functools.partial(_step, t=0.2))
+        log.write_step_later("", functools.partial(_made_step, t=0.2))
     assert raised.value.filename == str(log.partial)   # the writer names the file it could not write
     with pytest.raises(TypeError, match="not JSON serialisable"):   # raised in the writer, seen here
         log.write("/note", 0.1, {"x": object()})
@@ -189,10 +224,10 @@ def test_the_writer_waits_while_the_loop_keeps_it_off_the_cores(tmp_path):
     import time
 
     with RunLog(tmp_path / "run.mcap") as log:
-        log.write_step_later("", functools.partial(_step, t=0.0))
+        log.write_step_later("", functools.partial(_made_step, t=0.0))
         log.wait()
         with log.keep_off():
-            log.write_step_later("", functools.partial(_step, t=0.1))
+            log.write_step_later("", functools.partial(_made_step, t=0.1))
             time.sleep(1.0)   # ample for one step: it is written in milliseconds when let go
             assert _written_times(log.partial) == [0.0]
         log.wait()
@@ -202,13 +237,13 @@ def test_the_writer_waits_while_the_loop_keeps_it_off_the_cores(tmp_path):
 _KILLED_INSIDE_KEEP_OFF = """
 import functools, os, signal, sys
 sys.path.insert(0, {tests!r})
-from test_log import _step
+from test_log import _made_step, _step
 from sotif.runtime.log import RunLog
 log = RunLog({path!r})
 log.write_step("", _step(t=0.0))
 print(log._process.pid, flush=True)
 with log.keep_off():
-    log.write_step_later("", functools.partial(_step, t=0.1))
+    log.write_step_later("", functools.partial(_made_step, t=0.1))
     os.kill(os.getpid(), signal.SIGKILL)
 """
 
