@@ -31,10 +31,13 @@ naming the file, the topic and the time (never a silently shortened report).
 from __future__ import annotations
 
 import contextlib
+import copyreg
+import io
 import json
 import mmap
 import multiprocessing
 import os
+import pickle
 import signal
 import tempfile
 import time
@@ -127,7 +130,7 @@ class RunLog:
         self._closed = False
         self._owed = False         # an answer the writer owes for a step
         self.writer_cpu_s = 0.0    # the caller's CPU time handing steps over (what `sotif bench loop` reports)
-        self.process_cpu_s = 0.0   # the writer process's, known once the log is closed
+        self.process_cpu_s = 0.0   # the writer process's on the steps handed over, known once the log is closed
         try:
             self._answer()   # the log is open (or why not)
         except BaseException:
@@ -143,7 +146,7 @@ class RunLog:
 
     def _send(self, request: tuple) -> None:
         try:
-            self._conn.send(request)
+            self._conn.send_bytes(_pickled(request))
         except (BrokenPipeError, ConnectionResetError):
             raise self._ended() from None
 
@@ -268,6 +271,7 @@ class _Sink:
 
         self._gate = gate   # called between messages: returns once the loop lets the writer work
         self._frames = frames
+        self._steps_cpu_s = 0.0   # building and writing the steps handed over, not the set-up
         self.path = path
         self.partial = partial_path(path)
         try:
@@ -336,7 +340,9 @@ class _Sink:
     def write_made_step(self, prefix: str, make_step: Callable[[np.ndarray | None], Step],
                         frames: Sequence[CanFrame], frame: tuple | None) -> None:
         self._gate()
+        start = time.process_time()
         self.write_step(prefix, make_step(None if frame is None else self._frames.get(*frame)), frames)
+        self._steps_cpu_s += time.process_time() - start
 
     def end_step(self) -> None:
         self._writer.flush()
@@ -347,7 +353,8 @@ class _Sink:
         self._file.close()
 
     def finish(self, complete: bool) -> float:
-        """Finish the log (renamed into place with its layout where ``complete``); the process's CPU time."""
+        """Finish the log (renamed into place with its layout where ``complete``); the CPU time that
+        building and writing the steps handed over took."""
         try:
             self._writer.finish()
         finally:
@@ -358,7 +365,31 @@ class _Sink:
                 target = self.path.parent / LAYOUT_NAME
                 partial_path(target).write_text(json.dumps(layout(self._runs), indent=1) + "\n", encoding="utf-8")
                 os.replace(partial_path(target), target)
-        return time.process_time()
+        return self._steps_cpu_s
+
+
+def _array(data: bytes, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
+    return np.frombuffer(data, dtype).reshape(shape).copy()
+
+
+def _reduce_array(array: np.ndarray):
+    if array.dtype.hasobject:   # its bytes are pointers
+        return array.__reduce_ex__(pickle.DEFAULT_PROTOCOL)
+    return _array, (array.tobytes(), array.dtype.str, array.shape)
+
+
+# A step's record holds a few dozen small arrays, which numpy's own pickling takes about a fifth
+# longer over, on the loop's thread; the values, dtype and shape come back the same.
+_PIPE_REDUCERS = {**copyreg.dispatch_table, np.ndarray: _reduce_array}
+
+
+def _pickled(request: tuple) -> bytes:
+    """A request to the writer process as the bytes it unpickles."""
+    out = io.BytesIO()
+    pickler = pickle.Pickler(out, pickle.DEFAULT_PROTOCOL)
+    pickler.dispatch_table = _PIPE_REDUCERS
+    pickler.dump(request)
+    return out.getbuffer()
 
 
 class _SharedFrames:
@@ -463,7 +494,7 @@ def _serve(conn: Connection, go, frames: _SharedFrames, path: Path, title: str |
             if request[0] == "finish":
                 return
         try:
-            request = conn.recv()
+            request = pickle.loads(conn.recv_bytes())
         except EOFError:
             sink.abandon()
             return

@@ -290,3 +290,22 @@ def test_a_run_whose_log_cannot_be_written_exits_2(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "No space left on device" in err and "run.partial.mcap" in err
     assert not (tmp_path / "o" / "run.mcap").exists()
+
+
+def test_what_the_loop_hands_the_writer_unpickles_to_equal_values():
+    """The writer's pipe pickles arrays its own way (faster on the loop's thread): values, dtype,
+    shape and writability come back as numpy's own pickling gives them, object arrays included."""
+    import pickle
+
+    import numpy as np
+
+    from sotif.runtime.log import _pickled
+
+    arrays = [np.arange(12.0).reshape(3, 4), np.arange(12.0).reshape(3, 4).T, np.float32(2.5) * np.ones((2, 0)),
+              np.array(7, dtype=np.int64), np.array([True, False]), np.array(["a", {"b": 1}], dtype=object),
+              np.arange(6, dtype=">i4")[::2]]
+    back = pickle.loads(_pickled(("request", arrays, {"nested": arrays[0]})))
+    for got, want in zip(back[1], arrays):
+        assert got.dtype == want.dtype and got.shape == want.shape and got.flags.writeable
+        assert got.tolist() == want.tolist()
+    assert np.array_equal(back[2]["nested"], arrays[0])
