@@ -12,12 +12,12 @@ process's CPU time over the same span.
 
 With ``log_path`` every run is done twice, without the MCAP log and with it (flushed every step,
 as ``sotif run`` writes it), the two alternating so that both see the same machine load; the
-logging's cost per step is the difference of the medians of wall time per step, and, steadier on
-a busy machine, of the process's CPU time per step. A step's messages are built on the log's own
-thread (:meth:`~sotif.runtime.log.RunLog.write_step_later`) and encoded and written by the log's
-writer process; ``log_thread_cpu_ms_per_step_median`` is that thread's own CPU time per step (the
-part of the cost that no longer runs on the loop's thread), ``log_process_cpu_ms_per_step_median``
-the writer process's (no part of the loop's process: it competes for the cores, not for the lock).
+logging's cost per step is the difference of the medians of wall time per step, and of the loop's
+process's CPU time per step. The log is built, encoded and written by its writer process (see
+:class:`~sotif.runtime.log.RunLog`), which keeps off the cores while the members run;
+``log_handover_cpu_ms_per_step_median`` is what handing a step over costs the loop's thread (the
+part of the cost on the loop's critical path), ``log_process_cpu_ms_per_step_median`` the writer
+process's CPU time per step (beside the loop's one-thread stages, on the core they leave idle).
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ def _one_run(ensemble: Ensemble, scenario: str, duration_s: float, log_path: str
     out = {"steps": steps, "steps_per_second": (steps - 1) / wall, "wall_ms_per_step": wall * 1e3 / (steps - 1),
            "cpu_ms_per_step": cpu * 1e3 / (steps - 1), "timings": [s.timings_ms for s in summary.steps]}
     if log is not None:
-        out["log_thread_cpu_ms_per_step"] = log.writer_cpu_s * 1e3 / steps
+        out["log_handover_cpu_ms_per_step"] = log.handover_cpu_s * 1e3 / steps
         out["log_process_cpu_ms_per_step"] = log.process_cpu_s * 1e3 / steps
     return out
 
@@ -84,7 +84,7 @@ def _summary(runs: list[dict]) -> dict:
         "step_ms_median": round(statistics.median(per_step), 3),
         "stage_ms_median": {k: round(statistics.median(t[k] for t in timings), 3) for k in STAGES},
         **{f"{key}_median": round(statistics.median(r[key] for r in runs), 3)
-           for key in ("log_thread_cpu_ms_per_step", "log_process_cpu_ms_per_step") if key in runs[0]},
+           for key in ("log_handover_cpu_ms_per_step", "log_process_cpu_ms_per_step") if key in runs[0]},
     }
 
 

@@ -85,9 +85,10 @@ def partial_path(path: str | Path) -> Path:
     return path.with_name(f"{path.stem}.partial{path.suffix}")
 
 
-class RunLogError(RuntimeError):
+class RunLogError(OSError):
     """The log's writer process ended without being asked to (killed, out of memory): the run
-    cannot be logged any further."""
+    cannot be logged any further. An OSError naming the log, as a full disk is: the command says so
+    in one line and exits 2."""
 
 
 # The writer process is forked from a server that has imported the loop once (spawning a fresh
@@ -108,11 +109,16 @@ class RunLog:
     replay runs again: they are deterministic and carry no perception to log).
 
     The file, its MCAP writer and the Foxglove views belong to a writer process (:class:`_Sink`,
-    started once per log), so that encoding, compressing and writing run beside the loop instead of
-    competing with it for the interpreter's lock. Every method but :meth:`write_step_later` returns
-    once the writer process has done it; what it raised is raised here; a writer process that has
-    ended is a :class:`RunLogError`. It ends with the pipe: a process killed with its log open
-    leaves the log as a kill leaves it (every flushed step, no footer)."""
+    started once per log), so that building, encoding, compressing and writing a step run beside
+    the loop instead of competing with it for the interpreter's lock. On two cores the loop's
+    ensemble takes both, and a writer working then slows every member (a thread or a process at
+    the lowest priority did, by about 2 ms a step): inside :meth:`keep_off`, which the loop holds
+    while its members run, the writer pauses between messages, so it works on the core the loop's
+    one-thread stages (rendering, tracking, planning) leave idle. Every method but
+    :meth:`write_step_later` returns once the writer process has done it; what it raised is raised
+    here; a writer process that has ended is a :class:`RunLogError`. It ends with the pipe: a
+    process killed with its log open (inside :meth:`keep_off` too) leaves the log as a kill leaves
+    it (every flushed step, no footer)."""
 
     def __init__(self, path: str | Path, title: str | None = None, scripted_cases: Mapping[str, Any] | None = None):
         self.path = Path(path)
@@ -129,7 +135,7 @@ class RunLog:
         child.close()   # the writer's end lives in the writer only: it sees EOF when this process dies
         self._closed = False
         self._owed = False         # an answer the writer owes for a step
-        self.writer_cpu_s = 0.0    # the caller's CPU time handing steps over (what `sotif bench loop` reports)
+        self.handover_cpu_s = 0.0  # the caller's CPU time handing steps over (what `sotif bench loop` reports)
         self.process_cpu_s = 0.0   # the writer process's on the steps handed over, known once the log is closed
         try:
             self._answer()   # the log is open (or why not)
@@ -152,8 +158,8 @@ class RunLog:
 
     def _ended(self) -> RunLogError:
         self._process.join()
-        return RunLogError(f"{self.partial}: the log's writer process ended (exit code {self._process.exitcode}); "
-                           "the log holds the steps written before")
+        return RunLogError(None, f"the log's writer process ended (exit code {self._process.exitcode}); the log "
+                                 "holds the steps written before", str(self.partial))
 
     def _answer(self) -> Any:
         """The writer's answer to the last request: its result, or what it raised, raised here."""
@@ -202,7 +208,7 @@ class RunLog:
             self._send(("write_made_step", prefix, make_step, list(frames), frame))
             self._owed = True
         finally:
-            self.writer_cpu_s += time.thread_time() - start
+            self.handover_cpu_s += time.thread_time() - start
 
     @contextlib.contextmanager
     def keep_off(self) -> Iterator[None]:

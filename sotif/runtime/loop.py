@@ -250,7 +250,7 @@ class OnlineLoop:
         self.score_maximum = risk_score(ensemble.config.score).maximum(len(ensemble.class_names))
         self._rear = plant.params.length / 2
         self._interface_faults: list[Event] = []   # of the last plant step, for the next decision
-        self._unlogged: StepRecord | None = None   # the last whole step, until the log's thread has it
+        self._unlogged: StepRecord | None = None   # the last whole step, until the log has it
 
     # -------------------------------------------------------------------------------- stages
     def _perceive(self, step: int, image: np.ndarray | None, faults: list[Event]) -> EnsembleObjects | None:
@@ -330,7 +330,8 @@ class OnlineLoop:
         stalls: dict[str, float] = {}   # injected, s: a stage's time on the simulated clock
         self.faults.set_step(step)
 
-        # The log's writer process works on the step before beside this one's one-thread stages.
+        # The log's writer process writes the step before beside this one's one-thread stages; it
+        # keeps off the cores while the members run.
         self._hand_to_log()
         t0 = time.perf_counter()
         stalls["render"] = self.faults.stall("render", step)

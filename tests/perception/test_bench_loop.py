@@ -22,8 +22,9 @@ def test_logging_on_and_off_are_both_run_and_their_difference_reported(tmp_path,
     off, on = report["logging_off"], report["logging_on"]
     cost = on["cpu_ms_per_step_median"] - off["cpu_ms_per_step_median"]
     assert report["logging_ms_per_step"]["cpu"] == round(cost, 3)
-    # The log is built and written on its own thread, whose CPU time is reported beside the loop's.
-    assert on["log_thread_cpu_ms_per_step_median"] > 0 and "log_thread_cpu_ms_per_step_median" not in off
+    # The log is built and written by its own process; its CPU time and the hand-over's are reported.
+    for key in ("log_handover_cpu_ms_per_step_median", "log_process_cpu_ms_per_step_median"):
+        assert on[key] > 0 and key not in off
 
 
 def test_repeats_is_the_loop_benchmarks_runs(tmp_path, capsys):

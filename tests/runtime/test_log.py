@@ -206,8 +206,9 @@ def test_a_dead_writer_is_an_error_not_a_hang(tmp_path):
     log = RunLog(path)
     log.write_step("", _step(t=0.0))
     os.kill(log._process.pid, signal.SIGKILL)
-    with pytest.raises(RunLogError, match="writer process ended"):
+    with pytest.raises(RunLogError, match="writer process ended") as ended:
         log.write_step("", _step(t=0.1))
+    assert isinstance(ended.value, OSError) and ended.value.filename == str(log.partial)   # the CLI: one line, exit 2
     with pytest.raises(RunLogError):
         log.close()
     assert path.read_bytes() == b"the previous run's complete log"
