@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import enum
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -657,19 +657,20 @@ class RunViews:
         self.setup = setup
         self._stretch: int | None = None
 
-    def messages(self, step: Step) -> list[tuple[str, Any]]:
-        """(topic within the run, message) of every Foxglove view of ``step``."""
-        out: list[tuple[str, Any]] = []
+    def messages(self, step: Step) -> Iterator[tuple[str, Any]]:
+        """(topic within the run, message) of every Foxglove view of ``step``, each built only when
+        the one before has been taken (the log's writer pauses between them while the loop's
+        members run)."""
         if step.image is not None and step.perception is not None:
-            out.append((ImageAnnotations.TOPIC, image_annotations(step.perception, step.t)))
-        out.append((FrameTransform.TOPIC, ego_transform(self.setup, step)))
+            yield ImageAnnotations.TOPIC, image_annotations(step.perception, step.t)
+        yield FrameTransform.TOPIC, ego_transform(self.setup, step)
         stretch = road_stretch(step.vehicle.X)
         if stretch != self._stretch:
             self._stretch = stretch
-            out.append((ROAD_TOPIC, road_update(self.setup, stretch, step.t)))
-        out.append((SceneUpdate.TOPIC, scene_update(self.setup, step)))
-        out += [(Log.TOPIC, log_entry(self.setup, event, step.t)) for event in step.events]
-        return out
+            yield ROAD_TOPIC, road_update(self.setup, stretch, step.t)
+        yield SceneUpdate.TOPIC, scene_update(self.setup, step)
+        for event in step.events:
+            yield Log.TOPIC, log_entry(self.setup, event, step.t)
 
 # ------------------------------------------------------------------------------- the layout
 LAYOUT_NAME = "foxglove_layout.json"

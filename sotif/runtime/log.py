@@ -311,7 +311,6 @@ class _Sink:
         return self._channels[topic]
 
     def write(self, topic: str, t: float, message: Any) -> None:
-        self._gate()
         run, key = split_topic(topic)
         if key == RunInfo.TOPIC and run not in self._runs:
             self._runs.append(run)
@@ -319,6 +318,7 @@ class _Sink:
         encode = _encode_view if key in VIEW_SCHEMAS else _encode
         self._writer.add_message(self._channel(topic), log_time=stamp, publish_time=stamp,
                                  data=encode(message))
+        self._gate()   # before whatever comes next is built: a view, the next message, the chunk
 
     def write_info(self, prefix: str, info: RunInfo, road: Road) -> None:
         self.write(prefix + RunInfo.TOPIC, 0.0, info)
@@ -338,7 +338,6 @@ class _Sink:
                 self.write(prefix + tp.TOPIC, step.t, message)
         if prefix not in self._views:   # a run written without its info: the default road and planner
             self._views[prefix] = RunViews(SceneSetup(split_topic(prefix + RunInfo.TOPIC)[0]))
-        self._gate()
         for topic, message in self._views[prefix].messages(step):
             self.write(prefix + topic, step.t, message)
         self.end_step()
