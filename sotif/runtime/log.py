@@ -36,11 +36,14 @@ import io
 import json
 import mmap
 import multiprocessing
+import multiprocessing.util
 import os
 import pickle
 import signal
+import sys
 import tempfile
 import time
+import types
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from multiprocessing.connection import Connection
 from multiprocessing.reduction import DupFd
@@ -99,6 +102,20 @@ _PROCESSES = multiprocessing.get_context("forkserver")
 _PROCESSES.set_forkserver_preload(["sotif.runtime.loop"])
 
 
+@contextlib.contextmanager
+def _main_module_hidden() -> Iterator[None]:
+    """While the writer process (and the first time, its fork server) starts: multiprocessing
+    would import the caller's main module there, which runs a script's top level once more (a
+    script without the ``__main__`` guard fails, one with it is imported for nothing), and the
+    writer needs none of it: what it is sent is sotif's."""
+    main = sys.modules["__main__"]
+    sys.modules["__main__"] = types.ModuleType("__main__")
+    try:
+        yield
+    finally:
+        sys.modules["__main__"] = main
+
+
 class RunLog:
     """Append-only MCAP writer with one JSON-schema channel per topic, written to
     :func:`partial_path` and renamed to ``path`` by :meth:`close`; a run that ends in an exception
@@ -131,8 +148,12 @@ class RunLog:
         self._frames = _SharedFrames()
         self._process = _PROCESSES.Process(target=_serve, name="sotif-log", daemon=True,
                                            args=(child, self._go, self._frames, self.path, title, scripted_cases))
-        self._process.start()
+        with _main_module_hidden():
+            self._process.start()
         child.close()   # the writer's end lives in the writer only: it sees EOF when this process dies
+        # An interpreter that exits with the log open joins the writer, which waits for its next
+        # request: closing the pipe first lets it end as if this process had been killed.
+        multiprocessing.util.Finalize(self, self._conn.close, exitpriority=10)
         self._closed = False
         self._owed = False         # an answer the writer owes for a step
         self.handover_cpu_s = 0.0  # the caller's CPU time handing steps over (what `sotif bench loop` reports)

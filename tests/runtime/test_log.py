@@ -310,3 +310,29 @@ def test_what_the_loop_hands_the_writer_unpickles_to_equal_values():
         assert got.dtype == want.dtype and got.shape == want.shape and got.flags.writeable
         assert got.tolist() == want.tolist()
     assert np.array_equal(back[2]["nested"], arrays[0])
+
+
+_SCRIPT_WITHOUT_MAIN_GUARD = """
+import sys
+sys.path.insert(0, {tests!r})
+from test_log import _step
+from sotif.runtime.log import RunLog
+log = RunLog({path!r})
+log.write_step("", _step(t=0.0))
+"""
+
+
+def test_a_script_without_a_main_guard_logs_and_may_exit_with_the_log_open(tmp_path):
+    """The writer process is started without importing the caller's main module (a script's top
+    level would run again there), and an interpreter exiting with its log open ends its writer
+    rather than waiting for it: the log stays as a kill leaves it."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    path = tmp_path / "run.mcap"
+    script = tmp_path / "script.py"
+    script.write_text(_SCRIPT_WITHOUT_MAIN_GUARD.format(tests=str(Path(__file__).parent), path=str(path)))
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert not path.exists() and _written_times(tmp_path / "run.partial.mcap") == [0.0]
