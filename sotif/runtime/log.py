@@ -409,7 +409,7 @@ def _reduce_array(array: np.ndarray):
 _PIPE_REDUCERS = {**copyreg.dispatch_table, np.ndarray: _reduce_array}
 
 
-def _pickled(request: tuple) -> bytes:
+def _pickled(request: tuple) -> memoryview:
     """A request to the writer process as the bytes it unpickles."""
     out = io.BytesIO()
     pickler = pickle.Pickler(out, pickle.DEFAULT_PROTOCOL)
@@ -455,6 +455,11 @@ class _SharedFrames:
         np.copyto(np.ndarray(image.shape, image.dtype, buffer=self._mapped(image.nbytes)), image)
         return image.shape, image.dtype.str
 
+    def get(self, shape: tuple[int, ...], dtype: str) -> np.ndarray:
+        """The frame :meth:`put` put there (a view of the shared file: valid until the next)."""
+        nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
+        return np.ndarray(shape, dtype, buffer=self._mapped(nbytes))
+
     def close(self) -> None:
         if self._map is not None:
             self._map.close()
@@ -462,11 +467,6 @@ class _SharedFrames:
             os.close(self._fd)
         else:
             self._file.close()
-
-    def get(self, shape: tuple[int, ...], dtype: str) -> np.ndarray:
-        """The frame :meth:`put` put there (a view of the shared file: valid until the next)."""
-        nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
-        return np.ndarray(shape, dtype, buffer=self._mapped(nbytes))
 
 
 class _Abandoned(Exception):
