@@ -9,8 +9,8 @@ scene, the ego transform, the state log, and the road whenever the ego vehicle r
 stretch of it), which the reader leaves alone: a report is rebuilt from the typed messages only.
 Every channel carries its message type's JSON schema, named by its title (``sotif.Plan``,
 ``foxglove.SceneUpdate``, ...). The typed messages are written by json's encoder, which keeps a
-NaN as ``NaN`` (a manoeuvre's plan has no cost); the views, most of a step's JSON and finite, by
-orjson (:func:`_encode_view`), with the same JSON values.
+NaN as ``NaN`` (a run whose ego state went non-finite plans NaN throughout); the views, most of a
+step's JSON and finite, by orjson (:func:`_encode_view`), with the same JSON values.
 
 Crash safety and size: each step's messages form one zstd-compressed MCAP chunk, written and
 flushed when the step ends, so a run killed with SIGKILL loses at most the step it was writing

@@ -18,6 +18,7 @@ import base64
 import binascii
 import enum
 import functools
+import math
 import numbers
 import operator
 import types
@@ -318,15 +319,18 @@ class Plan:
     solve_ms: float
     solve_cpu_ms: float
     step_ms: float
-    cost: float
+    cost: float | None               # None: no optimiser's cost (the minimal-risk manoeuvre plans none)
     cost_terms: dict[str, float]
     constraint_activity: float
     trajectory: list[list[float]]    # the predicted (X, Y), m
 
     @classmethod
     def of(cls, p: PlanResult) -> Plan:
+        # A plan without a cost carries NaN, which JSON cannot spell: a strict reader (a browser's
+        # JSON.parse) would refuse the message.
+        cost = float(p.cost) if math.isfinite(p.cost) else None
         return cls(p.status, p.fallback_reason, float(p.F_xT), float(p.delta_f), float(p.solve_ms),
-                   float(p.solve_cpu_ms), float(p.step_ms), float(p.cost),
+                   float(p.solve_cpu_ms), float(p.step_ms), cost,
                    {k: float(v) for k, v in p.cost_terms.items()}, float(p.constraint_activity),
                    rounded(p.predicted_states[:, [IX, IY]], 3))
 

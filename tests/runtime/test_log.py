@@ -336,3 +336,28 @@ def test_a_script_without_a_main_guard_logs_and_may_exit_with_the_log_open(tmp_p
     done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     assert not path.exists() and _written_times(tmp_path / "run.partial.mcap") == [0.0]
+
+
+def test_a_plan_without_a_cost_is_strict_json():
+    """The minimal-risk manoeuvre plans no optimiser's cost (NaN): its /plan message says null,
+    since a NaN is no JSON a strict reader (a browser's JSON.parse) accepts."""
+    import json
+    import math
+
+    import numpy as np
+
+    from sotif.planning.planner import PlanResult
+    from sotif.runtime.log import _encode
+    from sotif.scenario.record import Plan, from_json
+
+    def plan(cost):
+        return PlanResult(F_xT=-1000.0, delta_f=0.0, status="minimal_risk", fallback_reason=None,
+                          predicted_states=np.zeros((3, 6)), predicted_inputs=np.zeros((2, 2)), solve_ms=0.0,
+                          step_ms=0.0, solver="minimal-risk manoeuvre", iterations=0, cost=cost)
+
+    def refuse(constant):
+        raise ValueError(constant)
+
+    for cost, written in ((math.nan, None), (12.5, 12.5)):
+        message = json.loads(_encode(Plan.of(plan(cost))), parse_constant=refuse)
+        assert message["cost"] == written and from_json(Plan, message).cost == written
