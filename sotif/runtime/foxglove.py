@@ -382,9 +382,9 @@ class SceneSetup:
     fields: FieldConfig = FieldConfig()
 
     @classmethod
-    def of(cls, run: str, info: RunInfo, road: Road | None = None) -> SceneSetup:
-        """The scene of the run ``info`` describes, on ``road`` or else its scenario's road."""
-        return cls(run, scenario_road(run, info) if road is None else road, info.planner == "puadm")
+    def of(cls, run: str, info: RunInfo, road: Road) -> SceneSetup:
+        """The scene of the run ``info`` describes, on ``road`` (:func:`scenario_road`)."""
+        return cls(run, road, info.planner == "puadm")
 
     @property
     def ego_frame(self) -> str:
@@ -481,7 +481,7 @@ def dashed_boxes(boxes: np.ndarray, dash: float = _DASH_PX) -> list[list[dict[st
     ends = np.round(start[which, None, :] + edge[which, None, :] * s[..., None], 1)
     xs, ys = ends[..., 0].ravel().tolist(), ends[..., 1].ravel().tolist()
     bounds = [0, *(2 * last[3::4]).tolist()]                          # two end points per dash, four edges per box
-    return [[{"x": x, "y": y} for x, y in zip(xs[a:b], ys[a:b])] for a, b in zip(bounds, bounds[1:])]
+    return [_points2(zip(xs[a:b], ys[a:b])) for a, b in zip(bounds, bounds[1:])]
 
 
 def image_annotations(perception: Perception, t: float) -> dict[str, Any]:

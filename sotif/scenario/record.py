@@ -182,36 +182,37 @@ def _decoder(tp) -> Callable[[Any], Any]:
     than decoding its value."""
     inner = _optional_inner(tp)
     if inner is not None:
-        decode_inner = _Parts(lambda: _decoder(inner))
-        return lambda value: None if value is None else decode_inner.get()(value)
+        decode_inner = functools.cache(lambda: _decoder(inner))
+        return lambda value: None if value is None else decode_inner()(value)
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin is list:
-        items = _Parts(lambda: _decoder(args[0]))
+        items = functools.cache(lambda: _decoder(args[0]))
 
         def decode_list(value):
             if not isinstance(value, list):
                 raise TypeError(f"expected a list, got {type(value).__name__}")
-            item = items.get()
+            item = items()
             return [item(v) for v in value]
         return decode_list
     if origin is dict:
-        values = _Parts(lambda: _decoder(args[1]))
+        values = functools.cache(lambda: _decoder(args[1]))
 
         def decode_dict(value):
             if not isinstance(value, dict):
                 raise TypeError(f"expected an object, got {type(value).__name__}")
-            item = values.get()
+            item = values()
             return {k: item(v) for k, v in value.items()}
         return decode_dict
     if is_dataclass(tp):
         hints = _hints(tp)
-        plan = _Parts(lambda: tuple((f.name, _json_name(f), _decoder(hints[f.name]), _required(f)) for f in fields(tp)))
+        plan = functools.cache(lambda: tuple((f.name, _json_name(f), _decoder(hints[f.name]), _required(f))
+                                             for f in fields(tp)))
 
         def decode_object(value):
             if not isinstance(value, dict):
                 raise TypeError(f"expected an object, got {type(value).__name__}")
             kwargs = {}
-            for attr, name, decode, required in plan.get():
+            for attr, name, decode, required in plan():
                 if name in value:
                     kwargs[attr] = decode(value[name])
                 elif required:
@@ -243,18 +244,6 @@ def _decoder(tp) -> Callable[[Any], Any]:
             return value
         return decode_str
     return lambda value: value
-
-
-class _Parts:
-    """What ``make`` gives, made on the first :meth:`get` and kept."""
-
-    def __init__(self, make: Callable[[], Any]):
-        self._make, self._value = make, None
-
-    def get(self) -> Any:
-        if self._make is not None:
-            self._value, self._make = self._make(), None
-        return self._value
 
 
 # --------------------------------------------------------------------------------- messages
