@@ -2,7 +2,7 @@
 
 A member is anything that satisfies :class:`~sotif.perception.detector.Detector`. Pre-processing
 is done once per distinct input spec, the members run concurrently (ONNX Runtime releases the GIL
-during inference), and each member's candidates go through its calibration (if it has one),
+during inference), as many at once as the process has cores for (:func:`default_concurrency`), and each member's candidates go through its calibration (if it has one),
 class mapping and NMS before BSAS-excl merges them. An ensemble is a context manager: leaving it
 closes its thread pool and the sessions it opened.
 """
@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import os
 import pickle
+import threading
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor, TimeoutError as FutureTimeout
@@ -112,7 +114,7 @@ class Ensemble:
 
     def __init__(self, members: Sequence[Detector], *, class_names: Sequence[str] | None = None,
                  class_map_file: str | Path | None = None, config: PostprocessConfig = PostprocessConfig(),
-                 workers: int | None = None, calibrations: Sequence[MemberCalibration | None] | None = None):
+                 concurrency: int | None = None, calibrations: Sequence[MemberCalibration | None] | None = None):
         if not members:
             raise InputError("an ensemble needs at least one member model")
         _check_detectors(members)
@@ -146,19 +148,20 @@ class Ensemble:
                                      f"{len(self.class_names)}; use --classes to map them onto one taxonomy",
                                      source=m.name)
             self.class_maps = [None] * len(self.members)
-        # Twice the members: a member stuck past its deadline must not starve the next frame.
-        self._pool_size = workers or 2 * len(self.members)
+        self._concurrency = concurrency or default_concurrency(self.members)
         self._start_pool()
 
     def _start_pool(self) -> None:
-        self._pool = ThreadPoolExecutor(max_workers=self._pool_size)
+        # Twice the members: a member stuck past its deadline keeps its thread, not the next frame's.
+        self._pool = ThreadPoolExecutor(max_workers=2 * len(self.members))
+        self._slots = _Slots(self._concurrency)
         self._resources = ExitStack()
         self._resources.callback(self._pool.shutdown, wait=False)
 
     def __getstate__(self) -> dict:
         """Everything but the thread pool: an ensemble pickles (its ONNX members with their model
         bytes) to be rebuilt in a worker process or on another machine."""
-        return {k: v for k, v in self.__dict__.items() if k not in ("_pool", "_resources")}
+        return {k: v for k, v in self.__dict__.items() if k not in ("_pool", "_slots", "_resources")}
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
@@ -253,15 +256,15 @@ class Ensemble:
         calibrations, post-processing), not of how many members run at once: two runs whose
         ensembles have the same fingerprint give the same detections."""
         state = self.__getstate__()
-        state.pop("_pool_size")
+        state.pop("_concurrency")
         return hashlib.sha256(pickle.dumps(state, protocol=5)).hexdigest()
 
     def with_pool(self, size: int) -> Ensemble:
         """This ensemble running at most ``size`` members at once, in a pool of its own (a copy
         pickled to a worker keeps the size): a worker given its share of the cores does not
-        oversubscribe them with a thread per member. Closing the result shuts that pool only."""
+        oversubscribe them. Closing the result shuts that pool only."""
         view = copy.copy(self)
-        view._pool_size = size
+        view._concurrency = size
         view._start_pool()
         return view
 
@@ -292,8 +295,10 @@ class Ensemble:
         # member filters where its maps reach the threshold.
         conf = self.config.conf_threshold
         floors = [conf if c is None else c.raw_floor(conf) for c in self.calibrations]
-        futures = [self._pool.submit(m.candidates, *tensors[m.spec], t, self.member_names[t], floor)
-                   for t, (m, floor) in enumerate(zip(self.members, floors))]
+        tickets = [_Ticket() for _ in self.members]
+        futures = [self._pool.submit(self._slots.run, ticket, m.candidates, *tensors[m.spec], t, self.member_names[t],
+                                     floor)
+                   for t, (m, floor, ticket) in enumerate(zip(self.members, floors, tickets))]
         out: list[MemberDetections] = []
         faults: list[MemberFault] = []
         for t, (future, cmap, calibration) in enumerate(zip(futures, self.class_maps, self.calibrations)):
@@ -303,6 +308,7 @@ class Ensemble:
             except Exception as exc:
                 if not tolerate_faults:
                     raise
+                self._slots.give_back(tickets[t])   # given up on: a stuck member keeps no slot
                 kind = "deadline" if isinstance(exc, FutureTimeout) else (
                     "invalid_output" if isinstance(exc, InputError) else "raised")
                 faults.append(MemberFault(t, self.member_names[t], kind, str(exc) or type(exc).__name__))
@@ -343,6 +349,66 @@ class Ensemble:
 
     def __exit__(self, *exc_info) -> None:
         self.close()
+
+
+def default_concurrency(members: Sequence[Detector]) -> int:
+    """How many of ``members`` run at once: as many as the cores this process may use have room
+    for, given each member's intra-op threads (all of them where a member runs on an accelerator).
+    More at once only time-slices the cores: on two, five members at once take longer per frame
+    than two at a time (``sotif bench ensemble``: ``sessions_concurrent`` against
+    ``sessions_cores_at_once``), as each member's weights and activations are evicted by the next."""
+    if any(getattr(m, "providers", [_CPU])[0] != _CPU for m in members):
+        return len(members)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    threads = max(getattr(m, "threads", 1) for m in members)
+    return max(1, min(len(members), cores // threads))
+
+
+_CPU = "CPUExecutionProvider"
+
+
+class _Ticket:
+    """One member's claim on a slot for one frame: waiting, running (holding a slot) or done."""
+
+    __slots__ = ("state",)
+
+    def __init__(self) -> None:
+        self.state = "waiting"
+
+
+class _Slots:
+    """At most ``count`` members running at once. A member the frame has given up on (past its
+    deadline) gives its slot back then, so a stuck member cannot starve the frames after it, and
+    one given up on before it started never runs."""
+
+    def __init__(self, count: int):
+        if count < 1:
+            raise ValueError(f"at least one member must run at a time, got {count}")
+        self._free = threading.Semaphore(count)
+        self._lock = threading.Lock()
+
+    def run(self, ticket: _Ticket, work, *args):
+        self._free.acquire()
+        with self._lock:
+            starts = ticket.state == "waiting"
+            if starts:
+                ticket.state = "running"
+        if not starts:
+            self._free.release()
+            raise FutureTimeout("given up on before it started")
+        try:
+            return work(*args)
+        finally:
+            self.give_back(ticket)
+
+    def give_back(self, ticket: _Ticket) -> None:
+        """``ticket``'s slot, once, whoever asks first (the member when done, the frame when it
+        gives up on it)."""
+        with self._lock:
+            held = ticket.state == "running"
+            ticket.state = "done"
+        if held:
+            self._free.release()
 
 
 def _check_detectors(members: Sequence[Detector]) -> None:
