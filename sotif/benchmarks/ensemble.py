@@ -15,12 +15,16 @@ timed against the T separate sessions' inference.
 
 How the members run is compared on the same pre-processed frame, inference only, each way's calls
 interleaved with the others' so that all see the same machine load (:func:`execution_modes`):
-their own sessions all at once (the ensemble's run path: one intra-op thread each, a thread pool),
-one after another, and fused into one graph (:func:`fused_model`, needs the ``onnx`` package and
+their own sessions (one intra-op thread each) all at once, as many at once as there are cores
+(the ensemble's run path, :func:`~sotif.perception.ensemble.default_concurrency`), one after
+another, and fused into one graph (:func:`fused_model`, needs the ``onnx`` package and
 one input size for all) with as many intra-op threads as cores. With one model replicated, also
 batched: one session over a batch of T copies of the frame (what T members of one architecture
 cost batched; distinct weights cannot share a batch). ``providers`` records the ONNX Runtime
-provider each session actually got (``--device``).
+provider each session actually got (``--device``). ``contention`` times one member alone against
+one member on every core at once (each doing four forward passes in a row): ``parallel_speedup`` is what the cores give together (the core
+count where they do not slow each other), and ``frame_over_parallel_floor`` the frame against the
+floor that speedup allows (``frame_over_floor`` assumes the full core count).
 """
 
 from __future__ import annotations
@@ -90,6 +94,16 @@ def interleaved(ways: dict[str, Callable[[], object]], repeats: int) -> dict[str
             for name in ways}
 
 
+# Forward passes in a row per thread where one member alone is timed against one per core: the
+# threads' wake-up, a fraction of a pass, would otherwise count as the cores' contention.
+_CONTENTION_RUNS = 4
+
+
+def _runs(member_session, feed: dict) -> None:
+    for _ in range(_CONTENTION_RUNS):
+        member_session.run(None, feed)
+
+
 def execution_modes(paths: Sequence[Path], tensor: np.ndarray, repeats: int, cores: int,
                     providers: Sequence[str] = ("CPUExecutionProvider",)) -> dict:
     """Inference only of the members ``paths`` on one pre-processed ``tensor``, each way (see the
@@ -99,9 +113,14 @@ def execution_modes(paths: Sequence[Path], tensor: np.ndarray, repeats: int, cor
     feed = {name: tensor}
     ways: dict[str, Callable[[], object]] = {}
     unavailable: dict[str, str] = {}
-    with ThreadPoolExecutor(max_workers=len(sessions)) as pool:
+    per_core = [sessions[t % len(sessions)] for t in range(cores)]
+    with ThreadPoolExecutor(max_workers=len(sessions)) as pool, ThreadPoolExecutor(max_workers=cores) as limited:
         ways["sessions_concurrent"] = lambda: [f.result() for f in [pool.submit(s.run, None, feed) for s in sessions]]
+        ways["sessions_cores_at_once"] = lambda: [f.result() for f in [limited.submit(s.run, None, feed)
+                                                                       for s in sessions]]
         ways["sessions_sequential"] = lambda: [s.run(None, feed) for s in sessions]
+        ways["one_member"] = lambda: _runs(sessions[0], feed)
+        ways["one_member_per_core"] = lambda: [f.result() for f in [limited.submit(_runs, s, feed) for s in per_core]]
         try:
             fused = session(fused_model(paths).SerializeToString(), providers, cores)
             ways["fused"] = lambda: fused.run(None, feed)
@@ -120,13 +139,16 @@ def execution_modes(paths: Sequence[Path], tensor: np.ndarray, repeats: int, cor
         else:
             unavailable["batched"] = "the members have distinct weights: they cannot share a batch"
         timed = interleaved(ways, repeats)
+    contention = {way: timed.pop(way) for way in ("one_member", "one_member_per_core")}
     fastest = min(timed, key=lambda way: timed[way]["median_ms"])
     out = {**timed, **{way: {"unavailable": why} for way, why in unavailable.items()}, "fastest": fastest,
+           "contention": {**contention, "parallel_speedup": round(
+               cores * contention["one_member"]["median_ms"] / contention["one_member_per_core"]["median_ms"], 3)},
            "threads": {"sessions": 1, "fused": cores, "batched": cores},
            "providers": sorted({p for s in sessions for p in s.get_providers()[:1]})}
-    if "fused" in timed:
-        out["fused_over_sessions_concurrent"] = round(timed["fused"]["median_ms"]
-                                                      / timed["sessions_concurrent"]["median_ms"], 3)
+    if "fused" in timed:   # against the ensemble's own way of running its members
+        out["fused_over_sessions_cores_at_once"] = round(timed["fused"]["median_ms"]
+                                                         / timed["sessions_cores_at_once"]["median_ms"], 3)
     return out
 
 
@@ -183,6 +205,11 @@ def run_configured(resolved, *, image: str | Path | None = None, repeats: int = 
         "frame_over_members_sum": round(frame_ms["median_ms"] / member_sum, 3),
         # The perception stage against its floor on these cores: every member busy all the time.
         "frame_over_floor": round(frame_ms["median_ms"] / (member_sum / len(pinned)), 3),
+        # ... and against the floor these cores reach: one member per core runs slower than one
+        # alone where the cores share a physical core's units (SMT siblings of a VM) or memory.
+        **({"frame_over_parallel_floor": round(
+            frame_ms["median_ms"] * execution["contention"]["parallel_speedup"] / member_sum, 3)}
+           if "contention" in execution else {}),
         "device": e.device, "providers": used,
         "execution": execution,
         # "members" is pre-processing, the members' forward passes (concurrent) and their decoding.

@@ -50,12 +50,22 @@ def test_members_of_one_input_size_are_also_timed_fused_and_the_providers_record
     execution = report["execution"]
     assert report["device"] == "cpu" and report["providers"] == ["CPUExecutionProvider"] * 2
     assert {m["provider"] for m in report["per_member"]} == {"CPUExecutionProvider"}
-    for way in ("sessions_concurrent", "sessions_sequential", "fused"):
+    ways = ("sessions_concurrent", "sessions_cores_at_once", "sessions_sequential", "fused")
+    for way in ways:
         assert 0 < execution[way]["min_ms"] <= execution[way]["median_ms"] <= execution[way]["max_ms"]
     assert "distinct weights" in execution["batched"]["unavailable"]
-    assert execution["fastest"] in ("sessions_concurrent", "sessions_sequential", "fused")
+    assert execution["fastest"] in ways
+    assert execution["fused_over_sessions_cores_at_once"] == pytest.approx(
+        execution["fused"]["median_ms"] / execution["sessions_cores_at_once"]["median_ms"], abs=2e-3)
     assert report["frame_over_floor"] == pytest.approx(
         report["ensemble_frame"]["median_ms"] / report["members_sum_median_ms"], abs=2e-3)   # one core
+    # On one core, one member per core is one member: the cores' speedup is one, up to timing.
+    contention = execution["contention"]
+    assert contention["parallel_speedup"] == pytest.approx(
+        contention["one_member"]["median_ms"] / contention["one_member_per_core"]["median_ms"], abs=2e-3)
+    assert report["frame_over_parallel_floor"] == pytest.approx(
+        report["ensemble_frame"]["median_ms"] * contention["parallel_speedup"] / report["members_sum_median_ms"],
+        abs=2e-3)
 
 
 def test_members_of_different_input_sizes_cannot_be_fused(two_members, capsys):
