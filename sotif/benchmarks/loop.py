@@ -13,7 +13,9 @@ process's CPU time over the same span.
 With ``log_path`` every run is done twice, without the MCAP log and with it (flushed every step,
 as ``sotif run`` writes it), the two alternating so that both see the same machine load; the
 logging's cost per step is the difference of the medians of wall time per step, and of the loop's
-process's CPU time per step. The log is built, encoded and written by its writer process (see
+process's CPU time per step, and ``wall_paired`` the median (min–max) of the differences within a
+round (a run with the log against the run beside it without), which a load that changes between
+rounds disturbs less. The log is built, encoded and written by its writer process (see
 :class:`~sotif.runtime.log.RunLog`), which keeps off the cores while the members run;
 ``log_handover_cpu_ms_per_step_median`` is what handing a step over costs the loop's thread (the
 part of the cost on the loop's critical path), ``log_process_cpu_ms_per_step_median`` the writer
@@ -98,8 +100,9 @@ def run(ensemble: Ensemble, duration_s: float = 3.0, log_path: str | Path | None
     run_loop(ensemble, RunOptions(scenario=warmup, progress=False), None)   # builds solvers, warms sessions
     modes = {"logging_off": None} | ({"logging_on": log_path} if log_path else {})
     results: dict[str, list[dict]] = {mode: [] for mode in modes}
-    for _ in range(runs):
-        for mode, path in modes.items():
+    for round_ in range(runs):
+        # Every other round the other way round: a load that rises or falls over a round favours neither.
+        for mode, path in list(modes.items())[::-1 if round_ % 2 else 1]:
             results[mode].append(_one_run(ensemble, scenario, duration_s, path))
     out = {
         "benchmark": "loop",
@@ -114,7 +117,11 @@ def run(ensemble: Ensemble, duration_s: float = 3.0, log_path: str | Path | None
     }
     if log_path:
         on, off = out["logging_on"], out["logging_off"]
+        paired = [b["wall_ms_per_step"] - a["wall_ms_per_step"]
+                  for a, b in zip(results["logging_off"], results["logging_on"])]
         out["logging_ms_per_step"] = {
             "wall": round(on["wall_ms_per_step_median"] - off["wall_ms_per_step_median"], 3),
-            "cpu": round(on["cpu_ms_per_step_median"] - off["cpu_ms_per_step_median"], 3)}
+            "cpu": round(on["cpu_ms_per_step_median"] - off["cpu_ms_per_step_median"], 3),
+            "wall_paired": {"median": round(statistics.median(paired), 3), "min": round(min(paired), 3),
+                            "max": round(max(paired), 3)}}
     return out

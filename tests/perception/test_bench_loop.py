@@ -59,3 +59,26 @@ def test_the_device_check_runs_each_offered_device_and_records_the_others(tmp_pa
     offered = set(report["providers_available"])
     for device, provider in check.DEVICES.items():
         assert ("unavailable" in report["devices"][device]) == (provider not in offered)
+
+
+def test_logging_cost_is_also_paired_round_by_round_and_the_order_alternates(monkeypatch):
+    """Rounds whose load differs: each pair's difference is the logging's cost, whichever ran first."""
+    from sotif.benchmarks import loop as bench
+    from sotif.perception.ensemble import Ensemble
+
+    calls = []
+
+    def fake_run(ensemble, scenario, duration_s, log_path):
+        calls.append(log_path is not None)
+        load = 10.0 * ((len(calls) - 1) // 2)        # each round runs on a busier machine
+        wall = 16.0 + load + (0.4 if log_path else 0.0)
+        return {"steps": 10, "steps_per_second": 1e3 / wall, "wall_ms_per_step": wall, "cpu_ms_per_step": wall,
+                "timings": [dict.fromkeys(bench.STAGES, 1.0)],
+                **({"log_handover_cpu_ms_per_step": 0.1, "log_process_cpu_ms_per_step": 1.0} if log_path else {})}
+
+    monkeypatch.setattr(bench, "_one_run", fake_run)
+    monkeypatch.setattr(bench, "run_loop", lambda *args, **kwargs: None)
+    with Ensemble.builtin() as ensemble:
+        report = bench.run(ensemble, duration_s=0.2, log_path="unused.mcap", runs=4)
+    assert calls == [False, True, True, False, False, True, True, False]
+    assert report["logging_ms_per_step"]["wall_paired"] == {"median": 0.4, "min": 0.4, "max": 0.4}
