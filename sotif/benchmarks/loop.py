@@ -20,6 +20,10 @@ rounds disturbs less. The log is built, encoded and written by its writer proces
 ``log_handover_cpu_ms_per_step_median`` is what handing a step over costs the loop's thread (the
 part of the cost on the loop's critical path), ``log_process_cpu_ms_per_step_median`` the writer
 process's CPU time per step (beside the loop's one-thread stages, on the core they leave idle).
+
+``machine_probe_member_ms`` is the first member's one-thread forward pass timed alone before the
+runs and after them: on a quiet machine it reads the same every time (the built-in members'
+manifest records theirs), and a larger or changing figure says the machine was busy or slowed.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ import time
 from pathlib import Path
 
 from sotif.errors import InputError
+from sotif.perception.backends.onnx import OnnxDetector, member_latency
 from sotif.perception.ensemble import Ensemble
 from sotif.runtime.log import RunLog
 from sotif.runtime.session import RunOptions, run_loop
@@ -90,6 +95,16 @@ def _summary(runs: list[dict]) -> dict:
     }
 
 
+def _probe_ms(ensemble: Ensemble) -> float | None:
+    """The first member's one-thread forward pass alone, median ms: how fast the machine is just
+    then (a shared machine's speed drifts by tens of per cent within minutes). None for a member
+    that is not an ONNX model."""
+    member = ensemble.members[0]
+    if not isinstance(member, OnnxDetector):
+        return None
+    return member_latency(member.path, repeats=50, layout=member.layout)["median_ms"]
+
+
 def run(ensemble: Ensemble, duration_s: float = 3.0, log_path: str | Path | None = None, warmup_s: float = 0.3,
         scenario: str = DEFAULT_SCENARIO, runs: int = 5) -> dict:
     if runs < 1:
@@ -100,6 +115,7 @@ def run(ensemble: Ensemble, duration_s: float = 3.0, log_path: str | Path | None
     run_loop(ensemble, RunOptions(scenario=warmup, progress=False), None)   # builds solvers, warms sessions
     modes = {"logging_off": None} | ({"logging_on": log_path} if log_path else {})
     results: dict[str, list[dict]] = {mode: [] for mode in modes}
+    probe_before = _probe_ms(ensemble)
     for round_ in range(runs):
         # Every other round the other way round: a load that rises or falls over a round favours neither.
         for mode, path in list(modes.items())[::-1 if round_ % 2 else 1]:
@@ -114,6 +130,7 @@ def run(ensemble: Ensemble, duration_s: float = 3.0, log_path: str | Path | None
         "cpu_count": os.cpu_count(),
         **{mode: _summary(r) for mode, r in results.items()},
         "goal": {"steps_per_second_min": STEPS_PER_S_MIN, "logging_ms_per_step_max": LOGGING_MS_MAX},
+        "machine_probe_member_ms": {"before": probe_before, "after": _probe_ms(ensemble)},
     }
     if log_path:
         on, off = out["logging_on"], out["logging_off"]

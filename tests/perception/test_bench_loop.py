@@ -22,6 +22,8 @@ def test_logging_on_and_off_are_both_run_and_their_difference_reported(tmp_path,
     off, on = report["logging_off"], report["logging_on"]
     cost = on["cpu_ms_per_step_median"] - off["cpu_ms_per_step_median"]
     assert report["logging_ms_per_step"]["cpu"] == round(cost, 3)
+    probe = report["machine_probe_member_ms"]
+    assert probe["before"] > 0 and probe["after"] > 0
     # The log is built and written by its own process; its CPU time and the hand-over's are reported.
     for key in ("log_handover_cpu_ms_per_step_median", "log_process_cpu_ms_per_step_median"):
         assert on[key] > 0 and key not in off
@@ -78,6 +80,7 @@ def test_logging_cost_is_also_paired_round_by_round_and_the_order_alternates(mon
 
     monkeypatch.setattr(bench, "_one_run", fake_run)
     monkeypatch.setattr(bench, "run_loop", lambda *args, **kwargs: None)
+    monkeypatch.setattr(bench, "_probe_ms", lambda ensemble: 2.0)
     with Ensemble.builtin() as ensemble:
         report = bench.run(ensemble, duration_s=0.2, log_path="unused.mcap", runs=4)
     assert calls == [False, True, True, False, False, True, True, False]
