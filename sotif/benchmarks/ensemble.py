@@ -22,9 +22,10 @@ one input size for all) with as many intra-op threads as cores. With one model r
 batched: one session over a batch of T copies of the frame (what T members of one architecture
 cost batched; distinct weights cannot share a batch). ``providers`` records the ONNX Runtime
 provider each session actually got (``--device``). ``contention`` times one member alone against
-one member on every core at once (each doing four forward passes in a row): ``parallel_speedup`` is what the cores give together (the core
-count where they do not slow each other), and ``frame_over_parallel_floor`` the frame against the
-floor that speedup allows (``frame_over_floor`` assumes the full core count).
+one member on every core at once (each doing four forward passes in a row): ``parallel_speedup``
+is what the cores give together (the core count where they do not slow each other), and
+``frame_over_parallel_floor`` the frame against the floor that speedup allows
+(``frame_over_floor`` assumes the full core count).
 """
 
 from __future__ import annotations

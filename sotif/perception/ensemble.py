@@ -2,8 +2,9 @@
 
 A member is anything that satisfies :class:`~sotif.perception.detector.Detector`. Pre-processing
 is done once per distinct input spec, the members run concurrently (ONNX Runtime releases the GIL
-during inference), as many at once as the process has cores for (:func:`default_concurrency`), and each member's candidates go through its calibration (if it has one),
-class mapping and NMS before BSAS-excl merges them. An ensemble is a context manager: leaving it
+during inference), as many at once as the process has cores for (:func:`default_concurrency`),
+and each member's candidates go through its calibration (if it has one), class mapping and NMS
+before BSAS-excl merges them. An ensemble is a context manager: leaving it
 closes its thread pool and the sessions it opened.
 """
 
