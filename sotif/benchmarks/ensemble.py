@@ -15,9 +15,9 @@ timed against the T separate sessions' inference.
 
 How the members run is compared on the same pre-processed frame, inference only, each way's calls
 interleaved with the others' so that all see the same machine load (:func:`execution_modes`):
-their own sessions (one intra-op thread each) all at once, as many at once as there are cores
-(the ensemble's run path, :func:`~sotif.perception.ensemble.default_concurrency`), one after
-another, and fused into one graph (:func:`fused_model`, needs the ``onnx`` package and
+their own sessions (one intra-op thread each) all at once (the ensemble's run path by default), as
+many at once as there are cores (its run path with ``concurrency`` = cores), one after another, and
+fused into one graph (:func:`fused_model`, needs the ``onnx`` package and
 one input size for all) with as many intra-op threads as cores. With one model replicated, also
 batched: one session over a batch of T copies of the frame (what T members of one architecture
 cost batched; distinct weights cannot share a batch). ``providers`` records the ONNX Runtime
@@ -148,8 +148,8 @@ def execution_modes(paths: Sequence[Path], tensor: np.ndarray, repeats: int, cor
            "threads": {"sessions": 1, "fused": cores, "batched": cores},
            "providers": sorted({p for s in sessions for p in s.get_providers()[:1]})}
     if "fused" in timed:   # against the ensemble's own way of running its members
-        out["fused_over_sessions_cores_at_once"] = round(timed["fused"]["median_ms"]
-                                                         / timed["sessions_cores_at_once"]["median_ms"], 3)
+        out["fused_over_sessions_concurrent"] = round(timed["fused"]["median_ms"]
+                                                      / timed["sessions_concurrent"]["median_ms"], 3)
     return out
 
 

@@ -2,7 +2,7 @@
 
 A member is anything that satisfies :class:`~sotif.perception.detector.Detector`. Pre-processing
 is done once per distinct input spec, the members run concurrently (ONNX Runtime releases the GIL
-during inference), as many at once as the process has cores for (:func:`default_concurrency`),
+during inference), all at once unless told how many at once (``concurrency``, :meth:`Ensemble.with_pool`),
 and each member's candidates go through its calibration (if it has one), class mapping and NMS
 before BSAS-excl merges them. An ensemble is a context manager: leaving it
 closes its thread pool and the sessions it opened.
@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import copy
 import hashlib
-import os
 import pickle
 import threading
 import time
@@ -149,7 +148,11 @@ class Ensemble:
                                      f"{len(self.class_names)}; use --classes to map them onto one taxonomy",
                                      source=m.name)
             self.class_maps = [None] * len(self.members)
-        self._concurrency = concurrency or default_concurrency(self.members)
+        # All at once by default. On two cores, two at a time finished the loop's frames about
+        # 0.4 ms sooner while the machine was quiet, but 0.9 ms later (median of 25 paired runs)
+        # while it was busy: with a member per core, a core that the host slows holds up its members
+        # alone, where five threads move to whichever core is free (sotif bench ensemble compares).
+        self._concurrency = concurrency or len(self.members)
         self._start_pool()
 
     def _start_pool(self) -> None:
@@ -350,22 +353,6 @@ class Ensemble:
 
     def __exit__(self, *exc_info) -> None:
         self.close()
-
-
-def default_concurrency(members: Sequence[Detector]) -> int:
-    """How many of ``members`` run at once: as many as the cores this process may use have room
-    for, given each member's intra-op threads (all of them where a member runs on an accelerator).
-    More at once only time-slices the cores: on two, five members at once take longer per frame
-    than two at a time (``sotif bench ensemble``: ``sessions_concurrent`` against
-    ``sessions_cores_at_once``), as each member's weights and activations are evicted by the next."""
-    if any(getattr(m, "providers", [_CPU])[0] != _CPU for m in members):
-        return len(members)
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    threads = max(getattr(m, "threads", 1) for m in members)
-    return max(1, min(len(members), cores // threads))
-
-
-_CPU = "CPUExecutionProvider"
 
 
 class _Ticket:

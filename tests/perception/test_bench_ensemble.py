@@ -55,8 +55,8 @@ def test_members_of_one_input_size_are_also_timed_fused_and_the_providers_record
         assert 0 < execution[way]["min_ms"] <= execution[way]["median_ms"] <= execution[way]["max_ms"]
     assert "distinct weights" in execution["batched"]["unavailable"]
     assert execution["fastest"] in ways
-    assert execution["fused_over_sessions_cores_at_once"] == pytest.approx(
-        execution["fused"]["median_ms"] / execution["sessions_cores_at_once"]["median_ms"], abs=2e-3)
+    assert execution["fused_over_sessions_concurrent"] == pytest.approx(
+        execution["fused"]["median_ms"] / execution["sessions_concurrent"]["median_ms"], abs=2e-3)
     assert report["frame_over_floor"] == pytest.approx(
         report["ensemble_frame"]["median_ms"] / report["members_sum_median_ms"], abs=2e-3)   # one core
     # On one core, one member per core is one member: the cores' speedup is one, up to timing.

@@ -7,7 +7,7 @@ import pytest
 from onnx_models import constant_head_model, ultralytics_head
 
 from sotif.perception.detector import Detector
-from sotif.perception.ensemble import Ensemble, default_concurrency
+from sotif.perception.ensemble import Ensemble
 
 FRAME = np.zeros((64, 64, 3), np.uint8)
 
@@ -87,16 +87,11 @@ def test_a_stuck_member_gives_its_slot_back_at_the_deadline(model):
             release.set()
 
 
-def test_default_concurrency_is_the_cores_for_the_members_threads(model, monkeypatch):
-    with Ensemble.from_paths([model] * 5) as ensemble:
-        members = ensemble.members
-        monkeypatch.setattr("os.sched_getaffinity", lambda pid: {0, 1})
-        assert default_concurrency(members) == 2
-        monkeypatch.setattr("os.sched_getaffinity", lambda pid: set(range(16)))
-        assert default_concurrency(members) == 5
-    with Ensemble.from_paths([model] * 5, threads=2) as ensemble:
-        monkeypatch.setattr("os.sched_getaffinity", lambda pid: {0, 1})
-        assert default_concurrency(ensemble.members) == 1
+def test_by_default_every_member_runs_at_once(model):
+    with Ensemble.from_paths([model] * 4) as ensemble:
+        meter = _meter()
+        ensemble.with_members([Watched(m, meter) for m in ensemble.members]).member_candidates(FRAME)
+    assert meter["most"] == 4
 
 
 def test_the_fingerprint_does_not_depend_on_the_concurrency(model):
