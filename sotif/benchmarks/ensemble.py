@@ -1,11 +1,11 @@
 """``sotif bench ensemble``: per-frame latency of a Deep Ensemble, two ways.
 
 A configured ensemble (:func:`run_configured`: ``--ensemble coco-mixed``, ``builtin``, a manifest or
-``--models``): each member's single-thread forward pass at its own input size
-(:func:`~sotif.perception.backends.onnx.member_latency`, with the member's layout), and the whole
+``--models``): each member's single-thread forward pass at its own input size, and the whole
 ensemble per frame — pre-processing, the members, NMS, BSAS-excl and every risk score — with the
 process pinned to a number of cores (2: the machine the loop is sized for), as median and min–max
-over the repeats, and the stages' medians.
+over the repeats, and the stages' medians; all of them, and the ways of running the members below,
+timed in the same interleaved rounds, so that a ratio of two of them holds for one machine load.
 
 One model replicated T times (:func:`run`, ``--onnx``): both go through the whole runner on the same
 image. The T members are T copies of one exported model in T sessions, as T trained members
@@ -30,6 +30,7 @@ is what the cores give together (the core count where they do not slow each othe
 
 from __future__ import annotations
 
+import functools
 import os
 import shutil
 import statistics
@@ -37,16 +38,16 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import numpy as np
 
 from sotif.data.sources import read_image
 from sotif.errors import InputError
-from sotif.perception.backends.onnx import OnnxDetector, member_latency, preprocess, resolve_providers, session
+from sotif.perception.backends.onnx import OnnxDetector, preprocess, resolve_providers, session
 from sotif.perception.ensemble import Ensemble
-from sotif.timing import call_times_ms, median_call_ms
+from sotif.timing import median_call_ms
 
 OVERHEAD_MS = 2.0
 CORES = 2   # the machine the online loop is sized for
@@ -105,10 +106,11 @@ def _runs(member_session, feed: dict) -> None:
         member_session.run(None, feed)
 
 
-def execution_modes(paths: Sequence[Path], tensor: np.ndarray, repeats: int, cores: int,
-                    providers: Sequence[str] = ("CPUExecutionProvider",)) -> dict:
-    """Inference only of the members ``paths`` on one pre-processed ``tensor``, each way (see the
-    module doc), and which was fastest by median; a way that cannot run says why instead."""
+@contextmanager
+def execution_ways(paths: Sequence[Path], tensor: np.ndarray, cores: int,
+                   providers: Sequence[str] = ("CPUExecutionProvider",)) -> Iterator[tuple[dict, dict, list]]:
+    """The ways of running the members ``paths`` on one pre-processed ``tensor`` (see the module
+    doc), as calls to time: (ways by name, why each way that cannot run cannot, the sessions)."""
     sessions = [session(Path(p), providers, 1) for p in paths]
     name = sessions[0].get_inputs()[0].name
     feed = {name: tensor}
@@ -139,7 +141,13 @@ def execution_modes(paths: Sequence[Path], tensor: np.ndarray, repeats: int, cor
                 unavailable["batched"] = f"the model does not take a batch ({str(exc).splitlines()[0][:160]})"
         else:
             unavailable["batched"] = "the members have distinct weights: they cannot share a batch"
-        timed = interleaved(ways, repeats)
+        yield ways, unavailable, sessions
+
+
+def _execution_summary(timed: dict[str, dict], unavailable: dict[str, str], sessions: list, cores: int) -> dict:
+    """The ways' timings (:func:`execution_ways`, timed by :func:`interleaved`), the fastest, the
+    cores' contention and the fused graph against the sessions all at once."""
+    timed = dict(timed)
     contention = {way: timed.pop(way) for way in ("one_member", "one_member_per_core")}
     fastest = min(timed, key=lambda way: timed[way]["median_ms"])
     out = {**timed, **{way: {"unavailable": why} for way, why in unavailable.items()}, "fastest": fastest,
@@ -151,6 +159,14 @@ def execution_modes(paths: Sequence[Path], tensor: np.ndarray, repeats: int, cor
         out["fused_over_sessions_concurrent"] = round(timed["fused"]["median_ms"]
                                                       / timed["sessions_concurrent"]["median_ms"], 3)
     return out
+
+
+def execution_modes(paths: Sequence[Path], tensor: np.ndarray, repeats: int, cores: int,
+                    providers: Sequence[str] = ("CPUExecutionProvider",)) -> dict:
+    """Inference only of the members ``paths`` on one pre-processed ``tensor``, each way (see the
+    module doc), and which was fastest by median; a way that cannot run says why instead."""
+    with execution_ways(paths, tensor, cores, providers) as (ways, unavailable, sessions):
+        return _execution_summary(interleaved(ways, repeats), unavailable, sessions, cores)
 
 
 def run_configured(resolved, *, image: str | Path | None = None, repeats: int = 20, cores: int = CORES) -> dict:
@@ -169,31 +185,46 @@ def run_configured(resolved, *, image: str | Path | None = None, repeats: int = 
             if not all(isinstance(m, OnnxDetector) for m in ensemble.members):
                 raise InputError("the ensemble benchmark times ONNX members only")
             providers = resolve_providers(e.device)
-            members = [{"member": t, "layout": m.layout,
-                        **member_latency(m.path, repeats, threads=1, layout=m.layout, providers=providers)}
-                       for t, m in enumerate(ensemble.members)]
-            # The scores are derived when asked for: a frame is done when every one is there.
-            per_frame = call_times_ms(lambda: ensemble(frame).scores, repeats)
             specs = list(dict.fromkeys(m.spec for m in ensemble.members))
+            tensors = {spec: preprocess(frame, spec)[0] for spec in specs}
             candidates = ensemble.member_candidates(frame)
             detections = ensemble.suppress(candidates)
             objects = ensemble.merge(detections)
-            stages = {
-                "preprocess": median_call_ms(lambda: [preprocess(frame, spec) for spec in specs], repeats),
-                "members": median_call_ms(lambda: ensemble.member_candidates(frame), repeats),
-                "nms": median_call_ms(lambda: ensemble.suppress(candidates), repeats),
-                "merge_and_scores": median_call_ms(lambda: ensemble.merge(detections).scores, repeats),
+            # Each member alone with one intra-op thread, whatever --threads gives the ensemble's.
+            alone = [session(Path(m.path), providers, 1) for m in ensemble.members]
+            # Everything the ratios divide is timed in the same rounds: a shared machine's speed
+            # drifts by tens of per cent within seconds.
+            ways: dict[str, Callable[[], object]] = {
+                # The scores are derived when asked for: a frame is done when every one is there.
+                "frame": lambda: ensemble(frame).scores,
+                **{f"member {t}": functools.partial(s.run, None, {m.input_name: tensors[m.spec]})
+                   for t, (m, s) in enumerate(zip(ensemble.members, alone))},
+                "preprocess": lambda: [preprocess(frame, spec) for spec in specs],
+                "members": lambda: ensemble.member_candidates(frame),
+                "nms": lambda: ensemble.suppress(candidates),
+                "merge_and_scores": lambda: ensemble.merge(detections).scores,
             }
             classes, size = len(ensemble.class_names), len(ensemble)
             used = [m.session.get_providers()[0] for m in ensemble.members]
-            same_input = len(specs) == 1
-            execution = execution_modes([m.path for m in ensemble.members], preprocess(frame, specs[0])[0],
-                                        repeats, len(pinned), providers) if same_input else {
-                "unavailable": "the members take different inputs: each runs in its own session"}
+            with ExitStack() as stack:
+                execution_part, unavailable, sessions = {}, {}, []
+                if len(specs) == 1:
+                    execution_part, unavailable, sessions = stack.enter_context(execution_ways(
+                        [m.path for m in ensemble.members], tensors[specs[0]], len(pinned), providers))
+                timed = interleaved({**ways, **execution_part}, repeats)
+                execution = _execution_summary({way: timed[way] for way in execution_part}, unavailable, sessions,
+                                               len(pinned)) if execution_part else {
+                    "unavailable": "the members take different inputs: each runs in its own session"}
+            members = [{"member": t, "layout": m.layout, "onnx": Path(m.path).name,
+                        "input": [m.spec.height, m.spec.width], "provider": alone[t].get_providers()[0],
+                        "size_bytes": Path(m.path).stat().st_size,
+                        **{k: v for k, v in timed[f"member {t}"].items() if k != "cpu_median_ms"}}
+                       for t, m in enumerate(ensemble.members)]
+            stages = {name: timed[name]["median_ms"] for name in ("preprocess", "members", "nms", "merge_and_scores")}
         finally:
             ensemble.close()
     member_sum = sum(m["median_ms"] for m in members)
-    frame_ms = _spread(per_frame)
+    frame_ms = {k: v for k, v in timed["frame"].items() if k != "cpu_median_ms"}
     return {
         "benchmark": "ensemble", "ensemble": list(e.models) or e.manifest, "members": size, "classes": classes,
         "score": config.postprocess.score,
