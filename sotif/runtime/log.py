@@ -39,6 +39,7 @@ import multiprocessing
 import multiprocessing.util
 import os
 import pickle
+import select
 import signal
 import sys
 import tempfile
@@ -143,11 +144,11 @@ class RunLog:
         if not self.path.parent.is_dir():
             raise InputError("log folder does not exist", source=str(self.path.parent))
         self._conn, child = _PROCESSES.Pipe()
-        self._go = _PROCESSES.Event()   # clear while the loop's ensemble runs: the writer waits
-        self._go.set()
+        self._control = _Control()   # its gate is shut while the loop's ensemble runs: the writer waits
         self._frames = _SharedFrames()
         self._process = _PROCESSES.Process(target=_serve, name="sotif-log", daemon=True,
-                                           args=(child, self._go, self._frames, self.path, title, scripted_cases))
+                                           args=(child, self._control, self._frames, self.path, title,
+                                                 scripted_cases))
         with _main_module_hidden():
             self._process.start()
         child.close()   # the writer's end lives in the writer only: it sees EOF when this process dies
@@ -155,7 +156,8 @@ class RunLog:
         # request: closing the pipe first lets it end as if this process had been killed.
         multiprocessing.util.Finalize(self, self._conn.close, exitpriority=10)
         self._closed = False
-        self._owed = False         # an answer the writer owes for a step
+        self._owed = False         # a step handed over that may not be written yet
+        self._handed = 0           # steps handed over
         self.handover_cpu_s = 0.0  # the caller's CPU time handing steps over (what `sotif bench loop` reports)
         self.process_cpu_s = 0.0   # the writer process's on the steps handed over, known once the log is closed
         try:
@@ -163,13 +165,20 @@ class RunLog:
         except BaseException:
             self._closed = True
             self._process.join()
+            self._control.close()
+            self._frames.close()
             raise
 
     def wait(self) -> None:
         """Until the step handed to :meth:`write_step_later` is on disk; what building or writing it
         raised is raised here."""
-        if self._owed:
-            self._answer()
+        if not self._owed:
+            return
+        while not self._control.written(self._handed):
+            # Behind, or failed: what it raised, or its end, makes the pipe readable.
+            if select.select([self._conn], [], [], _BEHIND_POLL_S)[0]:
+                self._answer()
+        self._owed = False
 
     def _send(self, request: tuple) -> None:
         try:
@@ -227,6 +236,7 @@ class RunLog:
         try:
             frame = None if image is None else self._frames.put(image)
             self._send(("write_made_step", prefix, make_step, list(frames), frame))
+            self._handed += 1
             self._owed = True
         finally:
             self.handover_cpu_s += time.thread_time() - start
@@ -236,11 +246,11 @@ class RunLog:
         """While this lasts the writer process pauses (between messages): the loop wraps its
         ensemble in it, which takes every core, so the writer works only on the core the loop's
         one-thread stages leave idle."""
-        self._go.clear()
+        self._control.shut()
         try:
             yield
         finally:
-            self._go.set()
+            self._control.open()
 
     def write_frames(self, prefix: str, t: float, frames: Sequence[CanFrame]) -> None:
         """The vehicle interface's frames of the step at ``t`` (before :meth:`write_step` flushes it)."""
@@ -252,7 +262,7 @@ class RunLog:
 
     def _finish(self, complete: bool) -> None:
         """Finish the log; ``complete``: rename it into place and write its layout."""
-        self._go.set()
+        self._control.open()
         self._closed = True
         self._frames.close()
         try:
@@ -260,6 +270,7 @@ class RunLog:
         finally:
             self._conn.close()
             self._process.join()
+            self._control.close()
 
     def close(self) -> None:
         """Finish the log, rename it into place and write its Foxglove layout beside it."""
@@ -418,12 +429,9 @@ def _pickled(request: tuple) -> memoryview:
     return out.getbuffer()
 
 
-class _SharedFrames:
-    """Camera frames from the loop's process to the writer's, one at a time, through a file both
-    map (unnamed, in memory where /dev/shm is): copying a frame in costs the loop a fraction of
-    pickling it through the pipe. One frame suffices: the loop puts the next only once the
-    writer has answered for the step before. Pickled into the writer's arguments, it takes the
-    open file along."""
+class _SharedFile:
+    """A file two processes map (unnamed, in memory where /dev/shm is), created by the loop's
+    process; pickled into the writer's arguments, it takes the open file along."""
 
     def __init__(self, fd: int | None = None):
         if fd is None:
@@ -436,18 +444,32 @@ class _SharedFrames:
         self._map: mmap.mmap | None = None
 
     def __reduce__(self):
-        return _SharedFrames._inherited, (DupFd(self._fd),)
+        return type(self)._inherited, (DupFd(self._fd),)
 
-    @staticmethod
-    def _inherited(dup) -> _SharedFrames:
-        return _SharedFrames(dup.detach())
+    @classmethod
+    def _inherited(cls, dup):
+        return cls(dup.detach())
 
     def _mapped(self, nbytes: int) -> mmap.mmap:
         if self._map is None or len(self._map) < nbytes:
             if os.fstat(self._fd).st_size < nbytes:
-                os.ftruncate(self._fd, nbytes)   # the writer maps the file anew when a frame no longer fits
+                os.ftruncate(self._fd, nbytes)   # the other process maps the file anew when it no longer fits
             self._map = mmap.mmap(self._fd, os.fstat(self._fd).st_size)
         return self._map
+
+    def close(self) -> None:
+        if self._map is not None:
+            self._map.close()
+        if self._file is None:
+            os.close(self._fd)
+        else:
+            self._file.close()
+
+
+class _SharedFrames(_SharedFile):
+    """Camera frames from the loop's process to the writer's, one at a time: copying a frame in
+    costs the loop a fraction of pickling it through the pipe. One frame suffices: the loop puts
+    the next only once the writer has written the step before."""
 
     def put(self, image: np.ndarray) -> tuple[tuple[int, ...], str]:
         """``image`` into the shared file; what :meth:`get` needs to read it back."""
@@ -460,39 +482,90 @@ class _SharedFrames:
         nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
         return np.ndarray(shape, dtype, buffer=self._mapped(nbytes))
 
-    def close(self) -> None:
-        if self._map is not None:
-            self._map.close()
-        if self._file is None:
-            os.close(self._fd)
+
+class _Control(_SharedFile):
+    """Two bytes both processes map: the gate (open while the writer may work) and the count,
+    modulo 256, of the steps the writer has written. Reading and setting them takes neither process
+    into the kernel, where a multiprocessing Event's set waits until the waiting writer has woken
+    (0.2 ms a step on the loop's thread, measured) and an answer through the pipe takes a system
+    call each way. Opening the gate also writes a byte to a pipe the paused writer waits on (never
+    waiting for it to wake: the write does not block, and a full pipe means wake-ups are pending)."""
+
+    _GATE, _DONE = 0, 1
+
+    def __init__(self, fd: int | None = None, wake: int | None = None):
+        super().__init__(fd)
+        self._flags = self._mapped(2)
+        if wake is None:   # the loop's side, which creates it open
+            self._wake_r, self._wake_w = os.pipe()
+            os.set_blocking(self._wake_w, False)
+            self._flags[self._GATE] = 1
         else:
-            self._file.close()
+            self._wake_r, self._wake_w = wake, None
+
+    def __reduce__(self):
+        return _Control._inherited, (DupFd(self._fd), DupFd(self._wake_r))
+
+    @classmethod
+    def _inherited(cls, dup, wake_dup):
+        return cls(dup.detach(), wake_dup.detach())
+
+    def shut(self) -> None:
+        self._flags[self._GATE] = 0
+
+    def open(self) -> None:
+        self._flags[self._GATE] = 1
+        with contextlib.suppress(BlockingIOError):
+            os.write(self._wake_w, b"\0")
+
+    def wait_open(self, conn: Connection, timeout_s: float) -> None:
+        """Until the gate is open; :class:`_Abandoned` where ``conn`` turns readable meanwhile
+        (requests and answers alternate, so while one is being done nothing else arrives: a readable
+        pipe is the loop's process gone, killed inside keep_off with the gate shut)."""
+        while not self._flags[self._GATE]:
+            ready, _, _ = select.select([self._wake_r, conn], [], [], timeout_s)
+            if conn in ready:
+                raise _Abandoned
+            if self._wake_r in ready:
+                os.read(self._wake_r, 4096)   # every wake-up pending: the gate is read again below
+
+    def mark_written(self, count: int) -> None:
+        self._flags[self._DONE] = count & 0xFF
+
+    def written(self, count: int) -> bool:
+        return self._flags[self._DONE] == count & 0xFF
+
+    def close(self) -> None:
+        super().close()
+        for fd in (self._wake_r, self._wake_w):
+            if fd is not None:
+                os.close(fd)
 
 
 class _Abandoned(Exception):
     """The loop's process is gone while the writer waited to go on."""
 
 
-_ABANDONED_POLL_S = 0.2   # how often a paused writer checks that the loop's process is still there
+_ABANDONED_POLL_S = 0.2   # the longest a paused writer waits before it reads the gate again
+_BEHIND_POLL_S = 0.0002   # how often the loop, waiting for a step to be written, looks again
 
 
-def _serve(conn: Connection, go, frames: _SharedFrames, path: Path, title: str | None,
+def _serve(conn: Connection, control: _Control, frames: _SharedFrames, path: Path, title: str | None,
            scripted_cases: Mapping[str, Any] | None) -> None:
     """The writer process: one :class:`_Sink` doing ``conn``'s requests in order, each answered
     ("ok", result) or ("error", what it raised), until ``finish`` or the end of the pipe (the log's
-    process has died: the log stays as it is, every flushed step on disk)."""
+    process has died: the log stays as it is, every flushed step on disk). A step handed over
+    (``write_made_step``) is answered only where it fails: once it is written, the count of steps
+    written in ``control`` says so."""
     # Ctrl-C and a terminating signal reach the whole process group: the loop's process handles
     # them and finishes the log, which this process must outlive to do.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
     def gate() -> None:
-        while not go.wait(_ABANDONED_POLL_S):
-            # Requests and answers alternate, so while one is being done nothing else arrives: a
-            # readable pipe is the loop's process gone (killed inside keep_off, with the gate shut).
-            if conn.poll():
-                raise _Abandoned
+        control.wait_open(conn, _ABANDONED_POLL_S)
 
+    steps = 0   # handed over, as the loop counts them: a step that failed is counted too
     sink = None
     request: tuple = ("open",)
     while True:
@@ -500,6 +573,8 @@ def _serve(conn: Connection, go, frames: _SharedFrames, path: Path, title: str |
             if sink is None:
                 result = _Sink(path, title, scripted_cases, gate, frames)
             else:
+                if request[0] == "write_made_step":
+                    steps += 1
                 result = getattr(sink, request[0])(*request[1:])
         except _Abandoned:
             sink.abandon()
@@ -516,7 +591,10 @@ def _serve(conn: Connection, go, frames: _SharedFrames, path: Path, title: str |
         else:
             if sink is None:
                 sink, result = result, None
-            conn.send(("ok", result))
+            if request[0] == "write_made_step":
+                control.mark_written(steps)
+            else:
+                conn.send(("ok", result))
             if request[0] == "finish":
                 return
         try:

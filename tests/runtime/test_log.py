@@ -195,6 +195,30 @@ def test_what_the_writer_raises_is_raised_in_the_loop(tmp_path):
     assert [t for topic, t, _ in read_log(tmp_path / "run.mcap") if topic == "/vehicle"] == [0.0]
 
 
+def test_steps_handed_over_after_one_that_failed_are_written(tmp_path):
+    """The writer counts a step that failed as handed over: the steps after it are acknowledged
+    as written, not waited for for ever."""
+    import functools
+    import threading
+
+    log = RunLog(tmp_path / "run.mcap")
+    log.write_step_later("", _disk_full)
+    with pytest.raises(OSError, match="No space left"):
+        log.write_step_later("", functools.partial(_made_step, t=0.1))   # raised here: not handed over
+
+    def more_steps():
+        for k in (2, 3):
+            log.write_step_later("", functools.partial(_made_step, t=k / 10))
+        log.wait()
+
+    worker = threading.Thread(target=more_steps, daemon=True)
+    worker.start()
+    worker.join(timeout=60)
+    assert not worker.is_alive(), "the steps after a failed one were never acknowledged"
+    log.close()
+    assert [t for topic, t, _ in read_log(tmp_path / "run.mcap") if topic == "/vehicle"] == [0.2, 0.3]
+
+
 def test_a_dead_writer_is_an_error_not_a_hang(tmp_path):
     import os
     import signal
