@@ -38,7 +38,7 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import ExitStack, contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -77,6 +77,11 @@ def pinned_cores(count: int) -> Iterator[list[int]]:
 def _spread(times: Sequence[float]) -> dict:
     return {"median_ms": round(statistics.median(times), 3), "min_ms": round(min(times), 3),
             "max_ms": round(max(times), 3)}
+
+
+def _wall(timing: dict) -> dict:
+    """An :func:`interleaved` timing's wall-time spread, without its CPU time."""
+    return {k: v for k, v in timing.items() if k != "cpu_median_ms"}
 
 
 def interleaved(ways: dict[str, Callable[[], object]], repeats: int) -> dict[str, dict]:
@@ -206,11 +211,8 @@ def run_configured(resolved, *, image: str | Path | None = None, repeats: int = 
             }
             classes, size = len(ensemble.class_names), len(ensemble)
             used = [m.session.get_providers()[0] for m in ensemble.members]
-            with ExitStack() as stack:
-                execution_part, unavailable, sessions = {}, {}, []
-                if len(specs) == 1:
-                    execution_part, unavailable, sessions = stack.enter_context(execution_ways(
-                        [m.path for m in ensemble.members], tensors[specs[0]], len(pinned), providers))
+            with execution_ways([m.path for m in ensemble.members], tensors[specs[0]], len(pinned), providers) \
+                    if len(specs) == 1 else nullcontext(({}, {}, [])) as (execution_part, unavailable, sessions):
                 timed = interleaved({**ways, **execution_part}, repeats)
                 execution = _execution_summary({way: timed[way] for way in execution_part}, unavailable, sessions,
                                                len(pinned)) if execution_part else {
@@ -218,13 +220,13 @@ def run_configured(resolved, *, image: str | Path | None = None, repeats: int = 
             members = [{"member": t, "layout": m.layout, "onnx": Path(m.path).name,
                         "input": [m.spec.height, m.spec.width], "provider": alone[t].get_providers()[0],
                         "size_bytes": Path(m.path).stat().st_size,
-                        **{k: v for k, v in timed[f"member {t}"].items() if k != "cpu_median_ms"}}
+                        **_wall(timed[f"member {t}"])}
                        for t, m in enumerate(ensemble.members)]
             stages = {name: timed[name]["median_ms"] for name in ("preprocess", "members", "nms", "merge_and_scores")}
         finally:
             ensemble.close()
     member_sum = sum(m["median_ms"] for m in members)
-    frame_ms = {k: v for k, v in timed["frame"].items() if k != "cpu_median_ms"}
+    frame_ms = _wall(timed["frame"])
     return {
         "benchmark": "ensemble", "ensemble": list(e.models) or e.manifest, "members": size, "classes": classes,
         "score": config.postprocess.score,
