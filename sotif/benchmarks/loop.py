@@ -21,9 +21,13 @@ rounds disturbs less. The log is built, encoded and written by its writer proces
 part of the cost on the loop's critical path), ``log_process_cpu_ms_per_step_median`` the writer
 process's CPU time per step (beside the loop's one-thread stages, on the core they leave idle).
 
-``machine_probe_member_ms`` is the first member's one-thread forward pass timed alone before the
-runs and after them: on a quiet machine it reads the same every time (the built-in members'
-manifest records theirs), and a larger or changing figure says the machine was busy or slowed.
+Every member's one-thread forward pass is timed alone before the runs and after them
+(``members_alone_ms``). ``machine_probe_member_ms`` is the first member's: on a quiet machine it
+reads the same every time (the built-in members' manifest records theirs), and a larger or changing
+figure says the machine was busy or slowed. ``perception_over_floor`` is the perception stage's
+median against its floor, the members' latencies alone (the mean of the two timings) summed and
+shared among the cores that can run them at once (as many as there are cores or members, whichever
+is fewer): the issue's goal is 1.15 or less.
 """
 
 from __future__ import annotations
@@ -31,8 +35,10 @@ from __future__ import annotations
 import os
 import statistics
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
+from sotif.benchmarks.ensemble import FLOOR_RATIO_MAX
 from sotif.errors import InputError
 from sotif.perception.backends.onnx import OnnxDetector, member_latency
 from sotif.perception.ensemble import Ensemble
@@ -95,14 +101,22 @@ def _summary(runs: list[dict]) -> dict:
     }
 
 
-def _probe_ms(ensemble: Ensemble) -> float | None:
-    """The first member's one-thread forward pass alone, median ms: how fast the machine is just
-    then (a shared machine's speed drifts by tens of per cent within minutes). None for a member
-    that is not an ONNX model."""
-    member = ensemble.members[0]
-    if not isinstance(member, OnnxDetector):
+def _members_alone_ms(ensemble: Ensemble) -> list[float] | None:
+    """Each member's one-thread forward pass alone, median ms: the perception stage's floor, and how
+    fast the machine is just then (a shared machine's speed drifts by tens of per cent within
+    minutes). None where a member is not an ONNX model."""
+    if not all(isinstance(m, OnnxDetector) for m in ensemble.members):
         return None
-    return member_latency(member.path, repeats=50, layout=member.layout)["median_ms"]
+    return [member_latency(m.path, repeats=50, layout=m.layout)["median_ms"] for m in ensemble.members]
+
+
+def _over_floor(perception_ms: float, alone: Sequence[list[float] | None], members: int) -> float | None:
+    """The perception stage against the members' latencies alone summed and shared among the cores
+    that can run them at once."""
+    if any(a is None for a in alone):
+        return None
+    cores = min(len(os.sched_getaffinity(0)), members)
+    return round(perception_ms * cores / statistics.mean(sum(a) for a in alone), 3)
 
 
 def run(ensemble: Ensemble, duration_s: float = 3.0, log_path: str | Path | None = None, warmup_s: float = 0.3,
@@ -115,7 +129,7 @@ def run(ensemble: Ensemble, duration_s: float = 3.0, log_path: str | Path | None
     run_loop(ensemble, RunOptions(scenario=warmup, progress=False), None)   # builds solvers, warms sessions
     modes = {"logging_off": None} | ({"logging_on": log_path} if log_path else {})
     results: dict[str, list[dict]] = {mode: [] for mode in modes}
-    probe_before = _probe_ms(ensemble)
+    alone_before = _members_alone_ms(ensemble)
     for round_ in range(runs):
         # Every other round the other way round: a load that rises or falls over a round favours neither.
         for mode, path in list(modes.items())[::-1 if round_ % 2 else 1]:
@@ -129,9 +143,15 @@ def run(ensemble: Ensemble, duration_s: float = 3.0, log_path: str | Path | None
         "runs": runs,
         "cpu_count": os.cpu_count(),
         **{mode: _summary(r) for mode, r in results.items()},
-        "goal": {"steps_per_second_min": STEPS_PER_S_MIN, "logging_ms_per_step_max": LOGGING_MS_MAX},
-        "machine_probe_member_ms": {"before": probe_before, "after": _probe_ms(ensemble)},
+        "goal": {"steps_per_second_min": STEPS_PER_S_MIN, "logging_ms_per_step_max": LOGGING_MS_MAX,
+                 "perception_over_floor_max": FLOOR_RATIO_MAX},
     }
+    alone = {"before": alone_before, "after": _members_alone_ms(ensemble)}
+    for mode in modes:
+        out[mode]["perception_over_floor"] = _over_floor(out[mode]["stage_ms_median"]["perception"],
+                                                         list(alone.values()), len(ensemble))
+    out["members_alone_ms"] = alone
+    out["machine_probe_member_ms"] = {when: None if ms is None else ms[0] for when, ms in alone.items()}
     if log_path:
         on, off = out["logging_on"], out["logging_off"]
         paired = [b["wall_ms_per_step"] - a["wall_ms_per_step"]

@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import os
 from pathlib import Path
 
 from sotif.cli import main
@@ -22,8 +23,11 @@ def test_logging_on_and_off_are_both_run_and_their_difference_reported(tmp_path,
     off, on = report["logging_off"], report["logging_on"]
     cost = on["cpu_ms_per_step_median"] - off["cpu_ms_per_step_median"]
     assert report["logging_ms_per_step"]["cpu"] == round(cost, 3)
-    probe = report["machine_probe_member_ms"]
-    assert probe["before"] > 0 and probe["after"] > 0
+    alone = report["members_alone_ms"]
+    assert all(len(alone[when]) == 5 and min(alone[when]) > 0 for when in ("before", "after"))
+    assert report["machine_probe_member_ms"] == {"before": alone["before"][0], "after": alone["after"][0]}
+    for mode in ("logging_off", "logging_on"):
+        assert report[mode]["perception_over_floor"] > 0
     # The log is built and written by its own process; its CPU time and the hand-over's are reported.
     for key in ("log_handover_cpu_ms_per_step_median", "log_process_cpu_ms_per_step_median"):
         assert on[key] > 0 and key not in off
@@ -80,8 +84,14 @@ def test_logging_cost_is_also_paired_round_by_round_and_the_order_alternates(mon
 
     monkeypatch.setattr(bench, "_one_run", fake_run)
     monkeypatch.setattr(bench, "run_loop", lambda *args, **kwargs: None)
-    monkeypatch.setattr(bench, "_probe_ms", lambda ensemble: 2.0)
+    probes = iter([[2.0] * 5, [3.0] * 5])   # the machine slowed during the runs
+    monkeypatch.setattr(bench, "_members_alone_ms", lambda ensemble: next(probes))
     with Ensemble.builtin() as ensemble:
         report = bench.run(ensemble, duration_s=0.2, log_path="unused.mcap", runs=4)
     assert calls == [False, True, True, False, False, True, True, False]
     assert report["logging_ms_per_step"]["wall_paired"] == {"median": 0.4, "min": 0.4, "max": 0.4}
+    # Perception took 1 ms a step; the members alone 10 ms, then 15 ms, summed: a floor of 12.5 ms
+    # shared among the cores that can run the five at once.
+    cores = min(len(os.sched_getaffinity(0)), 5)
+    assert report["logging_on"]["perception_over_floor"] == round(1.0 * cores / 12.5, 3)
+    assert report["machine_probe_member_ms"] == {"before": 2.0, "after": 3.0}
