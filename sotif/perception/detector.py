@@ -4,6 +4,8 @@ Any object with a name, its class names, an :class:`InputSpec` and a ``candidate
 a member of :class:`~sotif.perception.ensemble.Ensemble`: an ONNX model
 (:class:`~sotif.perception.backends.onnx.OnnxDetector`), another runtime, or a wrapper around a
 member (fault injection). Members whose specs are equal share one pre-processed tensor per frame.
+A :class:`TwoPhaseDetector` splits ``candidates`` into its forward pass and the decoding of its
+outputs, which the ensemble does on the thread that collects the members.
 
 A spec is the layout's default (:meth:`InputSpec.of_layout`) with what the model's metadata and
 the ensemble manifest state laid over it, key by key (:meth:`InputSpec.stated`).
@@ -12,7 +14,7 @@ the ensemble manifest state laid over it, key by key (:meth:`InputSpec.stated`).
 from __future__ import annotations
 
 import ast
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Literal, Protocol, runtime_checkable
 
@@ -176,3 +178,21 @@ class Detector(Protocol):
         """Candidates of one BGR uint8 image."""
         tensor, transform = preprocess(image, self.spec)
         return self.candidates(tensor, transform, member)
+
+
+@runtime_checkable
+class TwoPhaseDetector(Detector, Protocol):
+    """A detector whose candidates are :meth:`decode` of :meth:`infer`. An ensemble runs only the
+    forward pass on its pool's threads and decodes each member's outputs on the thread that
+    collects them: with the decoding on the pool's threads (five members on two cores), the loop's
+    frames took 0.33–0.43 ms longer (paired medians of three runs of its 91 frames)."""
+
+    def infer(self, tensor: np.ndarray) -> Sequence[np.ndarray]:
+        """The raw outputs of one tensor pre-processed per :attr:`spec`; the part of the work that
+        releases the interpreter's lock."""
+        ...
+
+    def decode(self, outputs: Sequence[np.ndarray], transform: Transform, member: int = 0,
+               name: str | None = None, min_score: float = 0.0) -> MemberDetections:
+        """:meth:`candidates` of the tensor whose :meth:`infer` gave ``outputs``."""
+        ...

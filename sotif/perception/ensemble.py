@@ -4,7 +4,9 @@ A member is anything that satisfies :class:`~sotif.perception.detector.Detector`
 is done once per distinct input spec, the members run concurrently (ONNX Runtime releases the GIL
 during inference), all at once unless told how many at once (``concurrency``, :meth:`Ensemble.with_pool`),
 and each member's candidates go through its calibration (if it has one), class mapping and NMS
-before BSAS-excl merges them. An ensemble is a context manager: leaving it
+before BSAS-excl merges them. A :class:`~sotif.perception.detector.TwoPhaseDetector` (an ONNX
+member) runs only its forward pass on the pool's threads; its outputs are decoded on the thread
+that collects the members. An ensemble is a context manager: leaving it
 closes its thread pool and the sessions it opened.
 """
 
@@ -30,7 +32,14 @@ from sotif.errors import InputError
 from sotif.perception.backends.onnx import OnnxDetector, resolve_providers
 from sotif.perception.calibration import MemberCalibration
 from sotif.perception.classmap import ClassMap
-from sotif.perception.detector import Detector, InputSpec, Transform, preprocess, preprocess_settings
+from sotif.perception.detector import (
+    Detector,
+    InputSpec,
+    Transform,
+    TwoPhaseDetector,
+    preprocess,
+    preprocess_settings,
+)
 from sotif.perception.layouts import LAYOUTS
 from sotif.quantify.entropy import DEFAULT_PENALTY, DEFAULT_THRESHOLDS, validate_thresholds
 from sotif.quantify.merge import DEFAULT_AFFINITY, Assignment, Representative, merge_members
@@ -300,15 +309,20 @@ class Ensemble:
         conf = self.config.conf_threshold
         floors = [conf if c is None else c.raw_floor(conf) for c in self.calibrations]
         tickets = [_Ticket() for _ in self.members]
-        futures = [self._pool.submit(self._slots.run, ticket, m.candidates, *tensors[m.spec], t, self.member_names[t],
+        two_phase = [_two_phase(m) for m in self.members]
+        futures = [self._pool.submit(self._slots.run, ticket, m.infer, tensors[m.spec][0]) if apart else
+                   self._pool.submit(self._slots.run, ticket, m.candidates, *tensors[m.spec], t, self.member_names[t],
                                      floor)
-                   for t, (m, floor, ticket) in enumerate(zip(self.members, floors, tickets))]
+                   for t, (m, floor, ticket, apart) in enumerate(zip(self.members, floors, tickets, two_phase))]
         out: list[MemberDetections] = []
         faults: list[MemberFault] = []
         for t, (future, cmap, calibration) in enumerate(zip(futures, self.class_maps, self.calibrations)):
             try:
                 left = None if deadline_s is None else max(0.0, deadline_s - (time.perf_counter() - start))
                 dets = future.result(timeout=left)
+                if two_phase[t]:
+                    m = self.members[t]
+                    dets = m.decode(dets, tensors[m.spec][1], t, self.member_names[t], floors[t])
             except Exception as exc:
                 if not tolerate_faults:
                     raise
@@ -397,6 +411,18 @@ class _Slots:
             ticket.state = "done"
         if held:
             self._free.release()
+
+
+_TWO_PHASE: dict[type, bool] = {}
+
+
+def _two_phase(member: Detector) -> bool:
+    """Whether ``member`` is a :class:`TwoPhaseDetector`, asked once per class: the protocol's
+    own check takes some 25 µs, too long to ask of every member on every frame."""
+    kind = type(member)
+    if kind not in _TWO_PHASE:
+        _TWO_PHASE[kind] = isinstance(member, TwoPhaseDetector)
+    return _TWO_PHASE[kind]
 
 
 def _check_detectors(members: Sequence[Detector]) -> None:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from onnx_models import constant_head_model, ultralytics_head
 
-from sotif.perception.detector import Detector
+from sotif.perception.detector import Detector, TwoPhaseDetector, preprocess
 from sotif.perception.ensemble import Ensemble
 
 FRAME = np.zeros((64, 64, 3), np.uint8)
@@ -98,3 +98,37 @@ def test_the_fingerprint_does_not_depend_on_the_concurrency(model):
     with Ensemble.from_paths([model] * 3, concurrency=1) as one, Ensemble.from_paths([model] * 3,
                                                                                    concurrency=3) as three:
         assert one.fingerprint() == three.fingerprint()
+
+
+class Phases(TwoPhaseDetector):
+    """A two-phase member that notes the thread each phase runs on."""
+
+    def __init__(self, inner, threads: dict):
+        self.spec, self.class_names, self.name = inner.spec, inner.class_names, inner.name
+        self.inner, self.threads = inner, threads
+
+    def candidates(self, *args):
+        raise AssertionError("a two-phase member is run in its two phases")
+
+    def infer(self, tensor):
+        self.threads.setdefault("infer", set()).add(threading.get_ident())
+        return self.inner.infer(tensor)
+
+    def decode(self, *args):
+        self.threads.setdefault("decode", set()).add(threading.get_ident())
+        return self.inner.decode(*args)
+
+
+def test_a_two_phase_member_infers_on_the_pool_and_is_decoded_by_the_collecting_thread(model):
+    with Ensemble.from_paths([model] * 3) as ensemble:
+        threads: dict = {}
+        view = ensemble.with_members([Phases(m, threads) for m in ensemble.members])
+        dets, faults = view.tolerant_member_candidates(FRAME, deadline_s=5.0)
+        whole = [m.candidates(*preprocess(FRAME, m.spec), t, n, 0.25)
+                 for t, (m, n) in enumerate(zip(ensemble.members, ensemble.member_names))]
+    assert not faults and threads["decode"] == {threading.get_ident()}
+    assert threading.get_ident() not in threads["infer"]
+    for got, expected in zip(dets, whole):
+        np.testing.assert_array_equal(got.boxes, expected.boxes)
+        np.testing.assert_array_equal(got.probs, expected.probs)
+        assert (got.member, got.name) == (expected.member, expected.name)

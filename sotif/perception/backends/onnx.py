@@ -20,9 +20,9 @@ from sotif.data.limits import check_input_size
 from sotif.errors import InputError
 from sotif.perception.detector import (
     PREPROCESS_KEYS,
-    Detector,
     InputSpec,
     Transform,
+    TwoPhaseDetector,
     preprocess,  # noqa: F401 - its import path before detector.py
 )
 from sotif.perception.layouts import resolve_layout
@@ -121,7 +121,7 @@ def resolve_providers(device: str) -> list[str]:
     return [wanted] + ([PROVIDERS["cpu"]] if wanted != PROVIDERS["cpu"] else [])
 
 
-class OnnxDetector(Detector):
+class OnnxDetector(TwoPhaseDetector):
     """One ensemble member: an ONNX model, its input spec, head layout and class names.
 
     Its pre-processing is its layout's, with the model metadata's keys (:data:`METADATA_KEYS`) laid
@@ -177,9 +177,11 @@ class OnnxDetector(Detector):
         if all(isinstance(d, int) and d > 0 for shape in shapes for d in shape):
             return [tuple(shape) for shape in shapes]
         # Symbolic dimensions: one probe run tells the real shapes.
-        return [output.shape for output in self._run(np.zeros((1, 3, height, width), dtype=np.float32))]
+        return [output.shape for output in self.infer(np.zeros((1, 3, height, width), dtype=np.float32))]
 
-    def _run(self, tensor: np.ndarray) -> list[np.ndarray]:
+    def infer(self, tensor: np.ndarray) -> list[np.ndarray]:
+        """The model's raw outputs for one pre-processed tensor (ONNX Runtime releases the
+        interpreter's lock meanwhile): what :meth:`decode` reads."""
         if self.session is None:
             raise RuntimeError(f"{self.name} is closed")
         try:
@@ -190,13 +192,18 @@ class OnnxDetector(Detector):
 
     def candidates(self, tensor: np.ndarray, transform: Transform, member: int = 0,
                    name: str | None = None, min_score: float = 0.0) -> MemberDetections:
-        """Raw candidates (before NMS) of one pre-processed image, boxes in original pixels.
+        """Raw candidates (before NMS) of one pre-processed image, boxes in original pixels."""
+        return self.decode(self.infer(tensor), transform, member, name, min_score)
+
+    def decode(self, outputs: Sequence[np.ndarray], transform: Transform, member: int = 0,
+               name: str | None = None, min_score: float = 0.0) -> MemberDetections:
+        """The candidates in :meth:`infer`'s ``outputs``, boxes in original pixels.
 
         Every candidate is validated (NaN, range), then those whose winning class scores below
         ``min_score`` are dropped before the float64 copy: a 640 px YOLO head has 25,200 rows.
         """
         try:
-            boxes, probs = self.head.decode(self.head.join(self._run(tensor))[0], self.spec)
+            boxes, probs = self.head.decode(self.head.join(outputs)[0], self.spec)
         except InputError as exc:   # the layout's complaint, about this member
             raise InputError(str(exc), source=name or self.name) from None
         best = validate_member(boxes, probs, name or self.name)
