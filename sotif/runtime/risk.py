@@ -226,28 +226,35 @@ def plan_clearance_risk(plan: np.ndarray, dt: float, objects: Sequence[Predicted
     X, Y, phi = plan[:, IX], plan[:, IY], plan[:, IPHI]
     c, s = np.cos(phi), np.sin(phi)
     urgency = np.clip((config.plan_warn_s - t) / (config.plan_warn_s - config.plan_critical_s), 0.0, 1.0)
+    # Every object at once, (objects, steps); each heading's cosine and sine as the planner takes
+    # them, one object at a time, so that the positions are the planner's to the last bit.
+    speeds = np.array([item.speed(config.velocity_sigmas) for item in objects])
+    headings = [item.object.motion_heading for item in objects]
+    cos_h, sin_h = np.array([np.cos(h) for h in headings]), np.array([np.sin(h) for h in headings])
+    ox = np.array([item.object.x for item in objects])[:, None] + (speeds * cos_h)[:, None] * t
+    oy = np.array([item.object.y for item in objects])[:, None] + (speeds * sin_h)[:, None] * t
+    dx, dy = ox - X, oy - Y
+    along, across = dx * c + dy * s, -dx * s + dy * c
+    p = np.array([np.zeros((2, 2)) if item.covariance is None else np.asarray(item.covariance, dtype=float)[:2, :2]
+                  for item in objects])
+    p00, p01, p11 = p[:, 0, 0, None], p[:, 0, 1, None], p[:, 1, 1, None]
+    sigma_along = np.sqrt(np.maximum(c * c * p00 + 2 * c * s * p01 + s * s * p11, 0.0))
+    sigma_across = np.sqrt(np.maximum(s * s * p00 - 2 * c * s * p01 + c * c * p11, 0.0))
+    gap_along = np.abs(along) - half_length - config.extent_sigmas * sigma_along
+    gap_across = np.abs(across) - half_width - config.extent_sigmas * sigma_across
+    apart = (gap_along > 0) | (gap_across > 0)
+    gaps = np.where(apart, np.hypot(np.maximum(gap_along, 0), np.maximum(gap_across, 0)),
+                    np.maximum(gap_along, gap_across))
+    d_req = np.array([required_clearance(item.object.class_name, item.object.level, config=clearance)
+                      for item in objects])
+    reached = np.clip((d_req[:, None] - gaps) / np.where(d_req > 0, d_req, 1.0)[:, None], 0.0, 1.0) * urgency
+    risks = np.where(d_req > 0, reached.max(axis=1), 0.0)
+    closest = np.argmin(gaps, axis=1)
     best = PlanClearance()
-    for item in objects:
-        obj = item.object
-        ox, oy = item.position(t, config.velocity_sigmas)
-        dx, dy = ox - X, oy - Y
-        along, across = dx * c + dy * s, -dx * s + dy * c
-        if item.covariance is None:
-            sigma_along = sigma_across = np.zeros(len(t))
-        else:
-            p = np.asarray(item.covariance, dtype=float)[:2, :2]
-            sigma_along = np.sqrt(np.maximum(c * c * p[0, 0] + 2 * c * s * p[0, 1] + s * s * p[1, 1], 0.0))
-            sigma_across = np.sqrt(np.maximum(s * s * p[0, 0] - 2 * c * s * p[0, 1] + c * c * p[1, 1], 0.0))
-        gap_along = np.abs(along) - half_length - config.extent_sigmas * sigma_along
-        gap_across = np.abs(across) - half_width - config.extent_sigmas * sigma_across
-        apart = (gap_along > 0) | (gap_across > 0)
-        gaps = np.where(apart, np.hypot(np.maximum(gap_along, 0), np.maximum(gap_across, 0)),
-                        np.maximum(gap_along, gap_across))
-        d_req = required_clearance(obj.class_name, obj.level, config=clearance)
-        risk = float((np.clip((d_req - gaps) / d_req, 0.0, 1.0) * urgency).max()) if d_req > 0 else 0.0
-        k = int(np.argmin(gaps))
-        if best.clearance_m is None or risk > best.risk or (risk == best.risk and gaps[k] < best.clearance_m):
-            best = PlanClearance(risk, float(gaps[k]), float(d_req), float(t[k]), obj.track_id)
+    for i, item in enumerate(objects):
+        risk, gap = float(risks[i]), gaps[i, closest[i]]
+        if best.clearance_m is None or risk > best.risk or (risk == best.risk and gap < best.clearance_m):
+            best = PlanClearance(risk, float(gap), float(d_req[i]), float(t[closest[i]]), item.object.track_id)
     return best
 
 
