@@ -226,13 +226,11 @@ def plan_clearance_risk(plan: np.ndarray, dt: float, objects: Sequence[Predicted
     X, Y, phi = plan[:, IX], plan[:, IY], plan[:, IPHI]
     c, s = np.cos(phi), np.sin(phi)
     urgency = np.clip((config.plan_warn_s - t) / (config.plan_warn_s - config.plan_critical_s), 0.0, 1.0)
-    # Every object at once, (objects, steps); each heading's cosine and sine as the planner takes
-    # them, one object at a time, so that the positions are the planner's to the last bit.
-    speeds = np.array([item.speed(config.velocity_sigmas) for item in objects])
-    headings = [item.object.motion_heading for item in objects]
-    cos_h, sin_h = np.array([np.cos(h) for h in headings]), np.array([np.sin(h) for h in headings])
-    ox = np.array([item.object.x for item in objects])[:, None] + (speeds * cos_h)[:, None] * t
-    oy = np.array([item.object.y for item in objects])[:, None] + (speeds * sin_h)[:, None] * t
+    # Every object at once: (objects, steps).
+    x, y, heading, speed = (np.array(column)[:, None] for column in zip(*(
+        (item.object.x, item.object.y, item.object.motion_heading, item.speed(config.velocity_sigmas))
+        for item in objects)))
+    ox, oy = predicted_position(x, y, heading, speed, t)
     dx, dy = ox - X, oy - Y
     along, across = dx * c + dy * s, -dx * s + dy * c
     p = np.array([np.zeros((2, 2)) if item.covariance is None else np.asarray(item.covariance, dtype=float)[:2, :2]
