@@ -104,3 +104,24 @@ def test_repeated_faults_trigger_the_minimal_risk_manoeuvre():
     assert sup.step(0.1, RiskTerms(), ["member 2 raised"]) is None
     transition = sup.step(0.2, RiskTerms(), ["member 2 raised"])
     assert transition.target == MINIMAL_RISK and "member 2 raised" in transition.reason
+
+
+def test_several_objects_give_the_riskiest_one_alone_and_on_a_tie_the_closest():
+    cov = np.diag([0.5 ** 2, 0.3 ** 2, 1.0, 1.0])
+    config = RiskConfig(lookahead_s=2.0, plan_warn_s=2.0, plan_critical_s=0.8)
+    near = PredictedObject(PlanningObject("person", 12.0, -2.4, level=2, track_id=1), cov)     # short of d_req
+    crossing = PredictedObject(PlanningObject("person", 9.0, -3.0, heading=np.pi / 2, speed=2.5, level=1,
+                                              track_id=2))
+    far = PredictedObject(PlanningObject("car", 30.0, 3.5, level=0, track_id=3))              # clear of d_req
+    aside = PredictedObject(PlanningObject("car", 25.0, -4.0, level=0, track_id=4), cov)      # clear, closer
+    plan = straight_plan(0.0)
+
+    def alone(item):
+        return plan_clearance_risk(plan, DT, [item], HALF_L, HALF_W, config)
+
+    assert alone(crossing).risk > alone(near).risk > 0.0 == alone(far).risk == alone(aside).risk
+    assert plan_clearance_risk(plan, DT, [far, near, crossing, aside], HALF_L, HALF_W, config) == alone(crossing)
+    assert plan_clearance_risk(plan, DT, [far, near], HALF_L, HALF_W, config) == alone(near)
+    # no risk from either: the one that comes closer along the plan
+    assert alone(aside).clearance_m < alone(far).clearance_m
+    assert plan_clearance_risk(plan, DT, [far, aside], HALF_L, HALF_W, config) == alone(aside)
