@@ -74,6 +74,12 @@ def pinned_cores(count: int) -> Iterator[list[int]]:
         os.sched_setaffinity(0, allowed)
 
 
+def over_floor(stage_ms: float, members_sum_ms: float, cores: int, members: int) -> float:
+    """A perception stage against its floor: the members' latencies alone, summed and shared among
+    the cores that can run them at once (no more cores than there are members)."""
+    return round(stage_ms * min(cores, members) / members_sum_ms, 3)
+
+
 def _spread(times: Sequence[float]) -> dict:
     return {"median_ms": round(statistics.median(times), 3), "min_ms": round(min(times), 3),
             "max_ms": round(max(times), 3)}
@@ -238,7 +244,7 @@ def run_configured(resolved, *, image: str | Path | None = None, repeats: int = 
         "ensemble_frame": frame_ms,
         "frame_over_members_sum": round(frame_ms["median_ms"] / member_sum, 3),
         # The perception stage against its floor on these cores: every member busy all the time.
-        "frame_over_floor": round(frame_ms["median_ms"] / (member_sum / len(pinned)), 3),
+        "frame_over_floor": over_floor(frame_ms["median_ms"], member_sum, len(pinned), size),
         # ... and against the floor these cores reach: one member per core runs slower than one
         # alone where the cores share a physical core's units (SMT siblings of a VM) or memory.
         **({"frame_over_parallel_floor": round(

@@ -38,7 +38,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from sotif.benchmarks.ensemble import FLOOR_RATIO_MAX
+from sotif.benchmarks.ensemble import FLOOR_RATIO_MAX, over_floor
 from sotif.errors import InputError
 from sotif.perception.backends.onnx import OnnxDetector, member_latency
 from sotif.perception.ensemble import Ensemble
@@ -111,12 +111,11 @@ def _members_alone_ms(ensemble: Ensemble) -> list[float] | None:
 
 
 def _over_floor(perception_ms: float, alone: Sequence[list[float] | None], members: int) -> float | None:
-    """The perception stage against the members' latencies alone summed and shared among the cores
-    that can run them at once."""
+    """The perception stage against its floor (:func:`~sotif.benchmarks.ensemble.over_floor`) on the
+    cores this process may use, with the members timed alone before and after the runs."""
     if any(a is None for a in alone):
         return None
-    cores = min(len(os.sched_getaffinity(0)), members)
-    return round(perception_ms * cores / statistics.mean(sum(a) for a in alone), 3)
+    return over_floor(perception_ms, statistics.mean(sum(a) for a in alone), len(os.sched_getaffinity(0)), members)
 
 
 def run(ensemble: Ensemble, duration_s: float = 3.0, log_path: str | Path | None = None, warmup_s: float = 0.3,

@@ -88,3 +88,10 @@ def test_bad_combinations_are_refused(args, message, capsys):
     assert main(["bench", "ensemble", *args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0]
+
+
+def test_the_floor_shares_the_members_among_no_more_cores_than_there_are_members():
+    from sotif.benchmarks.ensemble import over_floor
+
+    assert over_floor(6.0, 10.0, cores=2, members=5) == 1.2
+    assert over_floor(6.0, 10.0, cores=16, members=2) == 1.2   # two members keep two cores busy, not 16
